@@ -1,0 +1,142 @@
+// Backend: the ops the pi0 forward pass is written against, implemented once per device.
+//
+// Contract for every op:
+//   * Tensors live on the backend's device and are contiguous row-major; "x [M, K]" names the
+//     shape the op expects. Floating tensors are in the backend's activation dtype unless an op
+//     says otherwise (noise, x_t and velocities are always F32).
+//   * Shapes and dtypes are validated; a mismatch returns InvalidArgument naming the op, the
+//     argument and both shapes. An op never allocates inside an Act and never writes outside its
+//     output tensors.
+//   * Ops are asynchronous on devices that allow it; Synchronize() waits for all of them.
+// The CPU backend (engine/backend/cpu) is the FP32 reference every other backend is tested against.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <string>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "engine/core/tensor.h"
+
+namespace blurr {
+
+// What a GEMM applies to x·Wᵀ + b before storing.
+enum class GemmEpilogue : uint8_t {
+  kNone,
+  kGeluTanh,  // gelu with the tanh approximation
+  kSilu,      // x·sigmoid(x)
+};
+
+// Whether a GEMM overwrites its output or adds to it (a residual fused into the projection).
+enum class GemmOutput : uint8_t {
+  kOverwrite,   // y = epilogue(x·Wᵀ + b)
+  kAccumulate,  // y = y + x·Wᵀ + b   (epilogue must be kNone)
+};
+
+// Which attention implementation runs (the `attention` inference option). Both compute the same
+// function; the CPU reference implements both as materialized scores.
+enum class AttentionImpl : uint8_t {
+  kNaive,  // scores = q·kᵀ materialized, softmax, then P·v
+  kFused,  // one flash-style kernel with an online softmax
+};
+
+// Which keys each query sees: query i attends key j iff j < kv_len[i] and key_valid[j] != 0.
+// For pi0 with the suffix after the prefix, this expresses the block mask of spec section 2.3:
+// prefix rows see the prefix, the state row sees prefix + state, action rows see everything.
+// A query that sees no key gets an all-zero output (never NaN).
+struct AttentionMask {
+  Tensor kv_len;     // i32 [Tq]
+  Tensor key_valid;  // u8 [Tk]; undefined means every key is valid
+};
+
+struct BackendMemoryStats {
+  size_t current_bytes = 0;  // live device allocations made through this backend
+  size_t peak_bytes = 0;     // high-water mark of current_bytes
+};
+
+class Backend {
+ public:
+  virtual ~Backend() = default;
+
+  virtual std::string Name() const = 0;        // "cpu", "cuda:0 (NVIDIA H100 80GB HBM3)"
+  virtual Device device() const = 0;
+  virtual DType activation_dtype() const = 0;  // dtype of weights and activations
+
+  // ---- memory -------------------------------------------------------------------------------
+  // One block of device memory; weights and the activation arena are each carved from one.
+  virtual absl::StatusOr<std::shared_ptr<Storage>> AllocateStorage(size_t bytes) = 0;
+  // A fresh device tensor (its own storage). Zero-filled.
+  absl::StatusOr<Tensor> Allocate(DType dtype, Shape shape);
+  virtual BackendMemoryStats MemoryStats() const = 0;
+
+  // Copies a host tensor of any floating dtype into `dst` (same shape), converting to dst's dtype.
+  // Integer tensors are copied as they are (dtypes must match).
+  virtual absl::Status CopyFromHost(const Tensor& host_src, const Tensor& dst) = 0;
+  // Copies `dst.nbytes()` raw bytes from host memory into dst (dtype as-is).
+  virtual absl::Status CopyBytesFromHost(const void* src, const Tensor& dst) = 0;
+  // Copies a device tensor into a host tensor of the same shape, converting to host_dst's dtype.
+  virtual absl::Status CopyToHost(const Tensor& src, const Tensor& host_dst) = 0;
+  // Device-to-device copy of equal shapes and dtypes.
+  virtual absl::Status Copy(const Tensor& src, const Tensor& dst) = 0;
+  virtual absl::Status Synchronize() = 0;
+
+  // ---- ops --------------------------------------------------------------------------------
+  // y [M, N] = epilogue(x [M, K] · w [N, K]ᵀ + bias [N])   (bias may be undefined), or
+  // y += x·wᵀ + bias with GemmOutput::kAccumulate.
+  virtual absl::Status Gemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue,
+                            GemmOutput output, const Tensor& y) = 0;
+
+  // out [M, C] = x · rsqrt(mean(x²) + eps) · (1 + w [C])    (Gemma's offset-form RMSNorm)
+  virtual absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) = 0;
+  // out [M, C] = (x − mean) · rsqrt(var + eps) · w [C] + b [C]
+  virtual absl::Status LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps,
+                                 const Tensor& out) = 0;
+  // out = a + b, same shapes; or b [C] broadcast over the rows of a [M, C].
+  virtual absl::Status Add(const Tensor& a, const Tensor& b, const Tensor& out) = 0;
+
+  // Splits a fused projection qkv [T, (NH + 2·NKV)·HD] (columns q | k | v) into
+  // q [T, NH·HD], k [T, NKV·HD], v [T, NKV·HD]. When `positions` (i32 [T]) is defined, q and k get
+  // half-split RoPE at those positions: x = [x1 | x2] → [x1·cos − x2·sin | x2·cos + x1·sin],
+  // angle_i = pos / max_wavelength^(2i/HD). k and v may be row views of a KV cache.
+  virtual absl::Status SplitQkvRope(const Tensor& qkv, const Tensor& positions, int num_heads,
+                                    int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
+                                    const Tensor& k, const Tensor& v) = 0;
+
+  // out [M, F] = gelu_tanh(gate_up[:, :F]) ⊙ gate_up[:, F:]    for gate_up [M, 2F]
+  virtual absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) = 0;
+
+  // Row-wise softmax of x [R, N] (F32) into out [R, N] (F32).
+  virtual absl::Status Softmax(const Tensor& x, const Tensor& out) = 0;
+
+  // Multi-query / grouped-query attention with the mask above:
+  // q [Tq, NH·HD], k, v [Tk, NKV·HD], out [Tq, NH·HD]; query head h uses KV head h / (NH / NKV);
+  // scores = scale · q·kᵀ, softmax in F32.
+  virtual absl::Status Attention(const Tensor& q, const Tensor& k, const Tensor& v, const AttentionMask& mask,
+                                 int num_heads, int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
+                                 const Tensor& out) = 0;
+
+  // Patch embedding of images [N, 3, S, S] (F32, values in [−1, 1]) with conv weight w [D, 3, p, p],
+  // bias b [D], stride p, then + pos [T, D] with T = (S/p)²: out [N·T, D], patches row-major.
+  virtual absl::Status PatchEmbed(const Tensor& images, const Tensor& w, const Tensor& b, const Tensor& pos,
+                                  const Tensor& out) = 0;
+
+  // Image preprocessing: rgb u8 [h, w, 3] of any size → resize-with-pad to out [3, S, S] (F32):
+  // scale by 1/max(w/S, h/S), new size int(dim/ratio), bilinear (half-pixel centres, edge clamp),
+  // centered black padding (pad0 = (S − new)/2, the remainder bottom/right), mapped x/255·2 − 1.
+  virtual absl::Status ResizeWithPad(const Tensor& rgb, const Tensor& out) = 0;
+
+  // Sinusoidal time embedding (spec section 3.2): times F32 [K] → out [K, dim],
+  // out = [sin θ_0..θ_{dim/2−1} | cos θ...], θ_i = 2π·t / (min_period·(max_period/min_period)^(i/(dim/2−1))).
+  virtual absl::Status TimeEmbedding(const Tensor& times, float min_period, float max_period,
+                                     const Tensor& out) = 0;
+
+  // x [H, A] += dt · v [H, A]    (both F32)
+  virtual absl::Status EulerUpdate(const Tensor& x, const Tensor& v, float dt) = 0;
+};
+
+// Creates the backend for `device`: the CPU reference, or the CUDA backend when it was built.
+absl::StatusOr<std::unique_ptr<Backend>> CreateBackend(Device device);
+
+}  // namespace blurr

@@ -1,0 +1,5 @@
+add_subdirectory(core)
+add_subdirectory(backend)
+add_subdirectory(model)
+add_subdirectory(tokenizer)
+add_subdirectory(loader)
