@@ -15,6 +15,7 @@ endif()
 set(BLURR_ENABLE_CUDA AUTO CACHE STRING "Build the CUDA backend: AUTO (when nvcc is found), ON or OFF")
 set_property(CACHE BLURR_ENABLE_CUDA PROPERTY STRINGS AUTO ON OFF)
 option(BLURR_WERROR "Treat compiler warnings as errors" OFF)
+option(BLURR_BUILD_TESTS "Build the test suite" ON)
 
 list(APPEND CMAKE_MODULE_PATH ${CMAKE_CURRENT_SOURCE_DIR}/cmake)
 include(BlurrWarnings)
@@ -34,6 +35,8 @@ enable_testing()
 
 add_subdirectory(engine)
 add_subdirectory(tools)
-add_subdirectory(tests)
+if(BLURR_BUILD_TESTS)
+  add_subdirectory(tests)
+endif()
 
 message(STATUS "BLURR: CUDA backend ${BLURR_CUDA_STATUS}")

@@ -97,7 +97,8 @@ class Backend {
   virtual absl::Status Add(const Tensor& a, const Tensor& b, const Tensor& out) = 0;
 
   // Splits a fused projection qkv [T, (NH + 2·NKV)·HD] (columns q | k | v) into
-  // q [T, NH·HD], k [T, NKV·HD], v [T, NKV·HD]. When `positions` (i32 [T]) is defined, q and k get
+  // q [T, NH·HD], k [T, NKV·HD], v [T, NKV·HD]. num_heads may be 0 (a K/V-only projection, q is
+  // [T, 0]). When `positions` (i32 [T]) is defined, q and k get
   // half-split RoPE at those positions: x = [x1 | x2] → [x1·cos − x2·sin | x2·cos + x1·sin],
   // angle_i = pos / max_wavelength^(2i/HD). k and v may be row views of a KV cache.
   virtual absl::Status SplitQkvRope(const Tensor& qkv, const Tensor& positions, int num_heads,
@@ -106,6 +107,10 @@ class Backend {
 
   // out [M, F] = gelu_tanh(gate_up[:, :F]) ⊙ gate_up[:, F:]    for gate_up [M, 2F]
   virtual absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) = 0;
+
+  // out = act(x) elementwise, same shapes (out may be x): act is GemmEpilogue's activation
+  // (kNone copies).
+  virtual absl::Status Activation(const Tensor& x, GemmEpilogue act, const Tensor& out) = 0;
 
   // Row-wise softmax of x [R, N] (F32) into out [R, N] (F32).
   virtual absl::Status Softmax(const Tensor& x, const Tensor& out) = 0;

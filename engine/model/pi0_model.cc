@@ -1,0 +1,761 @@
+#include "engine/model/pi0_model.h"
+
+#include <chrono>
+#include <cmath>
+#include <utility>
+
+#include "absl/strings/str_cat.h"
+#include "engine/core/status.h"
+
+namespace blurr {
+namespace {
+
+constexpr size_t kAlign = 256;
+
+size_t AlignUp(size_t n) { return (n + kAlign - 1) / kAlign * kAlign; }
+
+// Hands out tensors from one storage: Plan() every tensor first, then Allocate(), then Bind().
+class Carver {
+ public:
+  void Plan(Tensor* slot, DType dtype, Shape shape) {
+    const size_t bytes = static_cast<size_t>(ShapeNumel(shape)) * DTypeSize(dtype);
+    items_.push_back({slot, dtype, std::move(shape), offset_});
+    offset_ += AlignUp(bytes);
+  }
+  size_t bytes() const { return offset_; }
+  absl::Status Bind(Backend* backend) {
+    BLURR_ASSIGN_OR_RETURN(std::shared_ptr<Storage> storage, backend->AllocateStorage(offset_));
+    for (Item& item : items_) {
+      BLURR_ASSIGN_OR_RETURN(*item.slot, Tensor::FromStorage(storage, item.offset, item.dtype, item.shape));
+    }
+    storage_ = std::move(storage);
+    return absl::OkStatus();
+  }
+  const std::shared_ptr<Storage>& storage() const { return storage_; }
+
+ private:
+  struct Item {
+    Tensor* slot;
+    DType dtype;
+    Shape shape;
+    size_t offset;
+  };
+  std::vector<Item> items_;
+  size_t offset_ = 0;
+  std::shared_ptr<Storage> storage_;
+};
+
+absl::StatusOr<Tensor> GetWeight(const HostWeights& weights, const std::string& name, const Shape& shape) {
+  auto it = weights.find(name);
+  if (it == weights.end()) return absl::NotFoundError(absl::StrCat("missing weight ", name));
+  if (it->second.shape() != shape) {
+    return absl::InvalidArgumentError(absl::StrCat(name, ": expected ", ShapeToString(shape), ", got ",
+                                                   ShapeToString(it->second.shape())));
+  }
+  return it->second;
+}
+
+double Seconds(std::chrono::steady_clock::time_point a, std::chrono::steady_clock::time_point b) {
+  return std::chrono::duration<double>(b - a).count();
+}
+
+// A view of shape {rows, 0}: the (absent) query output of a K/V-only projection.
+Tensor EmptyRows(const Tensor& like, int64_t rows) {
+  auto t = Tensor::FromStorage(like.storage(), like.byte_offset(), like.dtype(), {rows, 0});
+  return *std::move(t);
+}
+
+}  // namespace
+
+size_t Pi0Episode::device_bytes() const {
+  size_t n = 0;
+  for (const Tensor* t : {&text_embed, &time_proj, &instruction_kv}) {
+    if (t->defined()) n += t->nbytes();
+  }
+  return n;
+}
+
+// Activation arena: every buffer an Act touches, sized for the largest Act at Create().
+struct Pi0Model::Arena {
+  Carver carver;
+  // vision (N images × T tokens)
+  Tensor images;                 // f32 (N, 3, S, S)
+  Tensor vx, vh, vq, vk, vv, va;  // (N·T, D)
+  Tensor vqkv;                   // (N·T, 3D)
+  Tensor vmlp;                   // (N·T, Fv)
+  Tensor vision_kv_len;          // i32 (T), every entry T
+  Tensor black;                  // u8 (1, 1, 3): the image of an absent camera
+  // prefix (P rows)
+  Tensor prefix_embed;  // (P, C) image tokens and text embeddings, kept across steps
+  Tensor px, ph;        // (P, C)
+  Tensor pqkv;          // (P, qkv)
+  Tensor pmlp;          // (P, 2F)
+  Tensor pact;          // (P, F)
+  Tensor prefix_pos;    // i32 (P)
+  // joint attention over [prefix | suffix]
+  Tensor q, attn;                        // (P + S, NH·HD)
+  std::vector<Tensor> k_cache, v_cache;  // per layer (P + S, NKV·HD)
+  Tensor kv_len;                         // i32 (P + S)
+  Tensor key_valid;                      // u8 (P + S)
+  // suffix (S rows: state, then H actions)
+  Tensor sx, sh;    // (S, E)
+  Tensor sqkv;      // (S, qkv_e)
+  Tensor smlp;      // (S, 2Fe)
+  Tensor sact;      // (S, Fe)
+  Tensor suffix_pos;  // i32 (S)
+  // heads
+  Tensor state;   // f32 (1, A)
+  Tensor x_t;     // f32 (H, A)
+  Tensor v_t;     // f32 (H, A)
+  Tensor a_emb;   // (H, E)
+  Tensor h1;      // (H, E)
+  Tensor t_emb;   // (H, E) time embedding rows (time projection not precomputed)
+  Tensor t_times;  // f32 (H)
+};
+
+struct Pi0Model::Segment {
+  const GemmaLayerWeights* layers = nullptr;  // one per layer
+  const GemmaConfig* cfg = nullptr;
+  Tensor x, h, qkv, mlp, act;  // T rows each; x is the residual stream
+  Tensor positions;            // i32 (T)
+  int row0 = 0;                // first row in the KV cache and the joint q / attn buffers
+  int kv_only_from_layer = 1 << 30;  // layers >= this only project K/V (outputs unused)
+  int64_t rows() const { return x.dim(0); }
+};
+
+absl::StatusOr<std::unique_ptr<Pi0Model>> Pi0Model::Create(const Pi0Config& config, const HostWeights& weights,
+                                                           Backend* backend) {
+  BLURR_RETURN_IF_ERROR(config.Validate());
+  if (backend == nullptr) return absl::InvalidArgumentError("Pi0Model::Create: backend is null");
+  BLURR_ASSIGN_OR_RETURN(Tensor embedding,
+                         GetWeight(weights, kEmbeddingName, {config.vocab_size, config.llm.width}));
+  if (!embedding.device().is_cpu()) {
+    return absl::InvalidArgumentError("the token embedding table must be a host tensor");
+  }
+  std::unique_ptr<Pi0Model> model(new Pi0Model(config, backend, embedding));
+  BLURR_RETURN_IF_ERROR(model->UploadWeights(weights));
+  BLURR_RETURN_IF_ERROR(model->AllocateArena());
+  return model;
+}
+
+absl::Status Pi0Model::UploadWeights(const HostWeights& host) {
+  const Pi0Config& c = config_;
+  const VisionConfig& vc = c.vision;
+  const DType dt = backend_->activation_dtype();
+  const int64_t d = vc.width;
+  const int64_t e = c.expert.width;
+  const int64_t a = c.action_dim;
+  Carver carver;
+  // (device slot, host source, row offset within the slot) for every copy to make after Bind().
+  struct Copy {
+    Tensor* slot;
+    Tensor src;
+    int64_t row0;
+  };
+  std::vector<Copy> copies;
+  auto plain = [&](Tensor* slot, const std::string& name, const Shape& shape) -> absl::Status {
+    BLURR_ASSIGN_OR_RETURN(Tensor src, GetWeight(host, name, shape));
+    carver.Plan(slot, dt, shape);
+    copies.push_back({slot, src, -1});
+    return absl::OkStatus();
+  };
+  // A fused tensor whose rows are the named tensors one after another.
+  auto fused = [&](Tensor* slot, const std::vector<std::pair<std::string, Shape>>& parts) -> absl::Status {
+    Shape shape = parts[0].second;
+    shape[0] = 0;
+    for (const auto& [name, part_shape] : parts) {
+      BLURR_ASSIGN_OR_RETURN(Tensor src, GetWeight(host, name, part_shape));
+      copies.push_back({slot, src, shape[0]});
+      shape[0] += part_shape[0];
+    }
+    carver.Plan(slot, dt, shape);
+    return absl::OkStatus();
+  };
+
+  const std::string vp = kVisionPrefix;
+  BLURR_RETURN_IF_ERROR(plain(&w_.patch_w, vp + "embeddings.patch_embedding.weight",
+                              {d, 3, vc.patch_size, vc.patch_size}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.patch_b, vp + "embeddings.patch_embedding.bias", {d}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.pos_emb, vp + "embeddings.position_embedding.weight", {vc.num_tokens(), d}));
+  w_.vision.resize(vc.depth);
+  for (int i = 0; i < vc.depth; ++i) {
+    VisionLayerWeights& l = w_.vision[i];
+    const std::string p = absl::StrCat(vp, "encoder.layers.", i, ".");
+    const std::string sa = p + "self_attn.";
+    BLURR_RETURN_IF_ERROR(plain(&l.ln1_w, p + "layer_norm1.weight", {d}));
+    BLURR_RETURN_IF_ERROR(plain(&l.ln1_b, p + "layer_norm1.bias", {d}));
+    BLURR_RETURN_IF_ERROR(fused(&l.qkv_w, {{sa + "q_proj.weight", {d, d}},
+                                           {sa + "k_proj.weight", {d, d}},
+                                           {sa + "v_proj.weight", {d, d}}}));
+    BLURR_RETURN_IF_ERROR(
+        fused(&l.qkv_b, {{sa + "q_proj.bias", {d}}, {sa + "k_proj.bias", {d}}, {sa + "v_proj.bias", {d}}}));
+    BLURR_RETURN_IF_ERROR(plain(&l.o_w, sa + "out_proj.weight", {d, d}));
+    BLURR_RETURN_IF_ERROR(plain(&l.o_b, sa + "out_proj.bias", {d}));
+    BLURR_RETURN_IF_ERROR(plain(&l.ln2_w, p + "layer_norm2.weight", {d}));
+    BLURR_RETURN_IF_ERROR(plain(&l.ln2_b, p + "layer_norm2.bias", {d}));
+    BLURR_RETURN_IF_ERROR(plain(&l.fc1_w, p + "mlp.fc1.weight", {vc.mlp_dim, d}));
+    BLURR_RETURN_IF_ERROR(plain(&l.fc1_b, p + "mlp.fc1.bias", {vc.mlp_dim}));
+    BLURR_RETURN_IF_ERROR(plain(&l.fc2_w, p + "mlp.fc2.weight", {d, vc.mlp_dim}));
+    BLURR_RETURN_IF_ERROR(plain(&l.fc2_b, p + "mlp.fc2.bias", {d}));
+  }
+  BLURR_RETURN_IF_ERROR(plain(&w_.post_ln_w, vp + "post_layernorm.weight", {d}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.post_ln_b, vp + "post_layernorm.bias", {d}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.proj_w, std::string(kProjectorPrefix) + "weight", {c.llm.width, d}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.proj_b, std::string(kProjectorPrefix) + "bias", {c.llm.width}));
+
+  auto gemma = [&](const std::string& prefix, const GemmaConfig& g, std::vector<GemmaLayerWeights>& layers,
+                   Tensor* final_norm) -> absl::Status {
+    const int64_t w = g.width;
+    layers.resize(g.depth);
+    for (int i = 0; i < g.depth; ++i) {
+      GemmaLayerWeights& l = layers[i];
+      const std::string p = absl::StrCat(prefix, "layers.", i, ".");
+      BLURR_RETURN_IF_ERROR(plain(&l.attn_norm, p + "input_layernorm.weight", {w}));
+      BLURR_RETURN_IF_ERROR(fused(&l.qkv_w, {{p + "self_attn.q_proj.weight", {g.q_dim(), w}},
+                                             {p + "self_attn.k_proj.weight", {g.kv_dim(), w}},
+                                             {p + "self_attn.v_proj.weight", {g.kv_dim(), w}}}));
+      BLURR_RETURN_IF_ERROR(plain(&l.o_w, p + "self_attn.o_proj.weight", {w, g.q_dim()}));
+      BLURR_RETURN_IF_ERROR(plain(&l.ffw_norm, p + "post_attention_layernorm.weight", {w}));
+      BLURR_RETURN_IF_ERROR(fused(&l.gate_up_w, {{p + "mlp.gate_proj.weight", {g.mlp_dim, w}},
+                                                 {p + "mlp.up_proj.weight", {g.mlp_dim, w}}}));
+      BLURR_RETURN_IF_ERROR(plain(&l.down_w, p + "mlp.down_proj.weight", {w, g.mlp_dim}));
+    }
+    return plain(final_norm, prefix + "norm.weight", {w});
+  };
+  BLURR_RETURN_IF_ERROR(gemma(kLlmPrefix, c.llm, w_.llm, &w_.llm_final_norm));
+  BLURR_RETURN_IF_ERROR(gemma(kExpertPrefix, c.expert, w_.expert, &w_.expert_final_norm));
+
+  BLURR_RETURN_IF_ERROR(plain(&w_.state_w, "state_proj.weight", {e, a}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.state_b, "state_proj.bias", {e}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.action_in_w, "action_in_proj.weight", {e, a}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.action_in_b, "action_in_proj.bias", {e}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.action_time_in_b, "action_time_mlp_in.bias", {e}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.action_time_out_w, "action_time_mlp_out.weight", {e, e}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.action_time_out_b, "action_time_mlp_out.bias", {e}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.action_out_w, "action_out_proj.weight", {a, e}));
+  BLURR_RETURN_IF_ERROR(plain(&w_.action_out_b, "action_out_proj.bias", {a}));
+
+  // action_time_mlp_in.weight (E, 2E) acts on concat([action_emb, time_emb]): split its columns
+  // into the action half and the time half (spec 2.7), so the time half can be precomputed.
+  BLURR_ASSIGN_OR_RETURN(Tensor time_in, GetWeight(host, "action_time_mlp_in.weight", {e, 2 * e}));
+  BLURR_ASSIGN_OR_RETURN(Tensor time_in_f32, Tensor::Host(DType::kF32, {e, 2 * e}));
+  ConvertToFloat(time_in.dtype(), time_in.raw(), time_in_f32.data<float>(), static_cast<size_t>(2 * e * e));
+  BLURR_ASSIGN_OR_RETURN(Tensor half_a, Tensor::Host(DType::kF32, {e, e}));
+  BLURR_ASSIGN_OR_RETURN(Tensor half_t, Tensor::Host(DType::kF32, {e, e}));
+  for (int64_t r = 0; r < e; ++r) {
+    const float* row = time_in_f32.data<float>() + r * 2 * e;
+    std::copy(row, row + e, half_a.data<float>() + r * e);
+    std::copy(row + e, row + 2 * e, half_t.data<float>() + r * e);
+  }
+  carver.Plan(&w_.action_time_a_w, dt, {e, e});
+  carver.Plan(&w_.action_time_t_w, dt, {e, e});
+  copies.push_back({&w_.action_time_a_w, half_a, -1});
+  copies.push_back({&w_.action_time_t_w, half_t, -1});
+
+  BLURR_RETURN_IF_ERROR(carver.Bind(backend_));
+  for (const Copy& copy : copies) {
+    const Tensor dst = copy.row0 < 0 ? *copy.slot : copy.slot->Slice(copy.row0, copy.row0 + copy.src.dim(0));
+    BLURR_RETURN_IF_ERROR(backend_->CopyFromHost(copy.src, dst));
+  }
+  weight_bytes_ = carver.bytes();
+  return backend_->Synchronize();
+}
+
+absl::Status Pi0Model::AllocateArena() {
+  const Pi0Config& c = config_;
+  const VisionConfig& vc = c.vision;
+  const DType dt = backend_->activation_dtype();
+  auto arena = std::make_shared<Arena>();
+  Arena& ar = *arena;
+  Carver& cv = ar.carver;
+  const int64_t n = c.max_cameras();
+  const int64_t nt = n * vc.num_tokens();
+  const int64_t d = vc.width;
+  cv.Plan(&ar.images, DType::kF32, {n, 3, vc.image_size, vc.image_size});
+  for (Tensor* t : {&ar.vx, &ar.vh, &ar.vq, &ar.vk, &ar.vv, &ar.va}) cv.Plan(t, dt, {nt, d});
+  cv.Plan(&ar.vqkv, dt, {nt, 3 * d});
+  cv.Plan(&ar.vmlp, dt, {nt, vc.mlp_dim});
+  cv.Plan(&ar.vision_kv_len, DType::kI32, {vc.num_tokens()});
+  cv.Plan(&ar.black, DType::kU8, {1, 1, 3});
+
+  const int64_t p = c.max_prefix_len();
+  const int64_t s = c.suffix_len();
+  const GemmaConfig& g = c.llm;
+  const GemmaConfig& ge = c.expert;
+  for (Tensor* t : {&ar.prefix_embed, &ar.px, &ar.ph}) cv.Plan(t, dt, {p, g.width});
+  cv.Plan(&ar.pqkv, dt, {p, g.qkv_dim()});
+  cv.Plan(&ar.pmlp, dt, {p, 2 * g.mlp_dim});
+  cv.Plan(&ar.pact, dt, {p, g.mlp_dim});
+  cv.Plan(&ar.prefix_pos, DType::kI32, {p});
+  cv.Plan(&ar.q, dt, {p + s, g.q_dim()});
+  cv.Plan(&ar.attn, dt, {p + s, g.q_dim()});
+  ar.k_cache.resize(g.depth);
+  ar.v_cache.resize(g.depth);
+  for (int l = 0; l < g.depth; ++l) {
+    cv.Plan(&ar.k_cache[l], dt, {p + s, g.kv_dim()});
+    cv.Plan(&ar.v_cache[l], dt, {p + s, g.kv_dim()});
+  }
+  cv.Plan(&ar.kv_len, DType::kI32, {p + s});
+  cv.Plan(&ar.key_valid, DType::kU8, {p + s});
+  for (Tensor* t : {&ar.sx, &ar.sh}) cv.Plan(t, dt, {s, ge.width});
+  cv.Plan(&ar.sqkv, dt, {s, ge.qkv_dim()});
+  cv.Plan(&ar.smlp, dt, {s, 2 * ge.mlp_dim});
+  cv.Plan(&ar.sact, dt, {s, ge.mlp_dim});
+  cv.Plan(&ar.suffix_pos, DType::kI32, {s});
+  const int64_t h = c.action_horizon;
+  cv.Plan(&ar.state, DType::kF32, {1, c.action_dim});
+  cv.Plan(&ar.x_t, DType::kF32, {h, c.action_dim});
+  cv.Plan(&ar.v_t, DType::kF32, {h, c.action_dim});
+  for (Tensor* t : {&ar.a_emb, &ar.h1, &ar.t_emb}) cv.Plan(t, dt, {h, ge.width});
+  cv.Plan(&ar.t_times, DType::kF32, {h});
+  BLURR_RETURN_IF_ERROR(cv.Bind(backend_));
+
+  std::vector<int32_t> kv_len(vc.num_tokens(), vc.num_tokens());
+  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.vision_kv_len));
+  const uint8_t black[3] = {0, 0, 0};
+  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(black, ar.black));
+  arena_bytes_ = cv.bytes();
+  arena_ = std::move(arena);
+  return backend_->Synchronize();
+}
+
+absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, const AttentionMask& mask_all,
+                                int query_row0, int query_rows, int key_rows, AttentionImpl impl) {
+  Arena& ar = *arena_;
+  const GemmaConfig& g = config_.llm;  // heads and head dim are shared by both experts
+  for (Segment* seg : {prefix, suffix}) {
+    if (seg == nullptr) continue;
+    const GemmaLayerWeights& w = seg->layers[layer];
+    const int64_t r0 = seg->row0;
+    const int64_t r1 = r0 + seg->rows();
+    BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.attn_norm, seg->cfg->rms_norm_eps, seg->h));
+    if (layer >= seg->kv_only_from_layer) {
+      // Only K and V are consumed: project with the k | v rows of the fused weight.
+      const Tensor kv_w = w.qkv_w.Slice(g.q_dim(), g.qkv_dim());
+      const Tensor kv = seg->qkv.ReshapeOrDie({seg->rows(), g.qkv_dim()});
+      Tensor kv_out = Tensor::FromStorage(kv.storage(), kv.byte_offset(), kv.dtype(), {seg->rows(), 2 * g.kv_dim()})
+                          .value();
+      BLURR_RETURN_IF_ERROR(
+          backend_->Gemm(seg->h, kv_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, kv_out));
+      BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(kv_out, seg->positions, 0, g.num_kv_heads, g.head_dim,
+                                                   config_.rope_max_wavelength, EmptyRows(ar.q, seg->rows()),
+                                                   ar.k_cache[layer].Slice(r0, r1), ar.v_cache[layer].Slice(r0, r1)));
+    } else {
+      BLURR_RETURN_IF_ERROR(
+          backend_->Gemm(seg->h, w.qkv_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, seg->qkv));
+      BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(seg->qkv, seg->positions, g.num_heads, g.num_kv_heads,
+                                                   g.head_dim, config_.rope_max_wavelength, ar.q.Slice(r0, r1),
+                                                   ar.k_cache[layer].Slice(r0, r1), ar.v_cache[layer].Slice(r0, r1)));
+    }
+  }
+  if (query_rows > 0) {
+    const int q0 = query_row0;
+    const int q1 = query_row0 + query_rows;
+    AttentionMask mask;
+    mask.kv_len = mask_all.kv_len.Slice(q0, q1);
+    if (mask_all.key_valid.defined()) mask.key_valid = mask_all.key_valid.Slice(0, key_rows);
+    BLURR_RETURN_IF_ERROR(backend_->Attention(ar.q.Slice(q0, q1), ar.k_cache[layer].Slice(0, key_rows),
+                                              ar.v_cache[layer].Slice(0, key_rows), mask, g.num_heads,
+                                              g.num_kv_heads, g.head_dim, 1.0f / std::sqrt(static_cast<float>(g.head_dim)),
+                                              impl, ar.attn.Slice(q0, q1)));
+  }
+  for (Segment* seg : {prefix, suffix}) {
+    if (seg == nullptr || layer >= seg->kv_only_from_layer) continue;
+    const GemmaLayerWeights& w = seg->layers[layer];
+    const Tensor attn = ar.attn.Slice(seg->row0, seg->row0 + seg->rows());
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, w.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
+    BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.ffw_norm, seg->cfg->rms_norm_eps, seg->h));
+    BLURR_RETURN_IF_ERROR(
+        backend_->Gemm(seg->h, w.gate_up_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, seg->mlp));
+    BLURR_RETURN_IF_ERROR(backend_->GeluTanhGate(seg->mlp, seg->act));
+    BLURR_RETURN_IF_ERROR(
+        backend_->Gemm(seg->act, w.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status Pi0Model::RunVision(absl::Span<const int> slots, const ActRequest& request, const Tensor& out_rows,
+                                 ActTimings& timings) {
+  Arena& ar = *arena_;
+  const VisionConfig& vc = config_.vision;
+  const int64_t n = static_cast<int64_t>(slots.size());
+  const int64_t t = vc.num_tokens();
+  auto start = std::chrono::steady_clock::now();
+  for (int64_t i = 0; i < n; ++i) {
+    const CameraInput& cam = request.cameras[slots[i]];
+    if (cam.rgb == nullptr) {
+      // An absent camera runs as a black image (openpi): a 1×1 black image resized to S×S.
+      BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(ar.black, ar.images.Row(i)));
+      continue;
+    }
+    BLURR_ASSIGN_OR_RETURN(Tensor raw, backend_->Allocate(DType::kU8, {cam.height, cam.width, 3}));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(cam.rgb, raw));
+    BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(raw, ar.images.Row(i)));
+  }
+  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
+  auto vision_start = std::chrono::steady_clock::now();
+  timings.preprocess += Seconds(start, vision_start);
+
+  const Tensor x = ar.vx.Slice(0, n * t);
+  const Tensor h = ar.vh.Slice(0, n * t);
+  const Tensor qkv = ar.vqkv.Slice(0, n * t);
+  const Tensor q = ar.vq.Slice(0, n * t);
+  const Tensor k = ar.vk.Slice(0, n * t);
+  const Tensor v = ar.vv.Slice(0, n * t);
+  const Tensor attn = ar.va.Slice(0, n * t);
+  const Tensor mlp = ar.vmlp.Slice(0, n * t);
+  const float eps = vc.layer_norm_eps;
+  const float scale = 1.0f / std::sqrt(static_cast<float>(vc.head_dim()));
+  BLURR_RETURN_IF_ERROR(backend_->PatchEmbed(ar.images.Slice(0, n), w_.patch_w, w_.patch_b, w_.pos_emb, x));
+  for (const VisionLayerWeights& l : w_.vision) {
+    BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, l.ln1_w, l.ln1_b, eps, h));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.qkv_w, l.qkv_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv));
+    BLURR_RETURN_IF_ERROR(
+        backend_->SplitQkvRope(qkv, Tensor(), vc.num_heads, vc.num_heads, vc.head_dim(), 0.0f, q, k, v));
+    for (int64_t i = 0; i < n; ++i) {  // each image attends only to its own tokens
+      BLURR_RETURN_IF_ERROR(backend_->Attention(q.Slice(i * t, (i + 1) * t), k.Slice(i * t, (i + 1) * t),
+                                                v.Slice(i * t, (i + 1) * t), AttentionMask{ar.vision_kv_len, Tensor()},
+                                                vc.num_heads, vc.num_heads, vc.head_dim(), scale,
+                                                AttentionImpl::kNaive, attn.Slice(i * t, (i + 1) * t)));
+    }
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, l.o_w, l.o_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
+    BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, l.ln2_w, l.ln2_b, eps, h));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.fc1_w, l.fc1_b, GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite, mlp));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(mlp, l.fc2_w, l.fc2_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
+  }
+  BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, w_.post_ln_w, w_.post_ln_b, eps, h));
+  BLURR_RETURN_IF_ERROR(
+      backend_->Gemm(h, w_.proj_w, w_.proj_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, out_rows));
+  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
+  timings.vision += Seconds(vision_start, std::chrono::steady_clock::now());
+  return absl::OkStatus();
+}
+
+absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> token_ids,
+                                                    absl::Span<const uint8_t> token_mask,
+                                                    const InferenceOptions& options,
+                                                    const ExactShortcuts& shortcuts) {
+  BLURR_RETURN_IF_ERROR(options.Validate());
+  const Pi0Config& c = config_;
+  const int64_t width = c.llm.width;
+  if (static_cast<int>(token_ids.size()) != c.max_token_len || token_mask.size() != token_ids.size()) {
+    return absl::InvalidArgumentError(absl::StrCat("expected ", c.max_token_len, " token ids and mask entries, got ",
+                                                   token_ids.size(), " and ", token_mask.size()));
+  }
+  Pi0Episode ep;
+  ep.options = options;
+  ep.shortcuts = shortcuts;
+  ep.token_ids.assign(token_ids.begin(), token_ids.end());
+  ep.token_mask.assign(token_mask.begin(), token_mask.end());
+  std::vector<int32_t> rows;  // token ids of the text rows
+  for (size_t i = 0; i < token_ids.size(); ++i) {
+    if (token_ids[i] < 0 || token_ids[i] >= c.vocab_size) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("token id ", token_ids[i], " out of range for a vocabulary of ", c.vocab_size));
+    }
+    if (token_mask[i] != 0 || !shortcuts.compact_prefix) rows.push_back(token_ids[i]);
+  }
+  ep.num_text_tokens = static_cast<int>(rows.size());
+
+  // Embedding rows gathered on the host (the table never leaves it), scaled by √C.
+  const float scale = std::sqrt(static_cast<float>(width));
+  BLURR_ASSIGN_OR_RETURN(Tensor host_embed, Tensor::Host(DType::kF32, {ep.num_text_tokens, width}));
+  const size_t row_bytes = static_cast<size_t>(width) * DTypeSize(embedding_.dtype());
+  for (int i = 0; i < ep.num_text_tokens; ++i) {
+    float* dst = host_embed.data<float>() + i * width;
+    ConvertToFloat(embedding_.dtype(), static_cast<const char*>(embedding_.raw()) + rows[i] * row_bytes, dst,
+                   static_cast<size_t>(width));
+    for (int64_t j = 0; j < width; ++j) dst[j] *= scale;
+  }
+  BLURR_ASSIGN_OR_RETURN(ep.text_embed, backend_->Allocate(backend_->activation_dtype(), {ep.num_text_tokens, width}));
+  BLURR_RETURN_IF_ERROR(backend_->CopyFromHost(host_embed, ep.text_embed));
+
+  // Flow times, accumulated in fp32 exactly as openpi does: t = 1, t += dt.
+  const float dt = -1.0f / static_cast<float>(options.num_steps);
+  float t = 1.0f;
+  for (int k = 0; k < options.num_steps; ++k) {
+    ep.times.push_back(t);
+    t += dt;
+  }
+  if (shortcuts.precompute_time_proj) {
+    const int64_t e = c.expert.width;
+    BLURR_ASSIGN_OR_RETURN(Tensor times, backend_->Allocate(DType::kF32, {options.num_steps}));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(ep.times.data(), times));
+    BLURR_ASSIGN_OR_RETURN(Tensor emb, backend_->Allocate(backend_->activation_dtype(), {options.num_steps, e}));
+    BLURR_RETURN_IF_ERROR(backend_->TimeEmbedding(times, c.time_min_period, c.time_max_period, emb));
+    BLURR_ASSIGN_OR_RETURN(ep.time_proj, backend_->Allocate(backend_->activation_dtype(), {options.num_steps, e}));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(emb, w_.action_time_t_w, w_.action_time_in_b, GemmEpilogue::kNone,
+                                         GemmOutput::kOverwrite, ep.time_proj));
+    ep.prepare_flops += 2.0 * options.num_steps * e * e;
+  }
+
+  if (options.instruction_cache == InstructionCache::kOn && ep.num_text_tokens > 0) {
+    // BLURR's instruction cache: the text block attends only to itself, so its K/V for every
+    // layer depends on the instruction alone; compute it once here.
+    Arena& ar = *arena_;
+    const GemmaConfig& g = c.llm;
+    const int n = ep.num_text_tokens;
+    std::vector<int32_t> pos(n), kv_len(n, n);
+    std::vector<uint8_t> valid(n);
+    int next = 0;
+    for (int i = 0, slot = 0; i < n; ++i, ++slot) {
+      while (shortcuts.compact_prefix && token_mask[slot] == 0) ++slot;
+      valid[i] = token_mask[slot] != 0 ? 1 : 0;
+      pos[i] = std::max(0, next - (valid[i] ? 0 : 1));
+      if (valid[i]) ++next;
+    }
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data(), ar.prefix_pos.Slice(0, n)));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.kv_len.Slice(0, n)));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(valid.data(), ar.key_valid.Slice(0, n)));
+    BLURR_RETURN_IF_ERROR(backend_->Copy(ep.text_embed, ar.px.Slice(0, n)));
+    Segment seg{w_.llm.data(), &g, ar.px.Slice(0, n), ar.ph.Slice(0, n), ar.pqkv.Slice(0, n), ar.pmlp.Slice(0, n),
+                ar.pact.Slice(0, n), ar.prefix_pos.Slice(0, n), 0,
+                shortcuts.kv_only_last_prefix_layer ? g.depth - 1 : g.depth};
+    const AttentionMask mask{ar.kv_len, ar.key_valid};
+    for (int l = 0; l < g.depth; ++l) {
+      const bool kv_only = l >= seg.kv_only_from_layer;
+      BLURR_RETURN_IF_ERROR(RunLayer(l, &seg, nullptr, mask, 0, kv_only ? 0 : n, n, options.attention));
+    }
+    BLURR_ASSIGN_OR_RETURN(ep.instruction_kv,
+                           backend_->Allocate(backend_->activation_dtype(), {g.depth, 2, n, g.kv_dim()}));
+    for (int l = 0; l < g.depth; ++l) {
+      BLURR_RETURN_IF_ERROR(backend_->Copy(ar.k_cache[l].Slice(0, n), ep.instruction_kv.Row(l).Row(0)));
+      BLURR_RETURN_IF_ERROR(backend_->Copy(ar.v_cache[l].Slice(0, n), ep.instruction_kv.Row(l).Row(1)));
+    }
+    ep.prepare_flops += CountInstructionCacheFlops(c, n, shortcuts);
+  }
+  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
+  return ep;
+}
+
+absl::Status Pi0Model::DenoiseStepHeads(const Pi0Episode& episode, int step, const Tensor& x_out_rows) {
+  Arena& ar = *arena_;
+  const int64_t h = config_.action_horizon;
+  BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.x_t, w_.action_in_w, w_.action_in_b, GemmEpilogue::kNone,
+                                       GemmOutput::kOverwrite, ar.a_emb));
+  if (episode.shortcuts.precompute_time_proj) {
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.a_emb, w_.action_time_a_w, episode.time_proj.Row(step),
+                                         GemmEpilogue::kSilu, GemmOutput::kOverwrite, ar.h1));
+  } else {
+    // The plain computation: time_emb(t_k) broadcast to all H rows through the time half.
+    const std::vector<float> times(h, episode.times[step]);
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(times.data(), ar.t_times));
+    BLURR_RETURN_IF_ERROR(
+        backend_->TimeEmbedding(ar.t_times, config_.time_min_period, config_.time_max_period, ar.t_emb));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.t_emb, w_.action_time_t_w, w_.action_time_in_b, GemmEpilogue::kNone,
+                                         GemmOutput::kOverwrite, ar.h1));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.a_emb, w_.action_time_a_w, Tensor(), GemmEpilogue::kNone,
+                                         GemmOutput::kAccumulate, ar.h1));
+    BLURR_RETURN_IF_ERROR(backend_->Activation(ar.h1, GemmEpilogue::kSilu, ar.h1));
+  }
+  return backend_->Gemm(ar.h1, w_.action_time_out_w, w_.action_time_out_b, GemmEpilogue::kNone,
+                        GemmOutput::kOverwrite, x_out_rows);
+}
+
+absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequest& request) {
+  const auto start = std::chrono::steady_clock::now();
+  const Pi0Config& c = config_;
+  const VisionConfig& vc = c.vision;
+  const GemmaConfig& g = c.llm;
+  const GemmaConfig& ge = c.expert;
+  const ExactShortcuts& sc = episode.shortcuts;
+  const InferenceOptions& opt = episode.options;
+  const int h = c.action_horizon;
+  const int s = c.suffix_len();
+  const int t = vc.num_tokens();
+  Arena& ar = *arena_;
+
+  // ---- validate ----------------------------------------------------------------------------
+  if (static_cast<int>(request.cameras.size()) != c.max_cameras()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("expected ", c.max_cameras(), " camera slots, got ", request.cameras.size()));
+  }
+  for (size_t i = 0; i < request.cameras.size(); ++i) {
+    const CameraInput& cam = request.cameras[i];
+    if (cam.rgb != nullptr && (cam.width <= 0 || cam.height <= 0)) {
+      return absl::InvalidArgumentError(absl::StrCat("camera ", c.camera_names[i], ": image size ", cam.width, "x",
+                                                     cam.height, " is empty"));
+    }
+  }
+  if (static_cast<int>(request.state.size()) != c.action_dim) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("state must have ", c.action_dim, " values (normalized, padded), got ", request.state.size()));
+  }
+  if (static_cast<int>(request.noise.size()) != h * c.action_dim) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("noise must have ", h * c.action_dim, " values, got ", request.noise.size()));
+  }
+  if (static_cast<int>(episode.times.size()) != opt.num_steps ||
+      static_cast<int>(episode.token_mask.size()) != c.max_token_len) {
+    return absl::InvalidArgumentError("episode was not prepared by this model");
+  }
+
+  // ---- prefix layout: [images; text], or [text; images] with the instruction cache ------------
+  std::vector<int> slots;
+  std::vector<uint8_t> image_valid;
+  for (int i = 0; i < c.max_cameras(); ++i) {
+    const bool valid = request.cameras[i].rgb != nullptr && request.cameras[i].valid;
+    if (valid || !sc.compact_prefix) {
+      slots.push_back(i);
+      image_valid.push_back(valid ? 1 : 0);
+    }
+  }
+  const int n_img = static_cast<int>(slots.size()) * t;
+  const int n_txt = episode.num_text_tokens;
+  const int p = n_img + n_txt;
+  const bool text_first = opt.instruction_cache == InstructionCache::kOn;
+  const int img_row0 = text_first ? n_txt : 0;
+  const int txt_row0 = text_first ? 0 : n_img;
+  std::vector<uint8_t> valid(p + s, 1);
+  for (size_t i = 0; i < slots.size(); ++i) {
+    std::fill_n(valid.begin() + img_row0 + i * t, t, image_valid[i]);
+  }
+  {
+    int row = txt_row0;
+    for (int i = 0; i < c.max_token_len; ++i) {
+      if (episode.token_mask[i] != 0 || !sc.compact_prefix) valid[row++] = episode.token_mask[i] != 0 ? 1 : 0;
+    }
+  }
+  std::vector<int32_t> pos(p + s);
+  int pv = 0;  // valid prefix tokens: positions are cumsum(valid) − 1
+  for (int i = 0; i < p; ++i) {
+    pos[i] = std::max(0, valid[i] ? pv : pv - 1);
+    pv += valid[i];
+  }
+  for (int i = 0; i < s; ++i) pos[p + i] = pv + i;
+  std::vector<int32_t> kv_len(p + s, p);
+  if (text_first) std::fill_n(kv_len.begin(), n_txt, n_txt);
+  kv_len[p] = p + 1;  // the state token sees the prefix and itself
+  for (int i = 1; i < s; ++i) kv_len[p + i] = p + s;
+  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data(), ar.prefix_pos.Slice(0, p)));
+  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data() + p, ar.suffix_pos));
+  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.kv_len.Slice(0, p + s)));
+  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(valid.data(), ar.key_valid.Slice(0, p + s)));
+  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(request.state.data(), ar.state));
+  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(request.noise.data(), ar.x_t));
+  const AttentionMask mask{ar.kv_len, ar.key_valid};
+
+  ActResult result;
+  ActTimings& tm = result.timings;
+  // ---- vision and the prefix embeddings -------------------------------------------------------
+  if (!slots.empty()) {
+    BLURR_RETURN_IF_ERROR(RunVision(slots, request, ar.prefix_embed.Slice(img_row0, img_row0 + n_img), tm));
+  }
+  if (n_txt > 0 && !text_first) {
+    BLURR_RETURN_IF_ERROR(backend_->Copy(episode.text_embed, ar.prefix_embed.Slice(txt_row0, txt_row0 + n_txt)));
+  }
+  if (text_first && n_txt > 0) {
+    for (int l = 0; l < g.depth; ++l) {
+      BLURR_RETURN_IF_ERROR(backend_->Copy(episode.instruction_kv.Row(l).Row(0), ar.k_cache[l].Slice(0, n_txt)));
+      BLURR_RETURN_IF_ERROR(backend_->Copy(episode.instruction_kv.Row(l).Row(1), ar.v_cache[l].Slice(0, n_txt)));
+    }
+  }
+  last_prefix_rows_ = p;
+  last_image_rows_ = n_img;
+  last_image_row0_ = img_row0;
+
+  // Prefix rows that run as queries: all of them, or only the images with the instruction cache.
+  const int pq0 = text_first ? n_txt : 0;
+  const int kv_only_layer = sc.kv_only_last_prefix_layer ? g.depth - 1 : g.depth;
+  Segment prefix{w_.llm.data(), &g, ar.px.Slice(pq0, p), ar.ph.Slice(pq0, p), ar.pqkv.Slice(pq0, p),
+                 ar.pmlp.Slice(pq0, p), ar.pact.Slice(pq0, p), ar.prefix_pos.Slice(pq0, p), pq0, kv_only_layer};
+  auto run_prefix_input = [&]() { return backend_->Copy(ar.prefix_embed.Slice(pq0, p), prefix.x); };
+  // The suffix segment: all S tokens, or (state cached) the H action tokens.
+  const bool cache_state = opt.prefix_reuse == PrefixReuse::kPerAct && sc.cache_state_kv;
+  const int sr0 = cache_state ? 1 : 0;
+  Segment suffix{w_.expert.data(), &ge, ar.sx.Slice(sr0, s), ar.sh.Slice(sr0, s), ar.sqkv.Slice(sr0, s),
+                 ar.smlp.Slice(sr0, s), ar.sact.Slice(sr0, s), ar.suffix_pos.Slice(sr0, s), p + sr0, 1 << 30};
+  const Tensor action_rows = ar.sx.Slice(1, s);
+  const Tensor action_normed = ar.sh.Slice(1, s);
+  const float dt = -1.0f / static_cast<float>(opt.num_steps);
+  auto finish_step = [&]() -> absl::Status {
+    BLURR_RETURN_IF_ERROR(backend_->RmsNorm(action_rows, w_.expert_final_norm, ge.rms_norm_eps, action_normed));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(action_normed, w_.action_out_w, w_.action_out_b, GemmEpilogue::kNone,
+                                         GemmOutput::kOverwrite, ar.v_t));
+    return backend_->EulerUpdate(ar.x_t, ar.v_t, dt);
+  };
+  auto state_token = [&]() {
+    return backend_->Gemm(ar.state, w_.state_w, w_.state_b, GemmEpilogue::kNone, GemmOutput::kOverwrite,
+                          ar.sx.Slice(0, 1));
+  };
+
+  auto mark = std::chrono::steady_clock::now();
+  if (opt.prefix_reuse == PrefixReuse::kPerAct) {
+    // ---- prefix once ------------------------------------------------------------------------
+    BLURR_RETURN_IF_ERROR(run_prefix_input());
+    for (int l = 0; l < g.depth; ++l) {
+      const bool kv_only = l >= kv_only_layer;
+      BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, nullptr, mask, pq0, kv_only ? 0 : p - pq0, p, opt.attention));
+    }
+    BLURR_RETURN_IF_ERROR(backend_->Synchronize());
+    auto now = std::chrono::steady_clock::now();
+    tm.prefix += Seconds(mark, now);
+    mark = now;
+    // ---- the state token's K/V once (exact: it never sees the actions) -----------------------
+    if (cache_state) {
+      BLURR_RETURN_IF_ERROR(state_token());
+      Segment state{w_.expert.data(), &ge, ar.sx.Slice(0, 1), ar.sh.Slice(0, 1), ar.sqkv.Slice(0, 1),
+                    ar.smlp.Slice(0, 1), ar.sact.Slice(0, 1), ar.suffix_pos.Slice(0, 1), p, ge.depth - 1};
+      for (int l = 0; l < ge.depth; ++l) {
+        const bool kv_only = l >= state.kv_only_from_layer;
+        BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, &state, mask, p, kv_only ? 0 : 1, p + 1, opt.attention));
+      }
+    }
+    // ---- denoise ----------------------------------------------------------------------------
+    for (int k = 0; k < opt.num_steps; ++k) {
+      if (!cache_state) BLURR_RETURN_IF_ERROR(state_token());
+      BLURR_RETURN_IF_ERROR(DenoiseStepHeads(episode, k, action_rows));
+      for (int l = 0; l < ge.depth; ++l) {
+        BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, &suffix, mask, p + sr0, s - sr0, p + s, opt.attention));
+      }
+      BLURR_RETURN_IF_ERROR(finish_step());
+    }
+  } else {
+    // ---- the naive baseline: prefix and suffix in one joint pass at every step -----------------
+    for (int k = 0; k < opt.num_steps; ++k) {
+      BLURR_RETURN_IF_ERROR(run_prefix_input());
+      BLURR_RETURN_IF_ERROR(state_token());
+      BLURR_RETURN_IF_ERROR(DenoiseStepHeads(episode, k, action_rows));
+      for (int l = 0; l < g.depth; ++l) {
+        const bool prefix_kv_only = l >= kv_only_layer;
+        const int q0 = prefix_kv_only ? p : pq0;
+        BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, &suffix, mask, q0, p + s - q0, p + s, opt.attention));
+      }
+      BLURR_RETURN_IF_ERROR(finish_step());
+    }
+  }
+  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
+  auto now = std::chrono::steady_clock::now();
+  tm.denoise += Seconds(mark, now);
+  mark = now;
+
+  BLURR_ASSIGN_OR_RETURN(Tensor host_x, Tensor::Host(DType::kF32, {h, c.action_dim}));
+  BLURR_RETURN_IF_ERROR(backend_->CopyToHost(ar.x_t, host_x));
+  result.actions.assign(host_x.data<float>(), host_x.data<float>() + host_x.numel());
+  now = std::chrono::steady_clock::now();
+  tm.postprocess += Seconds(mark, now);
+  tm.total = Seconds(start, now);
+
+  result.work = ActWork{static_cast<int>(slots.size()), p, p - pq0, opt.num_steps, opt.prefix_reuse, sc};
+  result.flops = CountActFlops(c, result.work);
+  return result;
+}
+
+absl::StatusOr<Tensor> Pi0Model::DebugPrefixKv(int layer, int which) const {
+  if (layer < 0 || layer >= config_.llm.depth || which < 0 || which > 1) {
+    return absl::InvalidArgumentError("DebugPrefixKv: layer or which out of range");
+  }
+  const Tensor& src = (which == 0 ? arena_->k_cache : arena_->v_cache)[layer].Slice(0, last_prefix_rows_);
+  BLURR_ASSIGN_OR_RETURN(Tensor out, Tensor::Host(DType::kF32, src.shape()));
+  BLURR_RETURN_IF_ERROR(backend_->CopyToHost(src, out));
+  return out;
+}
+
+absl::StatusOr<Tensor> Pi0Model::DebugImageTokens() const {
+  const Tensor src = arena_->prefix_embed.Slice(last_image_row0_, last_image_row0_ + last_image_rows_);
+  BLURR_ASSIGN_OR_RETURN(Tensor out, Tensor::Host(DType::kF32, src.shape()));
+  BLURR_RETURN_IF_ERROR(backend_->CopyToHost(src, out));
+  return out;
+}
+
+}  // namespace blurr

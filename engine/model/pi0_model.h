@@ -1,0 +1,174 @@
+// Pi0Model: the pi0 forward pass, written once against the Backend interface.
+//
+//   vision   SigLIP over each camera image → projector → image tokens [256 per image, C]
+//   prefix   Gemma-2B over [images; text] → per-layer K/V in the KV cache (text embedded once per
+//            episode, on the host, from the host-resident embedding table)
+//   denoise  N Euler steps: the action expert over the suffix [state; H actions] attends to
+//            [prefix K/V | suffix K/V] → action_out_proj → v_t; x ← x + dt·v_t
+//
+// Layout of the KV cache of one layer (rows = tokens):  [ prefix P | state 1 | actions H ]
+// With InstructionCache::kOn the prefix is [ text | images ] and the text rows come from the episode.
+//
+// Threading: Create() and PrepareEpisode() / Act() must not run concurrently with each other on the
+// same model (they share one activation arena); episodes are plain values owned by the caller.
+#pragma once
+
+#include <memory>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "absl/types/span.h"
+#include "engine/backend/backend.h"
+#include "engine/model/flops.h"
+#include "engine/model/inference_options.h"
+#include "engine/model/pi0_config.h"
+#include "engine/model/weight_table.h"
+
+namespace blurr {
+
+// Weights of one SigLIP block on the backend.  D = vision width, F = vision MLP dim.
+struct VisionLayerWeights {
+  Tensor ln1_w, ln1_b;  // (D)
+  Tensor qkv_w;         // (3D, D)  rows q | k | v
+  Tensor qkv_b;         // (3D)
+  Tensor o_w, o_b;      // (D, D), (D)
+  Tensor ln2_w, ln2_b;  // (D)
+  Tensor fc1_w, fc1_b;  // (F, D), (F)
+  Tensor fc2_w, fc2_b;  // (D, F), (D)
+};
+
+// Weights of one Gemma block on the backend.  C = width, F = MLP dim.
+struct GemmaLayerWeights {
+  Tensor attn_norm;  // (C) offset form: the gain is 1 + w
+  Tensor qkv_w;      // ((NH + 2·NKV)·HD, C)  rows q | k | v
+  Tensor o_w;        // (C, NH·HD)
+  Tensor ffw_norm;   // (C)
+  Tensor gate_up_w;  // (2F, C)  rows gate | up
+  Tensor down_w;     // (C, F)
+};
+
+// Every weight on the backend, carved out of one allocation. E = expert width, A = action dim.
+struct Pi0Weights {
+  Tensor patch_w;    // (D, 3, p, p)
+  Tensor patch_b;    // (D)
+  Tensor pos_emb;    // (T, D)
+  std::vector<VisionLayerWeights> vision;
+  Tensor post_ln_w, post_ln_b;  // (D)
+  Tensor proj_w, proj_b;        // (C, D), (C)
+  std::vector<GemmaLayerWeights> llm;
+  Tensor llm_final_norm;  // (C) unused at inference (no consumer of prefix outputs); kept for dumps
+  std::vector<GemmaLayerWeights> expert;
+  Tensor expert_final_norm;  // (E)
+  Tensor state_w, state_b;                // (E, A), (E)
+  Tensor action_in_w, action_in_b;        // (E, A), (E)
+  Tensor action_time_a_w;                 // (E, E)  action_time_mlp_in columns [0, E): the action half
+  Tensor action_time_t_w;                 // (E, E)  columns [E, 2E): the time half
+  Tensor action_time_in_b;                // (E)
+  Tensor action_time_out_w, action_time_out_b;  // (E, E), (E)
+  Tensor action_out_w, action_out_b;      // (A, E), (A)
+};
+
+// One camera slot of an Act. rgb == nullptr: the camera is absent.
+struct CameraInput {
+  const uint8_t* rgb = nullptr;  // height × width × 3, row-major
+  int width = 0;
+  int height = 0;
+  bool valid = true;  // false: present but masked (its tokens are ignored, as openpi's image_mask)
+};
+
+struct ActRequest {
+  std::vector<CameraInput> cameras;  // exactly config.max_cameras() slots, in config order
+  absl::Span<const float> state;     // normalized, zero-padded: A values
+  absl::Span<const float> noise;     // x at t = 1: H·A values, row-major
+};
+
+// Seconds per stage, measured on the host around backend synchronisation points.
+struct ActTimings {
+  double preprocess = 0;  // image upload + resize-with-pad
+  double vision = 0;
+  double prefix = 0;
+  double denoise = 0;
+  double postprocess = 0;  // copy of the chunk to the host
+  double total = 0;
+};
+
+struct ActResult {
+  std::vector<float> actions;  // H × A, normalized space
+  ActTimings timings;
+  FlopCount flops;
+  ActWork work;
+};
+
+// What an episode caches on the model's backend (design.md section 5): built once by
+// PrepareEpisode, read by every Act. Move-only in spirit; copies share the device tensors.
+struct Pi0Episode {
+  InferenceOptions options;
+  ExactShortcuts shortcuts;
+  std::vector<int32_t> token_ids;  // max_token_len slots
+  std::vector<uint8_t> token_mask;
+  int num_text_tokens = 0;  // text rows in the prefix (valid only when compacted)
+  Tensor text_embed;        // (num_text_tokens, C): embedding·√C (padding rows included if not compacted)
+  std::vector<float> times;  // t_k fed at each step (fp32 accumulation of dt = −1/N from t = 1)
+  Tensor time_proj;          // (N, E): time_emb(t_k)·W_τᵀ + b, when precomputed
+  Tensor instruction_kv;     // (L, 2, num_text_tokens, NKV·HD) with InstructionCache::kOn
+  double prepare_flops = 0;
+  size_t device_bytes() const;
+};
+
+class Pi0Model {
+ public:
+  // Uploads `weights` (canonical names, any float dtype) to `backend` in its activation dtype and
+  // sizes the activation arena for the largest Act of `config`. The embedding table stays on the
+  // host: `weights` must outlive the model (it may view an mmapped file).
+  static absl::StatusOr<std::unique_ptr<Pi0Model>> Create(const Pi0Config& config, const HostWeights& weights,
+                                                          Backend* backend);
+
+  const Pi0Config& config() const { return config_; }
+  const Pi0Weights& weights() const { return w_; }
+  Backend* backend() const { return backend_; }
+  size_t weight_bytes() const { return weight_bytes_; }
+  size_t arena_bytes() const { return arena_bytes_; }
+
+  // Builds the per-episode caches for a tokenized instruction (max_token_len ids and mask).
+  absl::StatusOr<Pi0Episode> PrepareEpisode(absl::Span<const int32_t> token_ids,
+                                            absl::Span<const uint8_t> token_mask, const InferenceOptions& options,
+                                            const ExactShortcuts& shortcuts = {});
+
+  // One Act: returns the H × A chunk (normalized space) for the observation.
+  absl::StatusOr<ActResult> Act(const Pi0Episode& episode, const ActRequest& request);
+
+  // Debug hooks, valid after an Act: the prefix K/V of `layer` (rows [0, P) of the cache) and the
+  // projected image tokens (N·T, C) of the last Act. Copies to host F32.
+  absl::StatusOr<Tensor> DebugPrefixKv(int layer, int which /*0 = K, 1 = V*/) const;
+  absl::StatusOr<Tensor> DebugImageTokens() const;
+
+ private:
+  struct Arena;
+  struct Segment;
+
+  Pi0Model(const Pi0Config& config, Backend* backend, const Tensor& embedding)
+      : config_(config), backend_(backend), embedding_(embedding) {}
+
+  absl::Status UploadWeights(const HostWeights& weights);
+  absl::Status AllocateArena();
+
+  absl::Status RunVision(absl::Span<const int> slots, const ActRequest& request, const Tensor& out_rows,
+                         ActTimings& timings);
+  // One Gemma layer over up to two segments sharing one attention (the joint pass of spec 2.5).
+  absl::Status RunLayer(int layer, Segment* prefix, Segment* suffix, const AttentionMask& mask_all,
+                        int query_row0, int query_rows, int key_rows, AttentionImpl impl);
+  absl::Status DenoiseStepHeads(const Pi0Episode& episode, int step, const Tensor& x_out_rows);
+
+  Pi0Config config_;
+  Backend* backend_;
+  Tensor embedding_;  // host (V, C), on-disk dtype
+  Pi0Weights w_;
+  size_t weight_bytes_ = 0;
+  size_t arena_bytes_ = 0;
+  std::shared_ptr<Arena> arena_;
+  int last_prefix_rows_ = 0;
+  int last_image_rows_ = 0;
+  int last_image_row0_ = 0;
+};
+
+}  // namespace blurr
