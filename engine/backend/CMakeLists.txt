@@ -11,7 +11,7 @@ endif()
 # blurr_backend_factory: CreateBackend(Device) over every backend that was built.
 add_library(blurr_backend_factory backend_factory.cc)
 target_link_libraries(blurr_backend_factory PUBLIC blurr_backend PRIVATE blurr_backend_cpu)
-if(BLURR_HAVE_CUDA)
+if(TARGET blurr_backend_cuda)
   target_link_libraries(blurr_backend_factory PRIVATE blurr_backend_cuda)
   target_compile_definitions(blurr_backend_factory PRIVATE BLURR_HAVE_CUDA=1)
 endif()
