@@ -1,1 +1,27 @@
-# (filled in by its owner)
+# blurr_tokenizer: SentencePiece tokenizer and the pi0 prompt format, with BLURR's own small
+# robot-instruction model embedded (regenerate it with scripts/train-tokenizer).
+set(_blurr_tok_model ${CMAKE_CURRENT_SOURCE_DIR}/data/blurr_robot_spm.model)
+set(_blurr_tok_embedded ${CMAKE_CURRENT_BINARY_DIR}/bundled_model_data.cc)
+add_custom_command(
+  OUTPUT ${_blurr_tok_embedded}
+  COMMAND ${CMAKE_COMMAND}
+          -DINPUT=${_blurr_tok_model}
+          -DOUTPUT=${_blurr_tok_embedded}
+          -DNAMESPACE=blurr::tokenizer_internal
+          -DSYMBOL=kBundledModelData
+          -DSIZE_SYMBOL=kBundledModelSize
+          -P ${CMAKE_CURRENT_SOURCE_DIR}/embed_file.cmake
+  DEPENDS ${_blurr_tok_model} ${CMAKE_CURRENT_SOURCE_DIR}/embed_file.cmake
+  COMMENT "Embedding tokenizer model data/blurr_robot_spm.model"
+  VERBATIM)
+
+add_library(blurr_tokenizer
+  bundled_model.cc
+  sentencepiece_shim.cc
+  tokenizer.cc
+  ${_blurr_tok_embedded}
+)
+target_link_libraries(blurr_tokenizer
+  PUBLIC blurr_core absl::status absl::statusor absl::strings
+  PRIVATE PkgConfig::SENTENCEPIECE)
+blurr_target_warnings(blurr_tokenizer)
