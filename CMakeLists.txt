@@ -30,9 +30,13 @@ pkg_check_modules(OPENBLAS_PC REQUIRED IMPORTED_TARGET openblas)
 pkg_check_modules(LIBPNG REQUIRED IMPORTED_TARGET libpng)
 find_package(Threads REQUIRED)
 find_package(GTest REQUIRED)
+find_package(gRPC CONFIG REQUIRED)
+find_package(prometheus-cpp CONFIG REQUIRED)
+include(BlurrProto)
 
 enable_testing()
 
+add_subdirectory(proto)
 add_subdirectory(engine)
 add_subdirectory(tools)
 if(BLURR_BUILD_TESTS)
