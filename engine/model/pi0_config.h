@@ -54,7 +54,8 @@ struct Pi0Config {
   std::string name = "pi0";
   VisionConfig vision;
   GemmaConfig llm;     // Gemma-2B: prefix (images + text)
-  GemmaConfig expert;  // Gemma-300M action expert: suffix (state + actions)
+  GemmaConfig expert{.width = 1024, .depth = 18, .mlp_dim = 4096, .num_heads = 8, .num_kv_heads = 1,
+                     .head_dim = 256, .rms_norm_eps = 1e-6f};  // Gemma-300M action expert: suffix
   int64_t vocab_size = 257152;
   int action_dim = 32;      // A: state and action padding dim
   int action_horizon = 50;  // H
