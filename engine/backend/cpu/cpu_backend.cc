@@ -1,0 +1,517 @@
+// CpuBackend: validates every op's arguments (shapes, dtypes, devices, values), turns problems into
+// InvalidArgument naming the op and the argument, then calls the kernels of cpu_kernels.h.
+// Activations and weights are F32 only. Memory is host memory from AllocateHostStorage, wrapped so
+// that the backend counts live and peak bytes.
+#include "engine/backend/cpu/cpu_backend.h"
+
+#include <algorithm>
+#include <atomic>
+#include <climits>
+#include <cmath>
+#include <cstring>
+#include <initializer_list>
+#include <utility>
+
+#include "absl/status/status.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/string_view.h"
+#include "engine/backend/cpu/cpu_kernels.h"
+#include "engine/core/status.h"
+
+namespace blurr {
+namespace {
+
+constexpr int64_t kAnyDim = -1;
+
+// ---- memory accounting ----------------------------------------------------------------------
+
+// Shared between the backend and every storage it made, so a storage may outlive the backend.
+struct MemoryCounters {
+  std::atomic<size_t> current_bytes{0};
+  std::atomic<size_t> peak_bytes{0};
+};
+
+class TrackedStorage final : public Storage {
+ public:
+  TrackedStorage(std::shared_ptr<Storage> inner, std::shared_ptr<MemoryCounters> counters)
+      : Storage(inner->data(), inner->bytes(), Device::Cpu()),
+        inner_(std::move(inner)),
+        counters_(std::move(counters)) {}
+  ~TrackedStorage() override { counters_->current_bytes.fetch_sub(bytes(), std::memory_order_relaxed); }
+
+ private:
+  std::shared_ptr<Storage> inner_;  // owns the bytes
+  std::shared_ptr<MemoryCounters> counters_;
+};
+
+// ---- validation helpers ---------------------------------------------------------------------
+
+bool IsFloat(DType dtype) {
+  switch (dtype) {
+    case DType::kF32:
+    case DType::kBF16:
+    case DType::kF16:
+      return true;
+    case DType::kI32:
+    case DType::kU8:
+      return false;
+  }
+  return false;
+}
+
+// Enum values that arrived from a cast may be out of range.
+bool IsKnown(GemmEpilogue epilogue) {
+  switch (epilogue) {
+    case GemmEpilogue::kNone:
+    case GemmEpilogue::kGeluTanh:
+    case GemmEpilogue::kSilu:
+      return true;
+  }
+  return false;
+}
+
+bool IsKnown(GemmOutput output) {
+  switch (output) {
+    case GemmOutput::kOverwrite:
+    case GemmOutput::kAccumulate:
+      return true;
+  }
+  return false;
+}
+
+bool IsKnown(AttentionImpl impl) {
+  switch (impl) {
+    case AttentionImpl::kNaive:
+    case AttentionImpl::kFused:
+      return true;
+  }
+  return false;
+}
+
+absl::Status CheckTensor(absl::string_view op, absl::string_view arg, const Tensor& t, DType dtype) {
+  if (!t.defined()) return absl::InvalidArgumentError(absl::StrCat(op, ": ", arg, " is undefined"));
+  if (!t.device().is_cpu()) {
+    return absl::InvalidArgumentError(absl::StrCat(op, ": ", arg, " must be on cpu, got ", t.DebugString()));
+  }
+  if (t.dtype() != dtype) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(op, ": ", arg, " must be ", DTypeName(dtype), ", got ", DTypeName(t.dtype()),
+                     dtype == DType::kF32 ? " (the cpu backend computes in f32 only)" : ""));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CheckF32(absl::string_view op, absl::string_view arg, const Tensor& t) {
+  return CheckTensor(op, arg, t, DType::kF32);
+}
+
+// Whether t has exactly these dims; kAnyDim matches any size.
+bool HasShape(const Tensor& t, std::initializer_list<int64_t> dims) {
+  if (t.rank() != static_cast<int>(dims.size())) return false;
+  int i = 0;
+  for (int64_t d : dims) {
+    if (d != kAnyDim && t.dim(i) != d) return false;
+    ++i;
+  }
+  return true;
+}
+
+absl::Status ShapeError(absl::string_view op, absl::string_view arg, absl::string_view expected, const Tensor& t) {
+  return absl::InvalidArgumentError(
+      absl::StrCat(op, ": ", arg, " must be ", expected, ", got ", ShapeToString(t.shape())));
+}
+
+// sgemm takes int dimensions.
+absl::Status CheckBlasDims(absl::string_view op, std::initializer_list<int64_t> dims) {
+  for (int64_t d : dims) {
+    if (d > INT_MAX) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": dimension ", d, " exceeds the BLAS int range"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+// Copies src into dst (equal shapes), converting between floating dtypes; integers must match.
+absl::Status ConvertCopy(absl::string_view op, const Tensor& src, const Tensor& dst) {
+  if (!src.defined()) return absl::InvalidArgumentError(absl::StrCat(op, ": src is undefined"));
+  if (!dst.defined()) return absl::InvalidArgumentError(absl::StrCat(op, ": dst is undefined"));
+  if (!src.device().is_cpu() || !dst.device().is_cpu()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(op, ": both tensors must be on cpu, got ", src.DebugString(), " and ", dst.DebugString()));
+  }
+  if (src.shape() != dst.shape()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(op, ": shapes differ: src ", ShapeToString(src.shape()), ", dst ", ShapeToString(dst.shape())));
+  }
+  if (src.dtype() == dst.dtype()) {
+    std::memmove(dst.raw(), src.raw(), src.nbytes());
+    return absl::OkStatus();
+  }
+  if (!IsFloat(src.dtype()) || !IsFloat(dst.dtype())) {
+    return absl::InvalidArgumentError(absl::StrCat(op, ": cannot convert ", DTypeName(src.dtype()), " to ",
+                                                   DTypeName(dst.dtype()),
+                                                   " (only floating dtypes convert; integers must match)"));
+  }
+  const size_t count = static_cast<size_t>(src.numel());
+  if (src.dtype() == DType::kF32) {
+    ConvertFromFloat(src.data<float>(), dst.dtype(), dst.raw(), count);
+  } else if (dst.dtype() == DType::kF32) {
+    ConvertToFloat(src.dtype(), src.raw(), dst.data<float>(), count);
+  } else {  // bf16 <-> f16 through a small float buffer
+    constexpr size_t kChunk = 4096;
+    float buffer[kChunk];
+    const size_t src_size = DTypeSize(src.dtype());
+    const size_t dst_size = DTypeSize(dst.dtype());
+    for (size_t begin = 0; begin < count; begin += kChunk) {
+      const size_t n = std::min(kChunk, count - begin);
+      ConvertToFloat(src.dtype(), static_cast<const char*>(src.raw()) + begin * src_size, buffer, n);
+      ConvertFromFloat(buffer, dst.dtype(), static_cast<char*>(dst.raw()) + begin * dst_size, n);
+    }
+  }
+  return absl::OkStatus();
+}
+
+// ---- the backend ------------------------------------------------------------------------------
+
+class CpuBackend final : public Backend {
+ public:
+  CpuBackend() : counters_(std::make_shared<MemoryCounters>()) {}
+
+  std::string Name() const override { return "cpu"; }
+  Device device() const override { return Device::Cpu(); }
+  DType activation_dtype() const override { return DType::kF32; }
+
+  absl::StatusOr<std::shared_ptr<Storage>> AllocateStorage(size_t bytes) override {
+    BLURR_ASSIGN_OR_RETURN(std::shared_ptr<Storage> inner, AllocateHostStorage(bytes));
+    const size_t now = counters_->current_bytes.fetch_add(bytes, std::memory_order_relaxed) + bytes;
+    size_t peak = counters_->peak_bytes.load(std::memory_order_relaxed);
+    while (peak < now && !counters_->peak_bytes.compare_exchange_weak(peak, now, std::memory_order_relaxed)) {
+    }
+    return std::shared_ptr<Storage>(std::make_shared<TrackedStorage>(std::move(inner), counters_));
+  }
+
+  BackendMemoryStats MemoryStats() const override {
+    BackendMemoryStats stats;
+    stats.current_bytes = counters_->current_bytes.load(std::memory_order_relaxed);
+    stats.peak_bytes = counters_->peak_bytes.load(std::memory_order_relaxed);
+    return stats;
+  }
+
+  absl::Status CopyFromHost(const Tensor& host_src, const Tensor& dst) override {
+    return ConvertCopy("CopyFromHost", host_src, dst);
+  }
+
+  absl::Status CopyBytesFromHost(const void* src, const Tensor& dst) override {
+    if (!dst.defined()) return absl::InvalidArgumentError("CopyBytesFromHost: dst is undefined");
+    if (!dst.device().is_cpu()) {
+      return absl::InvalidArgumentError(absl::StrCat("CopyBytesFromHost: dst must be on cpu, got ", dst.DebugString()));
+    }
+    if (dst.nbytes() == 0) return absl::OkStatus();
+    if (src == nullptr) return absl::InvalidArgumentError("CopyBytesFromHost: src is null");
+    std::memmove(dst.raw(), src, dst.nbytes());
+    return absl::OkStatus();
+  }
+
+  absl::Status CopyToHost(const Tensor& src, const Tensor& host_dst) override {
+    return ConvertCopy("CopyToHost", src, host_dst);
+  }
+
+  absl::Status Copy(const Tensor& src, const Tensor& dst) override {
+    if (src.defined() && dst.defined() && src.dtype() != dst.dtype()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("Copy: dtypes differ: src ", DTypeName(src.dtype()), ", dst ", DTypeName(dst.dtype())));
+    }
+    return ConvertCopy("Copy", src, dst);
+  }
+
+  absl::Status Synchronize() override { return absl::OkStatus(); }
+
+  absl::Status Gemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue, GemmOutput output,
+                    const Tensor& y) override {
+    BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "w", w));
+    BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "y", y));
+    if (x.rank() != 2) return ShapeError("Gemm", "x", "[M, K]", x);
+    const int64_t m = x.dim(0), k = x.dim(1);
+    if (!HasShape(w, {kAnyDim, k})) return ShapeError("Gemm", "w", absl::StrCat("[N, K=", k, "]"), w);
+    const int64_t n = w.dim(0);
+    if (bias.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "bias", bias));
+      if (!HasShape(bias, {n})) return ShapeError("Gemm", "bias", absl::StrCat("[N=", n, "]"), bias);
+    }
+    if (!HasShape(y, {m, n})) return ShapeError("Gemm", "y", absl::StrCat("[M=", m, ", N=", n, "]"), y);
+    if (!IsKnown(epilogue)) return absl::InvalidArgumentError("Gemm: unknown epilogue");
+    if (!IsKnown(output)) return absl::InvalidArgumentError("Gemm: unknown output mode");
+    if (output == GemmOutput::kAccumulate && epilogue != GemmEpilogue::kNone) {
+      return absl::InvalidArgumentError("Gemm: GemmOutput::kAccumulate requires GemmEpilogue::kNone");
+    }
+    BLURR_RETURN_IF_ERROR(CheckBlasDims("Gemm", {m, n, k}));
+    cpu::Gemm(x.data<float>(), w.data<float>(), bias.defined() ? bias.data<float>() : nullptr, m, n, k, epilogue,
+              output, y.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) override {
+    BLURR_RETURN_IF_ERROR(CheckRowNorm("RmsNorm", x, w, Tensor(), eps, out));
+    cpu::RmsNorm(x.data<float>(), w.data<float>(), eps, x.dim(0), x.dim(1), out.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps, const Tensor& out) override {
+    BLURR_RETURN_IF_ERROR(CheckF32("LayerNorm", "b", b));
+    BLURR_RETURN_IF_ERROR(CheckRowNorm("LayerNorm", x, w, b, eps, out));
+    cpu::LayerNorm(x.data<float>(), w.data<float>(), b.data<float>(), eps, x.dim(0), x.dim(1), out.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status Add(const Tensor& a, const Tensor& b, const Tensor& out) override {
+    BLURR_RETURN_IF_ERROR(CheckF32("Add", "a", a));
+    BLURR_RETURN_IF_ERROR(CheckF32("Add", "b", b));
+    BLURR_RETURN_IF_ERROR(CheckF32("Add", "out", out));
+    if (out.shape() != a.shape()) return ShapeError("Add", "out", ShapeToString(a.shape()), out);
+    if (b.shape() == a.shape()) {
+      cpu::Add(a.data<float>(), b.data<float>(), 1, a.numel(), 1, out.data<float>());
+      return absl::OkStatus();
+    }
+    if (a.rank() == 2 && HasShape(b, {a.dim(1)})) {
+      cpu::Add(a.data<float>(), b.data<float>(), a.dim(0), a.dim(1), 1, out.data<float>());
+      return absl::OkStatus();
+    }
+    return ShapeError(
+        "Add", "b", absl::StrCat(ShapeToString(a.shape()), a.rank() == 2 ? absl::StrCat(" or [C=", a.dim(1), "]") : ""),
+        b);
+  }
+
+  absl::Status SplitQkvRope(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
+                            float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
+    constexpr absl::string_view kOp = "SplitQkvRope";
+    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 0, num_kv_heads, head_dim));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "qkv", qkv));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "q", q));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "k", k));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "v", v));
+    const int64_t q_width = int64_t{num_heads} * head_dim;
+    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+    const int64_t width = q_width + 2 * kv_width;
+    if (!HasShape(qkv, {kAnyDim, width})) {
+      return ShapeError(kOp, "qkv", absl::StrCat("[T, (NH + 2·NKV)·HD=", width, "]"), qkv);
+    }
+    const int64_t t = qkv.dim(0);
+    if (!HasShape(q, {t, q_width})) return ShapeError(kOp, "q", absl::StrCat("[T=", t, ", NH·HD=", q_width, "]"), q);
+    if (!HasShape(k, {t, kv_width})) {
+      return ShapeError(kOp, "k", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), k);
+    }
+    if (!HasShape(v, {t, kv_width})) {
+      return ShapeError(kOp, "v", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), v);
+    }
+    if (positions.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));
+      if (!HasShape(positions, {t})) return ShapeError(kOp, "positions", absl::StrCat("[T=", t, "]"), positions);
+      if (head_dim % 2 != 0) {
+        return absl::InvalidArgumentError(absl::StrCat(kOp, ": RoPE needs an even head_dim, got ", head_dim));
+      }
+      if (!(max_wavelength > 0.0f) || !std::isfinite(max_wavelength)) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(kOp, ": max_wavelength must be positive and finite, got ", max_wavelength));
+      }
+    }
+    cpu::SplitQkvRope(qkv.data<float>(), positions.defined() ? positions.data<int32_t>() : nullptr, t, num_heads,
+                      num_kv_heads, head_dim, max_wavelength, q.data<float>(), k.data<float>(), v.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
+    BLURR_RETURN_IF_ERROR(CheckF32("GeluTanhGate", "gate_up", gate_up));
+    BLURR_RETURN_IF_ERROR(CheckF32("GeluTanhGate", "out", out));
+    if (gate_up.rank() != 2 || gate_up.dim(1) % 2 != 0) {
+      return ShapeError("GeluTanhGate", "gate_up", "[M, 2·F]", gate_up);
+    }
+    const int64_t m = gate_up.dim(0), f = gate_up.dim(1) / 2;
+    if (!HasShape(out, {m, f})) return ShapeError("GeluTanhGate", "out", absl::StrCat("[M=", m, ", F=", f, "]"), out);
+    cpu::GeluTanhGate(gate_up.data<float>(), m, f, out.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status Activation(const Tensor& x, GemmEpilogue act, const Tensor& out) override {
+    BLURR_RETURN_IF_ERROR(CheckF32("Activation", "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32("Activation", "out", out));
+    if (out.shape() != x.shape()) return ShapeError("Activation", "out", ShapeToString(x.shape()), out);
+    if (!IsKnown(act)) return absl::InvalidArgumentError("Activation: unknown activation");
+    cpu::Activation(x.data<float>(), x.numel(), act, out.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status Softmax(const Tensor& x, const Tensor& out) override {
+    BLURR_RETURN_IF_ERROR(CheckF32("Softmax", "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32("Softmax", "out", out));
+    if (x.rank() != 2) return ShapeError("Softmax", "x", "[R, N]", x);
+    if (out.shape() != x.shape()) return ShapeError("Softmax", "out", ShapeToString(x.shape()), out);
+    cpu::Softmax(x.data<float>(), x.dim(0), x.dim(1), out.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status Attention(const Tensor& q, const Tensor& k, const Tensor& v, const AttentionMask& mask, int num_heads,
+                         int num_kv_heads, int head_dim, float scale, AttentionImpl impl, const Tensor& out) override {
+    constexpr absl::string_view kOp = "Attention";
+    // The reference computes both implementations as materialized scores.
+    if (!IsKnown(impl)) return absl::InvalidArgumentError("Attention: unknown AttentionImpl");
+    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 1, num_kv_heads, head_dim));
+    if (num_heads % num_kv_heads != 0) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(kOp, ": num_heads (", num_heads, ") must be a multiple of num_kv_heads (", num_kv_heads, ")"));
+    }
+    if (!std::isfinite(scale)) return absl::InvalidArgumentError(absl::StrCat(kOp, ": scale must be finite"));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "q", q));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "k", k));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "v", v));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "out", out));
+    const int64_t q_width = int64_t{num_heads} * head_dim;
+    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+    if (!HasShape(q, {kAnyDim, q_width})) return ShapeError(kOp, "q", absl::StrCat("[Tq, NH·HD=", q_width, "]"), q);
+    const int64_t tq = q.dim(0);
+    if (!HasShape(k, {kAnyDim, kv_width})) {
+      return ShapeError(kOp, "k", absl::StrCat("[Tk, NKV·HD=", kv_width, "]"), k);
+    }
+    const int64_t tk = k.dim(0);
+    if (!HasShape(v, {tk, kv_width})) {
+      return ShapeError(kOp, "v", absl::StrCat("[Tk=", tk, ", NKV·HD=", kv_width, "]"), v);
+    }
+    if (!HasShape(out, {tq, q_width})) {
+      return ShapeError(kOp, "out", absl::StrCat("[Tq=", tq, ", NH·HD=", q_width, "]"), out);
+    }
+    BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "mask.kv_len", mask.kv_len, DType::kI32));
+    if (!HasShape(mask.kv_len, {tq})) {
+      return ShapeError(kOp, "mask.kv_len", absl::StrCat("[Tq=", tq, "]"), mask.kv_len);
+    }
+    const int32_t* kv_len = mask.kv_len.data<int32_t>();
+    for (int64_t i = 0; i < tq; ++i) {
+      if (kv_len[i] < 0 || kv_len[i] > tk) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(kOp, ": mask.kv_len[", i, "] = ", kv_len[i], " is outside [0, Tk=", tk, "]"));
+      }
+    }
+    if (mask.key_valid.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "mask.key_valid", mask.key_valid, DType::kU8));
+      if (!HasShape(mask.key_valid, {tk})) {
+        return ShapeError(kOp, "mask.key_valid", absl::StrCat("[Tk=", tk, "]"), mask.key_valid);
+      }
+    }
+    BLURR_RETURN_IF_ERROR(CheckBlasDims(kOp, {tq, tk, q_width, kv_width}));
+    cpu::Attention(q.data<float>(), k.data<float>(), v.data<float>(), kv_len,
+                   mask.key_valid.defined() ? mask.key_valid.data<uint8_t>() : nullptr, tq, tk, num_heads, num_kv_heads,
+                   head_dim, scale, out.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status PatchEmbed(const Tensor& images, const Tensor& w, const Tensor& b, const Tensor& pos,
+                          const Tensor& out) override {
+    constexpr absl::string_view kOp = "PatchEmbed";
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "images", images));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "b", b));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "pos", pos));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "out", out));
+    if (images.rank() != 4 || images.dim(1) != 3 || images.dim(2) != images.dim(3)) {
+      return ShapeError(kOp, "images", "[N, 3, S, S]", images);
+    }
+    const int64_t n = images.dim(0), s = images.dim(2);
+    if (w.rank() != 4 || w.dim(1) != 3 || w.dim(2) != w.dim(3) || w.dim(2) == 0) {
+      return ShapeError(kOp, "w", "[D, 3, p, p] with p >= 1", w);
+    }
+    const int64_t d = w.dim(0), p = w.dim(2);
+    if (s % p != 0) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(kOp, ": image side ", s, " is not a multiple of the patch size ", p));
+    }
+    const int64_t tokens = (s / p) * (s / p);
+    if (!HasShape(b, {d})) return ShapeError(kOp, "b", absl::StrCat("[D=", d, "]"), b);
+    if (!HasShape(pos, {tokens, d})) {
+      return ShapeError(kOp, "pos", absl::StrCat("[T=", tokens, ", D=", d, "]"), pos);
+    }
+    if (!HasShape(out, {n * tokens, d})) {
+      return ShapeError(kOp, "out", absl::StrCat("[N·T=", n * tokens, ", D=", d, "]"), out);
+    }
+    BLURR_RETURN_IF_ERROR(CheckBlasDims(kOp, {n * tokens, d, 3 * p * p}));
+    cpu::PatchEmbed(images.data<float>(), w.data<float>(), b.data<float>(), pos.data<float>(), n, s, p, d,
+                    out.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status ResizeWithPad(const Tensor& rgb, const Tensor& out) override {
+    constexpr absl::string_view kOp = "ResizeWithPad";
+    BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "rgb", rgb, DType::kU8));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "out", out));
+    if (!HasShape(rgb, {kAnyDim, kAnyDim, 3}) || rgb.dim(0) == 0 || rgb.dim(1) == 0) {
+      return ShapeError(kOp, "rgb", "[h, w, 3] with h, w >= 1", rgb);
+    }
+    if (out.rank() != 3 || out.dim(0) != 3 || out.dim(1) != out.dim(2) || out.dim(1) == 0) {
+      return ShapeError(kOp, "out", "[3, S, S] with S >= 1", out);
+    }
+    cpu::ResizeWithPad(rgb.data<uint8_t>(), rgb.dim(0), rgb.dim(1), out.dim(1), out.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status TimeEmbedding(const Tensor& times, float min_period, float max_period, const Tensor& out) override {
+    constexpr absl::string_view kOp = "TimeEmbedding";
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "times", times));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "out", out));
+    if (times.rank() != 1) return ShapeError(kOp, "times", "[K]", times);
+    const int64_t count = times.dim(0);
+    if (out.rank() != 2 || out.dim(0) != count || out.dim(1) < 2 || out.dim(1) % 2 != 0) {
+      return ShapeError(kOp, "out", absl::StrCat("[K=", count, ", dim] with dim even and >= 2"), out);
+    }
+    if (!(min_period > 0.0f) || !(max_period > 0.0f) || !std::isfinite(min_period) || !std::isfinite(max_period)) {
+      return absl::InvalidArgumentError(absl::StrCat(kOp, ": periods must be positive and finite, got min_period ",
+                                                     min_period, ", max_period ", max_period));
+    }
+    cpu::TimeEmbedding(times.data<float>(), count, out.dim(1), min_period, max_period, out.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status EulerUpdate(const Tensor& x, const Tensor& v, float dt) override {
+    BLURR_RETURN_IF_ERROR(CheckF32("EulerUpdate", "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32("EulerUpdate", "v", v));
+    if (x.rank() != 2) return ShapeError("EulerUpdate", "x", "[H, A]", x);
+    if (v.shape() != x.shape()) return ShapeError("EulerUpdate", "v", ShapeToString(x.shape()), v);
+    cpu::EulerUpdate(x.data<float>(), v.data<float>(), x.numel(), dt);
+    return absl::OkStatus();
+  }
+
+ private:
+  // Shared checks of RmsNorm and LayerNorm: x [M, C], w [C] (and b [C] when defined), out [M, C].
+  static absl::Status CheckRowNorm(absl::string_view op, const Tensor& x, const Tensor& w, const Tensor& b, float eps,
+                                   const Tensor& out) {
+    BLURR_RETURN_IF_ERROR(CheckF32(op, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32(op, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckF32(op, "out", out));
+    if (x.rank() != 2) return ShapeError(op, "x", "[M, C]", x);
+    const int64_t c = x.dim(1);
+    if (!HasShape(w, {c})) return ShapeError(op, "w", absl::StrCat("[C=", c, "]"), w);
+    if (b.defined() && !HasShape(b, {c})) return ShapeError(op, "b", absl::StrCat("[C=", c, "]"), b);
+    if (out.shape() != x.shape()) return ShapeError(op, "out", ShapeToString(x.shape()), out);
+    if (!(eps >= 0.0f) || !std::isfinite(eps)) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": eps must be >= 0 and finite, got ", eps));
+    }
+    return absl::OkStatus();
+  }
+
+  // SplitQkvRope allows num_heads == 0 (a K/V-only projection); Attention does not.
+  static absl::Status CheckHeads(absl::string_view op, int num_heads, int min_heads, int num_kv_heads, int head_dim) {
+    if (num_heads < min_heads || num_kv_heads <= 0 || head_dim <= 0) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": need num_heads >= ", min_heads, ", num_kv_heads >= 1 and ",
+                                                     "head_dim >= 1, got ", num_heads, ", ", num_kv_heads, ", ",
+                                                     head_dim));
+    }
+    return absl::OkStatus();
+  }
+
+  std::shared_ptr<MemoryCounters> counters_;
+};
+
+}  // namespace
+
+absl::StatusOr<std::unique_ptr<Backend>> CreateCpuBackend() {
+  return std::unique_ptr<Backend>(std::make_unique<CpuBackend>());
+}
+
+}  // namespace blurr
