@@ -51,6 +51,12 @@ struct AttentionMask {
   Tensor key_valid;  // u8 [Tk]; undefined means every key is valid
 };
 
+// A recorded sequence of ops (a CUDA graph) that Replay() runs again with the same buffers.
+class CapturedGraph {
+ public:
+  virtual ~CapturedGraph() = default;
+};
+
 struct BackendMemoryStats {
   size_t current_bytes = 0;  // live device allocations made through this backend
   size_t peak_bytes = 0;     // high-water mark of current_bytes
@@ -82,7 +88,23 @@ class Backend {
   virtual absl::Status Copy(const Tensor& src, const Tensor& dst) = 0;
   virtual absl::Status Synchronize() = 0;
 
+  // ---- graphs (the `graphs` inference option) ---------------------------------------------------
+  // Between BeginCapture() and EndCapture() ops are recorded, not run: only ops on device tensors,
+  // no host copies, no allocation. Replay() runs the recording; it reads and writes the same
+  // device buffers it was recorded with. Backends without graphs return false / Unimplemented.
+  virtual bool SupportsGraphs() const { return false; }
+  virtual absl::Status BeginCapture() { return absl::UnimplementedError(Name() + " has no graphs"); }
+  virtual absl::StatusOr<std::unique_ptr<CapturedGraph>> EndCapture() {
+    return absl::UnimplementedError(Name() + " has no graphs");
+  }
+  virtual absl::Status Replay(const CapturedGraph& /*graph*/) {
+    return absl::UnimplementedError(Name() + " has no graphs");
+  }
+
   // ---- ops --------------------------------------------------------------------------------
+  // Dtypes: weights and most activations are in activation_dtype(). These may be F32 whatever the
+  // activation dtype: the x and y of a Gemm (state, x_t in; v_t out), TimeEmbedding's times,
+  // ResizeWithPad's and PatchEmbed's images, EulerUpdate's tensors. Integer tensors are I32 / U8.
   // y [M, N] = epilogue(x [M, K] · w [N, K]ᵀ + bias [N])   (bias may be undefined), or
   // y += x·wᵀ + bias with GemmOutput::kAccumulate.
   virtual absl::Status Gemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue,

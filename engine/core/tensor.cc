@@ -1,5 +1,6 @@
 #include "engine/core/tensor.h"
 
+#include <algorithm>
 #include <cstdlib>
 #include <cstring>
 #include <new>
@@ -39,8 +40,11 @@ absl::StatusOr<Device> ParseDevice(absl::string_view text) {
   if (text == "cpu") return Device::Cpu();
   if (text == "cuda") return Device::Cuda(0);
   if (absl::StartsWith(text, "cuda:")) {
+    const absl::string_view digits = text.substr(5);
     int index = -1;
-    if (absl::SimpleAtoi(text.substr(5), &index) && index >= 0 && index < 1024) {
+    const bool all_digits = !digits.empty() && digits.size() <= 4 &&
+                            std::all_of(digits.begin(), digits.end(), [](char ch) { return ch >= '0' && ch <= '9'; });
+    if (all_digits && absl::SimpleAtoi(digits, &index) && index < 1024) {
       return Device::Cuda(index);
     }
   }

@@ -1,0 +1,166 @@
+#include "engine/runtime/engine.h"
+
+#include <cmath>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "engine/core/logging.h"
+#include "engine/core/status.h"
+#include "engine/loader/checkpoint_writer.h"
+#include "engine/loader/synthetic.h"
+#include "engine/tokenizer/bundled_model.h"
+
+namespace blurr {
+
+absl::StatusOr<std::unique_ptr<Engine>> Engine::Create(const EngineOptions& options) {
+  const bool from_dir = !options.checkpoint_dir.empty();
+  const bool synthetic = !options.synthetic_preset.empty();
+  if (from_dir == synthetic) {
+    return absl::InvalidArgumentError("give exactly one of a checkpoint directory or a synthetic preset");
+  }
+  std::unique_ptr<Engine> e(new Engine());
+  e->options_ = options;
+  const HostWeights* weights = nullptr;
+  if (from_dir) {
+    BLURR_ASSIGN_OR_RETURN(Checkpoint ckpt, LoadCheckpoint(options.checkpoint_dir, options.load));
+    e->checkpoint_ = std::move(ckpt);
+    e->config_ = e->checkpoint_->config;
+    e->identity_ = e->checkpoint_->identity;
+    e->norm_stats_ = e->checkpoint_->norm_stats;
+    weights = &e->checkpoint_->weights;
+    if (e->checkpoint_->tokenizer_model_path.has_value()) {
+      BLURR_ASSIGN_OR_RETURN(e->tokenizer_, Tokenizer::FromFile(*e->checkpoint_->tokenizer_model_path));
+    } else {
+      BLURR_LOG(WARNING) << "no tokenizer.model in " << options.checkpoint_dir << ": using the bundled tokenizer";
+      BLURR_ASSIGN_OR_RETURN(e->tokenizer_, Tokenizer::FromBundledModel());
+    }
+  } else {
+    BLURR_ASSIGN_OR_RETURN(e->config_, Pi0ConfigFromPreset(options.synthetic_preset));
+    BLURR_ASSIGN_OR_RETURN(e->tokenizer_, Tokenizer::FromBundledModel());
+    e->config_.vocab_size = e->tokenizer_->vocab_size();
+    BLURR_ASSIGN_OR_RETURN(e->synthetic_weights_, MakeSyntheticWeights(e->config_, options.synthetic_seed));
+    weights = &e->synthetic_weights_;
+    // The same stats WriteSyntheticCheckpoint writes for this seed (robot dims 8 and 7).
+    const CheckpointWriteOptions defaults;
+    e->norm_stats_ = MakeSyntheticNormStats(options.synthetic_seed,
+                                            std::min(defaults.synthetic_state_dim, e->config_.action_dim),
+                                            std::min(defaults.synthetic_action_dim, e->config_.action_dim));
+    e->identity_ = absl::StrCat(e->config_.name, " (synthetic, seed ", options.synthetic_seed, ")");
+  }
+  if (e->tokenizer_->vocab_size() > e->config_.vocab_size) {
+    return absl::FailedPreconditionError(absl::StrCat("the tokenizer has ", e->tokenizer_->vocab_size(),
+                                                      " pieces but the embedding only ", e->config_.vocab_size,
+                                                      " rows: the checkpoint and tokenizer.model do not match"));
+  }
+  e->robot_state_dim_ = e->norm_stats_ ? static_cast<int>(e->norm_stats_->state.mean.size()) : e->config_.action_dim;
+  e->robot_action_dim_ =
+      e->norm_stats_ ? static_cast<int>(e->norm_stats_->actions.mean.size()) : e->config_.action_dim;
+  if (e->robot_state_dim_ > e->config_.action_dim || e->robot_action_dim_ > e->config_.action_dim) {
+    return absl::FailedPreconditionError(absl::StrCat("norm stats have ", e->robot_state_dim_, " state and ",
+                                                      e->robot_action_dim_, " action dims, more than the model's ",
+                                                      e->config_.action_dim));
+  }
+  BLURR_ASSIGN_OR_RETURN(e->backend_, CreateBackend(options.device));
+  BLURR_ASSIGN_OR_RETURN(e->model_, Pi0Model::Create(e->config_, *weights, e->backend_.get()));
+  BLURR_LOG(INFO) << "engine ready: " << e->identity_ << " on " << e->backend_->Name() << ", weights "
+                  << e->model_->weight_bytes() / 1e6 << " MB, arena " << e->model_->arena_bytes() / 1e6 << " MB";
+  return e;
+}
+
+absl::StatusOr<InferenceOptions> Engine::ResolveOptions(const InferenceOptions& requested) const {
+  BLURR_RETURN_IF_ERROR(requested.Validate());
+  InferenceOptions resolved = requested;
+  if (backend_->activation_dtype() == DType::kF32) resolved.precision = Precision::kFp32;
+  if (backend_->device().is_cpu()) {
+    resolved.graphs = CudaGraphs::kOff;
+    resolved.attention = AttentionImpl::kNaive;
+  }
+  return resolved;
+}
+
+absl::StatusOr<std::unique_ptr<Episode>> Engine::StartEpisode(absl::string_view instruction,
+                                                              const InferenceOptions& options, uint64_t noise_seed,
+                                                              const ExactShortcuts& shortcuts) {
+  BLURR_ASSIGN_OR_RETURN(InferenceOptions resolved, ResolveOptions(options));
+  auto ep = std::make_unique<Episode>();
+  ep->instruction = std::string(instruction);
+  BLURR_ASSIGN_OR_RETURN(ep->prompt, TokenizePi0Prompt(*tokenizer_, instruction, config_.max_token_len));
+  if (ep->prompt.truncated) {
+    BLURR_LOG(WARNING) << "instruction longer than " << config_.max_token_len << " tokens was truncated";
+  }
+  {
+    absl::MutexLock lock(&model_mu_);
+    BLURR_ASSIGN_OR_RETURN(ep->model, model_->PrepareEpisode(ep->prompt.ids, ep->prompt.mask, resolved, shortcuts));
+  }
+  ep->noise_seed = noise_seed;
+  ep->rng = Rng(noise_seed);
+  return ep;
+}
+
+absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& observation) {
+  const Pi0Config& c = config_;
+  std::vector<CameraInput> cameras(c.max_cameras());
+  for (const NamedImage& image : observation.images) {
+    int slot = -1;
+    for (int i = 0; i < c.max_cameras(); ++i) {
+      if (c.camera_names[i] == image.camera) slot = i;
+    }
+    if (slot < 0) {
+      return absl::InvalidArgumentError(absl::StrCat("unknown camera '", image.camera, "' (this model has ",
+                                                     absl::StrJoin(c.camera_names, ", "), ")"));
+    }
+    if (cameras[slot].rgb != nullptr) {
+      return absl::InvalidArgumentError(absl::StrCat("camera '", image.camera, "' given twice"));
+    }
+    if (image.width <= 0 || image.height <= 0 || image.rgb == nullptr) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("camera '", image.camera, "': image is empty (", image.width, "x", image.height, ")"));
+    }
+    cameras[slot] = CameraInput{image.rgb, image.width, image.height, true};
+  }
+  if (static_cast<int>(observation.state.size()) != robot_state_dim_) {
+    return absl::InvalidArgumentError(absl::StrCat("state must have ", robot_state_dim_, " values, got ",
+                                                   observation.state.size()));
+  }
+  for (size_t i = 0; i < observation.state.size(); ++i) {
+    if (!std::isfinite(observation.state[i])) {
+      return absl::InvalidArgumentError(absl::StrCat("state[", i, "] is not finite"));
+    }
+  }
+  BLURR_ASSIGN_OR_RETURN(std::vector<float> state, NormalizeState(norm_stats_, observation.state, c.action_dim));
+  const size_t noise_size = static_cast<size_t>(c.action_horizon) * c.action_dim;
+  std::vector<float> noise;
+  if (observation.noise.has_value()) {
+    if (observation.noise->size() != noise_size) {
+      return absl::InvalidArgumentError(absl::StrCat("noise must have ", noise_size, " values (", c.action_horizon,
+                                                     " x ", c.action_dim, "), got ", observation.noise->size()));
+    }
+    for (size_t i = 0; i < noise_size; ++i) {
+      if (!std::isfinite((*observation.noise)[i])) {
+        return absl::InvalidArgumentError(absl::StrCat("noise[", i, "] is not finite"));
+      }
+    }
+    noise = *observation.noise;
+  } else {
+    noise.resize(noise_size);
+    episode.rng.FillNormal(noise.data(), noise.size(), 1.0f);
+  }
+  ActResult result;
+  {
+    absl::MutexLock lock(&model_mu_);
+    BLURR_ASSIGN_OR_RETURN(result, model_->Act(episode.model, ActRequest{cameras, state, noise}));
+  }
+  ActOutput out;
+  BLURR_ASSIGN_OR_RETURN(out.actions,
+                         UnnormalizeActions(norm_stats_, result.actions, c.action_dim, robot_action_dim_));
+  out.horizon = c.action_horizon;
+  out.action_dim = robot_action_dim_;
+  out.step_index = episode.acts++;
+  out.timings = result.timings;
+  out.flops = result.flops;
+  out.work = result.work;
+  episode.last_chunk = out.actions;
+  return out;
+}
+
+}  // namespace blurr

@@ -1,0 +1,82 @@
+// FLOP counts against the totals of pi0-spec.md section 6.2 (shortcuts off = the spec's formulas).
+#include "engine/model/flops.h"
+
+#include <gtest/gtest.h>
+
+#include "engine/model/pi0_config.h"
+
+namespace blurr {
+namespace {
+
+ActWork SpecWork(int cameras) {
+  ActWork w;
+  w.num_images = cameras;
+  w.prefix_tokens = 256 * cameras + 48;
+  w.prefix_query_tokens = w.prefix_tokens;
+  w.num_steps = 10;
+  w.prefix_reuse = PrefixReuse::kPerAct;
+  w.shortcuts = ExactShortcuts{false, false, false, false};
+  return w;
+}
+
+void ExpectNear(double actual, double expected_gflop) {
+  EXPECT_NEAR(actual / 1e9, expected_gflop, expected_gflop * 1e-3) << "within 0.1% of the spec";
+}
+
+TEST(FlopsTest, MatchesSpecTotalsForOneTwoAndThreeCameras) {
+  const Pi0Config c = Pi0ConfigFromPreset("pi0").value();
+  const double totals[] = {1786, 3073, 4379};
+  const double prefix[] = {1218.6, 2265.9, 3332.5};
+  const double steps[] = {347.6, 366.8, 386.1};  // 10 expert steps including the heads
+  for (int cams = 1; cams <= 3; ++cams) {
+    SCOPED_TRACE(cams);
+    const FlopCount f = CountActFlops(c, SpecWork(cams));
+    ExpectNear(f.total(), totals[cams - 1]);
+    ExpectNear(f.vision, 220.18 * cams);
+    ExpectNear(f.prefix, prefix[cams - 1]);
+    ExpectNear(f.expert + f.heads, steps[cams - 1]);
+  }
+}
+
+TEST(FlopsTest, HeadsMatchSpecPerStep) {
+  const Pi0Config c = Pi0ConfigFromPreset("pi0").value();
+  ActWork w = SpecWork(1);
+  w.num_steps = 1;
+  // 160.6 M multiply-adds per step (spec 6.1).
+  EXPECT_NEAR(CountActFlops(c, w).heads, 2.0 * 160'595'968, 1.0);
+}
+
+TEST(FlopsTest, ShortcutsReduceWorkByTheSpecAmounts) {
+  const Pi0Config c = Pi0ConfigFromPreset("pi0").value();
+  ActWork w = SpecWork(3);
+  w.shortcuts.kv_only_last_prefix_layer = true;
+  ExpectNear(CountActFlops(c, w).prefix, 3149.1);  // spec 6.2 notes
+  ActWork base = SpecWork(3);
+  base.shortcuts.cache_state_kv = true;
+  // The state token once instead of every step: expert 38.29 → 37.53 GF per step (spec 6.2 notes),
+  // plus one state pass.
+  const FlopCount f = CountActFlops(c, base);
+  const double state_pass = CountActFlops(c, base).expert - 10 * 37.53e9;
+  EXPECT_GT(state_pass, 0);
+  EXPECT_LT(state_pass, 1.0e9);
+  EXPECT_LT(f.expert, CountActFlops(c, SpecWork(3)).expert);
+}
+
+TEST(FlopsTest, NoPrefixReuseRecomputesThePrefixEveryStep) {
+  const Pi0Config c = Pi0ConfigFromPreset("pi0").value();
+  ActWork w = SpecWork(1);
+  const double once = CountActFlops(c, w).prefix;
+  w.prefix_reuse = PrefixReuse::kNone;
+  EXPECT_NEAR(CountActFlops(c, w).prefix, 10 * once, once * 1e-9);
+}
+
+TEST(FlopsTest, PrecomputedTimeProjectionRemovesTheTimeHalf) {
+  const Pi0Config c = Pi0ConfigFromPreset("pi0").value();
+  ActWork w = SpecWork(1);
+  const double plain = CountActFlops(c, w).heads;
+  w.shortcuts.precompute_time_proj = true;
+  EXPECT_NEAR(plain - CountActFlops(c, w).heads, 10 * 2.0 * 50 * 1024 * 1024, 1.0);
+}
+
+}  // namespace
+}  // namespace blurr

@@ -1,0 +1,188 @@
+// End to end through the real loading path: the checkpoint writer writes a synthetic checkpoint,
+// the Engine loads it (key maps, tokenizer.model, norm stats) and runs Acts on the CPU.
+#include "engine/runtime/engine.h"
+
+#include <cmath>
+#include <cstdlib>
+#include <filesystem>
+
+#include <gtest/gtest.h>
+
+#include "engine/loader/checkpoint_writer.h"
+#include "engine/tokenizer/bundled_model.h"
+
+namespace blurr {
+namespace {
+
+double RelL2(const std::vector<float>& a, const std::vector<float>& b) {
+  if (a.size() != b.size() || a.empty()) return INFINITY;
+  double num = 0, den = 0;
+  for (size_t i = 0; i < a.size(); ++i) {
+    if (std::isnan(a[i]) || std::isnan(b[i])) return INFINITY;
+    num += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
+    den += double(b[i]) * b[i];
+  }
+  return std::sqrt(num / std::max(den, 1e-300));
+}
+
+std::string TempDir(const std::string& name) {
+  const std::string dir = ::testing::TempDir() + "/blurr_engine_test_" + name + "_" + std::to_string(::getpid());
+  std::filesystem::remove_all(dir);
+  return dir;
+}
+
+std::string WriteTiny(const std::string& name, CheckpointLayout layout, DType dtype, uint64_t seed) {
+  Pi0Config c = Pi0ConfigFromPreset("pi0-tiny").value();
+  c.vocab_size = BundledTokenizerVocabSize();
+  const std::string dir = TempDir(name);
+  CheckpointWriteOptions o;
+  o.layout = layout;
+  o.dtype = dtype;
+  o.tokenizer_model = std::string(BundledTokenizerModel());
+  const absl::Status s = WriteSyntheticCheckpoint(dir, c, seed, o);
+  EXPECT_TRUE(s.ok()) << s;
+  return dir;
+}
+
+EngineOptions FromDir(const std::string& dir) {
+  EngineOptions o;
+  o.checkpoint_dir = dir;
+  return o;
+}
+
+EngineOptions Synthetic(const std::string& preset, uint64_t seed) {
+  EngineOptions o;
+  o.synthetic_preset = preset;
+  o.synthetic_seed = seed;
+  return o;
+}
+
+InferenceOptions Options(int steps = 3) {
+  InferenceOptions o = InferenceOptionsFromPreset("pi0").value();
+  o.num_steps = steps;
+  return o;
+}
+
+struct Camera {
+  std::vector<uint8_t> pixels;
+  int width, height;
+};
+
+Camera MakeCamera(int w, int h, uint8_t seed) {
+  Camera c{std::vector<uint8_t>(static_cast<size_t>(w) * h * 3), w, h};
+  for (size_t i = 0; i < c.pixels.size(); ++i) c.pixels[i] = static_cast<uint8_t>(i * 31 + seed);
+  return c;
+}
+
+Observation MakeObservation(const Engine& e, const Camera& cam) {
+  Observation obs;
+  obs.images.push_back(NamedImage{e.config().camera_names[0], cam.width, cam.height, cam.pixels.data()});
+  obs.state.assign(e.robot_state_dim(), 0.25f);
+  return obs;
+}
+
+TEST(EngineTest, CheckpointOnDiskEqualsSyntheticInMemory) {
+  const std::string dir = WriteTiny("f32", CheckpointLayout::kOpenpi, DType::kF32, 5);
+  auto from_disk = Engine::Create(FromDir(dir)).value();
+  auto in_memory = Engine::Create(Synthetic("pi0-tiny", 5)).value();
+  const Camera cam = MakeCamera(61, 45, 3);
+  auto ep1 = from_disk->StartEpisode("put the spoon on the towel", Options(), 9).value();
+  auto ep2 = in_memory->StartEpisode("put the spoon on the towel", Options(), 9).value();
+  const auto a = from_disk->Act(*ep1, MakeObservation(*from_disk, cam)).value();
+  const auto b = in_memory->Act(*ep2, MakeObservation(*in_memory, cam)).value();
+  EXPECT_EQ(a.actions, b.actions);
+  EXPECT_EQ(a.action_dim, from_disk->robot_action_dim());
+  EXPECT_EQ(a.actions.size(), static_cast<size_t>(a.horizon * a.action_dim));
+  std::filesystem::remove_all(dir);
+}
+
+TEST(EngineTest, BothLayoutsAndDtypesLoadAndAgree) {
+  const std::string f32 = WriteTiny("lerobot_f32", CheckpointLayout::kLerobot, DType::kF32, 6);
+  const std::string bf16 = WriteTiny("openpi_bf16", CheckpointLayout::kOpenpi, DType::kBF16, 6);
+  auto e32 = Engine::Create(FromDir(f32)).value();
+  auto e16 = Engine::Create(FromDir(bf16)).value();
+  const Camera cam = MakeCamera(32, 32, 1);
+  auto ep32 = e32->StartEpisode("open the drawer", Options(), 1).value();
+  auto ep16 = e16->StartEpisode("open the drawer", Options(), 1).value();
+  const auto a = e32->Act(*ep32, MakeObservation(*e32, cam)).value();
+  const auto b = e16->Act(*ep16, MakeObservation(*e16, cam)).value();
+  // bf16-rounded weights computed in fp32: close, not equal.
+  EXPECT_LT(RelL2(b.actions, a.actions), 5e-2);
+  EXPECT_GT(RelL2(b.actions, a.actions), 0.0);
+  std::filesystem::remove_all(f32);
+  std::filesystem::remove_all(bf16);
+}
+
+TEST(EngineTest, NoiseSeedReproducesTheEpisodeAndExplicitNoiseIsUsed) {
+  auto e = Engine::Create(Synthetic("pi0-tiny", 2)).value();
+  const Camera cam = MakeCamera(40, 30, 7);
+  const Observation obs = MakeObservation(*e, cam);
+  auto ep1 = e->StartEpisode("stack the blocks", Options(), 42).value();
+  auto ep2 = e->StartEpisode("stack the blocks", Options(), 42).value();
+  const auto a1 = e->Act(*ep1, obs).value();
+  const auto a2 = e->Act(*ep1, obs).value();
+  EXPECT_NE(a1.actions, a2.actions) << "fresh noise every Act";
+  EXPECT_EQ(a1.step_index, 0);
+  EXPECT_EQ(a2.step_index, 1);
+  EXPECT_EQ(e->Act(*ep2, obs)->actions, a1.actions);
+  EXPECT_EQ(e->Act(*ep2, obs)->actions, a2.actions);
+  Observation explicit_noise = obs;
+  explicit_noise.noise = std::vector<float>(e->config().action_horizon * e->config().action_dim, 0.5f);
+  auto ep3 = e->StartEpisode("stack the blocks", Options(), 1).value();
+  auto ep4 = e->StartEpisode("stack the blocks", Options(), 2).value();
+  EXPECT_EQ(e->Act(*ep3, explicit_noise)->actions, e->Act(*ep4, explicit_noise)->actions);
+}
+
+TEST(EngineTest, ResolvedOptionsOnTheCpu) {
+  auto e = Engine::Create(Synthetic("pi0-tiny", 2)).value();
+  const InferenceOptions r = e->ResolveOptions(InferenceOptionsFromPreset("blurr").value()).value();
+  EXPECT_EQ(r.precision, Precision::kFp32);
+  EXPECT_EQ(r.graphs, CudaGraphs::kOff);
+  EXPECT_EQ(r.num_steps, 1);
+  EXPECT_EQ(r.instruction_cache, InstructionCache::kOn);
+  InferenceOptions bad = r;
+  bad.num_steps = 51;
+  EXPECT_EQ(e->ResolveOptions(bad).status().code(), absl::StatusCode::kInvalidArgument);
+}
+
+TEST(EngineTest, BadObservationsAreRejectedClearly) {
+  auto e = Engine::Create(Synthetic("pi0-tiny", 3)).value();
+  auto ep = e->StartEpisode("wipe the table", Options(), 1).value();
+  const Camera cam = MakeCamera(32, 32, 1);
+  const Observation good = MakeObservation(*e, cam);
+  auto expect_invalid = [&](const Observation& obs, const std::string& needle) {
+    auto r = e->Act(*ep, obs);
+    ASSERT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument) << r.status();
+    EXPECT_NE(r.status().message().find(needle), absl::string_view::npos) << r.status();
+  };
+  Observation unknown = good;
+  unknown.images[0].camera = "top_cam";
+  expect_invalid(unknown, "unknown camera");
+  Observation twice = good;
+  twice.images.push_back(twice.images[0]);
+  expect_invalid(twice, "given twice");
+  Observation empty = good;
+  empty.images[0].width = 0;
+  expect_invalid(empty, "empty");
+  Observation short_state = good;
+  short_state.state.pop_back();
+  expect_invalid(short_state, "state must have");
+  Observation nan_state = good;
+  nan_state.state[2] = NAN;
+  expect_invalid(nan_state, "not finite");
+  Observation bad_noise = good;
+  bad_noise.noise = std::vector<float>(3, 0.0f);
+  expect_invalid(bad_noise, "noise must have");
+  // The episode still works afterwards.
+  EXPECT_TRUE(e->Act(*ep, good).ok());
+  EXPECT_EQ(e->StartEpisode("   ", Options(), 1).status().code(), absl::StatusCode::kInvalidArgument);
+}
+
+TEST(EngineTest, CreateRejectsBadSources) {
+  EXPECT_EQ(Engine::Create(EngineOptions{}).status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_FALSE(Engine::Create(FromDir("/nonexistent/blurr")).ok());
+  EXPECT_EQ(Engine::Create(Synthetic("pi9", 0)).status().code(), absl::StatusCode::kNotFound);
+}
+
+}  // namespace
+}  // namespace blurr
