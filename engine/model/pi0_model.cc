@@ -4,6 +4,7 @@
 #include <cmath>
 #include <utility>
 
+#include "absl/container/flat_hash_map.h"
 #include "absl/strings/str_cat.h"
 #include "engine/core/status.h"
 
@@ -11,6 +12,7 @@ namespace blurr {
 namespace {
 
 constexpr size_t kAlign = 256;
+constexpr int kMaxSteps = 50;  // InferenceOptions::Validate bounds num_steps to 1..50
 
 size_t AlignUp(size_t n) { return (n + kAlign - 1) / kAlign * kAlign; }
 
@@ -110,7 +112,10 @@ struct Pi0Model::Arena {
   Tensor a_emb;   // (H, E)
   Tensor h1;      // (H, E)
   Tensor t_emb;   // (H, E) time embedding rows (time projection not precomputed)
-  Tensor t_times;  // f32 (H)
+  Tensor t_times;    // f32 (50, H): t_k repeated over the H rows, per step (time projection not precomputed)
+  Tensor time_proj;  // (50, E): the episode's precomputed time projections, copied in per Act
+  // Stage graphs by shape key (graphs option), captured on first use.
+  absl::flat_hash_map<std::string, std::unique_ptr<CapturedGraph>> graphs;
 };
 
 struct Pi0Model::Segment {
@@ -307,7 +312,8 @@ absl::Status Pi0Model::AllocateArena() {
   cv.Plan(&ar.x_t, DType::kF32, {h, c.action_dim});
   cv.Plan(&ar.v_t, DType::kF32, {h, c.action_dim});
   for (Tensor* t : {&ar.a_emb, &ar.h1, &ar.t_emb}) cv.Plan(t, dt, {h, ge.width});
-  cv.Plan(&ar.t_times, DType::kF32, {h});
+  cv.Plan(&ar.t_times, DType::kF32, {kMaxSteps, h});
+  cv.Plan(&ar.time_proj, dt, {kMaxSteps, ge.width});
   BLURR_RETURN_IF_ERROR(cv.Bind(backend_));
 
   std::vector<int32_t> kv_len(vc.num_tokens(), vc.num_tokens());
@@ -374,28 +380,26 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
   return absl::OkStatus();
 }
 
-absl::Status Pi0Model::RunVision(absl::Span<const int> slots, const ActRequest& request, const Tensor& out_rows,
-                                 ActTimings& timings) {
+absl::Status Pi0Model::PreprocessImages(absl::Span<const int> slots, const ActRequest& request) {
   Arena& ar = *arena_;
-  const VisionConfig& vc = config_.vision;
-  const int64_t n = static_cast<int64_t>(slots.size());
-  const int64_t t = vc.num_tokens();
-  auto start = std::chrono::steady_clock::now();
-  for (int64_t i = 0; i < n; ++i) {
+  for (size_t i = 0; i < slots.size(); ++i) {
     const CameraInput& cam = request.cameras[slots[i]];
     if (cam.rgb == nullptr) {
       // An absent camera runs as a black image (openpi): a 1×1 black image resized to S×S.
-      BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(ar.black, ar.images.Row(i)));
+      BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(ar.black, ar.images.Row(static_cast<int64_t>(i))));
       continue;
     }
     BLURR_ASSIGN_OR_RETURN(Tensor raw, backend_->Allocate(DType::kU8, {cam.height, cam.width, 3}));
     BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(cam.rgb, raw));
-    BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(raw, ar.images.Row(i)));
+    BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(raw, ar.images.Row(static_cast<int64_t>(i))));
   }
-  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
-  auto vision_start = std::chrono::steady_clock::now();
-  timings.preprocess += Seconds(start, vision_start);
+  return absl::OkStatus();
+}
 
+absl::Status Pi0Model::RunVision(int64_t n, const Tensor& out_rows) {
+  Arena& ar = *arena_;
+  const VisionConfig& vc = config_.vision;
+  const int64_t t = vc.num_tokens();
   const Tensor x = ar.vx.Slice(0, n * t);
   const Tensor h = ar.vh.Slice(0, n * t);
   const Tensor qkv = ar.vqkv.Slice(0, n * t);
@@ -424,11 +428,22 @@ absl::Status Pi0Model::RunVision(absl::Span<const int> slots, const ActRequest& 
     BLURR_RETURN_IF_ERROR(backend_->Gemm(mlp, l.fc2_w, l.fc2_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
   }
   BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, w_.post_ln_w, w_.post_ln_b, eps, h));
-  BLURR_RETURN_IF_ERROR(
-      backend_->Gemm(h, w_.proj_w, w_.proj_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, out_rows));
-  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
-  timings.vision += Seconds(vision_start, std::chrono::steady_clock::now());
-  return absl::OkStatus();
+  return backend_->Gemm(h, w_.proj_w, w_.proj_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, out_rows);
+}
+
+absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body) {
+  if (!use_graph) return body();
+  auto& graphs = arena_->graphs;
+  auto it = graphs.find(key);
+  if (it == graphs.end()) {
+    BLURR_RETURN_IF_ERROR(backend_->BeginCapture());
+    const absl::Status recorded = body();
+    absl::StatusOr<std::unique_ptr<CapturedGraph>> graph = backend_->EndCapture();
+    BLURR_RETURN_IF_ERROR(recorded);
+    if (!graph.ok()) return graph.status();
+    it = graphs.emplace(key, *std::move(graph)).first;
+  }
+  return backend_->Replay(*it->second);
 }
 
 absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> token_ids,
@@ -530,18 +545,15 @@ absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> to
 
 absl::Status Pi0Model::DenoiseStepHeads(const Pi0Episode& episode, int step, const Tensor& x_out_rows) {
   Arena& ar = *arena_;
-  const int64_t h = config_.action_horizon;
   BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.x_t, w_.action_in_w, w_.action_in_b, GemmEpilogue::kNone,
                                        GemmOutput::kOverwrite, ar.a_emb));
   if (episode.shortcuts.precompute_time_proj) {
-    BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.a_emb, w_.action_time_a_w, episode.time_proj.Row(step),
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.a_emb, w_.action_time_a_w, ar.time_proj.Row(step),
                                          GemmEpilogue::kSilu, GemmOutput::kOverwrite, ar.h1));
   } else {
     // The plain computation: time_emb(t_k) broadcast to all H rows through the time half.
-    const std::vector<float> times(h, episode.times[step]);
-    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(times.data(), ar.t_times));
     BLURR_RETURN_IF_ERROR(
-        backend_->TimeEmbedding(ar.t_times, config_.time_min_period, config_.time_max_period, ar.t_emb));
+        backend_->TimeEmbedding(ar.t_times.Row(step), config_.time_min_period, config_.time_max_period, ar.t_emb));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.t_emb, w_.action_time_t_w, w_.action_time_in_b, GemmEpilogue::kNone,
                                          GemmOutput::kOverwrite, ar.h1));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.a_emb, w_.action_time_a_w, Tensor(), GemmEpilogue::kNone,
@@ -633,14 +645,18 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(valid.data(), ar.key_valid.Slice(0, p + s)));
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(request.state.data(), ar.state));
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(request.noise.data(), ar.x_t));
+  if (!sc.precompute_time_proj) {
+    std::vector<float> times(static_cast<size_t>(opt.num_steps) * h);
+    for (int k = 0; k < opt.num_steps; ++k) std::fill_n(times.begin() + k * h, h, episode.times[k]);
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(times.data(), ar.t_times.Slice(0, opt.num_steps)));
+  }
   const AttentionMask mask{ar.kv_len, ar.key_valid};
 
+  // ---- per-episode caches into the arena, images resized ---------------------------------------
+  // Everything from here to the chunk's download reads only arena buffers, so with the graphs
+  // option each stage is recorded once per shape and replayed for every episode.
   ActResult result;
   ActTimings& tm = result.timings;
-  // ---- vision and the prefix embeddings -------------------------------------------------------
-  if (!slots.empty()) {
-    BLURR_RETURN_IF_ERROR(RunVision(slots, request, ar.prefix_embed.Slice(img_row0, img_row0 + n_img), tm));
-  }
   if (n_txt > 0 && !text_first) {
     BLURR_RETURN_IF_ERROR(backend_->Copy(episode.text_embed, ar.prefix_embed.Slice(txt_row0, txt_row0 + n_txt)));
   }
@@ -650,9 +666,41 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
       BLURR_RETURN_IF_ERROR(backend_->Copy(episode.instruction_kv.Row(l).Row(1), ar.v_cache[l].Slice(0, n_txt)));
     }
   }
+  if (sc.precompute_time_proj) {
+    BLURR_RETURN_IF_ERROR(backend_->Copy(episode.time_proj, ar.time_proj.Slice(0, opt.num_steps)));
+  }
+  BLURR_RETURN_IF_ERROR(PreprocessImages(slots, request));
+  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
+  auto mark = std::chrono::steady_clock::now();
+  tm.preprocess = Seconds(start, mark);
   last_prefix_rows_ = p;
   last_image_rows_ = n_img;
   last_image_row0_ = img_row0;
+
+  const bool use_graphs = opt.graphs == CudaGraphs::kOn;
+  if (use_graphs && !backend_->SupportsGraphs()) {
+    return absl::FailedPreconditionError(absl::StrCat("graphs=on but backend ", backend_->Name(), " has no graphs"));
+  }
+  // Everything a stage's recording depends on besides the arena's contents.
+  const std::string shape_key =
+      absl::StrCat(slots.size(), "/", p, "/", n_txt, "/", text_first, "/", opt.num_steps, "/",
+                   static_cast<int>(opt.prefix_reuse), "/", static_cast<int>(opt.attention), "/", sc.compact_prefix,
+                   sc.kv_only_last_prefix_layer, sc.cache_state_kv, sc.precompute_time_proj);
+  auto timed_stage = [&](const char* name, double* seconds, const std::function<absl::Status()>& body) {
+    BLURR_RETURN_IF_ERROR(RunStage(absl::StrCat(name, ":", shape_key), use_graphs, body));
+    BLURR_RETURN_IF_ERROR(backend_->Synchronize());
+    const auto now = std::chrono::steady_clock::now();
+    *seconds += Seconds(mark, now);
+    mark = now;
+    return absl::OkStatus();
+  };
+
+  // ---- vision -----------------------------------------------------------------------------------
+  if (!slots.empty()) {
+    BLURR_RETURN_IF_ERROR(timed_stage("vision", &tm.vision, [&]() {
+      return RunVision(static_cast<int64_t>(slots.size()), ar.prefix_embed.Slice(img_row0, img_row0 + n_img));
+    }));
+  }
 
   // Prefix rows that run as queries: all of them, or only the images with the instruction cache.
   const int pq0 = text_first ? n_txt : 0;
@@ -679,60 +727,60 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
                           ar.sx.Slice(0, 1));
   };
 
-  auto mark = std::chrono::steady_clock::now();
   if (opt.prefix_reuse == PrefixReuse::kPerAct) {
-    // ---- prefix once ------------------------------------------------------------------------
-    BLURR_RETURN_IF_ERROR(run_prefix_input());
-    for (int l = 0; l < g.depth; ++l) {
-      const bool kv_only = l >= kv_only_layer;
-      BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, nullptr, mask, pq0, kv_only ? 0 : p - pq0, p, opt.attention));
-    }
-    BLURR_RETURN_IF_ERROR(backend_->Synchronize());
-    auto now = std::chrono::steady_clock::now();
-    tm.prefix += Seconds(mark, now);
-    mark = now;
-    // ---- the state token's K/V once (exact: it never sees the actions) -----------------------
-    if (cache_state) {
-      BLURR_RETURN_IF_ERROR(state_token());
-      Segment state{w_.expert.data(), &ge, ar.sx.Slice(0, 1), ar.sh.Slice(0, 1), ar.sqkv.Slice(0, 1),
-                    ar.smlp.Slice(0, 1), ar.sact.Slice(0, 1), ar.suffix_pos.Slice(0, 1), p, ge.depth - 1};
-      for (int l = 0; l < ge.depth; ++l) {
-        const bool kv_only = l >= state.kv_only_from_layer;
-        BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, &state, mask, p, kv_only ? 0 : 1, p + 1, opt.attention));
+    // ---- prefix once --------------------------------------------------------------------------
+    BLURR_RETURN_IF_ERROR(timed_stage("prefix", &tm.prefix, [&]() -> absl::Status {
+      BLURR_RETURN_IF_ERROR(run_prefix_input());
+      for (int l = 0; l < g.depth; ++l) {
+        const bool kv_only = l >= kv_only_layer;
+        BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, nullptr, mask, pq0, kv_only ? 0 : p - pq0, p, opt.attention));
       }
-    }
-    // ---- denoise ----------------------------------------------------------------------------
-    for (int k = 0; k < opt.num_steps; ++k) {
-      if (!cache_state) BLURR_RETURN_IF_ERROR(state_token());
-      BLURR_RETURN_IF_ERROR(DenoiseStepHeads(episode, k, action_rows));
-      for (int l = 0; l < ge.depth; ++l) {
-        BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, &suffix, mask, p + sr0, s - sr0, p + s, opt.attention));
+      return absl::OkStatus();
+    }));
+    BLURR_RETURN_IF_ERROR(timed_stage("denoise", &tm.denoise, [&]() -> absl::Status {
+      // ---- the state token's K/V once (exact: it never sees the actions) -----------------------
+      if (cache_state) {
+        BLURR_RETURN_IF_ERROR(state_token());
+        Segment state{w_.expert.data(), &ge, ar.sx.Slice(0, 1), ar.sh.Slice(0, 1), ar.sqkv.Slice(0, 1),
+                      ar.smlp.Slice(0, 1), ar.sact.Slice(0, 1), ar.suffix_pos.Slice(0, 1), p, ge.depth - 1};
+        for (int l = 0; l < ge.depth; ++l) {
+          const bool kv_only = l >= state.kv_only_from_layer;
+          BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, &state, mask, p, kv_only ? 0 : 1, p + 1, opt.attention));
+        }
       }
-      BLURR_RETURN_IF_ERROR(finish_step());
-    }
+      // ---- denoise ----------------------------------------------------------------------------
+      for (int k = 0; k < opt.num_steps; ++k) {
+        if (!cache_state) BLURR_RETURN_IF_ERROR(state_token());
+        BLURR_RETURN_IF_ERROR(DenoiseStepHeads(episode, k, action_rows));
+        for (int l = 0; l < ge.depth; ++l) {
+          BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, &suffix, mask, p + sr0, s - sr0, p + s, opt.attention));
+        }
+        BLURR_RETURN_IF_ERROR(finish_step());
+      }
+      return absl::OkStatus();
+    }));
   } else {
     // ---- the naive baseline: prefix and suffix in one joint pass at every step -----------------
-    for (int k = 0; k < opt.num_steps; ++k) {
-      BLURR_RETURN_IF_ERROR(run_prefix_input());
-      BLURR_RETURN_IF_ERROR(state_token());
-      BLURR_RETURN_IF_ERROR(DenoiseStepHeads(episode, k, action_rows));
-      for (int l = 0; l < g.depth; ++l) {
-        const bool prefix_kv_only = l >= kv_only_layer;
-        const int q0 = prefix_kv_only ? p : pq0;
-        BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, &suffix, mask, q0, p + s - q0, p + s, opt.attention));
+    BLURR_RETURN_IF_ERROR(timed_stage("joint", &tm.denoise, [&]() -> absl::Status {
+      for (int k = 0; k < opt.num_steps; ++k) {
+        BLURR_RETURN_IF_ERROR(run_prefix_input());
+        BLURR_RETURN_IF_ERROR(state_token());
+        BLURR_RETURN_IF_ERROR(DenoiseStepHeads(episode, k, action_rows));
+        for (int l = 0; l < g.depth; ++l) {
+          const bool prefix_kv_only = l >= kv_only_layer;
+          const int q0 = prefix_kv_only ? p : pq0;
+          BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, &suffix, mask, q0, p + s - q0, p + s, opt.attention));
+        }
+        BLURR_RETURN_IF_ERROR(finish_step());
       }
-      BLURR_RETURN_IF_ERROR(finish_step());
-    }
+      return absl::OkStatus();
+    }));
   }
-  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
-  auto now = std::chrono::steady_clock::now();
-  tm.denoise += Seconds(mark, now);
-  mark = now;
 
   BLURR_ASSIGN_OR_RETURN(Tensor host_x, Tensor::Host(DType::kF32, {h, c.action_dim}));
   BLURR_RETURN_IF_ERROR(backend_->CopyToHost(ar.x_t, host_x));
   result.actions.assign(host_x.data<float>(), host_x.data<float>() + host_x.numel());
-  now = std::chrono::steady_clock::now();
+  const auto now = std::chrono::steady_clock::now();
   tm.postprocess += Seconds(mark, now);
   tm.total = Seconds(start, now);
 

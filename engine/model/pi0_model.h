@@ -13,7 +13,9 @@
 // same model (they share one activation arena); episodes are plain values owned by the caller.
 #pragma once
 
+#include <functional>
 #include <memory>
+#include <string>
 #include <vector>
 
 #include "absl/status/statusor.h"
@@ -152,8 +154,12 @@ class Pi0Model {
   absl::Status UploadWeights(const HostWeights& weights);
   absl::Status AllocateArena();
 
-  absl::Status RunVision(absl::Span<const int> slots, const ActRequest& request, const Tensor& out_rows,
-                         ActTimings& timings);
+  // Uploads and resizes the images of `slots` into the arena (outside any graph).
+  absl::Status PreprocessImages(absl::Span<const int> slots, const ActRequest& request);
+  // SigLIP + projector over the first n preprocessed images → out_rows (n·T, C).
+  absl::Status RunVision(int64_t n, const Tensor& out_rows);
+  // Runs `body` directly, or (use_graph) replays the graph recorded for `key`, recording it first.
+  absl::Status RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body);
   // One Gemma layer over up to two segments sharing one attention (the joint pass of spec 2.5).
   absl::Status RunLayer(int layer, Segment* prefix, Segment* suffix, const AttentionMask& mask_all,
                         int query_row0, int query_rows, int key_rows, AttentionImpl impl);
