@@ -8,7 +8,7 @@ if(BLURR_HAVE_CUDA)
   add_subdirectory(cuda)
 endif()
 
-# blurr_backend_factory: CreateBackend(Device) over every backend that was built.
+# blurr_backend_factory: CreateBackend(Device, DType) over every backend that was built.
 add_library(blurr_backend_factory backend_factory.cc)
 target_link_libraries(blurr_backend_factory PUBLIC blurr_backend PRIVATE blurr_backend_cpu)
 if(TARGET blurr_backend_cuda)

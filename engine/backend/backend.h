@@ -163,7 +163,8 @@ class Backend {
   virtual absl::Status EulerUpdate(const Tensor& x, const Tensor& v, float dt) = 0;
 };
 
-// Creates the backend for `device`: the CPU reference, or the CUDA backend when it was built.
-absl::StatusOr<std::unique_ptr<Backend>> CreateBackend(Device device);
+// Creates the backend for `device` with weights and activations in `activation_dtype`: the CPU
+// reference (F32 only), or the CUDA backend (F32 or BF16) when it was built.
+absl::StatusOr<std::unique_ptr<Backend>> CreateBackend(Device device, DType activation_dtype = DType::kF32);
 
 }  // namespace blurr

@@ -60,20 +60,70 @@ absl::StatusOr<std::unique_ptr<Engine>> Engine::Create(const EngineOptions& opti
                                                       e->robot_action_dim_, " action dims, more than the model's ",
                                                       e->config_.action_dim));
   }
-  BLURR_ASSIGN_OR_RETURN(e->backend_, CreateBackend(options.device));
-  BLURR_ASSIGN_OR_RETURN(e->model_, Pi0Model::Create(e->config_, *weights, e->backend_.get()));
-  BLURR_LOG(INFO) << "engine ready: " << e->identity_ << " on " << e->backend_->Name() << ", weights "
-                  << e->model_->weight_bytes() / 1e6 << " MB, arena " << e->model_->arena_bytes() / 1e6 << " MB";
+  std::vector<Precision> precisions;
+  if (options.device.is_cpu()) {
+    precisions.push_back(Precision::kFp32);
+  } else if (options.precisions.empty()) {
+    precisions.push_back(Precision::kBf16);
+  } else {
+    precisions.insert(precisions.end(), options.precisions.begin(), options.precisions.end());
+  }
+  for (Precision precision : precisions) {
+    if (e->ReplicaFor(precision) != nullptr) continue;
+    auto replica = std::make_unique<Replica>();
+    replica->precision = precision;
+    const DType dtype = precision == Precision::kFp32 ? DType::kF32 : DType::kBF16;
+    BLURR_ASSIGN_OR_RETURN(replica->backend, CreateBackend(options.device, dtype));
+    BLURR_ASSIGN_OR_RETURN(replica->model, Pi0Model::Create(e->config_, *weights, replica->backend.get()));
+    BLURR_LOG(INFO) << "engine ready: " << e->identity_ << " on " << replica->backend->Name() << " ("
+                    << PrecisionName(precision) << "), weights " << replica->model->weight_bytes() / 1e6
+                    << " MB, arena " << replica->model->arena_bytes() / 1e6 << " MB";
+    e->replicas_.push_back(std::move(replica));
+  }
   return e;
+}
+
+Engine::Replica* Engine::ReplicaFor(Precision precision) const {
+  for (const auto& r : replicas_) {
+    if (r->precision == precision) return r.get();
+  }
+  return nullptr;
+}
+
+std::vector<Precision> Engine::loaded_precisions() const {
+  std::vector<Precision> out;
+  for (const auto& r : replicas_) out.push_back(r->precision);
+  return out;
+}
+
+BackendMemoryStats Engine::MemoryStats() const {
+  BackendMemoryStats total;
+  for (const auto& r : replicas_) {
+    const BackendMemoryStats s = r->backend->MemoryStats();
+    total.current_bytes += s.current_bytes;
+    total.peak_bytes += s.peak_bytes;
+  }
+  return total;
 }
 
 absl::StatusOr<InferenceOptions> Engine::ResolveOptions(const InferenceOptions& requested) const {
   BLURR_RETURN_IF_ERROR(requested.Validate());
   InferenceOptions resolved = requested;
-  if (backend_->activation_dtype() == DType::kF32) resolved.precision = Precision::kFp32;
-  if (backend_->device().is_cpu()) {
+  if (options_.device.is_cpu()) {
+    resolved.precision = Precision::kFp32;
     resolved.graphs = CudaGraphs::kOff;
     resolved.attention = AttentionImpl::kNaive;
+    return resolved;
+  }
+  if (ReplicaFor(resolved.precision) == nullptr) {
+    std::vector<std::string> loaded;
+    for (Precision p : loaded_precisions()) loaded.emplace_back(PrecisionName(p));
+    return absl::FailedPreconditionError(absl::StrCat("precision ", PrecisionName(resolved.precision),
+                                                      " is not loaded on this server (loaded: ",
+                                                      absl::StrJoin(loaded, ", "), ")"));
+  }
+  if (resolved.graphs == CudaGraphs::kOn && !ReplicaFor(resolved.precision)->backend->SupportsGraphs()) {
+    resolved.graphs = CudaGraphs::kOff;
   }
   return resolved;
 }
@@ -89,8 +139,9 @@ absl::StatusOr<std::unique_ptr<Episode>> Engine::StartEpisode(absl::string_view 
     BLURR_LOG(WARNING) << "instruction longer than " << config_.max_token_len << " tokens was truncated";
   }
   {
-    absl::MutexLock lock(&model_mu_);
-    BLURR_ASSIGN_OR_RETURN(ep->model, model_->PrepareEpisode(ep->prompt.ids, ep->prompt.mask, resolved, shortcuts));
+    Replica* r = ReplicaFor(resolved.precision);
+    absl::MutexLock lock(&r->mu);
+    BLURR_ASSIGN_OR_RETURN(ep->model, r->model->PrepareEpisode(ep->prompt.ids, ep->prompt.mask, resolved, shortcuts));
   }
   ep->noise_seed = noise_seed;
   ep->rng = Rng(noise_seed);
@@ -147,8 +198,10 @@ absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& obser
   }
   ActResult result;
   {
-    absl::MutexLock lock(&model_mu_);
-    BLURR_ASSIGN_OR_RETURN(result, model_->Act(episode.model, ActRequest{cameras, state, noise}));
+    Replica* r = ReplicaFor(episode.model.options.precision);
+    if (r == nullptr) return absl::FailedPreconditionError("the episode's precision is not loaded on this engine");
+    absl::MutexLock lock(&r->mu);
+    BLURR_ASSIGN_OR_RETURN(result, r->model->Act(episode.model, ActRequest{cameras, state, noise}));
   }
   ActOutput out;
   BLURR_ASSIGN_OR_RETURN(out.actions,

@@ -31,6 +31,9 @@ struct EngineOptions {
   uint64_t synthetic_seed = 0;
   CheckpointLoadOptions load;
   Device device = Device::Cpu();
+  // Which weight precisions to load on a GPU (one model replica each; an episode runs on the one
+  // its resolved precision names). Empty: {kBf16}. The CPU reference always runs FP32.
+  std::vector<Precision> precisions;
 };
 
 // One camera image of an observation, by camera name (one of config.camera_names).
@@ -76,15 +79,21 @@ class Engine {
 
   const Pi0Config& config() const { return config_; }
   const std::string& model_identity() const { return identity_; }
-  Backend& backend() const { return *backend_; }
-  Pi0Model& model() const { return *model_; }
+  // The first replica's backend and model (the only ones on the CPU).
+  Backend& backend() const { return *replicas_.front()->backend; }
+  Pi0Model& model() const { return *replicas_.front()->model; }
+  // Precisions with a loaded replica.
+  std::vector<Precision> loaded_precisions() const;
+  // Device bytes in use / at peak over every replica.
+  BackendMemoryStats MemoryStats() const;
   const Tokenizer& tokenizer() const { return *tokenizer_; }
   const std::optional<NormStats>& norm_stats() const { return norm_stats_; }
   int robot_state_dim() const { return robot_state_dim_; }
   int robot_action_dim() const { return robot_action_dim_; }
 
   // What this device actually executes for `requested`: the CPU reference runs FP32, without
-  // CUDA graphs, with its one (materialized) attention. Validates num_steps.
+  // CUDA graphs, with its one (materialized) attention. On a GPU the requested precision must be
+  // loaded (FailedPrecondition otherwise). Validates num_steps.
   absl::StatusOr<InferenceOptions> ResolveOptions(const InferenceOptions& requested) const;
 
   // Tokenizes the instruction and builds the episode's caches (resolved options).
@@ -103,13 +112,19 @@ class Engine {
   std::string identity_;
   std::optional<Checkpoint> checkpoint_;  // keeps the mapped files alive
   HostWeights synthetic_weights_;
-  std::unique_ptr<Backend> backend_;
   std::unique_ptr<Tokenizer> tokenizer_;
   std::optional<NormStats> norm_stats_;
   int robot_state_dim_ = 0;
   int robot_action_dim_ = 0;
-  absl::Mutex model_mu_;
-  std::unique_ptr<Pi0Model> model_ ABSL_PT_GUARDED_BY(model_mu_);
+  // One model per loaded precision. A model's Acts are serialised on its mutex (one arena).
+  struct Replica {
+    Precision precision = Precision::kFp32;
+    std::unique_ptr<Backend> backend;
+    std::unique_ptr<Pi0Model> model;
+    absl::Mutex mu;
+  };
+  std::vector<std::unique_ptr<Replica>> replicas_;
+  Replica* ReplicaFor(Precision precision) const;
 };
 
 }  // namespace blurr
