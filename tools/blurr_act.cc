@@ -108,6 +108,7 @@ int Run() {
   auto options = InferenceOptionsFromPreset(absl::GetFlag(FLAGS_preset));
   if (!options.ok()) return Fail(options.status());
   if (auto s = ApplyOptionFlags(*options); !s.ok()) return Fail(s);
+  eo.precisions = {options->precision};  // load only the weights this run uses (GPU)
   const int repeat = absl::GetFlag(FLAGS_repeat);
   if (repeat < 1) return Fail(absl::InvalidArgumentError("--repeat must be at least 1"));
   std::vector<float> state;
