@@ -13,3 +13,4 @@ endfunction()
 
 add_subdirectory(engine)
 add_subdirectory(tools)
+add_subdirectory(gpu)

@@ -396,7 +396,7 @@ absl::Status Pi0Model::PreprocessImages(absl::Span<const int> slots, const ActRe
   return absl::OkStatus();
 }
 
-absl::Status Pi0Model::RunVision(int64_t n, const Tensor& out_rows) {
+absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& out_rows) {
   Arena& ar = *arena_;
   const VisionConfig& vc = config_.vision;
   const int64_t t = vc.num_tokens();
@@ -420,7 +420,7 @@ absl::Status Pi0Model::RunVision(int64_t n, const Tensor& out_rows) {
       BLURR_RETURN_IF_ERROR(backend_->Attention(q.Slice(i * t, (i + 1) * t), k.Slice(i * t, (i + 1) * t),
                                                 v.Slice(i * t, (i + 1) * t), AttentionMask{ar.vision_kv_len, Tensor()},
                                                 vc.num_heads, vc.num_heads, vc.head_dim(), scale,
-                                                AttentionImpl::kNaive, attn.Slice(i * t, (i + 1) * t)));
+                                                impl, attn.Slice(i * t, (i + 1) * t)));
     }
     BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, l.o_w, l.o_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
     BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, l.ln2_w, l.ln2_b, eps, h));
@@ -698,7 +698,7 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   // ---- vision -----------------------------------------------------------------------------------
   if (!slots.empty()) {
     BLURR_RETURN_IF_ERROR(timed_stage("vision", &tm.vision, [&]() {
-      return RunVision(static_cast<int64_t>(slots.size()), ar.prefix_embed.Slice(img_row0, img_row0 + n_img));
+      return RunVision(static_cast<int64_t>(slots.size()), opt.attention, ar.prefix_embed.Slice(img_row0, img_row0 + n_img));
     }));
   }
 

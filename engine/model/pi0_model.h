@@ -157,7 +157,7 @@ class Pi0Model {
   // Uploads and resizes the images of `slots` into the arena (outside any graph).
   absl::Status PreprocessImages(absl::Span<const int> slots, const ActRequest& request);
   // SigLIP + projector over the first n preprocessed images → out_rows (n·T, C).
-  absl::Status RunVision(int64_t n, const Tensor& out_rows);
+  absl::Status RunVision(int64_t n, AttentionImpl impl, const Tensor& out_rows);
   // Runs `body` directly, or (use_graph) replays the graph recorded for `key`, recording it first.
   absl::Status RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body);
   // One Gemma layer over up to two segments sharing one attention (the joint pass of spec 2.5).

@@ -1,0 +1,1080 @@
+// CudaBackend: validates every op's arguments on the host (shapes, dtypes, devices, alignment),
+// turns problems into InvalidArgument naming the op and the argument, dispatches the activation
+// dtype to the kernel templates of kernels/kernels.h and the GEMMs to LtGemm, and turns CUDA and
+// cuBLASLt failures into INTERNAL.
+//
+// Scratch: one backend-owned device buffer (32 MiB at creation) serves every op that needs
+// temporary memory: an f32 x converted to bf16 for a GEMM, a bias converted to y's dtype, the
+// im2col patches of PatchEmbed, the naive attention's F32 scores [NH, Tq, Tk], the fused
+// attention's split-KV partials. Ops run in stream order, so one buffer is enough. It grows
+// (doubling) when an op needs more, stream-ordered (the old block is released after the work that
+// uses it), but never during graph capture: there the op fails with FAILED_PRECONDITION (the fused
+// attention instead picks fewer key splits). A captured graph holds a reference to the scratch and
+// the cuBLASLt workspace it recorded, so growing later cannot free memory a graph replays into.
+#include "engine/backend/cuda/cuda_backend.h"
+
+#include <cuda_bf16.h>
+#include <cuda_runtime.h>
+#include <library_types.h>
+
+#include <algorithm>
+#include <climits>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <initializer_list>
+#include <string>
+#include <type_traits>
+#include <utility>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "absl/strings/string_view.h"
+#include "engine/backend/cuda/cuda_device.h"
+#include "engine/backend/cuda/kernels/kernels.h"
+#include "engine/backend/cuda/lt_gemm.h"
+#include "engine/core/logging.h"
+#include "engine/core/status.h"
+
+namespace blurr {
+namespace {
+
+using cuda_internal::AllocateDeviceStorage;
+using cuda_internal::DeviceContext;
+using cuda_internal::DeviceStorage;
+using cuda_internal::LtGemm;
+using cuda_internal::LtGemmArgs;
+using cuda_internal::ScopedDevice;
+using bf16 = __nv_bfloat16;
+
+constexpr int64_t kAnyDim = -1;
+constexpr size_t kWorkspaceBytes = size_t{32} << 20;      // cuBLASLt workspace
+constexpr size_t kInitialScratchBytes = size_t{32} << 20;  // covers pi0's naive attention (24 MB)
+constexpr size_t kScratchGranule = size_t{1} << 20;
+constexpr size_t kMaxSplitScratchBytes = size_t{256} << 20;  // the fused attention may grow scratch to this
+constexpr size_t kScratchAlign = 256;
+
+size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
+
+bool IsFloat(DType dtype) {
+  switch (dtype) {
+    case DType::kF32:
+    case DType::kBF16:
+    case DType::kF16:
+      return true;
+    case DType::kI32:
+    case DType::kU8:
+      return false;
+  }
+  return false;
+}
+
+// Enum values that arrived from a cast may be out of range.
+bool IsKnown(GemmEpilogue epilogue) {
+  switch (epilogue) {
+    case GemmEpilogue::kNone:
+    case GemmEpilogue::kGeluTanh:
+    case GemmEpilogue::kSilu:
+      return true;
+  }
+  return false;
+}
+
+bool IsKnown(GemmOutput output) {
+  switch (output) {
+    case GemmOutput::kOverwrite:
+    case GemmOutput::kAccumulate:
+      return true;
+  }
+  return false;
+}
+
+bool IsKnown(AttentionImpl impl) {
+  switch (impl) {
+    case AttentionImpl::kNaive:
+    case AttentionImpl::kFused:
+      return true;
+  }
+  return false;
+}
+
+gpu::Act ToAct(GemmEpilogue epilogue) {
+  switch (epilogue) {
+    case GemmEpilogue::kNone:
+      return gpu::Act::kNone;
+    case GemmEpilogue::kGeluTanh:
+      return gpu::Act::kGeluTanh;
+    case GemmEpilogue::kSilu:
+      return gpu::Act::kSilu;
+  }
+  return gpu::Act::kNone;
+}
+
+// The cuBLASLt type of a computing dtype (validation admits only F32 and BF16 here).
+cudaDataType_t LtType(DType dtype) {
+  switch (dtype) {
+    case DType::kF32:
+      return CUDA_R_32F;
+    case DType::kBF16:
+      return CUDA_R_16BF;
+    case DType::kF16:
+      return CUDA_R_16F;
+    case DType::kI32:
+      return CUDA_R_32I;
+    case DType::kU8:
+      return CUDA_R_8U;
+  }
+  return CUDA_R_32F;
+}
+
+// Calls fn(T{}) with T the element type of `dtype` (float or __nv_bfloat16).
+template <typename Fn>
+absl::Status WithElementType(DType dtype, Fn&& fn) {
+  switch (dtype) {
+    case DType::kF32:
+      return fn(float{});
+    case DType::kBF16:
+      return fn(bf16{});
+    case DType::kF16:
+    case DType::kI32:
+    case DType::kU8:
+      break;
+  }
+  return absl::InternalError(absl::StrCat("cuda backend: no kernels for dtype ", DTypeName(dtype)));
+}
+
+template <typename T>
+const T* Ptr(const Tensor& t) {
+  return static_cast<const T*>(t.raw());
+}
+template <typename T>
+T* MutPtr(const Tensor& t) {
+  return static_cast<T*>(t.raw());
+}
+
+// Whether t has exactly these dims; kAnyDim matches any size.
+bool HasShape(const Tensor& t, std::initializer_list<int64_t> dims) {
+  if (t.rank() != static_cast<int>(dims.size())) return false;
+  int i = 0;
+  for (int64_t d : dims) {
+    if (d != kAnyDim && t.dim(i) != d) return false;
+    ++i;
+  }
+  return true;
+}
+
+absl::Status ShapeError(absl::string_view op, absl::string_view arg, absl::string_view expected, const Tensor& t) {
+  return absl::InvalidArgumentError(
+      absl::StrCat(op, ": ", arg, " must be ", expected, ", got ", ShapeToString(t.shape())));
+}
+
+// Kernel grids and cuBLASLt leading dimensions are kept in the int range, as the CPU reference's BLAS.
+absl::Status CheckIntDims(absl::string_view op, std::initializer_list<int64_t> dims) {
+  for (int64_t d : dims) {
+    if (d > INT_MAX) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": dimension ", d, " exceeds the supported int range"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+// Where the resized image lands in the S x S output (the CPU reference's ComputeResizePadGeometry:
+// ratio = max(w/S, h/S) in double, int() truncation, at least one row / column).
+gpu::ResizeGeometry ResizeGeometryFor(int64_t h, int64_t w, int64_t size) {
+  const double ratio = std::max(static_cast<double>(w) / static_cast<double>(size),
+                                static_cast<double>(h) / static_cast<double>(size));
+  gpu::ResizeGeometry g;
+  g.h = h;
+  g.w = w;
+  g.size = size;
+  g.resized_h = std::clamp<int64_t>(static_cast<int64_t>(static_cast<double>(h) / ratio), 1, size);
+  g.resized_w = std::clamp<int64_t>(static_cast<int64_t>(static_cast<double>(w) / ratio), 1, size);
+  g.pad_top = (size - g.resized_h) / 2;
+  g.pad_left = (size - g.resized_w) / 2;
+  return g;
+}
+
+// Host-side conversion between floating dtypes (exact RNE, engine/core/dtype.h).
+void ConvertHost(DType src_dtype, const void* src, DType dst_dtype, void* dst, size_t count) {
+  if (src_dtype == dst_dtype) {
+    std::memcpy(dst, src, count * DTypeSize(src_dtype));
+    return;
+  }
+  if (src_dtype == DType::kF32) {
+    ConvertFromFloat(static_cast<const float*>(src), dst_dtype, dst, count);
+    return;
+  }
+  if (dst_dtype == DType::kF32) {
+    ConvertToFloat(src_dtype, src, static_cast<float*>(dst), count);
+    return;
+  }
+  constexpr size_t kChunk = 4096;  // bf16 <-> f16 through a small float buffer
+  std::vector<float> buffer(std::min(kChunk, count));
+  const size_t src_size = DTypeSize(src_dtype);
+  const size_t dst_size = DTypeSize(dst_dtype);
+  for (size_t begin = 0; begin < count; begin += kChunk) {
+    const size_t n = std::min(kChunk, count - begin);
+    ConvertToFloat(src_dtype, static_cast<const char*>(src) + begin * src_size, buffer.data(), n);
+    ConvertFromFloat(buffer.data(), dst_dtype, static_cast<char*>(dst) + begin * dst_size, n);
+  }
+}
+
+// A recorded stream capture. Holds the device context and the backend buffers the recording
+// reads and writes (scratch, cuBLASLt workspace), so they stay alive while it can be replayed.
+class CudaGraph final : public CapturedGraph {
+ public:
+  CudaGraph(std::shared_ptr<DeviceContext> context, cudaGraphExec_t exec, std::vector<std::shared_ptr<Storage>> keep)
+      : context_(std::move(context)), exec_(exec), keep_(std::move(keep)) {}
+  ~CudaGraph() override {
+    ScopedDevice scoped(context_->device());
+    if (cudaError_t e = cudaGraphExecDestroy(exec_); e != cudaSuccess && e != cudaErrorCudartUnloading) {
+      BLURR_LOG(ERROR) << "cuda:" << context_->device() << ": cudaGraphExecDestroy: " << cudaGetErrorName(e);
+    }
+  }
+  const DeviceContext* context() const { return context_.get(); }
+  cudaGraphExec_t exec() const { return exec_; }
+
+ private:
+  std::shared_ptr<DeviceContext> context_;
+  cudaGraphExec_t exec_;
+  std::vector<std::shared_ptr<Storage>> keep_;
+};
+
+class CudaBackend final : public Backend {
+ public:
+  static absl::StatusOr<std::unique_ptr<CudaBackend>> Create(int device_index, DType activation_dtype);
+  ~CudaBackend() override;
+
+  std::string Name() const override { return name_; }
+  Device device() const override { return device_; }
+  DType activation_dtype() const override { return act_; }
+
+  CudaBackendInfo Info() const {
+    CudaBackendInfo info;
+    info.device_index = device_.index;
+    info.multiprocessors = num_sms_;
+    info.gemm_plans = lt_->num_plans();
+    info.scratch_bytes = scratch_bytes_;
+    info.workspace_bytes = kWorkspaceBytes;
+    return info;
+  }
+
+  // ---- memory ---------------------------------------------------------------------------------
+  absl::StatusOr<std::shared_ptr<Storage>> AllocateStorage(size_t bytes) override {
+    if (ctx_->capturing()) {
+      return absl::FailedPreconditionError(
+          absl::StrCat("AllocateStorage: cannot allocate ", bytes, " bytes during graph capture on ", name_));
+    }
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    BLURR_ASSIGN_OR_RETURN(std::shared_ptr<DeviceStorage> storage,
+                           AllocateDeviceStorage(ctx_, bytes, /*counted=*/true, /*zero=*/true));
+    return std::shared_ptr<Storage>(std::move(storage));
+  }
+
+  BackendMemoryStats MemoryStats() const override {
+    BackendMemoryStats stats;
+    stats.current_bytes = ctx_->current_bytes();
+    stats.peak_bytes = ctx_->peak_bytes();
+    return stats;
+  }
+
+  absl::Status CopyFromHost(const Tensor& host_src, const Tensor& dst) override {
+    constexpr absl::string_view kOp = "CopyFromHost";
+    BLURR_RETURN_IF_ERROR(CheckHostTensor(kOp, "host_src", host_src));
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(kOp, "dst", dst));
+    BLURR_RETURN_IF_ERROR(CheckCopyShapes(kOp, host_src, dst));
+    BLURR_RETURN_IF_ERROR(CheckConvertible(kOp, host_src.dtype(), dst.dtype()));
+    BLURR_RETURN_IF_ERROR(NotCapturing(kOp));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (dst.nbytes() == 0) return absl::OkStatus();
+    ScopedDevice scoped(device_.index);
+    if (host_src.dtype() == dst.dtype()) return HostToDevice(kOp, host_src.raw(), dst.raw(), dst.nbytes());
+    // Convert on the host into pageable staging: cudaMemcpyAsync has consumed it when it returns.
+    std::vector<char> staging(dst.nbytes());
+    ConvertHost(host_src.dtype(), host_src.raw(), dst.dtype(), staging.data(), static_cast<size_t>(dst.numel()));
+    return HostToDevice(kOp, staging.data(), dst.raw(), dst.nbytes());
+  }
+
+  absl::Status CopyBytesFromHost(const void* src, const Tensor& dst) override {
+    constexpr absl::string_view kOp = "CopyBytesFromHost";
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(kOp, "dst", dst));
+    BLURR_RETURN_IF_ERROR(NotCapturing(kOp));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (dst.nbytes() == 0) return absl::OkStatus();
+    if (src == nullptr) return absl::InvalidArgumentError("CopyBytesFromHost: src is null");
+    ScopedDevice scoped(device_.index);
+    return HostToDevice(kOp, src, dst.raw(), dst.nbytes());
+  }
+
+  absl::Status CopyToHost(const Tensor& src, const Tensor& host_dst) override {
+    constexpr absl::string_view kOp = "CopyToHost";
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(kOp, "src", src));
+    BLURR_RETURN_IF_ERROR(CheckHostTensor(kOp, "host_dst", host_dst));
+    BLURR_RETURN_IF_ERROR(CheckCopyShapes(kOp, src, host_dst));
+    BLURR_RETURN_IF_ERROR(CheckConvertible(kOp, src.dtype(), host_dst.dtype()));
+    BLURR_RETURN_IF_ERROR(NotCapturing(kOp));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (src.nbytes() == 0) return absl::OkStatus();
+    ScopedDevice scoped(device_.index);
+    if (src.dtype() == host_dst.dtype()) return DeviceToHost(kOp, src.raw(), host_dst.raw(), src.nbytes());
+    std::vector<char> staging(src.nbytes());
+    BLURR_RETURN_IF_ERROR(DeviceToHost(kOp, src.raw(), staging.data(), src.nbytes()));
+    ConvertHost(src.dtype(), staging.data(), host_dst.dtype(), host_dst.raw(), static_cast<size_t>(src.numel()));
+    return absl::OkStatus();
+  }
+
+  absl::Status Copy(const Tensor& src, const Tensor& dst) override {
+    constexpr absl::string_view kOp = "Copy";
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(kOp, "src", src));
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(kOp, "dst", dst));
+    if (src.dtype() != dst.dtype()) {
+      return absl::InvalidArgumentError(absl::StrCat("Copy: dtypes differ: src ", DTypeName(src.dtype()), ", dst ",
+                                                     DTypeName(dst.dtype())));
+    }
+    BLURR_RETURN_IF_ERROR(CheckCopyShapes(kOp, src, dst));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (src.nbytes() == 0 || src.raw() == dst.raw()) return absl::OkStatus();
+    ScopedDevice scoped(device_.index);
+    return ctx_->Check(cudaMemcpyAsync(dst.raw(), src.raw(), src.nbytes(), cudaMemcpyDeviceToDevice, stream()),
+                       "Copy: cudaMemcpyAsync");
+  }
+
+  absl::Status Synchronize() override {
+    BLURR_RETURN_IF_ERROR(NotCapturing("Synchronize"));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return ctx_->Check(cudaStreamSynchronize(stream()), "Synchronize: cudaStreamSynchronize");
+  }
+
+  // ---- graphs -----------------------------------------------------------------------------------
+  bool SupportsGraphs() const override { return true; }
+
+  absl::Status BeginCapture() override {
+    if (ctx_->capturing()) return absl::FailedPreconditionError("BeginCapture: a capture is already in progress");
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    ctx_->SetCapturing(true);
+    // Relaxed: this backend's own rules (no allocation, host copy or sync while capturing) are
+    // enforced above the CUDA calls; relaxed mode leaves first-use work of libraries (a cuBLASLt
+    // heuristic query, lazy module loading) free to run during a capture.
+    const cudaError_t e = cudaStreamBeginCapture(stream(), cudaStreamCaptureModeRelaxed);
+    if (e != cudaSuccess) {
+      ctx_->SetCapturing(false);
+      return ctx_->Check(e, "BeginCapture: cudaStreamBeginCapture");
+    }
+    return absl::OkStatus();
+  }
+
+  absl::StatusOr<std::unique_ptr<CapturedGraph>> EndCapture() override {
+    if (!ctx_->capturing()) return absl::FailedPreconditionError("EndCapture: no capture in progress");
+    ScopedDevice scoped(device_.index);
+    cudaGraph_t graph = nullptr;
+    const cudaError_t end = cudaStreamEndCapture(stream(), &graph);
+    ctx_->SetCapturing(false);
+    if (end != cudaSuccess) {
+      if (graph != nullptr) (void)cudaGraphDestroy(graph);
+      return ctx_->Check(end, "EndCapture: cudaStreamEndCapture (an op during the capture failed or was not "
+                              "capturable)");
+    }
+    cudaGraphExec_t exec = nullptr;
+    const cudaError_t instantiate = cudaGraphInstantiate(&exec, graph, 0);
+    (void)cudaGraphDestroy(graph);
+    BLURR_RETURN_IF_ERROR(ctx_->Check(instantiate, "EndCapture: cudaGraphInstantiate"));
+    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_};
+    return std::unique_ptr<CapturedGraph>(std::make_unique<CudaGraph>(ctx_, exec, std::move(keep)));
+  }
+
+  absl::Status Replay(const CapturedGraph& graph) override {
+    const auto* cuda_graph = dynamic_cast<const CudaGraph*>(&graph);
+    if (cuda_graph == nullptr || cuda_graph->context() != ctx_.get()) {
+      return absl::InvalidArgumentError(absl::StrCat("Replay: the graph was not captured by ", name_));
+    }
+    BLURR_RETURN_IF_ERROR(NotCapturing("Replay"));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return ctx_->Check(cudaGraphLaunch(cuda_graph->exec(), stream()), "Replay: cudaGraphLaunch");
+  }
+
+  // ---- ops ------------------------------------------------------------------------------------
+  absl::Status Gemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue, GemmOutput output,
+                    const Tensor& y) override {
+    constexpr absl::string_view kOp = "Gemm";
+    BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "y", y));
+    if (x.rank() != 2) return ShapeError(kOp, "x", "[M, K]", x);
+    const int64_t m = x.dim(0), k = x.dim(1);
+    if (!HasShape(w, {kAnyDim, k})) return ShapeError(kOp, "w", absl::StrCat("[N, K=", k, "]"), w);
+    const int64_t n = w.dim(0);
+    if (bias.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "bias", bias));
+      if (!HasShape(bias, {n})) return ShapeError(kOp, "bias", absl::StrCat("[N=", n, "]"), bias);
+    }
+    if (!HasShape(y, {m, n})) return ShapeError(kOp, "y", absl::StrCat("[M=", m, ", N=", n, "]"), y);
+    if (!IsKnown(epilogue)) return absl::InvalidArgumentError("Gemm: unknown epilogue");
+    if (!IsKnown(output)) return absl::InvalidArgumentError("Gemm: unknown output mode");
+    if (output == GemmOutput::kAccumulate && epilogue != GemmEpilogue::kNone) {
+      return absl::InvalidArgumentError("Gemm: GemmOutput::kAccumulate requires GemmEpilogue::kNone");
+    }
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {m, n, k}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return RunGemm(kOp, x.raw(), x.dtype(), w.raw(), bias.defined() ? bias.raw() : nullptr,
+                   bias.defined() ? bias.dtype() : y.dtype(), m, n, k, epilogue, output, y.raw(), y.dtype());
+  }
+
+  absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) override {
+    constexpr absl::string_view kOp = "RmsNorm";
+    BLURR_RETURN_IF_ERROR(CheckRowNorm(kOp, x, w, Tensor(), eps, out));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(kOp, gpu::RmsNorm<T>(Ptr<T>(x), Ptr<T>(w), eps, x.dim(0), x.dim(1), MutPtr<T>(out), stream()));
+    });
+  }
+
+  absl::Status LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps, const Tensor& out) override {
+    constexpr absl::string_view kOp = "LayerNorm";
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "b", b));
+    BLURR_RETURN_IF_ERROR(CheckRowNorm(kOp, x, w, b, eps, out));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(kOp, gpu::LayerNorm<T>(Ptr<T>(x), Ptr<T>(w), Ptr<T>(b), eps, x.dim(0), x.dim(1),
+                                             MutPtr<T>(out), stream()));
+    });
+  }
+
+  absl::Status Add(const Tensor& a, const Tensor& b, const Tensor& out) override {
+    constexpr absl::string_view kOp = "Add";
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "a", a));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "b", b));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
+    if (out.shape() != a.shape()) return ShapeError(kOp, "out", ShapeToString(a.shape()), out);
+    bool broadcast = false;
+    int64_t rows = 1, cols = a.numel();
+    if (b.shape() == a.shape()) {
+      broadcast = false;
+    } else if (a.rank() == 2 && HasShape(b, {a.dim(1)})) {
+      broadcast = true;
+      rows = a.dim(0);
+      cols = a.dim(1);
+    } else {
+      return ShapeError(
+          kOp, "b", absl::StrCat(ShapeToString(a.shape()), a.rank() == 2 ? absl::StrCat(" or [C=", a.dim(1), "]") : ""),
+          b);
+    }
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(kOp, gpu::Add<T>(Ptr<T>(a), Ptr<T>(b), rows, cols, broadcast, MutPtr<T>(out), stream()));
+    });
+  }
+
+  absl::Status SplitQkvRope(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads,
+                            int head_dim, float max_wavelength, const Tensor& q, const Tensor& k,
+                            const Tensor& v) override {
+    constexpr absl::string_view kOp = "SplitQkvRope";
+    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 0, num_kv_heads, head_dim));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "qkv", qkv));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "q", q));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "k", k));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "v", v));
+    const int64_t q_width = int64_t{num_heads} * head_dim;
+    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+    const int64_t width = q_width + 2 * kv_width;
+    if (!HasShape(qkv, {kAnyDim, width})) {
+      return ShapeError(kOp, "qkv", absl::StrCat("[T, (NH + 2·NKV)·HD=", width, "]"), qkv);
+    }
+    const int64_t t = qkv.dim(0);
+    if (!HasShape(q, {t, q_width})) return ShapeError(kOp, "q", absl::StrCat("[T=", t, ", NH·HD=", q_width, "]"), q);
+    if (!HasShape(k, {t, kv_width})) {
+      return ShapeError(kOp, "k", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), k);
+    }
+    if (!HasShape(v, {t, kv_width})) {
+      return ShapeError(kOp, "v", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), v);
+    }
+    if (positions.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "positions", positions, {DType::kI32}));
+      if (!HasShape(positions, {t})) return ShapeError(kOp, "positions", absl::StrCat("[T=", t, "]"), positions);
+      if (head_dim % 2 != 0) {
+        return absl::InvalidArgumentError(absl::StrCat(kOp, ": RoPE needs an even head_dim, got ", head_dim));
+      }
+      if (!(max_wavelength > 0.0f) || !std::isfinite(max_wavelength)) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(kOp, ": max_wavelength must be positive and finite, got ", max_wavelength));
+      }
+    }
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), positions.defined() ? Ptr<int32_t>(positions) : nullptr,
+                                                t, num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
+                                                MutPtr<T>(k), MutPtr<T>(v), stream()));
+    });
+  }
+
+  absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
+    constexpr absl::string_view kOp = "GeluTanhGate";
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "gate_up", gate_up));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
+    if (gate_up.rank() != 2 || gate_up.dim(1) % 2 != 0) return ShapeError(kOp, "gate_up", "[M, 2·F]", gate_up);
+    const int64_t m = gate_up.dim(0), f = gate_up.dim(1) / 2;
+    if (!HasShape(out, {m, f})) return ShapeError(kOp, "out", absl::StrCat("[M=", m, ", F=", f, "]"), out);
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(kOp, gpu::GeluTanhGate<T>(Ptr<T>(gate_up), m, f, MutPtr<T>(out), stream()));
+    });
+  }
+
+  absl::Status Activation(const Tensor& x, GemmEpilogue act, const Tensor& out) override {
+    constexpr absl::string_view kOp = "Activation";
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
+    if (out.shape() != x.shape()) return ShapeError(kOp, "out", ShapeToString(x.shape()), out);
+    if (!IsKnown(act)) return absl::InvalidArgumentError("Activation: unknown activation");
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(kOp, gpu::Activation<T>(Ptr<T>(x), x.numel(), ToAct(act), MutPtr<T>(out), stream()));
+    });
+  }
+
+  absl::Status Softmax(const Tensor& x, const Tensor& out) override {
+    constexpr absl::string_view kOp = "Softmax";
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "x", x, {DType::kF32}));
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "out", out, {DType::kF32}));
+    if (x.rank() != 2) return ShapeError(kOp, "x", "[R, N]", x);
+    if (out.shape() != x.shape()) return ShapeError(kOp, "out", ShapeToString(x.shape()), out);
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {x.dim(0)}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return Launched(kOp, gpu::SoftmaxRows(Ptr<float>(x), x.dim(0), x.dim(1), MutPtr<float>(out), stream()));
+  }
+
+  absl::Status Attention(const Tensor& q, const Tensor& k, const Tensor& v, const AttentionMask& mask, int num_heads,
+                         int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
+                         const Tensor& out) override {
+    constexpr absl::string_view kOp = "Attention";
+    if (!IsKnown(impl)) return absl::InvalidArgumentError("Attention: unknown AttentionImpl");
+    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 1, num_kv_heads, head_dim));
+    if (num_heads % num_kv_heads != 0) {
+      return absl::InvalidArgumentError(absl::StrCat(kOp, ": num_heads (", num_heads,
+                                                     ") must be a multiple of num_kv_heads (", num_kv_heads, ")"));
+    }
+    if (!std::isfinite(scale)) return absl::InvalidArgumentError(absl::StrCat(kOp, ": scale must be finite"));
+    if (impl == AttentionImpl::kFused && !gpu::FusedAttentionSupportsHeadDim(head_dim)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          kOp, ": the fused kernel supports head_dim 16, 64, 72, 128 and 256, got ", head_dim,
+          " (AttentionImpl::kNaive takes any head_dim)"));
+    }
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "q", q));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "k", k));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "v", v));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
+    const int64_t q_width = int64_t{num_heads} * head_dim;
+    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+    if (!HasShape(q, {kAnyDim, q_width})) return ShapeError(kOp, "q", absl::StrCat("[Tq, NH·HD=", q_width, "]"), q);
+    const int64_t tq = q.dim(0);
+    if (!HasShape(k, {kAnyDim, kv_width})) {
+      return ShapeError(kOp, "k", absl::StrCat("[Tk, NKV·HD=", kv_width, "]"), k);
+    }
+    const int64_t tk = k.dim(0);
+    if (!HasShape(v, {tk, kv_width})) {
+      return ShapeError(kOp, "v", absl::StrCat("[Tk=", tk, ", NKV·HD=", kv_width, "]"), v);
+    }
+    if (!HasShape(out, {tq, q_width})) {
+      return ShapeError(kOp, "out", absl::StrCat("[Tq=", tq, ", NH·HD=", q_width, "]"), out);
+    }
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "mask.kv_len", mask.kv_len, {DType::kI32}));
+    if (!HasShape(mask.kv_len, {tq})) {
+      return ShapeError(kOp, "mask.kv_len", absl::StrCat("[Tq=", tq, "]"), mask.kv_len);
+    }
+    if (mask.key_valid.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "mask.key_valid", mask.key_valid, {DType::kU8}));
+      if (!HasShape(mask.key_valid, {tk})) {
+        return ShapeError(kOp, "mask.key_valid", absl::StrCat("[Tk=", tk, "]"), mask.key_valid);
+      }
+    }
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {tq, tk, q_width, kv_width}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (tq == 0) return absl::OkStatus();
+    ScopedDevice scoped(device_.index);
+    return WithElementType(act_, [&](auto tag) -> absl::Status {
+      using T = decltype(tag);
+      gpu::AttentionArgs<T> args;
+      args.q = Ptr<T>(q);
+      args.k = Ptr<T>(k);
+      args.v = Ptr<T>(v);
+      args.out = MutPtr<T>(out);
+      args.kv_len = Ptr<int32_t>(mask.kv_len);
+      args.key_valid = mask.key_valid.defined() ? Ptr<uint8_t>(mask.key_valid) : nullptr;
+      args.tq = tq;
+      args.tk = tk;
+      args.num_heads = num_heads;
+      args.num_kv_heads = num_kv_heads;
+      args.head_dim = head_dim;
+      args.scale = scale;
+      switch (impl) {
+        case AttentionImpl::kNaive: {
+          float* scores = nullptr;
+          if (tk > 0) {
+            BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, gpu::AttentionNaiveScratchBytes(tq, tk, num_heads)));
+            scores = static_cast<float*>(s);
+          }
+          return Launched(kOp, gpu::AttentionNaive<T>(args, scores, stream()));
+        }
+        case AttentionImpl::kFused: {
+          const size_t limit = ctx_->capturing() ? scratch_bytes_ : std::max(scratch_bytes_, kMaxSplitScratchBytes);
+          const gpu::FusedAttentionPlan plan = gpu::PlanFusedAttention(tq, tk, num_heads, head_dim, num_sms_, limit);
+          float* partials = nullptr;
+          if (plan.scratch_bytes > 0) {
+            BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, plan.scratch_bytes));
+            partials = static_cast<float*>(s);
+          }
+          return Launched(kOp, gpu::AttentionFused<T>(args, plan, partials, stream()));
+        }
+      }
+      return absl::InvalidArgumentError("Attention: unknown AttentionImpl");
+    });
+  }
+
+  absl::Status PatchEmbed(const Tensor& images, const Tensor& w, const Tensor& b, const Tensor& pos,
+                          const Tensor& out) override {
+    constexpr absl::string_view kOp = "PatchEmbed";
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "images", images, {DType::kF32}));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "b", b));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "pos", pos));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
+    if (images.rank() != 4 || images.dim(1) != 3 || images.dim(2) != images.dim(3)) {
+      return ShapeError(kOp, "images", "[N, 3, S, S]", images);
+    }
+    const int64_t n = images.dim(0), s = images.dim(2);
+    if (w.rank() != 4 || w.dim(1) != 3 || w.dim(2) != w.dim(3) || w.dim(2) == 0) {
+      return ShapeError(kOp, "w", "[D, 3, p, p] with p >= 1", w);
+    }
+    const int64_t d = w.dim(0), p = w.dim(2);
+    if (s % p != 0) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(kOp, ": image side ", s, " is not a multiple of the patch size ", p));
+    }
+    const int64_t tokens = (s / p) * (s / p);
+    if (!HasShape(b, {d})) return ShapeError(kOp, "b", absl::StrCat("[D=", d, "]"), b);
+    if (!HasShape(pos, {tokens, d})) {
+      return ShapeError(kOp, "pos", absl::StrCat("[T=", tokens, ", D=", d, "]"), pos);
+    }
+    if (!HasShape(out, {n * tokens, d})) {
+      return ShapeError(kOp, "out", absl::StrCat("[N·T=", n * tokens, ", D=", d, "]"), out);
+    }
+    const int64_t rows = n * tokens;
+    const int64_t patch = 3 * p * p;
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {rows, d, patch}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (rows == 0 || d == 0) return absl::OkStatus();
+    ScopedDevice scoped(device_.index);
+    // out = b + pos, then out += patches · wᵀ (w [D, 3, p, p] is the row-major [D, 3p²] matrix).
+    // The GEMM's x is already the activation dtype and it has no bias: RunGemm takes no scratch,
+    // so the patches stay valid in it.
+    BLURR_ASSIGN_OR_RETURN(void* patches,
+                           Scratch(kOp, static_cast<size_t>(rows * patch) * DTypeSize(act_)));
+    BLURR_RETURN_IF_ERROR(WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      BLURR_RETURN_IF_ERROR(
+          Launched(kOp, gpu::Im2Col<T>(Ptr<float>(images), n, s, p, static_cast<T*>(patches), stream())));
+      return Launched(kOp, gpu::BiasPlusPositions<T>(Ptr<T>(b), Ptr<T>(pos), rows, tokens, d, MutPtr<T>(out),
+                                                      stream()));
+    }));
+    return RunGemm(kOp, patches, act_, w.raw(), nullptr, act_, rows, d, patch, GemmEpilogue::kNone,
+                   GemmOutput::kAccumulate, out.raw(), act_);
+  }
+
+  absl::Status ResizeWithPad(const Tensor& rgb, const Tensor& out) override {
+    constexpr absl::string_view kOp = "ResizeWithPad";
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "rgb", rgb, {DType::kU8}));
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "out", out, {DType::kF32}));
+    if (!HasShape(rgb, {kAnyDim, kAnyDim, 3}) || rgb.dim(0) == 0 || rgb.dim(1) == 0) {
+      return ShapeError(kOp, "rgb", "[h, w, 3] with h, w >= 1", rgb);
+    }
+    if (out.rank() != 3 || out.dim(0) != 3 || out.dim(1) != out.dim(2) || out.dim(1) == 0) {
+      return ShapeError(kOp, "out", "[3, S, S] with S >= 1", out);
+    }
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {rgb.dim(0), rgb.dim(1), out.dim(1)}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    const gpu::ResizeGeometry g = ResizeGeometryFor(rgb.dim(0), rgb.dim(1), out.dim(1));
+    return Launched(kOp, gpu::ResizeWithPad(Ptr<uint8_t>(rgb), g, MutPtr<float>(out), stream()));
+  }
+
+  absl::Status TimeEmbedding(const Tensor& times, float min_period, float max_period, const Tensor& out) override {
+    constexpr absl::string_view kOp = "TimeEmbedding";
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "times", times, {DType::kF32}));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
+    if (times.rank() != 1) return ShapeError(kOp, "times", "[K]", times);
+    const int64_t count = times.dim(0);
+    if (out.rank() != 2 || out.dim(0) != count || out.dim(1) < 2 || out.dim(1) % 2 != 0) {
+      return ShapeError(kOp, "out", absl::StrCat("[K=", count, ", dim] with dim even and >= 2"), out);
+    }
+    if (!(min_period > 0.0f) || !(max_period > 0.0f) || !std::isfinite(min_period) || !std::isfinite(max_period)) {
+      return absl::InvalidArgumentError(absl::StrCat(kOp, ": periods must be positive and finite, got min_period ",
+                                                     min_period, ", max_period ", max_period));
+    }
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(kOp, gpu::TimeEmbedding<T>(Ptr<float>(times), count, out.dim(1), min_period, max_period,
+                                                 MutPtr<T>(out), stream()));
+    });
+  }
+
+  absl::Status EulerUpdate(const Tensor& x, const Tensor& v, float dt) override {
+    constexpr absl::string_view kOp = "EulerUpdate";
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "x", x, {DType::kF32}));
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "v", v, {DType::kF32}));
+    if (x.rank() != 2) return ShapeError(kOp, "x", "[H, A]", x);
+    if (v.shape() != x.shape()) return ShapeError(kOp, "v", ShapeToString(x.shape()), v);
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return Launched(kOp, gpu::EulerUpdate(MutPtr<float>(x), Ptr<float>(v), x.numel(), dt, stream()));
+  }
+
+ private:
+  CudaBackend(int device_index, DType act, std::string name, int num_sms)
+      : device_(Device::Cuda(device_index)), act_(act), name_(std::move(name)), num_sms_(num_sms) {}
+
+  cudaStream_t stream() const { return ctx_->stream(); }
+
+  absl::Status Launched(absl::string_view op, cudaError_t error) {
+    return ctx_->Check(error, absl::StrCat(op, ": kernel launch"));
+  }
+
+  absl::Status NotCapturing(absl::string_view op) const {
+    if (!ctx_->capturing()) return absl::OkStatus();
+    return absl::FailedPreconditionError(
+        absl::StrCat(op, ": not allowed during graph capture (only ops on device tensors are recorded)"));
+  }
+
+  // A device pointer to at least `bytes` of scratch (256-byte aligned), growing it outside capture.
+  absl::StatusOr<void*> Scratch(absl::string_view op, size_t bytes) {
+    if (bytes <= scratch_bytes_) return scratch_->data();
+    if (ctx_->capturing()) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          op, ": needs ", bytes, " bytes of scratch but ", scratch_bytes_,
+          " are reserved, and the scratch cannot grow during graph capture (run the same op once before "
+          "BeginCapture)"));
+    }
+    const size_t grown = AlignUp(std::max(bytes, 2 * scratch_bytes_), kScratchGranule);
+    BLURR_ASSIGN_OR_RETURN(std::shared_ptr<DeviceStorage> storage,
+                           AllocateDeviceStorage(ctx_, grown, /*counted=*/false, /*zero=*/false));
+    scratch_ = std::move(storage);  // the old block is freed in stream order (or kept by a graph)
+    scratch_bytes_ = grown;
+    return scratch_->data();
+  }
+
+  // y = epilogue(x·wᵀ + bias) or y += x·wᵀ + bias. x in act_ or F32, w in act_, bias (may be null)
+  // in act_ or F32, y in act_ or F32. The device is current. Takes scratch only to convert an F32
+  // x (to act_) or a bias of another dtype than y.
+  absl::Status RunGemm(absl::string_view op, const void* x, DType x_dtype, const void* w, const void* bias,
+                       DType bias_dtype, int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, GemmOutput output,
+                       void* y, DType y_dtype) {
+    if (m == 0 || n == 0) return absl::OkStatus();
+    const bool accumulate = output == GemmOutput::kAccumulate;
+    const bool convert_x = x_dtype != act_ && k > 0;
+    const bool convert_bias = bias != nullptr && bias_dtype != y_dtype;
+    const size_t x_bytes = convert_x ? AlignUp(static_cast<size_t>(m * k) * DTypeSize(act_), kScratchAlign) : 0;
+    const size_t bias_bytes = convert_bias ? AlignUp(static_cast<size_t>(n) * DTypeSize(y_dtype), kScratchAlign) : 0;
+    char* scratch = nullptr;
+    if (x_bytes + bias_bytes > 0) {
+      BLURR_ASSIGN_OR_RETURN(void* s, Scratch(op, x_bytes + bias_bytes));
+      scratch = static_cast<char*>(s);
+    }
+    const void* x_ab = x;
+    if (convert_x) {  // x_dtype is F32 and act_ BF16 (the only mismatch validation admits)
+      BLURR_RETURN_IF_ERROR(Launched(op, gpu::Convert<float, bf16>(static_cast<const float*>(x), m * k,
+                                                                   reinterpret_cast<bf16*>(scratch), stream())));
+      x_ab = scratch;
+    }
+    const void* bias_y = bias;
+    if (convert_bias) {
+      void* dst = scratch + x_bytes;
+      if (y_dtype == DType::kBF16) {
+        BLURR_RETURN_IF_ERROR(Launched(op, gpu::Convert<float, bf16>(static_cast<const float*>(bias), n,
+                                                                     static_cast<bf16*>(dst), stream())));
+      } else {
+        BLURR_RETURN_IF_ERROR(Launched(op, gpu::Convert<bf16, float>(static_cast<const bf16*>(bias), n,
+                                                                     static_cast<float*>(dst), stream())));
+      }
+      bias_y = dst;
+    }
+    const gpu::Act act = ToAct(epilogue);
+    if (k > 0) {
+      LtGemmArgs args;
+      args.m = m;
+      args.n = n;
+      args.k = k;
+      args.ab_type = LtType(act_);
+      args.cd_type = LtType(y_dtype);
+      args.w = w;
+      args.x = x_ab;
+      args.y = y;
+      args.bias = bias_y;
+      args.accumulate = accumulate;
+      // cuBLASLt's fused GELU is used for bf16 only: f32 applies the exact tanhf kernel below, so
+      // f32 results stay within ~1e-6 of the CPU reference.
+      args.gelu = epilogue == GemmEpilogue::kGeluTanh && act_ == DType::kBF16;
+      absl::StatusOr<LtGemm::Outcome> outcome = lt_->Run(args, stream());
+      if (!outcome.ok()) {
+        // A cuBLASLt failure may hide a CUDA error (a sticky one poisons the context).
+        const absl::Status cuda = ctx_->Check(cudaGetLastError(), absl::StrCat(op, ": after cuBLASLt"));
+        return absl::Status(outcome.status().code(),
+                            absl::StrCat(op, ": ", outcome.status().message(), cuda.ok() ? "" : "; ",
+                                         cuda.ok() ? "" : cuda.message()));
+      }
+      switch (*outcome) {
+        case LtGemm::Outcome::kDone:
+        case LtGemm::Outcome::kDoneApplyActivation: {
+          const bool post = *outcome == LtGemm::Outcome::kDoneApplyActivation || epilogue == GemmEpilogue::kSilu ||
+                            (epilogue == GemmEpilogue::kGeluTanh && !args.gelu);
+          if (!post) return absl::OkStatus();
+          return WithElementType(y_dtype, [&](auto tag) {
+            using T = decltype(tag);
+            return Launched(op,
+                            gpu::Activation<T>(static_cast<const T*>(y), m * n, act, static_cast<T*>(y), stream()));
+          });
+        }
+        case LtGemm::Outcome::kUnsupported:
+          if (!warned_gemm_fallback_) {
+            BLURR_LOG(WARNING) << name_ << ": cuBLASLt has no algorithm for a GEMM M=" << m << " N=" << n
+                               << " K=" << k << "; using the (slow) fallback kernel for such shapes";
+            warned_gemm_fallback_ = true;
+          }
+          break;
+      }
+    }
+    // K == 0 or no cuBLASLt algorithm: the plain kernel does the whole epilogue.
+    return WithElementType(act_, [&](auto ab_tag) {
+      using TAB = decltype(ab_tag);
+      return WithElementType(y_dtype, [&](auto y_tag) {
+        using TY = decltype(y_tag);
+        if constexpr (std::is_same_v<TAB, float> && !std::is_same_v<TY, float>) {
+          return absl::InternalError(absl::StrCat(op, ": no fallback GEMM for f32 operands into bf16"));
+        } else {
+          return Launched(op, gpu::GemmFallback<TAB, TY>(static_cast<const TAB*>(x_ab), static_cast<const TAB*>(w),
+                                                         static_cast<const TY*>(bias_y), m, n, k, accumulate, act,
+                                                         static_cast<TY*>(y), stream()));
+        }
+      });
+    });
+  }
+
+  // ---- validation -----------------------------------------------------------------------------
+  absl::Status CheckDeviceTensor(absl::string_view op, absl::string_view arg, const Tensor& t) const {
+    if (!t.defined()) return absl::InvalidArgumentError(absl::StrCat(op, ": ", arg, " is undefined"));
+    if (t.device() != device_) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(op, ": ", arg, " must be on ", device_.ToString(), ", got ", t.DebugString()));
+    }
+    if (t.nbytes() > 0 && reinterpret_cast<uintptr_t>(t.raw()) % DTypeSize(t.dtype()) != 0) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": ", arg, " (", t.DebugString(), ") at byte offset ",
+                                                     t.byte_offset(), " is not aligned to its element size"));
+    }
+    return absl::OkStatus();
+  }
+
+  absl::Status CheckDeviceTensorOf(absl::string_view op, absl::string_view arg, const Tensor& t,
+                                   std::initializer_list<DType> dtypes) const {
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(op, arg, t));
+    std::vector<std::string> names;
+    for (DType dtype : dtypes) {
+      if (t.dtype() == dtype) return absl::OkStatus();
+      names.emplace_back(DTypeName(dtype));
+    }
+    return absl::InvalidArgumentError(absl::StrCat(op, ": ", arg, " must be ", absl::StrJoin(names, " or "), ", got ",
+                                                   DTypeName(t.dtype()), " (", name_, " computes in ",
+                                                   DTypeName(act_), ")"));
+  }
+
+  absl::Status CheckAct(absl::string_view op, absl::string_view arg, const Tensor& t) const {
+    return CheckDeviceTensorOf(op, arg, t, {act_});
+  }
+
+  // Gemm's x and y may be F32 whatever the activation dtype (backend.h).
+  absl::Status CheckActOrF32(absl::string_view op, absl::string_view arg, const Tensor& t) const {
+    if (act_ == DType::kF32) return CheckDeviceTensorOf(op, arg, t, {DType::kF32});
+    return CheckDeviceTensorOf(op, arg, t, {act_, DType::kF32});
+  }
+
+  static absl::Status CheckHostTensor(absl::string_view op, absl::string_view arg, const Tensor& t) {
+    if (!t.defined()) return absl::InvalidArgumentError(absl::StrCat(op, ": ", arg, " is undefined"));
+    if (!t.device().is_cpu()) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": ", arg, " must be a host tensor, got ", t.DebugString()));
+    }
+    return absl::OkStatus();
+  }
+
+  static absl::Status CheckCopyShapes(absl::string_view op, const Tensor& src, const Tensor& dst) {
+    if (src.shape() == dst.shape()) return absl::OkStatus();
+    return absl::InvalidArgumentError(absl::StrCat(op, ": shapes differ: src ", ShapeToString(src.shape()), ", dst ",
+                                                   ShapeToString(dst.shape())));
+  }
+
+  static absl::Status CheckConvertible(absl::string_view op, DType src, DType dst) {
+    if (src == dst || (IsFloat(src) && IsFloat(dst))) return absl::OkStatus();
+    return absl::InvalidArgumentError(absl::StrCat(op, ": cannot convert ", DTypeName(src), " to ", DTypeName(dst),
+                                                   " (only floating dtypes convert; integers must match)"));
+  }
+
+  // Shared checks of RmsNorm and LayerNorm: x [M, C], w [C] (and b [C] when defined), out [M, C].
+  absl::Status CheckRowNorm(absl::string_view op, const Tensor& x, const Tensor& w, const Tensor& b, float eps,
+                            const Tensor& out) const {
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "out", out));
+    if (x.rank() != 2) return ShapeError(op, "x", "[M, C]", x);
+    const int64_t c = x.dim(1);
+    if (!HasShape(w, {c})) return ShapeError(op, "w", absl::StrCat("[C=", c, "]"), w);
+    if (b.defined() && !HasShape(b, {c})) return ShapeError(op, "b", absl::StrCat("[C=", c, "]"), b);
+    if (out.shape() != x.shape()) return ShapeError(op, "out", ShapeToString(x.shape()), out);
+    if (!(eps >= 0.0f) || !std::isfinite(eps)) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": eps must be >= 0 and finite, got ", eps));
+    }
+    return CheckIntDims(op, {x.dim(0)});
+  }
+
+  // SplitQkvRope allows num_heads == 0 (a K/V-only projection); Attention does not.
+  static absl::Status CheckHeads(absl::string_view op, int num_heads, int min_heads, int num_kv_heads, int head_dim) {
+    if (num_heads < min_heads || num_kv_heads <= 0 || head_dim <= 0 || num_heads > 65535) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": need ", min_heads, " <= num_heads <= 65535, num_kv_heads >= 1 ",
+                                                     "and head_dim >= 1, got ", num_heads, ", ", num_kv_heads, ", ",
+                                                     head_dim));
+    }
+    return absl::OkStatus();
+  }
+
+  // Host -> device. Pageable memory is staged by the driver before cudaMemcpyAsync returns; page-
+  // locked memory is read asynchronously, so then wait: the caller may reuse `src` on return.
+  absl::Status HostToDevice(absl::string_view op, const void* src, void* dst, size_t bytes) {
+    BLURR_RETURN_IF_ERROR(
+        ctx_->Check(cudaMemcpyAsync(dst, src, bytes, cudaMemcpyHostToDevice, stream()), absl::StrCat(op, ": cudaMemcpyAsync")));
+    cudaPointerAttributes attributes = {};
+    const cudaError_t query = cudaPointerGetAttributes(&attributes, src);
+    if (query != cudaSuccess) {
+      (void)cudaGetLastError();
+      return absl::OkStatus();  // not memory CUDA knows about: pageable
+    }
+    if (attributes.type == cudaMemoryTypeHost) {
+      return ctx_->Check(cudaStreamSynchronize(stream()), absl::StrCat(op, ": cudaStreamSynchronize (pinned source)"));
+    }
+    return absl::OkStatus();
+  }
+
+  // Device -> host, complete on return.
+  absl::Status DeviceToHost(absl::string_view op, const void* src, void* dst, size_t bytes) {
+    BLURR_RETURN_IF_ERROR(
+        ctx_->Check(cudaMemcpyAsync(dst, src, bytes, cudaMemcpyDeviceToHost, stream()), absl::StrCat(op, ": cudaMemcpyAsync")));
+    return ctx_->Check(cudaStreamSynchronize(stream()), absl::StrCat(op, ": cudaStreamSynchronize"));
+  }
+
+  const Device device_;
+  const DType act_;
+  const std::string name_;
+  const int num_sms_;
+  // Destroyed bottom-up: the plans, then the buffers (freed through the context), then the context
+  // reference (the last owner, backend, storage or graph, releases the stream and pool).
+  std::shared_ptr<DeviceContext> ctx_;
+  std::shared_ptr<DeviceStorage> workspace_;
+  std::shared_ptr<DeviceStorage> scratch_;
+  size_t scratch_bytes_ = 0;
+  std::unique_ptr<LtGemm> lt_;
+  bool warned_gemm_fallback_ = false;
+};
+
+absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_index, DType activation_dtype) {
+  if (activation_dtype != DType::kF32 && activation_dtype != DType::kBF16) {
+    return absl::InvalidArgumentError(absl::StrCat("CreateCudaBackend: the activation dtype must be f32 or bf16, got ",
+                                                   DTypeName(activation_dtype)));
+  }
+  int count = 0;
+  if (cudaError_t e = cudaGetDeviceCount(&count); e != cudaSuccess) {
+    (void)cudaGetLastError();
+    return absl::UnavailableError(absl::StrCat("CreateCudaBackend: no usable CUDA device (", cudaGetErrorName(e), ": ",
+                                               cudaGetErrorString(e), ")"));
+  }
+  if (count == 0) return absl::UnavailableError("CreateCudaBackend: no CUDA device");
+  if (device_index < 0 || device_index >= count) {
+    return absl::InvalidArgumentError(absl::StrCat("CreateCudaBackend: device index ", device_index,
+                                                   " out of range (", count, " CUDA device(s))"));
+  }
+  ScopedDevice scoped(device_index);
+  cudaDeviceProp prop = {};
+  BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(cudaGetDeviceProperties(&prop, device_index),
+                                                  absl::StrCat("cudaGetDeviceProperties(", device_index, ")")));
+  const std::string name = absl::StrCat("cuda:", device_index, " (", prop.name, ")");
+  if (cudaError_t e = gpu::CheckKernelImage(); e != cudaSuccess) {
+    (void)cudaGetLastError();
+    return absl::FailedPreconditionError(absl::StrCat("CreateCudaBackend: ", name, " is compute capability ",
+                                                      prop.major, ".", prop.minor,
+                                                      " but this build has no machine code for it (built for "
+                                                      "CMAKE_CUDA_ARCHITECTURES, sm_90a by default): ",
+                                                      cudaGetErrorName(e)));
+  }
+  BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(gpu::InitFusedAttention(),
+                                                  absl::StrCat("CreateCudaBackend: ", name,
+                                                               ": setting the fused attention's shared memory")));
+  std::unique_ptr<CudaBackend> backend(new CudaBackend(device_index, activation_dtype, name, prop.multiProcessorCount));
+  BLURR_ASSIGN_OR_RETURN(backend->ctx_, DeviceContext::Create(device_index));
+  BLURR_ASSIGN_OR_RETURN(backend->workspace_, AllocateDeviceStorage(backend->ctx_, kWorkspaceBytes, false, false));
+  BLURR_ASSIGN_OR_RETURN(backend->scratch_, AllocateDeviceStorage(backend->ctx_, kInitialScratchBytes, false, false));
+  backend->scratch_bytes_ = kInitialScratchBytes;
+  BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes));
+  BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaStreamSynchronize(backend->ctx_->stream()),
+                                             "CreateCudaBackend: cudaStreamSynchronize"));
+  return backend;
+}
+
+CudaBackend::~CudaBackend() {
+  if (ctx_ == nullptr) return;
+  ScopedDevice scoped(device_.index);
+  if (ctx_->capturing()) {
+    cudaGraph_t graph = nullptr;
+    if (cudaStreamEndCapture(stream(), &graph) == cudaSuccess && graph != nullptr) (void)cudaGraphDestroy(graph);
+    (void)cudaGetLastError();
+    ctx_->SetCapturing(false);
+  }
+  if (cudaError_t e = cudaStreamSynchronize(stream()); e != cudaSuccess && e != cudaErrorCudartUnloading) {
+    BLURR_LOG(ERROR) << name_ << ": synchronizing at teardown: " << cudaGetErrorName(e) << ": "
+                     << cudaGetErrorString(e);
+  }
+  lt_.reset();
+  scratch_.reset();
+  workspace_.reset();
+}
+
+}  // namespace
+
+absl::StatusOr<std::unique_ptr<Backend>> CreateCudaBackend(int device_index, DType activation_dtype) {
+  BLURR_ASSIGN_OR_RETURN(std::unique_ptr<CudaBackend> backend, CudaBackend::Create(device_index, activation_dtype));
+  return std::unique_ptr<Backend>(std::move(backend));
+}
+
+absl::StatusOr<CudaBackendInfo> GetCudaBackendInfo(const Backend& backend) {
+  const auto* cuda = dynamic_cast<const CudaBackend*>(&backend);
+  if (cuda == nullptr) {
+    return absl::InvalidArgumentError(absl::StrCat("GetCudaBackendInfo: ", backend.Name(), " is not a CUDA backend"));
+  }
+  return cuda->Info();
+}
+
+}  // namespace blurr

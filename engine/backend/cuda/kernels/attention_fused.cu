@@ -1,0 +1,152 @@
+// The fused attention's host side: which head dims exist, how a call is split over the keys, the
+// head-dim dispatch and the split-KV combine kernel. The kernel itself is attention_fused.cuh,
+// instantiated once per head dim in attention_fused_hd<HD>.cu.
+//
+// Split choice: a block per (64 query rows, head) rarely fills 132 SMs for pi0's shapes (the
+// suffix has 51 query rows: 8 blocks), so the keys are cut into splits until the grid covers one
+// wave of resident blocks. Each split writes unnormalized partials; the combine kernel rescales
+// them by exp(m_s - M) and divides by the combined sum. Splits are capped so their partials fit the
+// scratch the backend offers (during graph capture the scratch cannot grow: fewer splits, never an
+// error).
+#include <algorithm>
+
+#include "engine/backend/cuda/kernels/attention_fused_impl.h"
+#include "engine/backend/cuda/kernels/common.cuh"
+
+namespace blurr::gpu {
+namespace {
+
+constexpr int kMaxSplits = 32;
+constexpr int kCombineThreads = 128;
+constexpr size_t kSharedPerSm = 228 * 1024;  // Hopper: 228 KB of shared memory per SM
+constexpr size_t kSharedReservedPerBlock = 1024;
+constexpr int kMaxBlocksPerSm = 2048 / 256;
+
+size_t FlashSmemBytes(int head_dim) {
+  switch (head_dim) {
+    case 16: return FlashShape<16>::kSmemBytes;
+    case 64: return FlashShape<64>::kSmemBytes;
+    case 72: return FlashShape<72>::kSmemBytes;
+    case 128: return FlashShape<128>::kSmemBytes;
+    case 256: return FlashShape<256>::kSmemBytes;
+    default: return 0;
+  }
+}
+
+template <typename T>
+__global__ void FlashCombineKernel(const float* partial_o, const float* partial_ml, int splits, int num_heads,
+                                   int64_t tq, int head_dim, T* out) {
+  __shared__ float weight[kMaxSplits];
+  __shared__ float inv_sum;
+  const int64_t i = blockIdx.x;
+  const int h = blockIdx.y;
+  const int64_t split_rows = int64_t{num_heads} * tq;  // rows per split
+  const int64_t row = int64_t{h} * tq + i;              // row within a split
+  if (threadIdx.x == 0) {
+    float m = -INFINITY;
+    for (int s = 0; s < splits; ++s) m = fmaxf(m, partial_ml[(s * split_rows + row) * 2]);
+    float l = 0.0f;
+    for (int s = 0; s < splits; ++s) {
+      const float w = m == -INFINITY ? 0.0f : expf(partial_ml[(s * split_rows + row) * 2] - m);
+      weight[s] = w;
+      l += w * partial_ml[(s * split_rows + row) * 2 + 1];
+    }
+    inv_sum = l > 0.0f ? 1.0f / l : 0.0f;
+  }
+  __syncthreads();
+  T* o = out + i * int64_t{num_heads} * head_dim + int64_t{h} * head_dim;
+  for (int d = threadIdx.x; d < head_dim; d += blockDim.x) {
+    float acc = 0.0f;
+    for (int s = 0; s < splits; ++s) acc += weight[s] * partial_o[(s * split_rows + row) * head_dim + d];
+    o[d] = FromFloat<T>(acc * inv_sum);
+  }
+}
+
+template <typename T>
+cudaError_t Dispatch(const AttentionArgs<T>& args, const FusedAttentionPlan& plan, float* scratch,
+                     cudaStream_t stream) {
+  switch (args.head_dim) {
+    case 16: return LaunchFlash<T, 16>(args, plan, scratch, stream);
+    case 64: return LaunchFlash<T, 64>(args, plan, scratch, stream);
+    case 72: return LaunchFlash<T, 72>(args, plan, scratch, stream);
+    case 128: return LaunchFlash<T, 128>(args, plan, scratch, stream);
+    case 256: return LaunchFlash<T, 256>(args, plan, scratch, stream);
+    default: return cudaErrorInvalidValue;
+  }
+}
+
+}  // namespace
+
+bool FusedAttentionSupportsHeadDim(int head_dim) { return FlashSmemBytes(head_dim) != 0; }
+
+FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int head_dim, int num_sms,
+                                      size_t max_scratch_bytes) {
+  FusedAttentionPlan plan;
+  const int64_t k_tiles = (tk + kFusedKeyTile - 1) / kFusedKeyTile;
+  plan.tiles_per_split = static_cast<int>(k_tiles);
+  const size_t smem = FlashSmemBytes(head_dim);
+  if (tq <= 0 || k_tiles <= 1 || smem == 0 || num_sms <= 0) return plan;
+  const int64_t per_sm = std::clamp<int64_t>(
+      static_cast<int64_t>(kSharedPerSm / (smem + kSharedReservedPerBlock)), 1, kMaxBlocksPerSm);
+  const int64_t resident = int64_t{num_sms} * per_sm;
+  const int64_t blocks = (tq + kFusedQueryTile - 1) / kFusedQueryTile * num_heads;
+  if (blocks >= resident) return plan;
+  int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles, kMaxSplits});
+  while (splits > 1) {
+    const int64_t per_split = (k_tiles + splits - 1) / splits;
+    const int64_t used = (k_tiles + per_split - 1) / per_split;  // no empty trailing split
+    const size_t bytes = FlashPartialFloats(static_cast<int>(used), num_heads, tq, head_dim) * sizeof(float);
+    if (bytes <= max_scratch_bytes) {
+      plan.num_splits = static_cast<int>(used);
+      plan.tiles_per_split = static_cast<int>(per_split);
+      plan.scratch_bytes = bytes;
+      return plan;
+    }
+    splits /= 2;
+  }
+  return plan;
+}
+
+template <typename T>
+cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPlan& plan, float* scratch,
+                           cudaStream_t stream) {
+  if (args.tq <= 0 || args.num_heads <= 0) return cudaSuccess;
+  if (args.num_kv_heads <= 0 || args.num_heads % args.num_kv_heads != 0) return cudaErrorInvalidValue;
+  if (plan.num_splits < 1 || plan.num_splits > kMaxSplits) return cudaErrorInvalidValue;
+  if (cudaError_t e = Dispatch(args, plan, scratch, stream); e != cudaSuccess) return e;
+  if (plan.num_splits == 1) return cudaSuccess;
+  if (args.tq > INT32_MAX) return cudaErrorInvalidValue;
+  const float* partial_o = scratch;
+  const float* partial_ml =
+      scratch + static_cast<size_t>(plan.num_splits) * args.num_heads * static_cast<size_t>(args.tq) * args.head_dim;
+  const dim3 grid(static_cast<unsigned>(args.tq), static_cast<unsigned>(args.num_heads));
+  FlashCombineKernel<T><<<grid, kCombineThreads, 0, stream>>>(partial_o, partial_ml, plan.num_splits,
+                                                               args.num_heads, args.tq, args.head_dim, args.out);
+  return cudaGetLastError();
+}
+
+cudaError_t InitFusedAttention() {
+  int device = 0;
+  if (cudaError_t e = cudaGetDevice(&device); e != cudaSuccess) return e;
+  int optin = 0;
+  if (cudaError_t e = cudaDeviceGetAttribute(&optin, cudaDevAttrMaxSharedMemoryPerBlockOptin, device);
+      e != cudaSuccess) {
+    return e;
+  }
+  if (FlashShape<256>::kSmemBytes > static_cast<size_t>(optin)) return cudaErrorInvalidValue;
+  for (cudaError_t e : {SetFlashSharedMemory<float, 16>(), SetFlashSharedMemory<bf16, 16>(),
+                        SetFlashSharedMemory<float, 64>(), SetFlashSharedMemory<bf16, 64>(),
+                        SetFlashSharedMemory<float, 72>(), SetFlashSharedMemory<bf16, 72>(),
+                        SetFlashSharedMemory<float, 128>(), SetFlashSharedMemory<bf16, 128>(),
+                        SetFlashSharedMemory<float, 256>(), SetFlashSharedMemory<bf16, 256>()}) {
+    if (e != cudaSuccess) return e;
+  }
+  return cudaSuccess;
+}
+
+template cudaError_t AttentionFused<float>(const AttentionArgs<float>&, const FusedAttentionPlan&, float*,
+                                           cudaStream_t);
+template cudaError_t AttentionFused<bf16>(const AttentionArgs<bf16>&, const FusedAttentionPlan&, float*,
+                                          cudaStream_t);
+
+}  // namespace blurr::gpu

@@ -1,0 +1,102 @@
+// Device helpers shared by the kernel files: element conversion, warp/block reductions, launch
+// geometry. Included by .cu files only (no framework headers here, no absl).
+//
+// Every kernel loads its element type T (float or __nv_bfloat16) through ToFloat, computes in
+// float (double where the CPU reference does, see the kernel files) and stores through
+// FromFloat<T>, which rounds to nearest even for bf16.
+#pragma once
+
+#include <cuda_bf16.h>
+#include <cuda_runtime.h>
+
+#include <cstdint>
+
+#include "engine/backend/cuda/kernels/kernels.h"
+
+namespace blurr::gpu {
+
+__device__ __forceinline__ float ToFloat(float v) { return v; }
+__device__ __forceinline__ float ToFloat(__nv_bfloat16 v) { return __bfloat162float(v); }
+
+template <typename T>
+__device__ __forceinline__ T FromFloat(float v);
+template <>
+__device__ __forceinline__ float FromFloat<float>(float v) {
+  return v;
+}
+template <>
+__device__ __forceinline__ __nv_bfloat16 FromFloat<__nv_bfloat16>(float v) {
+  return __float2bfloat16_rn(v);
+}
+
+// gelu with the tanh approximation and silu, written as the CPU reference writes them (accurate
+// tanhf / expf: this code is never built with --use_fast_math).
+__device__ __forceinline__ float GeluTanh(float x) {
+  constexpr float kSqrt2OverPi = 0.7978845608028654f;
+  return 0.5f * x * (1.0f + tanhf(kSqrt2OverPi * (x + 0.044715f * x * x * x)));
+}
+__device__ __forceinline__ float Silu(float x) { return x / (1.0f + expf(-x)); }
+
+__device__ __forceinline__ float WarpSum(float v) {
+#pragma unroll
+  for (int offset = 16; offset > 0; offset >>= 1) v += __shfl_xor_sync(0xffffffffu, v, offset);
+  return v;
+}
+__device__ __forceinline__ float WarpMax(float v) {
+#pragma unroll
+  for (int offset = 16; offset > 0; offset >>= 1) v = fmaxf(v, __shfl_xor_sync(0xffffffffu, v, offset));
+  return v;
+}
+
+// Block-wide reductions for blockDim.x a multiple of 32 (at most 1024). `shared` holds >= 33
+// floats. Every thread gets the result. Safe to call back to back with the same `shared`: the
+// leading barrier keeps a call from overwriting what the previous call's readers still need.
+__device__ __forceinline__ float BlockSum(float v, float* shared) {
+  const int lane = threadIdx.x & 31;
+  const int warp = threadIdx.x >> 5;
+  v = WarpSum(v);
+  __syncthreads();
+  if (lane == 0) shared[warp] = v;
+  __syncthreads();
+  if (warp == 0) {
+    const int warps = static_cast<int>(blockDim.x >> 5);
+    float r = lane < warps ? shared[lane] : 0.0f;
+    r = WarpSum(r);
+    if (lane == 0) shared[32] = r;
+  }
+  __syncthreads();
+  return shared[32];
+}
+__device__ __forceinline__ float BlockMax(float v, float* shared) {
+  const int lane = threadIdx.x & 31;
+  const int warp = threadIdx.x >> 5;
+  v = WarpMax(v);
+  __syncthreads();
+  if (lane == 0) shared[warp] = v;
+  __syncthreads();
+  if (warp == 0) {
+    const int warps = static_cast<int>(blockDim.x >> 5);
+    float r = lane < warps ? shared[lane] : -INFINITY;
+    r = WarpMax(r);
+    if (lane == 0) shared[32] = r;
+  }
+  __syncthreads();
+  return shared[32];
+}
+
+// Grid for a grid-stride loop over n items (n > 0).
+inline unsigned GridFor(int64_t n, int threads) {
+  constexpr int64_t kMaxBlocks = int64_t{1} << 16;
+  const int64_t blocks = (n + threads - 1) / threads;
+  return static_cast<unsigned>(blocks < kMaxBlocks ? blocks : kMaxBlocks);
+}
+
+// Threads for a one-block-per-row kernel over rows of c elements.
+inline int RowThreads(int64_t c) { return c <= 64 ? 64 : (c <= 512 ? 128 : 256); }
+
+__device__ __forceinline__ int64_t GlobalThread() {
+  return static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
+}
+__device__ __forceinline__ int64_t GridStride() { return static_cast<int64_t>(gridDim.x) * blockDim.x; }
+
+}  // namespace blurr::gpu

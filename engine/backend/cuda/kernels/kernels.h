@@ -1,0 +1,153 @@
+// Launchers of the CUDA backend's kernels: free functions over raw device pointers that enqueue
+// work on `stream` and return the launch's cudaError_t. They know nothing of Tensor, Status or
+// absl; CudaBackend (cuda_backend.cc) validates shapes and dtypes, turns errors into absl::Status,
+// and dispatches the element type T (float or __nv_bfloat16) to these templates, whose explicit
+// instantiations live in the .cu files next to this header.
+//
+// Shared rules:
+//   * Arrays are contiguous row-major; shape letters as in backend.h (M rows, C width, T tokens,
+//     NH / NKV heads, HD head dim, F MLP width, S image side, p patch side, D embedding width).
+//   * Statistics, softmax and accumulation are fp32; RoPE angles and rotations, the time embedding
+//     and the resize taps are computed in double, exactly as the CPU reference does.
+//   * A launcher with no work (a zero dimension) enqueues nothing and returns cudaSuccess.
+//   * No launcher allocates or synchronizes: all are safe inside CUDA graph capture.
+//   * Each kernel writes every element of its outputs exactly once and nothing outside them.
+#pragma once
+
+#include <cuda_bf16.h>
+#include <cuda_runtime.h>
+
+#include <cstddef>
+#include <cstdint>
+
+namespace blurr::gpu {
+
+using bf16 = __nv_bfloat16;
+
+// The elementwise activation applied by Activation and by the GEMM post-pass.
+enum class Act : uint8_t { kNone, kGeluTanh, kSilu };
+
+// ---- elementwise (elementwise.cu) -----------------------------------------------------------
+// out[i] = TOut(in[i]) for i < n (float <-> bf16, round to nearest even).
+template <typename TIn, typename TOut>
+cudaError_t Convert(const TIn* in, int64_t n, TOut* out, cudaStream_t stream);
+// out [M, C] = a [M, C] + b, with b [C] broadcast over rows when broadcast_b, else b [M, C].
+// out may alias a or b.
+template <typename T>
+cudaError_t Add(const T* a, const T* b, int64_t m, int64_t c, bool broadcast_b, T* out, cudaStream_t stream);
+// out[i] = act(x[i]) for i < n (kNone copies). out may alias x.
+template <typename T>
+cudaError_t Activation(const T* x, int64_t n, Act act, T* out, cudaStream_t stream);
+// out [M, F] = gelu_tanh(gate_up[:, :F]) * gate_up[:, F:]  for gate_up [M, 2F].
+template <typename T>
+cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream);
+// x[i] += dt * v[i] (no fused multiply-add, as the CPU reference).
+cudaError_t EulerUpdate(float* x, const float* v, int64_t n, float dt, cudaStream_t stream);
+
+// ---- GEMM fallback (gemm_fallback.cu) ------------------------------------------------------
+// y [M, N] = act(x [M, K] . w [N, K]^T + bias), or y += x w^T + bias when accumulate (act kNone);
+// bias [N] may be null; K may be 0. A plain SIMT kernel for what cuBLASLt declines.
+// Instantiated for (TAB, TY) = (float, float), (bf16, bf16), (bf16, float).
+template <typename TAB, typename TY>
+cudaError_t GemmFallback(const TAB* x, const TAB* w, const TY* bias, int64_t m, int64_t n, int64_t k,
+                         bool accumulate, Act act, TY* y, cudaStream_t stream);
+
+// ---- norms (norm.cu) -------------------------------------------------------------------------
+// out [M, C] = x * rsqrt(mean(x^2) + eps) * (1 + w). out may alias x.
+template <typename T>
+cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream);
+// out [M, C] = (x - mean) * rsqrt(var + eps) * w + b, two-pass variance. out may alias x.
+template <typename T>
+cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, int64_t c, T* out,
+                      cudaStream_t stream);
+
+// ---- RoPE (rope.cu) --------------------------------------------------------------------------
+// qkv [T, (NH + 2 NKV) HD] -> q [T, NH HD], k, v [T, NKV HD]; half-split RoPE on q and k at
+// positions [T] unless positions is null (HD even then). NH may be 0.
+template <typename T>
+cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, int64_t t, int num_heads, int num_kv_heads,
+                         int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream);
+
+// ---- softmax (softmax.cu) --------------------------------------------------------------------
+// Row-wise softmax of x [R, N] into out (may alias x); a row that is all -inf becomes zeros.
+cudaError_t SoftmaxRows(const float* x, int64_t rows, int64_t n, float* out, cudaStream_t stream);
+
+// ---- attention (attention_naive.cu, attention_fused*.cu) ------------------------------------
+// q [Tq, NH HD], k, v [Tk, NKV HD], out [Tq, NH HD]; query head h reads KV head h / (NH / NKV).
+// Query i sees key j iff j < clamp(kv_len[i], 0, Tk) and (key_valid == null or key_valid[j] != 0);
+// a query that sees no key gets zeros. Keys no query of a tile can see are never read into the
+// arithmetic (a NaN there does not leak).
+template <typename T>
+struct AttentionArgs {
+  const T* q = nullptr;
+  const T* k = nullptr;
+  const T* v = nullptr;
+  T* out = nullptr;
+  const int32_t* kv_len = nullptr;     // [Tq]
+  const uint8_t* key_valid = nullptr;  // [Tk] or null
+  int64_t tq = 0;
+  int64_t tk = 0;
+  int num_heads = 0;
+  int num_kv_heads = 0;
+  int head_dim = 0;
+  float scale = 1.0f;
+};
+
+// Scratch the naive attention needs: the F32 scores [NH, Tq, Tk].
+size_t AttentionNaiveScratchBytes(int64_t tq, int64_t tk, int num_heads);
+// Materialized scores (scale q k^T, masked to -inf) -> row softmax -> P v. Any head_dim.
+template <typename T>
+cudaError_t AttentionNaive(const AttentionArgs<T>& args, float* scores, cudaStream_t stream);
+
+// The fused (flash-style, online softmax) kernel exists for these head dims only.
+bool FusedAttentionSupportsHeadDim(int head_dim);
+inline constexpr int kFusedQueryTile = 64;  // query rows per block
+inline constexpr int kFusedKeyTile = 32;    // keys per inner iteration
+// How a fused attention call is split over the keys (split-KV, for short query blocks).
+struct FusedAttentionPlan {
+  int num_splits = 1;        // >1: partial results go to scratch and a combine kernel merges them
+  int tiles_per_split = 0;   // key tiles of kFusedKeyTile keys per split
+  size_t scratch_bytes = 0;  // needed when num_splits > 1
+};
+// Chooses the split for a device of `num_sms` multiprocessors, never needing more scratch than
+// `max_scratch_bytes` (falls back to fewer splits, down to 1 which needs none).
+FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int head_dim, int num_sms,
+                                      size_t max_scratch_bytes);
+// Runs the fused kernel with `plan`; `scratch` holds plan.scratch_bytes (may be null when 1 split).
+template <typename T>
+cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPlan& plan, float* scratch,
+                           cudaStream_t stream);
+// Raises the dynamic shared-memory limit of every fused-kernel instantiation on the current
+// device; fails (cudaErrorInvalidValue) when the device cannot give one of them enough.
+cudaError_t InitFusedAttention();
+
+// ---- images (image.cu) ------------------------------------------------------------------------
+// rgb u8 [h, w, 3] -> out [3, S, S]: bilinear (half-pixel centres, edge clamp) into the
+// resized_h x resized_w box at (pad_top, pad_left), -1 elsewhere, values x/255*2-1. The
+// geometry comes from the host (ratio and int() truncation as the CPU reference computes them).
+struct ResizeGeometry {
+  int64_t h = 0, w = 0, size = 0;
+  int64_t resized_h = 0, resized_w = 0, pad_top = 0, pad_left = 0;
+};
+cudaError_t ResizeWithPad(const uint8_t* rgb, const ResizeGeometry& g, float* out, cudaStream_t stream);
+// images f32 [N, 3, S, S] -> patches [N (S/p)^2, 3 p p] (channel-major within a patch).
+template <typename T>
+cudaError_t Im2Col(const float* images, int64_t n, int64_t s, int64_t p, T* patches, cudaStream_t stream);
+// out [rows, D] = b [D] + pos [rows % tokens, D].
+template <typename T>
+cudaError_t BiasPlusPositions(const T* b, const T* pos, int64_t rows, int64_t tokens, int64_t d, T* out,
+                              cudaStream_t stream);
+
+// ---- time embedding (time_embedding.cu) -----------------------------------------------------
+// out [K, dim] = [sin theta | cos theta], theta_i = 2 pi t / (min_p (max_p/min_p)^(i/(dim/2-1))),
+// computed in double.
+template <typename T>
+cudaError_t TimeEmbedding(const float* times, int64_t count, int64_t dim, float min_period, float max_period,
+                          T* out, cudaStream_t stream);
+
+// ---- device checks ----------------------------------------------------------------------------
+// cudaSuccess when this binary has machine code for the current device (a trivial kernel's
+// attributes can be read), else the error (cudaErrorNoKernelImageForDevice, ...).
+cudaError_t CheckKernelImage();
+
+}  // namespace blurr::gpu

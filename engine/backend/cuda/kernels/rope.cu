@@ -1,0 +1,71 @@
+// SplitQkvRope: split a fused q|k|v projection row into q, k, v and apply half-split RoPE to q, k.
+//
+// Design: one block per token row. Each thread owns rotation pairs i (i < HD/2) and computes the
+// angle of pair i once for all NH + NKV heads of the row. Precision follows the CPU reference
+// exactly: timescale_i = max_wavelength^(2i/HD), angle = pos / timescale_i, cos, sin and the
+// rotation itself in double, rounded once to the element type; the double products and sums use
+// the _rn intrinsics so nvcc cannot contract them into FMAs the reference does not do. Double
+// transcendentals cost a few hundred cycles, on T x HD/2 pairs per call (~100k for the pi0
+// prefix), which is small next to the projection GEMM before it; a position-indexed cos/sin table
+// is the speed-up if it ever shows. k and v may be row views of a KV cache (contiguous rows of
+// NKV*HD), q may be empty (NH = 0).
+#include "engine/backend/cuda/kernels/common.cuh"
+
+namespace blurr::gpu {
+namespace {
+
+constexpr int kThreads = 128;
+
+template <typename T>
+__global__ void SplitQkvRopeKernel(const T* qkv, const int32_t* positions, int num_heads, int num_kv_heads,
+                                   int head_dim, double max_wavelength, T* q, T* k, T* v) {
+  const int64_t r = blockIdx.x;
+  const int64_t q_width = int64_t{num_heads} * head_dim;
+  const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+  const T* src = qkv + r * (q_width + 2 * kv_width);
+  T* q_row = q + r * q_width;
+  T* k_row = k + r * kv_width;
+  T* v_row = v + r * kv_width;
+  for (int64_t j = threadIdx.x; j < kv_width; j += blockDim.x) v_row[j] = src[q_width + kv_width + j];
+  if (positions == nullptr) {
+    for (int64_t j = threadIdx.x; j < q_width; j += blockDim.x) q_row[j] = src[j];
+    for (int64_t j = threadIdx.x; j < kv_width; j += blockDim.x) k_row[j] = src[q_width + j];
+    return;
+  }
+  const int half = head_dim / 2;
+  const double pos = static_cast<double>(positions[r]);
+  for (int i = threadIdx.x; i < half; i += blockDim.x) {
+    const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(i)), static_cast<double>(head_dim));
+    const double timescale = pow(max_wavelength, exponent);
+    const double angle = __ddiv_rn(pos, timescale);
+    const double c = cos(angle);
+    const double s = sin(angle);
+    for (int h = 0; h < num_heads + num_kv_heads; ++h) {
+      const T* hs = h < num_heads ? src + int64_t{h} * head_dim : src + q_width + int64_t{h - num_heads} * head_dim;
+      T* hd = h < num_heads ? q_row + int64_t{h} * head_dim : k_row + int64_t{h - num_heads} * head_dim;
+      const double x1 = ToFloat(hs[i]);
+      const double x2 = ToFloat(hs[i + half]);
+      hd[i] = FromFloat<T>(static_cast<float>(__dsub_rn(__dmul_rn(x1, c), __dmul_rn(x2, s))));
+      hd[i + half] = FromFloat<T>(static_cast<float>(__dadd_rn(__dmul_rn(x2, c), __dmul_rn(x1, s))));
+    }
+  }
+}
+
+}  // namespace
+
+template <typename T>
+cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, int64_t t, int num_heads, int num_kv_heads,
+                         int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream) {
+  if (t <= 0) return cudaSuccess;
+  if (t > INT32_MAX) return cudaErrorInvalidValue;
+  SplitQkvRopeKernel<<<static_cast<unsigned>(t), kThreads, 0, stream>>>(
+      qkv, positions, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v);
+  return cudaGetLastError();
+}
+
+template cudaError_t SplitQkvRope<float>(const float*, const int32_t*, int64_t, int, int, int, float, float*, float*,
+                                         float*, cudaStream_t);
+template cudaError_t SplitQkvRope<bf16>(const bf16*, const int32_t*, int64_t, int, int, int, float, bf16*, bf16*,
+                                        bf16*, cudaStream_t);
+
+}  // namespace blurr::gpu

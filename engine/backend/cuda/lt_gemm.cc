@@ -1,0 +1,156 @@
+#include "engine/backend/cuda/lt_gemm.h"
+
+#include <utility>
+
+#include "absl/strings/str_cat.h"
+#include "engine/core/status.h"
+
+namespace blurr::cuda_internal {
+namespace {
+
+absl::Status LtStatus(cublasStatus_t status, absl::string_view what) {
+  if (status == CUBLAS_STATUS_SUCCESS) return absl::OkStatus();
+  return absl::InternalError(
+      absl::StrCat(what, ": ", cublasLtGetStatusName(status), ": ", cublasLtGetStatusString(status)));
+}
+
+// Largest power of two (at most 256) dividing the address: what the heuristic must assume.
+uint16_t Alignment(const void* ptr) {
+  const auto address = reinterpret_cast<uintptr_t>(ptr);
+  if (address == 0) return 256;
+  const uintptr_t low = address & (~address + 1);
+  return static_cast<uint16_t>(low >= 256 ? 256 : low);
+}
+
+template <typename V>
+cublasStatus_t SetDesc(cublasLtMatmulDesc_t desc, cublasLtMatmulDescAttributes_t attribute, const V& value) {
+  return cublasLtMatmulDescSetAttribute(desc, attribute, &value, sizeof(value));
+}
+
+template <typename V>
+cublasStatus_t SetPref(cublasLtMatmulPreference_t pref, cublasLtMatmulPreferenceAttributes_t attribute,
+                       const V& value) {
+  return cublasLtMatmulPreferenceSetAttribute(pref, attribute, &value, sizeof(value));
+}
+
+}  // namespace
+
+LtGemm::Plan::~Plan() {
+  if (y_layout != nullptr) cublasLtMatrixLayoutDestroy(y_layout);
+  if (x_layout != nullptr) cublasLtMatrixLayoutDestroy(x_layout);
+  if (w_layout != nullptr) cublasLtMatrixLayoutDestroy(w_layout);
+  if (desc != nullptr) cublasLtMatmulDescDestroy(desc);
+}
+
+absl::StatusOr<std::unique_ptr<LtGemm>> LtGemm::Create(void* workspace, size_t workspace_bytes) {
+  cublasLtHandle_t handle = nullptr;
+  BLURR_RETURN_IF_ERROR(LtStatus(cublasLtCreate(&handle), "cublasLtCreate"));
+  return std::unique_ptr<LtGemm>(new LtGemm(handle, workspace, workspace_bytes));
+}
+
+LtGemm::~LtGemm() {
+  plans_.clear();
+  if (handle_ != nullptr) cublasLtDestroy(handle_);
+}
+
+absl::StatusOr<std::unique_ptr<LtGemm::Plan>> LtGemm::MakePlan(const Key& key, const void* bias, bool gelu) {
+  auto plan = std::make_unique<Plan>();
+  plan->has_bias = key.has_bias;
+  plan->gelu_fused = gelu;
+  const std::string where = absl::StrCat("cuBLASLt plan M=", key.m, " N=", key.n, " K=", key.k);
+  BLURR_RETURN_IF_ERROR(
+      LtStatus(cublasLtMatmulDescCreate(&plan->desc, CUBLAS_COMPUTE_32F, CUDA_R_32F), where + ": MatmulDescCreate"));
+  const cublasOperation_t trans_w = CUBLAS_OP_T;
+  const cublasOperation_t trans_x = CUBLAS_OP_N;
+  BLURR_RETURN_IF_ERROR(LtStatus(SetDesc(plan->desc, CUBLASLT_MATMUL_DESC_TRANSA, trans_w), where + ": TRANSA"));
+  BLURR_RETURN_IF_ERROR(LtStatus(SetDesc(plan->desc, CUBLASLT_MATMUL_DESC_TRANSB, trans_x), where + ": TRANSB"));
+  cublasLtEpilogue_t epilogue = CUBLASLT_EPILOGUE_DEFAULT;
+  if (key.has_bias) epilogue = gelu ? CUBLASLT_EPILOGUE_GELU_BIAS : CUBLASLT_EPILOGUE_BIAS;
+  else if (gelu) epilogue = CUBLASLT_EPILOGUE_GELU;
+  BLURR_RETURN_IF_ERROR(LtStatus(SetDesc(plan->desc, CUBLASLT_MATMUL_DESC_EPILOGUE, epilogue), where + ": EPILOGUE"));
+  if (key.has_bias) {
+    const int32_t bias_type = key.cd_type;
+    BLURR_RETURN_IF_ERROR(
+        LtStatus(SetDesc(plan->desc, CUBLASLT_MATMUL_DESC_BIAS_DATA_TYPE, bias_type), where + ": BIAS_DATA_TYPE"));
+    // The heuristic reads the bias pointer's alignment from the descriptor.
+    BLURR_RETURN_IF_ERROR(
+        LtStatus(SetDesc(plan->desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, bias), where + ": BIAS_POINTER"));
+  }
+  const auto ab = static_cast<cudaDataType_t>(key.ab_type);
+  const auto cd = static_cast<cudaDataType_t>(key.cd_type);
+  const auto m = static_cast<uint64_t>(key.m), n = static_cast<uint64_t>(key.n), k = static_cast<uint64_t>(key.k);
+  BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatrixLayoutCreate(&plan->w_layout, ab, k, n, key.k), where + ": layout w"));
+  BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatrixLayoutCreate(&plan->x_layout, ab, k, m, key.k), where + ": layout x"));
+  BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatrixLayoutCreate(&plan->y_layout, cd, n, m, key.n), where + ": layout y"));
+
+  cublasLtMatmulPreference_t pref = nullptr;
+  BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatmulPreferenceCreate(&pref), where + ": PreferenceCreate"));
+  struct PrefGuard {
+    cublasLtMatmulPreference_t pref;
+    ~PrefGuard() { cublasLtMatmulPreferenceDestroy(pref); }
+  } guard{pref};
+  const uint64_t workspace = workspace_bytes_;
+  const uint32_t align_w = key.align_w, align_x = key.align_x, align_y = key.align_y;
+  BLURR_RETURN_IF_ERROR(
+      LtStatus(SetPref(pref, CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES, workspace), where + ": MAX_WORKSPACE"));
+  BLURR_RETURN_IF_ERROR(LtStatus(SetPref(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_A_BYTES, align_w), where + ": ALIGN_A"));
+  BLURR_RETURN_IF_ERROR(LtStatus(SetPref(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_B_BYTES, align_x), where + ": ALIGN_B"));
+  BLURR_RETURN_IF_ERROR(LtStatus(SetPref(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES, align_y), where + ": ALIGN_C"));
+  BLURR_RETURN_IF_ERROR(LtStatus(SetPref(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES, align_y), where + ": ALIGN_D"));
+
+  cublasLtMatmulHeuristicResult_t result = {};
+  int found = 0;
+  const cublasStatus_t status =
+      cublasLtMatmulAlgoGetHeuristic(handle_, plan->desc, plan->w_layout, plan->x_layout, plan->y_layout,
+                                     plan->y_layout, pref, 1, &result, &found);
+  if (status == CUBLAS_STATUS_NOT_SUPPORTED || (status == CUBLAS_STATUS_SUCCESS && found == 0)) {
+    return absl::NotFoundError(absl::StrCat(where, ": the cuBLASLt heuristic offers no algorithm"));
+  }
+  BLURR_RETURN_IF_ERROR(LtStatus(status, where + ": AlgoGetHeuristic"));
+  BLURR_RETURN_IF_ERROR(LtStatus(result.state, where + ": heuristic result"));
+  plan->algo = result.algo;
+  return plan;
+}
+
+absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t stream) {
+  const Key key{args.m,
+                args.n,
+                args.k,
+                static_cast<int>(args.ab_type),
+                static_cast<int>(args.cd_type),
+                args.bias != nullptr,
+                args.gelu,
+                args.accumulate,
+                Alignment(args.w),
+                Alignment(args.x),
+                Alignment(args.y),
+                Alignment(args.bias)};
+  auto it = plans_.find(key);
+  if (it == plans_.end()) {
+    absl::StatusOr<std::unique_ptr<Plan>> plan = MakePlan(key, args.bias, args.gelu);
+    if (!plan.ok() && absl::IsNotFound(plan.status()) && args.gelu) {
+      plan = MakePlan(key, args.bias, /*gelu=*/false);  // the caller applies the gelu
+    }
+    if (!plan.ok() && absl::IsNotFound(plan.status())) {
+      plan = std::make_unique<Plan>();
+      (*plan)->supported = false;
+    }
+    if (!plan.ok()) return plan.status();
+    it = plans_.emplace(key, *std::move(plan)).first;
+  }
+  Plan& plan = *it->second;
+  if (!plan.supported) return Outcome::kUnsupported;
+  if (plan.has_bias) {
+    BLURR_RETURN_IF_ERROR(
+        LtStatus(SetDesc(plan.desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, args.bias), "cuBLASLt: BIAS_POINTER"));
+  }
+  const float alpha = 1.0f;
+  const float beta = args.accumulate ? 1.0f : 0.0f;
+  BLURR_RETURN_IF_ERROR(LtStatus(
+      cublasLtMatmul(handle_, plan.desc, &alpha, args.w, plan.w_layout, args.x, plan.x_layout, &beta, args.y,
+                     plan.y_layout, args.y, plan.y_layout, &plan.algo, workspace_, workspace_bytes_, stream),
+      absl::StrCat("cublasLtMatmul M=", args.m, " N=", args.n, " K=", args.k)));
+  return args.gelu && !plan.gelu_fused ? Outcome::kDoneApplyActivation : Outcome::kDone;
+}
+
+}  // namespace blurr::cuda_internal

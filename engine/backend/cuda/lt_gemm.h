@@ -1,0 +1,112 @@
+// LtGemm: every GEMM of the CUDA backend, through cuBLASLt, with its plans cached.
+//
+// Row-major y [M, N] = x [M, K] · w [N, K]ᵀ is the column-major product yᵀ [N, M] = w · xᵀ where
+// w, stored row-major [N, K], is the column-major K x N matrix A (used transposed, lda = K) and x
+// is the column-major K x M matrix B (ldb = K); D = C = yᵀ with ldd = N. This "TN" form is the
+// layout cuBLASLt's Hopper kernels prefer, and the bias vector (length N = rows of D) broadcasts
+// over the output features as the row-major contract wants.
+//
+// Numerics: CUBLAS_COMPUTE_32F with fp32 scale for both bf16 and f32 operands (never TF32), so f32
+// GEMMs match an fp32 sgemm to ~1e-6. A/B are the activation dtype (the backend converts an f32 x
+// first); C/D (and the bias) are y's dtype, bf16 or f32: bf16 x bf16 -> f32 is a native cuBLASLt
+// combination, used for v_t.
+//
+// Plans: one per (M, N, K, dtypes, bias?, gelu?, accumulate?, pointer alignments), holding the
+// matmul descriptor, the three layouts and the heuristic's algorithm, created on first use and
+// reused for the life of the backend (never re-created per call). The alignments are part of the
+// key because the heuristic only offers algorithms valid for the alignment it was told (cuBLASLt
+// assumes 256-byte pointers otherwise; row views of a tensor are less aligned). Per call only the
+// bias pointer is written into the cached descriptor. A fused GELU (CUBLASLT_EPILOGUE_GELU[_BIAS])
+// that the heuristic cannot serve falls back to a plain plan, and Run() reports that the caller must
+// apply the activation itself; a problem with no algorithm at all is cached as unsupported and
+// reported so, and the caller runs its own kernel (the heuristic is asked once per key either way).
+//
+// Not thread-safe: the backend serializes its ops.
+#pragma once
+
+#include <cublasLt.h>
+#include <cuda_runtime.h>
+
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <utility>
+
+#include "absl/container/flat_hash_map.h"
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+
+namespace blurr::cuda_internal {
+
+struct LtGemmArgs {
+  int64_t m = 0, n = 0, k = 0;               // all > 0
+  cudaDataType_t ab_type = CUDA_R_32F;       // x and w
+  cudaDataType_t cd_type = CUDA_R_32F;       // y and bias
+  const void* w = nullptr;                   // [N, K]
+  const void* x = nullptr;                   // [M, K]
+  void* y = nullptr;                         // [M, N]
+  const void* bias = nullptr;                // [N] in cd_type, or null
+  bool accumulate = false;                   // y += ... (beta = 1)
+  bool gelu = false;                         // ask for the fused gelu-tanh epilogue
+};
+
+class LtGemm {
+ public:
+  // The workspace (device memory of `workspace_bytes`) stays owned by the caller and must outlive
+  // this object and every graph that captured a Run().
+  static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes);
+  ~LtGemm();
+  LtGemm(const LtGemm&) = delete;
+  LtGemm& operator=(const LtGemm&) = delete;
+
+  enum class Outcome {
+    kDone,                 // enqueued, epilogue complete (the gelu fused when asked)
+    kDoneApplyActivation,  // enqueued without the asked-for gelu: the caller applies it
+    kUnsupported,          // nothing enqueued: cuBLASLt has no algorithm for this problem
+  };
+  // Enqueues the GEMM on `stream`.
+  absl::StatusOr<Outcome> Run(const LtGemmArgs& args, cudaStream_t stream);
+
+  size_t num_plans() const { return plans_.size(); }
+
+ private:
+  struct Key {
+    int64_t m, n, k;
+    int ab_type, cd_type;
+    bool has_bias, gelu, accumulate;
+    uint16_t align_w, align_x, align_y, align_bias;
+    friend bool operator==(const Key&, const Key&) = default;
+    template <typename H>
+    friend H AbslHashValue(H h, const Key& key) {
+      return H::combine(std::move(h), key.m, key.n, key.k, key.ab_type, key.cd_type, key.has_bias, key.gelu,
+                        key.accumulate, key.align_w, key.align_x, key.align_y, key.align_bias);
+    }
+  };
+  // A cached problem: the matmul descriptor, the three layouts and the chosen algorithm.
+  struct Plan {
+    cublasLtMatmulDesc_t desc = nullptr;
+    cublasLtMatrixLayout_t w_layout = nullptr;  // A: K x N, ld K
+    cublasLtMatrixLayout_t x_layout = nullptr;  // B: K x M, ld K
+    cublasLtMatrixLayout_t y_layout = nullptr;  // C = D: N x M, ld N
+    cublasLtMatmulAlgo_t algo = {};
+    bool has_bias = false;
+    bool gelu_fused = false;
+    bool supported = true;  // false: the heuristic found nothing (desc and layouts may be null)
+    Plan() = default;
+    Plan(const Plan&) = delete;
+    Plan& operator=(const Plan&) = delete;
+    ~Plan();
+  };
+
+  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes)
+      : handle_(handle), workspace_(workspace), workspace_bytes_(workspace_bytes) {}
+  // Builds a plan; NOT_FOUND when the heuristic offers no algorithm.
+  absl::StatusOr<std::unique_ptr<Plan>> MakePlan(const Key& key, const void* bias, bool gelu);
+
+  cublasLtHandle_t handle_;
+  void* workspace_;
+  size_t workspace_bytes_;
+  absl::flat_hash_map<Key, std::unique_ptr<Plan>> plans_;
+};
+
+}  // namespace blurr::cuda_internal

@@ -1,0 +1,328 @@
+// Attention of the CUDA backend, naive and fused, in F32 and BF16, against the CPU reference:
+// pi0's shapes (the prefix of 1 and 3 cameras over the MQA head dim 256, the 51 suffix queries over
+// P + 51 keys with the pi0 kv_len pattern, the joint pass of the baseline, SigLIP's 256 x 256 over
+// 16 heads of 72) and odd sizes (GQA, tiles cut mid-way, kv_len 0, fully masked rows, no keys at
+// all). Key padding comes from key_valid; keys no query may see hold NaN, which must not leak.
+// Outputs are poisoned and guarded (gpu_test_util.h).
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <string>
+#include <tuple>
+#include <vector>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "absl/status/status.h"
+#include "absl/strings/str_cat.h"
+#include "engine/backend/backend.h"
+#include "engine/backend/cpu/cpu_backend.h"
+#include "engine/backend/cuda/cuda_backend.h"
+#include "engine/core/dtype.h"
+#include "engine/core/random.h"
+#include "engine/core/tensor.h"
+#include "gpu_test_util.h"
+
+namespace blurr {
+namespace {
+
+using gpu_test::AsStored;
+using gpu_test::Download;
+using gpu_test::Guarded;
+using gpu_test::HostF32;
+using gpu_test::HostValues;
+using gpu_test::MakeGuarded;
+using gpu_test::RandomValues;
+using gpu_test::ReadChecked;
+using gpu_test::RelL2;
+using gpu_test::Upload;
+using gpu_test::UploadRaw;
+
+struct AttnCase {
+  std::string name;
+  int64_t tq = 0, tk = 0;
+  int nh = 1, nkv = 1, hd = 16;
+  std::vector<int32_t> kv_len;     // [tq]
+  std::vector<uint8_t> key_valid;  // [tk], or empty: undefined (every key valid)
+};
+
+void Append(std::vector<uint8_t>& v, int64_t n, uint8_t value) { v.insert(v.end(), static_cast<size_t>(n), value); }
+
+// The pi0 prefix key mask: camera blocks of 256 (valid or masked), then 48 text slots of which
+// `text_valid` are real tokens.
+std::vector<uint8_t> PrefixValid(std::initializer_list<bool> cameras, int text_valid) {
+  std::vector<uint8_t> v;
+  for (bool c : cameras) Append(v, 256, c ? 1 : 0);
+  Append(v, text_valid, 1);
+  Append(v, 48 - text_valid, 0);
+  return v;
+}
+
+AttnCase Prefix(const std::string& name, std::vector<uint8_t> valid) {
+  AttnCase c;
+  c.name = name;
+  c.tq = c.tk = static_cast<int64_t>(valid.size());
+  c.nh = 8;
+  c.nkv = 1;
+  c.hd = 256;
+  c.kv_len.assign(static_cast<size_t>(c.tq), static_cast<int32_t>(c.tk));
+  c.key_valid = std::move(valid);
+  return c;
+}
+
+// The 51 suffix queries (state, then 50 actions) over [prefix | suffix] keys.
+AttnCase Suffix(const std::string& name, std::vector<uint8_t> prefix_valid) {
+  const int64_t p = static_cast<int64_t>(prefix_valid.size());
+  AttnCase c;
+  c.name = name;
+  c.tq = 51;
+  c.tk = p + 51;
+  c.nh = 8;
+  c.nkv = 1;
+  c.hd = 256;
+  c.kv_len.assign(51, static_cast<int32_t>(p + 51));
+  c.kv_len[0] = static_cast<int32_t>(p + 1);
+  c.key_valid = std::move(prefix_valid);
+  Append(c.key_valid, 51, 1);
+  return c;
+}
+
+// The baseline's joint pass: prefix rows see the prefix, the state row prefix + itself, actions all.
+AttnCase Joint(const std::string& name, std::vector<uint8_t> prefix_valid) {
+  const int64_t p = static_cast<int64_t>(prefix_valid.size());
+  AttnCase c = Suffix(name, std::move(prefix_valid));
+  c.tq = p + 51;
+  std::vector<int32_t> len(static_cast<size_t>(p), static_cast<int32_t>(p));
+  len.insert(len.end(), c.kv_len.begin(), c.kv_len.end());
+  c.kv_len = std::move(len);
+  return c;
+}
+
+AttnCase SigLip() {
+  AttnCase c;
+  c.name = "siglip_256x256_hd72";
+  c.tq = c.tk = 256;
+  c.nh = c.nkv = 16;
+  c.hd = 72;
+  c.kv_len.assign(256, 256);
+  return c;
+}
+
+// Random kv_len and key_valid, a kv_len of 0, and a row whose visible range is all padding.
+AttnCase Odd(const std::string& name, Rng& rng, int64_t tq, int64_t tk, int nh, int nkv, int hd, bool with_valid) {
+  AttnCase c;
+  c.name = name;
+  c.tq = tq;
+  c.tk = tk;
+  c.nh = nh;
+  c.nkv = nkv;
+  c.hd = hd;
+  c.kv_len.resize(static_cast<size_t>(tq));
+  for (int32_t& l : c.kv_len) l = static_cast<int32_t>(rng.NextU64() % static_cast<uint64_t>(tk + 1));
+  if (tq > 3) c.kv_len[3] = 0;
+  if (with_valid) {
+    c.key_valid.resize(static_cast<size_t>(tk));
+    for (uint8_t& v : c.key_valid) v = rng.Uniform() < 0.7f ? 1 : 0;
+    if (tq > 5 && tk >= 4) {
+      c.kv_len[5] = 4;
+      for (int j = 0; j < 4; ++j) c.key_valid[j] = 0;
+    }
+  }
+  return c;
+}
+
+// Whether query i sees any key (its output must then be exactly zero otherwise).
+bool SeesAnyKey(const AttnCase& c, int64_t i) {
+  for (int64_t j = 0; j < std::min<int64_t>(c.kv_len[i], c.tk); ++j) {
+    if (c.key_valid.empty() || c.key_valid[j] != 0) return true;
+  }
+  return false;
+}
+
+using Param = std::tuple<DType, AttentionImpl>;
+
+std::string ParamName(const ::testing::TestParamInfo<Param>& info) {
+  return absl::StrCat(DTypeName(std::get<0>(info.param)),
+                      std::get<1>(info.param) == AttentionImpl::kNaive ? "_naive" : "_fused");
+}
+
+class CudaAttentionTest : public ::testing::TestWithParam<Param> {
+ protected:
+  void SetUp() override {
+    BLURR_SKIP_WITHOUT_CUDA();
+    auto cuda = CreateCudaBackend(0, dt());
+    ASSERT_TRUE(cuda.ok()) << cuda.status();
+    cuda_ = *std::move(cuda);
+    cpu_ = CreateCpuBackend().value();
+    const ::testing::UnitTest* unit = ::testing::UnitTest::GetInstance();
+    const std::string name = unit->current_test_info()->name();
+    rng_ = std::make_unique<Rng>(DeriveSeed(static_cast<uint64_t>(unit->random_seed()) + 5, name.data(), name.size()));
+  }
+
+  DType dt() const { return std::get<0>(GetParam()); }
+  AttentionImpl impl() const { return std::get<1>(GetParam()); }
+  double Tol() const { return dt() == DType::kF32 ? 1e-5 : 1e-2; }
+
+  // Runs `c` on both backends and compares; returns the device output.
+  std::vector<float> Check(const AttnCase& c) {
+    SCOPED_TRACE(c.name);
+    const int64_t qw = int64_t{c.nh} * c.hd, kvw = int64_t{c.nkv} * c.hd;
+    std::vector<float> q = AsStored(RandomValues(*rng_, c.tq * qw), dt());
+    std::vector<float> k = AsStored(RandomValues(*rng_, c.tk * kvw), dt());
+    std::vector<float> v = AsStored(RandomValues(*rng_, c.tk * kvw), dt());
+    // Keys no query may see hold NaN: they must never enter the arithmetic.
+    int32_t max_len = 0;
+    for (int32_t l : c.kv_len) max_len = std::max(max_len, l);
+    for (int64_t j = 0; j < c.tk; ++j) {
+      if (j < max_len && (c.key_valid.empty() || c.key_valid[j] != 0)) continue;
+      for (int64_t d = 0; d < kvw; ++d) k[j * kvw + d] = v[j * kvw + d] = NAN;
+    }
+    const float scale = 1.0f / std::sqrt(static_cast<float>(c.hd));
+
+    Tensor ref = HostF32({c.tq, qw}, std::vector<float>(c.tq * qw));
+    AttentionMask host_mask;
+    host_mask.kv_len = Tensor::Host(DType::kI32, {c.tq}).value();
+    std::memcpy(host_mask.kv_len.raw(), c.kv_len.data(), c.kv_len.size() * 4);
+    if (!c.key_valid.empty()) {
+      host_mask.key_valid = Tensor::Host(DType::kU8, {c.tk}).value();
+      std::memcpy(host_mask.key_valid.raw(), c.key_valid.data(), c.key_valid.size());
+    }
+    const absl::Status cpu_status = cpu_->Attention(HostF32({c.tq, qw}, q), HostF32({c.tk, kvw}, k),
+                                                    HostF32({c.tk, kvw}, v), host_mask, c.nh, c.nkv, c.hd, scale,
+                                                    AttentionImpl::kNaive, ref);
+    EXPECT_TRUE(cpu_status.ok()) << cpu_status;
+
+    AttentionMask mask;
+    mask.kv_len = UploadRaw(*cuda_, DType::kI32, {c.tq}, c.kv_len);
+    if (!c.key_valid.empty()) mask.key_valid = UploadRaw(*cuda_, DType::kU8, {c.tk}, c.key_valid);
+    Guarded out = MakeGuarded(*cuda_, dt(), {c.tq, qw});
+    const absl::Status st =
+        cuda_->Attention(Upload(*cuda_, dt(), {c.tq, qw}, q), Upload(*cuda_, dt(), {c.tk, kvw}, k),
+                         Upload(*cuda_, dt(), {c.tk, kvw}, v), mask, c.nh, c.nkv, c.hd, scale, impl(), out.view);
+    EXPECT_TRUE(st.ok()) << st;
+    if (!st.ok()) return {};
+    const std::vector<float> got = ReadChecked(*cuda_, out, c.name);
+    EXPECT_LE(RelL2(got, HostValues(ref)), Tol());
+    for (int64_t i = 0; i < c.tq; ++i) {
+      if (SeesAnyKey(c, i)) continue;
+      size_t nonzero = 0;
+      for (int64_t d = 0; d < qw; ++d) nonzero += got[i * qw + d] != 0.0f;
+      EXPECT_EQ(nonzero, 0u) << "query " << i << " sees no key: its output must be zeros";
+    }
+    return got;
+  }
+
+  std::unique_ptr<Backend> cuda_;
+  std::unique_ptr<Backend> cpu_;
+  std::unique_ptr<Rng> rng_;
+};
+
+INSTANTIATE_TEST_SUITE_P(Impls, CudaAttentionTest,
+                         ::testing::Combine(::testing::Values(DType::kF32, DType::kBF16),
+                                            ::testing::Values(AttentionImpl::kNaive, AttentionImpl::kFused)),
+                         ParamName);
+
+TEST_P(CudaAttentionTest, Pi0PrefixShapes) {
+  Check(Prefix("prefix_304_one_camera", PrefixValid({true}, 30)));
+  Check(Prefix("prefix_816_middle_camera_masked", PrefixValid({true, false, true}, 20)));
+}
+
+TEST_P(CudaAttentionTest, Pi0SuffixShapes) {
+  Check(Suffix("suffix_51_over_355", PrefixValid({true}, 30)));
+  Check(Suffix("suffix_51_over_867", PrefixValid({true, false, true}, 20)));
+  AttnCase actions_only = Suffix("suffix_50_actions_over_867", PrefixValid({true, true, true}, 48));
+  actions_only.tq = 50;  // the state row's K/V cached: only the actions query
+  actions_only.kv_len.erase(actions_only.kv_len.begin());
+  Check(actions_only);
+}
+
+TEST_P(CudaAttentionTest, Pi0JointPass) { Check(Joint("joint_867", PrefixValid({true, true, false}, 9))); }
+
+TEST_P(CudaAttentionTest, SigLipShape) { Check(SigLip()); }
+
+TEST_P(CudaAttentionTest, OddSizesAndMasks) {
+  Check(Odd("gqa_37x53_hd16", *rng_, 37, 53, 4, 2, 16, true));
+  Check(Odd("mha_70x95_hd64", *rng_, 70, 95, 3, 3, 64, true));
+  Check(Odd("mqa_130x200_hd128", *rng_, 130, 200, 4, 1, 128, false));
+  Check(Odd("mqa_3x5_hd256", *rng_, 3, 5, 8, 1, 256, true));
+  Check(Odd("gqa_129x33_hd72", *rng_, 129, 33, 6, 3, 72, true));
+  Check(Odd("one_query_one_key", *rng_, 1, 1, 1, 1, 16, false));
+  AttnCase all_masked = Odd("every_row_masked", *rng_, 9, 40, 2, 1, 16, true);
+  for (uint8_t& v : all_masked.key_valid) v = 0;
+  Check(all_masked);
+  AttnCase no_keys;
+  no_keys.name = "no_keys";
+  no_keys.tq = 4;
+  no_keys.tk = 0;
+  no_keys.nh = 2;
+  no_keys.nkv = 1;
+  no_keys.hd = 16;
+  no_keys.kv_len.assign(4, 0);
+  Check(no_keys);
+}
+
+// Long key ranges (fused: several key splits), kv_len varying inside a query tile.
+TEST_P(CudaAttentionTest, LongKeysWithRaggedLengths) {
+  AttnCase c = Odd("ragged_200x2000_hd64", *rng_, 200, 2000, 2, 1, 64, true);
+  for (size_t i = 0; i < c.kv_len.size(); ++i) c.kv_len[i] = static_cast<int32_t>(1000 + (i * 37) % 1001);
+  c.kv_len[7] = 0;
+  Check(c);
+}
+
+TEST_P(CudaAttentionTest, HeadDimsTheFusedKernelLacks) {
+  AttnCase c = Odd("hd40", *rng_, 20, 30, 2, 1, 40, true);
+  if (impl() == AttentionImpl::kNaive) {
+    Check(c);
+    return;
+  }
+  const Tensor q = cuda_->Allocate(dt(), {20, 80}).value(), k = cuda_->Allocate(dt(), {30, 40}).value();
+  Tensor out = cuda_->Allocate(dt(), {20, 80}).value();
+  const AttentionMask mask{UploadRaw(*cuda_, DType::kI32, {20}, c.kv_len), Tensor()};
+  const absl::Status st = cuda_->Attention(q, k, k, mask, 2, 1, 40, 0.1f, AttentionImpl::kFused, out);
+  EXPECT_EQ(st.code(), absl::StatusCode::kInvalidArgument) << st;
+  EXPECT_THAT(std::string(st.message()), ::testing::HasSubstr("Attention"));
+}
+
+TEST_P(CudaAttentionTest, MaskArgumentsAreChecked) {
+  const Tensor q = cuda_->Allocate(dt(), {4, 32}).value(), k = cuda_->Allocate(dt(), {6, 16}).value();
+  Tensor out = cuda_->Allocate(dt(), {4, 32}).value();
+  const Tensor len4 = UploadRaw(*cuda_, DType::kI32, {4}, std::vector<int32_t>(4, 6));
+  const Tensor len5 = UploadRaw(*cuda_, DType::kI32, {5}, std::vector<int32_t>(5, 6));
+  const Tensor valid5 = UploadRaw(*cuda_, DType::kU8, {5}, std::vector<uint8_t>(5, 1));
+  for (const AttentionMask& bad : {AttentionMask{Tensor(), Tensor()}, AttentionMask{len5, Tensor()},
+                                   AttentionMask{len4, valid5}}) {
+    const absl::Status st = cuda_->Attention(q, k, k, bad, 2, 1, 16, 0.25f, impl(), out);
+    EXPECT_EQ(st.code(), absl::StatusCode::kInvalidArgument) << st;
+  }
+  EXPECT_EQ(cuda_->Attention(q, k, k, AttentionMask{len4, Tensor()}, 2, 2, 16, 0.25f, impl(), out).code(),
+            absl::StatusCode::kInvalidArgument);  // k is [Tk, NKV·HD = 32] for 2 KV heads
+  EXPECT_EQ(cuda_->Attention(q, k, k, AttentionMask{len4, Tensor()}, 3, 1, 16, 0.25f, impl(), out).code(),
+            absl::StatusCode::kInvalidArgument);
+}
+
+// A captured attention replays to the same bits as the direct call (the fused split-KV partials
+// and the naive scores live in the backend's scratch, which the graph keeps).
+TEST_P(CudaAttentionTest, GraphReplayIsBitwiseTheDirectCall) {
+  const AttnCase c = Suffix("suffix_51_over_355", PrefixValid({true}, 30));
+  const int64_t qw = int64_t{c.nh} * c.hd, kvw = int64_t{c.nkv} * c.hd;
+  const Tensor q = Upload(*cuda_, dt(), {c.tq, qw}, AsStored(RandomValues(*rng_, c.tq * qw), dt()));
+  const Tensor k = Upload(*cuda_, dt(), {c.tk, kvw}, AsStored(RandomValues(*rng_, c.tk * kvw), dt()));
+  const Tensor v = Upload(*cuda_, dt(), {c.tk, kvw}, AsStored(RandomValues(*rng_, c.tk * kvw), dt()));
+  const AttentionMask mask{UploadRaw(*cuda_, DType::kI32, {c.tq}, c.kv_len),
+                           UploadRaw(*cuda_, DType::kU8, {c.tk}, c.key_valid)};
+  Tensor out = cuda_->Allocate(dt(), {c.tq, qw}).value();
+  ASSERT_TRUE(cuda_->Attention(q, k, v, mask, c.nh, c.nkv, c.hd, 0.0625f, impl(), out).ok());
+  const std::vector<float> direct = Download(*cuda_, out);
+  ASSERT_TRUE(cuda_->BeginCapture().ok());
+  ASSERT_TRUE(cuda_->Attention(q, k, v, mask, c.nh, c.nkv, c.hd, 0.0625f, impl(), out).ok());
+  auto graph = cuda_->EndCapture();
+  ASSERT_TRUE(graph.ok()) << graph.status();
+  ASSERT_TRUE(cuda_->CopyFromHost(HostF32(out.shape(), std::vector<float>(out.numel(), NAN)), out).ok());
+  for (int i = 0; i < 3; ++i) ASSERT_TRUE(cuda_->Replay(**graph).ok());
+  EXPECT_EQ(Download(*cuda_, out), direct);
+}
+
+}  // namespace
+}  // namespace blurr

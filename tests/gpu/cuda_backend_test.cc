@@ -1,0 +1,794 @@
+// Tests of the CUDA backend's ops against the CPU reference backend, in F32 (relative L2 <= 1e-5)
+// and BF16 (<= 1e-2 against the CPU run on the bf16-rounded inputs), on fresh random inputs at
+// awkward sizes. Outputs are poisoned (NaN bytes) and guarded on both sides (gpu_test_util.h), so
+// an element left unwritten or a byte written outside an output fails. Also: copies and dtype
+// conversion, memory accounting, graph capture and replay, the capture restrictions, argument
+// errors, and sticky CUDA errors. Attention has its own file (cuda_attention_test.cc).
+//
+// Every test skips when no CUDA device is present.
+#include "engine/backend/cuda/cuda_backend.h"
+
+#include <cuda_runtime.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <memory>
+#include <string>
+#include <tuple>
+#include <vector>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "absl/status/status.h"
+#include "absl/strings/str_cat.h"
+#include "engine/backend/backend.h"
+#include "engine/backend/cpu/cpu_backend.h"
+#include "engine/core/dtype.h"
+#include "engine/core/random.h"
+#include "engine/core/status.h"
+#include "engine/core/tensor.h"
+#include "gpu_test_util.h"
+
+namespace blurr {
+namespace {
+
+using ::testing::HasSubstr;
+using gpu_test::AsStored;
+using gpu_test::Download;
+using gpu_test::Guarded;
+using gpu_test::HostF32;
+using gpu_test::HostValues;
+using gpu_test::MakeGuarded;
+using gpu_test::MakeGuardedWith;
+using gpu_test::RandomValues;
+using gpu_test::ReadChecked;
+using gpu_test::RelL2;
+using gpu_test::Upload;
+using gpu_test::UploadRaw;
+
+uint64_t TestSeed() {
+  const ::testing::UnitTest* unit = ::testing::UnitTest::GetInstance();
+  const std::string name = absl::StrCat(unit->current_test_info()->test_suite_name(), ".",
+                                        unit->current_test_info()->name());
+  return DeriveSeed(static_cast<uint64_t>(unit->random_seed()) + 17, name.data(), name.size());
+}
+
+class CudaOpTest : public ::testing::TestWithParam<DType> {
+ protected:
+  void SetUp() override {
+    BLURR_SKIP_WITHOUT_CUDA();
+    auto cuda = CreateCudaBackend(0, GetParam());
+    ASSERT_TRUE(cuda.ok()) << cuda.status();
+    cuda_ = *std::move(cuda);
+    cpu_ = CreateCpuBackend().value();
+    rng_ = std::make_unique<Rng>(TestSeed());
+  }
+
+  DType dt() const { return GetParam(); }
+  double Tol() const { return dt() == DType::kF32 ? 1e-5 : 1e-2; }
+
+  // Random values exactly representable in the activation dtype.
+  std::vector<float> Rand(size_t n, float stddev = 1.0f, float mean = 0.0f) {
+    return AsStored(RandomValues(*rng_, n, stddev, mean), dt());
+  }
+  // Random f32 values (inputs that stay f32 whatever the activation dtype).
+  std::vector<float> RandF32(size_t n, float stddev = 1.0f, float mean = 0.0f) {
+    return RandomValues(*rng_, n, stddev, mean);
+  }
+  Tensor Dev(const Shape& shape, const std::vector<float>& values) { return Upload(*cuda_, dt(), shape, values); }
+  Tensor DevF32(const Shape& shape, const std::vector<float>& values) {
+    return Upload(*cuda_, DType::kF32, shape, values);
+  }
+  Guarded Out(const Shape& shape) { return MakeGuarded(*cuda_, dt(), shape); }
+
+  std::unique_ptr<Backend> cuda_;
+  std::unique_ptr<Backend> cpu_;
+  std::unique_ptr<Rng> rng_;
+};
+
+std::string ParamName(const ::testing::TestParamInfo<DType>& info) { return std::string(DTypeName(info.param)); }
+
+INSTANTIATE_TEST_SUITE_P(Dtypes, CudaOpTest, ::testing::Values(DType::kF32, DType::kBF16), ParamName);
+
+const char* EpilogueName(GemmEpilogue e) {
+  switch (e) {
+    case GemmEpilogue::kNone: return "none";
+    case GemmEpilogue::kGeluTanh: return "gelu";
+    case GemmEpilogue::kSilu: return "silu";
+  }
+  return "?";
+}
+
+// ---- backend basics ----------------------------------------------------------------------------
+
+TEST_P(CudaOpTest, NameDeviceAndDtype) {
+  EXPECT_THAT(cuda_->Name(), ::testing::StartsWith("cuda:0 ("));
+  EXPECT_THAT(cuda_->Name(), ::testing::EndsWith(")"));
+  EXPECT_EQ(cuda_->device(), Device::Cuda(0));
+  EXPECT_EQ(cuda_->activation_dtype(), dt());
+  EXPECT_TRUE(cuda_->SupportsGraphs());
+  const auto info = GetCudaBackendInfo(*cuda_);
+  ASSERT_TRUE(info.ok()) << info.status();
+  EXPECT_GT(info->multiprocessors, 0);
+  EXPECT_GE(info->workspace_bytes, size_t{32} << 20);
+  EXPECT_FALSE(GetCudaBackendInfo(*cpu_).ok());
+}
+
+TEST(CudaBackendCreateTest, RejectsBadDtypesAndIndices) {
+  BLURR_SKIP_WITHOUT_CUDA();
+  for (DType bad : {DType::kF16, DType::kI32, DType::kU8}) {
+    auto b = CreateCudaBackend(0, bad);
+    ASSERT_FALSE(b.ok());
+    EXPECT_EQ(b.status().code(), absl::StatusCode::kInvalidArgument) << b.status();
+  }
+  for (int bad : {-1, 4096}) {
+    auto b = CreateCudaBackend(bad, DType::kF32);
+    ASSERT_FALSE(b.ok());
+    EXPECT_EQ(b.status().code(), absl::StatusCode::kInvalidArgument) << b.status();
+  }
+  // The factory's call stays valid (bf16 by default).
+  auto b = CreateCudaBackend(0);
+  ASSERT_TRUE(b.ok()) << b.status();
+  EXPECT_EQ((*b)->activation_dtype(), DType::kBF16);
+}
+
+TEST_P(CudaOpTest, MemoryStatsCountExactBytesAndAllocationsAreZeroed) {
+  const BackendMemoryStats before = cuda_->MemoryStats();
+  Tensor a = cuda_->Allocate(DType::kF32, {1000}).value();
+  Tensor b = cuda_->Allocate(DType::kBF16, {3, 5}).value();
+  BackendMemoryStats now = cuda_->MemoryStats();
+  EXPECT_EQ(now.current_bytes, before.current_bytes + 4000 + 30);
+  EXPECT_GE(now.peak_bytes, now.current_bytes);
+  const size_t peak = now.peak_bytes;
+  for (float v : Download(*cuda_, a)) ASSERT_EQ(v, 0.0f);
+  for (float v : Download(*cuda_, b)) ASSERT_EQ(v, 0.0f);
+  a = Tensor();
+  now = cuda_->MemoryStats();
+  EXPECT_EQ(now.current_bytes, before.current_bytes + 30);
+  EXPECT_EQ(now.peak_bytes, peak);
+  Tensor empty = cuda_->Allocate(DType::kF32, {0, 7}).value();
+  EXPECT_EQ(cuda_->MemoryStats().current_bytes, before.current_bytes + 30);
+  b = Tensor();
+  EXPECT_EQ(cuda_->MemoryStats().current_bytes, before.current_bytes);
+  // Many small allocations in a row (the pool keeps freed blocks).
+  for (int i = 0; i < 1000; ++i) {
+    auto t = cuda_->Allocate(DType::kU8, {224, 224, 3});
+    ASSERT_TRUE(t.ok()) << t.status();
+  }
+  EXPECT_EQ(cuda_->MemoryStats().current_bytes, before.current_bytes);
+  ASSERT_TRUE(cuda_->Synchronize().ok());
+}
+
+TEST_P(CudaOpTest, StorageMayOutliveTheBackend) {
+  {
+    const Tensor t = Dev({4, 4}, Rand(16));
+    ASSERT_TRUE(cuda_->Synchronize().ok());
+    cuda_.reset();
+  }  // t frees its block through the device context its storage keeps alive
+  SUCCEED();
+}
+
+TEST_P(CudaOpTest, CopiesConvertBetweenDtypes) {
+  const std::vector<float> values = RandF32(37 * 3, 3.0f);
+  for (DType host_dtype : {DType::kF32, DType::kBF16, DType::kF16}) {
+    Tensor host = Tensor::Host(host_dtype, {37, 3}).value();
+    ConvertFromFloat(values.data(), host_dtype, host.raw(), values.size());
+    std::vector<float> host_as_f32(values.size());
+    ConvertToFloat(host_dtype, host.raw(), host_as_f32.data(), values.size());
+    for (DType dev_dtype : {DType::kF32, DType::kBF16}) {
+      SCOPED_TRACE(absl::StrCat(DTypeName(host_dtype), " -> ", DTypeName(dev_dtype)));
+      Tensor dev = cuda_->Allocate(dev_dtype, {37, 3}).value();
+      ASSERT_TRUE(cuda_->CopyFromHost(host, dev).ok());
+      // What the device should hold: the host values rounded once to the device dtype.
+      const std::vector<float> expected = dev_dtype == DType::kBF16 ? gpu_test::RoundBf16(host_as_f32) : host_as_f32;
+      EXPECT_EQ(Download(*cuda_, dev), expected);
+      // Back into a host tensor of another dtype.
+      Tensor back = Tensor::Host(DType::kBF16, {37, 3}).value();
+      ASSERT_TRUE(cuda_->CopyToHost(dev, back).ok());
+      std::vector<float> back_f32(values.size());
+      ConvertToFloat(DType::kBF16, back.raw(), back_f32.data(), values.size());
+      EXPECT_EQ(back_f32, gpu_test::RoundBf16(expected));
+      // Device to device.
+      Tensor copy = cuda_->Allocate(dev_dtype, {37, 3}).value();
+      ASSERT_TRUE(cuda_->Copy(dev, copy).ok());
+      EXPECT_EQ(Download(*cuda_, copy), expected);
+    }
+  }
+}
+
+TEST_P(CudaOpTest, IntegerCopiesAndRawBytes) {
+  std::vector<int32_t> ids(101);
+  for (size_t i = 0; i < ids.size(); ++i) ids[i] = static_cast<int32_t>(rng_->NextU64() % 100000) - 50000;
+  Tensor host = Tensor::Host(DType::kI32, {101}).value();
+  std::memcpy(host.raw(), ids.data(), ids.size() * 4);
+  Tensor dev = cuda_->Allocate(DType::kI32, {101}).value();
+  ASSERT_TRUE(cuda_->CopyFromHost(host, dev).ok());
+  Tensor back = Tensor::Host(DType::kI32, {101}).value();
+  ASSERT_TRUE(cuda_->CopyToHost(dev, back).ok());
+  EXPECT_EQ(std::memcmp(back.raw(), ids.data(), ids.size() * 4), 0);
+  Tensor raw = UploadRaw(*cuda_, DType::kI32, {101}, ids);
+  Tensor back2 = Tensor::Host(DType::kI32, {101}).value();
+  ASSERT_TRUE(cuda_->CopyToHost(raw, back2).ok());
+  EXPECT_EQ(std::memcmp(back2.raw(), ids.data(), ids.size() * 4), 0);
+  // Integers do not convert.
+  Tensor f = cuda_->Allocate(DType::kF32, {101}).value();
+  EXPECT_EQ(cuda_->CopyFromHost(host, f).code(), absl::StatusCode::kInvalidArgument);
+}
+
+TEST_P(CudaOpTest, PinnedHostSourcesAreConsumedBeforeReturn) {
+  constexpr size_t kN = 1 << 20;
+  float* pinned = nullptr;
+  ASSERT_EQ(cudaMallocHost(&pinned, kN * sizeof(float)), cudaSuccess);
+  const std::vector<float> values = RandF32(kN);
+  std::memcpy(pinned, values.data(), kN * sizeof(float));
+  Tensor dev = cuda_->Allocate(DType::kF32, {static_cast<int64_t>(kN)}).value();
+  ASSERT_TRUE(cuda_->CopyBytesFromHost(pinned, dev).ok());
+  std::fill(pinned, pinned + kN, -7.0f);  // the caller may reuse its buffer on return
+  EXPECT_EQ(Download(*cuda_, dev), values);
+  ASSERT_EQ(cudaFreeHost(pinned), cudaSuccess);
+}
+
+TEST_P(CudaOpTest, CopyErrors) {
+  Tensor dev = Dev({4, 3}, Rand(12));
+  Tensor host = HostF32({4, 3}, RandF32(12));
+  EXPECT_EQ(cuda_->CopyFromHost(host, cuda_->Allocate(dt(), {3, 4}).value()).code(),
+            absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(cuda_->CopyFromHost(dev, dev).code(), absl::StatusCode::kInvalidArgument);  // not a host tensor
+  EXPECT_EQ(cuda_->CopyToHost(host, host).code(), absl::StatusCode::kInvalidArgument);  // not a device tensor
+  EXPECT_EQ(cuda_->CopyBytesFromHost(nullptr, dev).code(), absl::StatusCode::kInvalidArgument);
+  const DType other = dt() == DType::kF32 ? DType::kBF16 : DType::kF32;
+  EXPECT_EQ(cuda_->Copy(dev, cuda_->Allocate(other, {4, 3}).value()).code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(cuda_->Copy(dev, cuda_->Allocate(dt(), {12}).value()).code(), absl::StatusCode::kInvalidArgument);
+}
+
+// ---- GEMM ------------------------------------------------------------------------------------
+
+struct GemmShape {
+  int64_t m, n, k;
+};
+
+TEST_P(CudaOpTest, GemmMatchesTheReferenceForEveryEpilogueAndOutputMode) {
+  const GemmShape shapes[] = {{1, 1, 1},      {3, 5, 7},       {17, 33, 65},   {50, 32, 1024},
+                              {64, 96, 48},   {129, 257, 100}, {51, 1024, 2048}, {257, 1152, 1152}};
+  for (const GemmShape& s : shapes) {
+    const std::vector<float> x = Rand(s.m * s.k);
+    const std::vector<float> w = Rand(s.n * s.k, 1.0f / std::sqrt(static_cast<float>(s.k)));
+    const std::vector<float> b = Rand(s.n, 0.5f);
+    const std::vector<float> y0 = Rand(s.m * s.n);
+    const Tensor dx = Dev({s.m, s.k}, x), dw = Dev({s.n, s.k}, w), db = Dev({s.n}, b);
+    for (GemmOutput output : {GemmOutput::kOverwrite, GemmOutput::kAccumulate}) {
+      for (GemmEpilogue epilogue : {GemmEpilogue::kNone, GemmEpilogue::kGeluTanh, GemmEpilogue::kSilu}) {
+        if (output == GemmOutput::kAccumulate && epilogue != GemmEpilogue::kNone) continue;
+        for (bool with_bias : {false, true}) {
+          const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, " ", EpilogueName(epilogue),
+                                                with_bias ? " +bias" : "",
+                                                output == GemmOutput::kAccumulate ? " accumulate" : "");
+          const bool acc = output == GemmOutput::kAccumulate;
+          Tensor ref = HostF32({s.m, s.n}, acc ? y0 : std::vector<float>(s.m * s.n, 0.0f));
+          ASSERT_TRUE(cpu_->Gemm(HostF32({s.m, s.k}, x), HostF32({s.n, s.k}, w),
+                                 with_bias ? HostF32({s.n}, b) : Tensor(), epilogue, output, ref)
+                          .ok());
+          Guarded y = acc ? MakeGuardedWith(*cuda_, dt(), {s.m, s.n}, y0) : Out({s.m, s.n});
+          const absl::Status st = cuda_->Gemm(dx, dw, with_bias ? db : Tensor(), epilogue, output, y.view);
+          ASSERT_TRUE(st.ok()) << what << ": " << st;
+          EXPECT_LE(RelL2(ReadChecked(*cuda_, y, what), HostValues(ref)), Tol()) << what;
+        }
+      }
+    }
+  }
+}
+
+TEST_P(CudaOpTest, GemmWithEmptyInnerDimension) {
+  const std::vector<float> b = Rand(5);
+  for (GemmEpilogue epilogue : {GemmEpilogue::kNone, GemmEpilogue::kGeluTanh}) {
+    Tensor ref = HostF32({4, 5}, std::vector<float>(20, 0.0f));
+    ASSERT_TRUE(cpu_->Gemm(HostF32({4, 0}, {}), HostF32({5, 0}, {}), HostF32({5}, b), epilogue,
+                           GemmOutput::kOverwrite, ref)
+                    .ok());
+    Guarded y = Out({4, 5});
+    ASSERT_TRUE(cuda_->Gemm(cuda_->Allocate(dt(), {4, 0}).value(), cuda_->Allocate(dt(), {5, 0}).value(),
+                            Dev({5}, b), epilogue, GemmOutput::kOverwrite, y.view)
+                    .ok());
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, y, "K=0"), HostValues(ref)), Tol());
+  }
+}
+
+// x and y of a GEMM may be f32 whatever the activation dtype (state / x_t in, v_t out), and so may
+// a bias; the result must match the reference either way.
+TEST_P(CudaOpTest, GemmMixedDtypes) {
+  const int64_t m = 50, n = 64, k = 32;
+  for (bool x_f32 : {false, true}) {
+    for (bool y_f32 : {false, true}) {
+      for (bool bias_f32 : {false, true}) {
+        const std::string what = absl::StrCat("x ", x_f32 ? "f32" : "act", ", y ", y_f32 ? "f32" : "act", ", bias ",
+                                              bias_f32 ? "f32" : "act");
+        const std::vector<float> x = x_f32 ? RandF32(m * k) : Rand(m * k);
+        const std::vector<float> w = Rand(n * k, 0.2f);
+        const std::vector<float> b = bias_f32 ? RandF32(n) : Rand(n);
+        Tensor ref = HostF32({m, n}, std::vector<float>(m * n, 0.0f));
+        ASSERT_TRUE(cpu_->Gemm(HostF32({m, k}, x), HostF32({n, k}, w), HostF32({n}, b), GemmEpilogue::kSilu,
+                               GemmOutput::kOverwrite, ref)
+                        .ok());
+        Guarded y = MakeGuarded(*cuda_, y_f32 ? DType::kF32 : dt(), {m, n});
+        const absl::Status st =
+            cuda_->Gemm(x_f32 ? DevF32({m, k}, x) : Dev({m, k}, x), Dev({n, k}, w),
+                        bias_f32 ? DevF32({n}, b) : Dev({n}, b), GemmEpilogue::kSilu, GemmOutput::kOverwrite, y.view);
+        ASSERT_TRUE(st.ok()) << what << ": " << st;
+        EXPECT_LE(RelL2(ReadChecked(*cuda_, y, what), HostValues(ref)), Tol()) << what;
+      }
+    }
+  }
+}
+
+// Row views of bigger tensors are less aligned than fresh allocations (cuBLASLt assumes 256-byte
+// pointers unless told): a GEMM on them must still be right, and must leave the rows around alone.
+TEST_P(CudaOpTest, GemmOnUnalignedRowViews) {
+  const int64_t m = 9, n = 7, k = 5;
+  const std::vector<float> x_all = Rand((m + 1) * k);
+  const std::vector<float> w = Rand(n * k);
+  const std::vector<float> b = Rand(n);
+  const Tensor x = Dev({m + 1, k}, x_all).Slice(1, m + 1);
+  Guarded y = Out({m + 1, n});
+  const Tensor y_rows = y.view.Slice(1, m + 1);
+  ASSERT_TRUE(cuda_->Gemm(x, Dev({n, k}, w), Dev({n}, b), GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite, y_rows).ok());
+  const std::vector<float> x_rows(x_all.begin() + k, x_all.end());
+  Tensor ref = HostF32({m, n}, std::vector<float>(m * n, 0.0f));
+  ASSERT_TRUE(cpu_->Gemm(HostF32({m, k}, x_rows), HostF32({n, k}, w), HostF32({n}, b), GemmEpilogue::kGeluTanh,
+                         GemmOutput::kOverwrite, ref)
+                  .ok());
+  const std::vector<float> all = Download(*cuda_, y.view);
+  for (int64_t j = 0; j < n; ++j) EXPECT_TRUE(std::isnan(all[j])) << "row 0 (outside the view) was written";
+  const std::vector<float> got(all.begin() + n, all.end());
+  EXPECT_LE(RelL2(got, HostValues(ref)), Tol());
+  EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, y), 0u);
+}
+
+TEST_P(CudaOpTest, GemmPlansAreCachedNotRecreated) {
+  const Tensor x = Dev({33, 64}, Rand(33 * 64)), w = Dev({48, 64}, Rand(48 * 64, 0.1f)), b = Dev({48}, Rand(48));
+  Tensor y = cuda_->Allocate(dt(), {33, 48}).value();
+  ASSERT_TRUE(cuda_->Gemm(x, w, b, GemmEpilogue::kNone, GemmOutput::kOverwrite, y).ok());
+  const size_t plans = GetCudaBackendInfo(*cuda_)->gemm_plans;
+  EXPECT_GE(plans, 1u);
+  for (int i = 0; i < 20; ++i) ASSERT_TRUE(cuda_->Gemm(x, w, b, GemmEpilogue::kNone, GemmOutput::kOverwrite, y).ok());
+  EXPECT_EQ(GetCudaBackendInfo(*cuda_)->gemm_plans, plans);
+  ASSERT_TRUE(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, y).ok());
+  EXPECT_EQ(GetCudaBackendInfo(*cuda_)->gemm_plans, plans + 1);
+  ASSERT_TRUE(cuda_->Synchronize().ok());
+}
+
+// ---- norms, elementwise ------------------------------------------------------------------------
+
+TEST_P(CudaOpTest, RmsNormAndLayerNorm) {
+  const GemmShape shapes[] = {{1, 1, 0}, {5, 7, 0}, {77, 1000, 0}, {51, 1024, 0}, {13, 2048, 0}, {3, 4304, 0}};
+  for (const GemmShape& s : shapes) {
+    const int64_t m = s.m, c = s.n;
+    const std::string what = absl::StrCat("[", m, ", ", c, "]");
+    const std::vector<float> x = Rand(m * c, 2.0f, 0.3f);
+    {
+      const std::vector<float> w = Rand(c, 0.1f);
+      Tensor ref = HostF32({m, c}, std::vector<float>(m * c));
+      ASSERT_TRUE(cpu_->RmsNorm(HostF32({m, c}, x), HostF32({c}, w), 1e-6f, ref).ok());
+      Guarded out = Out({m, c});
+      ASSERT_TRUE(cuda_->RmsNorm(Dev({m, c}, x), Dev({c}, w), 1e-6f, out.view).ok());
+      EXPECT_LE(RelL2(ReadChecked(*cuda_, out, "RmsNorm " + what), HostValues(ref)), Tol()) << "RmsNorm " << what;
+    }
+    {
+      const std::vector<float> w = Rand(c, 0.05f, 1.0f);
+      const std::vector<float> b = Rand(c, 0.02f);
+      Tensor ref = HostF32({m, c}, std::vector<float>(m * c));
+      ASSERT_TRUE(cpu_->LayerNorm(HostF32({m, c}, x), HostF32({c}, w), HostF32({c}, b), 1e-6f, ref).ok());
+      Guarded out = Out({m, c});
+      ASSERT_TRUE(cuda_->LayerNorm(Dev({m, c}, x), Dev({c}, w), Dev({c}, b), 1e-6f, out.view).ok());
+      EXPECT_LE(RelL2(ReadChecked(*cuda_, out, "LayerNorm " + what), HostValues(ref)), Tol()) << "LayerNorm " << what;
+    }
+  }
+  // In place (out aliases x).
+  const std::vector<float> x = Rand(9 * 300);
+  const std::vector<float> w = Rand(300, 0.1f);
+  Tensor ref = HostF32({9, 300}, std::vector<float>(9 * 300));
+  ASSERT_TRUE(cpu_->RmsNorm(HostF32({9, 300}, x), HostF32({300}, w), 1e-6f, ref).ok());
+  Guarded inout = MakeGuardedWith(*cuda_, dt(), {9, 300}, x);
+  ASSERT_TRUE(cuda_->RmsNorm(inout.view, Dev({300}, w), 1e-6f, inout.view).ok());
+  EXPECT_LE(RelL2(ReadChecked(*cuda_, inout, "RmsNorm in place"), HostValues(ref)), Tol());
+}
+
+TEST_P(CudaOpTest, AddSameShapeAndRowBroadcast) {
+  const std::vector<float> a = Rand(13 * 29), b = Rand(13 * 29), row = Rand(29);
+  {
+    Tensor ref = HostF32({13, 29}, std::vector<float>(13 * 29));
+    ASSERT_TRUE(cpu_->Add(HostF32({13, 29}, a), HostF32({13, 29}, b), ref).ok());
+    Guarded out = Out({13, 29});
+    ASSERT_TRUE(cuda_->Add(Dev({13, 29}, a), Dev({13, 29}, b), out.view).ok());
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, out, "Add"), HostValues(ref)), Tol());
+  }
+  {
+    Tensor ref = HostF32({13, 29}, std::vector<float>(13 * 29));
+    ASSERT_TRUE(cpu_->Add(HostF32({13, 29}, a), HostF32({29}, row), ref).ok());
+    Guarded inout = MakeGuardedWith(*cuda_, dt(), {13, 29}, a);  // out aliases a
+    ASSERT_TRUE(cuda_->Add(inout.view, Dev({29}, row), inout.view).ok());
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, inout, "Add broadcast"), HostValues(ref)), Tol());
+  }
+  {
+    const std::vector<float> a3 = Rand(2 * 3 * 5), b3 = Rand(2 * 3 * 5);
+    Tensor ref = HostF32({2, 3, 5}, std::vector<float>(30));
+    ASSERT_TRUE(cpu_->Add(HostF32({2, 3, 5}, a3), HostF32({2, 3, 5}, b3), ref).ok());
+    Guarded out = Out({2, 3, 5});
+    ASSERT_TRUE(cuda_->Add(Dev({2, 3, 5}, a3), Dev({2, 3, 5}, b3), out.view).ok());
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, out, "Add rank 3"), HostValues(ref)), Tol());
+  }
+}
+
+TEST_P(CudaOpTest, SplitQkvRopeIntoKvCacheRows) {
+  struct Case {
+    int64_t t;
+    int nh, nkv, hd;
+    bool rope;
+  };
+  const Case cases[] = {{7, 4, 1, 16, true}, {51, 8, 1, 256, true}, {5, 0, 1, 256, true},
+                        {33, 16, 16, 72, false}, {9, 2, 2, 6, true}, {300, 8, 1, 256, true}};
+  for (const Case& c : cases) {
+    const std::string what = absl::StrCat("T=", c.t, " NH=", c.nh, " NKV=", c.nkv, " HD=", c.hd, c.rope ? " rope" : "");
+    const int64_t qw = int64_t{c.nh} * c.hd, kvw = int64_t{c.nkv} * c.hd, width = qw + 2 * kvw;
+    const std::vector<float> qkv = Rand(c.t * width);
+    std::vector<int32_t> pos(c.t);
+    for (int32_t& p : pos) p = static_cast<int32_t>(rng_->NextU64() % 1000);
+    Tensor rq = HostF32({c.t, qw}, std::vector<float>(c.t * qw)), rk = HostF32({c.t, kvw}, std::vector<float>(c.t * kvw)),
+           rv = HostF32({c.t, kvw}, std::vector<float>(c.t * kvw));
+    Tensor host_pos;
+    if (c.rope) {
+      host_pos = Tensor::Host(DType::kI32, {c.t}).value();
+      std::memcpy(host_pos.raw(), pos.data(), pos.size() * 4);
+    }
+    ASSERT_TRUE(cpu_->SplitQkvRope(HostF32({c.t, width}, qkv), host_pos, c.nh, c.nkv, c.hd, 10000.0f, rq, rk, rv).ok())
+        << what;
+    // k and v are rows [2, 2 + T) of a cache of T + 3 rows: the other rows must stay untouched.
+    Guarded q = Out({c.t, qw});
+    Guarded k_cache = Out({c.t + 3, kvw});
+    Guarded v_cache = Out({c.t + 3, kvw});
+    const Tensor dev_pos = c.rope ? UploadRaw(*cuda_, DType::kI32, {c.t}, pos) : Tensor();
+    const absl::Status st = cuda_->SplitQkvRope(Dev({c.t, width}, qkv), dev_pos, c.nh, c.nkv, c.hd, 10000.0f, q.view,
+                                                k_cache.view.Slice(2, 2 + c.t), v_cache.view.Slice(2, 2 + c.t));
+    ASSERT_TRUE(st.ok()) << what << ": " << st;
+    if (qw > 0) {
+      EXPECT_LE(RelL2(ReadChecked(*cuda_, q, what + " q"), HostValues(rq)), Tol()) << what;
+    }
+    for (auto [cache, ref, name] : {std::tuple{&k_cache, &rk, "k"}, std::tuple{&v_cache, &rv, "v"}}) {
+      const std::vector<float> all = Download(*cuda_, cache->view);
+      for (int64_t i = 0; i < kvw * 2; ++i) ASSERT_TRUE(std::isnan(all[i])) << what << " " << name << ": row before written";
+      for (int64_t i = (c.t + 2) * kvw; i < (c.t + 3) * kvw; ++i) {
+        ASSERT_TRUE(std::isnan(all[i])) << what << " " << name << ": row after written";
+      }
+      const std::vector<float> rows(all.begin() + 2 * kvw, all.begin() + (c.t + 2) * kvw);
+      EXPECT_LE(RelL2(rows, HostValues(*ref)), Tol()) << what << " " << name;
+      EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, *cache), 0u) << what << " " << name;
+    }
+  }
+}
+
+TEST_P(CudaOpTest, GeluTanhGateAndActivations) {
+  for (auto [m, f] : {std::pair<int64_t, int64_t>{1, 1}, {5, 7}, {51, 4096}, {300, 128}}) {
+    const std::vector<float> gu = Rand(m * 2 * f, 1.5f);
+    Tensor ref = HostF32({m, f}, std::vector<float>(m * f));
+    ASSERT_TRUE(cpu_->GeluTanhGate(HostF32({m, 2 * f}, gu), ref).ok());
+    Guarded out = Out({m, f});
+    ASSERT_TRUE(cuda_->GeluTanhGate(Dev({m, 2 * f}, gu), out.view).ok());
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, out, "GeluTanhGate"), HostValues(ref)), Tol()) << m << "x" << f;
+  }
+  for (GemmEpilogue act : {GemmEpilogue::kNone, GemmEpilogue::kGeluTanh, GemmEpilogue::kSilu}) {
+    for (bool in_place : {false, true}) {
+      const std::vector<float> x = Rand(1001, 3.0f);
+      Tensor ref = HostF32({7, 143}, std::vector<float>(1001));
+      ASSERT_TRUE(cpu_->Activation(HostF32({7, 143}, x), act, ref).ok());
+      Guarded out = in_place ? MakeGuardedWith(*cuda_, dt(), {7, 143}, x) : Out({7, 143});
+      ASSERT_TRUE(cuda_->Activation(in_place ? out.view : Dev({7, 143}, x), act, out.view).ok());
+      EXPECT_LE(RelL2(ReadChecked(*cuda_, out, EpilogueName(act)), HostValues(ref)), Tol())
+          << EpilogueName(act) << (in_place ? " in place" : "");
+    }
+  }
+}
+
+TEST_P(CudaOpTest, SoftmaxRowsIncludingMaskedOnes) {
+  const int64_t r = 37, n = 301;
+  std::vector<float> x = RandF32(r * n, 4.0f);
+  for (int64_t j = 0; j < n; j += 3) x[5 * n + j] = -INFINITY;  // partly masked row
+  for (int64_t j = 0; j < n; ++j) x[11 * n + j] = -INFINITY;     // fully masked row: zeros
+  Tensor ref = HostF32({r, n}, std::vector<float>(r * n));
+  ASSERT_TRUE(cpu_->Softmax(HostF32({r, n}, x), ref).ok());
+  Guarded out = MakeGuarded(*cuda_, DType::kF32, {r, n});
+  ASSERT_TRUE(cuda_->Softmax(DevF32({r, n}, x), out.view).ok());
+  const std::vector<float> got = ReadChecked(*cuda_, out, "Softmax");
+  EXPECT_LE(RelL2(got, HostValues(ref)), 1e-5);
+  for (int64_t j = 0; j < n; ++j) EXPECT_EQ(got[11 * n + j], 0.0f);
+}
+
+TEST_P(CudaOpTest, EulerUpdateIsExact) {
+  const std::vector<float> x = RandF32(50 * 32), v = RandF32(50 * 32);
+  Tensor ref = HostF32({50, 32}, x);
+  ASSERT_TRUE(cpu_->EulerUpdate(ref, HostF32({50, 32}, v), -0.1f).ok());
+  Guarded dx = MakeGuardedWith(*cuda_, DType::kF32, {50, 32}, x);
+  ASSERT_TRUE(cuda_->EulerUpdate(dx.view, DevF32({50, 32}, v), -0.1f).ok());
+  EXPECT_EQ(ReadChecked(*cuda_, dx, "EulerUpdate"), HostValues(ref));
+}
+
+TEST_P(CudaOpTest, TimeEmbedding) {
+  for (int64_t dim : {2, 8, 1024, 2048}) {
+    std::vector<float> times = RandF32(11);
+    for (float& t : times) t = std::fabs(t) / 3.0f;
+    times[0] = 1.0f;
+    times[1] = 0.0f;
+    Tensor ref = HostF32({11, dim}, std::vector<float>(11 * dim));
+    ASSERT_TRUE(cpu_->TimeEmbedding(HostF32({11}, times), 4e-3f, 4.0f, ref).ok());
+    Guarded out = Out({11, dim});
+    ASSERT_TRUE(cuda_->TimeEmbedding(DevF32({11}, times), 4e-3f, 4.0f, out.view).ok());
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, out, "TimeEmbedding"), HostValues(ref)), dt() == DType::kF32 ? 1e-6 : 1e-2)
+        << "dim " << dim;
+  }
+}
+
+// ---- images --------------------------------------------------------------------------------------
+
+TEST_P(CudaOpTest, ResizeWithPadMatchesTheReferenceExactly) {
+  struct Case {
+    int64_t h, w, s;
+  };
+  const Case cases[] = {{1, 1, 32},    {32, 32, 32},   {37, 45, 32},  {480, 640, 224}, {224, 224, 224},
+                        {100, 7, 224}, {3, 500, 224}, {255, 256, 224}, {27, 41, 32}};
+  for (const Case& c : cases) {
+    const std::string what = absl::StrCat(c.h, "x", c.w, " -> ", c.s);
+    std::vector<uint8_t> rgb(static_cast<size_t>(c.h * c.w * 3));
+    for (uint8_t& px : rgb) px = static_cast<uint8_t>(rng_->NextU64() & 0xff);
+    Tensor host_rgb = Tensor::Host(DType::kU8, {c.h, c.w, 3}).value();
+    std::memcpy(host_rgb.raw(), rgb.data(), rgb.size());
+    Tensor ref = HostF32({3, c.s, c.s}, std::vector<float>(3 * c.s * c.s));
+    ASSERT_TRUE(cpu_->ResizeWithPad(host_rgb, ref).ok()) << what;
+    Guarded out = MakeGuarded(*cuda_, DType::kF32, {3, c.s, c.s});
+    ASSERT_TRUE(cuda_->ResizeWithPad(UploadRaw(*cuda_, DType::kU8, {c.h, c.w, 3}, rgb), out.view).ok()) << what;
+    const std::vector<float> got = ReadChecked(*cuda_, out, what);
+    const std::vector<float> want = HostValues(ref);
+    size_t differ = 0;
+    for (size_t i = 0; i < got.size(); ++i) differ += got[i] != want[i];
+    EXPECT_EQ(differ, 0u) << what << ": pixels differing from the CPU reference (rel L2 " << RelL2(got, want) << ")";
+  }
+}
+
+TEST_P(CudaOpTest, PatchEmbed) {
+  struct Case {
+    int64_t n, s, p, d;
+  };
+  for (const Case& c : {Case{1, 32, 8, 48}, Case{2, 28, 14, 5}, Case{3, 224, 14, 1152}}) {
+    const std::string what = absl::StrCat("N=", c.n, " S=", c.s, " p=", c.p, " D=", c.d);
+    const int64_t tokens = (c.s / c.p) * (c.s / c.p);
+    std::vector<float> images = RandF32(c.n * 3 * c.s * c.s);
+    for (float& v : images) v = std::tanh(v);  // in [-1, 1] as preprocessing leaves them
+    const std::vector<float> w = Rand(c.d * 3 * c.p * c.p, 1.0f / std::sqrt(3.0f * c.p * c.p));
+    const std::vector<float> b = Rand(c.d, 0.02f), pos = Rand(tokens * c.d, 0.02f);
+    Tensor ref = HostF32({c.n * tokens, c.d}, std::vector<float>(c.n * tokens * c.d));
+    ASSERT_TRUE(cpu_->PatchEmbed(HostF32({c.n, 3, c.s, c.s}, images), HostF32({c.d, 3, c.p, c.p}, w),
+                                 HostF32({c.d}, b), HostF32({tokens, c.d}, pos), ref)
+                    .ok());
+    Guarded out = Out({c.n * tokens, c.d});
+    ASSERT_TRUE(cuda_->PatchEmbed(DevF32({c.n, 3, c.s, c.s}, images), Dev({c.d, 3, c.p, c.p}, w), Dev({c.d}, b),
+                                  Dev({tokens, c.d}, pos), out.view)
+                    .ok())
+        << what;
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, out, what), HostValues(ref)), Tol()) << what;
+  }
+}
+
+// ---- graphs --------------------------------------------------------------------------------------
+
+// A small chain of ops touching GEMM (with cuBLASLt workspace), norms, RoPE, both attentions
+// (scratch) and elementwise kernels.
+struct Chain {
+  Tensor x, w1, b1, norm_w, qkv_w, positions, kv_len, key_valid;
+  Tensor h, normed, qkv, q, k, v, attn_naive, attn_fused, out;
+};
+
+Chain MakeChain(Backend& cuda, Rng& rng, DType dtype) {
+  const int64_t t = 40, c = 64, nh = 4, hd = 16;
+  Chain ch;
+  auto rand = [&](size_t n, float sd) { return AsStored(RandomValues(rng, n, sd), dtype); };
+  ch.x = Upload(cuda, dtype, {t, c}, rand(t * c, 1.0f));
+  ch.w1 = Upload(cuda, dtype, {c, c}, rand(c * c, 0.125f));
+  ch.b1 = Upload(cuda, dtype, {c}, rand(c, 0.1f));
+  ch.norm_w = Upload(cuda, dtype, {c}, rand(c, 0.1f));
+  ch.qkv_w = Upload(cuda, dtype, {(nh + 2) * hd, c}, rand((nh + 2) * hd * c, 0.125f));
+  std::vector<int32_t> pos(t), len(t);
+  std::vector<uint8_t> valid(t, 1);
+  for (int64_t i = 0; i < t; ++i) {
+    pos[i] = static_cast<int32_t>(i);
+    len[i] = i < 30 ? 30 : static_cast<int32_t>(t);
+  }
+  valid[3] = 0;
+  ch.positions = UploadRaw(cuda, DType::kI32, {t}, pos);
+  ch.kv_len = UploadRaw(cuda, DType::kI32, {t}, len);
+  ch.key_valid = UploadRaw(cuda, DType::kU8, {t}, valid);
+  for (Tensor* p : {&ch.h, &ch.normed}) *p = cuda.Allocate(dtype, {t, c}).value();
+  ch.qkv = cuda.Allocate(dtype, {t, (nh + 2) * hd}).value();
+  ch.q = cuda.Allocate(dtype, {t, nh * hd}).value();
+  ch.k = cuda.Allocate(dtype, {t, hd}).value();
+  ch.v = cuda.Allocate(dtype, {t, hd}).value();
+  ch.attn_naive = cuda.Allocate(dtype, {t, nh * hd}).value();
+  ch.attn_fused = cuda.Allocate(dtype, {t, nh * hd}).value();
+  ch.out = cuda.Allocate(dtype, {t, nh * hd}).value();
+  return ch;
+}
+
+absl::Status RunChain(Backend& cuda, const Chain& ch) {
+  BLURR_RETURN_IF_ERROR(cuda.Gemm(ch.x, ch.w1, ch.b1, GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite, ch.h));
+  BLURR_RETURN_IF_ERROR(cuda.Gemm(ch.x, ch.w1, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, ch.h));
+  BLURR_RETURN_IF_ERROR(cuda.RmsNorm(ch.h, ch.norm_w, 1e-6f, ch.normed));
+  BLURR_RETURN_IF_ERROR(cuda.Gemm(ch.normed, ch.qkv_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, ch.qkv));
+  BLURR_RETURN_IF_ERROR(cuda.SplitQkvRope(ch.qkv, ch.positions, 4, 1, 16, 10000.0f, ch.q, ch.k, ch.v));
+  const AttentionMask mask{ch.kv_len, ch.key_valid};
+  BLURR_RETURN_IF_ERROR(cuda.Attention(ch.q, ch.k, ch.v, mask, 4, 1, 16, 0.25f, AttentionImpl::kNaive, ch.attn_naive));
+  BLURR_RETURN_IF_ERROR(cuda.Attention(ch.q, ch.k, ch.v, mask, 4, 1, 16, 0.25f, AttentionImpl::kFused, ch.attn_fused));
+  return cuda.Add(ch.attn_naive, ch.attn_fused, ch.out);
+}
+
+TEST_P(CudaOpTest, GraphReplayEqualsDirectExecution) {
+  const Chain ch = MakeChain(*cuda_, *rng_, dt());
+  ASSERT_TRUE(RunChain(*cuda_, ch).ok());
+  const std::vector<float> direct = Download(*cuda_, ch.out);
+  ASSERT_EQ(gpu_test::CountNonFinite(direct), 0u);
+
+  // Poison the output, record the chain: nothing runs while capturing.
+  const std::vector<float> nan(direct.size(), NAN);
+  ASSERT_TRUE(cuda_->CopyFromHost(HostF32(ch.out.shape(), nan), ch.out).ok());
+  ASSERT_TRUE(cuda_->BeginCapture().ok());
+  ASSERT_TRUE(RunChain(*cuda_, ch).ok());
+  auto graph = cuda_->EndCapture();
+  ASSERT_TRUE(graph.ok()) << graph.status();
+  EXPECT_EQ(gpu_test::CountNonFinite(Download(*cuda_, ch.out)), direct.size()) << "capture ran the ops";
+
+  ASSERT_TRUE(cuda_->Replay(**graph).ok());
+  EXPECT_EQ(Download(*cuda_, ch.out), direct) << "replay differs from direct execution";
+
+  // New inputs in the same buffers: a replay equals a direct run on them.
+  ASSERT_TRUE(cuda_->CopyFromHost(HostF32(ch.x.shape(), Rand(ch.x.numel())), ch.x).ok());
+  ASSERT_TRUE(cuda_->Replay(**graph).ok());
+  ASSERT_TRUE(cuda_->Replay(**graph).ok());  // replays are idempotent here (the chain rewrites h first)
+  const std::vector<float> replayed = Download(*cuda_, ch.out);
+  ASSERT_TRUE(RunChain(*cuda_, ch).ok());
+  EXPECT_EQ(replayed, Download(*cuda_, ch.out));
+  EXPECT_NE(replayed, direct);
+}
+
+TEST_P(CudaOpTest, CaptureRejectsAllocationHostCopiesSyncAndNesting) {
+  auto t = std::make_unique<Tensor>(Dev({4, 4}, Rand(16)));
+  ASSERT_TRUE(cuda_->BeginCapture().ok());
+  EXPECT_EQ(cuda_->BeginCapture().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_EQ(cuda_->Allocate(dt(), {4}).status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_EQ(cuda_->CopyFromHost(HostF32({4, 4}, RandF32(16)), *t).code(), absl::StatusCode::kFailedPrecondition);
+  const std::vector<float> bytes(16);
+  EXPECT_EQ(cuda_->CopyBytesFromHost(bytes.data(), *t).code(), absl::StatusCode::kFailedPrecondition);
+  Tensor host = Tensor::Host(DType::kF32, {4, 4}).value();
+  EXPECT_EQ(cuda_->CopyToHost(*t, host).code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_EQ(cuda_->Synchronize().code(), absl::StatusCode::kFailedPrecondition);
+  // Freeing a tensor during capture is deferred, not recorded.
+  t.reset();
+  auto graph = cuda_->EndCapture();
+  ASSERT_TRUE(graph.ok()) << graph.status();
+  EXPECT_EQ(cuda_->EndCapture().status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_TRUE(cuda_->Replay(**graph).ok());
+  EXPECT_TRUE(cuda_->Synchronize().ok());
+
+  // A graph of another backend is refused.
+  auto other = CreateCudaBackend(0, dt());
+  ASSERT_TRUE(other.ok());
+  ASSERT_TRUE((*other)->BeginCapture().ok());
+  auto foreign = (*other)->EndCapture();
+  ASSERT_TRUE(foreign.ok());
+  EXPECT_EQ(cuda_->Replay(**foreign).code(), absl::StatusCode::kInvalidArgument);
+}
+
+// Scratch grows outside capture only; an op that would need more inside a capture says so.
+TEST_P(CudaOpTest, ScratchCannotGrowDuringCapture) {
+  const int64_t t = 1100, nh = 8, hd = 16;  // naive scores 8 x 1100 x 1100 x 4 bytes > the initial 32 MiB
+  const Tensor q = Dev({t, nh * hd}, Rand(t * nh * hd)), k = Dev({t, hd}, Rand(t * hd)), v = Dev({t, hd}, Rand(t * hd));
+  const Tensor kv_len = UploadRaw(*cuda_, DType::kI32, {t}, std::vector<int32_t>(t, static_cast<int32_t>(t)));
+  Tensor out = cuda_->Allocate(dt(), {t, nh * hd}).value();
+  const AttentionMask mask{kv_len, Tensor()};
+  ASSERT_LT(GetCudaBackendInfo(*cuda_)->scratch_bytes, static_cast<size_t>(nh * t * t) * sizeof(float));
+  ASSERT_TRUE(cuda_->BeginCapture().ok());
+  const absl::Status in_capture = cuda_->Attention(q, k, v, mask, nh, 1, hd, 0.25f, AttentionImpl::kNaive, out);
+  EXPECT_EQ(in_capture.code(), absl::StatusCode::kFailedPrecondition) << in_capture;
+  EXPECT_THAT(std::string(in_capture.message()), HasSubstr("scratch"));
+  ASSERT_TRUE(cuda_->EndCapture().ok());
+  ASSERT_TRUE(cuda_->Attention(q, k, v, mask, nh, 1, hd, 0.25f, AttentionImpl::kNaive, out).ok());
+  const std::vector<float> direct = Download(*cuda_, out);
+  ASSERT_TRUE(cuda_->BeginCapture().ok());
+  ASSERT_TRUE(cuda_->Attention(q, k, v, mask, nh, 1, hd, 0.25f, AttentionImpl::kNaive, out).ok());
+  auto graph = cuda_->EndCapture();
+  ASSERT_TRUE(graph.ok()) << graph.status();
+  ASSERT_TRUE(cuda_->CopyFromHost(HostF32(out.shape(), std::vector<float>(out.numel(), NAN)), out).ok());
+  ASSERT_TRUE(cuda_->Replay(**graph).ok());
+  EXPECT_EQ(Download(*cuda_, out), direct);
+}
+
+// ---- argument errors -------------------------------------------------------------------------------
+
+TEST_P(CudaOpTest, BadArgumentsAreInvalidArgumentNamingTheOp) {
+  const Tensor x = Dev({4, 8}, Rand(32)), w = Dev({6, 8}, Rand(48));
+  Tensor y = cuda_->Allocate(dt(), {4, 6}).value();
+  auto expect_invalid = [](const absl::Status& s, const char* op) {
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+    EXPECT_THAT(std::string(s.message()), HasSubstr(op)) << s;
+  };
+  expect_invalid(cuda_->Gemm(x, Dev({6, 7}, Rand(42)), Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y),
+                 "Gemm");
+  expect_invalid(cuda_->Gemm(x, w, Dev({5}, Rand(5)), GemmEpilogue::kNone, GemmOutput::kOverwrite, y), "Gemm");
+  expect_invalid(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite,
+                             cuda_->Allocate(dt(), {4, 5}).value()),
+                 "Gemm");
+  expect_invalid(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kSilu, GemmOutput::kAccumulate, y), "Gemm");
+  expect_invalid(cuda_->Gemm(HostF32({4, 8}, RandF32(32)), w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y),
+                 "Gemm");  // a host tensor
+  expect_invalid(cuda_->RmsNorm(x, Dev({7}, Rand(7)), 1e-6f, cuda_->Allocate(dt(), {4, 8}).value()), "RmsNorm");
+  expect_invalid(cuda_->RmsNorm(x, Dev({8}, Rand(8)), -1.0f, cuda_->Allocate(dt(), {4, 8}).value()), "RmsNorm");
+  expect_invalid(cuda_->Add(x, Dev({3}, Rand(3)), cuda_->Allocate(dt(), {4, 8}).value()), "Add");
+  expect_invalid(cuda_->Softmax(x.dtype() == DType::kF32 ? Dev({4}, Rand(4)) : x, cuda_->Allocate(DType::kF32, {4, 8}).value()),
+                 "Softmax");
+  expect_invalid(cuda_->GeluTanhGate(Dev({4, 7}, Rand(28)), cuda_->Allocate(dt(), {4, 3}).value()), "GeluTanhGate");
+  expect_invalid(cuda_->EulerUpdate(DevF32({2, 3}, RandF32(6)), DevF32({3, 2}, RandF32(6)), 0.1f), "EulerUpdate");
+  expect_invalid(cuda_->TimeEmbedding(DevF32({3}, RandF32(3)), 4e-3f, 4.0f, cuda_->Allocate(dt(), {3, 5}).value()),
+                 "TimeEmbedding");
+  expect_invalid(cuda_->ResizeWithPad(UploadRaw(*cuda_, DType::kU8, {2, 2, 3}, std::vector<uint8_t>(12)),
+                                      cuda_->Allocate(DType::kF32, {3, 4, 5}).value()),
+                 "ResizeWithPad");
+  expect_invalid(cuda_->PatchEmbed(DevF32({1, 3, 30, 30}, RandF32(2700)), Dev({4, 3, 8, 8}, Rand(768)), Dev({4}, Rand(4)),
+                                   Dev({9, 4}, Rand(36)), cuda_->Allocate(dt(), {9, 4}).value()),
+                 "PatchEmbed");
+  // SplitQkvRope: odd head dim with RoPE, wrong k rows.
+  const Tensor pos = UploadRaw(*cuda_, DType::kI32, {2}, std::vector<int32_t>{0, 1});
+  expect_invalid(cuda_->SplitQkvRope(Dev({2, 15}, Rand(30)), pos, 1, 1, 5, 10000.0f, cuda_->Allocate(dt(), {2, 5}).value(),
+                                     cuda_->Allocate(dt(), {2, 5}).value(), cuda_->Allocate(dt(), {2, 5}).value()),
+                 "SplitQkvRope");
+  expect_invalid(cuda_->SplitQkvRope(Dev({2, 48}, Rand(96)), pos, 1, 1, 16, 10000.0f,
+                                     cuda_->Allocate(dt(), {2, 16}).value(), cuda_->Allocate(dt(), {3, 16}).value(),
+                                     cuda_->Allocate(dt(), {2, 16}).value()),
+                 "SplitQkvRope");
+  // The wrong dtype for the backend.
+  const DType other = dt() == DType::kF32 ? DType::kBF16 : DType::kF32;
+  const Tensor x_other = Upload(*cuda_, other, {4, 8}, Rand(32));
+  expect_invalid(cuda_->RmsNorm(x_other, Dev({8}, Rand(8)), 1e-6f, cuda_->Allocate(dt(), {4, 8}).value()), "RmsNorm");
+}
+
+// A kernel that faults leaves a sticky error: it is reported (by the op that notices it and by
+// every later call), never hidden. Runs in a child process: the fault poisons the CUDA context.
+TEST(CudaStickyErrorTest, AFaultIsReportedAndPoisonsTheBackend) {
+  BLURR_SKIP_WITHOUT_CUDA();
+  GTEST_FLAG_SET(death_test_style, "threadsafe");
+  EXPECT_EXIT(
+      {
+        auto backend = CreateCudaBackend(0, DType::kF32).value();
+        // A tensor pointing at unmapped device memory.
+        auto bogus = WrapStorage(reinterpret_cast<void*>(uintptr_t{1} << 40), 1 << 20, Device::Cuda(0), nullptr);
+        const Tensor x = Tensor::FromStorage(bogus, 0, DType::kF32, {64, 1024}).value();
+        Tensor w = backend->Allocate(DType::kF32, {1024}).value();
+        Tensor out = backend->Allocate(DType::kF32, {64, 1024}).value();
+        const absl::Status launched = backend->RmsNorm(x, w, 1e-6f, out);
+        const absl::Status synced = backend->Synchronize();
+        const absl::Status later = backend->RmsNorm(out, w, 1e-6f, out);
+        // An unmapped address faults as an illegal address (or, on some drivers, a launch failure).
+        const std::string sync_message(synced.message());
+        const bool ok = launched.ok() && synced.code() == absl::StatusCode::kInternal &&
+                        (sync_message.find("cudaErrorIllegalAddress") != std::string::npos ||
+                         sync_message.find("cudaErrorLaunchFailure") != std::string::npos) &&
+                        later.code() == absl::StatusCode::kInternal &&
+                        std::string(later.message()).find("unusable") != std::string::npos;
+        std::fprintf(stderr, "launched: %s\nsynced: %s\nlater: %s\n", launched.ToString().c_str(),
+                     synced.ToString().c_str(), later.ToString().c_str());
+        std::fflush(stderr);
+        std::_Exit(ok ? 0 : 1);
+      },
+      ::testing::ExitedWithCode(0), "synced: INTERNAL");
+}
+
+}  // namespace
+}  // namespace blurr

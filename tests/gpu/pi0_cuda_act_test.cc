@@ -1,0 +1,183 @@
+// The whole pi0 forward pass on the CUDA backend against the CPU reference: same synthetic weights
+// (engine/loader/synthetic.h), same prompt, observation and noise; the action chunk of the CUDA F32
+// backend within 1e-4 relative L2 of the CPU's, the CUDA BF16 backend's within 3e-2. For pi0-tiny
+// and for the full pi0 widths (SigLIP So400m/14 at 224, Gemma-2B, Gemma-300M, 50 x 32; depth 2 per
+// stack and a 1024-token vocabulary to keep the CPU side affordable), with 1, 2 and 3 cameras
+// (the others absent) and each preset's options (baseline, pi0, blurr). The CPU runs the same
+// options in fp32 with graphs off.
+#include <cmath>
+#include <cstdio>
+#include <map>
+#include <memory>
+#include <string>
+#include <tuple>
+#include <vector>
+
+#include <gtest/gtest.h>
+
+#include "absl/strings/str_cat.h"
+#include "engine/backend/cpu/cpu_backend.h"
+#include "engine/backend/cuda/cuda_backend.h"
+#include "engine/core/status.h"
+#include "engine/loader/synthetic.h"
+#include "engine/model/inference_options.h"
+#include "engine/model/pi0_config.h"
+#include "engine/model/pi0_model.h"
+#include "gpu_test_util.h"
+#include "../engine/model/model_test_util.h"
+
+namespace blurr {
+namespace {
+
+using gpu_test::RelL2;
+using testing_util::RandomObservation;
+using testing_util::RandomPrompt;
+
+constexpr double kF32Tol = 1e-4;
+constexpr double kBf16Tol = 3e-2;
+constexpr uint64_t kWeightSeed = 20240611;
+
+Pi0Config ConfigNamed(const std::string& name) {
+  if (name == "pi0-tiny") return Pi0ConfigFromPreset("pi0-tiny").value();
+  Pi0Config c = Pi0ConfigFromPreset("pi0").value();
+  c.name = "pi0-depth2";
+  c.vision.depth = 2;
+  c.llm.depth = 2;
+  c.expert.depth = 2;
+  c.vocab_size = 1024;
+  return c;
+}
+
+// One model per backend over shared weights, built once per config for the whole suite.
+struct Models {
+  Pi0Config config;
+  HostWeights weights;
+  std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
+  std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model;
+};
+
+std::map<std::string, std::unique_ptr<Models>>& Cache() {
+  static auto* cache = new std::map<std::string, std::unique_ptr<Models>>();
+  return *cache;
+}
+
+Models* GetModels(const std::string& name) {
+  auto& slot = Cache()[name];
+  if (slot != nullptr) return slot.get();
+  auto m = std::make_unique<Models>();
+  m->config = ConfigNamed(name);
+  auto weights = MakeSyntheticWeights(m->config, kWeightSeed);
+  EXPECT_TRUE(weights.ok()) << weights.status();
+  if (!weights.ok()) return nullptr;
+  m->weights = *std::move(weights);
+  m->cpu = CreateCpuBackend().value();
+  auto f32 = CreateCudaBackend(0, DType::kF32);
+  auto bf16 = CreateCudaBackend(0, DType::kBF16);
+  EXPECT_TRUE(f32.ok()) << f32.status();
+  EXPECT_TRUE(bf16.ok()) << bf16.status();
+  if (!f32.ok() || !bf16.ok()) return nullptr;
+  m->cuda_f32 = *std::move(f32);
+  m->cuda_bf16 = *std::move(bf16);
+  for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
+                                std::pair{m->cuda_bf16.get(), &m->bf16_model}}) {
+    auto created = Pi0Model::Create(m->config, m->weights, backend);
+    EXPECT_TRUE(created.ok()) << backend->Name() << ": " << created.status();
+    if (!created.ok()) return nullptr;
+    *model = *std::move(created);
+  }
+  slot = std::move(m);
+  return slot.get();
+}
+
+absl::StatusOr<std::vector<float>> RunAct(Pi0Model& model, const std::vector<int32_t>& ids,
+                                          const std::vector<uint8_t>& mask, const InferenceOptions& options,
+                                          const testing_util::Observation& obs) {
+  BLURR_ASSIGN_OR_RETURN(Pi0Episode episode, model.PrepareEpisode(ids, mask, options));
+  BLURR_ASSIGN_OR_RETURN(ActResult result, model.Act(episode, obs.Request()));
+  return result.actions;
+}
+
+using Param = std::tuple<std::string, std::string>;  // config, preset
+
+class Pi0CudaActTest : public ::testing::TestWithParam<Param> {
+ protected:
+  void SetUp() override { BLURR_SKIP_WITHOUT_CUDA(); }
+  static void TearDownTestSuite() { Cache().clear(); }  // release the GPUs before static teardown
+};
+
+TEST_P(Pi0CudaActTest, ChunkMatchesTheCpuReference) {
+  const auto& [config_name, preset] = GetParam();
+  Models* m = GetModels(config_name);
+  ASSERT_NE(m, nullptr);
+  const Pi0Config& c = m->config;
+  const InferenceOptions options = InferenceOptionsFromPreset(preset).value();
+  InferenceOptions cpu_options = options;
+  cpu_options.precision = Precision::kFp32;
+  cpu_options.graphs = CudaGraphs::kOff;
+  InferenceOptions f32_options = options;
+  f32_options.precision = Precision::kFp32;
+  InferenceOptions bf16_options = options;
+  bf16_options.precision = Precision::kBf16;
+
+  std::vector<int32_t> ids;
+  std::vector<uint8_t> mask;
+  RandomPrompt(c, 9, 31, ids, mask);
+  for (int cameras = 1; cameras <= c.max_cameras(); ++cameras) {
+    SCOPED_TRACE(absl::StrCat(config_name, " preset ", preset, ", ", cameras, " camera(s)"));
+    testing_util::Observation obs = RandomObservation(c, 100 + cameras);
+    for (int i = cameras; i < c.max_cameras(); ++i) obs.cameras[i] = CameraInput{};  // absent
+    const auto want = RunAct(*m->cpu_model, ids, mask, cpu_options, obs);
+    ASSERT_TRUE(want.ok()) << want.status();
+    ASSERT_EQ(want->size(), static_cast<size_t>(c.action_horizon) * c.action_dim);
+    ASSERT_GT(RelL2(*want, obs.noise), 1e-3) << "the reference did not move the noise";
+
+    const auto f32 = RunAct(*m->f32_model, ids, mask, f32_options, obs);
+    ASSERT_TRUE(f32.ok()) << f32.status();
+    EXPECT_EQ(gpu_test::CountNonFinite(*f32), 0u);
+    const double f32_err = RelL2(*f32, *want);
+    EXPECT_LE(f32_err, kF32Tol) << "CUDA f32";
+
+    const auto bf16 = RunAct(*m->bf16_model, ids, mask, bf16_options, obs);
+    ASSERT_TRUE(bf16.ok()) << bf16.status();
+    EXPECT_EQ(gpu_test::CountNonFinite(*bf16), 0u);
+    const double bf16_err = RelL2(*bf16, *want);
+    EXPECT_LE(bf16_err, kBf16Tol) << "CUDA bf16";
+    std::printf("[ %-10s %-8s %d cam ] rel L2 vs cpu: f32 %.3g, bf16 %.3g\n", config_name.c_str(), preset.c_str(),
+                cameras, f32_err, bf16_err);
+  }
+}
+
+// Repeated Acts reuse the model's buffers: the same inputs give the same chunk bit for bit.
+TEST_P(Pi0CudaActTest, RepeatedActsAreIdentical) {
+  const auto& [config_name, preset] = GetParam();
+  if (config_name != "pi0-tiny") GTEST_SKIP() << "covered by pi0-tiny";
+  Models* m = GetModels(config_name);
+  ASSERT_NE(m, nullptr);
+  std::vector<int32_t> ids;
+  std::vector<uint8_t> mask;
+  RandomPrompt(m->config, 7, 3, ids, mask);
+  const testing_util::Observation obs = RandomObservation(m->config, 9);
+  const InferenceOptions options = InferenceOptionsFromPreset(preset).value();
+  for (Pi0Model* model : {m->f32_model.get(), m->bf16_model.get()}) {
+    const auto a = RunAct(*model, ids, mask, options, obs);
+    const auto b = RunAct(*model, ids, mask, options, obs);
+    ASSERT_TRUE(a.ok() && b.ok());
+    EXPECT_EQ(*a, *b) << model->backend()->Name();
+  }
+}
+
+std::string ParamName(const ::testing::TestParamInfo<Param>& info) {
+  std::string name = absl::StrCat(std::get<0>(info.param), "_", std::get<1>(info.param));
+  for (char& ch : name) {
+    if (ch == '-') ch = '_';
+  }
+  return name;
+}
+
+INSTANTIATE_TEST_SUITE_P(Presets, Pi0CudaActTest,
+                         ::testing::Combine(::testing::Values("pi0-tiny", "pi0-depth2"),
+                                            ::testing::Values("baseline", "pi0", "blurr")),
+                         ParamName);
+
+}  // namespace
+}  // namespace blurr
