@@ -23,5 +23,17 @@ add_library(blurr_tokenizer
 )
 target_link_libraries(blurr_tokenizer
   PUBLIC blurr_core absl::status absl::statusor absl::strings
-  PRIVATE PkgConfig::SENTENCEPIECE)
+  PRIVATE ${CMAKE_DL_LIBS})
 blurr_target_warnings(blurr_tokenizer)
+
+# libblurr_sentencepiece.so: sentencepiece behind a C-style table, opened by sentencepiece_shim.cc
+# with RTLD_LOCAL | RTLD_DEEPBIND so the protobuf-lite copy inside Debian's libsentencepiece never
+# meets the system libprotobuf (sentencepiece_module.h). Nothing else may link libsentencepiece.
+add_library(blurr_sentencepiece MODULE sentencepiece_module.cc)
+target_include_directories(blurr_sentencepiece PRIVATE ${PROJECT_SOURCE_DIR})
+target_link_libraries(blurr_sentencepiece PRIVATE PkgConfig::SENTENCEPIECE)
+set_target_properties(blurr_sentencepiece PROPERTIES CXX_VISIBILITY_PRESET hidden)
+blurr_target_warnings(blurr_sentencepiece)
+add_dependencies(blurr_tokenizer blurr_sentencepiece)
+target_compile_definitions(blurr_tokenizer PRIVATE
+  BLURR_SENTENCEPIECE_MODULE_PATH="$<TARGET_FILE:blurr_sentencepiece>")

@@ -3,7 +3,9 @@
 // Why it exists: <sentencepiece_processor.h> (0.1.97) declares `namespace absl { using
 // std::string_view; }`, which collides with Abseil's own absl::string_view (Debian builds Abseil
 // with ABSL_OPTION_USE_STD_STRING_VIEW=0, so it is a class). No translation unit can include both,
-// so sentencepiece is confined to sentencepiece_shim.cc, and this header speaks only std types.
+// so sentencepiece is confined to sentencepiece_module.cc, and this header speaks only std types.
+// That file is built as a module of its own, libblurr_sentencepiece.so, loaded at run time
+// (sentencepiece_module.h says why); a missing module fails LoadFromSerializedProto with a message.
 #pragma once
 
 #include <cstddef>
@@ -11,11 +13,9 @@
 #include <string>
 #include <vector>
 
-namespace sentencepiece {
-class SentencePieceProcessor;
-}  // namespace sentencepiece
-
 namespace blurr::tokenizer_internal {
+
+struct SentencePieceModuleApi;
 
 // Mirrors sentencepiece::util::Status: `code` uses the absl::StatusCode numbering (as
 // sentencepiece's does); 0 means OK.
@@ -50,7 +50,8 @@ class SentencePieceShim {
   int unk_id() const;
 
  private:
-  std::unique_ptr<sentencepiece::SentencePieceProcessor> processor_;
+  const SentencePieceModuleApi* api_ = nullptr;  // null when the module could not be loaded
+  void* processor_ = nullptr;                    // a sentencepiece::SentencePieceProcessor
 };
 
 }  // namespace blurr::tokenizer_internal
