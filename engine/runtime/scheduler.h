@@ -1,0 +1,143 @@
+// Scheduler: all engine work of one device runs on one worker thread (design.md section 6).
+//
+//   * Acts and tasks (StartEpisode, releasing episodes, warm-up) share one bounded FIFO queue:
+//     Submit* fails with RESOURCE_EXHAUSTED when `max_queue` items are waiting, and with
+//     UNAVAILABLE after Shutdown().
+//   * Before launch every item is checked: a passed deadline drops it with DEADLINE_EXCEEDED, a
+//     raised cancellation flag with CANCELLED. Its callback still runs exactly once.
+//   * The worker collects Acts into a batch: the head Act's batch key (its option signature)
+//     picks the batch; queued Acts with the same key and a different episode join it, up to
+//     `max_batch` (two Acts of one episode never share a batch, so an episode's Acts run in
+//     submission order). The batch function runs the batch; on the CPU it is one Act at a time
+//     (max_batch 1) until the engine gains a batched Act, which slots in as another ActBatchFn.
+//   * Completion callbacks are invoked from the worker thread; they must not block.
+//
+// Lifecycle: Create() starts the worker and runs `init` on it (the engine is built on the thread
+// that will use it: device contexts are thread-affine), then returns. Shutdown() refuses new work,
+// finishes everything queued, and joins the worker; the destructor calls it.
+#pragma once
+
+#include <atomic>
+#include <cstdint>
+#include <deque>
+#include <functional>
+#include <memory>
+#include <optional>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "absl/synchronization/mutex.h"
+#include "absl/time/time.h"
+#include "absl/types/span.h"
+#include "engine/runtime/engine.h"
+#include "engine/runtime/episode_store.h"
+
+namespace blurr {
+
+// Set by whoever owns the request (an RPC's cancellation); read by the worker before launch.
+using CancelFlag = std::shared_ptr<std::atomic<bool>>;
+inline CancelFlag MakeCancelFlag() { return std::make_shared<std::atomic<bool>>(false); }
+
+struct ActJobResult {
+  absl::StatusOr<ActOutput> output;
+  double queue_s = 0;  // from Submit to launch
+  int batch_size = 0;  // Acts launched together with this one (0: dropped before launch)
+};
+
+// One Act waiting for the worker.
+struct ActJob {
+  EpisodeLease episode;  // keeps the episode alive and marked busy until the Act has run
+  Observation observation;  // image pointers must stay valid until `done` has run
+  std::string batch_key;    // Acts run in one batch only with equal keys (the options' signature)
+  absl::Time deadline = absl::InfiniteFuture();
+  CancelFlag cancelled;  // may be null
+  std::function<void(ActJobResult)> done;
+
+  absl::Time enqueued;  // set by Submit
+};
+
+// Any other engine work, run on the worker in queue order. `run` receives OK, or the reason it
+// was dropped before launch (DEADLINE_EXCEEDED, CANCELLED); it runs exactly once either way.
+struct EngineTask {
+  std::function<void(absl::Status)> run;
+  absl::Time deadline = absl::InfiniteFuture();
+  CancelFlag cancelled;
+};
+
+// Runs a batch (Acts with one batch key, distinct episodes); returns one result per Act, in order.
+using ActBatchFn = std::function<std::vector<absl::StatusOr<ActOutput>>(absl::Span<ActJob* const> batch)>;
+
+// The batch function of an engine without batched execution: each Act alone, under its
+// episode's mutex. `engine` must outlive the scheduler.
+ActBatchFn RunActsOneByOne(Engine* engine);
+
+struct SchedulerBatchInfo {
+  int size = 0;
+  absl::Duration run_time;
+};
+
+struct SchedulerOptions {
+  int max_queue = 64;  // waiting items (Acts + tasks) beyond which Submit refuses
+  int max_batch = 1;   // Acts per batch; 1 until the engine runs batches
+  // Observers, called from the worker (on_queue_depth also from Submit); they must not block.
+  std::function<void(const SchedulerBatchInfo&)> on_batch;
+  std::function<void(int depth)> on_queue_depth;
+};
+
+// Whether a task may be refused when the queue is full.
+enum class QueueLimit : uint8_t {
+  kEnforce,  // RESOURCE_EXHAUSTED when full (client work)
+  kBypass,   // always queued (releasing episodes, internal work that must not be lost)
+};
+
+class Scheduler {
+ public:
+  // Starts the worker and runs `init` on it; `init` returns the batch function (it may build
+  // the engine). Fails with init's error (the worker is then stopped).
+  static absl::StatusOr<std::unique_ptr<Scheduler>> Create(SchedulerOptions options,
+                                                           std::function<absl::StatusOr<ActBatchFn>()> init);
+  ~Scheduler();
+  Scheduler(const Scheduler&) = delete;
+  Scheduler& operator=(const Scheduler&) = delete;
+
+  // Queues an Act. On error the job is not queued and `done` is never called.
+  absl::Status SubmitAct(ActJob job);
+  // Queues a task. On error `run` is never called.
+  absl::Status SubmitTask(EngineTask task, QueueLimit limit = QueueLimit::kEnforce);
+  // Runs `fn` on the worker and waits for it (startup and tests; never from the worker itself).
+  absl::Status RunOnWorker(std::function<void()> fn);
+
+  // Refuses new work, runs everything queued, joins the worker. Idempotent.
+  void Shutdown();
+
+  int queue_depth() const;
+  const SchedulerOptions& options() const { return options_; }
+
+ private:
+  struct Item {
+    std::optional<ActJob> act;
+    std::optional<EngineTask> task;
+    absl::Time enqueued;
+  };
+
+  explicit Scheduler(SchedulerOptions options) : options_(std::move(options)) {}
+  absl::Status Enqueue(Item item, QueueLimit limit);
+  void WorkerLoop(std::function<absl::StatusOr<ActBatchFn>()> init);
+  // Takes the next thing to run off the queue: one task, or a batch of Acts.
+  void TakeNextLocked(std::optional<EngineTask>* task, std::vector<ActJob>* batch) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
+  void RunBatch(std::vector<ActJob>& batch);
+
+  const SchedulerOptions options_;
+  mutable absl::Mutex mu_;
+  std::deque<Item> queue_ ABSL_GUARDED_BY(mu_);
+  bool stopping_ ABSL_GUARDED_BY(mu_) = false;
+  bool init_done_ ABSL_GUARDED_BY(mu_) = false;
+  absl::Status init_status_ ABSL_GUARDED_BY(mu_);
+  ActBatchFn batch_fn_;  // set by the worker before init_done_, read only by the worker
+  std::thread worker_;
+};
+
+}  // namespace blurr
