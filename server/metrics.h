@@ -1,0 +1,109 @@
+// Prometheus metrics of blurr-server (design.md section 8), exposed by prometheus-cpp's Exposer.
+//
+// Base units; low-cardinality labels only (never an episode ID). Every child (label set) is created
+// once: the request counters and eviction counters in Create(), the per-model Act histograms in
+// SetModel() when the model is known (still at startup). Recording is lock-free and never blocks.
+//
+//   blurr_act_duration_seconds{preset,model}       histogram  server time of an Act, receipt to reply
+//   blurr_act_stage_duration_seconds{stage}        histogram  stage=queue|preprocess|vision|prefix|
+//                                                             denoise|postprocess
+//   blurr_requests_total{rpc,code}                 counter    rpc=StartEpisode|Act|BatchAct|StreamAct|
+//                                                             EndEpisode|GetServerInfo, code=OK|...; one
+//                                                             per unary call, per BatchAct item, per
+//                                                             StreamAct message (a BatchAct/StreamAct
+//                                                             refused as a whole counts once)
+//   blurr_batch_size                               histogram  Acts launched together
+//   blurr_queue_depth                              gauge      items waiting for the engine worker
+//   blurr_episodes_active                          gauge
+//   blurr_episode_evictions_total{reason}          counter    reason=lru|idle_ttl
+//   blurr_episode_cache_bytes                      gauge      bytes charged to the episode store
+//   blurr_gpu_memory_used_bytes                    gauge      Backend::MemoryStats().current_bytes
+//   blurr_gpu_memory_peak_bytes                    gauge      Backend::MemoryStats().peak_bytes
+//   blurr_model_flops_total                        counter    FLOPs executed by Acts (GFLOPS = rate/1e9)
+//   blurr_act_gflops                               gauge      last Act's FLOPs / its engine time / 1e9
+//   blurr_build_info{version,git}                  gauge      1
+#pragma once
+
+#include <array>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <grpcpp/support/status.h>
+#include <prometheus/counter.h>
+#include <prometheus/exposer.h>
+#include <prometheus/family.h>
+#include <prometheus/gauge.h>
+#include <prometheus/histogram.h>
+#include <prometheus/registry.h>
+
+#include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
+#include "engine/backend/backend.h"
+#include "engine/runtime/episode_store.h"
+#include "server/status_mapping.h"
+
+namespace blurr {
+
+enum class Rpc : uint8_t { kStartEpisode, kAct, kBatchAct, kStreamAct, kEndEpisode, kGetServerInfo };
+constexpr int kNumRpcs = 6;
+absl::string_view RpcName(Rpc rpc);
+
+// The `preset` label values of blurr_act_duration_seconds: the inference presets, and "custom" for
+// options that match none of them.
+std::vector<std::string> ActPresetLabels();
+
+struct MetricsOptions {
+  std::string listen;  // "host:port" for the Exposer; "" = no HTTP endpoint (registry only)
+  std::string version;
+  std::string git;
+};
+
+class Metrics {
+ public:
+  static absl::StatusOr<std::unique_ptr<Metrics>> Create(const MetricsOptions& options);
+  ~Metrics();
+
+  // The bound HTTP port (useful with port 0), or 0 without an endpoint.
+  int port() const;
+  std::shared_ptr<prometheus::Registry> registry() const { return registry_; }
+
+  // Creates the per-model children; call once, before any RecordAct.
+  void SetModel(absl::string_view model_name);
+
+  void RecordRequest(Rpc rpc, grpc::StatusCode code);
+  // `preset` is one of ActPresetLabels().
+  void RecordAct(absl::string_view preset, double total_s, double queue_s, const ActTimings& engine, double flops);
+  void RecordBatch(int size);
+  void SetQueueDepth(int depth);
+  void SetEpisodes(const EpisodeStoreStats& stats);
+  void RecordEpisodeRemoval(EpisodeRemoval reason);
+  void SetDeviceMemory(const BackendMemoryStats& stats);
+
+ private:
+  Metrics() = default;
+
+  std::shared_ptr<prometheus::Registry> registry_;
+  std::unique_ptr<prometheus::Exposer> exposer_;
+  std::array<std::array<prometheus::Counter*, kNumGrpcCodes>, kNumRpcs> requests_{};
+  std::vector<std::pair<std::string, prometheus::Histogram*>> act_duration_;  // by preset label
+  prometheus::Histogram* stage_queue_ = nullptr;
+  prometheus::Histogram* stage_preprocess_ = nullptr;
+  prometheus::Histogram* stage_vision_ = nullptr;
+  prometheus::Histogram* stage_prefix_ = nullptr;
+  prometheus::Histogram* stage_denoise_ = nullptr;
+  prometheus::Histogram* stage_postprocess_ = nullptr;
+  prometheus::Histogram* batch_size_ = nullptr;
+  prometheus::Gauge* queue_depth_ = nullptr;
+  prometheus::Gauge* episodes_active_ = nullptr;
+  prometheus::Counter* evictions_lru_ = nullptr;
+  prometheus::Counter* evictions_idle_ttl_ = nullptr;
+  prometheus::Gauge* episode_cache_bytes_ = nullptr;
+  prometheus::Gauge* gpu_memory_used_ = nullptr;
+  prometheus::Gauge* gpu_memory_peak_ = nullptr;
+  prometheus::Counter* model_flops_ = nullptr;
+  prometheus::Gauge* act_gflops_ = nullptr;
+  prometheus::Family<prometheus::Histogram>* act_duration_family_ = nullptr;
+};
+
+}  // namespace blurr

@@ -1,0 +1,119 @@
+// PolicyService: the gRPC adapter of design.md section 7 over the engine, its episode store and its
+// scheduler. Callback API: a reactor validates, queues engine work on the scheduler and finishes
+// from the completion callback (the engine's worker thread); it never blocks and never runs engine
+// work itself.
+//
+// Lifecycle (one direction only):
+//   loading   constructed; every RPC answers UNAVAILABLE ("loading") while the engine is built
+//   Attach()  the engine, store and scheduler exist (warm-up runs straight on the scheduler)
+//   SetServing()  RPCs are served
+//   BeginDrain()  new calls (and new StreamAct messages) answer UNAVAILABLE; calls in flight run
+//                 to completion; WaitForIdle() returns once none is left (or at its timeout)
+// The caller owns the grpc::Server, the health service and the objects given to Attach(), which
+// must outlive every call (shut the grpc::Server down first).
+//
+// Errors: every status goes through ToGrpcStatus (status_mapping.h). BatchAct and StreamAct report
+// per-item errors in their items; the call itself fails only for authentication or serving state.
+#pragma once
+
+#include <atomic>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <grpcpp/grpcpp.h>
+
+#include "absl/status/status.h"
+#include "absl/synchronization/mutex.h"
+#include "absl/time/time.h"
+#include "blurr/v1/policy_service.grpc.pb.h"
+#include "engine/runtime/engine.h"
+#include "engine/runtime/episode_store.h"
+#include "engine/runtime/scheduler.h"
+#include "server/metrics.h"
+#include "server/validation.h"
+
+namespace blurr {
+
+enum class ServingState : uint8_t { kLoading, kServing, kDraining };
+
+struct PolicyServiceOptions {
+  std::string version;
+  std::string default_preset = "pi0";  // options a StartEpisode leaves unspecified come from it
+  std::string auth_token;              // "" = no authentication; else `authorization: Bearer <token>`
+  int max_batch_act_items = 256;       // requests per BatchAct
+  int max_stream_pipeline = 4;         // messages of one StreamAct queued at once
+  // Reported by GetServerInfo (enforced elsewhere).
+  int64_t max_receive_bytes = 0;
+};
+
+class PolicyService final : public v1::PolicyService::CallbackService {
+ public:
+  PolicyService(PolicyServiceOptions options, Metrics* metrics);
+  ~PolicyService() override;
+
+  // Once, before SetServing(). The episode store's removal hook should feed the metrics.
+  void Attach(Engine* engine, EpisodeStore* store, Scheduler* scheduler);
+  void SetServing();
+  void BeginDrain();
+  // True once no call (or StreamAct message) is in flight; false at the timeout.
+  bool WaitForIdle(absl::Duration timeout);
+  ServingState state() const { return state_.load(std::memory_order_acquire); }
+
+  // Evicts idle episodes (call periodically) and frees them on the worker.
+  void SweepIdleEpisodes();
+
+  // The preset label of an episode's resolved options (one of ActPresetLabels()).
+  std::string PresetLabel(const InferenceOptions& resolved) const;
+
+  grpc::ServerUnaryReactor* StartEpisode(grpc::CallbackServerContext* context, const v1::StartEpisodeRequest* request,
+                                         v1::StartEpisodeResponse* response) override;
+  grpc::ServerUnaryReactor* Act(grpc::CallbackServerContext* context, const v1::ActRequest* request,
+                                v1::ActResponse* response) override;
+  grpc::ServerUnaryReactor* BatchAct(grpc::CallbackServerContext* context, const v1::BatchActRequest* request,
+                                     v1::BatchActResponse* response) override;
+  grpc::ServerBidiReactor<v1::ActRequest, v1::StreamActResponse>* StreamAct(
+      grpc::CallbackServerContext* context) override;
+  grpc::ServerUnaryReactor* EndEpisode(grpc::CallbackServerContext* context, const v1::EndEpisodeRequest* request,
+                                       v1::EndEpisodeResponse* response) override;
+  grpc::ServerUnaryReactor* GetServerInfo(grpc::CallbackServerContext* context,
+                                          const v1::GetServerInfoRequest* request,
+                                          v1::GetServerInfoResponse* response) override;
+
+ private:
+  class UnaryCall;
+  class StreamCall;
+
+  // Authentication, then serving state: OK, UNAUTHENTICATED or UNAVAILABLE.
+  absl::Status CheckCall(const grpc::CallbackServerContext& context) const;
+  void BeginCall();
+  void EndCall();
+
+  // The Act path shared by Act, BatchAct items and StreamAct messages: validates, finds the
+  // episode, queues the Act; fills `response` and calls `done` exactly once (from the worker, or
+  // inline when the request is refused). Counts the request in blurr_requests_total under `rpc`.
+  void StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResponse* response, absl::Time received,
+                absl::Time deadline, CancelFlag cancelled, std::function<void(const absl::Status&)> done);
+  // Drops episodes on the worker (device memory is freed there).
+  void ReleaseEpisodes(std::vector<std::shared_ptr<StoredEpisode>> episodes);
+  void FillServerInfo(v1::GetServerInfoResponse* response) const;
+
+  const PolicyServiceOptions options_;
+  Metrics* const metrics_;
+  std::atomic<ServingState> state_{ServingState::kLoading};
+  // Set by Attach() before state_ leaves kLoading; read only after.
+  Engine* engine_ = nullptr;
+  EpisodeStore* store_ = nullptr;
+  Scheduler* scheduler_ = nullptr;
+  ObservationSpec spec_;
+  InferenceOptions default_options_;
+  std::vector<std::pair<std::string, InferenceOptions>> resolved_presets_;
+
+  mutable absl::Mutex in_flight_mu_;
+  int in_flight_ ABSL_GUARDED_BY(in_flight_mu_) = 0;
+};
+
+// The deadline of a call as absl::Time (InfiniteFuture when it has none).
+absl::Time CallDeadline(const grpc::CallbackServerContext& context);
+
+}  // namespace blurr
