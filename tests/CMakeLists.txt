@@ -13,5 +13,6 @@ endfunction()
 
 add_subdirectory(engine)
 add_subdirectory(tools)
+add_subdirectory(client)
 add_subdirectory(gpu)
 add_subdirectory(server)
