@@ -2,3 +2,4 @@
 include(${CMAKE_CURRENT_SOURCE_DIR}/image_io.cmake OPTIONAL)
 include(${CMAKE_CURRENT_SOURCE_DIR}/make_checkpoint.cmake OPTIONAL)
 include(${CMAKE_CURRENT_SOURCE_DIR}/act.cmake OPTIONAL)
+include(${CMAKE_CURRENT_SOURCE_DIR}/dump.cmake OPTIONAL)

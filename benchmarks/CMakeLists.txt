@@ -1,0 +1,25 @@
+# Benchmarks: blurr-bench (engine Act latency per option set, and the BLURR ablation table).
+# A benchmark measures; the one test here only checks that blurr-bench builds, runs and prints JSON.
+add_library(blurr_bench_timer act_timer.cc)
+target_include_directories(blurr_bench_timer PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(blurr_bench_timer PUBLIC blurr_core absl::status absl::statusor absl::strings)
+# CUDA-event timing when the CUDA runtime is there (host code only: no nvcc needed for this file).
+if(TARGET CUDA::cudart)
+  target_link_libraries(blurr_bench_timer PRIVATE CUDA::cudart)
+  target_compile_definitions(blurr_bench_timer PRIVATE BLURR_BENCH_HAVE_CUDART=1)
+endif()
+blurr_target_warnings(blurr_bench_timer)
+
+add_executable(blurr-bench blurr_bench.cc)
+target_link_libraries(blurr-bench PRIVATE blurr_bench_timer blurr_model blurr_loader blurr_tokenizer
+                                          blurr_backend_factory blurr_image_io blurr_cli absl::flags
+                                          absl::str_format absl::strings nlohmann_json::nlohmann_json)
+blurr_target_warnings(blurr-bench)
+
+if(BLURR_BUILD_TESTS)
+  # CI smoke: a few CPU Acts of pi0-tiny, preset rows and the ablation, whose JSON must parse.
+  add_test(NAME blurr_bench_smoke_test
+           COMMAND ${CMAKE_COMMAND} -DBENCH=$<TARGET_FILE:blurr-bench>
+                   -P ${CMAKE_CURRENT_SOURCE_DIR}/bench_smoke_test.cmake)
+  set_tests_properties(blurr_bench_smoke_test PROPERTIES TIMEOUT 300)
+endif()
