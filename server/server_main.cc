@@ -61,6 +61,8 @@ ABSL_FLAG(std::string, norm_stats_asset_id, "",
           "which assets/<id>/norm_stats.json to use when a checkpoint has several");
 ABSL_FLAG(std::string, device, "cpu", "cpu, cuda or cuda:N");
 ABSL_FLAG(std::string, preset, "pi0", "default inference preset of episodes: baseline, pi0 or blurr");
+ABSL_FLAG(std::vector<std::string>, precisions, {},
+          "GPU: weight precisions to load, one model each (fp32,bf16); empty: the default preset's. The CPU runs fp32");
 ABSL_FLAG(int, max_episodes, 1024, "episodes kept at once (least recently used are evicted beyond)");
 ABSL_FLAG(int64_t, episode_cache_limit_bytes, int64_t{4} << 30,
           "byte budget of all episodes' caches (least recently used are evicted beyond)");
@@ -152,6 +154,12 @@ int Run() {
   if (!InferenceOptionsFromPreset(preset).ok()) {
     return BadFlag(absl::StrCat("--preset: ", InferenceOptionsFromPreset(preset).status().message()));
   }
+  for (const std::string& name : absl::GetFlag(FLAGS_precisions)) {
+    absl::StatusOr<Precision> precision = ParsePrecision(name);
+    if (!precision.ok()) return BadFlag(absl::StrCat("--precisions: ", precision.status().message()));
+    eo.precisions.push_back(*precision);
+  }
+  if (eo.precisions.empty()) eo.precisions.push_back(InferenceOptionsFromPreset(preset)->precision);
   const int max_episodes = absl::GetFlag(FLAGS_max_episodes);
   const int64_t cache_limit = absl::GetFlag(FLAGS_episode_cache_limit_bytes);
   const absl::Duration ttl = absl::GetFlag(FLAGS_episode_ttl);
