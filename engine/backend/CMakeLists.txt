@@ -1,5 +1,5 @@
 # blurr_backend: the Backend interface (header + small shared helpers).
-add_library(blurr_backend backend.cc)
+add_library(blurr_backend backend.cc op_checks.cc)
 target_link_libraries(blurr_backend PUBLIC blurr_core)
 blurr_target_warnings(blurr_backend)
 

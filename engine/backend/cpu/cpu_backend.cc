@@ -16,12 +16,18 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/string_view.h"
 #include "engine/backend/cpu/cpu_kernels.h"
+#include "engine/backend/op_checks.h"
 #include "engine/core/status.h"
 
 namespace blurr {
 namespace {
 
-constexpr int64_t kAnyDim = -1;
+using op_checks::HasShape;
+using op_checks::IsFloat;
+using op_checks::IsKnown;
+using op_checks::kAnyDim;
+using op_checks::ShapeError;
+
 
 // ---- memory accounting ----------------------------------------------------------------------
 
@@ -46,48 +52,6 @@ class TrackedStorage final : public Storage {
 
 // ---- validation helpers ---------------------------------------------------------------------
 
-bool IsFloat(DType dtype) {
-  switch (dtype) {
-    case DType::kF32:
-    case DType::kBF16:
-    case DType::kF16:
-      return true;
-    case DType::kI32:
-    case DType::kU8:
-      return false;
-  }
-  return false;
-}
-
-// Enum values that arrived from a cast may be out of range.
-bool IsKnown(GemmEpilogue epilogue) {
-  switch (epilogue) {
-    case GemmEpilogue::kNone:
-    case GemmEpilogue::kGeluTanh:
-    case GemmEpilogue::kSilu:
-      return true;
-  }
-  return false;
-}
-
-bool IsKnown(GemmOutput output) {
-  switch (output) {
-    case GemmOutput::kOverwrite:
-    case GemmOutput::kAccumulate:
-      return true;
-  }
-  return false;
-}
-
-bool IsKnown(AttentionImpl impl) {
-  switch (impl) {
-    case AttentionImpl::kNaive:
-    case AttentionImpl::kFused:
-      return true;
-  }
-  return false;
-}
-
 absl::Status CheckTensor(absl::string_view op, absl::string_view arg, const Tensor& t, DType dtype) {
   if (!t.defined()) return absl::InvalidArgumentError(absl::StrCat(op, ": ", arg, " is undefined"));
   if (!t.device().is_cpu()) {
@@ -103,22 +67,6 @@ absl::Status CheckTensor(absl::string_view op, absl::string_view arg, const Tens
 
 absl::Status CheckF32(absl::string_view op, absl::string_view arg, const Tensor& t) {
   return CheckTensor(op, arg, t, DType::kF32);
-}
-
-// Whether t has exactly these dims; kAnyDim matches any size.
-bool HasShape(const Tensor& t, std::initializer_list<int64_t> dims) {
-  if (t.rank() != static_cast<int>(dims.size())) return false;
-  int i = 0;
-  for (int64_t d : dims) {
-    if (d != kAnyDim && t.dim(i) != d) return false;
-    ++i;
-  }
-  return true;
-}
-
-absl::Status ShapeError(absl::string_view op, absl::string_view arg, absl::string_view expected, const Tensor& t) {
-  return absl::InvalidArgumentError(
-      absl::StrCat(op, ": ", arg, " must be ", expected, ", got ", ShapeToString(t.shape())));
 }
 
 // sgemm takes int dimensions.

@@ -35,11 +35,18 @@
 #include "engine/backend/cuda/cuda_device.h"
 #include "engine/backend/cuda/kernels/kernels.h"
 #include "engine/backend/cuda/lt_gemm.h"
+#include "engine/backend/op_checks.h"
 #include "engine/core/logging.h"
 #include "engine/core/status.h"
 
 namespace blurr {
 namespace {
+
+using op_checks::HasShape;
+using op_checks::IsFloat;
+using op_checks::IsKnown;
+using op_checks::kAnyDim;
+using op_checks::ShapeError;
 
 using cuda_internal::AllocateDeviceStorage;
 using cuda_internal::DeviceContext;
@@ -49,7 +56,6 @@ using cuda_internal::LtGemmArgs;
 using cuda_internal::ScopedDevice;
 using bf16 = __nv_bfloat16;
 
-constexpr int64_t kAnyDim = -1;
 constexpr size_t kWorkspaceBytes = size_t{32} << 20;      // cuBLASLt workspace
 constexpr size_t kInitialScratchBytes = size_t{32} << 20;  // covers pi0's naive attention (24 MB)
 constexpr size_t kScratchGranule = size_t{1} << 20;
@@ -57,48 +63,6 @@ constexpr size_t kMaxSplitScratchBytes = size_t{256} << 20;  // the fused attent
 constexpr size_t kScratchAlign = 256;
 
 size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
-
-bool IsFloat(DType dtype) {
-  switch (dtype) {
-    case DType::kF32:
-    case DType::kBF16:
-    case DType::kF16:
-      return true;
-    case DType::kI32:
-    case DType::kU8:
-      return false;
-  }
-  return false;
-}
-
-// Enum values that arrived from a cast may be out of range.
-bool IsKnown(GemmEpilogue epilogue) {
-  switch (epilogue) {
-    case GemmEpilogue::kNone:
-    case GemmEpilogue::kGeluTanh:
-    case GemmEpilogue::kSilu:
-      return true;
-  }
-  return false;
-}
-
-bool IsKnown(GemmOutput output) {
-  switch (output) {
-    case GemmOutput::kOverwrite:
-    case GemmOutput::kAccumulate:
-      return true;
-  }
-  return false;
-}
-
-bool IsKnown(AttentionImpl impl) {
-  switch (impl) {
-    case AttentionImpl::kNaive:
-    case AttentionImpl::kFused:
-      return true;
-  }
-  return false;
-}
 
 gpu::Act ToAct(GemmEpilogue epilogue) {
   switch (epilogue) {
@@ -152,22 +116,6 @@ const T* Ptr(const Tensor& t) {
 template <typename T>
 T* MutPtr(const Tensor& t) {
   return static_cast<T*>(t.raw());
-}
-
-// Whether t has exactly these dims; kAnyDim matches any size.
-bool HasShape(const Tensor& t, std::initializer_list<int64_t> dims) {
-  if (t.rank() != static_cast<int>(dims.size())) return false;
-  int i = 0;
-  for (int64_t d : dims) {
-    if (d != kAnyDim && t.dim(i) != d) return false;
-    ++i;
-  }
-  return true;
-}
-
-absl::Status ShapeError(absl::string_view op, absl::string_view arg, absl::string_view expected, const Tensor& t) {
-  return absl::InvalidArgumentError(
-      absl::StrCat(op, ": ", arg, " must be ", expected, ", got ", ShapeToString(t.shape())));
 }
 
 // Kernel grids and cuBLASLt leading dimensions are kept in the int range, as the CPU reference's BLAS.

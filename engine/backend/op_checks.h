@@ -1,0 +1,30 @@
+// Argument checks shared by every backend's host code, so each op validates the same way and
+// reports the same message: "<Op>: <arg> must be <expected>, got <shape>".
+#pragma once
+
+#include <cstdint>
+#include <initializer_list>
+
+#include "absl/status/status.h"
+#include "absl/strings/string_view.h"
+#include "engine/backend/backend.h"
+#include "engine/core/tensor.h"
+
+namespace blurr::op_checks {
+
+// A dimension HasShape accepts at any size.
+inline constexpr int64_t kAnyDim = -1;
+
+bool IsFloat(DType dtype);
+// Enum values that arrived from a cast may be out of range.
+bool IsKnown(GemmEpilogue epilogue);
+bool IsKnown(GemmOutput output);
+bool IsKnown(AttentionImpl impl);
+
+// Whether t has exactly these dims; kAnyDim matches any size.
+bool HasShape(const Tensor& t, std::initializer_list<int64_t> dims);
+
+// InvalidArgument "<op>: <arg> must be <expected>, got [dims]".
+absl::Status ShapeError(absl::string_view op, absl::string_view arg, absl::string_view expected, const Tensor& t);
+
+}  // namespace blurr::op_checks
