@@ -17,6 +17,11 @@ if(NOT _blurr_cuda_mode STREQUAL "OFF")
     if(NOT DEFINED CMAKE_CUDA_ARCHITECTURES)
       set(CMAKE_CUDA_ARCHITECTURES 90a)
     endif()
+    # The backend links CUDA::cudart (shared); without this CMake also adds -lcudart_static to
+    # every link of CUDA objects, two runtimes on one link line.
+    if(NOT DEFINED CMAKE_CUDA_RUNTIME_LIBRARY)
+      set(CMAKE_CUDA_RUNTIME_LIBRARY Shared)
+    endif()
     enable_language(CUDA)
     find_package(CUDAToolkit REQUIRED)
     set(BLURR_HAVE_CUDA ON)

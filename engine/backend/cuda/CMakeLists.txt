@@ -35,3 +35,18 @@ if(BLURR_WERROR)
   target_compile_options(blurr_backend_cuda PRIVATE $<$<COMPILE_LANGUAGE:CUDA>:--Werror=all-warnings>)
 endif()
 blurr_target_warnings(blurr_backend_cuda)
+
+# libblurr_cuda_backend.so: the CUDA backend as a module, the only binary besides tests/gpu (and
+# blurr-bench's timer: cudart) that is linked to the CUDA libraries. backend_factory.cc opens it
+# (dlopen) on the first CUDA request, so the CUDA libraries' thread-local storage never lands in a
+# server's static TLS block, which every thread's stack must hold (cuda_backend_module.h says why
+# that matters). The static BLURR libraries linked in stay private (--exclude-libs); the module
+# exports one C entry point.
+add_library(blurr_cuda_backend_module MODULE cuda_backend_module.cc)
+target_link_libraries(blurr_cuda_backend_module PRIVATE blurr_backend_cuda)
+target_link_options(blurr_cuda_backend_module PRIVATE LINKER:--exclude-libs,ALL LINKER:--no-undefined)
+set_target_properties(blurr_cuda_backend_module PROPERTIES
+  OUTPUT_NAME blurr_cuda_backend
+  CXX_VISIBILITY_PRESET hidden
+  VISIBILITY_INLINES_HIDDEN ON)
+blurr_target_warnings(blurr_cuda_backend_module)
