@@ -17,6 +17,7 @@
 
 #include "engine/backend/cuda/cuda_backend_module.h"
 #include "engine/core/logging.h"
+#include "engine/core/module_path.h"
 #endif
 
 namespace blurr {
@@ -24,15 +25,6 @@ namespace {
 
 #if defined(BLURR_HAVE_CUDA)
 constexpr char kCudaModuleName[] = "libblurr_cuda_backend.so";
-
-std::string ExecutableDir() {
-  char buf[PATH_MAX];
-  const ssize_t n = readlink("/proc/self/exe", buf, sizeof(buf) - 1);
-  if (n <= 0) return "";
-  std::string path(buf, static_cast<size_t>(n));
-  const size_t slash = path.rfind('/');
-  return slash == std::string::npos ? "" : path.substr(0, slash);
-}
 
 struct CudaModule {
   const cuda_internal::CudaBackendModuleApi* api = nullptr;
@@ -42,20 +34,13 @@ struct CudaModule {
 const CudaModule& LoadCudaModule() {
   static const CudaModule* module = [] {
     auto* m = new CudaModule();
-    std::vector<std::string> candidates;
-    if (const char* env = std::getenv("BLURR_CUDA_BACKEND_MODULE"); env != nullptr && *env != '\0') {
-      candidates.emplace_back(env);
-    } else {
-      const std::string dir = ExecutableDir();
-      if (!dir.empty()) {
-        for (const char* sub : {"/", "/../lib/", "/../lib/blurr/"}) {
-          candidates.push_back(absl::StrCat(dir, sub, kCudaModuleName));
-        }
-      }
 #ifdef BLURR_CUDA_BACKEND_MODULE_PATH
-      candidates.emplace_back(BLURR_CUDA_BACKEND_MODULE_PATH);
+    const char* build_tree_path = BLURR_CUDA_BACKEND_MODULE_PATH;
+#else
+    const char* build_tree_path = nullptr;
 #endif
-    }
+    const std::vector<std::string> candidates =
+        ModuleSearchPaths("BLURR_CUDA_BACKEND_MODULE", kCudaModuleName, build_tree_path);
     for (const std::string& path : candidates) {
       if (access(path.c_str(), R_OK) != 0) continue;
       void* handle = dlopen(path.c_str(), RTLD_NOW | RTLD_LOCAL);

@@ -1,6 +1,7 @@
 add_library(blurr_core
   dtype.cc
   logging.cc
+  module_path.cc
   random.cc
   tensor.cc
 )

@@ -10,6 +10,7 @@
 #include <climits>
 #include <cstdlib>
 
+#include "engine/core/module_path.h"
 #include "engine/tokenizer/sentencepiece_module.h"
 
 #ifndef BLURR_SENTENCEPIECE_MODULE_NAME
@@ -30,15 +31,6 @@ constexpr int kDeepBind = RTLD_DEEPBIND;
 constexpr int kInternal = 13;     // absl::StatusCode::kInternal
 constexpr int kUnavailable = 14;  // absl::StatusCode::kUnavailable
 
-std::string ExecutableDir() {
-  char buf[PATH_MAX];
-  const ssize_t n = readlink("/proc/self/exe", buf, sizeof(buf) - 1);
-  if (n <= 0) return "";
-  std::string path(buf, static_cast<size_t>(n));
-  const size_t slash = path.rfind('/');
-  return slash == std::string::npos ? "" : path.substr(0, slash);
-}
-
 struct Module {
   const SentencePieceModuleApi* api = nullptr;
   std::string error;  // why it could not be loaded
@@ -47,20 +39,13 @@ struct Module {
 const Module& LoadModule() {
   static const Module* module = [] {
     auto* m = new Module();
-    std::vector<std::string> candidates;
-    if (const char* env = std::getenv("BLURR_SENTENCEPIECE_MODULE"); env != nullptr && *env != '\0') {
-      candidates.emplace_back(env);
-    } else {
-      const std::string dir = ExecutableDir();
-      if (!dir.empty()) {
-        candidates.push_back(dir + "/" BLURR_SENTENCEPIECE_MODULE_NAME);
-        candidates.push_back(dir + "/../lib/" BLURR_SENTENCEPIECE_MODULE_NAME);
-        candidates.push_back(dir + "/../lib/blurr/" BLURR_SENTENCEPIECE_MODULE_NAME);
-      }
 #ifdef BLURR_SENTENCEPIECE_MODULE_PATH
-      candidates.emplace_back(BLURR_SENTENCEPIECE_MODULE_PATH);
+    const char* build_tree_path = BLURR_SENTENCEPIECE_MODULE_PATH;
+#else
+    const char* build_tree_path = nullptr;
 #endif
-    }
+    const std::vector<std::string> candidates =
+        ModuleSearchPaths("BLURR_SENTENCEPIECE_MODULE", BLURR_SENTENCEPIECE_MODULE_NAME, build_tree_path);
     for (const std::string& path : candidates) {
       if (access(path.c_str(), R_OK) != 0) continue;
       void* handle = dlopen(path.c_str(), RTLD_NOW | RTLD_LOCAL | kDeepBind);
