@@ -27,6 +27,9 @@ enum class GemmEpilogue : uint8_t {
   kNone,
   kGeluTanh,  // gelu with the tanh approximation
   kSilu,      // x·sigmoid(x)
+  // The gated MLP in one op: w is [gate; up] (N = 2F) and y [M, F] = gelu_tanh(h[:, :F]) ⊙ h[:, F:]
+  // for h = x·Wᵀ + b (y is half as wide as w is tall; GemmOutput::kOverwrite only).
+  kGeluTanhGate,
 };
 
 // Whether a GEMM overwrites its output or adds to it (a residual fused into the projection).
@@ -106,7 +109,7 @@ class Backend {
   // activation dtype: the x and y of a Gemm (state, x_t in; v_t out), TimeEmbedding's times,
   // ResizeWithPad's and PatchEmbed's images, EulerUpdate's tensors. Integer tensors are I32 / U8.
   // y [M, N] = epilogue(x [M, K] · w [N, K]ᵀ + bias [N])   (bias may be undefined), or
-  // y += x·wᵀ + bias with GemmOutput::kAccumulate.
+  // y += x·wᵀ + bias with GemmOutput::kAccumulate; with kGeluTanhGate y is [M, N/2] (see the enum).
   virtual absl::Status Gemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue,
                             GemmOutput output, const Tensor& y) = 0;
 

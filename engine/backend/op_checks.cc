@@ -22,10 +22,13 @@ bool IsKnown(GemmEpilogue epilogue) {
     case GemmEpilogue::kNone:
     case GemmEpilogue::kGeluTanh:
     case GemmEpilogue::kSilu:
+    case GemmEpilogue::kGeluTanhGate:
       return true;
   }
   return false;
 }
+
+bool IsElementwise(GemmEpilogue epilogue) { return IsKnown(epilogue) && epilogue != GemmEpilogue::kGeluTanhGate; }
 
 bool IsKnown(GemmOutput output) {
   switch (output) {
@@ -58,6 +61,38 @@ bool HasShape(const Tensor& t, std::initializer_list<int64_t> dims) {
 absl::Status ShapeError(absl::string_view op, absl::string_view arg, absl::string_view expected, const Tensor& t) {
   return absl::InvalidArgumentError(
       absl::StrCat(op, ": ", arg, " must be ", expected, ", got ", ShapeToString(t.shape())));
+}
+
+absl::Status CheckGemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue, GemmOutput output,
+                       const Tensor& y, GemmShape* shape) {
+  constexpr absl::string_view kOp = "Gemm";
+  if (x.rank() != 2) return ShapeError(kOp, "x", "[M, K]", x);
+  const int64_t m = x.dim(0), k = x.dim(1);
+  if (!HasShape(w, {kAnyDim, k})) return ShapeError(kOp, "w", absl::StrCat("[N, K=", k, "]"), w);
+  const int64_t n = w.dim(0);
+  if (bias.defined() && !HasShape(bias, {n})) return ShapeError(kOp, "bias", absl::StrCat("[N=", n, "]"), bias);
+  if (!IsKnown(epilogue)) return absl::InvalidArgumentError("Gemm: unknown epilogue");
+  if (!IsKnown(output)) return absl::InvalidArgumentError("Gemm: unknown output mode");
+  if (output == GemmOutput::kAccumulate && epilogue != GemmEpilogue::kNone) {
+    return absl::InvalidArgumentError("Gemm: GemmOutput::kAccumulate requires GemmEpilogue::kNone");
+  }
+  int64_t out_n = n;
+  if (epilogue == GemmEpilogue::kGeluTanhGate) {
+    if (n % 2 != 0) {
+      return ShapeError(kOp, "w", "[2·F, K] (gate rows then up rows) for GemmEpilogue::kGeluTanhGate", w);
+    }
+    out_n = n / 2;
+    if (!HasShape(y, {m, out_n})) {
+      return ShapeError(kOp, "y", absl::StrCat("[M=", m, ", F=N/2=", out_n, "] for GemmEpilogue::kGeluTanhGate"), y);
+    }
+  } else if (!HasShape(y, {m, n})) {
+    return ShapeError(kOp, "y", absl::StrCat("[M=", m, ", N=", n, "]"), y);
+  }
+  shape->m = m;
+  shape->n = n;
+  shape->k = k;
+  shape->out_n = out_n;
+  return absl::OkStatus();
 }
 
 }  // namespace blurr::op_checks

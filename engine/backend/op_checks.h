@@ -20,6 +20,18 @@ bool IsFloat(DType dtype);
 bool IsKnown(GemmEpilogue epilogue);
 bool IsKnown(GemmOutput output);
 bool IsKnown(AttentionImpl impl);
+// Whether the epilogue is an elementwise activation (what Activation applies): not the gated form.
+bool IsElementwise(GemmEpilogue epilogue);
+
+// The Gemm contract of backend.h on shapes, enums and their combinations (dtypes are the
+// backend's business): x [M, K], w [N, K], bias [N] or undefined, y [M, N] ([M, N/2] gated, N
+// even), accumulate only without an epilogue. Sets the problem size on success.
+struct GemmShape {
+  int64_t m = 0, n = 0, k = 0;  // n = rows of w
+  int64_t out_n = 0;            // columns of y
+};
+absl::Status CheckGemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue, GemmOutput output,
+                       const Tensor& y, GemmShape* shape);
 
 // Whether t has exactly these dims; kAnyDim matches any size.
 bool HasShape(const Tensor& t, std::initializer_list<int64_t> dims);

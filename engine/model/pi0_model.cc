@@ -325,6 +325,13 @@ absl::Status Pi0Model::AllocateArena() {
   return backend_->Synchronize();
 }
 
+// Segments of at most this many rows (the action expert's suffix) run the MLP's gate/up
+// projection and its gelu gate as one Gemm (GemmEpilogue::kGeluTanhGate): at few rows the
+// projection streams its weights and the fused form saves a launch and the [rows, 2F] round trip.
+// Longer segments (the prefix) keep the two ops, whose [rows, 2F] product a backend would
+// otherwise need as scratch. Both forms compute the same function.
+constexpr int64_t kFusedGateMaxRows = 64;
+
 absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, const AttentionMask& mask_all,
                                 int query_row0, int query_rows, int key_rows, AttentionImpl impl) {
   Arena& ar = *arena_;
@@ -371,9 +378,14 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
     const Tensor attn = ar.attn.Slice(seg->row0, seg->row0 + seg->rows());
     BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, w.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
     BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.ffw_norm, seg->cfg->rms_norm_eps, seg->h));
-    BLURR_RETURN_IF_ERROR(
-        backend_->Gemm(seg->h, w.gate_up_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, seg->mlp));
-    BLURR_RETURN_IF_ERROR(backend_->GeluTanhGate(seg->mlp, seg->act));
+    if (seg->rows() <= kFusedGateMaxRows) {
+      BLURR_RETURN_IF_ERROR(
+          backend_->Gemm(seg->h, w.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, seg->act));
+    } else {
+      BLURR_RETURN_IF_ERROR(
+          backend_->Gemm(seg->h, w.gate_up_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, seg->mlp));
+      BLURR_RETURN_IF_ERROR(backend_->GeluTanhGate(seg->mlp, seg->act));
+    }
     BLURR_RETURN_IF_ERROR(
         backend_->Gemm(seg->act, w.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
   }

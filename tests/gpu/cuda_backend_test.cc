@@ -100,6 +100,7 @@ const char* EpilogueName(GemmEpilogue e) {
     case GemmEpilogue::kNone: return "none";
     case GemmEpilogue::kGeluTanh: return "gelu";
     case GemmEpilogue::kSilu: return "silu";
+    case GemmEpilogue::kGeluTanhGate: return "gelu-gate";
   }
   return "?";
 }
@@ -346,6 +347,136 @@ TEST_P(CudaOpTest, GemmOnUnalignedRowViews) {
   const std::vector<float> got(all.begin() + n, all.end());
   EXPECT_LE(RelL2(got, HostValues(ref)), Tol());
   EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, y), 0u);
+}
+
+// The small-M kernel (bf16, M <= 64, K % 32 == 0, N % 32 == 0) against the reference at the
+// boundaries of its tiling: M in n8 tiles (1, 7, 8, 9, 51, 64), N not a multiple of the 128-row CTA
+// tile, K from one chunk to deep split-K, every epilogue and output mode. In f32 the same calls go
+// to cuBLASLt (the kernel is bf16 only).
+TEST_P(CudaOpTest, SmallMGemmAtTilingBoundaries) {
+  const GemmShape shapes[] = {{1, 32, 32},    {7, 96, 64},    {8, 160, 1024},  {9, 2560, 1024},
+                              {51, 1024, 4096}, {51, 8192, 1024}, {64, 224, 2048}, {33, 32, 4096}};
+  const int64_t launches0 = GetCudaBackendInfo(*cuda_)->small_m_gemm_launches;
+  int64_t expected_launches = 0;
+  for (const GemmShape& s : shapes) {
+    const std::vector<float> x = Rand(s.m * s.k);
+    const std::vector<float> w = Rand(s.n * s.k, 1.0f / std::sqrt(static_cast<float>(s.k)));
+    const std::vector<float> b = Rand(s.n, 0.5f);
+    const std::vector<float> y0 = Rand(s.m * s.n);
+    const Tensor dx = Dev({s.m, s.k}, x), dw = Dev({s.n, s.k}, w), db = Dev({s.n}, b);
+    const Tensor hx = HostF32({s.m, s.k}, x), hw = HostF32({s.n, s.k}, w), hb = HostF32({s.n}, b);
+    struct Case {
+      GemmEpilogue epilogue;
+      GemmOutput output;
+      bool bias;
+    };
+    const Case cases[] = {{GemmEpilogue::kNone, GemmOutput::kOverwrite, false},
+                          {GemmEpilogue::kNone, GemmOutput::kAccumulate, true},
+                          {GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite, true},
+                          {GemmEpilogue::kSilu, GemmOutput::kOverwrite, false}};
+    for (const Case& c : cases) {
+      const bool acc = c.output == GemmOutput::kAccumulate;
+      const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, " ", EpilogueName(c.epilogue),
+                                            c.bias ? " +bias" : "", acc ? " accumulate" : "");
+      Tensor ref = HostF32({s.m, s.n}, acc ? y0 : std::vector<float>(s.m * s.n, 0.0f));
+      ASSERT_TRUE(cpu_->Gemm(hx, hw, c.bias ? hb : Tensor(), c.epilogue, c.output, ref).ok());
+      Guarded y = acc ? MakeGuardedWith(*cuda_, dt(), {s.m, s.n}, y0) : Out({s.m, s.n});
+      const absl::Status st = cuda_->Gemm(dx, dw, c.bias ? db : Tensor(), c.epilogue, c.output, y.view);
+      ASSERT_TRUE(st.ok()) << what << ": " << st;
+      EXPECT_LE(RelL2(ReadChecked(*cuda_, y, what), HostValues(ref)), Tol()) << what;
+      ++expected_launches;
+    }
+  }
+  const int64_t launched = GetCudaBackendInfo(*cuda_)->small_m_gemm_launches - launches0;
+  EXPECT_EQ(launched, dt() == DType::kBF16 && GetCudaBackendInfo(*cuda_)->small_m_gemm ? expected_launches : 0);
+}
+
+// The gated epilogue, in the small-M kernel (M <= 64, N % 64 == 0) and in the cuBLASLt + gate
+// kernel path (more rows, or N/2 not a multiple of 32), with and without bias.
+TEST_P(CudaOpTest, GemmGatedEpilogue) {
+  const GemmShape shapes[] = {{1, 64, 32},  {51, 8192, 1024}, {64, 192, 96},
+                              {65, 256, 64}, {200, 512, 128},  {5, 96, 40}};
+  for (const GemmShape& s : shapes) {
+    for (bool with_bias : {false, true}) {
+      const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, with_bias ? " +bias" : "");
+      const std::vector<float> x = Rand(s.m * s.k);
+      const std::vector<float> w = Rand(s.n * s.k, 1.0f / std::sqrt(static_cast<float>(s.k)));
+      const std::vector<float> b = Rand(s.n, 0.5f);
+      Tensor ref = HostF32({s.m, s.n / 2}, std::vector<float>(s.m * s.n / 2, 0.0f));
+      ASSERT_TRUE(cpu_->Gemm(HostF32({s.m, s.k}, x), HostF32({s.n, s.k}, w), with_bias ? HostF32({s.n}, b) : Tensor(),
+                             GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, ref)
+                      .ok());
+      Guarded y = Out({s.m, s.n / 2});
+      const absl::Status st = cuda_->Gemm(Dev({s.m, s.k}, x), Dev({s.n, s.k}, w), with_bias ? Dev({s.n}, b) : Tensor(),
+                                          GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, y.view);
+      ASSERT_TRUE(st.ok()) << what << ": " << st;
+      EXPECT_LE(RelL2(ReadChecked(*cuda_, y, what), HostValues(ref)), Tol()) << what;
+    }
+  }
+  const Tensor x = Dev({3, 32}, Rand(3 * 32));
+  EXPECT_EQ(cuda_->Gemm(x, Dev({5, 32}, Rand(5 * 32)), Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite,
+                        cuda_->Allocate(dt(), {3, 2}).value())
+                .code(),
+            absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(cuda_->Gemm(x, Dev({64, 32}, Rand(64 * 32)), Tensor(), GemmEpilogue::kGeluTanhGate,
+                        GemmOutput::kOverwrite, cuda_->Allocate(dt(), {3, 64}).value())
+                .code(),
+            absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(cuda_->Activation(x, GemmEpilogue::kGeluTanhGate, cuda_->Allocate(dt(), {3, 32}).value()).code(),
+            absl::StatusCode::kInvalidArgument);
+}
+
+// Split-K partials are summed in split order by whichever CTA arrives last, and the arrival
+// counters reset themselves: results are bitwise repeatable, eagerly and in graph replays.
+TEST_P(CudaOpTest, SmallMGemmSplitKIsDeterministicAndReplays) {
+  const int64_t m = 51, n = 1024, k = 4096;
+  const Tensor x = Dev({m, k}, Rand(m * k)), w = Dev({n, k}, Rand(n * k, 1.0f / 64.0f));
+  Tensor y1 = cuda_->Allocate(dt(), {m, n}).value();
+  Tensor y2 = cuda_->Allocate(dt(), {m, n}).value();
+  ASSERT_TRUE(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y1).ok());
+  const std::vector<float> first = Download(*cuda_, y1);
+  for (int i = 0; i < 5; ++i) {
+    ASSERT_TRUE(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y1).ok());
+    ASSERT_EQ(Download(*cuda_, y1), first) << "eager run " << i;
+  }
+  ASSERT_TRUE(cuda_->BeginCapture().ok());
+  ASSERT_TRUE(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y2).ok());
+  auto graph = cuda_->EndCapture();
+  ASSERT_TRUE(graph.ok()) << graph.status();
+  for (int i = 0; i < 5; ++i) {
+    ASSERT_TRUE(cuda_->Replay(**graph).ok());
+    ASSERT_EQ(Download(*cuda_, y2), first) << "replay " << i;
+  }
+}
+
+// BLURR_CUDA_SMALL_M_GEMM=0 sends every GEMM to cuBLASLt (the A/B switch of the benchmarks).
+TEST(CudaSmallMGemmSwitchTest, EnvironmentTurnsTheKernelOff) {
+  BLURR_SKIP_WITHOUT_CUDA();
+  const char* old = std::getenv("BLURR_CUDA_SMALL_M_GEMM");
+  const std::string saved = old != nullptr ? old : "";
+  setenv("BLURR_CUDA_SMALL_M_GEMM", "0", 1);
+  auto off = CreateCudaBackend(0, DType::kBF16);
+  if (old != nullptr) {
+    setenv("BLURR_CUDA_SMALL_M_GEMM", saved.c_str(), 1);
+  } else {
+    unsetenv("BLURR_CUDA_SMALL_M_GEMM");
+  }
+  ASSERT_TRUE(off.ok()) << off.status();
+  EXPECT_FALSE(GetCudaBackendInfo(**off)->small_m_gemm);
+  Rng rng(5);
+  const std::vector<float> x = AsStored(RandomValues(rng, 51 * 1024), DType::kBF16);
+  const std::vector<float> w = AsStored(RandomValues(rng, 256 * 1024, 1.0f / 32.0f), DType::kBF16);
+  Tensor y = (*off)->Allocate(DType::kBF16, {51, 256}).value();
+  ASSERT_TRUE((*off)->Gemm(Upload(**off, DType::kBF16, {51, 1024}, x), Upload(**off, DType::kBF16, {256, 1024}, w),
+                           Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y)
+                  .ok());
+  EXPECT_EQ(GetCudaBackendInfo(**off)->small_m_gemm_launches, 0);
+  auto cpu = CreateCpuBackend().value();
+  Tensor ref = HostF32({51, 256}, std::vector<float>(51 * 256, 0.0f));
+  ASSERT_TRUE(cpu->Gemm(HostF32({51, 1024}, x), HostF32({256, 1024}, w), Tensor(), GemmEpilogue::kNone,
+                        GemmOutput::kOverwrite, ref)
+                  .ok());
+  EXPECT_LE(RelL2(Download(**off, y), HostValues(ref)), 1e-2);
 }
 
 TEST_P(CudaOpTest, GemmPlansAreCachedNotRecreated) {

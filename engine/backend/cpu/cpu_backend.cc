@@ -11,6 +11,7 @@
 #include <cstring>
 #include <initializer_list>
 #include <utility>
+#include <vector>
 
 #include "absl/status/status.h"
 #include "absl/strings/str_cat.h"
@@ -179,21 +180,18 @@ class CpuBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "x", x));
     BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "w", w));
     BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "y", y));
-    if (x.rank() != 2) return ShapeError("Gemm", "x", "[M, K]", x);
-    const int64_t m = x.dim(0), k = x.dim(1);
-    if (!HasShape(w, {kAnyDim, k})) return ShapeError("Gemm", "w", absl::StrCat("[N, K=", k, "]"), w);
-    const int64_t n = w.dim(0);
-    if (bias.defined()) {
-      BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "bias", bias));
-      if (!HasShape(bias, {n})) return ShapeError("Gemm", "bias", absl::StrCat("[N=", n, "]"), bias);
-    }
-    if (!HasShape(y, {m, n})) return ShapeError("Gemm", "y", absl::StrCat("[M=", m, ", N=", n, "]"), y);
-    if (!IsKnown(epilogue)) return absl::InvalidArgumentError("Gemm: unknown epilogue");
-    if (!IsKnown(output)) return absl::InvalidArgumentError("Gemm: unknown output mode");
-    if (output == GemmOutput::kAccumulate && epilogue != GemmEpilogue::kNone) {
-      return absl::InvalidArgumentError("Gemm: GemmOutput::kAccumulate requires GemmEpilogue::kNone");
-    }
+    if (bias.defined()) BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "bias", bias));
+    op_checks::GemmShape s;
+    BLURR_RETURN_IF_ERROR(op_checks::CheckGemm(x, w, bias, epilogue, output, y, &s));
+    const int64_t m = s.m, n = s.n, k = s.k;
     BLURR_RETURN_IF_ERROR(CheckBlasDims("Gemm", {m, n, k}));
+    if (epilogue == GemmEpilogue::kGeluTanhGate) {
+      std::vector<float> h(static_cast<size_t>(m * n));
+      cpu::Gemm(x.data<float>(), w.data<float>(), bias.defined() ? bias.data<float>() : nullptr, m, n, k,
+                GemmEpilogue::kNone, GemmOutput::kOverwrite, h.data());
+      cpu::GeluTanhGate(h.data(), m, s.out_n, y.data<float>());
+      return absl::OkStatus();
+    }
     cpu::Gemm(x.data<float>(), w.data<float>(), bias.defined() ? bias.data<float>() : nullptr, m, n, k, epilogue,
               output, y.data<float>());
     return absl::OkStatus();
@@ -284,7 +282,7 @@ class CpuBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckF32("Activation", "x", x));
     BLURR_RETURN_IF_ERROR(CheckF32("Activation", "out", out));
     if (out.shape() != x.shape()) return ShapeError("Activation", "out", ShapeToString(x.shape()), out);
-    if (!IsKnown(act)) return absl::InvalidArgumentError("Activation: unknown activation");
+    if (!op_checks::IsElementwise(act)) return absl::InvalidArgumentError("Activation: unknown or non-elementwise activation");
     cpu::Activation(x.data<float>(), x.numel(), act, out.data<float>());
     return absl::OkStatus();
   }

@@ -107,6 +107,8 @@ void Gemm(const float* x, const float* w, const float* bias, int64_t m, int64_t 
         for (int64_t i = begin * n; i < end * n; ++i) y[i] = Silu(y[i]);
       });
       return;
+    case GemmEpilogue::kGeluTanhGate:  // not elementwise: the backend runs Gemm kNone + GeluTanhGate
+      return;
   }
 }
 
@@ -213,6 +215,8 @@ void Activation(const float* x, int64_t n, GemmEpilogue act, float* out) {
       ParallelFor(n, 16, [&](int64_t begin, int64_t end) {
         for (int64_t i = begin; i < end; ++i) out[i] = Silu(x[i]);
       });
+      return;
+    case GemmEpilogue::kGeluTanhGate:  // not elementwise: rejected by the backend
       return;
   }
 }

@@ -33,7 +33,8 @@ namespace blurr::cpu {
 void ParallelFor(int64_t n, int64_t cost_per_item, const std::function<void(int64_t, int64_t)>& fn);
 
 // y [M, N] = epilogue(x [M, K] · w [N, K]ᵀ + bias [N]), or y += x·wᵀ + bias (kAccumulate, kNone).
-// bias may be null. Any of M, N, K may be 0.
+// bias may be null. Any of M, N, K may be 0. The epilogue is elementwise (kGeluTanhGate is the
+// backend's: Gemm kNone into [M, 2F], then GeluTanhGate).
 void Gemm(const float* x, const float* w, const float* bias, int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue,
           GemmOutput output, float* y);
 

@@ -21,6 +21,7 @@
 #include <climits>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
 #include <initializer_list>
 #include <string>
@@ -61,8 +62,21 @@ constexpr size_t kInitialScratchBytes = size_t{32} << 20;  // covers pi0's naive
 constexpr size_t kScratchGranule = size_t{1} << 20;
 constexpr size_t kMaxSplitScratchBytes = size_t{256} << 20;  // the fused attention may grow scratch to this
 constexpr size_t kScratchAlign = 256;
+constexpr size_t kSplitKWorkspaceBytes = size_t{16} << 20;  // small-M GEMM partials (pi0's largest: 10.5 MB)
+constexpr size_t kSplitKCounters = 4096;                    // small-M GEMM arrival counters (tiles)
 
 size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
+
+// On/off switches read once at backend creation, on unless set to 0 / off / false:
+//   BLURR_CUDA_SMALL_M_GEMM  the small-M GEMM kernel (off: every GEMM goes to cuBLASLt), the A/B
+//                            switch for measuring it against the library
+//   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM
+bool EnvSwitch(const char* name) {
+  const char* v = std::getenv(name);
+  if (v == nullptr) return true;
+  const absl::string_view s(v);
+  return !(s == "0" || s == "off" || s == "OFF" || s == "false");
+}
 
 gpu::Act ToAct(GemmEpilogue epilogue) {
   switch (epilogue) {
@@ -72,6 +86,8 @@ gpu::Act ToAct(GemmEpilogue epilogue) {
       return gpu::Act::kGeluTanh;
     case GemmEpilogue::kSilu:
       return gpu::Act::kSilu;
+    case GemmEpilogue::kGeluTanhGate:  // not an elementwise activation: RunGemm gates separately
+      return gpu::Act::kNone;
   }
   return gpu::Act::kNone;
 }
@@ -206,6 +222,9 @@ class CudaBackend final : public Backend {
     info.gemm_plans = lt_->num_plans();
     info.scratch_bytes = scratch_bytes_;
     info.workspace_bytes = kWorkspaceBytes;
+    info.small_m_gemm = small_m_gemm_;
+    info.dependent_launch = dependent_launch_;
+    info.small_m_gemm_launches = small_m_launches_;
     return info;
   }
 
@@ -331,7 +350,7 @@ class CudaBackend final : public Backend {
     const cudaError_t instantiate = cudaGraphInstantiate(&exec, graph, 0);
     (void)cudaGraphDestroy(graph);
     BLURR_RETURN_IF_ERROR(ctx_->Check(instantiate, "EndCapture: cudaGraphInstantiate"));
-    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_};
+    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_, splitk_};
     return std::unique_ptr<CapturedGraph>(std::make_unique<CudaGraph>(ctx_, exec, std::move(keep)));
   }
 
@@ -353,20 +372,10 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "x", x));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
     BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "y", y));
-    if (x.rank() != 2) return ShapeError(kOp, "x", "[M, K]", x);
-    const int64_t m = x.dim(0), k = x.dim(1);
-    if (!HasShape(w, {kAnyDim, k})) return ShapeError(kOp, "w", absl::StrCat("[N, K=", k, "]"), w);
-    const int64_t n = w.dim(0);
-    if (bias.defined()) {
-      BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "bias", bias));
-      if (!HasShape(bias, {n})) return ShapeError(kOp, "bias", absl::StrCat("[N=", n, "]"), bias);
-    }
-    if (!HasShape(y, {m, n})) return ShapeError(kOp, "y", absl::StrCat("[M=", m, ", N=", n, "]"), y);
-    if (!IsKnown(epilogue)) return absl::InvalidArgumentError("Gemm: unknown epilogue");
-    if (!IsKnown(output)) return absl::InvalidArgumentError("Gemm: unknown output mode");
-    if (output == GemmOutput::kAccumulate && epilogue != GemmEpilogue::kNone) {
-      return absl::InvalidArgumentError("Gemm: GemmOutput::kAccumulate requires GemmEpilogue::kNone");
-    }
+    if (bias.defined()) BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "bias", bias));
+    op_checks::GemmShape shape;
+    BLURR_RETURN_IF_ERROR(op_checks::CheckGemm(x, w, bias, epilogue, output, y, &shape));
+    const int64_t m = shape.m, n = shape.n, k = shape.k;
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {m, n, k}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
@@ -490,7 +499,9 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
     if (out.shape() != x.shape()) return ShapeError(kOp, "out", ShapeToString(x.shape()), out);
-    if (!IsKnown(act)) return absl::InvalidArgumentError("Activation: unknown activation");
+    if (!op_checks::IsElementwise(act)) {
+      return absl::InvalidArgumentError("Activation: unknown or non-elementwise activation");
+    }
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
@@ -731,22 +742,35 @@ class CudaBackend final : public Backend {
     return scratch_->data();
   }
 
-  // y = epilogue(x·wᵀ + bias) or y += x·wᵀ + bias. x in act_ or F32, w in act_, bias (may be null)
-  // in act_ or F32, y in act_ or F32. The device is current. Takes scratch only to convert an F32
-  // x (to act_) or a bias of another dtype than y.
+  // y = epilogue(x·wᵀ + bias) or y += x·wᵀ + bias (y [M, N/2] for the gated epilogue). x in act_
+  // or F32, w in act_, bias (may be null) in act_ or F32, y in act_ or F32. The device is current.
+  // Takes scratch only to convert an F32 x (to act_) or a bias of another dtype than y, and for the
+  // gated epilogue's [M, N] product when the small-M kernel does not take the problem.
+  //
+  // Which GEMM runs: the small-M kernel (gemm_small_m.cu) for bf16 problems of at most 64 rows that
+  // it supports (unless disabled, BLURR_CUDA_SMALL_M_GEMM=0), else cuBLASLt, else the fallback
+  // kernel for what cuBLASLt declines.
   absl::Status RunGemm(absl::string_view op, const void* x, DType x_dtype, const void* w, const void* bias,
                        DType bias_dtype, int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, GemmOutput output,
                        void* y, DType y_dtype) {
     if (m == 0 || n == 0) return absl::OkStatus();
     const bool accumulate = output == GemmOutput::kAccumulate;
+    const bool gated = epilogue == GemmEpilogue::kGeluTanhGate;
     const bool convert_x = x_dtype != act_ && k > 0;
     const bool convert_bias = bias != nullptr && bias_dtype != y_dtype;
     const size_t x_bytes = convert_x ? AlignUp(static_cast<size_t>(m * k) * DTypeSize(act_), kScratchAlign) : 0;
     const size_t bias_bytes = convert_bias ? AlignUp(static_cast<size_t>(n) * DTypeSize(y_dtype), kScratchAlign) : 0;
+    const bool small_m = small_m_gemm_ && act_ == DType::kBF16 && k > 0 && gpu::SmallMGemmSupports(m, n, k, gated);
+    gpu::SmallMGemmPlan plan;
+    if (small_m) plan = gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters);
+    // The gated product h [M, N] goes through scratch unless the small-M kernel gates in its epilogue.
+    const bool gate_in_kernel = small_m && plan.ok && Aligned16(w) && Aligned16(y) && (convert_x || Aligned16(x));
+    const size_t h_bytes =
+        gated && !gate_in_kernel ? AlignUp(static_cast<size_t>(m * n) * DTypeSize(y_dtype), kScratchAlign) : 0;
     char* scratch = nullptr;
-    if (x_bytes + bias_bytes > 0) {
-      BLURR_ASSIGN_OR_RETURN(void* s, Scratch(op, x_bytes + bias_bytes));
-      scratch = static_cast<char*>(s);
+    if (x_bytes + bias_bytes + h_bytes > 0) {
+      BLURR_ASSIGN_OR_RETURN(void* sp, Scratch(op, x_bytes + bias_bytes + h_bytes));
+      scratch = static_cast<char*>(sp);
     }
     const void* x_ab = x;
     if (convert_x) {  // x_dtype is F32 and act_ BF16 (the only mismatch validation admits)
@@ -766,6 +790,34 @@ class CudaBackend final : public Backend {
       }
       bias_y = dst;
     }
+    if (small_m && plan.ok && Aligned16(x_ab) && Aligned16(w) && Aligned16(y)) {
+      ++small_m_launches_;
+      return WithElementType(y_dtype, [&](auto tag) {
+        using TY = decltype(tag);
+        return Launched(op, gpu::SmallMGemm<TY>(static_cast<const bf16*>(x_ab), static_cast<const bf16*>(w),
+                                                static_cast<const TY*>(bias_y), m, n, k, accumulate, ToAct(epilogue),
+                                                gated, static_cast<TY*>(y), plan,
+                                                static_cast<float*>(splitk_->data()), SplitKCounters(),
+                                                dependent_launch_, stream()));
+      });
+    }
+    if (!gated) return RunLibraryGemm(op, x_ab, w, bias_y, m, n, k, epilogue, accumulate, y, y_dtype);
+    void* h = scratch + x_bytes + bias_bytes;
+    BLURR_RETURN_IF_ERROR(RunLibraryGemm(op, x_ab, w, bias_y, m, n, k, GemmEpilogue::kNone, false, h, y_dtype));
+    return WithElementType(y_dtype, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(op, gpu::GeluTanhGate<T>(static_cast<const T*>(h), m, n / 2, static_cast<T*>(y), stream()));
+    });
+  }
+
+  static bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
+  unsigned* SplitKCounters() const {
+    return reinterpret_cast<unsigned*>(static_cast<char*>(splitk_->data()) + kSplitKWorkspaceBytes);
+  }
+
+  // cuBLASLt (or the fallback kernel) with an elementwise epilogue; x_ab in act_, bias in y's dtype.
+  absl::Status RunLibraryGemm(absl::string_view op, const void* x_ab, const void* w, const void* bias_y, int64_t m,
+                              int64_t n, int64_t k, GemmEpilogue epilogue, bool accumulate, void* y, DType y_dtype) {
     const gpu::Act act = ToAct(epilogue);
     if (k > 0) {
       LtGemmArgs args;
@@ -945,7 +997,11 @@ class CudaBackend final : public Backend {
   std::shared_ptr<DeviceStorage> workspace_;
   std::shared_ptr<DeviceStorage> scratch_;
   size_t scratch_bytes_ = 0;
+  std::shared_ptr<DeviceStorage> splitk_;  // small-M split-K partials, then kSplitKCounters counters (zeroed)
   std::unique_ptr<LtGemm> lt_;
+  bool small_m_gemm_ = true;
+  bool dependent_launch_ = true;
+  int64_t small_m_launches_ = 0;
   bool warned_gemm_fallback_ = false;
 };
 
@@ -981,11 +1037,19 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(gpu::InitFusedAttention(),
                                                   absl::StrCat("CreateCudaBackend: ", name,
                                                                ": setting the fused attention's shared memory")));
+  BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(gpu::InitSmallMGemm(),
+                                                  absl::StrCat("CreateCudaBackend: ", name,
+                                                               ": setting the small-M GEMM's shared memory")));
   std::unique_ptr<CudaBackend> backend(new CudaBackend(device_index, activation_dtype, name, prop.multiProcessorCount));
   BLURR_ASSIGN_OR_RETURN(backend->ctx_, DeviceContext::Create(device_index));
   BLURR_ASSIGN_OR_RETURN(backend->workspace_, AllocateDeviceStorage(backend->ctx_, kWorkspaceBytes, false, false));
   BLURR_ASSIGN_OR_RETURN(backend->scratch_, AllocateDeviceStorage(backend->ctx_, kInitialScratchBytes, false, false));
   backend->scratch_bytes_ = kInitialScratchBytes;
+  BLURR_ASSIGN_OR_RETURN(backend->splitk_,
+                         AllocateDeviceStorage(backend->ctx_, kSplitKWorkspaceBytes + kSplitKCounters * sizeof(unsigned),
+                                               /*counted=*/false, /*zero=*/true));
+  backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM");
+  backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL");
   BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes));
   BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaStreamSynchronize(backend->ctx_->stream()),
                                              "CreateCudaBackend: cudaStreamSynchronize"));
@@ -1006,6 +1070,7 @@ CudaBackend::~CudaBackend() {
                      << cudaGetErrorString(e);
   }
   lt_.reset();
+  splitk_.reset();
   scratch_.reset();
   workspace_.reset();
 }

@@ -24,6 +24,7 @@
 #pragma once
 
 #include <cstddef>
+#include <cstdint>
 #include <memory>
 
 #include "absl/status/statusor.h"
@@ -43,6 +44,9 @@ struct CudaBackendInfo {
   size_t gemm_plans = 0;          // cached cuBLASLt plans
   size_t scratch_bytes = 0;       // op scratch reserved now (grows outside capture only)
   size_t workspace_bytes = 0;     // cuBLASLt workspace
+  bool small_m_gemm = true;       // the small-M GEMM kernel is enabled (BLURR_CUDA_SMALL_M_GEMM)
+  int64_t small_m_gemm_launches = 0;  // GEMMs it ran (graph replays not counted)
+  bool dependent_launch = true;   // it is launched with programmatic dependent launch (BLURR_CUDA_PDL)
 };
 // INVALID_ARGUMENT when `backend` is not a CUDA backend.
 absl::StatusOr<CudaBackendInfo> GetCudaBackendInfo(const Backend& backend);

@@ -52,6 +52,38 @@ template <typename TAB, typename TY>
 cudaError_t GemmFallback(const TAB* x, const TAB* w, const TY* bias, int64_t m, int64_t n, int64_t k,
                          bool accumulate, Act act, TY* y, cudaStream_t stream);
 
+// ---- small-M GEMM (gemm_small_m.cu) ---------------------------------------------------------
+// y [M, N] = x [M, K] . w [N, K]^T in bf16 with fp32 accumulation for M <= 64 (tensor cores, w
+// streamed once, deterministic split-K): + bias [N] (TY, may be null), then act, or y += when
+// accumulate (act kNone). Gated: w is [gate; up] (N = 2F) and y [M, F] = gelu_tanh(gate + bias[:F])
+// * (up + bias[F:]) (no act, no accumulate). x, w, y 16-byte aligned.
+inline constexpr int64_t kSmallMGemmMaxM = 64;
+// Whether the kernel takes this problem: 1 <= M <= 64, K a multiple of 32, N of 32 (gated: 64).
+bool SmallMGemmSupports(int64_t m, int64_t n, int64_t k, bool gated);
+struct SmallMGemmPlan {
+  int tiles = 0;            // CTAs along the output features
+  int splits = 1;           // CTAs along K
+  int split_k = 0;          // K per split (a multiple of 32)
+  size_t smem_bytes = 0;    // dynamic shared memory per CTA
+  size_t workspace_bytes = 0;  // fp32 partials when splits > 1
+  bool ok = false;          // false: the problem does not fit the limits (use another GEMM)
+};
+// Splits K until the grid covers about two waves of `num_sms`, within the workspace (fp32
+// partials [splits, M, N]) and `max_counters` arrival counters (one per tile) the caller has.
+SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, size_t max_workspace_bytes,
+                              size_t max_counters);
+// Raises the dynamic shared-memory limit of every instantiation on the current device.
+cudaError_t InitSmallMGemm();
+// `counters` ([plan.tiles] unsigned) must be zero before the first launch; every launch leaves
+// them zero. workspace / counters may be null when plan.splits == 1. With `dependent_launch` the
+// kernel is launched as a programmatic dependent of the previous kernel in the stream (it fetches
+// its first weights while that kernel drains, then waits for it before reading x or y): w must not
+// be written by the kernel before it. Instantiated for TY = float, bf16.
+template <typename TY>
+cudaError_t SmallMGemm(const bf16* x, const bf16* w, const TY* bias, int64_t m, int64_t n, int64_t k, bool accumulate,
+                       Act act, bool gated, TY* y, const SmallMGemmPlan& plan, float* workspace, unsigned* counters,
+                       bool dependent_launch, cudaStream_t stream);
+
 // ---- norms (norm.cu) -------------------------------------------------------------------------
 // out [M, C] = x * rsqrt(mean(x^2) + eps) * (1 + w). out may alias x.
 template <typename T>

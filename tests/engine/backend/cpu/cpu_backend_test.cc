@@ -332,6 +332,8 @@ std::vector<double> RefGemm(const Tensor& x, const Tensor& w, const Tensor& bias
         case GemmEpilogue::kSilu:
           acc = RefSilu(acc);
           break;
+        case GemmEpilogue::kGeluTanhGate:  // RefGatedGemm
+          break;
       }
       if (y0 != nullptr) acc += (*y0)[i * n + j];
       ref[i * n + j] = acc;
@@ -357,6 +359,51 @@ TEST_F(CpuBackendTest, GemmMatchesReference) {
       }
     }
   }
+}
+
+// y [M, F] = gelu_tanh(h[:, :F]) · h[:, F:] for h = x·wᵀ + bias, in double.
+std::vector<double> RefGatedGemm(const Tensor& x, const Tensor& w, const Tensor& bias) {
+  const std::vector<double> h = RefGemm(x, w, bias, GemmEpilogue::kNone, nullptr);
+  const int64_t m = x.dim(0), f = w.dim(0) / 2;
+  std::vector<double> ref(static_cast<size_t>(m * f));
+  for (int64_t i = 0; i < m; ++i) {
+    for (int64_t j = 0; j < f; ++j) ref[i * f + j] = RefGelu(h[i * 2 * f + j]) * h[i * 2 * f + f + j];
+  }
+  return ref;
+}
+
+TEST_F(CpuBackendTest, GemmGatedEpilogueIsGeluGateOfTheProduct) {
+  const GemmShape shapes[] = {{1, 2, 3}, {51, 64, 72}, {67, 130, 17}, {3, 8, 0}};
+  for (const GemmShape& s : shapes) {
+    for (bool with_bias : {false, true}) {
+      SCOPED_TRACE(absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, " bias=", with_bias));
+      Tensor x = Random({s.m, s.k});
+      Tensor w = Random({s.n, s.k}, 0.3f);
+      Tensor bias = with_bias ? Random({s.n}) : Tensor();
+      Guarded y = Output({s.m, s.n / 2});
+      ASSERT_TRUE(backend_->Gemm(x, w, bias, GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, y.out).ok());
+      ExpectClose(y.out, RefGatedGemm(x, w, bias));
+      ExpectGuardsIntact(y);
+      // The same as the two-op form.
+      Tensor h = Alloc(DType::kF32, {s.m, s.n});
+      ASSERT_TRUE(backend_->Gemm(x, w, bias, GemmEpilogue::kNone, GemmOutput::kOverwrite, h).ok());
+      Tensor two_op = Alloc(DType::kF32, {s.m, s.n / 2});
+      ASSERT_TRUE(backend_->GeluTanhGate(h, two_op).ok());
+      EXPECT_EQ(Values(y.out), Values(two_op));
+    }
+  }
+  Tensor x = Random({3, 8});
+  ExpectInvalid(backend_->Gemm(x, Random({5, 8}), Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite,
+                               Alloc(DType::kF32, {3, 2})),
+                {"Gemm", "w", "[2·F, K]"});
+  ExpectInvalid(backend_->Gemm(x, Random({6, 8}), Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite,
+                               Alloc(DType::kF32, {3, 6})),
+                {"Gemm", "y", "[M=3, F=N/2=3]", "[3, 6]"});
+  ExpectInvalid(backend_->Gemm(x, Random({6, 8}), Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kAccumulate,
+                               Alloc(DType::kF32, {3, 3})),
+                {"Gemm", "kAccumulate"});
+  ExpectInvalid(backend_->Activation(x, GemmEpilogue::kGeluTanhGate, Alloc(DType::kF32, {3, 8})),
+                {"Activation", "non-elementwise"});
 }
 
 TEST_F(CpuBackendTest, GemmAccumulateAddsToOutput) {
