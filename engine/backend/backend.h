@@ -113,6 +113,12 @@ class Backend {
   virtual absl::Status Gemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue,
                             GemmOutput output, const Tensor& y) = 0;
 
+  // y = epilogue(RmsNorm(x, norm_w, eps) · wᵀ + bias): Gemma's pre-attention / pre-MLP norm fused
+  // into the projection that consumes it; the same contract as RmsNorm into [M, K] then Gemm
+  // (GemmOutput::kOverwrite; kGeluTanhGate allowed). The normalized x is never stored.
+  virtual absl::Status RmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                                   const Tensor& bias, GemmEpilogue epilogue, const Tensor& y) = 0;
+
   // out [M, C] = x · rsqrt(mean(x²) + eps) · (1 + w [C])    (Gemma's offset-form RMSNorm)
   virtual absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) = 0;
   // out [M, C] = (x − mean) · rsqrt(var + eps) · w [C] + b [C]

@@ -1,6 +1,9 @@
 #include "engine/backend/op_checks.h"
 
+#include <cmath>
+
 #include "absl/strings/str_cat.h"
+#include "engine/core/status.h"
 
 namespace blurr::op_checks {
 
@@ -63,18 +66,17 @@ absl::Status ShapeError(absl::string_view op, absl::string_view arg, absl::strin
       absl::StrCat(op, ": ", arg, " must be ", expected, ", got ", ShapeToString(t.shape())));
 }
 
-absl::Status CheckGemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue, GemmOutput output,
-                       const Tensor& y, GemmShape* shape) {
-  constexpr absl::string_view kOp = "Gemm";
+absl::Status CheckGemm(absl::string_view kOp, const Tensor& x, const Tensor& w, const Tensor& bias,
+                       GemmEpilogue epilogue, GemmOutput output, const Tensor& y, GemmShape* shape) {
   if (x.rank() != 2) return ShapeError(kOp, "x", "[M, K]", x);
   const int64_t m = x.dim(0), k = x.dim(1);
   if (!HasShape(w, {kAnyDim, k})) return ShapeError(kOp, "w", absl::StrCat("[N, K=", k, "]"), w);
   const int64_t n = w.dim(0);
   if (bias.defined() && !HasShape(bias, {n})) return ShapeError(kOp, "bias", absl::StrCat("[N=", n, "]"), bias);
-  if (!IsKnown(epilogue)) return absl::InvalidArgumentError("Gemm: unknown epilogue");
-  if (!IsKnown(output)) return absl::InvalidArgumentError("Gemm: unknown output mode");
+  if (!IsKnown(epilogue)) return absl::InvalidArgumentError(absl::StrCat(kOp, ": unknown epilogue"));
+  if (!IsKnown(output)) return absl::InvalidArgumentError(absl::StrCat(kOp, ": unknown output mode"));
   if (output == GemmOutput::kAccumulate && epilogue != GemmEpilogue::kNone) {
-    return absl::InvalidArgumentError("Gemm: GemmOutput::kAccumulate requires GemmEpilogue::kNone");
+    return absl::InvalidArgumentError(absl::StrCat(kOp, ": GemmOutput::kAccumulate requires GemmEpilogue::kNone"));
   }
   int64_t out_n = n;
   if (epilogue == GemmEpilogue::kGeluTanhGate) {
@@ -92,6 +94,17 @@ absl::Status CheckGemm(const Tensor& x, const Tensor& w, const Tensor& bias, Gem
   shape->n = n;
   shape->k = k;
   shape->out_n = out_n;
+  return absl::OkStatus();
+}
+
+absl::Status CheckRmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
+                              GemmEpilogue epilogue, const Tensor& y, GemmShape* shape) {
+  constexpr absl::string_view kOp = "RmsNormGemm";
+  BLURR_RETURN_IF_ERROR(CheckGemm(kOp, x, w, bias, epilogue, GemmOutput::kOverwrite, y, shape));
+  if (!HasShape(norm_w, {shape->k})) return ShapeError(kOp, "norm_w", absl::StrCat("[K=", shape->k, "]"), norm_w);
+  if (!(eps >= 0.0f) || !std::isfinite(eps)) {
+    return absl::InvalidArgumentError(absl::StrCat(kOp, ": eps must be >= 0 and finite, got ", eps));
+  }
   return absl::OkStatus();
 }
 

@@ -30,8 +30,11 @@ struct GemmShape {
   int64_t m = 0, n = 0, k = 0;  // n = rows of w
   int64_t out_n = 0;            // columns of y
 };
-absl::Status CheckGemm(const Tensor& x, const Tensor& w, const Tensor& bias, GemmEpilogue epilogue, GemmOutput output,
-                       const Tensor& y, GemmShape* shape);
+absl::Status CheckGemm(absl::string_view op, const Tensor& x, const Tensor& w, const Tensor& bias,
+                       GemmEpilogue epilogue, GemmOutput output, const Tensor& y, GemmShape* shape);
+// RmsNormGemm: the Gemm contract (kOverwrite) plus norm_w [K] and a finite eps >= 0.
+absl::Status CheckRmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
+                              GemmEpilogue epilogue, const Tensor& y, GemmShape* shape);
 
 // Whether t has exactly these dims; kAnyDim matches any size.
 bool HasShape(const Tensor& t, std::initializer_list<int64_t> dims);

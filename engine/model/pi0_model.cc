@@ -325,12 +325,13 @@ absl::Status Pi0Model::AllocateArena() {
   return backend_->Synchronize();
 }
 
-// Segments of at most this many rows (the action expert's suffix) run the MLP's gate/up
-// projection and its gelu gate as one Gemm (GemmEpilogue::kGeluTanhGate): at few rows the
-// projection streams its weights and the fused form saves a launch and the [rows, 2F] round trip.
-// Longer segments (the prefix) keep the two ops, whose [rows, 2F] product a backend would
-// otherwise need as scratch. Both forms compute the same function.
-constexpr int64_t kFusedGateMaxRows = 64;
+// Segments of at most this many rows (the action expert's suffix) run each pre-norm and the
+// projection that consumes it as one op (RmsNormGemm), and the MLP's gate/up projection with its
+// gelu gate as one (GemmEpilogue::kGeluTanhGate): at few rows a projection streams its weights,
+// and the fused forms save launches and round trips of [rows, width] activations. Longer segments
+// (the prefix) keep the separate ops, whose intermediates a backend would otherwise need as
+// scratch. Both forms compute the same function.
+constexpr int64_t kFusedMaxRows = 64;
 
 absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, const AttentionMask& mask_all,
                                 int query_row0, int query_rows, int key_rows, AttentionImpl impl) {
@@ -341,21 +342,26 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
     const GemmaLayerWeights& w = seg->layers[layer];
     const int64_t r0 = seg->row0;
     const int64_t r1 = r0 + seg->rows();
-    BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.attn_norm, seg->cfg->rms_norm_eps, seg->h));
+    const bool fused = seg->rows() <= kFusedMaxRows;
+    const float eps = seg->cfg->rms_norm_eps;
+    // h = RmsNorm(x) · wᵀ, fused or not.
+    auto norm_gemm = [&](const Tensor& weight, const Tensor& out) -> absl::Status {
+      if (fused) return backend_->RmsNormGemm(seg->x, w.attn_norm, eps, weight, Tensor(), GemmEpilogue::kNone, out);
+      return backend_->Gemm(seg->h, weight, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, out);
+    };
+    if (!fused) BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.attn_norm, eps, seg->h));
     if (layer >= seg->kv_only_from_layer) {
       // Only K and V are consumed: project with the k | v rows of the fused weight.
       const Tensor kv_w = w.qkv_w.Slice(g.q_dim(), g.qkv_dim());
       const Tensor kv = seg->qkv.ReshapeOrDie({seg->rows(), g.qkv_dim()});
       Tensor kv_out = Tensor::FromStorage(kv.storage(), kv.byte_offset(), kv.dtype(), {seg->rows(), 2 * g.kv_dim()})
                           .value();
-      BLURR_RETURN_IF_ERROR(
-          backend_->Gemm(seg->h, kv_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, kv_out));
+      BLURR_RETURN_IF_ERROR(norm_gemm(kv_w, kv_out));
       BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(kv_out, seg->positions, 0, g.num_kv_heads, g.head_dim,
                                                    config_.rope_max_wavelength, EmptyRows(ar.q, seg->rows()),
                                                    ar.k_cache[layer].Slice(r0, r1), ar.v_cache[layer].Slice(r0, r1)));
     } else {
-      BLURR_RETURN_IF_ERROR(
-          backend_->Gemm(seg->h, w.qkv_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, seg->qkv));
+      BLURR_RETURN_IF_ERROR(norm_gemm(w.qkv_w, seg->qkv));
       BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(seg->qkv, seg->positions, g.num_heads, g.num_kv_heads,
                                                    g.head_dim, config_.rope_max_wavelength, ar.q.Slice(r0, r1),
                                                    ar.k_cache[layer].Slice(r0, r1), ar.v_cache[layer].Slice(r0, r1)));
@@ -377,11 +383,11 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
     const GemmaLayerWeights& w = seg->layers[layer];
     const Tensor attn = ar.attn.Slice(seg->row0, seg->row0 + seg->rows());
     BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, w.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
-    BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.ffw_norm, seg->cfg->rms_norm_eps, seg->h));
-    if (seg->rows() <= kFusedGateMaxRows) {
-      BLURR_RETURN_IF_ERROR(
-          backend_->Gemm(seg->h, w.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, seg->act));
+    if (seg->rows() <= kFusedMaxRows) {
+      BLURR_RETURN_IF_ERROR(backend_->RmsNormGemm(seg->x, w.ffw_norm, seg->cfg->rms_norm_eps, w.gate_up_w, Tensor(),
+                                                  GemmEpilogue::kGeluTanhGate, seg->act));
     } else {
+      BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.ffw_norm, seg->cfg->rms_norm_eps, seg->h));
       BLURR_RETURN_IF_ERROR(
           backend_->Gemm(seg->h, w.gate_up_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, seg->mlp));
       BLURR_RETURN_IF_ERROR(backend_->GeluTanhGate(seg->mlp, seg->act));

@@ -426,6 +426,37 @@ TEST_P(CudaOpTest, GemmGatedEpilogue) {
             absl::StatusCode::kInvalidArgument);
 }
 
+// RmsNormGemm against the reference RmsNorm then Gemm: fused into the small-M kernel (bf16,
+// M <= 64; the row statistics travel with the split-K partials) and through scratch otherwise
+// (f32, more rows, shapes the kernel does not take), for each epilogue the model uses.
+TEST_P(CudaOpTest, RmsNormGemmMatchesNormThenGemm) {
+  const GemmShape shapes[] = {{1, 64, 32},     {51, 2560, 1024}, {51, 8192, 1024}, {64, 128, 4096},
+                              {65, 256, 96},   {7, 48, 40}};
+  for (const GemmShape& s : shapes) {
+    for (GemmEpilogue epilogue : {GemmEpilogue::kNone, GemmEpilogue::kGeluTanhGate}) {
+      const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, " ", EpilogueName(epilogue));
+      const std::vector<float> x = Rand(s.m * s.k, 2.0f, 0.1f);
+      const std::vector<float> nw = Rand(s.k, 0.2f);
+      const std::vector<float> w = Rand(s.n * s.k, 1.0f / std::sqrt(static_cast<float>(s.k)));
+      const int64_t out_n = epilogue == GemmEpilogue::kGeluTanhGate ? s.n / 2 : s.n;
+      Tensor ref = HostF32({s.m, out_n}, std::vector<float>(s.m * out_n, 0.0f));
+      ASSERT_TRUE(cpu_->RmsNormGemm(HostF32({s.m, s.k}, x), HostF32({s.k}, nw), 1e-6f, HostF32({s.n, s.k}, w),
+                                    Tensor(), epilogue, ref)
+                      .ok());
+      Guarded y = Out({s.m, out_n});
+      const absl::Status st =
+          cuda_->RmsNormGemm(Dev({s.m, s.k}, x), Dev({s.k}, nw), 1e-6f, Dev({s.n, s.k}, w), Tensor(), epilogue, y.view);
+      ASSERT_TRUE(st.ok()) << what << ": " << st;
+      EXPECT_LE(RelL2(ReadChecked(*cuda_, y, what), HostValues(ref)), Tol()) << what;
+    }
+  }
+  const Tensor x = Dev({3, 32}, Rand(3 * 32));
+  EXPECT_EQ(cuda_->RmsNormGemm(x, Dev({31}, Rand(31)), 1e-6f, Dev({64, 32}, Rand(64 * 32)), Tensor(),
+                               GemmEpilogue::kNone, cuda_->Allocate(dt(), {3, 64}).value())
+                .code(),
+            absl::StatusCode::kInvalidArgument);
+}
+
 // Split-K partials are summed in split order by whichever CTA arrives last, and the arrival
 // counters reset themselves: results are bitwise repeatable, eagerly and in graph replays.
 TEST_P(CudaOpTest, SmallMGemmSplitKIsDeterministicAndReplays) {

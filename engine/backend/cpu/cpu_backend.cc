@@ -182,7 +182,7 @@ class CpuBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "y", y));
     if (bias.defined()) BLURR_RETURN_IF_ERROR(CheckF32("Gemm", "bias", bias));
     op_checks::GemmShape s;
-    BLURR_RETURN_IF_ERROR(op_checks::CheckGemm(x, w, bias, epilogue, output, y, &s));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckGemm("Gemm", x, w, bias, epilogue, output, y, &s));
     const int64_t m = s.m, n = s.n, k = s.k;
     BLURR_RETURN_IF_ERROR(CheckBlasDims("Gemm", {m, n, k}));
     if (epilogue == GemmEpilogue::kGeluTanhGate) {
@@ -195,6 +195,22 @@ class CpuBackend final : public Backend {
     cpu::Gemm(x.data<float>(), w.data<float>(), bias.defined() ? bias.data<float>() : nullptr, m, n, k, epilogue,
               output, y.data<float>());
     return absl::OkStatus();
+  }
+
+  absl::Status RmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
+                           GemmEpilogue epilogue, const Tensor& y) override {
+    constexpr absl::string_view kOp = "RmsNormGemm";
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "norm_w", norm_w));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "y", y));
+    if (bias.defined()) BLURR_RETURN_IF_ERROR(CheckF32(kOp, "bias", bias));
+    op_checks::GemmShape s;
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormGemm(x, norm_w, eps, w, bias, epilogue, y, &s));
+    BLURR_RETURN_IF_ERROR(CheckBlasDims(kOp, {s.m, s.n, s.k}));
+    BLURR_ASSIGN_OR_RETURN(Tensor h, Tensor::Host(DType::kF32, {s.m, s.k}));
+    cpu::RmsNorm(x.data<float>(), norm_w.data<float>(), eps, s.m, s.k, h.data<float>());
+    return Gemm(h, w, bias, epilogue, GemmOutput::kOverwrite, y);
   }
 
   absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) override {

@@ -64,6 +64,7 @@ constexpr size_t kMaxSplitScratchBytes = size_t{256} << 20;  // the fused attent
 constexpr size_t kScratchAlign = 256;
 constexpr size_t kSplitKWorkspaceBytes = size_t{16} << 20;  // small-M GEMM partials (pi0's largest: 10.5 MB)
 constexpr size_t kSplitKCounters = 4096;                    // small-M GEMM arrival counters (tiles)
+constexpr size_t kSplitKRowSq = size_t{1} << 18;            // small-M GEMM row statistics (floats)
 
 size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 
@@ -374,13 +375,32 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "y", y));
     if (bias.defined()) BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "bias", bias));
     op_checks::GemmShape shape;
-    BLURR_RETURN_IF_ERROR(op_checks::CheckGemm(x, w, bias, epilogue, output, y, &shape));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckGemm("Gemm", x, w, bias, epilogue, output, y, &shape));
     const int64_t m = shape.m, n = shape.n, k = shape.k;
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {m, n, k}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return RunGemm(kOp, x.raw(), x.dtype(), w.raw(), bias.defined() ? bias.raw() : nullptr,
                    bias.defined() ? bias.dtype() : y.dtype(), m, n, k, epilogue, output, y.raw(), y.dtype());
+  }
+
+  absl::Status RmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
+                           GemmEpilogue epilogue, const Tensor& y) override {
+    constexpr absl::string_view kOp = "RmsNormGemm";
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "norm_w", norm_w));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "y", y));
+    if (bias.defined()) BLURR_RETURN_IF_ERROR(CheckActOrF32(kOp, "bias", bias));
+    op_checks::GemmShape shape;
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormGemm(x, norm_w, eps, w, bias, epilogue, y, &shape));
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {shape.m, shape.n, shape.k}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    const GemmNorm norm{norm_w.raw(), eps};
+    return RunGemm(kOp, x.raw(), x.dtype(), w.raw(), bias.defined() ? bias.raw() : nullptr,
+                   bias.defined() ? bias.dtype() : y.dtype(), shape.m, shape.n, shape.k, epilogue,
+                   GemmOutput::kOverwrite, y.raw(), y.dtype(), &norm);
   }
 
   absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) override {
@@ -742,17 +762,24 @@ class CudaBackend final : public Backend {
     return scratch_->data();
   }
 
-  // y = epilogue(x·wᵀ + bias) or y += x·wᵀ + bias (y [M, N/2] for the gated epilogue). x in act_
-  // or F32, w in act_, bias (may be null) in act_ or F32, y in act_ or F32. The device is current.
-  // Takes scratch only to convert an F32 x (to act_) or a bias of another dtype than y, and for the
-  // gated epilogue's [M, N] product when the small-M kernel does not take the problem.
+  // The RMSNorm RunGemm applies to x first (RmsNormGemm): weight [K] in act_, x in act_.
+  struct GemmNorm {
+    const void* w = nullptr;
+    float eps = 0.0f;
+  };
+
+  // y = epilogue(x·wᵀ + bias) or y += x·wᵀ + bias (y [M, N/2] for the gated epilogue), of
+  // RmsNorm(x) when `norm` is set. x in act_ or F32, w in act_, bias (may be null) in act_ or F32,
+  // y in act_ or F32. The device is current. Takes scratch only to convert an F32 x (to act_) or a
+  // bias of another dtype than y, and, when the small-M kernel does not take the problem, for the
+  // normalized x and the gated epilogue's [M, N] product.
   //
   // Which GEMM runs: the small-M kernel (gemm_small_m.cu) for bf16 problems of at most 64 rows that
   // it supports (unless disabled, BLURR_CUDA_SMALL_M_GEMM=0), else cuBLASLt, else the fallback
   // kernel for what cuBLASLt declines.
   absl::Status RunGemm(absl::string_view op, const void* x, DType x_dtype, const void* w, const void* bias,
                        DType bias_dtype, int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, GemmOutput output,
-                       void* y, DType y_dtype) {
+                       void* y, DType y_dtype, const GemmNorm* norm = nullptr) {
     if (m == 0 || n == 0) return absl::OkStatus();
     const bool accumulate = output == GemmOutput::kAccumulate;
     const bool gated = epilogue == GemmEpilogue::kGeluTanhGate;
@@ -762,14 +789,20 @@ class CudaBackend final : public Backend {
     const size_t bias_bytes = convert_bias ? AlignUp(static_cast<size_t>(n) * DTypeSize(y_dtype), kScratchAlign) : 0;
     const bool small_m = small_m_gemm_ && act_ == DType::kBF16 && k > 0 && gpu::SmallMGemmSupports(m, n, k, gated);
     gpu::SmallMGemmPlan plan;
-    if (small_m) plan = gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters);
-    // The gated product h [M, N] goes through scratch unless the small-M kernel gates in its epilogue.
-    const bool gate_in_kernel = small_m && plan.ok && Aligned16(w) && Aligned16(y) && (convert_x || Aligned16(x));
+    if (small_m) {
+      plan = gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters, kSplitKRowSq);
+    }
+    // Whether the small-M kernel runs (it gates and normalizes in the kernel); else the gated
+    // product h [M, N] and the normalized x go through scratch.
+    const bool in_kernel = small_m && plan.ok && Aligned16(w) && Aligned16(y) && (convert_x || Aligned16(x)) &&
+                           (norm == nullptr || Aligned16(norm->w));
     const size_t h_bytes =
-        gated && !gate_in_kernel ? AlignUp(static_cast<size_t>(m * n) * DTypeSize(y_dtype), kScratchAlign) : 0;
+        gated && !in_kernel ? AlignUp(static_cast<size_t>(m * n) * DTypeSize(y_dtype), kScratchAlign) : 0;
+    const size_t norm_bytes =
+        norm != nullptr && !in_kernel ? AlignUp(static_cast<size_t>(m * k) * DTypeSize(act_), kScratchAlign) : 0;
     char* scratch = nullptr;
-    if (x_bytes + bias_bytes + h_bytes > 0) {
-      BLURR_ASSIGN_OR_RETURN(void* sp, Scratch(op, x_bytes + bias_bytes + h_bytes));
+    if (x_bytes + bias_bytes + h_bytes + norm_bytes > 0) {
+      BLURR_ASSIGN_OR_RETURN(void* sp, Scratch(op, x_bytes + bias_bytes + h_bytes + norm_bytes));
       scratch = static_cast<char*>(sp);
     }
     const void* x_ab = x;
@@ -790,16 +823,26 @@ class CudaBackend final : public Backend {
       }
       bias_y = dst;
     }
-    if (small_m && plan.ok && Aligned16(x_ab) && Aligned16(w) && Aligned16(y)) {
+    if (in_kernel) {
       ++small_m_launches_;
       return WithElementType(y_dtype, [&](auto tag) {
         using TY = decltype(tag);
-        return Launched(op, gpu::SmallMGemm<TY>(static_cast<const bf16*>(x_ab), static_cast<const bf16*>(w),
+        return Launched(op, gpu::SmallMGemm<TY>(static_cast<const bf16*>(x_ab),
+                                                norm != nullptr ? static_cast<const bf16*>(norm->w) : nullptr,
+                                                norm != nullptr ? norm->eps : 0.0f, static_cast<const bf16*>(w),
                                                 static_cast<const TY*>(bias_y), m, n, k, accumulate, ToAct(epilogue),
-                                                gated, static_cast<TY*>(y), plan,
-                                                static_cast<float*>(splitk_->data()), SplitKCounters(),
+                                                gated, static_cast<TY*>(y), plan, SplitKWorkspace(),
                                                 dependent_launch_, stream()));
       });
+    }
+    if (norm != nullptr) {  // x is act_ here (validation): normalize it into scratch
+      void* xn = scratch + x_bytes + bias_bytes + h_bytes;
+      BLURR_RETURN_IF_ERROR(WithElementType(act_, [&](auto tag) {
+        using T = decltype(tag);
+        return Launched(op, gpu::RmsNorm<T>(static_cast<const T*>(x_ab), static_cast<const T*>(norm->w), norm->eps, m,
+                                            k, static_cast<T*>(xn), stream()));
+      }));
+      x_ab = xn;
     }
     if (!gated) return RunLibraryGemm(op, x_ab, w, bias_y, m, n, k, epilogue, accumulate, y, y_dtype);
     void* h = scratch + x_bytes + bias_bytes;
@@ -811,8 +854,13 @@ class CudaBackend final : public Backend {
   }
 
   static bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
-  unsigned* SplitKCounters() const {
-    return reinterpret_cast<unsigned*>(static_cast<char*>(splitk_->data()) + kSplitKWorkspaceBytes);
+  gpu::SmallMGemmWorkspace SplitKWorkspace() const {
+    char* base = static_cast<char*>(splitk_->data());
+    gpu::SmallMGemmWorkspace ws;
+    ws.partials = reinterpret_cast<float*>(base);
+    ws.counters = reinterpret_cast<unsigned*>(base + kSplitKWorkspaceBytes);
+    ws.row_sq = reinterpret_cast<float*>(base + kSplitKWorkspaceBytes + kSplitKCounters * sizeof(unsigned));
+    return ws;
   }
 
   // cuBLASLt (or the fallback kernel) with an elementwise epilogue; x_ab in act_, bias in y's dtype.
@@ -1046,7 +1094,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->scratch_, AllocateDeviceStorage(backend->ctx_, kInitialScratchBytes, false, false));
   backend->scratch_bytes_ = kInitialScratchBytes;
   BLURR_ASSIGN_OR_RETURN(backend->splitk_,
-                         AllocateDeviceStorage(backend->ctx_, kSplitKWorkspaceBytes + kSplitKCounters * sizeof(unsigned),
+                         AllocateDeviceStorage(backend->ctx_,
+                                               kSplitKWorkspaceBytes + kSplitKCounters * sizeof(unsigned) +
+                                                   kSplitKRowSq * sizeof(float),
                                                /*counted=*/false, /*zero=*/true));
   backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM");
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL");

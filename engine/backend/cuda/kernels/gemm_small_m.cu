@@ -23,6 +23,9 @@
 //   * Split-K is reduced deterministically: each CTA writes its fp32 partial to the workspace,
 //     the last CTA of a column tile (a per-tile arrival counter) sums the splits in split order,
 //     applies the epilogue, and resets the counter for the next launch (graph replays included).
+//   * Optional fused RMSNorm of x (Gemma's (1 + w) form): x·(1 + w) is staged, each row's sum of
+//     squares travels with the split-K partials, and the sums are scaled by rsqrt(mean + eps)
+//     before the epilogue (the bf16 rounding falls on x·(1 + w) instead of the normalized row).
 //   * Epilogues: + bias, then act (gelu-tanh, silu) or + the old y (accumulate); or the gated
 //     form: w is [gate; up] (N = 2F), a CTA takes 64 gate rows (warps 0, 1) and the same 64 up
 //     rows (warps 2, 3), and writes y [M, F] = gelu_tanh(gate + b) ⊙ (up + b) (the up halves pass
@@ -43,6 +46,7 @@ constexpr int kRing = 4;                      // chunks of w in flight per warp
 constexpr int kMinSplitK = 128;               // smallest K-slice a CTA takes
 constexpr int kMaxSplitK = 1024;              // largest K-slice (bounds the x stage)
 constexpr int kMaxSplits = 64;
+constexpr int kMaxM = 64;
 
 // x stage row stride in elements: 16-byte reads of two rows by a quarter warp hit disjoint banks
 // when the row stride is an odd multiple of 64 bytes.
@@ -59,6 +63,9 @@ struct SmallMParams {
   void* y;           // TY [M, N] (gated: [M, N / 2])
   float* partials;   // [splits][M][N] when splits > 1
   unsigned* counters;  // [tiles] when splits > 1, zero between launches
+  const bf16* norm_w;  // [K]: x is RMS-normalized with (1 + norm_w) first; null: no norm
+  float eps;
+  float* row_sq;       // [tiles][splits][kMaxM] sum-of-squares partials (norm with splits > 1)
   int m, n, k;
   int split_k;  // K-slice per CTA (multiple of kChunk)
   int splits;
@@ -159,9 +166,14 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
   }
   asm volatile("griddepcontrol.wait;" ::: "memory");
 
-  // Stage x[:, k0 : k0 + ks] (rows >= M as zeros), 16 bytes per thread per step.
-  {
-    const int vec_per_row = ks / 8;
+  // Stage x[:, k0 : k0 + ks] (rows >= M as zeros), 16 bytes per thread per step. With the fused
+  // norm the staged values are x·(1 + norm_w) and each row's sum of squares of x over the slice
+  // is kept (a warp per row, its lanes in a fixed order: deterministic); the 1/rms factor, which
+  // needs the whole row, is applied to the sums after the K reduction.
+  __shared__ float row_sq[kMaxM];
+  __shared__ float row_scale[kMaxM];
+  const int vec_per_row = ks / 8;
+  if (p.norm_w == nullptr) {
     const int total = MT * 8 * vec_per_row;
     for (int e = threadIdx.x; e < total; e += kThreads) {
       const int r = e / vec_per_row;
@@ -169,6 +181,32 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
       uint4 v = make_uint4(0, 0, 0, 0);
       if (r < p.m) v = *reinterpret_cast<const uint4*>(p.x + static_cast<int64_t>(r) * p.k + k0 + c);
       *reinterpret_cast<uint4*>(xs + r * ld + c) = v;
+    }
+  } else {
+    for (int r = warp; r < MT * 8; r += kWarps) {
+      float sq = 0.0f;
+      for (int v = lane; v < vec_per_row; v += 32) {
+        const int c = v * 8;
+        uint4 raw = make_uint4(0, 0, 0, 0);
+        if (r < p.m) {
+          raw = *reinterpret_cast<const uint4*>(p.x + static_cast<int64_t>(r) * p.k + k0 + c);
+          const uint4 wraw = *reinterpret_cast<const uint4*>(p.norm_w + k0 + c);
+          const bf16* xv = reinterpret_cast<const bf16*>(&raw);
+          const bf16* wv = reinterpret_cast<const bf16*>(&wraw);
+          uint4 scaled;
+          bf16* sv = reinterpret_cast<bf16*>(&scaled);
+#pragma unroll
+          for (int q = 0; q < 8; ++q) {
+            const float f = __bfloat162float(xv[q]);
+            sq += f * f;
+            sv[q] = __float2bfloat16_rn(f * (1.0f + __bfloat162float(wv[q])));
+          }
+          raw = scaled;
+        }
+        *reinterpret_cast<uint4*>(xs + r * ld + c) = raw;
+      }
+      sq = WarpSum(sq);
+      if (lane == 0) row_sq[r] = sq;
     }
   }
   __syncthreads();
@@ -202,6 +240,11 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
     }
   }
 
+  // The weights are consumed: a programmatic dependent (the next projection) may start fetching
+  // its own while this grid reduces and writes (it still waits for this grid's completion before
+  // it reads anything this grid writes).
+  asm volatile("griddepcontrol.launch_dependents;");
+
   // Accumulator (i, j, e) holds D[row][col] for weight row 16 i + g + 8 (e >= 2) of the warp and
   // x row 8 j + 2 t + (e & 1).
   if (p.splits > 1) {
@@ -218,6 +261,9 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
               p.partials[(static_cast<int64_t>(split) * p.m + m) * p.n + n] = acc[i][j][e];
             }
           }
+    }
+    if (p.norm_w != nullptr && threadIdx.x < p.m) {
+      p.row_sq[(static_cast<int64_t>(tile) * p.splits + split) * kMaxM + threadIdx.x] = row_sq[threadIdx.x];
     }
     __threadfence();
     __syncthreads();
@@ -242,7 +288,29 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
             acc[i][j][e] = s;
           }
     }
+    if (p.norm_w != nullptr && threadIdx.x < p.m) {
+      float total = 0.0f;
+      for (int q = 0; q < p.splits; ++q) {
+        total += __ldcg(&p.row_sq[(static_cast<int64_t>(tile) * p.splits + q) * kMaxM + threadIdx.x]);
+      }
+      row_sq[threadIdx.x] = total;
+    }
     if (threadIdx.x == 0) p.counters[tile] = 0;
+  }
+
+  // The fused norm: every sum of row m times rsqrt(mean(x_m²) + eps).
+  if (p.norm_w != nullptr) {
+    if (threadIdx.x < kMaxM) {
+      row_scale[threadIdx.x] =
+          threadIdx.x < p.m ? rsqrtf(row_sq[threadIdx.x] / static_cast<float>(p.k) + p.eps) : 0.0f;
+    }
+    __syncthreads();
+#pragma unroll
+    for (int i = 0; i < 2; ++i)
+#pragma unroll
+      for (int j = 0; j < MT; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) acc[i][j][e] *= row_scale[8 * j + 2 * t + (e & 1)];
   }
 
   if (!p.gated) {
@@ -350,13 +418,14 @@ cudaError_t RaiseSmemAll() {
 }  // namespace
 
 bool SmallMGemmSupports(int64_t m, int64_t n, int64_t k, bool gated) {
+  static_assert(kSmallMGemmMaxM == kMaxM, "the shared row statistics hold kMaxM rows");
   if (m < 1 || m > kSmallMGemmMaxM || k < kChunk || k % kChunk != 0 || k > INT32_MAX / 2) return false;
   if (n < 32 || n % 32 != 0 || n > INT32_MAX / 2 || m * n > INT32_MAX) return false;
   return !gated || n % 64 == 0;  // each half a whole number of warps
 }
 
 SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, size_t max_workspace_bytes,
-                              size_t max_counters) {
+                              size_t max_counters, size_t max_row_sq) {
   SmallMGemmPlan plan;
   const int64_t rows_per_tile = gated ? kCtaRows / 2 : kCtaRows;
   const int64_t out_rows = gated ? n / 2 : n;
@@ -371,7 +440,8 @@ SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int n
   splits = std::min<int64_t>(std::max<int64_t>(splits, 1), kMaxSplits);
   auto fits = [&](int64_t s) {
     return s == 1 || (static_cast<size_t>(s * m * n) * sizeof(float) <= max_workspace_bytes &&
-                      static_cast<size_t>(plan.tiles) <= max_counters);
+                      static_cast<size_t>(plan.tiles) <= max_counters &&
+                      static_cast<size_t>(plan.tiles * s * kMaxM) <= max_row_sq);
   };
   while (splits > min_splits && !fits(splits)) --splits;
   const int64_t chunks_per_split = (chunks + splits - 1) / splits;
@@ -391,20 +461,26 @@ cudaError_t InitSmallMGemm() {
 }
 
 template <typename TY>
-cudaError_t SmallMGemm(const bf16* x, const bf16* w, const TY* bias, int64_t m, int64_t n, int64_t k, bool accumulate,
-                       Act act, bool gated, TY* y, const SmallMGemmPlan& plan, float* workspace, unsigned* counters,
-                       bool dependent_launch, cudaStream_t stream) {
+cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16* w, const TY* bias, int64_t m,
+                       int64_t n, int64_t k, bool accumulate, Act act, bool gated, TY* y, const SmallMGemmPlan& plan,
+                       const SmallMGemmWorkspace& workspace, bool dependent_launch, cudaStream_t stream) {
   if (!plan.ok || !SmallMGemmSupports(m, n, k, gated) || (gated && (accumulate || act != Act::kNone))) {
     return cudaErrorInvalidValue;
   }
-  if (plan.splits > 1 && (workspace == nullptr || counters == nullptr)) return cudaErrorInvalidValue;
+  if (plan.splits > 1 && (workspace.partials == nullptr || workspace.counters == nullptr ||
+                          (norm_w != nullptr && workspace.row_sq == nullptr))) {
+    return cudaErrorInvalidValue;
+  }
   SmallMParams p;
   p.x = x;
   p.w = w;
   p.bias = bias;
   p.y = y;
-  p.partials = workspace;
-  p.counters = counters;
+  p.partials = workspace.partials;
+  p.counters = workspace.counters;
+  p.norm_w = norm_w;
+  p.eps = eps;
+  p.row_sq = workspace.row_sq;
   p.m = static_cast<int>(m);
   p.n = static_cast<int>(n);
   p.k = static_cast<int>(k);
@@ -416,9 +492,11 @@ cudaError_t SmallMGemm(const bf16* x, const bf16* w, const TY* bias, int64_t m, 
   return Dispatch<TY>(p, plan, dependent_launch, stream);
 }
 
-template cudaError_t SmallMGemm<float>(const bf16*, const bf16*, const float*, int64_t, int64_t, int64_t, bool, Act,
-                                       bool, float*, const SmallMGemmPlan&, float*, unsigned*, bool, cudaStream_t);
-template cudaError_t SmallMGemm<bf16>(const bf16*, const bf16*, const bf16*, int64_t, int64_t, int64_t, bool, Act,
-                                      bool, bf16*, const SmallMGemmPlan&, float*, unsigned*, bool, cudaStream_t);
+template cudaError_t SmallMGemm<float>(const bf16*, const bf16*, float, const bf16*, const float*, int64_t, int64_t,
+                                       int64_t, bool, Act, bool, float*, const SmallMGemmPlan&,
+                                       const SmallMGemmWorkspace&, bool, cudaStream_t);
+template cudaError_t SmallMGemm<bf16>(const bf16*, const bf16*, float, const bf16*, const bf16*, int64_t, int64_t,
+                                      int64_t, bool, Act, bool, bf16*, const SmallMGemmPlan&, const SmallMGemmWorkspace&,
+                                      bool, cudaStream_t);
 
 }  // namespace blurr::gpu

@@ -68,21 +68,27 @@ struct SmallMGemmPlan {
   size_t workspace_bytes = 0;  // fp32 partials when splits > 1
   bool ok = false;          // false: the problem does not fit the limits (use another GEMM)
 };
-// Splits K until the grid covers about two waves of `num_sms`, within the workspace (fp32
-// partials [splits, M, N]) and `max_counters` arrival counters (one per tile) the caller has.
+// Splits K until the grid covers about two waves of `num_sms`, within the workspace the caller
+// has: `max_workspace_bytes` of fp32 partials [splits, M, N], `max_counters` arrival counters (one
+// per tile) and `max_row_sq` floats of row statistics (tiles * splits * 64, fused norm only).
 SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, size_t max_workspace_bytes,
-                              size_t max_counters);
+                              size_t max_counters, size_t max_row_sq);
+struct SmallMGemmWorkspace {
+  float* partials = nullptr;    // max_workspace_bytes
+  unsigned* counters = nullptr;  // max_counters, zero before the first launch (every launch leaves them zero)
+  float* row_sq = nullptr;      // max_row_sq
+};
 // Raises the dynamic shared-memory limit of every instantiation on the current device.
 cudaError_t InitSmallMGemm();
-// `counters` ([plan.tiles] unsigned) must be zero before the first launch; every launch leaves
-// them zero. workspace / counters may be null when plan.splits == 1. With `dependent_launch` the
+// With norm_w [K] (may be null) x is first RMS-normalized: x * rsqrt(mean(x^2) + eps) * (1 + norm_w).
+// The workspace may be empty when plan.splits == 1. With `dependent_launch` the
 // kernel is launched as a programmatic dependent of the previous kernel in the stream (it fetches
 // its first weights while that kernel drains, then waits for it before reading x or y): w must not
 // be written by the kernel before it. Instantiated for TY = float, bf16.
 template <typename TY>
-cudaError_t SmallMGemm(const bf16* x, const bf16* w, const TY* bias, int64_t m, int64_t n, int64_t k, bool accumulate,
-                       Act act, bool gated, TY* y, const SmallMGemmPlan& plan, float* workspace, unsigned* counters,
-                       bool dependent_launch, cudaStream_t stream);
+cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16* w, const TY* bias, int64_t m,
+                       int64_t n, int64_t k, bool accumulate, Act act, bool gated, TY* y, const SmallMGemmPlan& plan,
+                       const SmallMGemmWorkspace& workspace, bool dependent_launch, cudaStream_t stream);
 
 // ---- norms (norm.cu) -------------------------------------------------------------------------
 // out [M, C] = x * rsqrt(mean(x^2) + eps) * (1 + w). out may alias x.

@@ -406,6 +406,40 @@ TEST_F(CpuBackendTest, GemmGatedEpilogueIsGeluGateOfTheProduct) {
                 {"Activation", "non-elementwise"});
 }
 
+TEST_F(CpuBackendTest, RmsNormGemmIsRmsNormThenGemm) {
+  const GemmShape shapes[] = {{1, 4, 8}, {51, 64, 72}, {67, 130, 17}};
+  for (const GemmShape& s : shapes) {
+    for (GemmEpilogue epilogue : {GemmEpilogue::kNone, GemmEpilogue::kGeluTanh, GemmEpilogue::kGeluTanhGate}) {
+      SCOPED_TRACE(absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, " epilogue=", static_cast<int>(epilogue)));
+      Tensor x = Random({s.m, s.k}, 2.0f);
+      Tensor norm_w = Random({s.k}, 0.1f);
+      Tensor w = Random({s.n, s.k}, 0.3f);
+      Tensor bias = Random({s.n});
+      const int64_t out_n = epilogue == GemmEpilogue::kGeluTanhGate ? s.n / 2 : s.n;
+      Guarded y = Output({s.m, out_n});
+      ASSERT_TRUE(backend_->RmsNormGemm(x, norm_w, 1e-6f, w, bias, epilogue, y.out).ok());
+      ExpectGuardsIntact(y);
+      Tensor h = Alloc(DType::kF32, {s.m, s.k});
+      ASSERT_TRUE(backend_->RmsNorm(x, norm_w, 1e-6f, h).ok());
+      Tensor two_op = Alloc(DType::kF32, {s.m, out_n});
+      ASSERT_TRUE(backend_->Gemm(h, w, bias, epilogue, GemmOutput::kOverwrite, two_op).ok());
+      EXPECT_EQ(Values(y.out), Values(two_op));
+    }
+  }
+  Tensor x = Random({3, 8});
+  Tensor w = Random({4, 8});
+  Tensor y = Alloc(DType::kF32, {3, 4});
+  ExpectInvalid(backend_->RmsNormGemm(x, Random({7}), 1e-6f, w, Tensor(), GemmEpilogue::kNone, y),
+                {"RmsNormGemm", "norm_w", "[K=8]", "[7]"});
+  ExpectInvalid(backend_->RmsNormGemm(x, Random({8}), -1.0f, w, Tensor(), GemmEpilogue::kNone, y),
+                {"RmsNormGemm", "eps"});
+  ExpectInvalid(backend_->RmsNormGemm(x, Random({8}), 1e-6f, Random({4, 7}), Tensor(), GemmEpilogue::kNone, y),
+                {"RmsNormGemm", "w must be [N, K=8]"});
+  ExpectInvalid(
+      backend_->RmsNormGemm(x, Random({8}), 1e-6f, w, Tensor(), GemmEpilogue::kNone, Alloc(DType::kF32, {3, 5})),
+      {"RmsNormGemm", "y"});
+}
+
 TEST_F(CpuBackendTest, GemmAccumulateAddsToOutput) {
   const GemmShape shapes[] = {{1, 5, 17}, {51, 33, 72}, {67, 128, 17}};
   for (const GemmShape& s : shapes) {
