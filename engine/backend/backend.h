@@ -136,6 +136,13 @@ class Backend {
                                     int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
                                     const Tensor& k, const Tensor& v) = 0;
 
+  // RmsNorm(x) · wᵀ then SplitQkvRope, in one op (the attention input of a Gemma layer):
+  // x [T, K], norm_w [K], w [(NH + 2·NKV)·HD, K] (rows q | k | v), positions i32 [T] (RoPE always),
+  // q [T, NH·HD], k, v [T, NKV·HD] (may be KV-cache row views). num_heads may be 0.
+  virtual absl::Status RmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                                      const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
+                                      float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) = 0;
+
   // out [M, F] = gelu_tanh(gate_up[:, :F]) ⊙ gate_up[:, F:]    for gate_up [M, 2F]
   virtual absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) = 0;
 

@@ -326,8 +326,8 @@ absl::Status Pi0Model::AllocateArena() {
 }
 
 // Segments of at most this many rows (the action expert's suffix) run each pre-norm and the
-// projection that consumes it as one op (RmsNormGemm), and the MLP's gate/up projection with its
-// gelu gate as one (GemmEpilogue::kGeluTanhGate): at few rows a projection streams its weights,
+// projection that consumes it as one op (RmsNormQkvRope with the q|k|v split and RoPE,
+// RmsNormGemm with the MLP's gelu gate, GemmEpilogue::kGeluTanhGate): at few rows a projection streams its weights,
 // and the fused forms save launches and round trips of [rows, width] activations. Longer segments
 // (the prefix) keep the separate ops, whose intermediates a backend would otherwise need as
 // scratch. Both forms compute the same function.
@@ -344,28 +344,26 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
     const int64_t r1 = r0 + seg->rows();
     const bool fused = seg->rows() <= kFusedMaxRows;
     const float eps = seg->cfg->rms_norm_eps;
-    // h = RmsNorm(x) · wᵀ, fused or not.
-    auto norm_gemm = [&](const Tensor& weight, const Tensor& out) -> absl::Status {
-      if (fused) return backend_->RmsNormGemm(seg->x, w.attn_norm, eps, weight, Tensor(), GemmEpilogue::kNone, out);
-      return backend_->Gemm(seg->h, weight, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, out);
-    };
-    if (!fused) BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.attn_norm, eps, seg->h));
-    if (layer >= seg->kv_only_from_layer) {
-      // Only K and V are consumed: project with the k | v rows of the fused weight.
-      const Tensor kv_w = w.qkv_w.Slice(g.q_dim(), g.qkv_dim());
-      const Tensor kv = seg->qkv.ReshapeOrDie({seg->rows(), g.qkv_dim()});
-      Tensor kv_out = Tensor::FromStorage(kv.storage(), kv.byte_offset(), kv.dtype(), {seg->rows(), 2 * g.kv_dim()})
-                          .value();
-      BLURR_RETURN_IF_ERROR(norm_gemm(kv_w, kv_out));
-      BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(kv_out, seg->positions, 0, g.num_kv_heads, g.head_dim,
-                                                   config_.rope_max_wavelength, EmptyRows(ar.q, seg->rows()),
-                                                   ar.k_cache[layer].Slice(r0, r1), ar.v_cache[layer].Slice(r0, r1)));
-    } else {
-      BLURR_RETURN_IF_ERROR(norm_gemm(w.qkv_w, seg->qkv));
-      BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(seg->qkv, seg->positions, g.num_heads, g.num_kv_heads,
-                                                   g.head_dim, config_.rope_max_wavelength, ar.q.Slice(r0, r1),
-                                                   ar.k_cache[layer].Slice(r0, r1), ar.v_cache[layer].Slice(r0, r1)));
+    const bool kv_only = layer >= seg->kv_only_from_layer;
+    // Only K and V are consumed in a K/V-only layer: project with the k | v rows of the fused weight.
+    const Tensor qkv_w = kv_only ? w.qkv_w.Slice(g.q_dim(), g.qkv_dim()) : w.qkv_w;
+    const int heads = kv_only ? 0 : g.num_heads;
+    const Tensor q_out = kv_only ? EmptyRows(ar.q, seg->rows()) : ar.q.Slice(r0, r1);
+    const Tensor k_out = ar.k_cache[layer].Slice(r0, r1);
+    const Tensor v_out = ar.v_cache[layer].Slice(r0, r1);
+    if (fused) {
+      BLURR_RETURN_IF_ERROR(backend_->RmsNormQkvRope(seg->x, w.attn_norm, eps, qkv_w, seg->positions, heads,
+                                                     g.num_kv_heads, g.head_dim, config_.rope_max_wavelength, q_out,
+                                                     k_out, v_out));
+      continue;
     }
+    BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.attn_norm, eps, seg->h));
+    const Tensor qkv_all = seg->qkv.ReshapeOrDie({seg->rows(), g.qkv_dim()});
+    BLURR_ASSIGN_OR_RETURN(const Tensor qkv, Tensor::FromStorage(qkv_all.storage(), qkv_all.byte_offset(),
+                                                                 qkv_all.dtype(), {seg->rows(), qkv_w.dim(0)}));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(seg->h, qkv_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv));
+    BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(qkv, seg->positions, heads, g.num_kv_heads, g.head_dim,
+                                                 config_.rope_max_wavelength, q_out, k_out, v_out));
   }
   if (query_rows > 0) {
     const int q0 = query_row0;

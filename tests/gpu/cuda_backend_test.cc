@@ -457,6 +457,68 @@ TEST_P(CudaOpTest, RmsNormGemmMatchesNormThenGemm) {
             absl::StatusCode::kInvalidArgument);
 }
 
+// RmsNormQkvRope against the reference RmsNorm → Gemm → SplitQkvRope: the small-M kernel's RoPE
+// mode (bf16, head_dim a multiple of 128, with and without query heads, one split or several)
+// writes q and KV-cache rows straight from its epilogue; other shapes go through scratch. Rows
+// around the cache view stay untouched.
+TEST_P(CudaOpTest, RmsNormQkvRopeMatchesTheThreeOps) {
+  struct Case {
+    int64_t t, k;
+    int nh, nkv, hd;
+  };
+  const Case cases[] = {{51, 1024, 8, 1, 256}, {1, 1024, 8, 1, 256}, {64, 2048, 8, 1, 256}, {51, 1024, 0, 1, 256},
+                        {9, 256, 2, 2, 128},   {7, 64, 4, 1, 16},    {70, 96, 2, 1, 128}};
+  for (const Case& c : cases) {
+    const std::string what = absl::StrCat("T=", c.t, " K=", c.k, " NH=", c.nh, " NKV=", c.nkv, " HD=", c.hd);
+    const int64_t qw = int64_t{c.nh} * c.hd, kvw = int64_t{c.nkv} * c.hd, width = qw + 2 * kvw;
+    const std::vector<float> x = Rand(c.t * c.k, 1.5f, 0.1f);
+    const std::vector<float> nw = Rand(c.k, 0.2f);
+    const std::vector<float> w = Rand(width * c.k, 1.0f / std::sqrt(static_cast<float>(c.k)));
+    std::vector<int32_t> pos(c.t);
+    for (int32_t& p : pos) p = static_cast<int32_t>(rng_->NextU64() % 1000);
+    Tensor host_pos = Tensor::Host(DType::kI32, {c.t}).value();
+    std::memcpy(host_pos.raw(), pos.data(), pos.size() * 4);
+    Tensor rq = HostF32({c.t, qw}, std::vector<float>(c.t * qw)), rk = HostF32({c.t, kvw}, std::vector<float>(c.t * kvw)),
+           rv = HostF32({c.t, kvw}, std::vector<float>(c.t * kvw));
+    ASSERT_TRUE(cpu_->RmsNormQkvRope(HostF32({c.t, c.k}, x), HostF32({c.k}, nw), 1e-6f, HostF32({width, c.k}, w),
+                                     host_pos, c.nh, c.nkv, c.hd, 10000.0f, rq, rk, rv)
+                    .ok())
+        << what;
+    Guarded q = Out({c.t, qw});
+    Guarded k_cache = Out({c.t + 3, kvw});
+    Guarded v_cache = Out({c.t + 3, kvw});
+    const absl::Status st = cuda_->RmsNormQkvRope(
+        Dev({c.t, c.k}, x), Dev({c.k}, nw), 1e-6f, Dev({width, c.k}, w), UploadRaw(*cuda_, DType::kI32, {c.t}, pos),
+        c.nh, c.nkv, c.hd, 10000.0f, q.view, k_cache.view.Slice(2, 2 + c.t), v_cache.view.Slice(2, 2 + c.t));
+    ASSERT_TRUE(st.ok()) << what << ": " << st;
+    if (qw > 0) {
+      EXPECT_LE(RelL2(ReadChecked(*cuda_, q, what + " q"), HostValues(rq)), Tol()) << what;
+    }
+    for (auto [cache, ref, name] : {std::tuple{&k_cache, &rk, "k"}, std::tuple{&v_cache, &rv, "v"}}) {
+      const std::vector<float> all = Download(*cuda_, cache->view);
+      for (int64_t i = 0; i < kvw * 2; ++i) ASSERT_TRUE(std::isnan(all[i])) << what << " " << name << ": row before written";
+      for (int64_t i = (c.t + 2) * kvw; i < (c.t + 3) * kvw; ++i) {
+        ASSERT_TRUE(std::isnan(all[i])) << what << " " << name << ": row after written";
+      }
+      const std::vector<float> rows(all.begin() + 2 * kvw, all.begin() + (c.t + 2) * kvw);
+      EXPECT_LE(RelL2(rows, HostValues(*ref)), Tol()) << what << " " << name;
+      EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, *cache), 0u) << what << " " << name;
+    }
+  }
+  // Errors name the argument.
+  const Tensor x = Dev({3, 64}, Rand(3 * 64));
+  const Tensor pos = UploadRaw(*cuda_, DType::kI32, {3}, std::vector<int32_t>{0, 1, 2});
+  const absl::Status bad_w = cuda_->RmsNormQkvRope(
+      x, Dev({64}, Rand(64)), 1e-6f, Dev({40, 64}, Rand(40 * 64)), pos, 1, 1, 16, 10000.0f, Out({3, 16}).view,
+      Out({3, 16}).view, Out({3, 16}).view);
+  EXPECT_EQ(bad_w.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(std::string(bad_w.message()), HasSubstr("w"));
+  EXPECT_EQ(cuda_->RmsNormQkvRope(x, Dev({64}, Rand(64)), 1e-6f, Dev({48, 64}, Rand(48 * 64)), Tensor(), 1, 1, 16,
+                                  10000.0f, Out({3, 16}).view, Out({3, 16}).view, Out({3, 16}).view)
+                .code(),
+            absl::StatusCode::kInvalidArgument);
+}
+
 // Split-K partials are summed in split order by whichever CTA arrives last, and the arrival
 // counters reset themselves: results are bitwise repeatable, eagerly and in graph replays.
 TEST_P(CudaOpTest, SmallMGemmSplitKIsDeterministicAndReplays) {

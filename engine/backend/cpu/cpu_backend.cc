@@ -213,6 +213,19 @@ class CpuBackend final : public Backend {
     return Gemm(h, w, bias, epilogue, GemmOutput::kOverwrite, y);
   }
 
+  absl::Status RmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                              const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
+                              float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
+    constexpr absl::string_view kOp = "RmsNormQkvRope";
+    if (!positions.defined()) return absl::InvalidArgumentError("RmsNormQkvRope: positions is undefined");
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "w", w));
+    if (x.rank() != 2 || w.rank() != 2) return ShapeError(kOp, x.rank() != 2 ? "x" : "w", "rank 2", x.rank() != 2 ? x : w);
+    BLURR_ASSIGN_OR_RETURN(Tensor qkv, Tensor::Host(DType::kF32, {x.dim(0), w.dim(0)}));
+    BLURR_RETURN_IF_ERROR(RmsNormGemm(x, norm_w, eps, w, Tensor(), GemmEpilogue::kNone, qkv));
+    return SplitQkvRope(qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v);
+  }
+
   absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) override {
     BLURR_RETURN_IF_ERROR(CheckRowNorm("RmsNorm", x, w, Tensor(), eps, out));
     cpu::RmsNorm(x.data<float>(), w.data<float>(), eps, x.dim(0), x.dim(1), out.data<float>());

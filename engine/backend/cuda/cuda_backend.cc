@@ -460,9 +460,6 @@ class CudaBackend final : public Backend {
     constexpr absl::string_view kOp = "SplitQkvRope";
     BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 0, num_kv_heads, head_dim));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "qkv", qkv));
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "q", q));
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "k", k));
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "v", v));
     const int64_t q_width = int64_t{num_heads} * head_dim;
     const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
     const int64_t width = q_width + 2 * kv_width;
@@ -470,24 +467,7 @@ class CudaBackend final : public Backend {
       return ShapeError(kOp, "qkv", absl::StrCat("[T, (NH + 2·NKV)·HD=", width, "]"), qkv);
     }
     const int64_t t = qkv.dim(0);
-    if (!HasShape(q, {t, q_width})) return ShapeError(kOp, "q", absl::StrCat("[T=", t, ", NH·HD=", q_width, "]"), q);
-    if (!HasShape(k, {t, kv_width})) {
-      return ShapeError(kOp, "k", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), k);
-    }
-    if (!HasShape(v, {t, kv_width})) {
-      return ShapeError(kOp, "v", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), v);
-    }
-    if (positions.defined()) {
-      BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "positions", positions, {DType::kI32}));
-      if (!HasShape(positions, {t})) return ShapeError(kOp, "positions", absl::StrCat("[T=", t, "]"), positions);
-      if (head_dim % 2 != 0) {
-        return absl::InvalidArgumentError(absl::StrCat(kOp, ": RoPE needs an even head_dim, got ", head_dim));
-      }
-      if (!(max_wavelength > 0.0f) || !std::isfinite(max_wavelength)) {
-        return absl::InvalidArgumentError(
-            absl::StrCat(kOp, ": max_wavelength must be positive and finite, got ", max_wavelength));
-      }
-    }
+    BLURR_RETURN_IF_ERROR(CheckQkvOutputs(kOp, t, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
@@ -496,6 +476,63 @@ class CudaBackend final : public Backend {
       return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), positions.defined() ? Ptr<int32_t>(positions) : nullptr,
                                                 t, num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
                                                 MutPtr<T>(k), MutPtr<T>(v), stream()));
+    });
+  }
+
+  // Fused in the small-M kernel's RoPE mode when it takes the problem; otherwise RmsNormGemm into
+  // scratch, then SplitQkvRope.
+  absl::Status RmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
+                              const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
+                              float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
+    constexpr absl::string_view kOp = "RmsNormQkvRope";
+    if (!positions.defined()) return absl::InvalidArgumentError("RmsNormQkvRope: positions is undefined");
+    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 0, num_kv_heads, head_dim));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "norm_w", norm_w));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
+    if (x.rank() != 2) return ShapeError(kOp, "x", "[T, K]", x);
+    const int64_t t = x.dim(0), kdim = x.dim(1);
+    const int64_t width = int64_t{num_heads + 2 * num_kv_heads} * head_dim;
+    if (!HasShape(w, {width, kdim})) {
+      return ShapeError(kOp, "w", absl::StrCat("[(NH + 2·NKV)·HD=", width, ", K=", kdim, "]"), w);
+    }
+    if (!HasShape(norm_w, {kdim})) return ShapeError(kOp, "norm_w", absl::StrCat("[K=", kdim, "]"), norm_w);
+    if (!(eps >= 0.0f) || !std::isfinite(eps)) {
+      return absl::InvalidArgumentError(absl::StrCat(kOp, ": eps must be >= 0 and finite, got ", eps));
+    }
+    BLURR_RETURN_IF_ERROR(CheckQkvOutputs(kOp, t, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width, kdim}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (t == 0) return absl::OkStatus();
+    ScopedDevice scoped(device_.index);
+    if (small_m_gemm_ && act_ == DType::kBF16 && gpu::SmallMQkvRopeSupports(t, kdim, num_heads, num_kv_heads, head_dim)) {
+      const gpu::SmallMGemmPlan plan =
+          gpu::PlanSmallMGemm(t, width, kdim, false, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters, kSplitKRowSq);
+      if (plan.ok && Aligned16(x.raw()) && Aligned16(w.raw()) && Aligned16(norm_w.raw()) && Aligned16(q.raw()) &&
+          Aligned16(k.raw()) && Aligned16(v.raw())) {
+        ++small_m_launches_;
+        return Launched(kOp, gpu::SmallMQkvRope<bf16>(Ptr<bf16>(x), Ptr<bf16>(norm_w), eps, Ptr<bf16>(w), t, kdim,
+                                                      Ptr<int32_t>(positions), num_heads, num_kv_heads, head_dim,
+                                                      max_wavelength, MutPtr<bf16>(q), MutPtr<bf16>(k),
+                                                      MutPtr<bf16>(v), plan, SplitKWorkspace(), dependent_launch_,
+                                                      stream()));
+      }
+    }
+    // qkv [T, width] in scratch after the normalized x that RunGemm places at its start (so the
+    // scratch, sized for both here, does not grow in RunGemm).
+    const size_t xn_bytes = AlignUp(static_cast<size_t>(t * kdim) * DTypeSize(act_), kScratchAlign);
+    const size_t qkv_bytes = static_cast<size_t>(t * width) * DTypeSize(act_);
+    BLURR_ASSIGN_OR_RETURN(void* base, Scratch(kOp, xn_bytes + qkv_bytes));
+    BLURR_ASSIGN_OR_RETURN(Tensor qkv, Tensor::FromStorage(scratch_, xn_bytes, act_, {t, width}));
+    const GemmNorm norm{norm_w.raw(), eps};
+    BLURR_RETURN_IF_ERROR(RunGemm(kOp, x.raw(), act_, w.raw(), nullptr, act_, t, width, kdim, GemmEpilogue::kNone,
+                                  GemmOutput::kOverwrite, qkv.raw(), act_, &norm));
+    if (scratch_->data() != base) return absl::InternalError("RmsNormQkvRope: the scratch moved under the op");
+    return WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), Ptr<int32_t>(positions), t, num_heads, num_kv_heads,
+                                                head_dim, max_wavelength, MutPtr<T>(q), MutPtr<T>(k), MutPtr<T>(v),
+                                                stream()));
     });
   }
 
@@ -999,6 +1036,37 @@ class CudaBackend final : public Backend {
       return absl::InvalidArgumentError(absl::StrCat(op, ": eps must be >= 0 and finite, got ", eps));
     }
     return CheckIntDims(op, {x.dim(0)});
+  }
+
+  // The outputs of a q|k|v split for T rows: q [T, NH·HD], k, v [T, NKV·HD] in act_, and the
+  // positions [T] (i32) with an even head_dim and a valid max_wavelength when RoPE is asked for.
+  absl::Status CheckQkvOutputs(absl::string_view op, int64_t t, const Tensor& positions, int num_heads,
+                               int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q, const Tensor& k,
+                               const Tensor& v) const {
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "q", q));
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "k", k));
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "v", v));
+    const int64_t q_width = int64_t{num_heads} * head_dim;
+    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+    if (!HasShape(q, {t, q_width})) return ShapeError(op, "q", absl::StrCat("[T=", t, ", NH·HD=", q_width, "]"), q);
+    if (!HasShape(k, {t, kv_width})) {
+      return ShapeError(op, "k", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), k);
+    }
+    if (!HasShape(v, {t, kv_width})) {
+      return ShapeError(op, "v", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), v);
+    }
+    if (positions.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(op, "positions", positions, {DType::kI32}));
+      if (!HasShape(positions, {t})) return ShapeError(op, "positions", absl::StrCat("[T=", t, "]"), positions);
+      if (head_dim % 2 != 0) {
+        return absl::InvalidArgumentError(absl::StrCat(op, ": RoPE needs an even head_dim, got ", head_dim));
+      }
+      if (!(max_wavelength > 0.0f) || !std::isfinite(max_wavelength)) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(op, ": max_wavelength must be positive and finite, got ", max_wavelength));
+      }
+    }
+    return absl::OkStatus();
   }
 
   // SplitQkvRope allows num_heads == 0 (a K/V-only projection); Attention does not.

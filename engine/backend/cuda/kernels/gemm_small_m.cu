@@ -26,6 +26,9 @@
 //   * Optional fused RMSNorm of x (Gemma's (1 + w) form): x·(1 + w) is staged, each row's sum of
 //     squares travels with the split-K partials, and the sums are scaled by rsqrt(mean + eps)
 //     before the epilogue (the bf16 rounding falls on x·(1 + w) instead of the normalized row).
+//   * RoPE mode (SmallMQkvRope): for a fused q|k|v projection with head_dim % 128 == 0, a CTA takes
+//     64 first-half rows of one head (warps 0, 1) and their second-half partners (warps 2, 3), and
+//     writes q, k (rotated at the row's position) and v straight to their destinations (a K/V cache).
 //   * Epilogues: + bias, then act (gelu-tanh, silu) or + the old y (accumulate); or the gated
 //     form: w is [gate; up] (N = 2F), a CTA takes 64 gate rows (warps 0, 1) and the same 64 up
 //     rows (warps 2, 3), and writes y [M, F] = gelu_tanh(gate + b) ⊙ (up + b) (the up halves pass
@@ -66,6 +69,15 @@ struct SmallMParams {
   const bf16* norm_w;  // [K]: x is RMS-normalized with (1 + norm_w) first; null: no norm
   float eps;
   float* row_sq;       // [tiles][splits][kMaxM] sum-of-squares partials (norm with splits > 1)
+  // RoPE mode (rope_half > 0): w is a fused q|k|v projection of heads of 2·rope_half rows; the
+  // result goes to q [M, q_width], k, v [M, kv_width] with half-split RoPE on q and k.
+  int rope_half;
+  int q_width, kv_width;
+  const int32_t* positions;  // [M]
+  double max_wavelength;
+  void* q_out;
+  void* k_out;
+  void* v_out;
   int m, n, k;
   int split_k;  // K-slice per CTA (multiple of kChunk)
   int splits;
@@ -106,12 +118,85 @@ __device__ __forceinline__ float Finish(float v, int m, int n, const SmallMParam
   return v;
 }
 
-// The weight row (output feature) of warp `warp`'s local row r (0..31) in CTA tile `tile`.
+// The weight row (output feature) of warp `warp`'s local row r (0..31) in CTA tile `tile`. In the
+// paired modes warps 2, 3 take the partners of warps 0, 1's rows: the up rows of their gate rows
+// (gated), the second-half rows of their first-half rows within a head (RoPE).
 __device__ __forceinline__ int WeightRow(const SmallMParams& p, int tile, int warp, int r) {
+  if (p.rope_half > 0) {
+    const int tiles_per_head = p.rope_half / (kCtaRows / 2);
+    const int head = tile / tiles_per_head;
+    const int sub = tile % tiles_per_head;
+    return head * 2 * p.rope_half + sub * (kCtaRows / 2) + (warp & 1) * kWarpRows + r + (warp >= 2 ? p.rope_half : 0);
+  }
   if (!p.gated) return tile * kCtaRows + warp * kWarpRows + r;
   const int half = p.n / 2;  // F
   const int f = tile * (kCtaRows / 2) + (warp & 1) * kWarpRows + r;
   return warp < 2 ? f : half + f;
+}
+
+// RoPE epilogue of a first-half warp: its sums a (rows n) and the partner sums b (rows n + half,
+// `partner` in the exchange layout), rotated for q and k heads, copied for v, to q / k / v. The
+// angle pos / max_wavelength^(2i/HD) is formed in double (as the reference), reduced to [−π, π]
+// in double, and its cos / sin taken in float: ~1e-7 from the reference's double cos / sin, far
+// below the bf16 result's rounding.
+template <int MT, typename TY>
+__device__ __forceinline__ void RopeEpilogue(const SmallMParams& p, int tile, int warp, int lane,
+                                             const float (&acc)[2][MT][4], const float* partner) {
+  const int g = lane >> 2;
+  const int t = lane & 3;
+  const int head_dim = 2 * p.rope_half;
+  const int rotated = p.q_width + p.kv_width;  // q and k columns get RoPE, v does not
+#pragma unroll
+  for (int i = 0; i < 2; ++i)
+#pragma unroll
+    for (int hr = 0; hr < 2; ++hr) {
+      const int n = WeightRow(p, tile, warp, 16 * i + g + 8 * hr);  // a first-half row
+      const int d = n % head_dim;                                   // < rope_half
+      double timescale = 0.0;
+      if (n < rotated) {
+        const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(d)), static_cast<double>(head_dim));
+        timescale = pow(p.max_wavelength, exponent);
+      }
+      TY* dst;
+      int64_t stride;
+      int col;
+      if (n < p.q_width) {
+        dst = static_cast<TY*>(p.q_out);
+        stride = p.q_width;
+        col = n;
+      } else if (n < rotated) {
+        dst = static_cast<TY*>(p.k_out);
+        stride = p.kv_width;
+        col = n - p.q_width;
+      } else {
+        dst = static_cast<TY*>(p.v_out);
+        stride = p.kv_width;
+        col = n - rotated;
+      }
+#pragma unroll
+      for (int j = 0; j < MT; ++j)
+#pragma unroll
+        for (int lo = 0; lo < 2; ++lo) {
+          const int e = 2 * hr + lo;
+          const int m = 8 * j + 2 * t + lo;
+          if (m >= p.m) continue;
+          float a = acc[i][j][e];
+          float b = partner[((i * MT + j) * 4 + e) * 32 + lane];
+          if (n < rotated) {
+            const double angle = __ddiv_rn(static_cast<double>(p.positions[m]), timescale);
+            const double reduced = angle - 6.283185307179586 * rint(angle * 0.15915494309189535);
+            float sn, cs;
+            sincosf(static_cast<float>(reduced), &sn, &cs);
+            const float ra = a * cs - b * sn;
+            const float rb = b * cs + a * sn;
+            a = ra;
+            b = rb;
+          }
+          TY* row = dst + static_cast<int64_t>(m) * stride;
+          row[col] = FromFloat<TY>(a);
+          row[col + p.rope_half] = FromFloat<TY>(b);
+        }
+    }
 }
 
 template <int MT, typename TY>
@@ -313,7 +398,7 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
         for (int e = 0; e < 4; ++e) acc[i][j][e] *= row_scale[8 * j + 2 * t + (e & 1)];
   }
 
-  if (!p.gated) {
+  if (!p.gated && p.rope_half == 0) {
     if (!active) return;
     TY* y = static_cast<TY*>(p.y);
 #pragma unroll
@@ -331,8 +416,8 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
     return;
   }
 
-  // Gated: warps 2, 3 hand their (up) sums to warps 0, 1 through shared memory (the x stage is
-  // free again once every warp is past its K loop).
+  // Paired modes: warps 2, 3 hand their sums (up rows, second-half rows) to warps 0, 1 through
+  // shared memory (the x stage is free again once every warp is past its K loop).
   __syncthreads();
   float* up = reinterpret_cast<float*>(smem_raw);  // [2 warps][2][MT][4][32 lanes]
   constexpr int kPerWarp = 2 * MT * 4 * 32;
@@ -346,6 +431,10 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
   }
   __syncthreads();
   if (warp >= 2 || !active) return;
+  if (p.rope_half > 0) {
+    RopeEpilogue<MT, TY>(p, tile, warp, lane, acc, up + warp * kPerWarp);
+    return;
+  }
   const int half = p.n / 2;
   const TY* bias = static_cast<const TY*>(p.bias);
   TY* y = static_cast<TY*>(p.y);
@@ -448,8 +537,9 @@ SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int n
   plan.split_k = static_cast<int>(chunks_per_split * kChunk);
   plan.splits = static_cast<int>((chunks + chunks_per_split - 1) / chunks_per_split);
   plan.workspace_bytes = plan.splits > 1 ? static_cast<size_t>(plan.splits) * m * n * sizeof(float) : 0;
+  // The paired epilogues (gated, RoPE) exchange two warps' sums through the same memory.
   plan.smem_bytes = std::max(StageBytes(static_cast<int>((m + 7) / 8), plan.split_k),
-                             gated ? static_cast<size_t>(2 * 2 * 8 * 4 * 32) * sizeof(float) : size_t{0});
+                             static_cast<size_t>(2 * 2 * 8 * 4 * 32) * sizeof(float));
   plan.ok = plan.split_k <= kMaxSplitK && fits(plan.splits);
   return plan;
 }
@@ -471,7 +561,7 @@ cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16*
                           (norm_w != nullptr && workspace.row_sq == nullptr))) {
     return cudaErrorInvalidValue;
   }
-  SmallMParams p;
+  SmallMParams p = {};
   p.x = x;
   p.w = w;
   p.bias = bias;
@@ -491,6 +581,54 @@ cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16*
   p.act = act;
   return Dispatch<TY>(p, plan, dependent_launch, stream);
 }
+
+template <typename TY>
+cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t k,
+                          const int32_t* positions, int num_heads, int num_kv_heads, int head_dim,
+                          float max_wavelength, TY* q, TY* k_out, TY* v_out, const SmallMGemmPlan& plan,
+                          const SmallMGemmWorkspace& workspace, bool dependent_launch, cudaStream_t stream) {
+  const int64_t n = int64_t{num_heads + 2 * num_kv_heads} * head_dim;
+  if (!plan.ok || !SmallMQkvRopeSupports(m, k, num_heads, num_kv_heads, head_dim) || positions == nullptr) {
+    return cudaErrorInvalidValue;
+  }
+  if (plan.splits > 1 && (workspace.partials == nullptr || workspace.counters == nullptr ||
+                          (norm_w != nullptr && workspace.row_sq == nullptr))) {
+    return cudaErrorInvalidValue;
+  }
+  SmallMParams p = {};
+  p.x = x;
+  p.w = w;
+  p.partials = workspace.partials;
+  p.counters = workspace.counters;
+  p.norm_w = norm_w;
+  p.eps = eps;
+  p.row_sq = workspace.row_sq;
+  p.m = static_cast<int>(m);
+  p.n = static_cast<int>(n);
+  p.k = static_cast<int>(k);
+  p.split_k = plan.split_k;
+  p.splits = plan.splits;
+  p.act = Act::kNone;
+  p.rope_half = head_dim / 2;
+  p.q_width = num_heads * head_dim;
+  p.kv_width = num_kv_heads * head_dim;
+  p.positions = positions;
+  p.max_wavelength = static_cast<double>(max_wavelength);
+  p.q_out = q;
+  p.k_out = k_out;
+  p.v_out = v_out;
+  return Dispatch<TY>(p, plan, dependent_launch, stream);
+}
+
+bool SmallMQkvRopeSupports(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim) {
+  if (num_heads < 0 || num_kv_heads < 1 || head_dim <= 0 || head_dim % kCtaRows != 0) return false;
+  const int64_t n = int64_t{num_heads + 2 * num_kv_heads} * head_dim;
+  return SmallMGemmSupports(m, n, k, /*gated=*/false);
+}
+
+template cudaError_t SmallMQkvRope<bf16>(const bf16*, const bf16*, float, const bf16*, int64_t, int64_t,
+                                         const int32_t*, int, int, int, float, bf16*, bf16*, bf16*,
+                                         const SmallMGemmPlan&, const SmallMGemmWorkspace&, bool, cudaStream_t);
 
 template cudaError_t SmallMGemm<float>(const bf16*, const bf16*, float, const bf16*, const float*, int64_t, int64_t,
                                        int64_t, bool, Act, bool, float*, const SmallMGemmPlan&,

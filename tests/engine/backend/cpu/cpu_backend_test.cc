@@ -440,6 +440,32 @@ TEST_F(CpuBackendTest, RmsNormGemmIsRmsNormThenGemm) {
       {"RmsNormGemm", "y"});
 }
 
+TEST_F(CpuBackendTest, RmsNormQkvRopeIsNormGemmThenSplit) {
+  const int64_t t = 5, k = 24;
+  const int nh = 2, nkv = 1, hd = 8;
+  const int64_t width = (nh + 2 * nkv) * hd;
+  Tensor x = Random({t, k}, 2.0f);
+  Tensor norm_w = Random({k}, 0.1f);
+  Tensor w = Random({width, k}, 0.3f);
+  Tensor pos = Tensor::Host(DType::kI32, {t}).value();
+  for (int64_t i = 0; i < t; ++i) pos.data<int32_t>()[i] = static_cast<int32_t>(3 * i + 1);
+  Tensor q = Alloc(DType::kF32, {t, nh * hd}), kk = Alloc(DType::kF32, {t, nkv * hd}),
+         v = Alloc(DType::kF32, {t, nkv * hd});
+  ASSERT_TRUE(backend_->RmsNormQkvRope(x, norm_w, 1e-6f, w, pos, nh, nkv, hd, 10000.0f, q, kk, v).ok());
+  Tensor qkv = Alloc(DType::kF32, {t, width});
+  ASSERT_TRUE(backend_->RmsNormGemm(x, norm_w, 1e-6f, w, Tensor(), GemmEpilogue::kNone, qkv).ok());
+  Tensor q2 = Alloc(DType::kF32, {t, nh * hd}), k2 = Alloc(DType::kF32, {t, nkv * hd}),
+         v2 = Alloc(DType::kF32, {t, nkv * hd});
+  ASSERT_TRUE(backend_->SplitQkvRope(qkv, pos, nh, nkv, hd, 10000.0f, q2, k2, v2).ok());
+  EXPECT_EQ(Values(q), Values(q2));
+  EXPECT_EQ(Values(kk), Values(k2));
+  EXPECT_EQ(Values(v), Values(v2));
+  ExpectInvalid(backend_->RmsNormQkvRope(x, norm_w, 1e-6f, w, Tensor(), nh, nkv, hd, 10000.0f, q, kk, v),
+                {"RmsNormQkvRope", "positions"});
+  ExpectInvalid(backend_->RmsNormQkvRope(x, Random({k + 1}), 1e-6f, w, pos, nh, nkv, hd, 10000.0f, q, kk, v),
+                {"norm_w"});
+}
+
 TEST_F(CpuBackendTest, GemmAccumulateAddsToOutput) {
   const GemmShape shapes[] = {{1, 5, 17}, {51, 33, 72}, {67, 128, 17}};
   for (const GemmShape& s : shapes) {
