@@ -34,6 +34,7 @@
 #include "absl/strings/str_join.h"
 #include "absl/strings/string_view.h"
 #include "engine/backend/cuda/cuda_device.h"
+#include "engine/backend/cuda/kernels/attention_fused_impl.h"
 #include "engine/backend/cuda/kernels/kernels.h"
 #include "engine/backend/cuda/lt_gemm.h"
 #include "engine/backend/op_checks.h"
@@ -653,7 +654,9 @@ class CudaBackend final : public Backend {
         }
         case AttentionImpl::kFused: {
           const size_t limit = ctx_->capturing() ? scratch_bytes_ : std::max(scratch_bytes_, kMaxSplitScratchBytes);
-          const gpu::FusedAttentionPlan plan = gpu::PlanFusedAttention(tq, tk, num_heads, head_dim, num_sms_, limit);
+          const gpu::FusedAttentionPlan plan = gpu::PlanFusedAttention(
+              tq, tk, num_heads, num_kv_heads, head_dim,
+              act_ == DType::kBF16 && gpu::MqaOperandsAligned(q.raw(), k.raw(), v.raw(), out.raw()), num_sms_, limit);
           float* partials = nullptr;
           if (plan.scratch_bytes > 0) {
             BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, plan.scratch_bytes));

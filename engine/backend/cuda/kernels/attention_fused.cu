@@ -9,6 +9,7 @@
 // scratch the backend offers (during graph capture the scratch cannot grow: fewer splits, never an
 // error).
 #include <algorithm>
+#include <type_traits>
 
 #include "engine/backend/cuda/kernels/attention_fused_impl.h"
 #include "engine/backend/cuda/kernels/common.cuh"
@@ -79,17 +80,19 @@ cudaError_t Dispatch(const AttentionArgs<T>& args, const FusedAttentionPlan& pla
 
 bool FusedAttentionSupportsHeadDim(int head_dim) { return FlashSmemBytes(head_dim) != 0; }
 
-FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int head_dim, int num_sms,
-                                      size_t max_scratch_bytes) {
+FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
+                                      bool bf16_operands, int num_sms, size_t max_scratch_bytes) {
   FusedAttentionPlan plan;
   const int64_t k_tiles = (tk + kFusedKeyTile - 1) / kFusedKeyTile;
   plan.tiles_per_split = static_cast<int>(k_tiles);
-  const size_t smem = FlashSmemBytes(head_dim);
+  const bool mqa = MqaTensorCoreAttention(bf16_operands, num_heads, num_kv_heads, head_dim);
+  const size_t smem = mqa ? MqaAttentionSmemBytes(head_dim) : FlashSmemBytes(head_dim);
   if (tq <= 0 || k_tiles <= 1 || smem == 0 || num_sms <= 0) return plan;
   const int64_t per_sm = std::clamp<int64_t>(
       static_cast<int64_t>(kSharedPerSm / (smem + kSharedReservedPerBlock)), 1, kMaxBlocksPerSm);
   const int64_t resident = int64_t{num_sms} * per_sm;
-  const int64_t blocks = (tq + kFusedQueryTile - 1) / kFusedQueryTile * num_heads;
+  const int64_t blocks =
+      mqa ? MqaAttentionBlocks(tq, num_heads) : (tq + kFusedQueryTile - 1) / kFusedQueryTile * num_heads;
   if (blocks >= resident) return plan;
   int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles, kMaxSplits});
   while (splits > 1) {
@@ -113,7 +116,18 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
   if (args.tq <= 0 || args.num_heads <= 0) return cudaSuccess;
   if (args.num_kv_heads <= 0 || args.num_heads % args.num_kv_heads != 0) return cudaErrorInvalidValue;
   if (plan.num_splits < 1 || plan.num_splits > kMaxSplits) return cudaErrorInvalidValue;
-  if (cudaError_t e = Dispatch(args, plan, scratch, stream); e != cudaSuccess) return e;
+  cudaError_t launched = cudaSuccess;
+  if constexpr (std::is_same_v<T, bf16>) {
+    if (MqaTensorCoreAttention(MqaOperandsAligned(args.q, args.k, args.v, args.out), args.num_heads,
+                               args.num_kv_heads, args.head_dim)) {
+      launched = LaunchMqaAttention(args, plan, scratch, stream);
+    } else {
+      launched = Dispatch(args, plan, scratch, stream);
+    }
+  } else {
+    launched = Dispatch(args, plan, scratch, stream);
+  }
+  if (launched != cudaSuccess) return launched;
   if (plan.num_splits == 1) return cudaSuccess;
   if (args.tq > INT32_MAX) return cudaErrorInvalidValue;
   const float* partial_o = scratch;
@@ -134,6 +148,7 @@ cudaError_t InitFusedAttention() {
     return e;
   }
   if (FlashShape<256>::kSmemBytes > static_cast<size_t>(optin)) return cudaErrorInvalidValue;
+  if (cudaError_t e = InitMqaAttention(); e != cudaSuccess) return e;
   for (cudaError_t e : {SetFlashSharedMemory<float, 16>(), SetFlashSharedMemory<bf16, 16>(),
                         SetFlashSharedMemory<float, 64>(), SetFlashSharedMemory<bf16, 64>(),
                         SetFlashSharedMemory<float, 72>(), SetFlashSharedMemory<bf16, 72>(),

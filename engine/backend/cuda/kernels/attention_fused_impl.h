@@ -7,6 +7,7 @@
 #include <cuda_runtime.h>
 
 #include <cstddef>
+#include <cstdint>
 
 #include "engine/backend/cuda/kernels/kernels.h"
 
@@ -38,6 +39,22 @@ inline size_t FlashPartialFloats(int splits, int num_heads, long long tq, int he
   return static_cast<size_t>(splits) * static_cast<size_t>(num_heads) * static_cast<size_t>(tq) *
          static_cast<size_t>(head_dim + 2);
 }
+
+// The tensor-core kernel for multi-query attention in bf16 (attention_mqa_tc.cu): one KV head,
+// head dims 128 and 256. It folds the query heads into rows (blocks of 64 of the Tq·NH rows) and
+// writes split-KV partials in the layout above, so the combine kernel serves both.
+bool MqaTensorCoreAttention(bool bf16_operands, int num_heads, int num_kv_heads, int head_dim);
+// Its 16-byte loads need q, k, v and out 16-byte aligned (row views of the arena are).
+inline bool MqaOperandsAligned(const void* q, const void* k, const void* v, const void* out) {
+  return ((reinterpret_cast<uintptr_t>(q) | reinterpret_cast<uintptr_t>(k) | reinterpret_cast<uintptr_t>(v) |
+           reinterpret_cast<uintptr_t>(out)) %
+          16) == 0;
+}
+int64_t MqaAttentionBlocks(int64_t tq, int num_heads);
+size_t MqaAttentionSmemBytes(int head_dim);
+cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
+                               cudaStream_t stream);
+cudaError_t InitMqaAttention();
 
 // Defined in attention_fused.cuh, instantiated in attention_fused_hd<HD>.cu.
 template <typename T, int HD>

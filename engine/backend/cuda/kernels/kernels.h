@@ -159,9 +159,12 @@ struct FusedAttentionPlan {
   size_t scratch_bytes = 0;  // needed when num_splits > 1
 };
 // Chooses the split for a device of `num_sms` multiprocessors, never needing more scratch than
-// `max_scratch_bytes` (falls back to fewer splits, down to 1 which needs none).
-FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int head_dim, int num_sms,
-                                      size_t max_scratch_bytes);
+// `max_scratch_bytes` (falls back to fewer splits, down to 1 which needs none). bf16 multi-query
+// problems (one KV head, head dim 128 or 256, q/k/v/out 16-byte aligned: `bf16_operands` says
+// bf16 and aligned) run the tensor-core kernel, whose blocks are 64 of the Tq·NH folded rows: the
+// plan counts those.
+FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
+                                      bool bf16_operands, int num_sms, size_t max_scratch_bytes);
 // Runs the fused kernel with `plan`; `scratch` holds plan.scratch_bytes (may be null when 1 split).
 template <typename T>
 cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPlan& plan, float* scratch,

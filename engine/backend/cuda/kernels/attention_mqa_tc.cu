@@ -1,0 +1,346 @@
+// The fused attention on tensor cores for multi-query attention in bf16 (one KV head: π0's Gemma
+// and action expert; head dims 128 and 256): flash-style, online softmax, mma.sync m16n8k16.
+//
+// Design. With one KV head every query head reads the same K and V, so the heads are folded into
+// the rows: q [Tq, NH·HD] is the matrix Q [Tq·NH, HD] (row r = query i·NH + head h, contiguous),
+// out likewise, and the problem is single-head attention of R = Tq·NH rows, row r seeing the keys
+// of query r / NH. A block of 4 warps owns 64 rows (16 per warp) and walks 32-key tiles of its
+// split, K and V staged in shared memory as bf16 (row stride HD + 8: the 16-byte rows of an
+// ldmatrix land on distinct banks). Per tile and warp:
+//   1. S [16 × 32] = Q·Kᵀ over HD/16 k-steps (Q fragments by ldmatrix from the staged Q tile, K as
+//      the column-major B operand by ldmatrix of its rows); scaled; invisible entries replaced by
+//      −inf (never multiplied, so NaN in unused cache rows cannot enter);
+//   2. online softmax on the fragments, a row's four threads reducing by shuffles; while a row has
+//      seen nothing its max is −inf and exp is taken against 0 (p = 0, rescale 0: never NaN);
+//   3. O [16 × HD] += P·V: the S accumulators, rounded to bf16, are already P's A fragments (the
+//      C layout of m16n8 equals the A layout of m16n8k16 per k16 half); V is the B operand by
+//      ldmatrix.trans of its rows.
+// Keys no row of the block may see are staged as zeros (V in particular: 0 · NaN would be NaN).
+// At the end O / l is stored (zeros for l = 0), or with several splits the unnormalized O and the
+// (max, sum) go to the split-KV scratch in the layout of the SIMT kernel's combine, row (h, i).
+// Accumulation and statistics are fp32; P is rounded to bf16 for the PV product (as flash
+// attention implementations do), within the bf16 tolerance of the tests.
+#include <algorithm>
+
+#include "engine/backend/cuda/kernels/attention_fused_impl.h"
+#include "engine/backend/cuda/kernels/common.cuh"
+
+namespace blurr::gpu {
+namespace {
+
+constexpr int kWarps = 4;
+constexpr int kThreads = kWarps * 32;
+constexpr int kRows = 16 * kWarps;  // 64 folded rows per block
+constexpr int kKeys = 32;           // keys per tile
+
+template <int HD>
+struct MqaShape {
+  static constexpr int kStride = HD + 8;  // bf16 elements per staged row
+  static constexpr size_t kSmemBytes = static_cast<size_t>(kRows + 2 * kKeys) * kStride * sizeof(bf16);
+  static constexpr int kSteps = HD / 16;  // k-steps of Q·Kᵀ
+  static constexpr int kDimTiles = HD / 8;  // n8 tiles of O
+  static_assert(HD % 64 == 0, "16-byte staging and paired ldmatrix need HD % 64 == 0");
+};
+
+struct MqaParams {
+  const bf16* q;
+  const bf16* k;
+  const bf16* v;
+  bf16* out;
+  const int32_t* kv_len;
+  const uint8_t* key_valid;
+  int tq, tk, num_heads;
+  float scale;
+  int num_splits, tiles_per_split;
+  float* partial_o;
+  float* partial_ml;
+};
+
+__device__ __forceinline__ uint32_t SmemAddr(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+
+__device__ __forceinline__ void LdMatrixX4(uint32_t (&r)[4], const bf16* p) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0, %1, %2, %3}, [%4];"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(SmemAddr(p)));
+}
+
+__device__ __forceinline__ void LdMatrixX4Trans(uint32_t (&r)[4], const bf16* p) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(SmemAddr(p)));
+}
+
+__device__ __forceinline__ void Mma16816(float (&d)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, {%8, %9}, "
+      "{%0, %1, %2, %3};"
+      : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+}
+
+__device__ __forceinline__ uint32_t PackBf16(float lo, float hi) {
+  const __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);  // .x = lo (low half)
+  return *reinterpret_cast<const uint32_t*>(&v);
+}
+
+__device__ __forceinline__ int ClampLen(int32_t len, int tk) { return len < 0 ? 0 : (len > tk ? tk : len); }
+
+template <int HD>
+__global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant__ MqaParams p) {
+  using S = MqaShape<HD>;
+  constexpr int kS = S::kStride;
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  bf16* qs = reinterpret_cast<bf16*>(smem_raw);  // [kRows][kS]
+  bf16* ks = qs + kRows * kS;                    // [kKeys][kS]
+  bf16* vs = ks + kKeys * kS;                    // [kKeys][kS]
+  __shared__ int row_len_s[kRows];
+  __shared__ int kv_max_s;
+
+  const int tid = threadIdx.x;
+  const int warp = tid >> 5;
+  const int lane = tid & 31;
+  const int g = lane >> 2;
+  const int t = lane & 3;
+  const int rows_total = p.tq * p.num_heads;
+  const int r0 = blockIdx.x * kRows;
+
+  // Row lengths and the block's longest; Q staged (rows beyond R as zeros).
+  if (tid < kRows) {
+    const int r = r0 + tid;
+    row_len_s[tid] = r < rows_total ? ClampLen(p.kv_len[r / p.num_heads], p.tk) : 0;
+  }
+  for (int e = tid; e < kRows * (HD / 8); e += kThreads) {
+    const int r = e / (HD / 8);
+    const int c = (e % (HD / 8)) * 8;
+    uint4 val = make_uint4(0, 0, 0, 0);
+    if (r0 + r < rows_total) val = *reinterpret_cast<const uint4*>(p.q + static_cast<int64_t>(r0 + r) * HD + c);
+    *reinterpret_cast<uint4*>(qs + r * kS + c) = val;
+  }
+  __syncthreads();
+  if (tid < 32) {
+    int len = max(row_len_s[tid], row_len_s[tid + 32]);
+#pragma unroll
+    for (int offset = 16; offset > 0; offset >>= 1) len = max(len, __shfl_xor_sync(0xffffffffu, len, offset));
+    if (tid == 0) kv_max_s = len;
+  }
+  __syncthreads();
+  const int kv_max = kv_max_s;
+  const int tiles = (kv_max + kKeys - 1) / kKeys;
+  const int tile_begin = static_cast<int>(blockIdx.z) * p.tiles_per_split;
+  const int tile_end = min(tiles, tile_begin + p.tiles_per_split);
+
+  // This thread's two rows (g and g + 8 of the warp's slab) and their visible key counts.
+  const int lr0 = warp * 16 + g;
+  const int len0 = row_len_s[lr0];
+  const int len1 = row_len_s[lr0 + 8];
+  float m_run[2] = {-INFINITY, -INFINITY};
+  float l_run[2] = {0.0f, 0.0f};
+  float o[S::kDimTiles][4];
+#pragma unroll
+  for (int n = 0; n < S::kDimTiles; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) o[n][e] = 0.0f;
+
+  const bf16* q_warp = qs + (warp * 16) * kS;
+  for (int tile = tile_begin; tile < tile_end; ++tile) {
+    const int j0 = tile * kKeys;
+    __syncthreads();  // the previous tile's K / V are consumed
+    for (int e = tid; e < kKeys * (HD / 8); e += kThreads) {
+      const int r = e / (HD / 8);
+      const int c = (e % (HD / 8)) * 8;
+      const int j = j0 + r;
+      const bool ok = j < kv_max && (p.key_valid == nullptr || p.key_valid[j] != 0);
+      uint4 kv = make_uint4(0, 0, 0, 0);
+      uint4 vv = make_uint4(0, 0, 0, 0);
+      if (ok) {
+        kv = *reinterpret_cast<const uint4*>(p.k + static_cast<int64_t>(j) * HD + c);
+        vv = *reinterpret_cast<const uint4*>(p.v + static_cast<int64_t>(j) * HD + c);
+      }
+      *reinterpret_cast<uint4*>(ks + r * kS + c) = kv;
+      *reinterpret_cast<uint4*>(vs + r * kS + c) = vv;
+    }
+    __syncthreads();
+
+    // 1. S = Q·Kᵀ for 16 rows × 32 keys (four n8 key tiles).
+    float s[4][4];
+#pragma unroll
+    for (int n = 0; n < 4; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) s[n][e] = 0.0f;
+#pragma unroll
+    for (int step = 0; step < S::kSteps; ++step) {
+      uint32_t a[4];
+      LdMatrixX4(a, q_warp + (lane % 16) * kS + step * 16 + (lane / 16) * 8);
+#pragma unroll
+      for (int pair = 0; pair < 2; ++pair) {  // key tiles 2·pair, 2·pair + 1
+        uint32_t b[4];
+        LdMatrixX4(b, ks + (pair * 16 + (lane % 8) + (lane / 16) * 8) * kS + step * 16 + ((lane / 8) % 2) * 8);
+        Mma16816(s[2 * pair], a, b[0], b[1]);
+        Mma16816(s[2 * pair + 1], a, b[2], b[3]);
+      }
+    }
+
+    // 2. Scale, mask, online softmax. s[n][e]: row g + 8·(e >= 2), key j0 + 8n + 2t + (e & 1).
+    float tile_max[2] = {-INFINITY, -INFINITY};
+#pragma unroll
+    for (int n = 0; n < 4; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const int j = j0 + 8 * n + 2 * t + (e & 1);
+        const int len = e < 2 ? len0 : len1;
+        const bool visible = j < len && (p.key_valid == nullptr || p.key_valid[j] != 0);
+        s[n][e] = visible ? s[n][e] * p.scale : -INFINITY;
+        tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[n][e]);
+      }
+    float alpha[2];
+#pragma unroll
+    for (int h = 0; h < 2; ++h) {
+      tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 1));
+      tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 2));
+      const float m_new = fmaxf(m_run[h], tile_max[h]);
+      const float m_use = m_new == -INFINITY ? 0.0f : m_new;
+      alpha[h] = __expf(m_run[h] - m_use);  // exp(-inf) = 0 on the first visible tile
+      m_run[h] = m_new;
+      tile_max[h] = m_use;
+    }
+    float row_sum[2] = {0.0f, 0.0f};
+#pragma unroll
+    for (int n = 0; n < 4; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const float pv = __expf(s[n][e] - tile_max[e >> 1]);  // s = -inf -> 0
+        s[n][e] = pv;
+        row_sum[e >> 1] += pv;
+      }
+#pragma unroll
+    for (int h = 0; h < 2; ++h) {
+      row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 1);
+      row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 2);
+      l_run[h] = l_run[h] * alpha[h] + row_sum[h];
+    }
+#pragma unroll
+    for (int n = 0; n < S::kDimTiles; ++n) {
+      o[n][0] *= alpha[0];
+      o[n][1] *= alpha[0];
+      o[n][2] *= alpha[1];
+      o[n][3] *= alpha[1];
+    }
+
+    // 3. O += P·V over two k16 halves of the tile's keys.
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      uint32_t pa[4];
+      pa[0] = PackBf16(s[2 * half][0], s[2 * half][1]);          // row g, keys 2t, 2t+1
+      pa[1] = PackBf16(s[2 * half][2], s[2 * half][3]);          // row g + 8
+      pa[2] = PackBf16(s[2 * half + 1][0], s[2 * half + 1][1]);  // row g, keys 8 + 2t
+      pa[3] = PackBf16(s[2 * half + 1][2], s[2 * half + 1][3]);  // row g + 8, keys 8 + 2t
+      const bf16* v_half = vs + (half * 16) * kS;
+#pragma unroll
+      for (int np = 0; np < S::kDimTiles / 2; ++np) {  // dim tiles 2·np, 2·np + 1
+        uint32_t b[4];
+        LdMatrixX4Trans(b, v_half + ((lane % 8) + ((lane / 8) % 2) * 8) * kS + np * 16 + (lane / 16) * 8);
+        Mma16816(o[2 * np], pa, b[0], b[1]);
+        Mma16816(o[2 * np + 1], pa, b[2], b[3]);
+      }
+    }
+  }
+
+  // O[n][e]: row g + 8·(e >= 2), dim 8n + 2t + (e & 1).
+#pragma unroll
+  for (int h = 0; h < 2; ++h) {
+    const int r = r0 + warp * 16 + g + 8 * h;
+    if (r >= rows_total) continue;
+    if (p.num_splits == 1) {
+      const float inv = l_run[h] > 0.0f ? 1.0f / l_run[h] : 0.0f;
+      bf16* dst = p.out + static_cast<int64_t>(r) * HD;
+#pragma unroll
+      for (int n = 0; n < S::kDimTiles; ++n) {
+        *reinterpret_cast<uint32_t*>(dst + 8 * n + 2 * t) = PackBf16(o[n][2 * h] * inv, o[n][2 * h + 1] * inv);
+      }
+    } else {
+      const int i = r / p.num_heads;
+      const int head = r % p.num_heads;
+      const int64_t prow = (static_cast<int64_t>(blockIdx.z) * p.num_heads + head) * p.tq + i;
+      float* po = p.partial_o + prow * HD;
+#pragma unroll
+      for (int n = 0; n < S::kDimTiles; ++n) {
+        *reinterpret_cast<float2*>(po + 8 * n + 2 * t) = make_float2(o[n][2 * h], o[n][2 * h + 1]);
+      }
+      if (t == 0) {
+        p.partial_ml[prow * 2] = m_run[h];
+        p.partial_ml[prow * 2 + 1] = l_run[h];
+      }
+    }
+  }
+}
+
+template <int HD>
+cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
+                      cudaStream_t stream) {
+  const int64_t rows = args.tq * args.num_heads;
+  const int64_t blocks = (rows + kRows - 1) / kRows;
+  const int64_t k_tiles = (args.tk + kKeys - 1) / kKeys;
+  if (rows > INT32_MAX || args.tk > INT32_MAX || blocks > INT32_MAX || plan.num_splits > 65535) {
+    return cudaErrorInvalidValue;
+  }
+  MqaParams p;
+  p.q = args.q;
+  p.k = args.k;
+  p.v = args.v;
+  p.out = args.out;
+  p.kv_len = args.kv_len;
+  p.key_valid = args.key_valid;
+  p.tq = static_cast<int>(args.tq);
+  p.tk = static_cast<int>(args.tk);
+  p.num_heads = args.num_heads;
+  p.scale = args.scale;
+  p.num_splits = plan.num_splits;
+  p.tiles_per_split = plan.num_splits > 1 ? plan.tiles_per_split : static_cast<int>(std::max<int64_t>(k_tiles, 1));
+  p.partial_o = nullptr;
+  p.partial_ml = nullptr;
+  if (plan.num_splits > 1) {
+    if (scratch == nullptr || plan.tiles_per_split < 1) return cudaErrorInvalidValue;
+    p.partial_o = scratch;
+    p.partial_ml = scratch + static_cast<size_t>(plan.num_splits) * args.num_heads * args.tq * HD;
+  }
+  const dim3 grid(static_cast<unsigned>(blocks), 1, static_cast<unsigned>(plan.num_splits));
+  MqaFlashKernel<HD><<<grid, kThreads, MqaShape<HD>::kSmemBytes, stream>>>(p);
+  return cudaGetLastError();
+}
+
+}  // namespace
+
+bool MqaTensorCoreAttention(bool bf16_operands, int num_heads, int num_kv_heads, int head_dim) {
+  return bf16_operands && num_kv_heads == 1 && num_heads >= 1 && (head_dim == 128 || head_dim == 256);
+}
+
+int64_t MqaAttentionBlocks(int64_t tq, int num_heads) { return (tq * num_heads + kRows - 1) / kRows; }
+
+size_t MqaAttentionSmemBytes(int head_dim) {
+  switch (head_dim) {
+    case 128: return MqaShape<128>::kSmemBytes;
+    case 256: return MqaShape<256>::kSmemBytes;
+    default: return 0;
+  }
+}
+
+cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
+                               cudaStream_t stream) {
+  switch (args.head_dim) {
+    case 128: return LaunchMqa<128>(args, plan, scratch, stream);
+    case 256: return LaunchMqa<256>(args, plan, scratch, stream);
+    default: return cudaErrorInvalidValue;
+  }
+}
+
+cudaError_t InitMqaAttention() {
+  const cudaError_t a = cudaFuncSetAttribute(MqaFlashKernel<128>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                             static_cast<int>(MqaShape<128>::kSmemBytes));
+  if (a != cudaSuccess) return a;
+  return cudaFuncSetAttribute(MqaFlashKernel<256>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                              static_cast<int>(MqaShape<256>::kSmemBytes));
+}
+
+}  // namespace blurr::gpu
