@@ -207,12 +207,35 @@ struct RowResult {
   Stats preprocess, vision, prefix, denoise, postprocess;  // ActTimings
   double flops = 0;
   FlopCount flop_parts;
+  WeightBytes weight_bytes;
   int prefix_tokens = 0;
   int text_tokens = 0;
   size_t peak_alloc_bytes = 0;
   std::optional<size_t> device_used_bytes;
   double wall_s = 0;
 };
+
+// The roofline floor of a row's stages (flops.h Roofline: the H100's measured ceilings), as the
+// stages are timed: the denoise stage holds the expert and the heads, and with
+// prefix_reuse=none the prefix passes too.
+struct StageFloors {
+  double vision = 0, prefix = 0, denoise = 0;
+  double total() const { return vision + prefix + denoise; }
+};
+StageFloors Floors(const RowResult& r) {
+  const Roofline roof;
+  StageFloors f;
+  f.vision = roof.Floor(r.flop_parts.vision, r.weight_bytes.vision);
+  const double prefix = roof.Floor(r.flop_parts.prefix, r.weight_bytes.prefix);
+  const double expert = roof.Floor(r.flop_parts.expert + r.flop_parts.heads, r.weight_bytes.expert + r.weight_bytes.heads);
+  if (r.resolved.prefix_reuse == PrefixReuse::kNone) {
+    f.denoise = prefix + expert;
+  } else {
+    f.prefix = prefix;
+    f.denoise = expert;
+  }
+  return f;
+}
 
 // The nine rows of the BLURR ablation, each adding one change to the one before.
 std::vector<std::pair<std::string, InferenceOptions>> AblationRows() {
@@ -353,6 +376,8 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
     post.push_back(t.postprocess);
     r.flops = out->flops.total();
     r.flop_parts = out->flops;
+    r.weight_bytes =
+        CountActWeightBytes(m.config(), out->work, r.resolved.precision == Precision::kFp32 ? 4.0 : 2.0);
     r.prefix_tokens = out->work.prefix_tokens;
     if (time_limit_s > 0 &&
         std::chrono::duration<double>(std::chrono::steady_clock::now() - row_start).count() > time_limit_s) {
@@ -540,6 +565,18 @@ std::optional<Failure> Run() {
                               {"expert", r.flop_parts.expert / 1e9},
                               {"heads", r.flop_parts.heads / 1e9}};
     row["tflops"] = r.latency.median > 0 ? r.flops / r.latency.median / 1e12 : 0.0;
+    {
+      const StageFloors f = Floors(r);
+      row["weight_gb"] = json{{"vision", r.weight_bytes.vision / 1e9},
+                              {"prefix", r.weight_bytes.prefix / 1e9},
+                              {"expert", r.weight_bytes.expert / 1e9},
+                              {"heads", r.weight_bytes.heads / 1e9}};
+      row["floor_ms"] = json{{"vision", f.vision * 1e3},
+                             {"prefix", f.prefix * 1e3},
+                             {"denoise", f.denoise * 1e3},
+                             {"total", f.total() * 1e3}};
+      row["floor_pct"] = r.latency.median > 0 ? 100.0 * f.total() / r.latency.median : 0.0;
+    }
     row["prefix_tokens"] = r.prefix_tokens;
     row["text_tokens"] = r.text_tokens;
     row["peak_alloc_bytes"] = r.peak_alloc_bytes;
@@ -562,23 +599,27 @@ std::optional<Failure> Run() {
   std::printf("blurr-bench: %s on %s (card: %s); latency by %s; %d timed Acts/row after %d warm-up\n",
               src.identity.c_str(), backend_name.c_str(), card.c_str(), (*timer)->kind(), acts, warmup);
   std::printf("instruction: %d prompt tokens; images %dx%d\n", in.prompt.num_valid, img_w, img_h);
-  std::printf("%-17s %4s %5s %5s %9s %9s %9s %7s %9s %8s %8s %8s %8s %8s\n", "row", "cams", "P", "acts", "median ms",
-              "p10 ms", "p90 ms", "speedup", "GFLOP", "TFLOP/s", "peak GB", "vision", "prefix", "denoise");
+  std::printf("%-17s %4s %5s %5s %9s %9s %9s %7s %9s %8s %8s %8s %8s %8s %9s %7s\n", "row", "cams", "P", "acts",
+              "median ms", "p10 ms", "p90 ms", "speedup", "GFLOP", "TFLOP/s", "peak GB", "vision", "prefix", "denoise",
+              "floor ms", "%floor");
   for (size_t i = 0; i < rows.size(); ++i) {
     const RowResult& r = *results[i];
     const RowResult* base = baseline_of(i);
     const std::string speedup = base != nullptr && r.latency.median > 0
                                     ? absl::StrFormat("%.2fx", base->latency.median / r.latency.median)
                                     : "-";
-    std::printf("%-17s %4d %5d %5d %9.3f %9.3f %9.3f %7s %9.2f %8.2f %8.3f %8.3f %8.3f %8.3f\n", rows[i].name.c_str(),
-                rows[i].cameras, r.prefix_tokens, r.acts, r.latency.median * 1e3, r.latency.p10 * 1e3,
-                r.latency.p90 * 1e3, speedup.c_str(), r.flops / 1e9,
+    const StageFloors f = Floors(r);
+    std::printf("%-17s %4d %5d %5d %9.3f %9.3f %9.3f %7s %9.2f %8.2f %8.3f %8.3f %8.3f %8.3f %9.3f %6.0f%%\n",
+                rows[i].name.c_str(), rows[i].cameras, r.prefix_tokens, r.acts, r.latency.median * 1e3,
+                r.latency.p10 * 1e3, r.latency.p90 * 1e3, speedup.c_str(), r.flops / 1e9,
                 r.latency.median > 0 ? r.flops / r.latency.median / 1e12 : 0.0, r.peak_alloc_bytes / 1e9,
-                r.vision.median * 1e3, r.prefix.median * 1e3, r.denoise.median * 1e3);
+                r.vision.median * 1e3, r.prefix.median * 1e3, r.denoise.median * 1e3, f.total() * 1e3,
+                r.latency.median > 0 ? 100.0 * f.total() / r.latency.median : 0.0);
   }
   std::printf(
       "stage medians in ms (host clock around synchronized stages; with prefix_reuse=none the prefix runs "
-      "inside denoise); peak GB = the backend's peak allocation\n");
+      "inside denoise); peak GB = the backend's peak allocation; floor = sum over stages of max(FLOPs / 790 "
+      "TFLOP/s, weight bytes / 3.0 TB/s), %%floor = floor / median\n");
   for (size_t i = 0; i < rows.size(); ++i) {
     std::printf("  %-17s %d cam: %s\n", rows[i].name.c_str(), rows[i].cameras, results[i]->resolved.ToString().c_str());
   }

@@ -77,6 +77,45 @@ FlopCount CountActFlops(const Pi0Config& config, const ActWork& work) {
   return f;
 }
 
+WeightBytes CountActWeightBytes(const Pi0Config& config, const ActWork& work, double bytes_per_weight) {
+  const VisionConfig& v = config.vision;
+  const double d = v.width;
+  const double siglip_layer = 4.0 * (d * d + d) + 2.0 * d * v.mlp_dim + v.mlp_dim + d + 4.0 * d;  // + LN
+  const double siglip = v.patch_dim() * d + d + static_cast<double>(v.num_tokens()) * d + v.depth * siglip_layer +
+                        2.0 * d + d * config.llm.width + config.llm.width;
+  auto gemma_layers = [](const GemmaConfig& g, bool kv_only_last) {
+    const double c = g.width;
+    const double full = c * g.qkv_dim() + static_cast<double>(g.q_dim()) * c + 3.0 * c * g.mlp_dim + 2.0 * c;
+    const double kv_only = c * 2.0 * g.kv_dim() + c;  // k | v rows and the attention norm
+    return kv_only_last ? (g.depth - 1) * full + kv_only : g.depth * full;
+  };
+  const bool kv_only = work.shortcuts.kv_only_last_prefix_layer;
+  const double steps = work.num_steps;
+  const GemmaConfig& ex = config.expert;
+  const double e = ex.width, a = config.action_dim;
+  const double expert_pass = gemma_layers(ex, false) + e;  // + the final norm
+  WeightBytes b;
+  b.vision = work.num_images > 0 ? siglip : 0.0;
+  const bool state_once = work.prefix_reuse == PrefixReuse::kPerAct && work.shortcuts.cache_state_kv;
+  if (work.prefix_reuse == PrefixReuse::kNone) {
+    b.prefix = steps * gemma_layers(config.llm, kv_only);
+    b.expert = steps * expert_pass;
+  } else {
+    b.prefix = gemma_layers(config.llm, kv_only);
+    b.expert = steps * expert_pass + (state_once ? gemma_layers(ex, true) : 0.0);
+  }
+  // Heads: action_in (A→E), action_time_mlp_in (2E→E; its time half only when not precomputed),
+  // action_time_mlp_out (E→E), action_out (E→A), with biases; state_proj per step or once.
+  const double time_half = work.shortcuts.precompute_time_proj ? 0.0 : e * e;
+  const double per_step = (a * e + e) + (e * e + time_half + e) + (e * e + e) + (e * a + a);
+  b.heads = steps * per_step + (state_once ? 1.0 : steps) * (a * e + e);
+  b.vision *= bytes_per_weight;
+  b.prefix *= bytes_per_weight;
+  b.expert *= bytes_per_weight;
+  b.heads *= bytes_per_weight;
+  return b;
+}
+
 double CountInstructionCacheFlops(const Pi0Config& config, int text_tokens, const ExactShortcuts& shortcuts) {
   return 2.0 * GemmaStackMacs(config.llm, text_tokens, text_tokens, shortcuts.kv_only_last_prefix_layer);
 }

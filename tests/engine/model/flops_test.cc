@@ -78,5 +78,47 @@ TEST(FlopsTest, PrecomputedTimeProjectionRemovesTheTimeHalf) {
   EXPECT_NEAR(plain - CountActFlops(c, w).heads, 10 * 2.0 * 50 * 1024 * 1024, 1.0);
 }
 
+// Weight bytes against the parameter counts of pi0-spec.md section 6.3 (bf16: 2 bytes each).
+TEST(WeightBytesTest, MatchSpecParameterCounts) {
+  const Pi0Config c = Pi0ConfigFromPreset("pi0").value();
+  const WeightBytes b = CountActWeightBytes(c, SpecWork(1), 2.0);
+  EXPECT_DOUBLE_EQ(b.vision, 2.0 * 414'803'696);  // SigLIP + projector
+  EXPECT_DOUBLE_EQ(b.prefix, 2.0 * 18 * 110'104'576.0);  // 18 Gemma-2B layers (final norm unused)
+  EXPECT_DOUBLE_EQ(b.expert, 2.0 * 10 * (18 * 17'303'552.0 + 1024));  // the expert once per step
+  // state_proj, action_in, action_time_mlp_in, _out, action_out once per step.
+  EXPECT_DOUBLE_EQ(b.heads, 2.0 * 10 * (33'792 + 33'792 + 2'098'176 + 1'049'600 + 32'800));
+  // The shortcuts read less: the K/V-only last prefix layer, the state token's pass once, the
+  // time half of action_time_mlp_in not at all.
+  ActWork w = SpecWork(1);
+  w.shortcuts = ExactShortcuts{};
+  const WeightBytes s = CountActWeightBytes(c, w, 2.0);
+  EXPECT_DOUBLE_EQ(s.prefix, 2.0 * (17 * 110'104'576.0 + 2048.0 * 512 + 2048));
+  EXPECT_DOUBLE_EQ(s.expert, b.expert + 2.0 * (17 * 17'303'552.0 + 1024.0 * 512 + 1024));
+  EXPECT_DOUBLE_EQ(s.heads, 2.0 * (10 * (33'792 + 1'049'600 + 1'049'600 + 32'800) + 33'792));
+  // Recomputing the prefix at every step reads its layers every step; f32 doubles every byte.
+  w.prefix_reuse = PrefixReuse::kNone;
+  EXPECT_DOUBLE_EQ(CountActWeightBytes(c, w, 2.0).prefix, 10 * s.prefix);
+  EXPECT_DOUBLE_EQ(CountActWeightBytes(c, SpecWork(1), 4.0).total(), 2.0 * b.total());
+}
+
+// The roofline floor of the exact pi0 Act at one camera, from the spec's FLOPs and bytes: about
+// 4 ms on the H100's ceilings (design.md section 10 quotes 3.86 ms; this count also charges the
+// heads' weights and, with the cached state token, its extra pass over the expert), the denoise
+// loop memory-bound, the prefix compute-bound.
+TEST(WeightBytesTest, RooflineFloorOfThePi0Act) {
+  const Pi0Config c = Pi0ConfigFromPreset("pi0").value();
+  ActWork w = SpecWork(1);
+  w.shortcuts = ExactShortcuts{};
+  const FlopCount f = CountActFlops(c, w);
+  const WeightBytes b = CountActWeightBytes(c, w, 2.0);
+  const Roofline roof;
+  const double denoise = roof.Floor(f.expert + f.heads, b.expert + b.heads);
+  EXPECT_DOUBLE_EQ(denoise, (b.expert + b.heads) / 3.0e12);  // memory-bound
+  EXPECT_DOUBLE_EQ(roof.Floor(f.prefix, b.prefix), f.prefix / 790e12);  // compute-bound
+  const double total = roof.Floor(f.vision, b.vision) + roof.Floor(f.prefix, b.prefix) + denoise;
+  EXPECT_GT(total, 3.8e-3);
+  EXPECT_LT(total, 4.1e-3);
+}
+
 }  // namespace
 }  // namespace blurr
