@@ -58,9 +58,10 @@ FlopCount CountActFlops(const Pi0Config& config, const ActWork& work) {
     expert_macs = steps * GemmaStackMacs(ex, s, p + s, false);
   } else {
     f.prefix = 2.0 * prefix_pass;
-    if (work.shortcuts.cache_state_kv) {
-      // The state token once (its last layer only K/V), then H action queries per step.
-      expert_macs = GemmaStackMacs(ex, 1, p + 1, true) + steps * GemmaStackMacs(ex, h, p + s, false);
+    if (work.shortcuts.cache_state_kv && steps >= 1) {
+      // The state token in the first step only (its K/V then stays in the cache), the H action
+      // queries in every step.
+      expert_macs = GemmaStackMacs(ex, s, p + s, false) + (steps - 1) * GemmaStackMacs(ex, h, p + s, false);
     } else {
       expert_macs = steps * GemmaStackMacs(ex, s, p + s, false);
     }
@@ -102,7 +103,7 @@ WeightBytes CountActWeightBytes(const Pi0Config& config, const ActWork& work, do
     b.expert = steps * expert_pass;
   } else {
     b.prefix = gemma_layers(config.llm, kv_only);
-    b.expert = steps * expert_pass + (state_once ? gemma_layers(ex, true) : 0.0);
+    b.expert = steps * expert_pass;  // the cached state token rides along in the first step
   }
   // Heads: action_in (A→E), action_time_mlp_in (2E→E; its time half only when not precomputed),
   // action_time_mlp_out (E→E), action_out (E→A), with biases; state_proj per step or once.

@@ -43,7 +43,7 @@ struct InferenceOptions {
 struct ExactShortcuts {
   bool compact_prefix = true;          // drop absent/masked cameras and text padding from the prefix
   bool kv_only_last_prefix_layer = true;  // last prefix layer computes only K and V
-  bool cache_state_kv = true;          // the state token's K/V is computed once per Act, not per step
+  bool cache_state_kv = true;          // the state token runs in the first step only; later steps reuse its K/V
   bool precompute_time_proj = true;    // time_emb(t_k)·W_τᵀ + b computed once per episode per step k
   friend bool operator==(const ExactShortcuts&, const ExactShortcuts&) = default;
 };

@@ -724,11 +724,16 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   Segment prefix{w_.llm.data(), &g, ar.px.Slice(pq0, p), ar.ph.Slice(pq0, p), ar.pqkv.Slice(pq0, p),
                  ar.pmlp.Slice(pq0, p), ar.pact.Slice(pq0, p), ar.prefix_pos.Slice(pq0, p), pq0, kv_only_layer};
   auto run_prefix_input = [&]() { return backend_->Copy(ar.prefix_embed.Slice(pq0, p), prefix.x); };
-  // The suffix segment: all S tokens, or (state cached) the H action tokens.
+  // The suffix segment: all S tokens; with the state token cached, all S in the first step (which
+  // writes the state token's K/V into the cache: it never sees the actions, so it is final) and the
+  // H action tokens after it.
   const bool cache_state = opt.prefix_reuse == PrefixReuse::kPerAct && sc.cache_state_kv;
-  const int sr0 = cache_state ? 1 : 0;
-  Segment suffix{w_.expert.data(), &ge, ar.sx.Slice(sr0, s), ar.sh.Slice(sr0, s), ar.sqkv.Slice(sr0, s),
-                 ar.smlp.Slice(sr0, s), ar.sact.Slice(sr0, s), ar.suffix_pos.Slice(sr0, s), p + sr0, 1 << 30};
+  auto suffix_from = [&](int r0) {
+    return Segment{w_.expert.data(), &ge, ar.sx.Slice(r0, s), ar.sh.Slice(r0, s), ar.sqkv.Slice(r0, s),
+                   ar.smlp.Slice(r0, s), ar.sact.Slice(r0, s), ar.suffix_pos.Slice(r0, s), p + r0, 1 << 30};
+  };
+  Segment suffix = suffix_from(0);
+  Segment actions_only = suffix_from(1);
   const Tensor action_rows = ar.sx.Slice(1, s);
   const Tensor action_normed = ar.sh.Slice(1, s);
   const float dt = -1.0f / static_cast<float>(opt.num_steps);
@@ -754,22 +759,16 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
       return absl::OkStatus();
     }));
     BLURR_RETURN_IF_ERROR(timed_stage("denoise", &tm.denoise, [&]() -> absl::Status {
-      // ---- the state token's K/V once (exact: it never sees the actions) -----------------------
-      if (cache_state) {
-        BLURR_RETURN_IF_ERROR(state_token());
-        Segment state{w_.expert.data(), &ge, ar.sx.Slice(0, 1), ar.sh.Slice(0, 1), ar.sqkv.Slice(0, 1),
-                      ar.smlp.Slice(0, 1), ar.sact.Slice(0, 1), ar.suffix_pos.Slice(0, 1), p, ge.depth - 1};
-        for (int l = 0; l < ge.depth; ++l) {
-          const bool kv_only = l >= state.kv_only_from_layer;
-          BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, &state, mask, p, kv_only ? 0 : 1, p + 1, opt.attention));
-        }
-      }
-      // ---- denoise ----------------------------------------------------------------------------
       for (int k = 0; k < opt.num_steps; ++k) {
-        if (!cache_state) BLURR_RETURN_IF_ERROR(state_token());
+        // With the state cached, its token runs only in the first step (exact: its K/V never
+        // depends on the actions); later steps reuse its K/V from the cache rows.
+        const bool state_row = !cache_state || k == 0;
+        Segment* seg = state_row ? &suffix : &actions_only;
+        const int sr0 = state_row ? 0 : 1;
+        if (state_row) BLURR_RETURN_IF_ERROR(state_token());
         BLURR_RETURN_IF_ERROR(DenoiseStepHeads(episode, k, action_rows));
         for (int l = 0; l < ge.depth; ++l) {
-          BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, &suffix, mask, p + sr0, s - sr0, p + s, opt.attention));
+          BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, seg, mask, p + sr0, s - sr0, p + s, opt.attention));
         }
         BLURR_RETURN_IF_ERROR(finish_step());
       }

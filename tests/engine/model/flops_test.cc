@@ -53,12 +53,10 @@ TEST(FlopsTest, ShortcutsReduceWorkByTheSpecAmounts) {
   ExpectNear(CountActFlops(c, w).prefix, 3149.1);  // spec 6.2 notes
   ActWork base = SpecWork(3);
   base.shortcuts.cache_state_kv = true;
-  // The state token once instead of every step: expert 38.29 → 37.53 GF per step (spec 6.2 notes),
-  // plus one state pass.
+  // The state token in the first step only: expert 38.29 → 37.53 GF for each later step (spec 6.2
+  // notes), the first step unchanged.
   const FlopCount f = CountActFlops(c, base);
-  const double state_pass = CountActFlops(c, base).expert - 10 * 37.53e9;
-  EXPECT_GT(state_pass, 0);
-  EXPECT_LT(state_pass, 1.0e9);
+  ExpectNear(f.expert, 38.29 + 9 * 37.53);
   EXPECT_LT(f.expert, CountActFlops(c, SpecWork(3)).expert);
 }
 
@@ -87,13 +85,13 @@ TEST(WeightBytesTest, MatchSpecParameterCounts) {
   EXPECT_DOUBLE_EQ(b.expert, 2.0 * 10 * (18 * 17'303'552.0 + 1024));  // the expert once per step
   // state_proj, action_in, action_time_mlp_in, _out, action_out once per step.
   EXPECT_DOUBLE_EQ(b.heads, 2.0 * 10 * (33'792 + 33'792 + 2'098'176 + 1'049'600 + 32'800));
-  // The shortcuts read less: the K/V-only last prefix layer, the state token's pass once, the
-  // time half of action_time_mlp_in not at all.
+  // The shortcuts read less: the K/V-only last prefix layer, the time half of action_time_mlp_in
+  // not at all (the cached state token costs no extra pass: it rides in the first step).
   ActWork w = SpecWork(1);
   w.shortcuts = ExactShortcuts{};
   const WeightBytes s = CountActWeightBytes(c, w, 2.0);
   EXPECT_DOUBLE_EQ(s.prefix, 2.0 * (17 * 110'104'576.0 + 2048.0 * 512 + 2048));
-  EXPECT_DOUBLE_EQ(s.expert, b.expert + 2.0 * (17 * 17'303'552.0 + 1024.0 * 512 + 1024));
+  EXPECT_DOUBLE_EQ(s.expert, b.expert);
   EXPECT_DOUBLE_EQ(s.heads, 2.0 * (10 * (33'792 + 1'049'600 + 1'049'600 + 32'800) + 33'792));
   // Recomputing the prefix at every step reads its layers every step; f32 doubles every byte.
   w.prefix_reuse = PrefixReuse::kNone;
@@ -102,9 +100,8 @@ TEST(WeightBytesTest, MatchSpecParameterCounts) {
 }
 
 // The roofline floor of the exact pi0 Act at one camera, from the spec's FLOPs and bytes: about
-// 4 ms on the H100's ceilings (design.md section 10 quotes 3.86 ms; this count also charges the
-// heads' weights and, with the cached state token, its extra pass over the expert), the denoise
-// loop memory-bound, the prefix compute-bound.
+// 3.9 ms on the H100's ceilings (design.md section 10 quotes 3.86 ms), the denoise loop
+// memory-bound, the prefix compute-bound.
 TEST(WeightBytesTest, RooflineFloorOfThePi0Act) {
   const Pi0Config c = Pi0ConfigFromPreset("pi0").value();
   ActWork w = SpecWork(1);
@@ -117,7 +114,7 @@ TEST(WeightBytesTest, RooflineFloorOfThePi0Act) {
   EXPECT_DOUBLE_EQ(roof.Floor(f.prefix, b.prefix), f.prefix / 790e12);  // compute-bound
   const double total = roof.Floor(f.vision, b.vision) + roof.Floor(f.prefix, b.prefix) + denoise;
   EXPECT_GT(total, 3.8e-3);
-  EXPECT_LT(total, 4.1e-3);
+  EXPECT_LT(total, 4.0e-3);
 }
 
 }  // namespace
