@@ -1,6 +1,7 @@
 #include "server/metrics.h"
 
 #include <exception>
+#include <map>
 
 #include "absl/strings/str_cat.h"
 #include "engine/core/logging.h"
@@ -73,49 +74,59 @@ absl::StatusOr<std::unique_ptr<Metrics>> Metrics::Create(const MetricsOptions& o
   m->stage_prefix_ = &stages.Add({{"stage", "prefix"}}, StageBuckets());
   m->stage_denoise_ = &stages.Add({{"stage", "denoise"}}, StageBuckets());
   m->stage_postprocess_ = &stages.Add({{"stage", "postprocess"}}, StageBuckets());
-  m->batch_size_ = &prometheus::BuildHistogram()
-                        .Name("blurr_batch_size")
-                        .Help("Acts launched together in one engine batch")
-                        .Register(r)
-                        .Add({}, prometheus::Histogram::BucketBoundaries{1, 2, 4, 8, 16, 32, 64});
-  m->queue_depth_ = &prometheus::BuildGauge()
-                         .Name("blurr_queue_depth")
-                         .Help("Requests waiting for the engine worker")
-                         .Register(r)
-                         .Add({});
-  m->episodes_active_ =
-      &prometheus::BuildGauge().Name("blurr_episodes_active").Help("Episodes in the episode store").Register(r).Add({});
   auto& evictions = prometheus::BuildCounter()
                         .Name("blurr_episode_evictions_total")
                         .Help("Episodes evicted from the store, by reason (lru: to make room; idle_ttl: idle too long)")
                         .Register(r);
   m->evictions_lru_ = &evictions.Add({{"reason", std::string(EpisodeRemovalName(EpisodeRemoval::kLru))}});
   m->evictions_idle_ttl_ = &evictions.Add({{"reason", std::string(EpisodeRemovalName(EpisodeRemoval::kIdleTtl))}});
-  m->episode_cache_bytes_ = &prometheus::BuildGauge()
-                                 .Name("blurr_episode_cache_bytes")
-                                 .Help("Bytes charged to the episode store (device caches and host state)")
-                                 .Register(r)
-                                 .Add({});
-  m->gpu_memory_used_ = &prometheus::BuildGauge()
-                             .Name("blurr_gpu_memory_used_bytes")
-                             .Help("Device memory allocated by the engine's backend")
-                             .Register(r)
-                             .Add({});
-  m->gpu_memory_peak_ = &prometheus::BuildGauge()
-                             .Name("blurr_gpu_memory_peak_bytes")
-                             .Help("High-water mark of the engine backend's device memory")
-                             .Register(r)
-                             .Add({});
-  m->model_flops_ = &prometheus::BuildCounter()
-                         .Name("blurr_model_flops_total")
-                         .Help("FLOPs executed by Acts (GFLOPS = rate / 1e9)")
-                         .Register(r)
-                         .Add({});
-  m->act_gflops_ = &prometheus::BuildGauge()
-                        .Name("blurr_act_gflops")
-                        .Help("The last Act's FLOPs over its engine time, in GFLOP/s")
-                        .Register(r)
-                        .Add({});
+
+  // Per device.
+  auto& batch_size = prometheus::BuildHistogram()
+                         .Name("blurr_batch_size")
+                         .Help("Acts launched together in one engine batch, by device")
+                         .Register(r);
+  auto& queue_depth = prometheus::BuildGauge()
+                          .Name("blurr_queue_depth")
+                          .Help("Requests waiting for the device's engine worker")
+                          .Register(r);
+  auto& episodes_active =
+      prometheus::BuildGauge().Name("blurr_episodes_active").Help("Episodes placed on the device").Register(r);
+  auto& episode_cache_bytes = prometheus::BuildGauge()
+                                  .Name("blurr_episode_cache_bytes")
+                                  .Help("Bytes charged to the device's episode pool (device caches and host state)")
+                                  .Register(r);
+  auto& gpu_memory_used = prometheus::BuildGauge()
+                              .Name("blurr_gpu_memory_used_bytes")
+                              .Help("Device memory allocated by the device's engine")
+                              .Register(r);
+  auto& gpu_memory_peak = prometheus::BuildGauge()
+                              .Name("blurr_gpu_memory_peak_bytes")
+                              .Help("High-water mark of the device engine's memory")
+                              .Register(r);
+  auto& model_flops = prometheus::BuildCounter()
+                          .Name("blurr_model_flops_total")
+                          .Help("FLOPs executed by Acts on the device (GFLOPS = rate / 1e9)")
+                          .Register(r);
+  auto& act_gflops = prometheus::BuildGauge()
+                         .Name("blurr_act_gflops")
+                         .Help("The device's last Act's FLOPs over its engine time, in GFLOP/s")
+                         .Register(r);
+  const std::vector<std::string> names = options.devices.empty() ? std::vector<std::string>{"cpu:0"} : options.devices;
+  for (const std::string& name : names) {
+    const std::map<std::string, std::string> label = {{"device", name}};
+    DeviceSeries d;
+    d.name = name;
+    d.batch_size = &batch_size.Add(label, prometheus::Histogram::BucketBoundaries{1, 2, 4, 8, 16, 32, 64});
+    d.queue_depth = &queue_depth.Add(label);
+    d.episodes_active = &episodes_active.Add(label);
+    d.episode_cache_bytes = &episode_cache_bytes.Add(label);
+    d.gpu_memory_used = &gpu_memory_used.Add(label);
+    d.gpu_memory_peak = &gpu_memory_peak.Add(label);
+    d.model_flops = &model_flops.Add(label);
+    d.act_gflops = &act_gflops.Add(label);
+    m->devices_.push_back(std::move(d));
+  }
   prometheus::BuildGauge()
       .Name("blurr_build_info")
       .Help("Build of this server (value 1)")
@@ -144,11 +155,20 @@ int Metrics::port() const {
 }
 
 void Metrics::SetModel(absl::string_view model_name) {
-  if (!act_duration_.empty()) return;
-  for (const std::string& preset : ActPresetLabels()) {
-    act_duration_.emplace_back(
-        preset, &act_duration_family_->Add({{"preset", preset}, {"model", std::string(model_name)}}, ActBuckets()));
+  if (model_set_) return;
+  model_set_ = true;
+  for (DeviceSeries& d : devices_) {
+    for (const std::string& preset : ActPresetLabels()) {
+      d.act_duration.emplace_back(preset, &act_duration_family_->Add({{"preset", preset},
+                                                                       {"model", std::string(model_name)},
+                                                                       {"device", d.name}},
+                                                                      ActBuckets()));
+    }
   }
+}
+
+Metrics::DeviceSeries* Metrics::SeriesOf(int device) {
+  return device >= 0 && device < static_cast<int>(devices_.size()) ? &devices_[device] : nullptr;
 }
 
 void Metrics::RecordRequest(Rpc rpc, grpc::StatusCode code) {
@@ -157,27 +177,38 @@ void Metrics::RecordRequest(Rpc rpc, grpc::StatusCode code) {
       ->Increment();
 }
 
-void Metrics::RecordAct(absl::string_view preset, double total_s, double queue_s, const ActTimings& engine,
-                        double flops) {
-  for (auto& [label, histogram] : act_duration_) {
-    if (label == preset) histogram->Observe(total_s);
-  }
+void Metrics::RecordAct(int device, absl::string_view preset, double total_s, double queue_s,
+                        const ActTimings& engine, double flops) {
   stage_queue_->Observe(queue_s);
   stage_preprocess_->Observe(engine.preprocess);
   stage_vision_->Observe(engine.vision);
   stage_prefix_->Observe(engine.prefix);
   stage_denoise_->Observe(engine.denoise);
   stage_postprocess_->Observe(engine.postprocess);
-  model_flops_->Increment(flops);
-  if (engine.total > 0) act_gflops_->Set(flops / engine.total / 1e9);
+  DeviceSeries* d = SeriesOf(device);
+  if (d == nullptr) return;
+  for (auto& [label, histogram] : d->act_duration) {
+    if (label == preset) histogram->Observe(total_s);
+  }
+  d->model_flops->Increment(flops);
+  if (engine.total > 0) d->act_gflops->Set(flops / engine.total / 1e9);
 }
 
-void Metrics::RecordBatch(int size) { batch_size_->Observe(size); }
-void Metrics::SetQueueDepth(int depth) { queue_depth_->Set(depth); }
+void Metrics::RecordBatch(int device, int size) {
+  if (DeviceSeries* d = SeriesOf(device)) d->batch_size->Observe(size);
+}
 
-void Metrics::SetEpisodes(const EpisodeStoreStats& stats) {
-  episodes_active_->Set(stats.episodes);
-  episode_cache_bytes_->Set(static_cast<double>(stats.cache_bytes));
+void Metrics::SetQueueDepth(int device, int depth) {
+  if (DeviceSeries* d = SeriesOf(device)) d->queue_depth->Set(depth);
+}
+
+void Metrics::SetEpisodes(const std::vector<EpisodeStoreStats>& per_device) {
+  for (size_t i = 0; i < per_device.size(); ++i) {
+    if (DeviceSeries* d = SeriesOf(static_cast<int>(i))) {
+      d->episodes_active->Set(per_device[i].episodes);
+      d->episode_cache_bytes->Set(static_cast<double>(per_device[i].cache_bytes));
+    }
+  }
 }
 
 void Metrics::RecordEpisodeRemoval(EpisodeRemoval reason) {
@@ -189,9 +220,11 @@ void Metrics::RecordEpisodeRemoval(EpisodeRemoval reason) {
   }
 }
 
-void Metrics::SetDeviceMemory(const BackendMemoryStats& stats) {
-  gpu_memory_used_->Set(static_cast<double>(stats.current_bytes));
-  gpu_memory_peak_->Set(static_cast<double>(stats.peak_bytes));
+void Metrics::SetDeviceMemory(int device, const BackendMemoryStats& stats) {
+  if (DeviceSeries* d = SeriesOf(device)) {
+    d->gpu_memory_used->Set(static_cast<double>(stats.current_bytes));
+    d->gpu_memory_peak->Set(static_cast<double>(stats.peak_bytes));
+  }
 }
 
 }  // namespace blurr

@@ -5,7 +5,9 @@
 #include <optional>
 #include <random>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
 #include "engine/core/logging.h"
 #include "server/options_mapping.h"
 #include "server/status_mapping.h"
@@ -77,9 +79,11 @@ class PolicyService::UnaryCall final : public grpc::ServerUnaryReactor {
 // ---- StreamAct -----------------------------------------------------------------------------------
 
 // One StreamAct: reads up to max_stream_pipeline messages ahead, runs each as an Act, and writes
-// one response per message in order. Every gRPC operation is decided under `mu_` and issued after
-// it is released (Finish last), so a reaction running inline never meets the lock. The reactor is
-// deleted only when gRPC is done with it (OnDone) and no Act of it is still queued or running.
+// one response per message in order. Each message's Act is queued before the next read starts, so
+// the stream's Acts reach the scheduler, and an episode's run, in the order received. Every gRPC
+// operation is decided under `mu_` and issued after it is released (Finish last), so a reaction
+// running inline never meets the lock. The reactor is deleted only when gRPC is done with it
+// (OnDone) and no Act of it is still queued or running.
 class PolicyService::StreamCall final : public grpc::ServerBidiReactor<v1::ActRequest, v1::StreamActResponse> {
  public:
   StreamCall(PolicyService* service, grpc::CallbackServerContext* context)
@@ -107,9 +111,10 @@ class PolicyService::StreamCall final : public grpc::ServerBidiReactor<v1::ActRe
     Ops ops;
     {
       absl::MutexLock lock(&mu_);
-      read_outstanding_ = false;
       if (!ok) {
+        read_outstanding_ = false;
         reads_done_ = true;
+        ops = PlanLocked();
       } else {
         slots_.push_back(std::make_unique<Slot>());
         slot = slots_.back().get();
@@ -117,14 +122,21 @@ class PolicyService::StreamCall final : public grpc::ServerBidiReactor<v1::ActRe
         ++pending_;
         // Counted in flight from here until its response is written (or the stream is gone).
         service_->BeginCall();
+        // read_outstanding_ stays set until the Act is queued: no reaction may start the next
+        // read before then (its OnReadDone, on another thread, would queue its Act first, and the
+        // scheduler runs an episode's Acts in submission order), nor finish the call.
       }
-      ops = PlanLocked();
     }
-    Issue(ops);
-    if (slot == nullptr) return;
+    if (slot == nullptr) return Issue(ops);
     // `slot` lives as long as the reactor, which waits for this Act (pending_) before deletion.
     service_->StartAct(Rpc::kStreamAct, *slot->request, slot->response.mutable_response(), absl::Now(), deadline_,
                        cancelled_, [this, slot](const absl::Status& status) { OnActDone(slot, status); });
+    {
+      absl::MutexLock lock(&mu_);
+      read_outstanding_ = false;
+      ops = PlanLocked();
+    }
+    Issue(ops);
   }
 
   void OnWriteDone(bool ok) override {
@@ -245,6 +257,7 @@ class PolicyService::StreamCall final : public grpc::ServerBidiReactor<v1::ActRe
   absl::Mutex mu_;
   std::deque<std::unique_ptr<Slot>> slots_ ABSL_GUARDED_BY(mu_);  // request order; front = next to write
   std::unique_ptr<v1::ActRequest> reading_ ABSL_GUARDED_BY(mu_);
+  // A read is started, or done and its message's Act not yet queued (so Acts queue in read order).
   bool read_outstanding_ ABSL_GUARDED_BY(mu_) = false;
   bool write_outstanding_ ABSL_GUARDED_BY(mu_) = false;
   bool reads_done_ ABSL_GUARDED_BY(mu_) = false;  // the client half-closed (or the read failed)
@@ -261,22 +274,32 @@ PolicyService::PolicyService(PolicyServiceOptions options, Metrics* metrics)
 
 PolicyService::~PolicyService() = default;
 
-void PolicyService::Attach(Engine* engine, EpisodeStore* store, Scheduler* scheduler) {
-  engine_ = engine;
-  store_ = store;
-  scheduler_ = scheduler;
-  const Pi0Config& c = engine->config();
+void PolicyService::Attach(DeviceSet* devices) {
+  devices_ = devices;
+  store_ = &devices->store();
+  const Pi0Config& c = engine().config();
   spec_.cameras = c.camera_names;
-  spec_.state_dim = engine->robot_state_dim();
+  spec_.state_dim = engine().robot_state_dim();
   spec_.noise_values = c.action_horizon * c.action_dim;
   for (const std::string& name : InferencePresetNames()) {
-    absl::StatusOr<InferenceOptions> resolved = engine->ResolveOptions(InferenceOptionsFromPreset(name).value());
+    absl::StatusOr<InferenceOptions> resolved = engine().ResolveOptions(InferenceOptionsFromPreset(name).value());
     if (resolved.ok()) resolved_presets_.emplace_back(name, *resolved);
   }
   default_options_ = InferenceOptionsFromPreset(options_.default_preset).value();
   metrics_->SetModel(c.name);
-  metrics_->SetEpisodes(store->stats());
-  metrics_->SetDeviceMemory(engine->backend().MemoryStats());
+  metrics_->SetEpisodes(store_->DeviceStats());
+  for (int d = 0; d < devices_->size(); ++d) UpdateDeviceMemory(d);
+}
+
+void PolicyService::OnBatch(int device, const SchedulerBatchInfo& batch) {
+  metrics_->RecordBatch(device, batch.size);
+  UpdateDeviceMemory(device);
+}
+
+void PolicyService::OnQueueDepth(int device, int depth) { metrics_->SetQueueDepth(device, depth); }
+
+void PolicyService::UpdateDeviceMemory(int device) const {
+  metrics_->SetDeviceMemory(device, devices_->member(device).engine->MemoryStats());
 }
 
 void PolicyService::SetServing() { state_.store(ServingState::kServing, std::memory_order_release); }
@@ -326,13 +349,7 @@ std::string PolicyService::PresetLabel(const InferenceOptions& resolved) const {
 
 void PolicyService::ReleaseEpisodes(std::vector<std::shared_ptr<StoredEpisode>> episodes) {
   if (episodes.empty()) return;
-  EngineTask task;
-  task.run = [this, episodes = std::move(episodes)](absl::Status) mutable {
-    episodes.clear();
-    metrics_->SetDeviceMemory(engine_->backend().MemoryStats());
-  };
-  // Refused only while the scheduler stops; the episodes are then dropped here.
-  (void)scheduler_->SubmitTask(std::move(task), QueueLimit::kBypass);
+  devices_->Release(std::move(episodes), [this](int device) { UpdateDeviceMemory(device); });
 }
 
 void PolicyService::SweepIdleEpisodes() {
@@ -340,7 +357,7 @@ void PolicyService::SweepIdleEpisodes() {
   std::vector<std::shared_ptr<StoredEpisode>> evicted = store_->EvictIdle();
   if (evicted.empty()) return;
   BLURR_LOG(INFO) << "evicted " << evicted.size() << " idle episode(s)";
-  metrics_->SetEpisodes(store_->stats());
+  metrics_->SetEpisodes(store_->DeviceStats());
   ReleaseEpisodes(std::move(evicted));
 }
 
@@ -358,13 +375,14 @@ void PolicyService::StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResp
   if (!episode.ok()) return refuse(episode.status());
 
   StoredEpisode* stored = episode->get();
+  const int device = stored->device;
   ActJob job;
   job.episode = EpisodeLease(*std::move(episode));
   job.observation = ToEngineObservation(request.observation());
   job.batch_key = stored->signature;
   job.deadline = deadline;
   job.cancelled = std::move(cancelled);
-  job.done = [this, rpc, &request, response, received, stored, finish,
+  job.done = [this, rpc, &request, response, received, stored, device, finish,
               preset = PresetLabel(stored->options)](ActJobResult result) {
     if (result.output.ok()) {
       store_->Touch(*stored);
@@ -387,12 +405,12 @@ void PolicyService::StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResp
       t->set_engine_s(out.timings.total);
       t->set_gflop(out.flops.total() / 1e9);
       t->set_batch_size(result.batch_size);
-      metrics_->RecordAct(preset, total_s, result.queue_s, out.timings, out.flops.total());
+      metrics_->RecordAct(device, preset, total_s, result.queue_s, out.timings, out.flops.total());
     }
     metrics_->RecordRequest(rpc, ToGrpcCode(result.output.status().code()));
     (*finish)(result.output.status());
   };
-  if (absl::Status s = scheduler_->SubmitAct(std::move(job)); !s.ok()) return refuse(s);
+  if (absl::Status s = devices_->SubmitAct(std::move(job)); !s.ok()) return refuse(s);
 }
 
 grpc::ServerUnaryReactor* PolicyService::StartEpisode(grpc::CallbackServerContext* context,
@@ -414,46 +432,57 @@ grpc::ServerUnaryReactor* PolicyService::StartEpisode(grpc::CallbackServerContex
   const std::string id = request->episode_id().empty() ? store_->GenerateId() : request->episode_id();
   const uint64_t seed = request->has_noise_seed() ? request->noise_seed() : RandomSeed();
   const std::string preset = request->options().preset().empty() ? options_.default_preset : request->options().preset();
+  const int device = devices_->Place(id);
 
   EngineTask task;
   task.deadline = CallDeadline(*context);
   task.cancelled = call->cancelled();
-  task.run = [this, call, request, response, id, seed, preset, requested = *options](absl::Status admission) {
+  task.run = [this, call, request, response, id, seed, preset, device,
+              requested = *options](absl::Status admission) {
     if (!admission.ok()) return call->Reply(admission);
-    absl::StatusOr<std::unique_ptr<Episode>> episode = engine_->StartEpisode(request->instruction(), requested, seed);
+    Engine& engine = *devices_->member(device).engine;
+    absl::StatusOr<std::unique_ptr<Episode>> episode = engine.StartEpisode(request->instruction(), requested, seed);
     if (!episode.ok()) return call->Reply(episode.status());
-    const Pi0Config& c = engine_->config();
+    const Pi0Config& c = engine.config();
     const Episode& e = **episode;
     const size_t bytes =
-        EpisodeFootprintBytes(e, static_cast<size_t>(c.action_horizon) * engine_->robot_action_dim());
+        EpisodeFootprintBytes(e, static_cast<size_t>(c.action_horizon) * engine.robot_action_dim());
     response->set_episode_id(id);
     response->set_image_width(c.vision.image_size);
     response->set_image_height(c.vision.image_size);
     response->set_resize_method(kResizeMethod);
     for (const std::string& cam : c.camera_names) response->add_cameras(cam);
-    response->set_state_dim(engine_->robot_state_dim());
-    response->set_action_dim(engine_->robot_action_dim());
+    response->set_state_dim(engine.robot_state_dim());
+    response->set_action_dim(engine.robot_action_dim());
     response->set_horizon(c.action_horizon);
     response->set_model_action_dim(c.action_dim);
     *response->mutable_resolved_options() = InferenceOptionsToProto(e.model.options, preset);
     response->mutable_model()->set_name(c.name);
-    response->mutable_model()->set_identity(engine_->model_identity());
+    response->mutable_model()->set_identity(engine.model_identity());
     response->mutable_model()->set_family("pi0");
     response->set_noise_seed(seed);
     response->set_instruction_tokens(e.prompt.num_valid);
     response->set_instruction_truncated(e.prompt.truncated);
-    absl::StatusOr<EpisodeStore::InsertResult> inserted = store_->Insert(id, *std::move(episode), bytes);
-    metrics_->SetEpisodes(store_->stats());
+    response->set_device(devices_->member(device).name);
+    absl::StatusOr<EpisodeStore::InsertResult> inserted = store_->Insert(id, *std::move(episode), bytes, device);
+    metrics_->SetEpisodes(store_->DeviceStats());
     if (!inserted.ok()) {
-      metrics_->SetDeviceMemory(engine_->backend().MemoryStats());
+      UpdateDeviceMemory(device);
       return call->Reply(inserted.status());
     }
     response->set_replaced(inserted->replaced);
-    inserted->removed.clear();  // the replaced and evicted episodes are freed here, on the worker
-    metrics_->SetDeviceMemory(engine_->backend().MemoryStats());
+    // The replaced and evicted episodes of this device are freed here, on its worker; those of
+    // other devices (evicted to keep the server's episode count) on theirs.
+    std::vector<std::shared_ptr<StoredEpisode>> elsewhere;
+    for (std::shared_ptr<StoredEpisode>& removed : inserted->removed) {
+      if (removed->device != device) elsewhere.push_back(std::move(removed));
+    }
+    inserted->removed.clear();
+    ReleaseEpisodes(std::move(elsewhere));
+    UpdateDeviceMemory(device);
     call->Reply(absl::OkStatus());
   };
-  if (s = scheduler_->SubmitTask(std::move(task)); !s.ok()) call->Reply(s);
+  if (s = devices_->SubmitTask(device, std::move(task)); !s.ok()) call->Reply(s);
   return call;
 }
 
@@ -518,31 +547,25 @@ grpc::ServerUnaryReactor* PolicyService::EndEpisode(grpc::CallbackServerContext*
   auto* call = new UnaryCall(this, Rpc::kEndEpisode);
   absl::Status s = CheckCall(*context);
   if (s.ok()) s = EpisodeStore::ValidateId(request->episode_id());
-  absl::StatusOr<std::shared_ptr<StoredEpisode>> episode = absl::UnknownError("unset");
+  // Acts already queued for the episode run first; its count and its memory are read and freed on
+  // its device's worker, after them.
   if (s.ok()) {
-    episode = store_->End(request->episode_id());
-    s = episode.status();
+    s = devices_->End(request->episode_id(), [this, call, response](std::shared_ptr<StoredEpisode> ep) {
+      const int device = ep->device;
+      {
+        absl::MutexLock lock(&ep->mu);
+        response->set_acts(ep->episode->acts);
+      }
+      ep.reset();
+      UpdateDeviceMemory(device);
+      call->Reply(absl::OkStatus());
+    });
   }
   if (!s.ok()) {
     call->Reply(s);
     return call;
   }
-  metrics_->SetEpisodes(store_->stats());
-  // Acts already queued for the episode run first; its count and its memory are read and freed on
-  // the worker, after them.
-  auto finish = [this, call, response](std::shared_ptr<StoredEpisode> ep) {
-    {
-      absl::MutexLock lock(&ep->mu);
-      response->set_acts(ep->episode->acts);
-    }
-    ep.reset();
-    metrics_->SetDeviceMemory(engine_->backend().MemoryStats());
-    call->Reply(absl::OkStatus());
-  };
-  auto shared = std::make_shared<std::shared_ptr<StoredEpisode>>(*std::move(episode));
-  EngineTask task;
-  task.run = [finish, shared](absl::Status) { finish(std::move(*shared)); };
-  if (!scheduler_->SubmitTask(std::move(task), QueueLimit::kBypass).ok()) finish(std::move(*shared));
+  metrics_->SetEpisodes(store_->DeviceStats());
   return call;
 }
 
@@ -557,32 +580,54 @@ grpc::ServerUnaryReactor* PolicyService::GetServerInfo(grpc::CallbackServerConte
 }
 
 void PolicyService::FillServerInfo(v1::GetServerInfoResponse* response) const {
-  const Pi0Config& c = engine_->config();
+  const Pi0Config& c = engine().config();
   response->set_version(options_.version);
   response->mutable_model()->set_name(c.name);
-  response->mutable_model()->set_identity(engine_->model_identity());
+  response->mutable_model()->set_identity(engine().model_identity());
   response->mutable_model()->set_family("pi0");
-  response->set_device(engine_->backend().Name());
-  absl::StatusOr<InferenceOptions> resolved = engine_->ResolveOptions(default_options_);
+  absl::StatusOr<InferenceOptions> resolved = engine().ResolveOptions(default_options_);
   *response->mutable_default_options() =
       InferenceOptionsToProto(resolved.ok() ? *resolved : default_options_, options_.default_preset);
   for (const std::string& cam : c.camera_names) response->add_cameras(cam);
   response->set_image_width(c.vision.image_size);
   response->set_image_height(c.vision.image_size);
-  response->set_state_dim(engine_->robot_state_dim());
-  response->set_action_dim(engine_->robot_action_dim());
+  response->set_state_dim(engine().robot_state_dim());
+  response->set_action_dim(engine().robot_action_dim());
   response->set_horizon(c.action_horizon);
   response->set_model_action_dim(c.action_dim);
   const EpisodeStoreOptions& so = store_->options();
   response->set_max_episodes(so.max_episodes);
-  response->set_episode_cache_limit_bytes(static_cast<int64_t>(so.cache_limit_bytes));
+  response->set_episode_cache_limit_bytes(static_cast<int64_t>(so.cache_limit_bytes) * devices_->size());
   response->set_episode_ttl_s(so.idle_ttl == absl::InfiniteDuration() ? 0.0 : absl::ToDoubleSeconds(so.idle_ttl));
-  response->set_max_queue(scheduler_->options().max_queue);
+  response->set_max_queue(devices_->member(0).scheduler->options().max_queue);
   response->set_max_receive_bytes(options_.max_receive_bytes);
   const EpisodeStoreStats stats = store_->stats();
   response->set_episodes_active(stats.episodes);
   response->set_episode_cache_bytes(static_cast<int64_t>(stats.cache_bytes));
   response->set_serving_status(state() == ServingState::kServing ? "SERVING" : "NOT_SERVING");
+
+  // One device: its backend's name, as before there were several. Several: each backend's name
+  // (a GPU's starts with its device name), or the device name where it does not ("cpu").
+  const std::vector<EpisodeStoreStats> pools = store_->DeviceStats();
+  std::vector<std::string> described;
+  for (int d = 0; d < devices_->size(); ++d) {
+    const DeviceSet::Member& m = devices_->member(d);
+    const std::string backend = m.engine->backend().Name();
+    described.push_back(devices_->size() == 1 || absl::StartsWith(backend, m.name) ? backend : m.name);
+    const SchedulerLoad load = m.scheduler->load();
+    const BackendMemoryStats memory = m.engine->MemoryStats();
+    v1::DeviceInfo* info = response->add_devices();
+    info->set_name(m.name);
+    info->set_backend(backend);
+    info->set_episodes_active(pools[d].episodes);
+    info->set_episode_cache_bytes(static_cast<int64_t>(pools[d].cache_bytes));
+    info->set_episode_cache_limit_bytes(static_cast<int64_t>(so.cache_limit_bytes));
+    info->set_queue_depth(load.queued);
+    info->set_running(load.running);
+    info->set_memory_used_bytes(static_cast<int64_t>(memory.current_bytes));
+    info->set_memory_peak_bytes(static_cast<int64_t>(memory.peak_bytes));
+  }
+  response->set_device(absl::StrJoin(described, ", "));
 }
 
 }  // namespace blurr

@@ -1,11 +1,16 @@
-// PolicyService: the gRPC adapter of design.md section 7 over the engine, its episode store and its
-// scheduler. Callback API: a reactor validates, queues engine work on the scheduler and finishes
-// from the completion callback (the engine's worker thread); it never blocks and never runs engine
-// work itself.
+// PolicyService: the gRPC adapter of design.md section 7 over the devices of one host (one engine
+// and scheduler each, device_set.h) and their episode store. Callback API: a reactor validates,
+// queues engine work on a device's scheduler and finishes from the completion callback (that
+// engine's worker thread); it never blocks and never runs engine work itself.
+//
+// Placement and routing: StartEpisode runs on the device DeviceSet::Place picks (the least loaded,
+// or the device of the episode it replaces); every Act, BatchAct item, StreamAct message and
+// EndEpisode of an episode runs on its device's scheduler. The items of one BatchAct run on their
+// own devices, concurrently; a full queue on one device refuses only the requests for that device.
 //
 // Lifecycle (one direction only):
-//   loading   constructed; every RPC answers UNAVAILABLE ("loading") while the engine is built
-//   Attach()  the engine, store and scheduler exist (warm-up runs straight on the scheduler)
+//   loading   constructed; every RPC answers UNAVAILABLE ("loading") while the engines are built
+//   Attach()  the engines, schedulers and store exist (warm-up runs straight on the schedulers)
 //   SetServing()  RPCs are served
 //   BeginDrain()  new calls (and new StreamAct messages) answer UNAVAILABLE; calls in flight run
 //                 to completion; WaitForIdle() returns once none is left (or at its timeout)
@@ -27,6 +32,7 @@
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
 #include "blurr/v1/policy_service.grpc.pb.h"
+#include "engine/runtime/device_set.h"
 #include "engine/runtime/engine.h"
 #include "engine/runtime/episode_store.h"
 #include "engine/runtime/scheduler.h"
@@ -52,8 +58,9 @@ class PolicyService final : public v1::PolicyService::CallbackService {
   PolicyService(PolicyServiceOptions options, Metrics* metrics);
   ~PolicyService() override;
 
-  // Once, before SetServing(). The episode store's removal hook should feed the metrics.
-  void Attach(Engine* engine, EpisodeStore* store, Scheduler* scheduler);
+  // Once, before SetServing(). Every member has an engine; all engines share one model source and
+  // are of one device type. The episode store's removal hook should feed the metrics.
+  void Attach(DeviceSet* devices);
   void SetServing();
   void BeginDrain();
   // True once no call (or StreamAct message) is in flight; false at the timeout.
@@ -65,6 +72,11 @@ class PolicyService final : public v1::PolicyService::CallbackService {
 
   // The preset label of an episode's resolved options (one of ActPresetLabels()).
   std::string PresetLabel(const InferenceOptions& resolved) const;
+
+  // Scheduler hooks of device `device` (SchedulerOptions::on_batch / on_queue_depth), from its
+  // worker (and Submit): batch-size, queue-depth and device-memory metrics.
+  void OnBatch(int device, const SchedulerBatchInfo& batch);
+  void OnQueueDepth(int device, int depth);
 
   grpc::ServerUnaryReactor* StartEpisode(grpc::CallbackServerContext* context, const v1::StartEpisodeRequest* request,
                                          v1::StartEpisodeResponse* response) override;
@@ -94,17 +106,20 @@ class PolicyService final : public v1::PolicyService::CallbackService {
   // inline when the request is refused). Counts the request in blurr_requests_total under `rpc`.
   void StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResponse* response, absl::Time received,
                 absl::Time deadline, CancelFlag cancelled, std::function<void(const absl::Status&)> done);
-  // Drops episodes on the worker (device memory is freed there).
+  // Drops episodes on their devices' workers (device memory is freed there).
   void ReleaseEpisodes(std::vector<std::shared_ptr<StoredEpisode>> episodes);
+  // Publishes the device's engine memory to the metrics.
+  void UpdateDeviceMemory(int device) const;
   void FillServerInfo(v1::GetServerInfoResponse* response) const;
+  // The first device's engine: the model's geometry, options resolution (the same on every device).
+  const Engine& engine() const { return *devices_->member(0).engine; }
 
   const PolicyServiceOptions options_;
   Metrics* const metrics_;
   std::atomic<ServingState> state_{ServingState::kLoading};
   // Set by Attach() before state_ leaves kLoading; read only after.
-  Engine* engine_ = nullptr;
-  EpisodeStore* store_ = nullptr;
-  Scheduler* scheduler_ = nullptr;
+  DeviceSet* devices_ = nullptr;
+  EpisodeStore* store_ = nullptr;  // devices_->store()
   ObservationSpec spec_;
   InferenceOptions default_options_;
   std::vector<std::pair<std::string, InferenceOptions>> resolved_presets_;

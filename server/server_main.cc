@@ -3,10 +3,12 @@
 //   blurr-server --synthetic pi0-tiny --seed 7
 //   blurr-server --checkpoint /models/pi0 --device cuda:0 --listen 0.0.0.0:50051
 //       --tls_cert server.pem --tls_key server.key --auth_token_file token.txt
+//   blurr-server --checkpoint /models/pi0 --device cuda:all      # one engine per GPU
 //
 // Startup: listen first (grpc.health.v1 answers NOT_SERVING, RPCs UNAVAILABLE), print
-// "listening on HOST:PORT" (and "metrics on HOST:PORT") on stdout, load the model on the engine's
-// worker thread, run --warmup_acts Acts, then SERVING.
+// "listening on HOST:PORT" (and "metrics on HOST:PORT") on stdout, load the model source once (the
+// mapped checkpoint or the synthetic weights), build one engine per --device on its device's
+// worker thread (all devices at once), run --warmup_acts Acts on each, then SERVING.
 // SIGTERM / SIGINT: NOT_SERVING, new calls UNAVAILABLE, calls in flight finish (up to
 // --drain_timeout), new calls are still refused for --drain_grace, then the listener closes and
 // the process exits 0. A second signal exits at once with code 1.
@@ -18,6 +20,7 @@
 
 #include <cstdio>
 #include <fstream>
+#include <functional>
 #include <memory>
 #include <sstream>
 #include <string>
@@ -33,10 +36,12 @@
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
 #include "absl/synchronization/notification.h"
 #include "absl/time/time.h"
 #include "engine/core/logging.h"
 #include "engine/core/status.h"
+#include "engine/runtime/device_set.h"
 #include "engine/runtime/engine.h"
 #include "engine/runtime/episode_store.h"
 #include "engine/runtime/scheduler.h"
@@ -59,16 +64,19 @@ ABSL_FLAG(std::string, synthetic, "", "synthetic model preset instead of a check
 ABSL_FLAG(uint64_t, seed, 0, "seed of the synthetic weights");
 ABSL_FLAG(std::string, norm_stats_asset_id, "",
           "which assets/<id>/norm_stats.json to use when a checkpoint has several");
-ABSL_FLAG(std::string, device, "cpu", "cpu, cuda or cuda:N");
+ABSL_FLAG(std::string, device, "cpu",
+          "where engines run, one per device: cpu, cuda, cuda:N, a list (cuda:0,cuda:1; cpu:0,cpu:1 for several "
+          "CPU engines) or cuda:all; new episodes go to the least-loaded device");
 ABSL_FLAG(std::string, preset, "pi0", "default inference preset of episodes: baseline, pi0 or blurr");
 ABSL_FLAG(std::vector<std::string>, precisions, {},
           "GPU: weight precisions to load, one model each (fp32,bf16); empty: the default preset's. The CPU runs fp32");
 ABSL_FLAG(int, max_episodes, 1024, "episodes kept at once (least recently used are evicted beyond)");
 ABSL_FLAG(int64_t, episode_cache_limit_bytes, int64_t{4} << 30,
-          "byte budget of all episodes' caches (least recently used are evicted beyond)");
+          "byte budget of each device's episode caches (least recently used are evicted beyond)");
 ABSL_FLAG(absl::Duration, episode_ttl, absl::Minutes(10), "evict an episode idle this long (inf: never)");
 ABSL_FLAG(int64_t, max_receive_bytes, int64_t{16} << 20, "largest request message accepted, bytes");
-ABSL_FLAG(int, max_queue, 64, "requests waiting for the engine beyond which RESOURCE_EXHAUSTED is returned");
+ABSL_FLAG(int, max_queue, 64,
+          "requests waiting for a device's engine beyond which RESOURCE_EXHAUSTED is returned (per device)");
 ABSL_FLAG(int, warmup_acts, 3, "Acts run before reporting SERVING");
 ABSL_FLAG(absl::Duration, drain_timeout, absl::Seconds(30), "how long a SIGTERM drain waits for calls in flight");
 ABSL_FLAG(absl::Duration, drain_grace, absl::Milliseconds(500),
@@ -84,7 +92,8 @@ namespace {
 
 constexpr char kUsage[] =
     "blurr-server: the BLURR policy service (gRPC blurr.v1.PolicyService).\n"
-    "usage: blurr-server (--checkpoint DIR | --synthetic PRESET [--seed N]) [--device cpu|cuda:N]\n"
+    "usage: blurr-server (--checkpoint DIR | --synthetic PRESET [--seed N])\n"
+    "                    [--device cpu|cuda:N[,cuda:M,...]|cuda:all|cpu:0,cpu:1,...]\n"
     "                    [--listen HOST:PORT] [--metrics_listen HOST:PORT] [--preset baseline|pi0|blurr]\n"
     "                    [--tls_cert F --tls_key F [--tls_client_ca F]] [--auth_token_file F]";
 constexpr char kServiceName[] = "blurr.v1.PolicyService";
@@ -122,6 +131,15 @@ bool IsLoopback(absl::string_view address) {
          absl::StartsWith(address, "[::1]:");
 }
 
+// Runs fn(0) .. fn(n - 1) on n threads at once (engine work of different devices) and waits for all.
+void OnEveryDevice(int n, const std::function<void(int device)>& fn) {
+  if (n == 1) return fn(0);
+  std::vector<std::thread> threads;
+  threads.reserve(n);
+  for (int d = 0; d < n; ++d) threads.emplace_back(fn, d);
+  for (std::thread& t : threads) t.join();
+}
+
 // The warm-up observation: a gradient image on the first camera, a zero state.
 struct WarmupInput {
   std::vector<uint8_t> pixels;
@@ -147,9 +165,17 @@ int Run() {
   if (eo.checkpoint_dir.empty() == eo.synthetic_preset.empty()) {
     return BadFlag("give exactly one of --checkpoint DIR or --synthetic PRESET");
   }
-  absl::StatusOr<Device> device = ParseDevice(absl::GetFlag(FLAGS_device));
-  if (!device.ok()) return BadFlag(absl::StrCat("--device: ", device.status().message()));
-  eo.device = *device;
+  absl::StatusOr<std::vector<DeviceSpec>> devices = ParseDeviceList(absl::GetFlag(FLAGS_device), CudaDeviceCount);
+  if (!devices.ok()) {
+    if (devices.status().code() == absl::StatusCode::kInvalidArgument) {
+      return BadFlag(absl::StrCat("--device: ", devices.status().message()));
+    }
+    std::fprintf(stderr, "blurr-server: --device: %s\n", std::string(devices.status().message()).c_str());
+    return 1;
+  }
+  const int num_devices = static_cast<int>(devices->size());
+  std::vector<std::string> device_names;
+  for (const DeviceSpec& d : *devices) device_names.push_back(d.name);
   const std::string preset = absl::GetFlag(FLAGS_preset);
   if (!InferenceOptionsFromPreset(preset).ok()) {
     return BadFlag(absl::StrCat("--preset: ", InferenceOptionsFromPreset(preset).status().message()));
@@ -209,7 +235,7 @@ int Run() {
 
   // ---- metrics, service, listening ----
   absl::StatusOr<std::unique_ptr<Metrics>> metrics =
-      Metrics::Create({absl::GetFlag(FLAGS_metrics_listen), BLURR_VERSION, BLURR_GIT_REVISION});
+      Metrics::Create({absl::GetFlag(FLAGS_metrics_listen), BLURR_VERSION, BLURR_GIT_REVISION, device_names});
   if (!metrics.ok()) {
     std::fprintf(stderr, "blurr-server: %s\n", std::string(metrics.status().message()).c_str());
     return 1;
@@ -277,59 +303,96 @@ int Run() {
   sigaction(SIGTERM, &action, nullptr);
   sigaction(SIGINT, &action, nullptr);
 
-  // ---- load the engine on its worker thread ----
+  // ---- load the model source once, then one engine per device on its worker thread ----
   EpisodeStoreOptions sto;
   sto.max_episodes = max_episodes;
   sto.cache_limit_bytes = static_cast<size_t>(cache_limit);
   sto.idle_ttl = ttl;
+  if (num_devices > 1) sto.device_names = device_names;
   Metrics* m = metrics->get();
   sto.on_removal = [m](EpisodeRemoval reason) { m->RecordEpisodeRemoval(reason); };
   EpisodeStore store(sto);
 
-  std::unique_ptr<Engine> engine;
-  SchedulerOptions sco;
-  sco.max_queue = max_queue;
-  sco.on_queue_depth = [m](int depth) { m->SetQueueDepth(depth); };
-  sco.on_batch = [m, &engine](const SchedulerBatchInfo& batch) {
-    m->RecordBatch(batch.size);
-    m->SetDeviceMemory(engine->backend().MemoryStats());
-  };
   const absl::Time load_start = absl::Now();
-  absl::StatusOr<std::unique_ptr<Scheduler>> scheduler =
-      Scheduler::Create(sco, [&]() -> absl::StatusOr<ActBatchFn> {
-        BLURR_ASSIGN_OR_RETURN(engine, Engine::Create(eo));
-        return RunActsOneByOne(engine.get());
-      });
-  if (!scheduler.ok()) {
-    std::fprintf(stderr, "blurr-server: cannot load the model: %s\n",
-                 std::string(scheduler.status().message()).c_str());
+  absl::StatusOr<std::shared_ptr<const ModelSource>> source = ModelSource::Load(eo);
+  if (!source.ok()) {
+    std::fprintf(stderr, "blurr-server: cannot load the model: %s\n", std::string(source.status().message()).c_str());
     server->Shutdown(std::chrono::system_clock::now());
     return 1;
   }
-  BLURR_LOG(INFO) << "model loaded in " << absl::FormatDuration(absl::Now() - load_start);
-  service.Attach(engine.get(), &store, scheduler->get());
+  std::vector<std::unique_ptr<Engine>> engines(num_devices);
+  std::vector<std::unique_ptr<Scheduler>> schedulers(num_devices);
+  std::vector<absl::Status> load_status(num_devices);
+  OnEveryDevice(num_devices, [&](int d) {
+    const DeviceSpec& spec = (*devices)[d];
+    SchedulerOptions sco;
+    sco.max_queue = max_queue;
+    if (num_devices > 1) sco.name = spec.name;
+    sco.on_queue_depth = [&service, d](int depth) { service.OnQueueDepth(d, depth); };
+    sco.on_batch = [&service, d](const SchedulerBatchInfo& batch) { service.OnBatch(d, batch); };
+    EngineDeviceOptions edo = eo;
+    edo.device = spec.device;
+    absl::StatusOr<std::unique_ptr<Scheduler>> scheduler =
+        Scheduler::Create(sco, [&, d, edo]() -> absl::StatusOr<ActBatchFn> {
+          BLURR_ASSIGN_OR_RETURN(engines[d], Engine::Create(*source, edo));
+          return RunActsOneByOne(engines[d].get());
+        });
+    if (scheduler.ok()) {
+      schedulers[d] = *std::move(scheduler);
+    } else {
+      load_status[d] = scheduler.status();
+    }
+  });
+  for (int d = 0; d < num_devices; ++d) {
+    if (load_status[d].ok()) continue;
+    std::fprintf(stderr, "blurr-server: cannot load the model%s: %s\n",
+                 num_devices > 1 ? absl::StrCat(" on ", device_names[d]).c_str() : "",
+                 std::string(load_status[d].message()).c_str());
+    // The engines that did load are freed on their workers.
+    for (int other = 0; other < num_devices; ++other) {
+      if (schedulers[other] != nullptr) (void)schedulers[other]->RunOnWorker([&] { engines[other].reset(); });
+    }
+    server->Shutdown(std::chrono::system_clock::now());
+    return 1;
+  }
+  BLURR_LOG(INFO) << "model loaded in " << absl::FormatDuration(absl::Now() - load_start) << " on " << num_devices
+                  << " device(s)";
+  std::vector<DeviceSet::Member> members;
+  for (int d = 0; d < num_devices; ++d) members.push_back({device_names[d], engines[d].get(), schedulers[d].get()});
+  DeviceSet device_set(std::move(members), &store);
+  service.Attach(&device_set);
 
-  // ---- warm up ----
+  // ---- warm up every device at once ----
   if (warmup_acts > 0 && !shutdown.HasBeenNotified()) {
     const absl::Time warm_start = absl::Now();
-    WarmupInput input = MakeWarmupInput(*engine);
-    absl::StatusOr<std::unique_ptr<Episode>> episode = absl::UnknownError("unset");
-    absl::Status warm = (*scheduler)->RunOnWorker([&] {
-      episode = engine->StartEpisode("warm up", InferenceOptionsFromPreset(preset).value(), 0);
+    std::vector<absl::Status> warm_status(num_devices);
+    OnEveryDevice(num_devices, [&](int d) {
+      Engine& engine = *engines[d];
+      Scheduler& scheduler = *schedulers[d];
+      WarmupInput input = MakeWarmupInput(engine);
+      absl::StatusOr<std::unique_ptr<Episode>> episode = absl::UnknownError("unset");
+      absl::Status warm = scheduler.RunOnWorker([&] {
+        episode = engine.StartEpisode("warm up", InferenceOptionsFromPreset(preset).value(), 0);
+      });
+      if (warm.ok()) warm = episode.status();
+      for (int i = 0; warm.ok() && i < warmup_acts && !shutdown.HasBeenNotified(); ++i) {
+        absl::Status act;
+        warm = scheduler.RunOnWorker([&] { act = engine.Act(**episode, input.observation).status(); });
+        if (warm.ok()) warm = act;
+      }
+      (void)scheduler.RunOnWorker([&] { episode = absl::UnknownError("released"); });
+      warm_status[d] = warm;
     });
-    if (warm.ok()) warm = episode.status();
-    for (int i = 0; warm.ok() && i < warmup_acts && !shutdown.HasBeenNotified(); ++i) {
-      absl::Status act;
-      warm = (*scheduler)->RunOnWorker([&] { act = engine->Act(**episode, input.observation).status(); });
-      if (warm.ok()) warm = act;
-    }
-    if (!warm.ok()) {
-      std::fprintf(stderr, "blurr-server: warm-up failed: %s\n", std::string(warm.message()).c_str());
+    for (int d = 0; d < num_devices; ++d) {
+      if (warm_status[d].ok()) continue;
+      std::fprintf(stderr, "blurr-server: warm-up failed%s: %s\n",
+                   num_devices > 1 ? absl::StrCat(" on ", device_names[d]).c_str() : "",
+                   std::string(warm_status[d].message()).c_str());
       server->Shutdown(std::chrono::system_clock::now());
       return 1;
     }
-    (void)(*scheduler)->RunOnWorker([&] { episode = absl::UnknownError("released"); });
-    BLURR_LOG(INFO) << "warm-up: " << warmup_acts << " Acts in " << absl::FormatDuration(absl::Now() - warm_start);
+    BLURR_LOG(INFO) << "warm-up: " << warmup_acts << " Acts per device in "
+                    << absl::FormatDuration(absl::Now() - warm_start);
   }
 
   // ---- serve ----
@@ -337,7 +400,7 @@ int Run() {
     service.SetServing();
     health->SetServingStatus("", true);
     health->SetServingStatus(kServiceName, true);
-    BLURR_LOG(INFO) << "serving " << engine->model_identity() << " on " << engine->backend().Name();
+    BLURR_LOG(INFO) << "serving " << engines[0]->model_identity() << " on " << absl::StrJoin(device_names, ", ");
   }
   const absl::Duration sweep_period = std::min(absl::Seconds(1), ttl / 4);
   while (!shutdown.WaitForNotificationWithTimeout(sweep_period)) service.SweepIdleEpisodes();
@@ -356,11 +419,16 @@ int Run() {
   // Open StreamAct calls (idle between messages) are cancelled after a short grace.
   server->Shutdown(absl::ToChronoTime(absl::Now() + absl::Milliseconds(200)));
   server->Wait();
-  (void)(*scheduler)->RunOnWorker([&] {
-    store.Clear();
-    engine.reset();
+  // Every episode and engine is freed on its device's worker.
+  std::vector<std::vector<std::shared_ptr<StoredEpisode>>> stored(num_devices);
+  for (std::shared_ptr<StoredEpisode>& e : store.Clear()) stored[e->device].push_back(std::move(e));
+  OnEveryDevice(num_devices, [&](int d) {
+    (void)schedulers[d]->RunOnWorker([&] {
+      stored[d].clear();
+      engines[d].reset();
+    });
+    schedulers[d]->Shutdown();
   });
-  (*scheduler)->Shutdown();
   BLURR_LOG(INFO) << "drained; exiting";
   return 0;
 }

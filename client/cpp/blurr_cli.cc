@@ -5,7 +5,8 @@
 //                  [--state v,v,...] [--stream] [--json]
 //   blurr-cli load --robots N --seconds T [--image_size 224x224] [--cameras 1] [--json]
 //
-// info prints the server's model, geometry, device and limits. run plays one episode of N Acts on
+// info prints the server's model, geometry, devices (each with its episodes, cache bytes, queue and
+// memory: where episodes are placed) and limits. run plays one episode of N Acts on
 // the same observation (PNG/PPM files or generated test images) and prints each chunk with its
 // latency. load runs N robots in closed loop for T seconds and reports p50/p90/p99 latency, Act/s,
 // the (client − engine) serving overhead and errors by code.
@@ -223,6 +224,15 @@ int Info(PolicyClient& client) {
               "receive %.1f MB\n",
               info->max_episodes(), info->episode_cache_limit_bytes() / 1e6, info->episode_cache_bytes() / 1e6,
               info->episodes_active(), info->episode_ttl_s(), info->max_queue(), info->max_receive_bytes() / 1e6);
+  // Placement: new episodes go to the device with the least queued + running work, then the
+  // fewest cache bytes, then the first listed.
+  for (int i = 0; i < info->devices_size(); ++i) {
+    const v1::DeviceInfo& device = info->devices(i);
+    std::printf("%-8s %s: %d episodes, cache %.1f of %.1f MB, queue %d + %d running, memory %.1f MB (peak %.1f MB)\n",
+                i == 0 ? "devices" : "", device.name().c_str(), device.episodes_active(),
+                device.episode_cache_bytes() / 1e6, device.episode_cache_limit_bytes() / 1e6, device.queue_depth(),
+                device.running(), device.memory_used_bytes() / 1e6, device.memory_peak_bytes() / 1e6);
+  }
   return 0;
 }
 
@@ -277,10 +287,10 @@ int Run(PolicyClient& client) {
   const bool json = absl::GetFlag(FLAGS_json);
   const bool print_chunks = absl::GetFlag(FLAGS_chunks);
   if (!json) {
-    std::printf("episode %s: '%s' (%d tokens%s), %s, %zu image(s), state %zu values, chunk %d x %d%s\n",
+    std::printf("episode %s: '%s' (%d tokens%s), %s on %s, %zu image(s), state %zu values, chunk %d x %d%s\n",
                 episode->episode_id().c_str(), start.instruction().c_str(), episode->instruction_tokens(),
-                episode->instruction_truncated() ? ", truncated" : "", episode->model().name().c_str(), images.size(),
-                state.size(), episode->horizon(), episode->action_dim(),
+                episode->instruction_truncated() ? ", truncated" : "", episode->model().name().c_str(),
+                episode->device().c_str(), images.size(), state.size(), episode->horizon(), episode->action_dim(),
                 absl::GetFlag(FLAGS_stream) ? ", over StreamAct" : "");
   }
   std::unique_ptr<ActStream> stream;

@@ -17,6 +17,14 @@ groups:
         expr: histogram_quantile(0.99, sum by (job, stage, le) (rate(blurr_act_stage_duration_seconds_bucket[1m])))
       - record: job:blurr_acts:rate1m
         expr: sum by (job) (rate(blurr_act_duration_seconds_count[1m]))
+      # Per device (one engine per GPU: `device` = cuda:0, cuda:1, ...), to spot an unbalanced or
+      # unwell GPU: Act/s, p99 latency and queued requests of each device, over replicas.
+      - record: job_device:blurr_acts:rate1m
+        expr: sum by (job, device) (rate(blurr_act_duration_seconds_count[1m]))
+      - record: job_device:blurr_act_duration_seconds:p99_rate1m
+        expr: histogram_quantile(0.99, sum by (job, device, le) (rate(blurr_act_duration_seconds_bucket[1m])))
+      - record: job_device:blurr_queue_depth:max
+        expr: max by (job, device) (blurr_queue_depth)
       # Fraction of calls (BatchAct items and StreamAct messages count one each) that were not OK.
       - record: job:blurr_requests_errors:ratio_rate1m
         expr: |

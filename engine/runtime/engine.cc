@@ -6,60 +6,21 @@
 #include "absl/strings/str_join.h"
 #include "engine/core/logging.h"
 #include "engine/core/status.h"
-#include "engine/loader/checkpoint_writer.h"
-#include "engine/loader/synthetic.h"
-#include "engine/tokenizer/bundled_model.h"
 
 namespace blurr {
 
 absl::StatusOr<std::unique_ptr<Engine>> Engine::Create(const EngineOptions& options) {
-  const bool from_dir = !options.checkpoint_dir.empty();
-  const bool synthetic = !options.synthetic_preset.empty();
-  if (from_dir == synthetic) {
-    return absl::InvalidArgumentError("give exactly one of a checkpoint directory or a synthetic preset");
-  }
+  BLURR_ASSIGN_OR_RETURN(std::shared_ptr<const ModelSource> source, ModelSource::Load(options));
+  return Create(std::move(source), options);
+}
+
+absl::StatusOr<std::unique_ptr<Engine>> Engine::Create(std::shared_ptr<const ModelSource> source,
+                                                       const EngineDeviceOptions& options) {
+  if (source == nullptr) return absl::InvalidArgumentError("Engine::Create: no model source");
   std::unique_ptr<Engine> e(new Engine());
   e->options_ = options;
-  const HostWeights* weights = nullptr;
-  if (from_dir) {
-    BLURR_ASSIGN_OR_RETURN(Checkpoint ckpt, LoadCheckpoint(options.checkpoint_dir, options.load));
-    e->checkpoint_ = std::move(ckpt);
-    e->config_ = e->checkpoint_->config;
-    e->identity_ = e->checkpoint_->identity;
-    e->norm_stats_ = e->checkpoint_->norm_stats;
-    weights = &e->checkpoint_->weights;
-    if (e->checkpoint_->tokenizer_model_path.has_value()) {
-      BLURR_ASSIGN_OR_RETURN(e->tokenizer_, Tokenizer::FromFile(*e->checkpoint_->tokenizer_model_path));
-    } else {
-      BLURR_LOG(WARNING) << "no tokenizer.model in " << options.checkpoint_dir << ": using the bundled tokenizer";
-      BLURR_ASSIGN_OR_RETURN(e->tokenizer_, Tokenizer::FromBundledModel());
-    }
-  } else {
-    BLURR_ASSIGN_OR_RETURN(e->config_, Pi0ConfigFromPreset(options.synthetic_preset));
-    BLURR_ASSIGN_OR_RETURN(e->tokenizer_, Tokenizer::FromBundledModel());
-    e->config_.vocab_size = e->tokenizer_->vocab_size();
-    BLURR_ASSIGN_OR_RETURN(e->synthetic_weights_, MakeSyntheticWeights(e->config_, options.synthetic_seed));
-    weights = &e->synthetic_weights_;
-    // The same stats WriteSyntheticCheckpoint writes for this seed (robot dims 8 and 7).
-    const CheckpointWriteOptions defaults;
-    e->norm_stats_ = MakeSyntheticNormStats(options.synthetic_seed,
-                                            std::min(defaults.synthetic_state_dim, e->config_.action_dim),
-                                            std::min(defaults.synthetic_action_dim, e->config_.action_dim));
-    e->identity_ = absl::StrCat(e->config_.name, " (synthetic, seed ", options.synthetic_seed, ")");
-  }
-  if (e->tokenizer_->vocab_size() > e->config_.vocab_size) {
-    return absl::FailedPreconditionError(absl::StrCat("the tokenizer has ", e->tokenizer_->vocab_size(),
-                                                      " pieces but the embedding only ", e->config_.vocab_size,
-                                                      " rows: the checkpoint and tokenizer.model do not match"));
-  }
-  e->robot_state_dim_ = e->norm_stats_ ? static_cast<int>(e->norm_stats_->state.mean.size()) : e->config_.action_dim;
-  e->robot_action_dim_ =
-      e->norm_stats_ ? static_cast<int>(e->norm_stats_->actions.mean.size()) : e->config_.action_dim;
-  if (e->robot_state_dim_ > e->config_.action_dim || e->robot_action_dim_ > e->config_.action_dim) {
-    return absl::FailedPreconditionError(absl::StrCat("norm stats have ", e->robot_state_dim_, " state and ",
-                                                      e->robot_action_dim_, " action dims, more than the model's ",
-                                                      e->config_.action_dim));
-  }
+  e->source_ = std::move(source);
+  const HostWeights& weights = e->source_->weights();
   std::vector<Precision> precisions;
   if (options.device.is_cpu()) {
     precisions.push_back(Precision::kFp32);
@@ -74,8 +35,8 @@ absl::StatusOr<std::unique_ptr<Engine>> Engine::Create(const EngineOptions& opti
     replica->precision = precision;
     const DType dtype = precision == Precision::kFp32 ? DType::kF32 : DType::kBF16;
     BLURR_ASSIGN_OR_RETURN(replica->backend, CreateBackend(options.device, dtype));
-    BLURR_ASSIGN_OR_RETURN(replica->model, Pi0Model::Create(e->config_, *weights, replica->backend.get()));
-    BLURR_LOG(INFO) << "engine ready: " << e->identity_ << " on " << replica->backend->Name() << " ("
+    BLURR_ASSIGN_OR_RETURN(replica->model, Pi0Model::Create(e->config(), weights, replica->backend.get()));
+    BLURR_LOG(INFO) << "engine ready: " << e->model_identity() << " on " << replica->backend->Name() << " ("
                     << PrecisionName(precision) << "), weights " << replica->model->weight_bytes() / 1e6
                     << " MB, arena " << replica->model->arena_bytes() / 1e6 << " MB";
     e->replicas_.push_back(std::move(replica));
@@ -134,9 +95,9 @@ absl::StatusOr<std::unique_ptr<Episode>> Engine::StartEpisode(absl::string_view 
   BLURR_ASSIGN_OR_RETURN(InferenceOptions resolved, ResolveOptions(options));
   auto ep = std::make_unique<Episode>();
   ep->instruction = std::string(instruction);
-  BLURR_ASSIGN_OR_RETURN(ep->prompt, TokenizePi0Prompt(*tokenizer_, instruction, config_.max_token_len));
+  BLURR_ASSIGN_OR_RETURN(ep->prompt, TokenizePi0Prompt(tokenizer(), instruction, config().max_token_len));
   if (ep->prompt.truncated) {
-    BLURR_LOG(WARNING) << "instruction longer than " << config_.max_token_len << " tokens was truncated";
+    BLURR_LOG(WARNING) << "instruction longer than " << config().max_token_len << " tokens was truncated";
   }
   {
     Replica* r = ReplicaFor(resolved.precision);
@@ -149,7 +110,7 @@ absl::StatusOr<std::unique_ptr<Episode>> Engine::StartEpisode(absl::string_view 
 }
 
 absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& observation) {
-  const Pi0Config& c = config_;
+  const Pi0Config& c = config();
   std::vector<CameraInput> cameras(c.max_cameras());
   for (const NamedImage& image : observation.images) {
     int slot = -1;
@@ -169,8 +130,8 @@ absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& obser
     }
     cameras[slot] = CameraInput{image.rgb, image.width, image.height, true};
   }
-  if (static_cast<int>(observation.state.size()) != robot_state_dim_) {
-    return absl::InvalidArgumentError(absl::StrCat("state must have ", robot_state_dim_, " values, got ",
+  if (static_cast<int>(observation.state.size()) != robot_state_dim()) {
+    return absl::InvalidArgumentError(absl::StrCat("state must have ", robot_state_dim(), " values, got ",
                                                    observation.state.size()));
   }
   for (size_t i = 0; i < observation.state.size(); ++i) {
@@ -178,7 +139,7 @@ absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& obser
       return absl::InvalidArgumentError(absl::StrCat("state[", i, "] is not finite"));
     }
   }
-  BLURR_ASSIGN_OR_RETURN(std::vector<float> state, NormalizeState(norm_stats_, observation.state, c.action_dim));
+  BLURR_ASSIGN_OR_RETURN(std::vector<float> state, NormalizeState(norm_stats(), observation.state, c.action_dim));
   const size_t noise_size = static_cast<size_t>(c.action_horizon) * c.action_dim;
   std::vector<float> noise;
   if (observation.noise.has_value()) {
@@ -205,9 +166,9 @@ absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& obser
   }
   ActOutput out;
   BLURR_ASSIGN_OR_RETURN(out.actions,
-                         UnnormalizeActions(norm_stats_, result.actions, c.action_dim, robot_action_dim_));
+                         UnnormalizeActions(norm_stats(), result.actions, c.action_dim, robot_action_dim()));
   out.horizon = c.action_horizon;
-  out.action_dim = robot_action_dim_;
+  out.action_dim = robot_action_dim();
   out.step_index = episode.acts++;
   out.timings = result.timings;
   out.flops = result.flops;

@@ -1,10 +1,13 @@
-// Engine: the facade the server and the tools use. It owns the backend, the checkpoint (or the
-// synthetic weights), the tokenizer and the model, and turns robot-level requests (an instruction
-// string; named camera images of any size; the raw robot state) into action chunks in robot units.
+// Engine: the facade the server and the tools use. It owns the backend and the model of one
+// device, shares the model source (the checkpoint or synthetic weights, the tokenizer, the norm
+// stats: model_source.h) with the engines of other devices, and turns robot-level requests (an
+// instruction string; named camera images of any size; the raw robot state) into action chunks
+// in robot units.
 //
-// Lifecycle: Create() loads and uploads everything (seconds to minutes for a real checkpoint);
-// then StartEpisode() / Act() may be called from any thread. Acts are serialised on the model (one
-// activation arena); batching across episodes is the scheduler's job (design.md section 6).
+// Lifecycle: Create() uploads the weights to the device (and, from EngineOptions, loads the source
+// first: seconds to minutes for a real checkpoint); then StartEpisode() / Act() may be called from
+// any thread. Acts are serialised on the model (one activation arena); batching across episodes is
+// the scheduler's job (design.md section 6). Several devices: one Engine each, over one source.
 #pragma once
 
 #include <cstdint>
@@ -17,24 +20,22 @@
 #include "absl/synchronization/mutex.h"
 #include "engine/backend/backend.h"
 #include "engine/core/random.h"
-#include "engine/loader/checkpoint.h"
 #include "engine/model/pi0_model.h"
+#include "engine/runtime/model_source.h"
 #include "engine/tokenizer/tokenizer.h"
 
 namespace blurr {
 
-struct EngineOptions {
-  // Exactly one source of weights: a checkpoint directory, or a synthetic preset + seed
-  // (deterministic weights generated in memory, with the bundled tokenizer and synthetic norm stats).
-  std::string checkpoint_dir;
-  std::string synthetic_preset;
-  uint64_t synthetic_seed = 0;
-  CheckpointLoadOptions load;
+// Where an engine runs and what it uploads there.
+struct EngineDeviceOptions {
   Device device = Device::Cpu();
   // Which weight precisions to load on a GPU (one model replica each; an episode runs on the one
   // its resolved precision names). Empty: {kBf16}. The CPU reference always runs FP32.
   std::vector<Precision> precisions;
 };
+
+// A source and a device in one (the single-device shorthand of Engine::Create).
+struct EngineOptions : ModelSourceOptions, EngineDeviceOptions {};
 
 // One camera image of an observation, by camera name (one of config.camera_names).
 struct NamedImage {
@@ -75,21 +76,27 @@ struct Episode {
 
 class Engine {
  public:
+  // Loads a source for this engine alone, then Create(source, options).
   static absl::StatusOr<std::unique_ptr<Engine>> Create(const EngineOptions& options);
+  // An engine on `options.device` over a shared source (kept alive as long as the engine).
+  static absl::StatusOr<std::unique_ptr<Engine>> Create(std::shared_ptr<const ModelSource> source,
+                                                        const EngineDeviceOptions& options);
 
-  const Pi0Config& config() const { return config_; }
-  const std::string& model_identity() const { return identity_; }
+  const ModelSource& source() const { return *source_; }
+  const Pi0Config& config() const { return source_->config(); }
+  const std::string& model_identity() const { return source_->identity(); }
   // The first replica's backend and model (the only ones on the CPU).
   Backend& backend() const { return *replicas_.front()->backend; }
   Pi0Model& model() const { return *replicas_.front()->model; }
   // Precisions with a loaded replica.
   std::vector<Precision> loaded_precisions() const;
-  // Device bytes in use / at peak over every replica.
+  // Device bytes in use / at peak over every replica. Safe from any thread (the backends count
+  // with atomics).
   BackendMemoryStats MemoryStats() const;
-  const Tokenizer& tokenizer() const { return *tokenizer_; }
-  const std::optional<NormStats>& norm_stats() const { return norm_stats_; }
-  int robot_state_dim() const { return robot_state_dim_; }
-  int robot_action_dim() const { return robot_action_dim_; }
+  const Tokenizer& tokenizer() const { return source_->tokenizer(); }
+  const std::optional<NormStats>& norm_stats() const { return source_->norm_stats(); }
+  int robot_state_dim() const { return source_->robot_state_dim(); }
+  int robot_action_dim() const { return source_->robot_action_dim(); }
 
   // What this device actually executes for `requested`: the CPU reference runs FP32, without
   // CUDA graphs, with its one (materialized) attention. On a GPU the requested precision must be
@@ -107,15 +114,9 @@ class Engine {
  private:
   Engine() = default;
 
-  EngineOptions options_;
-  Pi0Config config_;
-  std::string identity_;
-  std::optional<Checkpoint> checkpoint_;  // keeps the mapped files alive
-  HostWeights synthetic_weights_;
-  std::unique_ptr<Tokenizer> tokenizer_;
-  std::optional<NormStats> norm_stats_;
-  int robot_state_dim_ = 0;
-  int robot_action_dim_ = 0;
+  EngineDeviceOptions options_;
+  // Declared before the replicas, so it outlives them (a backend may view the host weights).
+  std::shared_ptr<const ModelSource> source_;
   // One model per loaded precision. A model's Acts are serialised on its mutex (one arena).
   struct Replica {
     Precision precision = Precision::kFp32;

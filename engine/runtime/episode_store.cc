@@ -1,7 +1,9 @@
 #include "engine/runtime/episode_store.h"
 
+#include <algorithm>
 #include <cstdio>
 
+#include "absl/container/flat_hash_set.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 
@@ -14,7 +16,8 @@ std::string DescribeRemoval(EpisodeRemoval reason, const EpisodeStoreOptions& op
     case EpisodeRemoval::kReplaced: return "replaced";
     case EpisodeRemoval::kLru:
       return absl::StrCat("least recently used, to make room: the server keeps at most ", options.max_episodes,
-                          " episodes and ", options.cache_limit_bytes, " bytes of episode caches");
+                          " episodes and ", options.cache_limit_bytes, " bytes of episode caches",
+                          options.device_names.size() > 1 ? " per device" : "");
     case EpisodeRemoval::kIdleTtl:
       return absl::StrCat("idle for longer than the episode TTL of ", absl::FormatDuration(options.idle_ttl));
   }
@@ -59,7 +62,11 @@ size_t EpisodeFootprintBytes(const Episode& episode, size_t chunk_values) {
 }
 
 EpisodeStore::EpisodeStore(EpisodeStoreOptions options)
-    : options_(std::move(options)), id_rng_(std::random_device{}()) {}
+    : options_(std::move(options)),
+      devices_(std::max<int>(1, static_cast<int>(options_.device_names.size()))),
+      device_bytes_(devices_, 0),
+      device_episodes_(devices_, 0),
+      id_rng_(std::random_device{}()) {}
 
 absl::Status EpisodeStore::ValidateId(absl::string_view id) {
   if (id.empty()) return absl::InvalidArgumentError("episode_id is empty: set it to the ID StartEpisode returned");
@@ -88,12 +95,20 @@ std::string EpisodeStore::GenerateId() {
 }
 
 absl::StatusOr<EpisodeStore::InsertResult> EpisodeStore::Insert(const std::string& id,
-                                                                std::unique_ptr<Episode> episode, size_t bytes) {
+                                                                std::unique_ptr<Episode> episode, size_t bytes,
+                                                                int device) {
+  if (device < 0 || device >= devices_) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("EpisodeStore::Insert: device ", device, " out of range (", devices_, " device pools)"));
+  }
+  // " on cuda:1" in messages when there are several pools.
+  const std::string on_device =
+      options_.device_names.size() > 1 ? absl::StrCat(" on ", options_.device_names[device]) : "";
   if (bytes > options_.cache_limit_bytes) {
     return absl::ResourceExhaustedError(absl::StrCat("the episode needs ", bytes,
                                                      " bytes of cache, more than the server's whole episode cache "
                                                      "limit of ",
-                                                     options_.cache_limit_bytes, " bytes"));
+                                                     options_.cache_limit_bytes, " bytes", on_device));
   }
   std::vector<std::pair<std::shared_ptr<StoredEpisode>, EpisodeRemoval>> removed;
   InsertResult result;
@@ -101,28 +116,36 @@ absl::StatusOr<EpisodeStore::InsertResult> EpisodeStore::Insert(const std::strin
     absl::MutexLock lock(&mu_);
     const absl::Time now = options_.now();
     size_t count = episodes_.size();
-    size_t used = bytes_;
+    size_t used = device_bytes_[device];
     if (auto it = episodes_.find(id); it != episodes_.end()) {
       count -= 1;
-      used -= it->second.episode->bytes;
+      if (it->second.episode->device == device) used -= it->second.episode->bytes;
     }
-    // Pick LRU victims (oldest first, skipping busy ones and the one being replaced) until it fits.
+    auto count_fits = [&] { return count + 1 <= static_cast<size_t>(options_.max_episodes); };
+    auto bytes_fit = [&] { return used + bytes <= options_.cache_limit_bytes; };
+    // Pick LRU victims (oldest first, skipping busy ones and the one being replaced): from this
+    // device until its pool has room, then from any device until the count fits.
     std::vector<std::string> victims;
-    for (auto it = lru_.rbegin(); it != lru_.rend(); ++it) {
-      if (count + 1 <= static_cast<size_t>(options_.max_episodes) && used + bytes <= options_.cache_limit_bytes) {
-        break;
+    absl::flat_hash_set<std::string> chosen;
+    auto pick = [&](std::optional<int> only_device, const std::function<bool()>& fits) {
+      for (auto it = lru_.rbegin(); it != lru_.rend() && !fits(); ++it) {
+        if (*it == id || chosen.contains(*it)) continue;
+        const Entry& e = episodes_.at(*it);
+        if (only_device.has_value() && e.episode->device != *only_device) continue;
+        if (e.episode->in_use.load(std::memory_order_relaxed) > 0) continue;
+        victims.push_back(*it);
+        chosen.insert(*it);
+        count -= 1;
+        if (e.episode->device == device) used -= e.episode->bytes;
       }
-      if (*it == id) continue;
-      const Entry& e = episodes_.at(*it);
-      if (e.episode->in_use.load(std::memory_order_relaxed) > 0) continue;
-      victims.push_back(*it);
-      count -= 1;
-      used -= e.episode->bytes;
-    }
-    if (count + 1 > static_cast<size_t>(options_.max_episodes) || used + bytes > options_.cache_limit_bytes) {
+    };
+    pick(device, bytes_fit);
+    pick(std::nullopt, count_fits);
+    if (!count_fits() || !bytes_fit()) {
       return absl::ResourceExhaustedError(
-          absl::StrCat("the episode pool is full (", episodes_.size(), " episodes, ", bytes_, " of ",
-                       options_.cache_limit_bytes, " cache bytes, limit ", options_.max_episodes,
+          absl::StrCat("the episode pool", on_device, " is full (", episodes_.size(), " episodes, ",
+                       device_bytes_[device], " of ", options_.cache_limit_bytes, " cache bytes, limit ",
+                       options_.max_episodes,
                        " episodes) and every episode is in use; end finished episodes with EndEpisode or retry "
                        "later"));
     }
@@ -132,10 +155,12 @@ absl::StatusOr<EpisodeStore::InsertResult> EpisodeStore::Insert(const std::strin
       result.replaced = true;
     }
     tombstones_.erase(id);  // the ID is live again (its stale order entry expires by itself)
-    auto stored = std::make_shared<StoredEpisode>(id, std::move(episode), bytes, now);
+    auto stored = std::make_shared<StoredEpisode>(id, std::move(episode), bytes, now, device);
     lru_.push_front(id);
     episodes_.emplace(id, Entry{stored, now, lru_.begin()});
     bytes_ += bytes;
+    device_bytes_[device] += bytes;
+    device_episodes_[device] += 1;
     result.episode = std::move(stored);
   }
   Notify(removed);
@@ -152,6 +177,13 @@ absl::StatusOr<std::shared_ptr<StoredEpisode>> EpisodeStore::Find(absl::string_v
   e.last_used = now;
   lru_.splice(lru_.begin(), lru_, e.lru_pos);
   return e.episode;
+}
+
+std::optional<int> EpisodeStore::DeviceOf(absl::string_view id) const {
+  absl::MutexLock lock(&mu_);
+  auto it = episodes_.find(id);
+  if (it == episodes_.end()) return std::nullopt;
+  return it->second.episode->device;
 }
 
 void EpisodeStore::Touch(const StoredEpisode& episode) {
@@ -210,12 +242,22 @@ std::vector<std::shared_ptr<StoredEpisode>> EpisodeStore::Clear() {
   episodes_.clear();
   lru_.clear();
   bytes_ = 0;
+  std::fill(device_bytes_.begin(), device_bytes_.end(), 0);
+  std::fill(device_episodes_.begin(), device_episodes_.end(), 0);
   return out;
 }
 
 EpisodeStoreStats EpisodeStore::stats() const {
   absl::MutexLock lock(&mu_);
   return EpisodeStoreStats{static_cast<int>(episodes_.size()), bytes_};
+}
+
+std::vector<EpisodeStoreStats> EpisodeStore::DeviceStats() const {
+  absl::MutexLock lock(&mu_);
+  std::vector<EpisodeStoreStats> out;
+  out.reserve(devices_);
+  for (int d = 0; d < devices_; ++d) out.push_back(EpisodeStoreStats{device_episodes_[d], device_bytes_[d]});
+  return out;
 }
 
 void EpisodeStore::RemoveLocked(const std::string& id, EpisodeRemoval reason, absl::Time now,
@@ -225,6 +267,8 @@ void EpisodeStore::RemoveLocked(const std::string& id, EpisodeRemoval reason, ab
   episodes_.erase(it);
   lru_.erase(entry.lru_pos);
   bytes_ -= entry.episode->bytes;
+  device_bytes_[entry.episode->device] -= entry.episode->bytes;
+  device_episodes_[entry.episode->device] -= 1;
   if (reason != EpisodeRemoval::kReplaced) AddTombstoneLocked(entry.episode->id, reason, now);
   removed->emplace_back(std::move(entry.episode), reason);
 }

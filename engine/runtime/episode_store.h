@@ -3,10 +3,13 @@
 //
 //   * IDs are at most 128 printable ASCII characters (0x20..0x7E); an empty ID asks the store for
 //     a generated one ("ep-" + 16 hex digits).
-//   * Each episode is charged EpisodeFootprintBytes() (its device caches plus its host state)
-//     against `cache_limit_bytes`, and counts against `max_episodes`. Inserting beyond either limit
-//     evicts least-recently-used episodes that no Act is using; when only busy episodes are left,
-//     or the episode alone is larger than the budget, Insert fails with RESOURCE_EXHAUSTED.
+//   * Each episode lives on one device (an index into `device_names`; one device when that is
+//     empty) and is charged EpisodeFootprintBytes() (its device caches plus its host state)
+//     against that device's pool of `cache_limit_bytes`; every episode counts against the store's
+//     `max_episodes`. Inserting beyond a limit evicts least-recently-used episodes that no Act is
+//     using: first from the episode's own device until its pool has room, then from any device
+//     until the count does. When only busy episodes are left, or the episode alone is larger than
+//     a pool, Insert fails with RESOURCE_EXHAUSTED.
 //   * An episode idle for longer than `idle_ttl` is evicted by EvictIdle() (the server calls it
 //     periodically). Busy episodes are never evicted.
 //   * Ended, evicted and replaced IDs are remembered for `tombstone_ttl` (at most
@@ -26,6 +29,7 @@
 #include <functional>
 #include <list>
 #include <memory>
+#include <optional>
 #include <random>
 #include <string>
 #include <vector>
@@ -58,9 +62,10 @@ size_t EpisodeFootprintBytes(const Episode& episode, size_t chunk_values);
 
 // One stored episode. The const fields never change after insertion (readable without `mu`).
 struct StoredEpisode {
-  StoredEpisode(std::string id, std::unique_ptr<Episode> episode, size_t bytes, absl::Time created)
+  StoredEpisode(std::string id, std::unique_ptr<Episode> episode, size_t bytes, absl::Time created, int device = 0)
       : id(std::move(id)),
         bytes(bytes),
+        device(device),
         created(created),
         options(episode->model.options),
         signature(options.ToString()),
@@ -68,6 +73,7 @@ struct StoredEpisode {
 
   const std::string id;
   const size_t bytes;
+  const int device;  // the device whose engine built it and runs its Acts (and whose pool it is charged to)
   const absl::Time created;
   const InferenceOptions options;  // the resolved options the episode executes
   const std::string signature;     // options.ToString(): the batch key of its Acts
@@ -110,8 +116,10 @@ class EpisodeLease {
 };
 
 struct EpisodeStoreOptions {
-  int max_episodes = 1024;
-  size_t cache_limit_bytes = size_t{4} << 30;
+  int max_episodes = 1024;                     // in the whole store
+  size_t cache_limit_bytes = size_t{4} << 30;  // of each device's pool
+  // One pool per device ("cuda:0", "cuda:1"), named in messages; empty: one unnamed pool.
+  std::vector<std::string> device_names;
   absl::Duration idle_ttl = absl::Minutes(10);   // InfiniteDuration: never
   absl::Duration tombstone_ttl = absl::Hours(1);  // how long removed IDs are remembered
   size_t max_tombstones = 16384;
@@ -146,12 +154,16 @@ class EpisodeStore {
     // memory may be freed.
     std::vector<std::shared_ptr<StoredEpisode>> removed;
   };
-  // Inserts `episode` under `id` (already valid), replacing an episode with the same ID.
-  // RESOURCE_EXHAUSTED when it cannot fit (see the header comment); `episode` is then dropped.
-  absl::StatusOr<InsertResult> Insert(const std::string& id, std::unique_ptr<Episode> episode, size_t bytes);
+  // Inserts `episode` under `id` (already valid) on `device`, replacing an episode with the same
+  // ID (whichever device holds it). RESOURCE_EXHAUSTED when it cannot fit (see the header
+  // comment); `episode` is then dropped. INVALID_ARGUMENT for a device the store has no pool for.
+  absl::StatusOr<InsertResult> Insert(const std::string& id, std::unique_ptr<Episode> episode, size_t bytes,
+                                      int device = 0);
 
   // The episode, marked most recently used; NOT_FOUND with the reason otherwise.
   absl::StatusOr<std::shared_ptr<StoredEpisode>> Find(absl::string_view id);
+  // The device of the episode stored under `id`, without marking it used; nullopt when none is.
+  std::optional<int> DeviceOf(absl::string_view id) const;
   // Marks the episode used now (after an Act) if it is still the one stored under its ID.
   void Touch(const StoredEpisode& episode);
   // Removes the episode (EndEpisode); NOT_FOUND as Find.
@@ -161,7 +173,11 @@ class EpisodeStore {
   // Removes everything (shutdown).
   std::vector<std::shared_ptr<StoredEpisode>> Clear();
 
+  // Pools: max(1, device_names.size()).
+  int devices() const { return devices_; }
+  // The whole store, and each device's pool (index = device).
   EpisodeStoreStats stats() const;
+  std::vector<EpisodeStoreStats> DeviceStats() const;
 
  private:
   struct Entry {
@@ -184,10 +200,14 @@ class EpisodeStore {
   void Notify(const std::vector<std::pair<std::shared_ptr<StoredEpisode>, EpisodeRemoval>>& removed) const;
 
   const EpisodeStoreOptions options_;
+  const int devices_;
   mutable absl::Mutex mu_;
   absl::flat_hash_map<std::string, Entry> episodes_ ABSL_GUARDED_BY(mu_);
   std::list<std::string> lru_ ABSL_GUARDED_BY(mu_);
   size_t bytes_ ABSL_GUARDED_BY(mu_) = 0;
+  // Per device: bytes charged and episodes stored (devices_ entries each).
+  std::vector<size_t> device_bytes_ ABSL_GUARDED_BY(mu_);
+  std::vector<int> device_episodes_ ABSL_GUARDED_BY(mu_);
   absl::flat_hash_map<std::string, Tombstone> tombstones_ ABSL_GUARDED_BY(mu_);
   std::deque<std::pair<std::string, absl::Time>> tombstone_order_ ABSL_GUARDED_BY(mu_);  // oldest first
   std::mt19937_64 id_rng_ ABSL_GUARDED_BY(mu_);

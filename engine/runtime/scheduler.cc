@@ -75,6 +75,11 @@ int Scheduler::queue_depth() const {
   return static_cast<int>(queue_.size());
 }
 
+SchedulerLoad Scheduler::load() const {
+  absl::MutexLock lock(&mu_);
+  return SchedulerLoad{static_cast<int>(queue_.size()), running_};
+}
+
 absl::Status Scheduler::SubmitAct(ActJob job) {
   Item item;
   item.act.emplace(std::move(job));
@@ -106,7 +111,9 @@ absl::Status Scheduler::Enqueue(Item item, QueueLimit limit) {
   absl::MutexLock lock(&mu_);
   if (stopping_) return absl::UnavailableError("the server is shutting down; retry on another replica");
   if (limit == QueueLimit::kEnforce && queue_.size() >= static_cast<size_t>(options_.max_queue)) {
-    return absl::ResourceExhaustedError(absl::StrCat("the request queue is full (", options_.max_queue,
+    return absl::ResourceExhaustedError(absl::StrCat("the request queue is full",
+                                                     options_.name.empty() ? "" : absl::StrCat(" on ", options_.name),
+                                                     " (", options_.max_queue,
                                                      " requests waiting); retry with backoff or send fewer "
                                                      "concurrent requests"));
   }
@@ -147,6 +154,7 @@ void Scheduler::WorkerLoop(std::function<absl::StatusOr<ActBatchFn>()> init) {
         queue_.pop_front();
       }
       if (!queue_.empty()) TakeNextLocked(&task, &batch);
+      running_ = task ? 1 : static_cast<int>(batch.size());
       if (options_.on_queue_depth) options_.on_queue_depth(static_cast<int>(queue_.size()));
     }
     const absl::Time now = absl::Now();
@@ -167,6 +175,8 @@ void Scheduler::WorkerLoop(std::function<absl::StatusOr<ActBatchFn>()> init) {
     } else if (!batch.empty()) {
       RunBatch(batch);
     }
+    absl::MutexLock lock(&mu_);
+    running_ = 0;
   }
 }
 

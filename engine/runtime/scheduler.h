@@ -11,6 +11,8 @@
 //     submission order). The batch function runs the batch; on the CPU it is one Act at a time
 //     (max_batch 1) until the engine gains a batched Act, which slots in as another ActBatchFn.
 //   * Completion callbacks are invoked from the worker thread; they must not block.
+//   * load() reads what is waiting and what the worker runs now, together: the work placement
+//     weighs when it picks a device for a new episode (device_set.h).
 //
 // Lifecycle: Create() starts the worker and runs `init` on it (the engine is built on the thread
 // that will use it: device contexts are thread-affine), then returns. Shutdown() refuses new work,
@@ -79,9 +81,18 @@ struct SchedulerBatchInfo {
   absl::Duration run_time;
 };
 
+// What a scheduler has to do before it can start something new.
+struct SchedulerLoad {
+  int queued = 0;   // items waiting in the queue
+  int running = 0;  // items the worker is running now (a task, or the Acts of one batch)
+  int work() const { return queued + running; }
+};
+
 struct SchedulerOptions {
   int max_queue = 64;  // waiting items (Acts + tasks) beyond which Submit refuses
   int max_batch = 1;   // Acts per batch; 1 until the engine runs batches
+  // The device's name ("cuda:1") in messages, when the server has several; "" names none.
+  std::string name;
   // Observers, called from the worker (on_queue_depth also from Submit); they must not block.
   std::function<void(const SchedulerBatchInfo&)> on_batch;
   std::function<void(int depth)> on_queue_depth;
@@ -113,7 +124,10 @@ class Scheduler {
   // Refuses new work, runs everything queued, joins the worker. Idempotent.
   void Shutdown();
 
+  // Items waiting in the queue.
   int queue_depth() const;
+  // Waiting and running items, read together.
+  SchedulerLoad load() const;
   const SchedulerOptions& options() const { return options_; }
 
  private:
@@ -133,6 +147,7 @@ class Scheduler {
   const SchedulerOptions options_;
   mutable absl::Mutex mu_;
   std::deque<Item> queue_ ABSL_GUARDED_BY(mu_);
+  int running_ ABSL_GUARDED_BY(mu_) = 0;  // items taken off the queue and not yet finished
   bool stopping_ ABSL_GUARDED_BY(mu_) = false;
   bool init_done_ ABSL_GUARDED_BY(mu_) = false;
   absl::Status init_status_ ABSL_GUARDED_BY(mu_);

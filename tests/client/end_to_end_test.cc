@@ -154,6 +154,7 @@ TEST_F(EndToEndTest, FullEpisode) {
   EXPECT_GE(episode.action_dim(), 1);
   EXPECT_EQ(episode.state_dim(), info_.state_dim());
   EXPECT_FALSE(episode.replaced());
+  EXPECT_EQ(episode.device(), "cpu:0");
 
   std::vector<v1::ActResponse> chunks;
   for (int i = 0; i < 5; ++i) {
@@ -411,11 +412,16 @@ TEST_F(EndToEndTest, CliInfoRunAndLoad) {
   const nlohmann::json info_json = nlohmann::json::parse(info->out, nullptr, false);
   ASSERT_FALSE(info_json.is_discarded()) << info->out;
   EXPECT_EQ(info_json["model"]["name"], "pi0-tiny");
+  ASSERT_EQ(info_json["devices"].size(), 1u);
+  EXPECT_EQ(info_json["devices"][0]["name"], "cpu:0");
 
   auto text = RunCommand({kCliBinary, "info", "--server", server}, absl::Seconds(60));
   ASSERT_TRUE(text.ok());
   EXPECT_EQ(text->exit_code, 0);
   EXPECT_THAT(text->out, HasSubstr("pi0-tiny"));
+  // Per-device placement: one line per device with its episodes, cache, queue and memory.
+  EXPECT_THAT(text->out, HasSubstr("devices  cpu:0: "));
+  EXPECT_THAT(text->out, HasSubstr(" running, memory "));
 
   // run: generated image, JSON.
   auto run = RunCommand({kCliBinary, "run", "--server", server, "--acts", "3", "--json"}, absl::Seconds(120));
@@ -442,6 +448,7 @@ TEST_F(EndToEndTest, CliInfoRunAndLoad) {
   ASSERT_TRUE(file_run.ok());
   EXPECT_EQ(file_run->exit_code, 0) << file_run->err;
   EXPECT_THAT(file_run->out, HasSubstr("act 1: client"));
+  EXPECT_THAT(file_run->out, HasSubstr("pi0-tiny on cpu:0"));  // where the episode was placed
   EXPECT_THAT(file_run->out, HasSubstr("[ 0]"));
   EXPECT_THAT(file_run->out, HasSubstr("episode ended after 2 Act(s)"));
 

@@ -47,6 +47,9 @@ class FakeService final : public v1::PolicyService::Service {
     r->set_horizon(3);
     r->set_action_dim(2);
     r->set_device("fake");
+    v1::DeviceInfo* d = r->add_devices();
+    d->set_name("cuda:1");
+    d->set_episodes_active(2);
     return grpc::Status::OK;
   }
   grpc::Status StartEpisode(grpc::ServerContext* c, const v1::StartEpisodeRequest* q,
@@ -210,6 +213,9 @@ TEST_F(PolicyClientTest, RetriesUnavailableWithBackoffThenSucceeds) {
   const absl::Duration elapsed = absl::Now() - t0;
   ASSERT_TRUE(info.ok()) << info.status();
   EXPECT_EQ(info->device(), "fake");
+  ASSERT_EQ(info->devices_size(), 1);  // per-device placement survives the round trip
+  EXPECT_EQ(info->devices(0).name(), "cuda:1");
+  EXPECT_EQ(info->devices(0).episodes_active(), 2);
   EXPECT_EQ(service_.calls().size(), 3u);
   EXPECT_GE(elapsed, absl::Milliseconds(40 + 80 - 5));
   EXPECT_EQ(service_.calls()[0].metadata.count(kEpisodeIdMetadataKey), 0u);  // not an episode call

@@ -5,12 +5,14 @@
       The dashboard JSON's structure: every panel has a title, type, gridPos (inside the 24-column
       grid, no overlaps), the DS_PROMETHEUS datasource and targets with unique refIds and an expr;
       the latency panels draw threshold lines at 0.2 s and 0.333 s; every Grafana variable an expr
-      uses is defined; the provisioned datasource's uid is the dashboard's default. Grafana itself
-      is not a Debian 12 package, so this is as far as the JSON can be checked without one.
+      uses is defined; every per-device series is filtered by the `device` variable; the provisioned
+      datasource's uid is the dashboard's default. Grafana itself is not a Debian 12 package, so
+      this is as far as the JSON can be checked without one.
 
   deploy_test.py prometheus --deploy_dir DIR --server BLURR_SERVER --cli BLURR_CLI
       `promtool check config` / `check rules` on deploy/prometheus; then a real blurr-server
-      (--synthetic pi0-tiny) on free loopback ports, a real Prometheus (/usr/bin/prometheus) running
+      (--synthetic pi0-tiny, two CPU engines: --device cpu:0,cpu:1, so every per-device series has
+      two `device` values) on free loopback ports, a real Prometheus (/usr/bin/prometheus) running
       deploy/prometheus/prometheus.yml with only the target and the intervals (1 s) changed, traffic
       from blurr-cli (two presets, unary and streaming Acts, and Acts with a bad state so the error
       ratio has data). Every expr of the dashboard (Grafana variables substituted) and every
@@ -67,6 +69,14 @@ CORE_PANELS = [
     "Batch size",
 ]
 BUDGETS_S = (0.2, 0.333)  # threshold lines on every panel in seconds
+# The server's engines in the live test, and the series that carry their `device` label.
+DEVICES = ["cpu:0", "cpu:1"]
+PER_DEVICE_METRICS = {
+    "blurr_act_duration_seconds", "blurr_batch_size", "blurr_queue_depth", "blurr_episodes_active",
+    "blurr_episode_cache_bytes", "blurr_gpu_memory_used_bytes", "blurr_gpu_memory_peak_bytes",
+    "blurr_model_flops_total", "blurr_act_gflops",
+}
+SELECTOR = re.compile(r"\b(blurr_\w+)\{([^}]*)\}")
 
 # Grafana's built-in variables, as the test evaluates them: scrape interval 1 s, so Grafana's
 # $__rate_interval would be 4 s; 15 s keeps the whole few seconds of traffic inside the window.
@@ -206,6 +216,10 @@ def check_dashboard(deploy_dir, failures):
                 check(False, f"{where} {t.get('refId')}: undefined variable ${e.args[0]}")
             if "rate(" in t.get("expr", ""):
                 check("$__rate_interval" in t["expr"], f"{where} {t.get('refId')}: rate without $__rate_interval")
+            for name, selector in SELECTOR.findall(t.get("expr", "")):
+                if re.sub(r"_(bucket|sum|count)$", "", name) in PER_DEVICE_METRICS:
+                    check('device=~"$device"' in selector,
+                          f"{where} {t.get('refId')}: {name} is per device but not filtered by $device")
 
         defaults = panel.get("fieldConfig", {}).get("defaults", {})
         if "latency" in title.lower() or defaults.get("unit") == "s":
@@ -329,8 +343,8 @@ def finite_values(data):
 
 def start_server(children, server_bin, workdir):
     log = open(os.path.join(workdir, "server.log"), "w")
-    proc = children.start([server_bin, "--synthetic", "pi0-tiny", "--seed", "7", "--listen", "127.0.0.1:0",
-                           "--metrics_listen", "127.0.0.1:0", "--drain_timeout", "2s"],
+    proc = children.start([server_bin, "--synthetic", "pi0-tiny", "--seed", "7", "--device", ",".join(DEVICES),
+                           "--listen", "127.0.0.1:0", "--metrics_listen", "127.0.0.1:0", "--drain_timeout", "2s"],
                           stdout=subprocess.PIPE, stderr=log, text=True)
     lines = queue.Queue()
 
@@ -467,6 +481,8 @@ def check_queries(api, dashboard, metrics_address, failures):
             failures.check(r.get("data") == [metrics_address], f"variable instance: {r.get('data')}")
         if var["name"] == "job":
             failures.check(r.get("data") == [JOB], f"variable job: {r.get('data')}")
+        if var["name"] == "device":
+            failures.check(r.get("data") == DEVICES, f"variable device: {r.get('data')}")
 
     # Every blurr_* metric the dashboard names is exported by the server.
     names = set(api.get("/api/v1/label/__name__/values")["data"])
@@ -541,8 +557,12 @@ def live(args, failures):
         # Two scrapes after the traffic, so the last counters are in Prometheus.
         wait_for("a scrape after the traffic", 10,
                  lambda: (api.scalar(f'timestamp(up{{job="{JOB}"}})') or 0) > traffic_end + 1)
-        failures.check((api.scalar(f'max_over_time(blurr_episodes_active{{job="{JOB}"}}[1m])') or 0) >= 1,
+        failures.check((api.scalar(f'max(max_over_time(blurr_episodes_active{{job="{JOB}"}}[1m]))') or 0) >= 1,
                        "Prometheus never saw an active episode during the load")
+        # The robots' episodes were spread over both engines (at least one on each at some point).
+        per_device = f'count(max_over_time(blurr_episodes_active{{job="{JOB}"}}[1m]) >= 1)'
+        failures.check(api.scalar(per_device) == len(DEVICES),
+                       f"episodes were not placed on every device: {api.query(per_device).get('data')}")
 
         check_queries(api, dashboard, metrics_address, failures)
         check_rules(api, failures)

@@ -16,3 +16,4 @@ blurr_target_warnings(blurr_server_test_util)
 
 blurr_add_test(server_test SOURCES server_test.cc LIBS blurr_server_test_util)
 blurr_add_test(server_lifecycle_test SOURCES server_lifecycle_test.cc LIBS blurr_server_test_util)
+blurr_add_test(multi_device_test SOURCES multi_device_test.cc LIBS blurr_server_test_util)

@@ -420,8 +420,8 @@ TEST(ServerLifecycleTest, EvictedEpisodesSayWhy) {
   const std::string metrics = HttpGet(server->metrics_address(), "/metrics");
   EXPECT_GE(MetricValue(metrics, R"(blurr_episode_evictions_total{reason="lru"})").value_or(0), 1);
   EXPECT_GE(MetricValue(metrics, R"(blurr_episode_evictions_total{reason="idle_ttl"})").value_or(0), 2);
-  EXPECT_EQ(MetricValue(metrics, "blurr_episodes_active"), 0.0);
-  EXPECT_EQ(MetricValue(metrics, "blurr_episode_cache_bytes"), 0.0);
+  EXPECT_EQ(MetricValue(metrics, R"(blurr_episodes_active{device="cpu:0"})"), 0.0);
+  EXPECT_EQ(MetricValue(metrics, R"(blurr_episode_cache_bytes{device="cpu:0"})"), 0.0);
   // StartEpisode brings an evicted ID back.
   ASSERT_TRUE(StartEpisode(stub.get(), "c").ok());
   EXPECT_TRUE(act("c").ok());

@@ -136,6 +136,14 @@ TEST_F(ServerTest, GetServerInfoDescribesModelDeviceAndLimits) {
   EXPECT_EQ(info.model().family(), "pi0");
   EXPECT_THAT(info.model().identity(), HasSubstr("seed 7"));
   EXPECT_EQ(info.device(), "cpu");
+  // One device: its pool has the whole budget and the whole queue.
+  ASSERT_EQ(info.devices_size(), 1);
+  EXPECT_EQ(info.devices(0).name(), "cpu:0");
+  EXPECT_EQ(info.devices(0).backend(), "cpu");
+  EXPECT_EQ(info.devices(0).episode_cache_limit_bytes(), info.episode_cache_limit_bytes());
+  EXPECT_EQ(info.devices(0).episodes_active(), info.episodes_active());
+  EXPECT_GT(info.devices(0).memory_used_bytes(), 0);
+  EXPECT_GE(info.devices(0).memory_peak_bytes(), info.devices(0).memory_used_bytes());
   EXPECT_EQ(info.cameras_size(), 2);
   EXPECT_GT(info.image_width(), 0);
   EXPECT_EQ(info.image_width(), info.image_height());
@@ -175,6 +183,7 @@ TEST_F(ServerTest, FullEpisodeStartActsEnd) {
   EXPECT_GT(started.instruction_tokens(), 2);
   EXPECT_FALSE(started.instruction_truncated());
   EXPECT_FALSE(started.replaced());
+  EXPECT_EQ(started.device(), "cpu:0");
 
   for (int i = 0; i < 3; ++i) {
     v1::ActRequest req = MakeActRequest(started.episode_id(), *shape_, 10 + i);
@@ -366,6 +375,47 @@ TEST_F(ServerTest, StreamActInterleavesWithReads) {
   }
   stream->WritesDone();
   EXPECT_TRUE(stream->Finish().ok());
+}
+
+TEST_F(ServerTest, StreamActRunsEachStreamsMessagesInOrderUnderConcurrency) {
+  // Regression: the reactor started the next read before queueing the current message's Act, so
+  // with messages already buffered the next message's OnReadDone (on another gRPC thread) could
+  // queue its Act first, and the episode's steps ran out of order. Several streams at once, every
+  // message written up front, keep the reads racing; each episode's step indices must still
+  // follow its stream's message order.
+  constexpr int kStreams = 4;
+  constexpr int kMessages = 40;
+  std::vector<std::string> ids;
+  for (int s = 0; s < kStreams; ++s) ids.push_back(Start(absl::StrCat("stream-order-", s)));
+  std::vector<std::vector<int64_t>> steps(kStreams);
+  std::vector<grpc::Status> finished(kStreams);
+  std::vector<std::thread> threads;
+  for (int s = 0; s < kStreams; ++s) {
+    threads.emplace_back([&, s] {
+      auto stub = PolicyStub(*channel_);
+      auto ctx = Context();
+      auto stream = stub->StreamAct(ctx.get());
+      std::thread writer([&] {
+        for (int i = 0; i < kMessages; ++i) {
+          if (!stream->Write(MakeActRequest(ids[s], *shape_, 200 + 100 * s + i))) break;
+        }
+        stream->WritesDone();
+      });
+      v1::StreamActResponse r;
+      while (static_cast<int>(steps[s].size()) < kMessages && stream->Read(&r)) {
+        steps[s].push_back(r.code() == 0 ? r.response().first_step_index() : -1);
+      }
+      writer.join();
+      finished[s] = stream->Finish();
+    });
+  }
+  for (std::thread& t : threads) t.join();
+  std::vector<int64_t> in_order(kMessages);
+  for (int i = 0; i < kMessages; ++i) in_order[i] = i;
+  for (int s = 0; s < kStreams; ++s) {
+    EXPECT_TRUE(finished[s].ok()) << "stream " << s << ": " << finished[s].error_message();
+    EXPECT_EQ(steps[s], in_order) << "stream " << s;
+  }
 }
 
 TEST_F(ServerTest, StreamActSurvivesAClientThatCancelsMidStream) {
@@ -656,7 +706,8 @@ TEST_F(ServerTest, MetricsUseTheDesignNamesAndNoEpisodeLabels) {
     EXPECT_THAT(metrics, HasSubstr(std::string("\n") + name)) << name;
   }
   // Low-cardinality labels only: every label of every blurr_ series is one of the design's.
-  const std::set<std::string> allowed = {"rpc", "code", "preset", "model", "stage", "reason", "le", "version", "git"};
+  const std::set<std::string> allowed = {"rpc",    "code", "preset",  "model", "stage",
+                                         "reason", "le",   "version", "git",   "device"};
   for (absl::string_view line : absl::StrSplit(metrics, '\n')) {
     if (!absl::StartsWith(line, "blurr_")) continue;
     const size_t open = line.find('{');
@@ -670,16 +721,25 @@ TEST_F(ServerTest, MetricsUseTheDesignNamesAndNoEpisodeLabels) {
   EXPECT_THAT(metrics, Not(HasSubstr("episode_id")));
   EXPECT_GE(MetricValue(metrics, R"(blurr_requests_total{code="OK",rpc="Act"})").value_or(0), 1);
   EXPECT_GE(MetricValue(metrics, R"(blurr_requests_total{code="NOT_FOUND",rpc="Act"})").value_or(-1), 0);
-  EXPECT_GE(MetricValue(metrics, R"(blurr_act_duration_seconds_count{model="pi0-tiny",preset="pi0"})").value_or(0), 1);
-  EXPECT_GE(MetricValue(metrics, R"(blurr_act_duration_seconds_count{model="pi0-tiny",preset="custom"})").value_or(0), 1);
+  EXPECT_GE(
+      MetricValue(metrics, R"(blurr_act_duration_seconds_count{device="cpu:0",model="pi0-tiny",preset="pi0"})")
+          .value_or(0),
+      1);
+  EXPECT_GE(
+      MetricValue(metrics, R"(blurr_act_duration_seconds_count{device="cpu:0",model="pi0-tiny",preset="custom"})")
+          .value_or(0),
+      1);
   EXPECT_GE(MetricValue(metrics, R"(blurr_act_stage_duration_seconds_count{stage="denoise"})").value_or(0), 1);
   EXPECT_GE(MetricValue(metrics, R"(blurr_act_stage_duration_seconds_count{stage="queue"})").value_or(0), 1);
-  EXPECT_GE(MetricValue(metrics, "blurr_batch_size_count").value_or(0), 1);
-  EXPECT_GT(MetricValue(metrics, "blurr_model_flops_total").value_or(0), 0);
-  EXPECT_GT(MetricValue(metrics, "blurr_act_gflops").value_or(0), 0);
-  EXPECT_GT(MetricValue(metrics, "blurr_gpu_memory_peak_bytes").value_or(0), 0);
-  EXPECT_GE(MetricValue(metrics, "blurr_episodes_active").value_or(0), 1);
-  EXPECT_GT(MetricValue(metrics, "blurr_episode_cache_bytes").value_or(0), 0);
+  // One device: every per-device series is labelled device="cpu:0".
+  EXPECT_GE(MetricValue(metrics, R"(blurr_batch_size_count{device="cpu:0"})").value_or(0), 1);
+  EXPECT_GT(MetricValue(metrics, R"(blurr_model_flops_total{device="cpu:0"})").value_or(0), 0);
+  EXPECT_GT(MetricValue(metrics, R"(blurr_act_gflops{device="cpu:0"})").value_or(0), 0);
+  EXPECT_GT(MetricValue(metrics, R"(blurr_gpu_memory_peak_bytes{device="cpu:0"})").value_or(0), 0);
+  EXPECT_GT(MetricValue(metrics, R"(blurr_gpu_memory_used_bytes{device="cpu:0"})").value_or(0), 0);
+  EXPECT_GE(MetricValue(metrics, R"(blurr_episodes_active{device="cpu:0"})").value_or(0), 1);
+  EXPECT_GT(MetricValue(metrics, R"(blurr_episode_cache_bytes{device="cpu:0"})").value_or(0), 0);
+  EXPECT_TRUE(MetricValue(metrics, R"(blurr_queue_depth{device="cpu:0"})").has_value());
   EXPECT_THAT(metrics, HasSubstr("blurr_build_info{git=\""));
   EXPECT_THAT(metrics, HasSubstr("version=\""));
   EXPECT_THAT(metrics, HasSubstr(R"(blurr_episode_evictions_total{reason="lru"})"));

@@ -27,8 +27,9 @@
 namespace blurr::testing {
 namespace {
 
-// fork + exec with stdout on a pipe; the child dies with the parent. Returns the pid, or -1.
-pid_t Spawn(const std::vector<std::string>& args, int* stdout_fd) {
+// fork + exec with stdout (and, given `stderr_fd`, stderr) on a pipe; the child dies with the
+// parent. Returns the pid, or -1.
+pid_t Spawn(const std::vector<std::string>& args, int* stdout_fd, int* stderr_fd = nullptr) {
   // BLURR_SERVER_TEST_WRAPPER runs the server under a tool, e.g. "valgrind --error-exitcode=99".
   std::vector<std::string> argv_storage;
   if (const char* wrapper = std::getenv("BLURR_SERVER_TEST_WRAPPER"); wrapper != nullptr) {
@@ -40,7 +41,13 @@ pid_t Spawn(const std::vector<std::string>& args, int* stdout_fd) {
   for (std::string& a : argv_storage) argv.push_back(a.data());
   argv.push_back(nullptr);
   int fds[2];
+  int err_fds[2] = {-1, -1};
   if (pipe2(fds, O_CLOEXEC) != 0) return -1;
+  if (stderr_fd != nullptr && pipe2(err_fds, O_CLOEXEC) != 0) {
+    close(fds[0]);
+    close(fds[1]);
+    return -1;
+  }
   const pid_t parent = getpid();
   const pid_t pid = fork();
   if (pid == 0) {
@@ -48,15 +55,19 @@ pid_t Spawn(const std::vector<std::string>& args, int* stdout_fd) {
     prctl(PR_SET_PDEATHSIG, SIGKILL);
     if (getppid() != parent) _exit(127);
     dup2(fds[1], STDOUT_FILENO);
+    if (err_fds[1] >= 0) dup2(err_fds[1], STDERR_FILENO);
     execvp(argv[0], argv.data());
     _exit(127);
   }
   close(fds[1]);
+  if (err_fds[1] >= 0) close(err_fds[1]);
   if (pid < 0) {
     close(fds[0]);
+    if (err_fds[0] >= 0) close(err_fds[0]);
     return -1;
   }
   *stdout_fd = fds[0];
+  if (stderr_fd != nullptr) *stderr_fd = err_fds[0];
   return pid;
 }
 
@@ -102,6 +113,29 @@ int ServerProcess::RunToExit(const std::vector<std::string>& args, absl::Duratio
   if (p->pid_ < 0) return -1;
   p->reader_ = std::thread([raw = p.get(), fd] { raw->ReadLoop(fd); });
   const std::optional<int> code = p->WaitExit(timeout);
+  return code.value_or(-1);
+}
+
+int ServerProcess::RunToExit(const std::vector<std::string>& args, std::string* stderr_text,
+                             absl::Duration timeout) {
+  std::unique_ptr<ServerProcess> p(new ServerProcess());
+  int fd = -1;
+  int err_fd = -1;
+  p->pid_ = Spawn(args, &fd, &err_fd);
+  if (p->pid_ < 0) return -1;
+  p->reader_ = std::thread([raw = p.get(), fd] { raw->ReadLoop(fd); });
+  std::thread err_reader([err_fd, stderr_text] {
+    char buf[4096];
+    while (true) {
+      const ssize_t n = read(err_fd, buf, sizeof(buf));
+      if (n < 0 && errno == EINTR) continue;
+      if (n <= 0) break;
+      stderr_text->append(buf, static_cast<size_t>(n));
+    }
+    close(err_fd);
+  });
+  const std::optional<int> code = p->WaitExit(timeout);
+  err_reader.join();  // the pipe closes when the child is gone
   return code.value_or(-1);
 }
 

@@ -30,6 +30,9 @@ class ServerProcess {
                                               absl::Duration timeout = absl::Seconds(60));
   // Runs blurr-server with exactly `args` and returns its exit code (-1 on timeout, then killed).
   static int RunToExit(const std::vector<std::string>& args, absl::Duration timeout = absl::Seconds(30));
+  // The same, with everything it wrote to stderr in `stderr_text`.
+  static int RunToExit(const std::vector<std::string>& args, std::string* stderr_text,
+                       absl::Duration timeout = absl::Seconds(30));
   ~ServerProcess();
 
   const std::string& address() const { return address_; }

@@ -135,6 +135,7 @@ class EpisodeInfo:
     instruction_truncated: bool
     replaced: bool
     proto: Any = dataclasses.field(repr=False, compare=False)
+    device: str = ""  # the server device the episode was placed on ("cuda:1", "cpu:0"); it stays there
 
     @classmethod
     def from_proto(cls, r) -> "EpisodeInfo":
@@ -154,8 +155,47 @@ class EpisodeInfo:
             instruction_tokens=r.instruction_tokens,
             instruction_truncated=r.instruction_truncated,
             replaced=r.replaced,
+            device=r.device,
             proto=r,
         )
+
+
+@dataclasses.dataclass(frozen=True)
+class DeviceInfo:
+    """One device of the server (GetServerInfoResponse.devices): its engine's load and memory.
+
+    The server places a new episode on the device with the least ``queue_depth + running``, then
+    the fewest ``episode_cache_bytes``, then the first listed."""
+
+    name: str  # "cuda:0", "cpu:1" (the `device` label of the server's metrics)
+    backend: str  # "cuda:0 (NVIDIA H100 80GB HBM3)", "cpu"
+    episodes_active: int
+    episode_cache_bytes: int
+    episode_cache_limit_bytes: int
+    queue_depth: int
+    running: int
+    memory_used_bytes: int
+    memory_peak_bytes: int
+
+    @classmethod
+    def from_proto(cls, d) -> "DeviceInfo":
+        return cls(
+            name=d.name,
+            backend=d.backend,
+            episodes_active=d.episodes_active,
+            episode_cache_bytes=d.episode_cache_bytes,
+            episode_cache_limit_bytes=d.episode_cache_limit_bytes,
+            queue_depth=d.queue_depth,
+            running=d.running,
+            memory_used_bytes=d.memory_used_bytes,
+            memory_peak_bytes=d.memory_peak_bytes,
+        )
+
+    def describe(self) -> str:
+        """One line: "cpu:0: 2 episodes, cache 0.1 of 4295.0 MB, queue 0 + 1 running, memory 0.9 MB (peak 1.0 MB)"."""
+        return (f"{self.name}: {self.episodes_active} episodes, cache {self.episode_cache_bytes / 1e6:.1f} of "
+                f"{self.episode_cache_limit_bytes / 1e6:.1f} MB, queue {self.queue_depth} + {self.running} running, "
+                f"memory {self.memory_used_bytes / 1e6:.1f} MB (peak {self.memory_peak_bytes / 1e6:.1f} MB)")
 
 
 Images = Union[np.ndarray, Mapping[str, np.ndarray]]
@@ -339,6 +379,10 @@ class PolicyClient:
             if self._info is None or refresh:
                 self._info = self._call(self._stub.GetServerInfo, pb2.GetServerInfoRequest(), timeout)
             return self._info
+
+    def devices(self, timeout: Optional[float] = None) -> List[DeviceInfo]:
+        """The server's devices with their load now (a fresh GetServerInfo), in the server's order."""
+        return [DeviceInfo.from_proto(d) for d in self.server_info(timeout, refresh=True).devices]
 
     def start_episode(
         self,

@@ -105,6 +105,8 @@ def main(argv=None):
     with PolicyClient(args.server, timeout=args.timeout) as client:
         info = client.server_info()
         print(f"server {args.server}: {info.model.name} ({info.model.identity}) on {info.device}")
+        for device in client.devices():
+            print(f"  {device.describe()}")
         options = {"preset": args.preset} if args.preset else None
         policy = SimplerEnvPolicy(client, "widowx_bridge", replan_every=args.replan_every, options=options,
                                   noise_seed=args.noise_seed)

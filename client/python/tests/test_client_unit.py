@@ -32,13 +32,21 @@ class FakeService(pb2_grpc.PolicyServiceServicer):
 
     def GetServerInfo(self, request, context):
         self._enter("GetServerInfo", context)
-        return pb2.GetServerInfoResponse(cameras=["base_0_rgb", "left_wrist_0_rgb"], state_dim=2, horizon=3, action_dim=2)
+        return pb2.GetServerInfoResponse(
+            cameras=["base_0_rgb", "left_wrist_0_rgb"], state_dim=2, horizon=3, action_dim=2, device="cuda:0 (A), cuda:1 (A)",
+            devices=[
+                pb2.DeviceInfo(name="cuda:0", backend="cuda:0 (A)", episodes_active=3, episode_cache_bytes=3_000_000,
+                               episode_cache_limit_bytes=8_000_000, queue_depth=2, running=1,
+                               memory_used_bytes=5_000_000, memory_peak_bytes=6_000_000),
+                pb2.DeviceInfo(name="cuda:1", backend="cuda:1 (A)", episodes_active=1, episode_cache_bytes=1_000_000,
+                               episode_cache_limit_bytes=8_000_000),
+            ])
 
     def StartEpisode(self, request, context):
         self._enter("StartEpisode", context)
         return pb2.StartEpisodeResponse(
             episode_id=request.episode_id, cameras=["base_0_rgb"], state_dim=2, horizon=3, action_dim=2,
-            noise_seed=request.noise_seed if request.has_noise_seed else 99,
+            noise_seed=request.noise_seed if request.has_noise_seed else 99, device="cuda:1",
         )
 
     def _chunk(self, request):
@@ -125,6 +133,22 @@ def test_act_numpy_round_trip_metadata_and_deadline(fake):
         assert md["x-episode-id"] == "ep-1"
     # Every call carried the client's deadline (the wire format rounds it up a little).
     assert all(r is not None and 3.0 < r <= 5.1 for r in service.remaining), service.remaining
+
+
+def test_episode_placement_and_devices(fake):
+    service, target = fake
+    with PolicyClient(target) as client:
+        episode = client.start_episode("pick", episode_id="ep-p")
+        assert episode.info.device == "cuda:1"
+        devices = client.devices()
+        assert [d.name for d in devices] == ["cuda:0", "cuda:1"]
+        d0 = devices[0]
+        assert (d0.backend, d0.episodes_active, d0.episode_cache_bytes, d0.queue_depth, d0.running) == (
+            "cuda:0 (A)", 3, 3_000_000, 2, 1)
+        assert d0.describe() == ("cuda:0: 3 episodes, cache 3.0 of 8.0 MB, queue 2 + 1 running, "
+                                 "memory 5.0 MB (peak 6.0 MB)")
+        client.devices()  # fresh each time: the load changes
+    assert sum(1 for method, _ in service.metadata if method == "GetServerInfo") == 2
 
 
 def test_single_array_goes_to_the_servers_first_camera(fake):

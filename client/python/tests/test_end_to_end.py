@@ -32,7 +32,9 @@ def server():
     if not os.access(SERVER, os.X_OK):
         pytest.skip(f"{SERVER} is not built (build target blurr-server, or set BLURR_BUILD_DIR)")
     proc = subprocess.Popen(
-        [SERVER, "--synthetic", "pi0-tiny", "--seed", "7", "--listen", "127.0.0.1:0", "--metrics_listen", "127.0.0.1:0"],
+        # Two CPU engines: episodes are placed on either, so every test also runs through routing.
+        [SERVER, "--synthetic", "pi0-tiny", "--seed", "7", "--device", "cpu:0,cpu:1", "--listen", "127.0.0.1:0",
+         "--metrics_listen", "127.0.0.1:0"],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
@@ -111,6 +113,26 @@ def test_full_episode(client):
         episode.act(image(1), state(client))
     assert e.value.code == grpc.StatusCode.NOT_FOUND
     replay.end()
+
+
+def test_devices_and_placement(client):
+    devices = client.devices()
+    assert [d.name for d in devices] == ["cpu:0", "cpu:1"]
+    assert all(d.backend == "cpu" and d.memory_used_bytes > 0 for d in devices)
+    assert client.server_info(refresh=True).device == "cpu:0, cpu:1"
+    first = client.start_episode("open the drawer", episode_id="placement-a", noise_seed=1)
+    second = client.start_episode("open the drawer", episode_id="placement-b", noise_seed=1)
+    assert first.info.device in ("cpu:0", "cpu:1") and second.info.device in ("cpu:0", "cpu:1")
+    by_name = {d.name: d for d in client.devices()}
+    assert by_name[first.info.device].episodes_active >= 1 and by_name[second.info.device].episodes_active >= 1
+    # The same seed gives the same chunk wherever the episodes run (one model source).
+    np.testing.assert_allclose(first.act(image(4), state(client)).actions, second.act(image(4), state(client)).actions,
+                               rtol=1e-5, atol=1e-6)
+    # Replacing an episode keeps its device.
+    again = client.start_episode("close the drawer", episode_id="placement-a", noise_seed=2)
+    assert again.info.replaced and again.info.device == first.info.device
+    again.end()
+    second.end()
 
 
 def test_batch_act(client):

@@ -178,6 +178,49 @@ TEST(EngineTest, BadObservationsAreRejectedClearly) {
   EXPECT_EQ(e->StartEpisode("   ", Options(), 1).status().code(), absl::StatusCode::kInvalidArgument);
 }
 
+// Engines of several devices over one source: the synthetic weights are generated once, every
+// engine reads them, and the engines compute the same chunks.
+TEST(EngineTest, EnginesShareOneModelSource) {
+  ModelSourceOptions so;
+  so.synthetic_preset = "pi0-tiny";
+  so.synthetic_seed = 4;
+  auto source = ModelSource::Load(so);
+  ASSERT_TRUE(source.ok()) << source.status();
+  const void* weights = &(*source)->weights();
+  auto a = Engine::Create(*source, EngineDeviceOptions{}).value();
+  auto b = Engine::Create(*source, EngineDeviceOptions{}).value();
+  EXPECT_EQ(source->use_count(), 3);  // ours and one per engine: no copy
+  EXPECT_EQ(&a->source().weights(), weights);
+  EXPECT_EQ(&b->source().weights(), weights);
+  EXPECT_EQ(&a->tokenizer(), &b->tokenizer());
+  EXPECT_EQ(a->model_identity(), "pi0-tiny (synthetic, seed 4)");
+  EXPECT_EQ(a->robot_state_dim(), (*source)->robot_state_dim());
+
+  const Camera cam = MakeCamera(50, 40, 9);
+  auto ep_a = a->StartEpisode("wipe the table", Options(), 13).value();
+  auto ep_b = b->StartEpisode("wipe the table", Options(), 13).value();
+  const ActOutput out_a = a->Act(*ep_a, MakeObservation(*a, cam)).value();
+  const ActOutput out_b = b->Act(*ep_b, MakeObservation(*b, cam)).value();
+  EXPECT_EQ(out_a.actions, out_b.actions);
+  // The same as an engine with its own source of the same seed.
+  auto own = Engine::Create(Synthetic("pi0-tiny", 4)).value();
+  auto ep_own = own->StartEpisode("wipe the table", Options(), 13).value();
+  EXPECT_EQ(own->Act(*ep_own, MakeObservation(*own, cam)).value().actions, out_a.actions);
+
+  // The source outlives the handle that loaded it: the engines keep it.
+  std::weak_ptr<const ModelSource> watch = *source;
+  source->reset();
+  own.reset();
+  EXPECT_FALSE(watch.expired());
+  EXPECT_TRUE(a->Act(*ep_a, MakeObservation(*a, cam)).ok());
+  ep_a.reset();
+  ep_b.reset();
+  a.reset();
+  b.reset();
+  EXPECT_TRUE(watch.expired());
+  EXPECT_EQ(Engine::Create(nullptr, EngineDeviceOptions{}).status().code(), absl::StatusCode::kInvalidArgument);
+}
+
 TEST(EngineTest, CreateRejectsBadSources) {
   EXPECT_EQ(Engine::Create(EngineOptions{}).status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_FALSE(Engine::Create(FromDir("/nonexistent/blurr")).ok());

@@ -167,6 +167,85 @@ TEST(EpisodeStoreTest, EvictsToStayUnderTheByteBudget) {
   EXPECT_TRUE(store.Find("b").ok());  // a refused insert evicts nothing
 }
 
+// One pool per device: the byte budget is each device's, the episode count the store's.
+EpisodeStoreOptions TwoDevices(FakeClock* clock) {
+  EpisodeStoreOptions o = Options(clock);  // 8 episodes, 1000 bytes per pool
+  o.device_names = {"cuda:0", "cuda:1"};
+  return o;
+}
+
+TEST(EpisodeStoreTest, EachDeviceHasItsOwnBytePool) {
+  FakeClock clock;
+  EpisodeStore store(TwoDevices(&clock));
+  EXPECT_EQ(store.devices(), 2);
+  ASSERT_TRUE(store.Insert("a0", MakeEpisode(), 600, 0).ok());
+  ASSERT_TRUE(store.Insert("b1", MakeEpisode(), 700, 1).ok());  // 1300 in all: each pool still fits
+  auto found = store.Find("b1");
+  ASSERT_TRUE(found.ok());
+  EXPECT_EQ((*found)->device, 1);
+  EXPECT_EQ(store.DeviceOf("a0"), 0);
+  EXPECT_EQ(store.DeviceOf("b1"), 1);
+  EXPECT_EQ(store.DeviceOf("nobody"), std::nullopt);
+  std::vector<EpisodeStoreStats> pools = store.DeviceStats();
+  ASSERT_EQ(pools.size(), 2u);
+  EXPECT_EQ(pools[0].episodes, 1);
+  EXPECT_EQ(pools[0].cache_bytes, 600u);
+  EXPECT_EQ(pools[1].cache_bytes, 700u);
+  EXPECT_EQ(store.stats().cache_bytes, 1300u);
+
+  // Device 0 full: its own least recently used episode goes, never device 1's (older though it is).
+  clock.now += absl::Seconds(1);
+  ASSERT_TRUE(store.Find("a0").ok());
+  ASSERT_TRUE(store.Insert("c0", MakeEpisode(), 300, 0).ok());  // 900 on device 0
+  auto d0 = store.Insert("d0", MakeEpisode(), 500, 0);
+  ASSERT_TRUE(d0.ok());
+  ASSERT_EQ(d0->removed.size(), 1u);
+  EXPECT_EQ(d0->removed[0]->id, "a0");
+  EXPECT_EQ(d0->removed[0]->device, 0);
+  EXPECT_TRUE(store.Find("b1").ok());
+  pools = store.DeviceStats();
+  EXPECT_EQ(pools[0].cache_bytes, 800u);
+  EXPECT_EQ(pools[0].episodes, 2);
+  EXPECT_EQ(pools[1].cache_bytes, 700u);
+
+  // Too big for one pool, though the pools together could hold it.
+  const absl::Status huge = store.Insert("e1", MakeEpisode(), 1500, 1).status();
+  EXPECT_EQ(huge.code(), absl::StatusCode::kResourceExhausted);
+  EXPECT_THAT(huge.message(), HasSubstr("1000 bytes on cuda:1"));
+  EXPECT_EQ(store.Insert("f", MakeEpisode(), 10, 2).status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(store.Insert("f", MakeEpisode(), 10, -1).status().code(), absl::StatusCode::kInvalidArgument);
+}
+
+TEST(EpisodeStoreTest, TheEpisodeCountIsTheWholeStores) {
+  FakeClock clock;
+  EpisodeStoreOptions o = TwoDevices(&clock);
+  o.max_episodes = 2;
+  EpisodeStore store(o);
+  ASSERT_TRUE(store.Insert("old1", MakeEpisode(), 10, 1).ok());
+  clock.now += absl::Seconds(1);
+  ASSERT_TRUE(store.Insert("new0", MakeEpisode(), 10, 0).ok());
+  // A third episode on device 0 evicts the least recently used of the store, on device 1.
+  auto third = store.Insert("third0", MakeEpisode(), 10, 0);
+  ASSERT_TRUE(third.ok());
+  ASSERT_EQ(third->removed.size(), 1u);
+  EXPECT_EQ(third->removed[0]->id, "old1");
+  EXPECT_EQ(third->removed[0]->device, 1);
+  const std::vector<EpisodeStoreStats> pools = store.DeviceStats();
+  EXPECT_EQ(pools[0].episodes, 2);
+  EXPECT_EQ(pools[1].episodes, 0);
+  EXPECT_EQ(pools[1].cache_bytes, 0u);
+  const absl::Status evicted = store.Find("old1").status();
+  EXPECT_THAT(evicted.message(), HasSubstr("at most 2 episodes and 1000 bytes of episode caches per device"));
+  // Replacing an ID moves it to the device it is inserted on; the old one is handed back.
+  auto moved = store.Insert("new0", MakeEpisode(), 10, 1);
+  ASSERT_TRUE(moved.ok());
+  EXPECT_TRUE(moved->replaced);
+  EXPECT_EQ(store.DeviceOf("new0"), 1);
+  EXPECT_EQ(store.DeviceStats()[0].episodes, 1);
+  EXPECT_EQ(store.Clear().size(), 2u);
+  EXPECT_EQ(store.DeviceStats()[1].cache_bytes, 0u);
+}
+
 TEST(EpisodeStoreTest, BusyEpisodesAreNeverEvicted) {
   FakeClock clock;
   EpisodeStoreOptions o = Options(&clock);

@@ -268,6 +268,34 @@ TEST(SchedulerTest, QueueDepthIsReported) {
   EXPECT_EQ(last_depth.load(), 0);
 }
 
+TEST(SchedulerTest, LoadCountsQueuedAndRunningItems) {
+  Recorder rec;
+  SchedulerOptions o;
+  o.max_queue = 2;
+  o.name = "cuda:3";
+  auto s = MakeScheduler(&rec, o);
+  EXPECT_EQ(s->load().work(), 0);
+  auto release = BlockWorker(*s);  // one task running
+  SchedulerLoad load = s->load();
+  EXPECT_EQ(load.queued, 0);
+  EXPECT_EQ(load.running, 1);
+  Collected out;
+  auto ep = MakeStored("a");
+  ASSERT_TRUE(s->SubmitAct(Job(ep, "k", "x", &out)).ok());
+  ASSERT_TRUE(s->SubmitAct(Job(ep, "k", "x", &out)).ok());
+  load = s->load();
+  EXPECT_EQ(load.queued, 2);
+  EXPECT_EQ(load.running, 1);
+  EXPECT_EQ(load.work(), 3);
+  // A named scheduler says whose queue is full.
+  const absl::Status full = s->SubmitAct(Job(ep, "k", "refused", &out));
+  EXPECT_THAT(full.message(), HasSubstr("the request queue is full on cuda:3 (2 requests waiting)"));
+  release->Notify();
+  out.WaitFor(2);
+  s->Shutdown();
+  EXPECT_EQ(s->load().work(), 0);
+}
+
 // The engine path: RunActsOneByOne gives the same chunks as calling the engine directly.
 TEST(SchedulerTest, RunsRealEngineActsLikeTheEngineItself) {
   std::unique_ptr<Engine> engine;
