@@ -234,6 +234,38 @@ TEST_P(CudaOpTest, PinnedHostSourcesAreConsumedBeforeReturn) {
   ASSERT_EQ(cudaFreeHost(pinned), cudaSuccess);
 }
 
+// Pageable sources go through the backend's pinned staging ring asynchronously: the caller may
+// overwrite its buffer on return, and many copies of mixed sizes (wrapping the 8 MiB ring several
+// times, more copies than the ring has events) all land intact.
+TEST_P(CudaOpTest, StagedCopiesSurviveReuseOfTheSourceAndRingWraps) {
+  const size_t sizes[] = {4, 1000, 150528, 3 << 20, 77, 1 << 20, 4 << 20, 12345};
+  std::vector<Tensor> dsts;
+  std::vector<std::vector<uint8_t>> expected;
+  std::vector<uint8_t> src;
+  for (int round = 0; round < 30; ++round) {
+    for (size_t n : sizes) {
+      src.resize(n);
+      for (size_t i = 0; i < n; ++i) src[i] = static_cast<uint8_t>(rng_->NextU64());
+      Tensor dst = cuda_->Allocate(DType::kU8, {static_cast<int64_t>(n)}).value();
+      ASSERT_TRUE(cuda_->CopyBytesFromHost(src.data(), dst).ok());
+      expected.push_back(src);
+      std::fill(src.begin(), src.end(), uint8_t{0xA5});  // the source is free on return
+      if (round % 10 == 0 || n < 100000) {
+        dsts.push_back(dst);
+      } else {
+        dsts.push_back(Tensor());
+        expected.back().clear();
+      }
+    }
+  }
+  for (size_t i = 0; i < dsts.size(); ++i) {
+    if (!dsts[i].defined()) continue;
+    Tensor back = Tensor::Host(DType::kU8, dsts[i].shape()).value();
+    ASSERT_TRUE(cuda_->CopyToHost(dsts[i], back).ok());
+    ASSERT_EQ(std::memcmp(back.raw(), expected[i].data(), expected[i].size()), 0) << "copy " << i;
+  }
+}
+
 TEST_P(CudaOpTest, CopyErrors) {
   Tensor dev = Dev({4, 3}, Rand(12));
   Tensor host = HostF32({4, 3}, RandF32(12));

@@ -23,6 +23,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <deque>
 #include <initializer_list>
 #include <string>
 #include <type_traits>
@@ -186,6 +187,92 @@ void ConvertHost(DType src_dtype, const void* src, DType dst_dtype, void* dst, s
     ConvertFromFloat(buffer.data(), dst_dtype, static_cast<char*>(dst) + begin * dst_size, n);
   }
 }
+
+// Pinned staging for host -> device copies. A pageable cudaMemcpyAsync is staged by the driver
+// and returns only when the copy is done (a round trip per copy: the Act's half dozen small
+// inputs and its images each paid one). Here the source is copied into a ring of pinned memory
+// and the DMA from there is queued asynchronously, so the caller's buffer is free on return (the
+// Backend contract) while the copies overlap. A region of the ring is reused only after the event
+// recorded behind its copy has completed.
+class PinnedStaging {
+ public:
+  static constexpr size_t kBytes = size_t{8} << 20;
+  static constexpr size_t kMaxCopy = kBytes / 2;  // larger copies stay pageable
+  static constexpr int kEvents = 64;
+
+  PinnedStaging() = default;
+  PinnedStaging(const PinnedStaging&) = delete;
+  PinnedStaging& operator=(const PinnedStaging&) = delete;
+  ~PinnedStaging() {
+    for (const Pending& p : pending_) (void)cudaEventSynchronize(p.event);
+    for (cudaEvent_t e : events_) (void)cudaEventDestroy(e);
+    if (ring_ != nullptr) (void)cudaFreeHost(ring_);
+  }
+
+  cudaError_t Init() {
+    if (cudaError_t e = cudaMallocHost(&ring_, kBytes); e != cudaSuccess) {
+      ring_ = nullptr;
+      return e;
+    }
+    events_.resize(kEvents);
+    for (cudaEvent_t& e : events_) {
+      if (cudaError_t err = cudaEventCreateWithFlags(&e, cudaEventDisableTiming); err != cudaSuccess) return err;
+    }
+    return cudaSuccess;
+  }
+
+  // Copies `bytes` (<= kMaxCopy) from src to dst through the ring on `stream`.
+  cudaError_t Copy(const void* src, void* dst, size_t bytes, cudaStream_t stream) {
+    const size_t size = (bytes + 255) / 256 * 256;
+    size_t begin = head_;
+    if (begin + size > kBytes) begin = 0;  // wrap: the tail of the ring is skipped
+    const size_t end = begin + size;
+    // Wait for the newest pending copy whose region the new one overlaps (copies complete in
+    // stream order, so every older one is done too), or for the oldest when no event is free.
+    size_t wait = 0;  // copies to retire from the front
+    for (size_t i = 0; i < pending_.size(); ++i) {
+      if (Overlaps(pending_[i], begin, end)) wait = i + 1;
+    }
+    if (wait == 0 && pending_.size() == events_.size()) wait = 1;
+    if (wait > 0) {
+      if (cudaError_t e = cudaEventSynchronize(pending_[wait - 1].event); e != cudaSuccess) return e;
+      for (size_t i = 0; i < wait; ++i) {
+        free_events_.push_back(pending_.front().event);
+        pending_.pop_front();
+      }
+    }
+    std::memcpy(static_cast<char*>(ring_) + begin, src, bytes);
+    if (cudaError_t e = cudaMemcpyAsync(dst, static_cast<char*>(ring_) + begin, bytes, cudaMemcpyHostToDevice, stream);
+        e != cudaSuccess) {
+      return e;
+    }
+    cudaEvent_t event = nullptr;
+    if (!free_events_.empty()) {
+      event = free_events_.back();
+      free_events_.pop_back();
+    } else {
+      event = events_[next_event_++];
+    }
+    if (cudaError_t e = cudaEventRecord(event, stream); e != cudaSuccess) return e;
+    pending_.push_back(Pending{begin, end, event});
+    head_ = end;
+    return cudaSuccess;
+  }
+
+ private:
+  struct Pending {
+    size_t begin, end;
+    cudaEvent_t event;
+  };
+  static bool Overlaps(const Pending& p, size_t begin, size_t end) { return p.begin < end && begin < p.end; }
+
+  void* ring_ = nullptr;
+  size_t head_ = 0;
+  std::vector<cudaEvent_t> events_;
+  std::vector<cudaEvent_t> free_events_;
+  size_t next_event_ = 0;  // events_ never handed out yet
+  std::deque<Pending> pending_;
+};
 
 // A recorded stream capture. Holds the device context and the backend buffers the recording
 // reads and writes (scratch, cuBLASLt workspace), so they stay alive while it can be replayed.
@@ -1085,6 +1172,9 @@ class CudaBackend final : public Backend {
   // Host -> device. Pageable memory is staged by the driver before cudaMemcpyAsync returns; page-
   // locked memory is read asynchronously, so then wait: the caller may reuse `src` on return.
   absl::Status HostToDevice(absl::string_view op, const void* src, void* dst, size_t bytes) {
+    if (bytes <= PinnedStaging::kMaxCopy && !IsPinned(src)) {
+      return ctx_->Check(staging_->Copy(src, dst, bytes, stream()), absl::StrCat(op, ": staged cudaMemcpyAsync"));
+    }
     BLURR_RETURN_IF_ERROR(
         ctx_->Check(cudaMemcpyAsync(dst, src, bytes, cudaMemcpyHostToDevice, stream()), absl::StrCat(op, ": cudaMemcpyAsync")));
     cudaPointerAttributes attributes = {};
@@ -1097,6 +1187,15 @@ class CudaBackend final : public Backend {
       return ctx_->Check(cudaStreamSynchronize(stream()), absl::StrCat(op, ": cudaStreamSynchronize (pinned source)"));
     }
     return absl::OkStatus();
+  }
+
+  static bool IsPinned(const void* p) {
+    cudaPointerAttributes attributes = {};
+    if (cudaPointerGetAttributes(&attributes, p) != cudaSuccess) {
+      (void)cudaGetLastError();
+      return false;
+    }
+    return attributes.type == cudaMemoryTypeHost;
   }
 
   // Device -> host, complete on return.
@@ -1118,6 +1217,7 @@ class CudaBackend final : public Backend {
   size_t scratch_bytes_ = 0;
   std::shared_ptr<DeviceStorage> splitk_;  // small-M split-K partials, then kSplitKCounters counters (zeroed)
   std::unique_ptr<LtGemm> lt_;
+  std::unique_ptr<PinnedStaging> staging_;
   bool small_m_gemm_ = true;
   bool dependent_launch_ = true;
   int64_t small_m_launches_ = 0;
@@ -1169,6 +1269,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                                                kSplitKWorkspaceBytes + kSplitKCounters * sizeof(unsigned) +
                                                    kSplitKRowSq * sizeof(float),
                                                /*counted=*/false, /*zero=*/true));
+  backend->staging_ = std::make_unique<PinnedStaging>();
+  BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(backend->staging_->Init(),
+                                                  absl::StrCat("CreateCudaBackend: ", name, ": pinned staging")));
   backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM");
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL");
   BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes));
@@ -1191,6 +1294,7 @@ CudaBackend::~CudaBackend() {
                      << cudaGetErrorString(e);
   }
   lt_.reset();
+  staging_.reset();  // after the stream synchronize above: no copy reads the ring any more
   splitk_.reset();
   scratch_.reset();
   workspace_.reset();
