@@ -193,7 +193,10 @@ def test_bad_input_gets_the_right_code(client):
     with pytest.raises(PolicyError) as e:
         client.act(episode.id, {cam: image(1)}, s, timeout=1e-6)
     assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
-    assert episode.act(image(1), s).first_step_index == 0  # the episode survived
+    # The episode survived every refusal. The 1 µs call may still have run: gRPC rounds a timeout
+    # up on the wire (to a millisecond or more), so the server can launch the Act before its own
+    # copy of the deadline passes while the client has already given up. Either way one index.
+    assert episode.act(image(1), s).first_step_index in (0, 1)
     episode.end()
 
 
