@@ -11,8 +11,8 @@ endif()
 blurr_target_warnings(blurr_bench_timer)
 
 add_executable(blurr-bench blurr_bench.cc)
-target_link_libraries(blurr-bench PRIVATE blurr_bench_timer blurr_model blurr_loader blurr_tokenizer
-                                          blurr_backend_factory blurr_image_io blurr_cli absl::flags
+target_link_libraries(blurr-bench PRIVATE blurr_bench_timer blurr_runtime blurr_model blurr_loader blurr_tokenizer
+                                          blurr_backend_factory blurr_image_io blurr_cli blurr_inference_option_flags absl::flags
                                           absl::str_format absl::strings nlohmann_json::nlohmann_json)
 blurr_target_warnings(blurr-bench)
 

@@ -22,10 +22,10 @@
 // Precision: a backend computes in one activation dtype, so the benchmark keeps one backend and
 // model per dtype it needs, creating them in turn (all rows of one dtype run together, FP32 first
 // when the ablation asks for it; the previous model is freed before the next is built, so peak
-// memory is one model's). Results are printed in row order. The host weights (a checkpoint's mapped
-// files, or synthetic weights generated once) are shared by every model. On the CPU reference,
-// rows resolve to what it executes (FP32, no graphs, naive attention), as Engine::ResolveOptions
-// does; the resolved options are printed with every row.
+// memory is one model's). Results are printed in row order. The host weights (one ModelSource: a
+// checkpoint's mapped files, or synthetic weights generated once) are shared by every model. On the
+// CPU reference, rows resolve to what it executes (FP32, no graphs, naive attention), as
+// Engine::ResolveOptions does; the resolved options are printed with every row.
 //
 // A benchmark measures; nothing here passes or fails on a time. Exit status: 0, 2 for bad flags or
 // inputs, 1 when the model fails.
@@ -53,16 +53,15 @@
 #include "engine/core/logging.h"
 #include "engine/core/random.h"
 #include "engine/core/status.h"
-#include "engine/loader/checkpoint.h"
-#include "engine/loader/checkpoint_writer.h"
 #include "engine/loader/norm_stats.h"
-#include "engine/loader/synthetic.h"
 #include "engine/model/inference_options.h"
 #include "engine/model/pi0_model.h"
+#include "engine/runtime/model_source.h"
 #include "engine/tokenizer/tokenizer.h"
 #include "nlohmann/json.hpp"
 #include "tools/cli_flags.h"
 #include "tools/image_io.h"
+#include "tools/inference_option_flags.h"
 
 ABSL_FLAG(std::string, checkpoint, "", "checkpoint directory (LeRobot / openpi layout)");
 ABSL_FLAG(std::string, synthetic, "", "synthetic model preset instead of a checkpoint: pi0 or pi0-tiny");
@@ -111,53 +110,6 @@ struct Failure {
 Failure Usage(absl::Status s) { return Failure{2, std::move(s)}; }
 Failure Usage(absl::string_view m) { return Failure{2, absl::InvalidArgumentError(m)}; }
 Failure Internal(absl::Status s) { return Failure{1, std::move(s)}; }
-
-// ---- the model source (a checkpoint, or synthetic weights as Engine makes them) ------------------
-
-struct ModelSource {
-  Pi0Config config;
-  std::optional<Checkpoint> checkpoint;
-  HostWeights synthetic;
-  const HostWeights* weights = nullptr;
-  std::unique_ptr<Tokenizer> tokenizer;
-  std::optional<NormStats> norm_stats;
-  std::string identity;
-};
-
-absl::StatusOr<std::unique_ptr<ModelSource>> LoadSource() {
-  auto src = std::make_unique<ModelSource>();
-  const std::string dir = absl::GetFlag(FLAGS_checkpoint);
-  if (!dir.empty()) {
-    CheckpointLoadOptions load;
-    load.norm_stats_asset_id = absl::GetFlag(FLAGS_norm_stats_asset_id);
-    BLURR_ASSIGN_OR_RETURN(Checkpoint ckpt, LoadCheckpoint(dir, load));
-    src->checkpoint = std::move(ckpt);
-    src->config = src->checkpoint->config;
-    src->identity = src->checkpoint->identity;
-    src->norm_stats = src->checkpoint->norm_stats;
-    src->weights = &src->checkpoint->weights;
-    if (src->checkpoint->tokenizer_model_path.has_value()) {
-      BLURR_ASSIGN_OR_RETURN(src->tokenizer, Tokenizer::FromFile(*src->checkpoint->tokenizer_model_path));
-    } else {
-      BLURR_ASSIGN_OR_RETURN(src->tokenizer, Tokenizer::FromBundledModel());
-    }
-  } else {
-    const uint64_t seed = absl::GetFlag(FLAGS_seed);
-    BLURR_ASSIGN_OR_RETURN(src->config, Pi0ConfigFromPreset(absl::GetFlag(FLAGS_synthetic)));
-    BLURR_ASSIGN_OR_RETURN(src->tokenizer, Tokenizer::FromBundledModel());
-    src->config.vocab_size = src->tokenizer->vocab_size();
-    BLURR_ASSIGN_OR_RETURN(src->synthetic, MakeSyntheticWeights(src->config, seed));
-    src->weights = &src->synthetic;
-    const CheckpointWriteOptions defaults;
-    src->norm_stats = MakeSyntheticNormStats(seed, std::min(defaults.synthetic_state_dim, src->config.action_dim),
-                                             std::min(defaults.synthetic_action_dim, src->config.action_dim));
-    src->identity = absl::StrCat(src->config.name, " (synthetic, seed ", seed, ")");
-  }
-  if (src->tokenizer->vocab_size() > src->config.vocab_size) {
-    return absl::FailedPreconditionError("the tokenizer has more pieces than the embedding has rows");
-  }
-  return src;
-}
 
 // ---- rows ----------------------------------------------------------------------------------------
 
@@ -266,30 +218,14 @@ std::vector<std::pair<std::string, InferenceOptions>> AblationRows() {
   return rows;
 }
 
-absl::Status ApplyOptionFlags(InferenceOptions& o) {
-  if (int steps = absl::GetFlag(FLAGS_steps); steps != 0) o.num_steps = steps;
-  if (auto v = absl::GetFlag(FLAGS_prefix_reuse); !v.empty()) {
-    BLURR_ASSIGN_OR_RETURN(o.prefix_reuse, ParsePrefixReuse(v));
-  }
-  if (auto v = absl::GetFlag(FLAGS_attention); !v.empty()) {
-    BLURR_ASSIGN_OR_RETURN(o.attention, ParseAttentionImpl(v));
-  }
-  if (auto v = absl::GetFlag(FLAGS_precision); !v.empty()) {
-    BLURR_ASSIGN_OR_RETURN(o.precision, ParsePrecision(v));
-  }
-  if (auto v = absl::GetFlag(FLAGS_graphs); !v.empty()) {
-    BLURR_ASSIGN_OR_RETURN(o.graphs, ParseCudaGraphs(v));
-  }
-  if (auto v = absl::GetFlag(FLAGS_instruction_cache); !v.empty()) {
-    BLURR_ASSIGN_OR_RETURN(o.instruction_cache, ParseInstructionCache(v));
-  }
-  return o.Validate();
-}
-
-bool AnyOptionOverride() {
-  return absl::GetFlag(FLAGS_steps) != 0 || !absl::GetFlag(FLAGS_prefix_reuse).empty() ||
-         !absl::GetFlag(FLAGS_attention).empty() || !absl::GetFlag(FLAGS_precision).empty() ||
-         !absl::GetFlag(FLAGS_graphs).empty() || !absl::GetFlag(FLAGS_instruction_cache).empty();
+// The option overrides of the preset rows.
+InferenceOptionFlags OptionFlags() {
+  return InferenceOptionFlags{.steps = absl::GetFlag(FLAGS_steps),
+                              .prefix_reuse = absl::GetFlag(FLAGS_prefix_reuse),
+                              .attention = absl::GetFlag(FLAGS_attention),
+                              .precision = absl::GetFlag(FLAGS_precision),
+                              .graphs = absl::GetFlag(FLAGS_graphs),
+                              .instruction_cache = absl::GetFlag(FLAGS_instruction_cache)};
 }
 
 // What `backend` executes for `o` (as Engine::ResolveOptions).
@@ -421,7 +357,8 @@ std::optional<Failure> Run() {
   }
   if (camera_counts.empty()) return Usage("--cameras needs at least one count");
   const bool ablation = absl::GetFlag(FLAGS_ablation);
-  if (ablation && AnyOptionOverride()) {
+  const InferenceOptionFlags option_flags = OptionFlags();
+  if (ablation && option_flags.AnySet()) {
     return Usage("--ablation fixes every option of its rows; drop --steps/--precision/... overrides");
   }
   std::vector<Row> rows;
@@ -433,7 +370,7 @@ std::optional<Failure> Run() {
     for (const std::string& preset : absl::GetFlag(FLAGS_preset)) {
       absl::StatusOr<InferenceOptions> o = InferenceOptionsFromPreset(preset);
       if (!o.ok()) return Usage(o.status());
-      if (absl::Status s = ApplyOptionFlags(*o); !s.ok()) return Usage(s);
+      if (absl::Status s = ApplyInferenceOptionFlags(option_flags, *o); !s.ok()) return Usage(s);
       rows.push_back(Row{preset, *o, n, false});
     }
   }
@@ -449,10 +386,15 @@ std::optional<Failure> Run() {
 
   // ---- weights, inputs ---------------------------------------------------------------------------
   const auto load_start = std::chrono::steady_clock::now();
-  absl::StatusOr<std::unique_ptr<ModelSource>> loaded = LoadSource();
+  ModelSourceOptions source_options;
+  source_options.checkpoint_dir = absl::GetFlag(FLAGS_checkpoint);
+  source_options.synthetic_preset = absl::GetFlag(FLAGS_synthetic);
+  source_options.synthetic_seed = absl::GetFlag(FLAGS_seed);
+  source_options.load.norm_stats_asset_id = absl::GetFlag(FLAGS_norm_stats_asset_id);
+  absl::StatusOr<std::shared_ptr<const ModelSource>> loaded = ModelSource::Load(source_options);
   if (!loaded.ok()) return Usage(loaded.status());
-  ModelSource& src = **loaded;
-  const Pi0Config& c = src.config;
+  const ModelSource& src = **loaded;
+  const Pi0Config& c = src.config();
   const double load_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - load_start).count();
   for (int n : camera_counts) {
     if (n > c.max_cameras())
@@ -462,20 +404,19 @@ std::optional<Failure> Run() {
   const int target_tokens = absl::GetFlag(FLAGS_text_tokens) > 0 ? absl::GetFlag(FLAGS_text_tokens) : c.max_token_len;
   in.instruction = absl::GetFlag(FLAGS_instruction);
   if (in.instruction.empty()) {
-    absl::StatusOr<std::string> text = MakeInstruction(*src.tokenizer, target_tokens, c.max_token_len);
+    absl::StatusOr<std::string> text = MakeInstruction(src.tokenizer(), target_tokens, c.max_token_len);
     if (!text.ok()) return Internal(text.status());
     in.instruction = *text;
   }
-  absl::StatusOr<TokenizedPrompt> prompt = TokenizePi0Prompt(*src.tokenizer, in.instruction, c.max_token_len);
+  absl::StatusOr<TokenizedPrompt> prompt = TokenizePi0Prompt(src.tokenizer(), in.instruction, c.max_token_len);
   if (!prompt.ok()) return Usage(prompt.status());
   in.prompt = *prompt;
   if (img_w == 0) img_w = img_h = c.vision.image_size;
   for (int i = 0; i < c.max_cameras(); ++i) in.images.push_back(MakeSyntheticImage(img_w, img_h, 1000 + i));
   {
-    const int state_dim = src.norm_stats ? src.norm_stats->state.dim() : c.action_dim;
-    std::vector<float> raw(state_dim);
-    for (int i = 0; i < state_dim; ++i) raw[i] = 0.3f * std::sin(1.7f * static_cast<float>(i) + 0.4f);
-    absl::StatusOr<std::vector<float>> state = NormalizeState(src.norm_stats, raw, c.action_dim);
+    std::vector<float> raw(src.robot_state_dim());
+    for (size_t i = 0; i < raw.size(); ++i) raw[i] = 0.3f * std::sin(1.7f * static_cast<float>(i) + 0.4f);
+    absl::StatusOr<std::vector<float>> state = NormalizeState(src.norm_stats(), raw, c.action_dim);
     if (!state.ok()) return Internal(state.status());
     in.state = *state;
   }
@@ -498,7 +439,7 @@ std::optional<Failure> Run() {
     absl::StatusOr<std::unique_ptr<Backend>> backend = CreateBackend(*device, dt);
     if (!backend.ok()) return Internal(backend.status());
     slot.backend = *std::move(backend);
-    absl::StatusOr<std::unique_ptr<Pi0Model>> model = Pi0Model::Create(c, *src.weights, slot.backend.get());
+    absl::StatusOr<std::unique_ptr<Pi0Model>> model = Pi0Model::Create(c, src.weights(), slot.backend.get());
     if (!model.ok()) return Internal(model.status());
     slot.model = *std::move(model);
     backend_name = slot.backend->Name();
@@ -530,7 +471,7 @@ std::optional<Failure> Run() {
   };
   json j;
   j["tool"] = "blurr-bench";
-  j["model"] = src.identity;
+  j["model"] = src.identity();
   j["device"] = backend_name;
   j["card"] = card;
   j["timer"] = (*timer)->kind();
@@ -597,7 +538,7 @@ std::optional<Failure> Run() {
     return std::nullopt;
   }
   std::printf("blurr-bench: %s on %s (card: %s); latency by %s; %d timed Acts/row after %d warm-up\n",
-              src.identity.c_str(), backend_name.c_str(), card.c_str(), (*timer)->kind(), acts, warmup);
+              src.identity().c_str(), backend_name.c_str(), card.c_str(), (*timer)->kind(), acts, warmup);
   std::printf("instruction: %d prompt tokens; images %dx%d\n", in.prompt.num_valid, img_w, img_h);
   std::printf("%-17s %4s %5s %5s %9s %9s %9s %7s %9s %8s %8s %8s %8s %8s %9s %7s\n", "row", "cams", "P", "acts",
               "median ms", "p10 ms", "p90 ms", "speedup", "GFLOP", "TFLOP/s", "peak GB", "vision", "prefix", "denoise",

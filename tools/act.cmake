@@ -5,5 +5,5 @@ target_link_libraries(blurr_cli PUBLIC absl::flags absl::flags_reflection absl::
 blurr_target_warnings(blurr_cli)
 
 add_executable(blurr-act ${CMAKE_CURRENT_LIST_DIR}/blurr_act.cc)
-target_link_libraries(blurr-act PRIVATE blurr_runtime blurr_image_io blurr_cli absl::flags nlohmann_json::nlohmann_json)
+target_link_libraries(blurr-act PRIVATE blurr_runtime blurr_image_io blurr_cli blurr_inference_option_flags absl::flags nlohmann_json::nlohmann_json)
 blurr_target_warnings(blurr-act)

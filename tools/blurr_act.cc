@@ -19,6 +19,7 @@
 #include "nlohmann/json.hpp"
 #include "tools/cli_flags.h"
 #include "tools/image_io.h"
+#include "tools/inference_option_flags.h"
 
 ABSL_FLAG(std::string, checkpoint, "", "checkpoint directory (LeRobot / openpi layout)");
 ABSL_FLAG(std::string, synthetic, "", "synthetic model preset instead of a checkpoint: pi0 or pi0-tiny");
@@ -57,36 +58,6 @@ int Fail(const absl::Status& status) {
   return 2;
 }
 
-absl::Status ApplyOptionFlags(InferenceOptions& o) {
-  if (int steps = absl::GetFlag(FLAGS_steps); steps != 0) o.num_steps = steps;
-  if (auto v = absl::GetFlag(FLAGS_prefix_reuse); !v.empty()) {
-    auto p = ParsePrefixReuse(v);
-    if (!p.ok()) return p.status();
-    o.prefix_reuse = *p;
-  }
-  if (auto v = absl::GetFlag(FLAGS_attention); !v.empty()) {
-    auto p = ParseAttentionImpl(v);
-    if (!p.ok()) return p.status();
-    o.attention = *p;
-  }
-  if (auto v = absl::GetFlag(FLAGS_precision); !v.empty()) {
-    auto p = ParsePrecision(v);
-    if (!p.ok()) return p.status();
-    o.precision = *p;
-  }
-  if (auto v = absl::GetFlag(FLAGS_graphs); !v.empty()) {
-    auto p = ParseCudaGraphs(v);
-    if (!p.ok()) return p.status();
-    o.graphs = *p;
-  }
-  if (auto v = absl::GetFlag(FLAGS_instruction_cache); !v.empty()) {
-    auto p = ParseInstructionCache(v);
-    if (!p.ok()) return p.status();
-    o.instruction_cache = *p;
-  }
-  return o.Validate();
-}
-
 double Median(std::vector<double> v) {
   std::sort(v.begin(), v.end());
   return v.empty() ? 0.0 : v[v.size() / 2];
@@ -107,7 +78,13 @@ int Run() {
   eo.device = *device;
   auto options = InferenceOptionsFromPreset(absl::GetFlag(FLAGS_preset));
   if (!options.ok()) return Fail(options.status());
-  if (auto s = ApplyOptionFlags(*options); !s.ok()) return Fail(s);
+  const InferenceOptionFlags option_flags{.steps = absl::GetFlag(FLAGS_steps),
+                                          .prefix_reuse = absl::GetFlag(FLAGS_prefix_reuse),
+                                          .attention = absl::GetFlag(FLAGS_attention),
+                                          .precision = absl::GetFlag(FLAGS_precision),
+                                          .graphs = absl::GetFlag(FLAGS_graphs),
+                                          .instruction_cache = absl::GetFlag(FLAGS_instruction_cache)};
+  if (auto s = ApplyInferenceOptionFlags(option_flags, *options); !s.ok()) return Fail(s);
   eo.precisions = {options->precision};  // load only the weights this run uses (GPU)
   const int repeat = absl::GetFlag(FLAGS_repeat);
   if (repeat < 1) return Fail(absl::InvalidArgumentError("--repeat must be at least 1"));

@@ -5,7 +5,8 @@
 //
 // Inputs are fixed: the instruction (--instruction), images generated at the model's S×S (or
 // --image files), a deterministic raw state (or --state), and explicit noise from --noise_seed.
-// The model is driven directly (Pi0Model, not Engine), so everything stays in normalized space.
+// The model is driven directly (Pi0Model, not Engine), so everything stays in normalized space;
+// its weights, tokenizer and norm stats come from a ModelSource, as Engine's do.
 //
 // Tensors written (F32 unless noted; N = filled camera slots, T = tokens per image, P = compacted
 // prefix rows, C = LM width, L = LM depth, H = horizon, A = action dim):
@@ -45,17 +46,16 @@
 #include "engine/core/logging.h"
 #include "engine/core/random.h"
 #include "engine/core/status.h"
-#include "engine/loader/checkpoint.h"
-#include "engine/loader/checkpoint_writer.h"
 #include "engine/loader/norm_stats.h"
 #include "engine/loader/pi0_config_json.h"
 #include "engine/loader/safetensors.h"
-#include "engine/loader/synthetic.h"
 #include "engine/model/inference_options.h"
 #include "engine/model/pi0_model.h"
+#include "engine/runtime/model_source.h"
 #include "engine/tokenizer/tokenizer.h"
 #include "tools/cli_flags.h"
 #include "tools/image_io.h"
+#include "tools/inference_option_flags.h"
 
 ABSL_FLAG(std::string, checkpoint, "", "checkpoint directory (LeRobot / openpi layout)");
 ABSL_FLAG(std::string, synthetic, "", "synthetic model preset instead of a checkpoint: pi0 or pi0-tiny");
@@ -102,70 +102,6 @@ Failure Usage(absl::Status s) { return Failure{2, std::move(s)}; }
 Failure Usage(absl::string_view message) { return Failure{2, absl::InvalidArgumentError(message)}; }
 Failure Internal(absl::Status s) { return Failure{1, std::move(s)}; }
 
-// The weights, geometry, tokenizer and norm stats of a checkpoint or a synthetic preset.
-struct ModelSource {
-  Pi0Config config;
-  std::optional<Checkpoint> checkpoint;  // keeps the mapped files alive
-  HostWeights synthetic;
-  const HostWeights* weights = nullptr;
-  std::unique_ptr<Tokenizer> tokenizer;
-  std::optional<NormStats> norm_stats;
-  std::string identity;
-};
-
-absl::StatusOr<std::unique_ptr<ModelSource>> LoadSource(const std::string& checkpoint_dir,
-                                                        const std::string& synthetic_preset, uint64_t seed,
-                                                        const std::string& asset_id) {
-  auto src = std::make_unique<ModelSource>();
-  if (!checkpoint_dir.empty()) {
-    CheckpointLoadOptions load;
-    load.norm_stats_asset_id = asset_id;
-    BLURR_ASSIGN_OR_RETURN(Checkpoint ckpt, LoadCheckpoint(checkpoint_dir, load));
-    src->checkpoint = std::move(ckpt);
-    src->config = src->checkpoint->config;
-    src->identity = src->checkpoint->identity;
-    src->norm_stats = src->checkpoint->norm_stats;
-    src->weights = &src->checkpoint->weights;
-    if (src->checkpoint->tokenizer_model_path.has_value()) {
-      BLURR_ASSIGN_OR_RETURN(src->tokenizer, Tokenizer::FromFile(*src->checkpoint->tokenizer_model_path));
-    } else {
-      BLURR_LOG(WARNING) << "no tokenizer.model in " << checkpoint_dir << ": using the bundled tokenizer";
-      BLURR_ASSIGN_OR_RETURN(src->tokenizer, Tokenizer::FromBundledModel());
-    }
-  } else {
-    // As Engine does for synthetic weights: the bundled tokenizer fixes the vocabulary, and the
-    // norm stats are the ones WriteSyntheticCheckpoint writes for this seed.
-    BLURR_ASSIGN_OR_RETURN(src->config, Pi0ConfigFromPreset(synthetic_preset));
-    BLURR_ASSIGN_OR_RETURN(src->tokenizer, Tokenizer::FromBundledModel());
-    src->config.vocab_size = src->tokenizer->vocab_size();
-    BLURR_ASSIGN_OR_RETURN(src->synthetic, MakeSyntheticWeights(src->config, seed));
-    src->weights = &src->synthetic;
-    const CheckpointWriteOptions defaults;
-    src->norm_stats = MakeSyntheticNormStats(seed, std::min(defaults.synthetic_state_dim, src->config.action_dim),
-                                             std::min(defaults.synthetic_action_dim, src->config.action_dim));
-    src->identity = absl::StrCat(src->config.name, " (synthetic, seed ", seed, ")");
-  }
-  if (src->tokenizer->vocab_size() > src->config.vocab_size) {
-    return absl::FailedPreconditionError(absl::StrCat("the tokenizer has ", src->tokenizer->vocab_size(),
-                                                      " pieces but the embedding only ", src->config.vocab_size,
-                                                      " rows"));
-  }
-  return src;
-}
-
-absl::Status ApplyOptionFlags(InferenceOptions& o) {
-  if (auto v = absl::GetFlag(FLAGS_prefix_reuse); !v.empty()) {
-    BLURR_ASSIGN_OR_RETURN(o.prefix_reuse, ParsePrefixReuse(v));
-  }
-  if (auto v = absl::GetFlag(FLAGS_attention); !v.empty()) {
-    BLURR_ASSIGN_OR_RETURN(o.attention, ParseAttentionImpl(v));
-  }
-  if (auto v = absl::GetFlag(FLAGS_graphs); !v.empty()) {
-    BLURR_ASSIGN_OR_RETURN(o.graphs, ParseCudaGraphs(v));
-  }
-  return o.Validate();
-}
-
 Tensor HostF32(Shape shape, const float* data) {
   Tensor t = Tensor::Host(DType::kF32, std::move(shape)).value();
   std::copy(data, data + t.numel(), t.data<float>());
@@ -209,9 +145,14 @@ std::optional<Failure> Run() {
   if (options->instruction_cache == InstructionCache::kOn) {
     return Usage("the instruction cache is BLURR's approximation, not pi0: use --preset pi0 or baseline");
   }
+  // --precision and --steps always apply (defaults fp32 and 10); the others override the preset's.
   options->precision = *precision;
   options->num_steps = absl::GetFlag(FLAGS_steps);
-  if (absl::Status s = ApplyOptionFlags(*options); !s.ok()) return Usage(s);
+  InferenceOptionFlags option_flags;
+  option_flags.prefix_reuse = absl::GetFlag(FLAGS_prefix_reuse);
+  option_flags.attention = absl::GetFlag(FLAGS_attention);
+  option_flags.graphs = absl::GetFlag(FLAGS_graphs);
+  if (absl::Status s = ApplyInferenceOptionFlags(option_flags, *options); !s.ok()) return Usage(s);
   if (device->is_cpu()) {  // what Engine::ResolveOptions does on the CPU reference
     options->graphs = CudaGraphs::kOff;
     options->attention = AttentionImpl::kNaive;
@@ -227,11 +168,15 @@ std::optional<Failure> Run() {
     file_images.push_back(*std::move(image));
   }
 
-  absl::StatusOr<std::unique_ptr<ModelSource>> loaded =
-      LoadSource(checkpoint_dir, synthetic, absl::GetFlag(FLAGS_seed), absl::GetFlag(FLAGS_norm_stats_asset_id));
+  ModelSourceOptions source_options;
+  source_options.checkpoint_dir = checkpoint_dir;
+  source_options.synthetic_preset = synthetic;
+  source_options.synthetic_seed = absl::GetFlag(FLAGS_seed);
+  source_options.load.norm_stats_asset_id = absl::GetFlag(FLAGS_norm_stats_asset_id);
+  absl::StatusOr<std::shared_ptr<const ModelSource>> loaded = ModelSource::Load(source_options);
   if (!loaded.ok()) return Usage(loaded.status());
-  ModelSource& src = **loaded;
-  const Pi0Config& c = src.config;
+  const ModelSource& src = **loaded;
+  const Pi0Config& c = src.config();
   const int n_cam = absl::GetFlag(FLAGS_cameras);
   if (n_cam < 1 || n_cam > c.max_cameras()) {
     return Usage(absl::StrCat("--cameras must be in [1, ", c.max_cameras(), "] for ", c.name));
@@ -242,16 +187,16 @@ std::optional<Failure> Run() {
 
   // ---- fixed inputs ------------------------------------------------------------------------------
   absl::StatusOr<TokenizedPrompt> prompt =
-      TokenizePi0Prompt(*src.tokenizer, absl::GetFlag(FLAGS_instruction), c.max_token_len);
+      TokenizePi0Prompt(src.tokenizer(), absl::GetFlag(FLAGS_instruction), c.max_token_len);
   if (!prompt.ok()) return Usage(prompt.status());
-  const int state_dim = src.norm_stats ? src.norm_stats->state.dim() : c.action_dim;
+  const int state_dim = src.robot_state_dim();
   if (raw_state.empty()) {
     for (int i = 0; i < state_dim; ++i) raw_state.push_back(0.3f * std::sin(1.7f * static_cast<float>(i) + 0.4f));
   }
   if (static_cast<int>(raw_state.size()) != state_dim) {
     return Usage(absl::StrCat("--state must have ", state_dim, " values, got ", raw_state.size()));
   }
-  absl::StatusOr<std::vector<float>> state = NormalizeState(src.norm_stats, raw_state, c.action_dim);
+  absl::StatusOr<std::vector<float>> state = NormalizeState(src.norm_stats(), raw_state, c.action_dim);
   if (!state.ok()) return Usage(state.status());
   const int h = c.action_horizon;
   const int a = c.action_dim;
@@ -275,7 +220,7 @@ std::optional<Failure> Run() {
   const DType dtype = *precision == Precision::kBf16 ? DType::kBF16 : DType::kF32;
   absl::StatusOr<std::unique_ptr<Backend>> backend = CreateBackend(*device, dtype);
   if (!backend.ok()) return Internal(backend.status());
-  absl::StatusOr<std::unique_ptr<Pi0Model>> model = Pi0Model::Create(c, *src.weights, backend->get());
+  absl::StatusOr<std::unique_ptr<Pi0Model>> model = Pi0Model::Create(c, src.weights(), backend->get());
   if (!model.ok()) return Internal(model.status());
   Pi0Model& m = **model;
   const ActRequest request{cameras, *state, noise};
@@ -347,7 +292,7 @@ std::optional<Failure> Run() {
       {"precision", std::string(PrecisionName(ep->options.precision))},
       {"device", (*backend)->Name()},
       {"device_arg", device->ToString()},
-      {"model", src.identity},
+      {"model", src.identity()},
       {"config", Pi0ConfigToJson(c, c.name).dump()},
       {"weights", checkpoint_dir.empty() ? absl::StrCat("synthetic:", synthetic, ":", absl::GetFlag(FLAGS_seed))
                                          : absl::StrCat("checkpoint:", checkpoint_dir)},
