@@ -604,6 +604,50 @@ TEST(CudaSmallMGemmSwitchTest, EnvironmentTurnsTheKernelOff) {
   EXPECT_LE(RelL2(Download(**off, y), HostValues(ref)), 1e-2);
 }
 
+// BLURR_CUDA_TC_ATTENTION=0 keeps the fused attention on the SIMT kernel; both kernels match the
+// reference at the pi0 suffix shape (51 queries, 8 heads over one KV head, head dim 256).
+TEST(CudaTcAttentionSwitchTest, EnvironmentSelectsTheKernelAndBothMatch) {
+  BLURR_SKIP_WITHOUT_CUDA();
+  const char* old = std::getenv("BLURR_CUDA_TC_ATTENTION");
+  const std::string saved = old != nullptr ? old : "";
+  setenv("BLURR_CUDA_TC_ATTENTION", "0", 1);
+  auto off = CreateCudaBackend(0, DType::kBF16);
+  if (old != nullptr) {
+    setenv("BLURR_CUDA_TC_ATTENTION", saved.c_str(), 1);
+  } else {
+    unsetenv("BLURR_CUDA_TC_ATTENTION");
+  }
+  ASSERT_TRUE(off.ok()) << off.status();
+  auto on = CreateCudaBackend(0, DType::kBF16);
+  ASSERT_TRUE(on.ok()) << on.status();
+  EXPECT_FALSE(GetCudaBackendInfo(**off)->tc_attention);
+  EXPECT_TRUE(GetCudaBackendInfo(**on)->tc_attention);
+  const int64_t tq = 51, tk = 355;
+  const int nh = 8, hd = 256;
+  Rng rng(11);
+  const std::vector<float> q = AsStored(RandomValues(rng, tq * nh * hd), DType::kBF16);
+  const std::vector<float> k = AsStored(RandomValues(rng, tk * hd), DType::kBF16);
+  const std::vector<float> v = AsStored(RandomValues(rng, tk * hd), DType::kBF16);
+  std::vector<int32_t> kv_len(tq, static_cast<int32_t>(tk));
+  kv_len[0] = 305;  // the state token sees the prefix and itself
+  auto cpu = CreateCpuBackend().value();
+  Tensor host_len = Tensor::Host(DType::kI32, {tq}).value();
+  std::memcpy(host_len.raw(), kv_len.data(), kv_len.size() * 4);
+  Tensor ref = HostF32({tq, nh * hd}, std::vector<float>(tq * nh * hd, 0.0f));
+  ASSERT_TRUE(cpu->Attention(HostF32({tq, nh * hd}, q), HostF32({tk, hd}, k), HostF32({tk, hd}, v),
+                             AttentionMask{host_len, Tensor()}, nh, 1, hd, 1.0f / 16.0f, AttentionImpl::kFused, ref)
+                  .ok());
+  for (Backend* b : {off->get(), on->get()}) {
+    Tensor out = b->Allocate(DType::kBF16, {tq, nh * hd}).value();
+    const AttentionMask mask{UploadRaw(*b, DType::kI32, {tq}, kv_len), Tensor()};
+    ASSERT_TRUE(b->Attention(Upload(*b, DType::kBF16, {tq, nh * hd}, q), Upload(*b, DType::kBF16, {tk, hd}, k),
+                             Upload(*b, DType::kBF16, {tk, hd}, v), mask, nh, 1, hd, 1.0f / 16.0f,
+                             AttentionImpl::kFused, out)
+                    .ok());
+    EXPECT_LE(RelL2(Download(*b, out), HostValues(ref)), 1e-2) << (b == off->get() ? "SIMT" : "tensor cores");
+  }
+}
+
 TEST_P(CudaOpTest, GemmPlansAreCachedNotRecreated) {
   const Tensor x = Dev({33, 64}, Rand(33 * 64)), w = Dev({48, 64}, Rand(48 * 64, 0.1f)), b = Dev({48}, Rand(48));
   Tensor y = cuda_->Allocate(dt(), {33, 48}).value();

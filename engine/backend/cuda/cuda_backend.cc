@@ -74,6 +74,7 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_SMALL_M_GEMM  the small-M GEMM kernel (off: every GEMM goes to cuBLASLt), the A/B
 //                            switch for measuring it against the library
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM
+//   BLURR_CUDA_TC_ATTENTION  the tensor-core MQA kernel of the fused attention (off: the SIMT kernel)
 bool EnvSwitch(const char* name) {
   const char* v = std::getenv(name);
   if (v == nullptr) return true;
@@ -313,6 +314,7 @@ class CudaBackend final : public Backend {
     info.workspace_bytes = kWorkspaceBytes;
     info.small_m_gemm = small_m_gemm_;
     info.dependent_launch = dependent_launch_;
+    info.tc_attention = tc_attention_;
     info.small_m_gemm_launches = small_m_launches_;
     return info;
   }
@@ -730,6 +732,7 @@ class CudaBackend final : public Backend {
       args.num_kv_heads = num_kv_heads;
       args.head_dim = head_dim;
       args.scale = scale;
+      args.tensor_cores = tc_attention_;
       switch (impl) {
         case AttentionImpl::kNaive: {
           float* scores = nullptr;
@@ -743,7 +746,8 @@ class CudaBackend final : public Backend {
           const size_t limit = ctx_->capturing() ? scratch_bytes_ : std::max(scratch_bytes_, kMaxSplitScratchBytes);
           const gpu::FusedAttentionPlan plan = gpu::PlanFusedAttention(
               tq, tk, num_heads, num_kv_heads, head_dim,
-              act_ == DType::kBF16 && gpu::MqaOperandsAligned(q.raw(), k.raw(), v.raw(), out.raw()), num_sms_, limit);
+              tc_attention_ && act_ == DType::kBF16 && gpu::MqaOperandsAligned(q.raw(), k.raw(), v.raw(), out.raw()),
+              num_sms_, limit);
           float* partials = nullptr;
           if (plan.scratch_bytes > 0) {
             BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, plan.scratch_bytes));
@@ -1220,6 +1224,7 @@ class CudaBackend final : public Backend {
   std::unique_ptr<PinnedStaging> staging_;
   bool small_m_gemm_ = true;
   bool dependent_launch_ = true;
+  bool tc_attention_ = true;
   int64_t small_m_launches_ = 0;
   bool warned_gemm_fallback_ = false;
 };
@@ -1274,6 +1279,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                                                   absl::StrCat("CreateCudaBackend: ", name, ": pinned staging")));
   backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM");
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL");
+  backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION");
   BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes));
   BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaStreamSynchronize(backend->ctx_->stream()),
                                              "CreateCudaBackend: cudaStreamSynchronize"));

@@ -118,8 +118,8 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
   if (plan.num_splits < 1 || plan.num_splits > kMaxSplits) return cudaErrorInvalidValue;
   cudaError_t launched = cudaSuccess;
   if constexpr (std::is_same_v<T, bf16>) {
-    if (MqaTensorCoreAttention(MqaOperandsAligned(args.q, args.k, args.v, args.out), args.num_heads,
-                               args.num_kv_heads, args.head_dim)) {
+    if (MqaTensorCoreAttention(args.tensor_cores && MqaOperandsAligned(args.q, args.k, args.v, args.out),
+                               args.num_heads, args.num_kv_heads, args.head_dim)) {
       launched = LaunchMqaAttention(args, plan, scratch, stream);
     } else {
       launched = Dispatch(args, plan, scratch, stream);

@@ -140,6 +140,9 @@ struct AttentionArgs {
   int num_kv_heads = 0;
   int head_dim = 0;
   float scale = 1.0f;
+  // AttentionFused may run the tensor-core MQA kernel (bf16, one KV head, head dim 128 / 256,
+  // aligned operands); false keeps the SIMT kernel for every problem.
+  bool tensor_cores = true;
 };
 
 // Scratch the naive attention needs: the F32 scores [NH, Tq, Tk].
