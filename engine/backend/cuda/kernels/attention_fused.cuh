@@ -38,11 +38,6 @@ struct FlashParams {
   float* partial_ml;  // [splits][NH][Tq][2]
 };
 
-__device__ __forceinline__ int FlashClampLen(int32_t len, int64_t tk) {
-  const int64_t l = len < 0 ? 0 : (len > tk ? tk : len);
-  return static_cast<int>(l);
-}
-
 template <typename T, int HD>
 __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constant__ FlashParams<T> p) {
   using S = FlashShape<HD>;
@@ -70,7 +65,7 @@ __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constan
 
   if (tid < kBM) {
     const int64_t i = i0 + tid;
-    row_len[tid] = i < a.tq ? FlashClampLen(a.kv_len[i], a.tk) : 0;
+    row_len[tid] = i < a.tq ? ClampKvLen(a.kv_len[i], a.tk) : 0;
     row_m[tid] = -INFINITY;
     row_l[tid] = 0.0f;
   }
@@ -82,9 +77,7 @@ __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constan
   }
   __syncthreads();
   if (tid < 32) {
-    int len = max(row_len[tid], row_len[tid + 32]);
-#pragma unroll
-    for (int offset = 16; offset > 0; offset >>= 1) len = max(len, __shfl_xor_sync(0xffffffffu, len, offset));
+    const int len = WarpMax64(row_len);
     if (tid == 0) kv_max_s = len;
   }
   __syncthreads();

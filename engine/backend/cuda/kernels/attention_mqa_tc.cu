@@ -85,8 +85,6 @@ __device__ __forceinline__ uint32_t PackBf16(float lo, float hi) {
   return *reinterpret_cast<const uint32_t*>(&v);
 }
 
-__device__ __forceinline__ int ClampLen(int32_t len, int tk) { return len < 0 ? 0 : (len > tk ? tk : len); }
-
 template <int HD>
 __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant__ MqaParams p) {
   using S = MqaShape<HD>;
@@ -109,7 +107,7 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   // Row lengths and the block's longest; Q staged (rows beyond R as zeros).
   if (tid < kRows) {
     const int r = r0 + tid;
-    row_len_s[tid] = r < rows_total ? ClampLen(p.kv_len[r / p.num_heads], p.tk) : 0;
+    row_len_s[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.num_heads], p.tk) : 0;
   }
   for (int e = tid; e < kRows * (HD / 8); e += kThreads) {
     const int r = e / (HD / 8);
@@ -120,9 +118,7 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   }
   __syncthreads();
   if (tid < 32) {
-    int len = max(row_len_s[tid], row_len_s[tid + 32]);
-#pragma unroll
-    for (int offset = 16; offset > 0; offset >>= 1) len = max(len, __shfl_xor_sync(0xffffffffu, len, offset));
+    const int len = WarpMax64(row_len_s);
     if (tid == 0) kv_max_s = len;
   }
   __syncthreads();

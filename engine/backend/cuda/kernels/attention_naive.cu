@@ -22,11 +22,6 @@ constexpr int kTile = 32;
 constexpr int kThreads = 256;
 constexpr int kRowsPerThread = kTile / (kThreads / kTile);  // 4
 
-__device__ __forceinline__ int ClampLen(int32_t len, int64_t tk) {
-  const int64_t l = len < 0 ? 0 : (len > tk ? tk : len);
-  return static_cast<int>(l);
-}
-
 template <typename T>
 __global__ void __launch_bounds__(kThreads) NaiveScoresKernel(AttentionArgs<T> a, float* scores) {
   __shared__ float qs[kTile][kTile + 1];
@@ -43,7 +38,7 @@ __global__ void __launch_bounds__(kThreads) NaiveScoresKernel(AttentionArgs<T> a
   const int ty = threadIdx.x / kTile;  // first query row; rows ty + 8 r
   if (threadIdx.x < kTile) {
     const int64_t i = i0 + threadIdx.x;
-    kv_len_s[threadIdx.x] = i < a.tq ? ClampLen(a.kv_len[i], a.tk) : 0;
+    kv_len_s[threadIdx.x] = i < a.tq ? ClampKvLen(a.kv_len[i], a.tk) : 0;
   }
   float acc[kRowsPerThread] = {0.0f, 0.0f, 0.0f, 0.0f};
   for (int d0 = 0; d0 < hd; d0 += kTile) {
@@ -94,7 +89,7 @@ __global__ void __launch_bounds__(kThreads) NaivePvKernel(AttentionArgs<T> a, co
   const int ty = threadIdx.x / kTile;
   if (threadIdx.x < kTile) {  // warp 0: the largest kv_len of the tile's queries
     const int64_t i = i0 + threadIdx.x;
-    int len = i < a.tq ? ClampLen(a.kv_len[i], a.tk) : 0;
+    int len = i < a.tq ? ClampKvLen(a.kv_len[i], a.tk) : 0;
 #pragma unroll
     for (int offset = 16; offset > 0; offset >>= 1) len = max(len, __shfl_xor_sync(0xffffffffu, len, offset));
     if (threadIdx.x == 0) kv_max_s = len;

@@ -84,6 +84,21 @@ __device__ __forceinline__ float BlockMax(float v, float* shared) {
   return shared[32];
 }
 
+// An attention row's visible key count kv_len clamped to [0, tk] (shared by the attention kernels).
+__device__ __forceinline__ int ClampKvLen(int32_t len, int64_t tk) {
+  const int64_t l = len < 0 ? 0 : (len > tk ? tk : len);
+  return static_cast<int>(l);
+}
+
+// The largest of 64 values in shared memory, computed by warp 0 (the other warps' result is
+// meaningless); the caller shares it and synchronizes.
+__device__ __forceinline__ int WarpMax64(const int* v) {
+  int m = max(v[threadIdx.x & 31], v[(threadIdx.x & 31) + 32]);
+#pragma unroll
+  for (int offset = 16; offset > 0; offset >>= 1) m = max(m, __shfl_xor_sync(0xffffffffu, m, offset));
+  return m;
+}
+
 // Grid for a grid-stride loop over n items (n > 0).
 inline unsigned GridFor(int64_t n, int threads) {
   constexpr int64_t kMaxBlocks = int64_t{1} << 16;

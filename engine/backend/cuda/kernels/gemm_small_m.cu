@@ -504,6 +504,30 @@ cudaError_t RaiseSmemAll() {
   return cudaSuccess;
 }
 
+// The fields every mode shares; false when a split-K plan lacks its workspace.
+bool BaseParams(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t n, int64_t k,
+                const SmallMGemmPlan& plan, const SmallMGemmWorkspace& workspace, SmallMParams* p) {
+  if (plan.splits > 1 && (workspace.partials == nullptr || workspace.counters == nullptr ||
+                          (norm_w != nullptr && workspace.row_sq == nullptr))) {
+    return false;
+  }
+  *p = {};
+  p->x = x;
+  p->w = w;
+  p->partials = workspace.partials;
+  p->counters = workspace.counters;
+  p->norm_w = norm_w;
+  p->eps = eps;
+  p->row_sq = workspace.row_sq;
+  p->m = static_cast<int>(m);
+  p->n = static_cast<int>(n);
+  p->k = static_cast<int>(k);
+  p->split_k = plan.split_k;
+  p->splits = plan.splits;
+  p->act = Act::kNone;
+  return true;
+}
+
 }  // namespace
 
 bool SmallMGemmSupports(int64_t m, int64_t n, int64_t k, bool gated) {
@@ -557,25 +581,10 @@ cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16*
   if (!plan.ok || !SmallMGemmSupports(m, n, k, gated) || (gated && (accumulate || act != Act::kNone))) {
     return cudaErrorInvalidValue;
   }
-  if (plan.splits > 1 && (workspace.partials == nullptr || workspace.counters == nullptr ||
-                          (norm_w != nullptr && workspace.row_sq == nullptr))) {
-    return cudaErrorInvalidValue;
-  }
-  SmallMParams p = {};
-  p.x = x;
-  p.w = w;
+  SmallMParams p;
+  if (!BaseParams(x, norm_w, eps, w, m, n, k, plan, workspace, &p)) return cudaErrorInvalidValue;
   p.bias = bias;
   p.y = y;
-  p.partials = workspace.partials;
-  p.counters = workspace.counters;
-  p.norm_w = norm_w;
-  p.eps = eps;
-  p.row_sq = workspace.row_sq;
-  p.m = static_cast<int>(m);
-  p.n = static_cast<int>(n);
-  p.k = static_cast<int>(k);
-  p.split_k = plan.split_k;
-  p.splits = plan.splits;
   p.accumulate = accumulate;
   p.gated = gated;
   p.act = act;
@@ -591,24 +600,8 @@ cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf
   if (!plan.ok || !SmallMQkvRopeSupports(m, k, num_heads, num_kv_heads, head_dim) || positions == nullptr) {
     return cudaErrorInvalidValue;
   }
-  if (plan.splits > 1 && (workspace.partials == nullptr || workspace.counters == nullptr ||
-                          (norm_w != nullptr && workspace.row_sq == nullptr))) {
-    return cudaErrorInvalidValue;
-  }
-  SmallMParams p = {};
-  p.x = x;
-  p.w = w;
-  p.partials = workspace.partials;
-  p.counters = workspace.counters;
-  p.norm_w = norm_w;
-  p.eps = eps;
-  p.row_sq = workspace.row_sq;
-  p.m = static_cast<int>(m);
-  p.n = static_cast<int>(n);
-  p.k = static_cast<int>(k);
-  p.split_k = plan.split_k;
-  p.splits = plan.splits;
-  p.act = Act::kNone;
+  SmallMParams p;
+  if (!BaseParams(x, norm_w, eps, w, m, n, k, plan, workspace, &p)) return cudaErrorInvalidValue;
   p.rope_half = head_dim / 2;
   p.q_width = num_heads * head_dim;
   p.kv_width = num_kv_heads * head_dim;
