@@ -97,6 +97,28 @@ absl::Status CheckGemm(absl::string_view kOp, const Tensor& x, const Tensor& w, 
   return absl::OkStatus();
 }
 
+absl::Status CheckQkvOutputs(absl::string_view op, int64_t t, int num_heads, int num_kv_heads, int head_dim,
+                             const Tensor& q, const Tensor& k, const Tensor& v) {
+  const int64_t q_width = int64_t{num_heads} * head_dim;
+  const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+  if (!HasShape(q, {t, q_width})) return ShapeError(op, "q", absl::StrCat("[T=", t, ", NH·HD=", q_width, "]"), q);
+  if (!HasShape(k, {t, kv_width})) return ShapeError(op, "k", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), k);
+  if (!HasShape(v, {t, kv_width})) return ShapeError(op, "v", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), v);
+  return absl::OkStatus();
+}
+
+absl::Status CheckRope(absl::string_view op, int64_t t, const Tensor& positions, int head_dim, float max_wavelength) {
+  if (!HasShape(positions, {t})) return ShapeError(op, "positions", absl::StrCat("[T=", t, "]"), positions);
+  if (head_dim % 2 != 0) {
+    return absl::InvalidArgumentError(absl::StrCat(op, ": RoPE needs an even head_dim, got ", head_dim));
+  }
+  if (!(max_wavelength > 0.0f) || !std::isfinite(max_wavelength)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(op, ": max_wavelength must be positive and finite, got ", max_wavelength));
+  }
+  return absl::OkStatus();
+}
+
 absl::Status CheckRmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
                               GemmEpilogue epilogue, const Tensor& y, GemmShape* shape) {
   constexpr absl::string_view kOp = "RmsNormGemm";

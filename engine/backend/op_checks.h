@@ -32,6 +32,13 @@ struct GemmShape {
 };
 absl::Status CheckGemm(absl::string_view op, const Tensor& x, const Tensor& w, const Tensor& bias,
                        GemmEpilogue epilogue, GemmOutput output, const Tensor& y, GemmShape* shape);
+// The outputs of SplitQkvRope for T rows: q [T, NH·HD], k, v [T, NKV·HD].
+absl::Status CheckQkvOutputs(absl::string_view op, int64_t t, int num_heads, int num_kv_heads, int head_dim,
+                             const Tensor& q, const Tensor& k, const Tensor& v);
+// RoPE's arguments (positions defined; its dtype and device are the backend's to check):
+// positions [T], an even head_dim, a positive finite max_wavelength.
+absl::Status CheckRope(absl::string_view op, int64_t t, const Tensor& positions, int head_dim, float max_wavelength);
+
 // RmsNormGemm: the Gemm contract (kOverwrite) plus norm_w [K] and a finite eps >= 0.
 absl::Status CheckRmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
                               GemmEpilogue epilogue, const Tensor& y, GemmShape* shape);

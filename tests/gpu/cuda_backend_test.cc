@@ -18,7 +18,6 @@
 #include <cstring>
 #include <memory>
 #include <string>
-#include <tuple>
 #include <vector>
 
 #include <gmock/gmock.h>
@@ -85,6 +84,19 @@ class CudaOpTest : public ::testing::TestWithParam<DType> {
     return Upload(*cuda_, DType::kF32, shape, values);
   }
   Guarded Out(const Shape& shape) { return MakeGuarded(*cuda_, dt(), shape); }
+
+  // A K/V cache of t + 3 rows of `width` written at rows [2, 2 + t): those rows match `ref`, the
+  // rows around them are still the poison, the guards intact.
+  void ExpectCacheRows(const Guarded& cache, const Tensor& ref, int64_t t, int64_t width, const std::string& what) {
+    const std::vector<float> all = Download(*cuda_, cache.view);
+    for (int64_t i = 0; i < width * 2; ++i) ASSERT_TRUE(std::isnan(all[i])) << what << ": row before written";
+    for (int64_t i = (t + 2) * width; i < (t + 3) * width; ++i) {
+      ASSERT_TRUE(std::isnan(all[i])) << what << ": row after written";
+    }
+    const std::vector<float> rows(all.begin() + 2 * width, all.begin() + (t + 2) * width);
+    EXPECT_LE(RelL2(rows, HostValues(ref)), Tol()) << what;
+    EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, cache), 0u) << what;
+  }
 
   std::unique_ptr<Backend> cuda_;
   std::unique_ptr<Backend> cpu_;
@@ -526,16 +538,8 @@ TEST_P(CudaOpTest, RmsNormQkvRopeMatchesTheThreeOps) {
     if (qw > 0) {
       EXPECT_LE(RelL2(ReadChecked(*cuda_, q, what + " q"), HostValues(rq)), Tol()) << what;
     }
-    for (auto [cache, ref, name] : {std::tuple{&k_cache, &rk, "k"}, std::tuple{&v_cache, &rv, "v"}}) {
-      const std::vector<float> all = Download(*cuda_, cache->view);
-      for (int64_t i = 0; i < kvw * 2; ++i) ASSERT_TRUE(std::isnan(all[i])) << what << " " << name << ": row before written";
-      for (int64_t i = (c.t + 2) * kvw; i < (c.t + 3) * kvw; ++i) {
-        ASSERT_TRUE(std::isnan(all[i])) << what << " " << name << ": row after written";
-      }
-      const std::vector<float> rows(all.begin() + 2 * kvw, all.begin() + (c.t + 2) * kvw);
-      EXPECT_LE(RelL2(rows, HostValues(*ref)), Tol()) << what << " " << name;
-      EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, *cache), 0u) << what << " " << name;
-    }
+    ExpectCacheRows(k_cache, rk, c.t, kvw, what + " k");
+    ExpectCacheRows(v_cache, rv, c.t, kvw, what + " v");
   }
   // Errors name the argument.
   const Tensor x = Dev({3, 64}, Rand(3 * 64));
@@ -757,16 +761,8 @@ TEST_P(CudaOpTest, SplitQkvRopeIntoKvCacheRows) {
     if (qw > 0) {
       EXPECT_LE(RelL2(ReadChecked(*cuda_, q, what + " q"), HostValues(rq)), Tol()) << what;
     }
-    for (auto [cache, ref, name] : {std::tuple{&k_cache, &rk, "k"}, std::tuple{&v_cache, &rv, "v"}}) {
-      const std::vector<float> all = Download(*cuda_, cache->view);
-      for (int64_t i = 0; i < kvw * 2; ++i) ASSERT_TRUE(std::isnan(all[i])) << what << " " << name << ": row before written";
-      for (int64_t i = (c.t + 2) * kvw; i < (c.t + 3) * kvw; ++i) {
-        ASSERT_TRUE(std::isnan(all[i])) << what << " " << name << ": row after written";
-      }
-      const std::vector<float> rows(all.begin() + 2 * kvw, all.begin() + (c.t + 2) * kvw);
-      EXPECT_LE(RelL2(rows, HostValues(*ref)), Tol()) << what << " " << name;
-      EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, *cache), 0u) << what << " " << name;
-    }
+    ExpectCacheRows(k_cache, rk, c.t, kvw, what + " k");
+    ExpectCacheRows(v_cache, rv, c.t, kvw, what + " v");
   }
 }
 

@@ -272,23 +272,10 @@ class CpuBackend final : public Backend {
       return ShapeError(kOp, "qkv", absl::StrCat("[T, (NH + 2·NKV)·HD=", width, "]"), qkv);
     }
     const int64_t t = qkv.dim(0);
-    if (!HasShape(q, {t, q_width})) return ShapeError(kOp, "q", absl::StrCat("[T=", t, ", NH·HD=", q_width, "]"), q);
-    if (!HasShape(k, {t, kv_width})) {
-      return ShapeError(kOp, "k", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), k);
-    }
-    if (!HasShape(v, {t, kv_width})) {
-      return ShapeError(kOp, "v", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), v);
-    }
+    BLURR_RETURN_IF_ERROR(op_checks::CheckQkvOutputs(kOp, t, num_heads, num_kv_heads, head_dim, q, k, v));
     if (positions.defined()) {
       BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));
-      if (!HasShape(positions, {t})) return ShapeError(kOp, "positions", absl::StrCat("[T=", t, "]"), positions);
-      if (head_dim % 2 != 0) {
-        return absl::InvalidArgumentError(absl::StrCat(kOp, ": RoPE needs an even head_dim, got ", head_dim));
-      }
-      if (!(max_wavelength > 0.0f) || !std::isfinite(max_wavelength)) {
-        return absl::InvalidArgumentError(
-            absl::StrCat(kOp, ": max_wavelength must be positive and finite, got ", max_wavelength));
-      }
+      BLURR_RETURN_IF_ERROR(op_checks::CheckRope(kOp, t, positions, head_dim, max_wavelength));
     }
     cpu::SplitQkvRope(qkv.data<float>(), positions.defined() ? positions.data<int32_t>() : nullptr, t, num_heads,
                       num_kv_heads, head_dim, max_wavelength, q.data<float>(), k.data<float>(), v.data<float>());

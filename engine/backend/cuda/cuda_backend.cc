@@ -557,7 +557,8 @@ class CudaBackend final : public Backend {
       return ShapeError(kOp, "qkv", absl::StrCat("[T, (NH + 2·NKV)·HD=", width, "]"), qkv);
     }
     const int64_t t = qkv.dim(0);
-    BLURR_RETURN_IF_ERROR(CheckQkvOutputs(kOp, t, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
+    BLURR_RETURN_IF_ERROR(
+        CheckQkvSplitArgs(kOp, t, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
@@ -590,7 +591,8 @@ class CudaBackend final : public Backend {
     if (!(eps >= 0.0f) || !std::isfinite(eps)) {
       return absl::InvalidArgumentError(absl::StrCat(kOp, ": eps must be >= 0 and finite, got ", eps));
     }
-    BLURR_RETURN_IF_ERROR(CheckQkvOutputs(kOp, t, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
+    BLURR_RETURN_IF_ERROR(
+        CheckQkvSplitArgs(kOp, t, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width, kdim}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (t == 0) return absl::OkStatus();
@@ -1134,33 +1136,16 @@ class CudaBackend final : public Backend {
 
   // The outputs of a q|k|v split for T rows: q [T, NH·HD], k, v [T, NKV·HD] in act_, and the
   // positions [T] (i32) with an even head_dim and a valid max_wavelength when RoPE is asked for.
-  absl::Status CheckQkvOutputs(absl::string_view op, int64_t t, const Tensor& positions, int num_heads,
-                               int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q, const Tensor& k,
-                               const Tensor& v) const {
+  absl::Status CheckQkvSplitArgs(absl::string_view op, int64_t t, const Tensor& positions, int num_heads,
+                                 int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
+                                 const Tensor& k, const Tensor& v) const {
     BLURR_RETURN_IF_ERROR(CheckAct(op, "q", q));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "k", k));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "v", v));
-    const int64_t q_width = int64_t{num_heads} * head_dim;
-    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
-    if (!HasShape(q, {t, q_width})) return ShapeError(op, "q", absl::StrCat("[T=", t, ", NH·HD=", q_width, "]"), q);
-    if (!HasShape(k, {t, kv_width})) {
-      return ShapeError(op, "k", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), k);
-    }
-    if (!HasShape(v, {t, kv_width})) {
-      return ShapeError(op, "v", absl::StrCat("[T=", t, ", NKV·HD=", kv_width, "]"), v);
-    }
-    if (positions.defined()) {
-      BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(op, "positions", positions, {DType::kI32}));
-      if (!HasShape(positions, {t})) return ShapeError(op, "positions", absl::StrCat("[T=", t, "]"), positions);
-      if (head_dim % 2 != 0) {
-        return absl::InvalidArgumentError(absl::StrCat(op, ": RoPE needs an even head_dim, got ", head_dim));
-      }
-      if (!(max_wavelength > 0.0f) || !std::isfinite(max_wavelength)) {
-        return absl::InvalidArgumentError(
-            absl::StrCat(op, ": max_wavelength must be positive and finite, got ", max_wavelength));
-      }
-    }
-    return absl::OkStatus();
+    BLURR_RETURN_IF_ERROR(op_checks::CheckQkvOutputs(op, t, num_heads, num_kv_heads, head_dim, q, k, v));
+    if (!positions.defined()) return absl::OkStatus();
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(op, "positions", positions, {DType::kI32}));
+    return op_checks::CheckRope(op, t, positions, head_dim, max_wavelength);
   }
 
   // SplitQkvRope allows num_heads == 0 (a K/V-only projection); Attention does not.
