@@ -11,6 +11,8 @@
 // The CPU backend (engine/backend/cpu) is the FP32 reference every other backend is tested against.
 #pragma once
 
+#include <array>
+#include <chrono>
 #include <cstddef>
 #include <cstdint>
 #include <memory>
@@ -18,6 +20,7 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 #include "engine/core/tensor.h"
 
 namespace blurr {
@@ -104,6 +107,16 @@ class Backend {
     return absl::UnimplementedError(Name() + " has no graphs");
   }
 
+  // ---- stage timing -------------------------------------------------------------------------------
+  // MarkTime(slot) marks a point in the op stream; SecondsBetween(a, b) is the time from mark a to
+  // mark b, read once the device has passed both (after Synchronize() or a CopyToHost). On a device
+  // with its own clock (CUDA events) marking costs no host wait, so an Act's stages are timed
+  // without stopping the stream between them. The default waits for the device (Synchronize) and
+  // reads the host's steady clock. Not during a capture.
+  static constexpr int kTimeSlots = 8;
+  virtual absl::Status MarkTime(int slot);
+  virtual absl::StatusOr<double> SecondsBetween(int from_slot, int to_slot);
+
   // ---- ops --------------------------------------------------------------------------------
   // Dtypes: weights and most activations are in activation_dtype(). These may be F32 whatever the
   // activation dtype: the x and y of a Gemm (state, x_t in; v_t out), TimeEmbedding's times,
@@ -177,6 +190,13 @@ class Backend {
 
   // x [H, A] += dt · v [H, A]    (both F32)
   virtual absl::Status EulerUpdate(const Tensor& x, const Tensor& v, float dt) = 0;
+
+ protected:
+  static absl::Status CheckTimeSlot(absl::string_view op, int slot);
+
+ private:
+  std::array<std::chrono::steady_clock::time_point, kTimeSlots> host_marks_{};
+  std::array<bool, kTimeSlots> host_marked_{};
 };
 
 // Creates the backend for `device` with weights and activations in `activation_dtype`: the CPU

@@ -655,6 +655,7 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   if (text_first) std::fill_n(kv_len.begin(), n_txt, n_txt);
   kv_len[p] = p + 1;  // the state token sees the prefix and itself
   for (int i = 1; i < s; ++i) kv_len[p + i] = p + s;
+  BLURR_RETURN_IF_ERROR(backend_->MarkTime(0));
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data(), ar.prefix_pos.Slice(0, p)));
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data() + p, ar.suffix_pos));
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.kv_len.Slice(0, p + s)));
@@ -686,9 +687,20 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
     BLURR_RETURN_IF_ERROR(backend_->Copy(episode.time_proj, ar.time_proj.Slice(0, opt.num_steps)));
   }
   BLURR_RETURN_IF_ERROR(PreprocessImages(slots, request));
-  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
-  auto mark = std::chrono::steady_clock::now();
-  tm.preprocess = Seconds(start, mark);
+  // Stage times are read from the backend's marks at the end (events on a GPU: the stream is
+  // never stopped between stages); mark 0 is the start of the Act's device work.
+  int next_mark = 1;
+  struct StageMark {
+    double* seconds;
+    int slot;
+  };
+  std::vector<StageMark> stage_marks;
+  auto end_stage = [&](double* seconds) -> absl::Status {
+    BLURR_RETURN_IF_ERROR(backend_->MarkTime(next_mark));
+    stage_marks.push_back({seconds, next_mark++});
+    return absl::OkStatus();
+  };
+  BLURR_RETURN_IF_ERROR(end_stage(&tm.preprocess));
   last_prefix_rows_ = p;
   last_image_rows_ = n_img;
   last_image_row0_ = img_row0;
@@ -704,11 +716,7 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
                    sc.kv_only_last_prefix_layer, sc.cache_state_kv, sc.precompute_time_proj);
   auto timed_stage = [&](const char* name, double* seconds, const std::function<absl::Status()>& body) {
     BLURR_RETURN_IF_ERROR(RunStage(absl::StrCat(name, ":", shape_key), use_graphs, body));
-    BLURR_RETURN_IF_ERROR(backend_->Synchronize());
-    const auto now = std::chrono::steady_clock::now();
-    *seconds += Seconds(mark, now);
-    mark = now;
-    return absl::OkStatus();
+    return end_stage(seconds);
   };
 
   // ---- vision -----------------------------------------------------------------------------------
@@ -794,10 +802,15 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
 
   BLURR_ASSIGN_OR_RETURN(Tensor host_x, Tensor::Host(DType::kF32, {h, c.action_dim}));
   BLURR_RETURN_IF_ERROR(backend_->CopyToHost(ar.x_t, host_x));
+  BLURR_RETURN_IF_ERROR(end_stage(&tm.postprocess));
   result.actions.assign(host_x.data<float>(), host_x.data<float>() + host_x.numel());
-  const auto now = std::chrono::steady_clock::now();
-  tm.postprocess += Seconds(mark, now);
-  tm.total = Seconds(start, now);
+  int from = 0;
+  for (const StageMark& m : stage_marks) {
+    BLURR_ASSIGN_OR_RETURN(const double seconds, backend_->SecondsBetween(from, m.slot));
+    *m.seconds += seconds;
+    from = m.slot;
+  }
+  tm.total = Seconds(start, std::chrono::steady_clock::now());
 
   result.work = ActWork{static_cast<int>(slots.size()), p, p - pq0, opt.num_steps, opt.prefix_reuse, sc};
   result.flops = CountActFlops(c, result.work);

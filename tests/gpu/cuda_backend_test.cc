@@ -955,6 +955,25 @@ TEST_P(CudaOpTest, GraphReplayEqualsDirectExecution) {
   EXPECT_NE(replayed, direct);
 }
 
+TEST_P(CudaOpTest, TimeMarksAreEventsReadAfterTheStreamPassesThem) {
+  // Two marks around real work: the elapsed time is read on the device's clock once synchronized.
+  ASSERT_TRUE(cuda_->MarkTime(1).ok());
+  const Tensor x = Dev({64, 256}, Rand(64 * 256));
+  const Tensor w = Dev({512, 256}, Rand(512 * 256));
+  const Tensor y = Dev({64, 512}, std::vector<float>(64 * 512, 0.0f));
+  for (int i = 0; i < 8; ++i) {
+    ASSERT_TRUE(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y).ok());
+  }
+  ASSERT_TRUE(cuda_->MarkTime(2).ok());
+  ASSERT_TRUE(cuda_->Synchronize().ok());
+  auto elapsed = cuda_->SecondsBetween(1, 2);
+  ASSERT_TRUE(elapsed.ok()) << elapsed.status();
+  EXPECT_GT(*elapsed, 0.0);
+  EXPECT_LT(*elapsed, 10.0);
+  EXPECT_EQ(cuda_->SecondsBetween(1, 7).status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_EQ(cuda_->MarkTime(Backend::kTimeSlots).code(), absl::StatusCode::kInvalidArgument);
+}
+
 TEST_P(CudaOpTest, CaptureRejectsAllocationHostCopiesSyncAndNesting) {
   auto t = std::make_unique<Tensor>(Dev({4, 4}, Rand(16)));
   ASSERT_TRUE(cuda_->BeginCapture().ok());
@@ -966,6 +985,7 @@ TEST_P(CudaOpTest, CaptureRejectsAllocationHostCopiesSyncAndNesting) {
   Tensor host = Tensor::Host(DType::kF32, {4, 4}).value();
   EXPECT_EQ(cuda_->CopyToHost(*t, host).code(), absl::StatusCode::kFailedPrecondition);
   EXPECT_EQ(cuda_->Synchronize().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_EQ(cuda_->MarkTime(0).code(), absl::StatusCode::kFailedPrecondition);
   // Freeing a tensor during capture is deferred, not recorded.
   t.reset();
   auto graph = cuda_->EndCapture();

@@ -18,6 +18,7 @@
 #include <library_types.h>
 
 #include <algorithm>
+#include <array>
 #include <climits>
 #include <cmath>
 #include <cstdint>
@@ -405,6 +406,34 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return ctx_->Check(cudaStreamSynchronize(stream()), "Synchronize: cudaStreamSynchronize");
+  }
+
+  // ---- stage timing: CUDA events on the stream (no host wait) ----------------------------------------
+  absl::Status MarkTime(int slot) override {
+    BLURR_RETURN_IF_ERROR(CheckTimeSlot("MarkTime", slot));
+    BLURR_RETURN_IF_ERROR(NotCapturing("MarkTime"));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    BLURR_RETURN_IF_ERROR(ctx_->Check(cudaEventRecord(time_marks_[slot], stream()), "MarkTime: cudaEventRecord"));
+    time_marked_[slot] = true;
+    return absl::OkStatus();
+  }
+
+  absl::StatusOr<double> SecondsBetween(int from_slot, int to_slot) override {
+    BLURR_RETURN_IF_ERROR(CheckTimeSlot("SecondsBetween", from_slot));
+    BLURR_RETURN_IF_ERROR(CheckTimeSlot("SecondsBetween", to_slot));
+    if (!time_marked_[from_slot] || !time_marked_[to_slot]) {
+      return absl::FailedPreconditionError("SecondsBetween: a slot was never marked");
+    }
+    ScopedDevice scoped(device_.index);
+    float ms = 0;
+    const cudaError_t e = cudaEventElapsedTime(&ms, time_marks_[from_slot], time_marks_[to_slot]);
+    if (e == cudaErrorNotReady) {
+      (void)cudaGetLastError();
+      return absl::FailedPreconditionError("SecondsBetween: the device has not reached both marks yet");
+    }
+    BLURR_RETURN_IF_ERROR(ctx_->Check(e, "SecondsBetween: cudaEventElapsedTime"));
+    return static_cast<double>(ms) * 1e-3;
   }
 
   // ---- graphs -----------------------------------------------------------------------------------
@@ -1212,6 +1241,8 @@ class CudaBackend final : public Backend {
   bool tc_attention_ = true;
   int64_t small_m_launches_ = 0;
   bool warned_gemm_fallback_ = false;
+  std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
+  std::array<bool, kTimeSlots> time_marked_{};
 };
 
 absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_index, DType activation_dtype) {
@@ -1266,6 +1297,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL");
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION");
   BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes));
+  for (cudaEvent_t& event : backend->time_marks_) {
+    BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaEventCreate(&event), "CreateCudaBackend: cudaEventCreate"));
+  }
   BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaStreamSynchronize(backend->ctx_->stream()),
                                              "CreateCudaBackend: cudaStreamSynchronize"));
   return backend;
@@ -1283,6 +1317,9 @@ CudaBackend::~CudaBackend() {
   if (cudaError_t e = cudaStreamSynchronize(stream()); e != cudaSuccess && e != cudaErrorCudartUnloading) {
     BLURR_LOG(ERROR) << name_ << ": synchronizing at teardown: " << cudaGetErrorName(e) << ": "
                      << cudaGetErrorString(e);
+  }
+  for (cudaEvent_t event : time_marks_) {
+    if (event != nullptr) (void)cudaEventDestroy(event);
   }
   lt_.reset();
   staging_.reset();  // after the stream synchronize above: no copy reads the ring any more

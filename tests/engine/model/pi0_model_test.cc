@@ -70,6 +70,26 @@ TEST_F(Pi0ModelTest, ActProducesAFiniteChunkThatDependsOnTheInputs) {
   }
 }
 
+TEST_F(Pi0ModelTest, StageTimesAreMeasuredAndFitInTheTotal) {
+  const auto obs = RandomObservation(m_->config, 1);
+  for (PrefixReuse reuse : {PrefixReuse::kPerAct, PrefixReuse::kNone}) {
+    auto ep = m_->model->PrepareEpisode(ids_, mask_, CpuOptions(2, reuse), {});
+    ASSERT_TRUE(ep.ok()) << ep.status();
+    auto r = m_->model->Act(*ep, obs.Request());
+    ASSERT_TRUE(r.ok()) << r.status();
+    const ActTimings& t = r->timings;
+    for (double stage : {t.preprocess, t.vision, t.prefix, t.denoise, t.postprocess}) EXPECT_GE(stage, 0.0);
+    EXPECT_GT(t.vision, 0.0);
+    EXPECT_GT(t.denoise, 0.0);
+    if (reuse == PrefixReuse::kPerAct) {
+      EXPECT_GT(t.prefix, 0.0);
+    } else {
+      EXPECT_EQ(t.prefix, 0.0);  // the joint pass is counted as denoising
+    }
+    EXPECT_LE(t.preprocess + t.vision + t.prefix + t.denoise + t.postprocess, t.total);
+  }
+}
+
 TEST_F(Pi0ModelTest, FixedNoiseGivesTheIdenticalChunk) {
   const auto obs = RandomObservation(m_->config, 2);
   const std::vector<float> a = Run(obs, CpuOptions());

@@ -183,6 +183,22 @@ TEST_F(CpuBackendTest, Identity) {
   EXPECT_EQ((*via_factory)->Name(), "cpu");
 }
 
+TEST_F(CpuBackendTest, TimeMarksMeasureForwardAndRejectBadSlots) {
+  ASSERT_TRUE(backend_->MarkTime(0).ok());
+  ASSERT_TRUE(backend_->MarkTime(3).ok());
+  auto forward = backend_->SecondsBetween(0, 3);
+  ASSERT_TRUE(forward.ok()) << forward.status();
+  EXPECT_GE(*forward, 0.0);
+  auto same = backend_->SecondsBetween(3, 3);
+  ASSERT_TRUE(same.ok());
+  EXPECT_EQ(*same, 0.0);
+  EXPECT_EQ(backend_->SecondsBetween(0, 5).status().code(), absl::StatusCode::kFailedPrecondition);
+  for (int bad : {-1, Backend::kTimeSlots}) {
+    EXPECT_EQ(backend_->MarkTime(bad).code(), absl::StatusCode::kInvalidArgument) << bad;
+    EXPECT_EQ(backend_->SecondsBetween(0, bad).status().code(), absl::StatusCode::kInvalidArgument) << bad;
+  }
+}
+
 TEST_F(CpuBackendTest, MemoryStatsTrackCurrentAndPeak) {
   EXPECT_EQ(backend_->MemoryStats().current_bytes, 0u);
   EXPECT_EQ(backend_->MemoryStats().peak_bytes, 0u);
