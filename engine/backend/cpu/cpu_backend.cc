@@ -1,5 +1,6 @@
-// CpuBackend: validates every op's arguments (shapes, dtypes, devices, values), turns problems into
-// InvalidArgument naming the op and the argument, then calls the kernels of cpu_kernels.h.
+// CpuBackend: validates every op's arguments (dtypes, devices and mask values here; shapes, enums
+// and scalars through op_checks.h, as every backend does), turns problems into InvalidArgument
+// naming the op and the argument, then calls the kernels of cpu_kernels.h.
 // Activations and weights are F32 only. Memory is host memory from AllocateHostStorage, wrapped so
 // that the backend counts live and peak bytes.
 #include "engine/backend/cpu/cpu_backend.h"
@@ -7,7 +8,6 @@
 #include <algorithm>
 #include <atomic>
 #include <climits>
-#include <cmath>
 #include <cstring>
 #include <initializer_list>
 #include <utility>
@@ -23,12 +23,7 @@
 namespace blurr {
 namespace {
 
-using op_checks::HasShape;
 using op_checks::IsFloat;
-using op_checks::IsKnown;
-using op_checks::kAnyDim;
-using op_checks::ShapeError;
-
 
 // ---- memory accounting ----------------------------------------------------------------------
 
@@ -217,24 +212,36 @@ class CpuBackend final : public Backend {
                               const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                               float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
     constexpr absl::string_view kOp = "RmsNormQkvRope";
-    if (!positions.defined()) return absl::InvalidArgumentError("RmsNormQkvRope: positions is undefined");
+    BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "norm_w", norm_w));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "w", w));
-    if (x.rank() != 2 || w.rank() != 2) return ShapeError(kOp, x.rank() != 2 ? "x" : "w", "rank 2", x.rank() != 2 ? x : w);
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "q", q));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "k", k));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "v", v));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormQkvRope(x, norm_w, eps, w, positions, num_heads, num_kv_heads,
+                                                         head_dim, max_wavelength, q, k, v));
+    // The two ops it is defined as (they check again, under their own names).
     BLURR_ASSIGN_OR_RETURN(Tensor qkv, Tensor::Host(DType::kF32, {x.dim(0), w.dim(0)}));
     BLURR_RETURN_IF_ERROR(RmsNormGemm(x, norm_w, eps, w, Tensor(), GemmEpilogue::kNone, qkv));
     return SplitQkvRope(qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v);
   }
 
   absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) override {
-    BLURR_RETURN_IF_ERROR(CheckRowNorm("RmsNorm", x, w, Tensor(), eps, out));
+    BLURR_RETURN_IF_ERROR(CheckF32("RmsNorm", "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32("RmsNorm", "w", w));
+    BLURR_RETURN_IF_ERROR(CheckF32("RmsNorm", "out", out));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNorm(x, w, eps, out));
     cpu::RmsNorm(x.data<float>(), w.data<float>(), eps, x.dim(0), x.dim(1), out.data<float>());
     return absl::OkStatus();
   }
 
   absl::Status LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps, const Tensor& out) override {
+    BLURR_RETURN_IF_ERROR(CheckF32("LayerNorm", "x", x));
+    BLURR_RETURN_IF_ERROR(CheckF32("LayerNorm", "w", w));
     BLURR_RETURN_IF_ERROR(CheckF32("LayerNorm", "b", b));
-    BLURR_RETURN_IF_ERROR(CheckRowNorm("LayerNorm", x, w, b, eps, out));
+    BLURR_RETURN_IF_ERROR(CheckF32("LayerNorm", "out", out));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckLayerNorm(x, w, b, eps, out));
     cpu::LayerNorm(x.data<float>(), w.data<float>(), b.data<float>(), eps, x.dim(0), x.dim(1), out.data<float>());
     return absl::OkStatus();
   }
@@ -243,40 +250,24 @@ class CpuBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckF32("Add", "a", a));
     BLURR_RETURN_IF_ERROR(CheckF32("Add", "b", b));
     BLURR_RETURN_IF_ERROR(CheckF32("Add", "out", out));
-    if (out.shape() != a.shape()) return ShapeError("Add", "out", ShapeToString(a.shape()), out);
-    if (b.shape() == a.shape()) {
-      cpu::Add(a.data<float>(), b.data<float>(), 1, a.numel(), 1, out.data<float>());
-      return absl::OkStatus();
-    }
-    if (a.rank() == 2 && HasShape(b, {a.dim(1)})) {
-      cpu::Add(a.data<float>(), b.data<float>(), a.dim(0), a.dim(1), 1, out.data<float>());
-      return absl::OkStatus();
-    }
-    return ShapeError(
-        "Add", "b", absl::StrCat(ShapeToString(a.shape()), a.rank() == 2 ? absl::StrCat(" or [C=", a.dim(1), "]") : ""),
-        b);
+    op_checks::AddShape s;
+    BLURR_RETURN_IF_ERROR(op_checks::CheckAdd(a, b, out, &s));
+    // b is one row either way: [C] broadcast, or a's shape walked as a single [1, numel] row.
+    cpu::Add(a.data<float>(), b.data<float>(), s.rows, s.cols, 1, out.data<float>());
+    return absl::OkStatus();
   }
 
   absl::Status SplitQkvRope(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                             float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
     constexpr absl::string_view kOp = "SplitQkvRope";
-    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 0, num_kv_heads, head_dim));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "qkv", qkv));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "q", q));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "k", k));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "v", v));
-    const int64_t q_width = int64_t{num_heads} * head_dim;
-    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
-    const int64_t width = q_width + 2 * kv_width;
-    if (!HasShape(qkv, {kAnyDim, width})) {
-      return ShapeError(kOp, "qkv", absl::StrCat("[T, (NH + 2·NKV)·HD=", width, "]"), qkv);
-    }
+    if (positions.defined()) BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));
+    BLURR_RETURN_IF_ERROR(
+        op_checks::CheckSplitQkvRope(qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
     const int64_t t = qkv.dim(0);
-    BLURR_RETURN_IF_ERROR(op_checks::CheckQkvOutputs(kOp, t, num_heads, num_kv_heads, head_dim, q, k, v));
-    if (positions.defined()) {
-      BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));
-      BLURR_RETURN_IF_ERROR(op_checks::CheckRope(kOp, t, positions, head_dim, max_wavelength));
-    }
     cpu::SplitQkvRope(qkv.data<float>(), positions.defined() ? positions.data<int32_t>() : nullptr, t, num_heads,
                       num_kv_heads, head_dim, max_wavelength, q.data<float>(), k.data<float>(), v.data<float>());
     return absl::OkStatus();
@@ -285,11 +276,8 @@ class CpuBackend final : public Backend {
   absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
     BLURR_RETURN_IF_ERROR(CheckF32("GeluTanhGate", "gate_up", gate_up));
     BLURR_RETURN_IF_ERROR(CheckF32("GeluTanhGate", "out", out));
-    if (gate_up.rank() != 2 || gate_up.dim(1) % 2 != 0) {
-      return ShapeError("GeluTanhGate", "gate_up", "[M, 2·F]", gate_up);
-    }
+    BLURR_RETURN_IF_ERROR(op_checks::CheckGeluTanhGate(gate_up, out));
     const int64_t m = gate_up.dim(0), f = gate_up.dim(1) / 2;
-    if (!HasShape(out, {m, f})) return ShapeError("GeluTanhGate", "out", absl::StrCat("[M=", m, ", F=", f, "]"), out);
     cpu::GeluTanhGate(gate_up.data<float>(), m, f, out.data<float>());
     return absl::OkStatus();
   }
@@ -297,8 +285,7 @@ class CpuBackend final : public Backend {
   absl::Status Activation(const Tensor& x, GemmEpilogue act, const Tensor& out) override {
     BLURR_RETURN_IF_ERROR(CheckF32("Activation", "x", x));
     BLURR_RETURN_IF_ERROR(CheckF32("Activation", "out", out));
-    if (out.shape() != x.shape()) return ShapeError("Activation", "out", ShapeToString(x.shape()), out);
-    if (!op_checks::IsElementwise(act)) return absl::InvalidArgumentError("Activation: unknown or non-elementwise activation");
+    BLURR_RETURN_IF_ERROR(op_checks::CheckActivation(x, act, out));
     cpu::Activation(x.data<float>(), x.numel(), act, out.data<float>());
     return absl::OkStatus();
   }
@@ -306,8 +293,7 @@ class CpuBackend final : public Backend {
   absl::Status Softmax(const Tensor& x, const Tensor& out) override {
     BLURR_RETURN_IF_ERROR(CheckF32("Softmax", "x", x));
     BLURR_RETURN_IF_ERROR(CheckF32("Softmax", "out", out));
-    if (x.rank() != 2) return ShapeError("Softmax", "x", "[R, N]", x);
-    if (out.shape() != x.shape()) return ShapeError("Softmax", "out", ShapeToString(x.shape()), out);
+    BLURR_RETURN_IF_ERROR(op_checks::CheckSoftmax(x, out));
     cpu::Softmax(x.data<float>(), x.dim(0), x.dim(1), out.data<float>());
     return absl::OkStatus();
   }
@@ -315,36 +301,17 @@ class CpuBackend final : public Backend {
   absl::Status Attention(const Tensor& q, const Tensor& k, const Tensor& v, const AttentionMask& mask, int num_heads,
                          int num_kv_heads, int head_dim, float scale, AttentionImpl impl, const Tensor& out) override {
     constexpr absl::string_view kOp = "Attention";
-    // The reference computes both implementations as materialized scores.
-    if (!IsKnown(impl)) return absl::InvalidArgumentError("Attention: unknown AttentionImpl");
-    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 1, num_kv_heads, head_dim));
-    if (num_heads % num_kv_heads != 0) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(kOp, ": num_heads (", num_heads, ") must be a multiple of num_kv_heads (", num_kv_heads, ")"));
-    }
-    if (!std::isfinite(scale)) return absl::InvalidArgumentError(absl::StrCat(kOp, ": scale must be finite"));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "q", q));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "k", k));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "v", v));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "out", out));
-    const int64_t q_width = int64_t{num_heads} * head_dim;
-    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
-    if (!HasShape(q, {kAnyDim, q_width})) return ShapeError(kOp, "q", absl::StrCat("[Tq, NH·HD=", q_width, "]"), q);
-    const int64_t tq = q.dim(0);
-    if (!HasShape(k, {kAnyDim, kv_width})) {
-      return ShapeError(kOp, "k", absl::StrCat("[Tk, NKV·HD=", kv_width, "]"), k);
-    }
-    const int64_t tk = k.dim(0);
-    if (!HasShape(v, {tk, kv_width})) {
-      return ShapeError(kOp, "v", absl::StrCat("[Tk=", tk, ", NKV·HD=", kv_width, "]"), v);
-    }
-    if (!HasShape(out, {tq, q_width})) {
-      return ShapeError(kOp, "out", absl::StrCat("[Tq=", tq, ", NH·HD=", q_width, "]"), out);
-    }
     BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "mask.kv_len", mask.kv_len, DType::kI32));
-    if (!HasShape(mask.kv_len, {tq})) {
-      return ShapeError(kOp, "mask.kv_len", absl::StrCat("[Tq=", tq, "]"), mask.kv_len);
+    if (mask.key_valid.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "mask.key_valid", mask.key_valid, DType::kU8));
     }
+    BLURR_RETURN_IF_ERROR(
+        op_checks::CheckAttention(q, k, v, mask, num_heads, num_kv_heads, head_dim, scale, impl, out));
+    const int64_t tq = q.dim(0), tk = k.dim(0);
     const int32_t* kv_len = mask.kv_len.data<int32_t>();
     for (int64_t i = 0; i < tq; ++i) {
       if (kv_len[i] < 0 || kv_len[i] > tk) {
@@ -352,13 +319,8 @@ class CpuBackend final : public Backend {
             absl::StrCat(kOp, ": mask.kv_len[", i, "] = ", kv_len[i], " is outside [0, Tk=", tk, "]"));
       }
     }
-    if (mask.key_valid.defined()) {
-      BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "mask.key_valid", mask.key_valid, DType::kU8));
-      if (!HasShape(mask.key_valid, {tk})) {
-        return ShapeError(kOp, "mask.key_valid", absl::StrCat("[Tk=", tk, "]"), mask.key_valid);
-      }
-    }
-    BLURR_RETURN_IF_ERROR(CheckBlasDims(kOp, {tq, tk, q_width, kv_width}));
+    BLURR_RETURN_IF_ERROR(CheckBlasDims(kOp, {tq, tk, q.dim(1), k.dim(1)}));
+    // The reference computes both implementations as materialized scores.
     cpu::Attention(q.data<float>(), k.data<float>(), v.data<float>(), kv_len,
                    mask.key_valid.defined() ? mask.key_valid.data<uint8_t>() : nullptr, tq, tk, num_heads, num_kv_heads,
                    head_dim, scale, out.data<float>());
@@ -373,28 +335,10 @@ class CpuBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "b", b));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "pos", pos));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "out", out));
-    if (images.rank() != 4 || images.dim(1) != 3 || images.dim(2) != images.dim(3)) {
-      return ShapeError(kOp, "images", "[N, 3, S, S]", images);
-    }
-    const int64_t n = images.dim(0), s = images.dim(2);
-    if (w.rank() != 4 || w.dim(1) != 3 || w.dim(2) != w.dim(3) || w.dim(2) == 0) {
-      return ShapeError(kOp, "w", "[D, 3, p, p] with p >= 1", w);
-    }
-    const int64_t d = w.dim(0), p = w.dim(2);
-    if (s % p != 0) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(kOp, ": image side ", s, " is not a multiple of the patch size ", p));
-    }
-    const int64_t tokens = (s / p) * (s / p);
-    if (!HasShape(b, {d})) return ShapeError(kOp, "b", absl::StrCat("[D=", d, "]"), b);
-    if (!HasShape(pos, {tokens, d})) {
-      return ShapeError(kOp, "pos", absl::StrCat("[T=", tokens, ", D=", d, "]"), pos);
-    }
-    if (!HasShape(out, {n * tokens, d})) {
-      return ShapeError(kOp, "out", absl::StrCat("[N·T=", n * tokens, ", D=", d, "]"), out);
-    }
-    BLURR_RETURN_IF_ERROR(CheckBlasDims(kOp, {n * tokens, d, 3 * p * p}));
-    cpu::PatchEmbed(images.data<float>(), w.data<float>(), b.data<float>(), pos.data<float>(), n, s, p, d,
+    op_checks::PatchEmbedShape s;
+    BLURR_RETURN_IF_ERROR(op_checks::CheckPatchEmbed(images, w, b, pos, out, &s));
+    BLURR_RETURN_IF_ERROR(CheckBlasDims(kOp, {s.n * s.tokens, s.d, 3 * s.p * s.p}));
+    cpu::PatchEmbed(images.data<float>(), w.data<float>(), b.data<float>(), pos.data<float>(), s.n, s.s, s.p, s.d,
                     out.data<float>());
     return absl::OkStatus();
   }
@@ -403,12 +347,7 @@ class CpuBackend final : public Backend {
     constexpr absl::string_view kOp = "ResizeWithPad";
     BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "rgb", rgb, DType::kU8));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "out", out));
-    if (!HasShape(rgb, {kAnyDim, kAnyDim, 3}) || rgb.dim(0) == 0 || rgb.dim(1) == 0) {
-      return ShapeError(kOp, "rgb", "[h, w, 3] with h, w >= 1", rgb);
-    }
-    if (out.rank() != 3 || out.dim(0) != 3 || out.dim(1) != out.dim(2) || out.dim(1) == 0) {
-      return ShapeError(kOp, "out", "[3, S, S] with S >= 1", out);
-    }
+    BLURR_RETURN_IF_ERROR(op_checks::CheckResizeWithPad(rgb, out));
     cpu::ResizeWithPad(rgb.data<uint8_t>(), rgb.dim(0), rgb.dim(1), out.dim(1), out.data<float>());
     return absl::OkStatus();
   }
@@ -417,56 +356,20 @@ class CpuBackend final : public Backend {
     constexpr absl::string_view kOp = "TimeEmbedding";
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "times", times));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "out", out));
-    if (times.rank() != 1) return ShapeError(kOp, "times", "[K]", times);
-    const int64_t count = times.dim(0);
-    if (out.rank() != 2 || out.dim(0) != count || out.dim(1) < 2 || out.dim(1) % 2 != 0) {
-      return ShapeError(kOp, "out", absl::StrCat("[K=", count, ", dim] with dim even and >= 2"), out);
-    }
-    if (!(min_period > 0.0f) || !(max_period > 0.0f) || !std::isfinite(min_period) || !std::isfinite(max_period)) {
-      return absl::InvalidArgumentError(absl::StrCat(kOp, ": periods must be positive and finite, got min_period ",
-                                                     min_period, ", max_period ", max_period));
-    }
-    cpu::TimeEmbedding(times.data<float>(), count, out.dim(1), min_period, max_period, out.data<float>());
+    BLURR_RETURN_IF_ERROR(op_checks::CheckTimeEmbedding(times, min_period, max_period, out));
+    cpu::TimeEmbedding(times.data<float>(), times.dim(0), out.dim(1), min_period, max_period, out.data<float>());
     return absl::OkStatus();
   }
 
   absl::Status EulerUpdate(const Tensor& x, const Tensor& v, float dt) override {
     BLURR_RETURN_IF_ERROR(CheckF32("EulerUpdate", "x", x));
     BLURR_RETURN_IF_ERROR(CheckF32("EulerUpdate", "v", v));
-    if (x.rank() != 2) return ShapeError("EulerUpdate", "x", "[H, A]", x);
-    if (v.shape() != x.shape()) return ShapeError("EulerUpdate", "v", ShapeToString(x.shape()), v);
+    BLURR_RETURN_IF_ERROR(op_checks::CheckEulerUpdate(x, v));
     cpu::EulerUpdate(x.data<float>(), v.data<float>(), x.numel(), dt);
     return absl::OkStatus();
   }
 
  private:
-  // Shared checks of RmsNorm and LayerNorm: x [M, C], w [C] (and b [C] when defined), out [M, C].
-  static absl::Status CheckRowNorm(absl::string_view op, const Tensor& x, const Tensor& w, const Tensor& b, float eps,
-                                   const Tensor& out) {
-    BLURR_RETURN_IF_ERROR(CheckF32(op, "x", x));
-    BLURR_RETURN_IF_ERROR(CheckF32(op, "w", w));
-    BLURR_RETURN_IF_ERROR(CheckF32(op, "out", out));
-    if (x.rank() != 2) return ShapeError(op, "x", "[M, C]", x);
-    const int64_t c = x.dim(1);
-    if (!HasShape(w, {c})) return ShapeError(op, "w", absl::StrCat("[C=", c, "]"), w);
-    if (b.defined() && !HasShape(b, {c})) return ShapeError(op, "b", absl::StrCat("[C=", c, "]"), b);
-    if (out.shape() != x.shape()) return ShapeError(op, "out", ShapeToString(x.shape()), out);
-    if (!(eps >= 0.0f) || !std::isfinite(eps)) {
-      return absl::InvalidArgumentError(absl::StrCat(op, ": eps must be >= 0 and finite, got ", eps));
-    }
-    return absl::OkStatus();
-  }
-
-  // SplitQkvRope allows num_heads == 0 (a K/V-only projection); Attention does not.
-  static absl::Status CheckHeads(absl::string_view op, int num_heads, int min_heads, int num_kv_heads, int head_dim) {
-    if (num_heads < min_heads || num_kv_heads <= 0 || head_dim <= 0) {
-      return absl::InvalidArgumentError(absl::StrCat(op, ": need num_heads >= ", min_heads, ", num_kv_heads >= 1 and ",
-                                                     "head_dim >= 1, got ", num_heads, ", ", num_kv_heads, ", ",
-                                                     head_dim));
-    }
-    return absl::OkStatus();
-  }
-
   std::shared_ptr<MemoryCounters> counters_;
 };
 

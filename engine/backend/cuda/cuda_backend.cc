@@ -1,7 +1,8 @@
-// CudaBackend: validates every op's arguments on the host (shapes, dtypes, devices, alignment),
-// turns problems into InvalidArgument naming the op and the argument, dispatches the activation
-// dtype to the kernel templates of kernels/kernels.h and the GEMMs to LtGemm, and turns CUDA and
-// cuBLASLt failures into INTERNAL.
+// CudaBackend: validates every op's arguments on the host (dtypes, devices, alignment and the
+// kernels' limits here; shapes, enums and scalars through op_checks.h, shared with the CPU
+// reference), turns problems into InvalidArgument naming the op and the argument, dispatches the
+// activation dtype to the kernel templates of kernels/kernels.h and the GEMMs to LtGemm, and turns
+// CUDA and cuBLASLt failures into INTERNAL.
 //
 // Scratch: one backend-owned device buffer (32 MiB at creation) serves every op that needs
 // temporary memory: an f32 x converted to bf16 for a GEMM, a bias converted to y's dtype, the
@@ -20,7 +21,6 @@
 #include <algorithm>
 #include <array>
 #include <climits>
-#include <cmath>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -46,11 +46,7 @@
 namespace blurr {
 namespace {
 
-using op_checks::HasShape;
 using op_checks::IsFloat;
-using op_checks::IsKnown;
-using op_checks::kAnyDim;
-using op_checks::ShapeError;
 
 using cuda_internal::AllocateDeviceStorage;
 using cuda_internal::DeviceContext;
@@ -524,7 +520,11 @@ class CudaBackend final : public Backend {
 
   absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) override {
     constexpr absl::string_view kOp = "RmsNorm";
-    BLURR_RETURN_IF_ERROR(CheckRowNorm(kOp, x, w, Tensor(), eps, out));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNorm(x, w, eps, out));
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {x.dim(0)}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
@@ -535,8 +535,12 @@ class CudaBackend final : public Backend {
 
   absl::Status LayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps, const Tensor& out) override {
     constexpr absl::string_view kOp = "LayerNorm";
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "b", b));
-    BLURR_RETURN_IF_ERROR(CheckRowNorm(kOp, x, w, b, eps, out));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckLayerNorm(x, w, b, eps, out));
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {x.dim(0)}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
@@ -551,25 +555,14 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "a", a));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "b", b));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
-    if (out.shape() != a.shape()) return ShapeError(kOp, "out", ShapeToString(a.shape()), out);
-    bool broadcast = false;
-    int64_t rows = 1, cols = a.numel();
-    if (b.shape() == a.shape()) {
-      broadcast = false;
-    } else if (a.rank() == 2 && HasShape(b, {a.dim(1)})) {
-      broadcast = true;
-      rows = a.dim(0);
-      cols = a.dim(1);
-    } else {
-      return ShapeError(
-          kOp, "b", absl::StrCat(ShapeToString(a.shape()), a.rank() == 2 ? absl::StrCat(" or [C=", a.dim(1), "]") : ""),
-          b);
-    }
+    op_checks::AddShape shape;
+    BLURR_RETURN_IF_ERROR(op_checks::CheckAdd(a, b, out, &shape));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(kOp, gpu::Add<T>(Ptr<T>(a), Ptr<T>(b), rows, cols, broadcast, MutPtr<T>(out), stream()));
+      return Launched(kOp, gpu::Add<T>(Ptr<T>(a), Ptr<T>(b), shape.rows, shape.cols, shape.broadcast, MutPtr<T>(out),
+                                       stream()));
     });
   }
 
@@ -577,18 +570,13 @@ class CudaBackend final : public Backend {
                             int head_dim, float max_wavelength, const Tensor& q, const Tensor& k,
                             const Tensor& v) override {
     constexpr absl::string_view kOp = "SplitQkvRope";
-    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 0, num_kv_heads, head_dim));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "qkv", qkv));
-    const int64_t q_width = int64_t{num_heads} * head_dim;
-    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
-    const int64_t width = q_width + 2 * kv_width;
-    if (!HasShape(qkv, {kAnyDim, width})) {
-      return ShapeError(kOp, "qkv", absl::StrCat("[T, (NH + 2·NKV)·HD=", width, "]"), qkv);
-    }
-    const int64_t t = qkv.dim(0);
+    BLURR_RETURN_IF_ERROR(CheckQkvSplitTensors(kOp, positions, q, k, v));
     BLURR_RETURN_IF_ERROR(
-        CheckQkvSplitArgs(kOp, t, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
-    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width}));
+        op_checks::CheckSplitQkvRope(qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
+    BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
+    const int64_t t = qkv.dim(0);
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, qkv.dim(1)}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
@@ -605,23 +593,14 @@ class CudaBackend final : public Backend {
                               const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                               float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
     constexpr absl::string_view kOp = "RmsNormQkvRope";
-    if (!positions.defined()) return absl::InvalidArgumentError("RmsNormQkvRope: positions is undefined");
-    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 0, num_kv_heads, head_dim));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "norm_w", norm_w));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
-    if (x.rank() != 2) return ShapeError(kOp, "x", "[T, K]", x);
-    const int64_t t = x.dim(0), kdim = x.dim(1);
-    const int64_t width = int64_t{num_heads + 2 * num_kv_heads} * head_dim;
-    if (!HasShape(w, {width, kdim})) {
-      return ShapeError(kOp, "w", absl::StrCat("[(NH + 2·NKV)·HD=", width, ", K=", kdim, "]"), w);
-    }
-    if (!HasShape(norm_w, {kdim})) return ShapeError(kOp, "norm_w", absl::StrCat("[K=", kdim, "]"), norm_w);
-    if (!(eps >= 0.0f) || !std::isfinite(eps)) {
-      return absl::InvalidArgumentError(absl::StrCat(kOp, ": eps must be >= 0 and finite, got ", eps));
-    }
-    BLURR_RETURN_IF_ERROR(
-        CheckQkvSplitArgs(kOp, t, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
+    BLURR_RETURN_IF_ERROR(CheckQkvSplitTensors(kOp, positions, q, k, v));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormQkvRope(x, norm_w, eps, w, positions, num_heads, num_kv_heads,
+                                                         head_dim, max_wavelength, q, k, v));
+    BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
+    const int64_t t = x.dim(0), kdim = x.dim(1), width = w.dim(0);
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width, kdim}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (t == 0) return absl::OkStatus();
@@ -661,9 +640,8 @@ class CudaBackend final : public Backend {
     constexpr absl::string_view kOp = "GeluTanhGate";
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "gate_up", gate_up));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
-    if (gate_up.rank() != 2 || gate_up.dim(1) % 2 != 0) return ShapeError(kOp, "gate_up", "[M, 2·F]", gate_up);
+    BLURR_RETURN_IF_ERROR(op_checks::CheckGeluTanhGate(gate_up, out));
     const int64_t m = gate_up.dim(0), f = gate_up.dim(1) / 2;
-    if (!HasShape(out, {m, f})) return ShapeError(kOp, "out", absl::StrCat("[M=", m, ", F=", f, "]"), out);
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
@@ -676,10 +654,7 @@ class CudaBackend final : public Backend {
     constexpr absl::string_view kOp = "Activation";
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
-    if (out.shape() != x.shape()) return ShapeError(kOp, "out", ShapeToString(x.shape()), out);
-    if (!op_checks::IsElementwise(act)) {
-      return absl::InvalidArgumentError("Activation: unknown or non-elementwise activation");
-    }
+    BLURR_RETURN_IF_ERROR(op_checks::CheckActivation(x, act, out));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
@@ -692,8 +667,7 @@ class CudaBackend final : public Backend {
     constexpr absl::string_view kOp = "Softmax";
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "x", x, {DType::kF32}));
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "out", out, {DType::kF32}));
-    if (x.rank() != 2) return ShapeError(kOp, "x", "[R, N]", x);
-    if (out.shape() != x.shape()) return ShapeError(kOp, "out", ShapeToString(x.shape()), out);
+    BLURR_RETURN_IF_ERROR(op_checks::CheckSoftmax(x, out));
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {x.dim(0)}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
@@ -704,47 +678,24 @@ class CudaBackend final : public Backend {
                          int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
                          const Tensor& out) override {
     constexpr absl::string_view kOp = "Attention";
-    if (!IsKnown(impl)) return absl::InvalidArgumentError("Attention: unknown AttentionImpl");
-    BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 1, num_kv_heads, head_dim));
-    if (num_heads % num_kv_heads != 0) {
-      return absl::InvalidArgumentError(absl::StrCat(kOp, ": num_heads (", num_heads,
-                                                     ") must be a multiple of num_kv_heads (", num_kv_heads, ")"));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "q", q));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "k", k));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "v", v));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "mask.kv_len", mask.kv_len, {DType::kI32}));
+    if (mask.key_valid.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "mask.key_valid", mask.key_valid, {DType::kU8}));
     }
-    if (!std::isfinite(scale)) return absl::InvalidArgumentError(absl::StrCat(kOp, ": scale must be finite"));
+    BLURR_RETURN_IF_ERROR(
+        op_checks::CheckAttention(q, k, v, mask, num_heads, num_kv_heads, head_dim, scale, impl, out));
+    BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
     if (impl == AttentionImpl::kFused && !gpu::FusedAttentionSupportsHeadDim(head_dim)) {
       return absl::InvalidArgumentError(absl::StrCat(
           kOp, ": the fused kernel supports head_dim 16, 64, 72, 128 and 256, got ", head_dim,
           " (AttentionImpl::kNaive takes any head_dim)"));
     }
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "q", q));
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "k", k));
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "v", v));
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
-    const int64_t q_width = int64_t{num_heads} * head_dim;
-    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
-    if (!HasShape(q, {kAnyDim, q_width})) return ShapeError(kOp, "q", absl::StrCat("[Tq, NH·HD=", q_width, "]"), q);
-    const int64_t tq = q.dim(0);
-    if (!HasShape(k, {kAnyDim, kv_width})) {
-      return ShapeError(kOp, "k", absl::StrCat("[Tk, NKV·HD=", kv_width, "]"), k);
-    }
-    const int64_t tk = k.dim(0);
-    if (!HasShape(v, {tk, kv_width})) {
-      return ShapeError(kOp, "v", absl::StrCat("[Tk=", tk, ", NKV·HD=", kv_width, "]"), v);
-    }
-    if (!HasShape(out, {tq, q_width})) {
-      return ShapeError(kOp, "out", absl::StrCat("[Tq=", tq, ", NH·HD=", q_width, "]"), out);
-    }
-    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "mask.kv_len", mask.kv_len, {DType::kI32}));
-    if (!HasShape(mask.kv_len, {tq})) {
-      return ShapeError(kOp, "mask.kv_len", absl::StrCat("[Tq=", tq, "]"), mask.kv_len);
-    }
-    if (mask.key_valid.defined()) {
-      BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "mask.key_valid", mask.key_valid, {DType::kU8}));
-      if (!HasShape(mask.key_valid, {tk})) {
-        return ShapeError(kOp, "mask.key_valid", absl::StrCat("[Tk=", tk, "]"), mask.key_valid);
-      }
-    }
-    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {tq, tk, q_width, kv_width}));
+    const int64_t tq = q.dim(0), tk = k.dim(0);
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {tq, tk, q.dim(1), k.dim(1)}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (tq == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
@@ -799,26 +750,9 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "b", b));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "pos", pos));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
-    if (images.rank() != 4 || images.dim(1) != 3 || images.dim(2) != images.dim(3)) {
-      return ShapeError(kOp, "images", "[N, 3, S, S]", images);
-    }
-    const int64_t n = images.dim(0), s = images.dim(2);
-    if (w.rank() != 4 || w.dim(1) != 3 || w.dim(2) != w.dim(3) || w.dim(2) == 0) {
-      return ShapeError(kOp, "w", "[D, 3, p, p] with p >= 1", w);
-    }
-    const int64_t d = w.dim(0), p = w.dim(2);
-    if (s % p != 0) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(kOp, ": image side ", s, " is not a multiple of the patch size ", p));
-    }
-    const int64_t tokens = (s / p) * (s / p);
-    if (!HasShape(b, {d})) return ShapeError(kOp, "b", absl::StrCat("[D=", d, "]"), b);
-    if (!HasShape(pos, {tokens, d})) {
-      return ShapeError(kOp, "pos", absl::StrCat("[T=", tokens, ", D=", d, "]"), pos);
-    }
-    if (!HasShape(out, {n * tokens, d})) {
-      return ShapeError(kOp, "out", absl::StrCat("[N·T=", n * tokens, ", D=", d, "]"), out);
-    }
+    op_checks::PatchEmbedShape shape;
+    BLURR_RETURN_IF_ERROR(op_checks::CheckPatchEmbed(images, w, b, pos, out, &shape));
+    const int64_t n = shape.n, s = shape.s, p = shape.p, d = shape.d, tokens = shape.tokens;
     const int64_t rows = n * tokens;
     const int64_t patch = 3 * p * p;
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {rows, d, patch}));
@@ -845,12 +779,7 @@ class CudaBackend final : public Backend {
     constexpr absl::string_view kOp = "ResizeWithPad";
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "rgb", rgb, {DType::kU8}));
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "out", out, {DType::kF32}));
-    if (!HasShape(rgb, {kAnyDim, kAnyDim, 3}) || rgb.dim(0) == 0 || rgb.dim(1) == 0) {
-      return ShapeError(kOp, "rgb", "[h, w, 3] with h, w >= 1", rgb);
-    }
-    if (out.rank() != 3 || out.dim(0) != 3 || out.dim(1) != out.dim(2) || out.dim(1) == 0) {
-      return ShapeError(kOp, "out", "[3, S, S] with S >= 1", out);
-    }
+    BLURR_RETURN_IF_ERROR(op_checks::CheckResizeWithPad(rgb, out));
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {rgb.dim(0), rgb.dim(1), out.dim(1)}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
@@ -862,15 +791,8 @@ class CudaBackend final : public Backend {
     constexpr absl::string_view kOp = "TimeEmbedding";
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "times", times, {DType::kF32}));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "out", out));
-    if (times.rank() != 1) return ShapeError(kOp, "times", "[K]", times);
+    BLURR_RETURN_IF_ERROR(op_checks::CheckTimeEmbedding(times, min_period, max_period, out));
     const int64_t count = times.dim(0);
-    if (out.rank() != 2 || out.dim(0) != count || out.dim(1) < 2 || out.dim(1) % 2 != 0) {
-      return ShapeError(kOp, "out", absl::StrCat("[K=", count, ", dim] with dim even and >= 2"), out);
-    }
-    if (!(min_period > 0.0f) || !(max_period > 0.0f) || !std::isfinite(min_period) || !std::isfinite(max_period)) {
-      return absl::InvalidArgumentError(absl::StrCat(kOp, ": periods must be positive and finite, got min_period ",
-                                                     min_period, ", max_period ", max_period));
-    }
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
@@ -884,8 +806,7 @@ class CudaBackend final : public Backend {
     constexpr absl::string_view kOp = "EulerUpdate";
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "x", x, {DType::kF32}));
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "v", v, {DType::kF32}));
-    if (x.rank() != 2) return ShapeError(kOp, "x", "[H, A]", x);
-    if (v.shape() != x.shape()) return ShapeError(kOp, "v", ShapeToString(x.shape()), v);
+    BLURR_RETURN_IF_ERROR(op_checks::CheckEulerUpdate(x, v));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return Launched(kOp, gpu::EulerUpdate(MutPtr<float>(x), Ptr<float>(v), x.numel(), dt, stream()));
@@ -1146,45 +1067,21 @@ class CudaBackend final : public Backend {
                                                    " (only floating dtypes convert; integers must match)"));
   }
 
-  // Shared checks of RmsNorm and LayerNorm: x [M, C], w [C] (and b [C] when defined), out [M, C].
-  absl::Status CheckRowNorm(absl::string_view op, const Tensor& x, const Tensor& w, const Tensor& b, float eps,
-                            const Tensor& out) const {
-    BLURR_RETURN_IF_ERROR(CheckAct(op, "x", x));
-    BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
-    BLURR_RETURN_IF_ERROR(CheckAct(op, "out", out));
-    if (x.rank() != 2) return ShapeError(op, "x", "[M, C]", x);
-    const int64_t c = x.dim(1);
-    if (!HasShape(w, {c})) return ShapeError(op, "w", absl::StrCat("[C=", c, "]"), w);
-    if (b.defined() && !HasShape(b, {c})) return ShapeError(op, "b", absl::StrCat("[C=", c, "]"), b);
-    if (out.shape() != x.shape()) return ShapeError(op, "out", ShapeToString(x.shape()), out);
-    if (!(eps >= 0.0f) || !std::isfinite(eps)) {
-      return absl::InvalidArgumentError(absl::StrCat(op, ": eps must be >= 0 and finite, got ", eps));
-    }
-    return CheckIntDims(op, {x.dim(0)});
-  }
-
-  // The outputs of a q|k|v split for T rows: q [T, NH·HD], k, v [T, NKV·HD] in act_, and the
-  // positions [T] (i32) with an even head_dim and a valid max_wavelength when RoPE is asked for.
-  absl::Status CheckQkvSplitArgs(absl::string_view op, int64_t t, const Tensor& positions, int num_heads,
-                                 int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
-                                 const Tensor& k, const Tensor& v) const {
+  // The tensors of a q | k | v split: q, k, v in act_, positions (when defined) i32.
+  absl::Status CheckQkvSplitTensors(absl::string_view op, const Tensor& positions, const Tensor& q, const Tensor& k,
+                                    const Tensor& v) const {
     BLURR_RETURN_IF_ERROR(CheckAct(op, "q", q));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "k", k));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "v", v));
-    BLURR_RETURN_IF_ERROR(op_checks::CheckQkvOutputs(op, t, num_heads, num_kv_heads, head_dim, q, k, v));
     if (!positions.defined()) return absl::OkStatus();
-    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(op, "positions", positions, {DType::kI32}));
-    return op_checks::CheckRope(op, t, positions, head_dim, max_wavelength);
+    return CheckDeviceTensorOf(op, "positions", positions, {DType::kI32});
   }
 
-  // SplitQkvRope allows num_heads == 0 (a K/V-only projection); Attention does not.
-  static absl::Status CheckHeads(absl::string_view op, int num_heads, int min_heads, int num_kv_heads, int head_dim) {
-    if (num_heads < min_heads || num_kv_heads <= 0 || head_dim <= 0 || num_heads > 65535) {
-      return absl::InvalidArgumentError(absl::StrCat(op, ": need ", min_heads, " <= num_heads <= 65535, num_kv_heads >= 1 ",
-                                                     "and head_dim >= 1, got ", num_heads, ", ", num_kv_heads, ", ",
-                                                     head_dim));
-    }
-    return absl::OkStatus();
+  // The kernels put the query heads on a grid dimension.
+  static absl::Status CheckGridHeads(absl::string_view op, int num_heads) {
+    if (num_heads <= 65535) return absl::OkStatus();
+    return absl::InvalidArgumentError(
+        absl::StrCat(op, ": num_heads must be <= 65535 (a CUDA grid dimension), got ", num_heads));
   }
 
   // Host -> device. Pageable memory is staged by the driver before cudaMemcpyAsync returns; page-
