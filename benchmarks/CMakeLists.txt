@@ -23,3 +23,16 @@ if(BLURR_BUILD_TESTS)
                    -P ${CMAKE_CURRENT_SOURCE_DIR}/bench_smoke_test.cmake)
   set_tests_properties(blurr_bench_smoke_test PROPERTIES TIMEOUT 300)
 endif()
+
+# blurr-opbench: each op shape of one Act timed alone, against its roofline floor.
+add_executable(blurr-opbench op_bench.cc)
+target_link_libraries(blurr-opbench PRIVATE blurr_model blurr_backend_factory blurr_cli absl::flags absl::str_format
+                                            absl::strings nlohmann_json::nlohmann_json)
+blurr_target_warnings(blurr-opbench)
+if(BLURR_BUILD_TESTS)
+  # CI smoke: every case runs on the CPU reference at pi0-tiny shapes and the JSON is written.
+  add_test(NAME blurr_opbench_smoke_test
+           COMMAND ${CMAKE_COMMAND} -DOPBENCH=$<TARGET_FILE:blurr-opbench>
+                   -P ${CMAKE_CURRENT_SOURCE_DIR}/opbench_smoke_test.cmake)
+  set_tests_properties(blurr_opbench_smoke_test PROPERTIES TIMEOUT 300)
+endif()

@@ -7,9 +7,10 @@
 // Each row is one InferenceOptions at one camera count: an episode is prepared, `--warmup` Acts run
 // (the first one records the CUDA graphs), then `--acts` Acts are timed, each with fresh noise on the
 // same observation (224×224 images for pi0; an instruction that fills the 48 text slots). Reported
-// per row: median / p10 / p90 Act latency, the median of each stage (ActTimings: host clock around
-// synchronized stages), GFLOP per Act (the analytic count of what executed) and the achieved
-// TFLOP/s, the backend's peak allocation and the card's memory in use, and the card's name.
+// per row: median / p10 / p90 Act latency, the median of each stage (ActTimings: the backend's time
+// marks between stages, CUDA events on a GPU), GFLOP per Act (the analytic count of what executed)
+// and the achieved TFLOP/s, the backend's peak allocation and the card's memory in use, and the
+// card's name.
 //
 // Act latency comes from CUDA events on a GPU (act_timer.h says exactly what they span) and from
 // the host clock on the CPU; the host-clock span of the same call is reported beside it.
