@@ -6,6 +6,7 @@
 
 #include "absl/container/flat_hash_map.h"
 #include "absl/strings/str_cat.h"
+#include "engine/core/logging.h"
 #include "engine/core/status.h"
 
 namespace blurr {
@@ -87,6 +88,11 @@ struct Pi0Model::Arena {
   Tensor vmlp;                   // (N·T, Fv)
   Tensor vision_kv_len;          // i32 (T), every entry T
   Tensor black;                  // u8 (1, 1, 3): the image of an absent camera
+  // Camera uploads: u8 (N, kRawImageBytes), one row per camera slot, so an Act allocates nothing
+  // for images up to that size; a larger image gets its slot's own buffer once (raw_large), kept
+  // and reused by later Acts.
+  Tensor raw_rgb;
+  std::vector<Tensor> raw_large;
   // prefix (P rows)
   Tensor prefix_embed;  // (P, C) image tokens and text embeddings, kept across steps
   Tensor px, ph;        // (P, C)
@@ -266,6 +272,10 @@ absl::Status Pi0Model::UploadWeights(const HostWeights& host) {
   return backend_->Synchronize();
 }
 
+// Bytes of one camera's upload buffer in the arena: a 1280×1024 RGB image (robot cameras are
+// 640×480 to 1280×1024; SimplerEnv renders 640×512).
+constexpr int64_t kRawImageBytes = int64_t{1280} * 1024 * 3;
+
 absl::Status Pi0Model::AllocateArena() {
   const Pi0Config& c = config_;
   const VisionConfig& vc = c.vision;
@@ -282,6 +292,8 @@ absl::Status Pi0Model::AllocateArena() {
   cv.Plan(&ar.vmlp, dt, {nt, vc.mlp_dim});
   cv.Plan(&ar.vision_kv_len, DType::kI32, {vc.num_tokens()});
   cv.Plan(&ar.black, DType::kU8, {1, 1, 3});
+  cv.Plan(&ar.raw_rgb, DType::kU8, {n, kRawImageBytes});
+  ar.raw_large.resize(n);
 
   const int64_t p = c.max_prefix_len();
   const int64_t s = c.suffix_len();
@@ -405,7 +417,20 @@ absl::Status Pi0Model::PreprocessImages(absl::Span<const int> slots, const ActRe
       BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(ar.black, ar.images.Row(static_cast<int64_t>(i))));
       continue;
     }
-    BLURR_ASSIGN_OR_RETURN(Tensor raw, backend_->Allocate(DType::kU8, {cam.height, cam.width, 3}));
+    const int64_t bytes = int64_t{cam.height} * cam.width * 3;
+    Tensor region = ar.raw_rgb.Row(static_cast<int64_t>(i));
+    if (bytes > kRawImageBytes) {
+      Tensor& large = ar.raw_large[i];
+      if (!large.defined() || large.numel() < bytes) {
+        BLURR_LOG(INFO) << "camera slot " << i << ": a " << cam.width << "x" << cam.height
+                        << " image is larger than the arena's upload buffer; allocating " << bytes << " bytes for it";
+        large = Tensor();  // the old buffer first (stream-ordered free)
+        BLURR_ASSIGN_OR_RETURN(large, backend_->Allocate(DType::kU8, {bytes}));
+      }
+      region = large;
+    }
+    BLURR_ASSIGN_OR_RETURN(const Tensor raw, Tensor::FromStorage(region.storage(), region.byte_offset(), DType::kU8,
+                                                                 {cam.height, cam.width, 3}));
     BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(cam.rgb, raw));
     BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(raw, ar.images.Row(static_cast<int64_t>(i))));
   }

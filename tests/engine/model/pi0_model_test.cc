@@ -90,6 +90,32 @@ TEST_F(Pi0ModelTest, StageTimesAreMeasuredAndFitInTheTotal) {
   }
 }
 
+TEST_F(Pi0ModelTest, ActsAllocateNothingAndLargeImagesKeepTheirOwnBuffer) {
+  const auto small = RandomObservation(m_->config, 3);
+  const std::vector<float> first = Run(small, CpuOptions());
+  const size_t steady = m_->backend->MemoryStats().current_bytes;
+  EXPECT_EQ(Run(small, CpuOptions()), first);
+  EXPECT_EQ(m_->backend->MemoryStats().current_bytes, steady);  // nothing allocated by an Act
+
+  // A camera image beyond the arena's upload buffer (1280x1024 RGB): one buffer for that slot,
+  // allocated once and reused; the chunk is the same on every Act and the small image's chunk
+  // is unchanged after it.
+  auto large = small;
+  const int w = 1500, h = 1100;
+  large.images[0].resize(static_cast<size_t>(w) * h * 3);
+  for (size_t i = 0; i < large.images[0].size(); ++i) large.images[0][i] = static_cast<uint8_t>((i * 7) % 251);
+  large.cameras[0].width = w;
+  large.cameras[0].height = h;
+  const std::vector<float> big = Run(large, CpuOptions());
+  ASSERT_FALSE(big.empty());
+  const size_t with_large = m_->backend->MemoryStats().current_bytes;
+  EXPECT_GE(with_large, steady + static_cast<size_t>(w) * h * 3);
+  EXPECT_EQ(Run(large, CpuOptions()), big);
+  EXPECT_EQ(m_->backend->MemoryStats().current_bytes, with_large);
+  EXPECT_NE(big, first);
+  EXPECT_EQ(Run(small, CpuOptions()), first);
+}
+
 TEST_F(Pi0ModelTest, FixedNoiseGivesTheIdenticalChunk) {
   const auto obs = RandomObservation(m_->config, 2);
   const std::vector<float> a = Run(obs, CpuOptions());
