@@ -66,7 +66,7 @@ absl::StatusOr<Pi0Config> Pi0ConfigFromPreset(absl::string_view name) {
   if (name == "pi0-tiny") {
     Pi0Config c;
     c.name = "pi0-tiny";
-    c.vision = VisionConfig{.image_size = 32, .patch_size = 8, .width = 48, .depth = 2, .mlp_dim = 96,
+    c.vision = VisionConfig{.image_size = 32, .patch_size = 8, .width = 64, .depth = 2, .mlp_dim = 128,
                             .num_heads = 4, .layer_norm_eps = 1e-6f};
     c.llm = GemmaConfig{.width = 64, .depth = 2, .mlp_dim = 128, .num_heads = 4, .num_kv_heads = 1,
                         .head_dim = 16, .rms_norm_eps = 1e-6f};

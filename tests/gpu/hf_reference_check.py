@@ -557,7 +557,31 @@ def _make_config(cls, required, optional):
     return cfg
 
 
+def _align_prefix(module, state_dict):
+    """The checkpoint's keys renamed to the module's own: transformers versions differ in whether a
+    wrapper's submodule name (SiglipVisionModel's `vision_model.`) is part of its state-dict keys,
+    so a leading component is dropped or added when that makes the keys match."""
+    want = set(module.state_dict().keys())
+    have = set(state_dict)
+    if have & want:
+        return state_dict
+    heads = {k.split(".", 1)[0] for k in have if "." in k}
+    if len(heads) == 1:  # e.g. every key starts with "vision_model."
+        head = heads.pop() + "."
+        stripped = {k[len(head):]: t for k, t in state_dict.items()}
+        if set(stripped) & want:
+            return stripped
+    heads = {k.split(".", 1)[0] for k in want if "." in k}
+    if len(heads) == 1:
+        head = heads.pop() + "."
+        added = {head + k: t for k, t in state_dict.items()}
+        if set(added) & want:
+            return added
+    return state_dict
+
+
 def _load_exact(module, state_dict, allowed_missing, what):
+    state_dict = _align_prefix(module, state_dict)
     result = module.load_state_dict(state_dict, strict=False)
     missing, unexpected = list(result.missing_keys), list(result.unexpected_keys)
     bad = [k for k in missing if not any(re.search(p, k) for p in allowed_missing)]
@@ -598,7 +622,7 @@ class HFPi0:
         self.siglip = SiglipVisionModel(vcfg).to(device=device, dtype=dtype).eval()
         sd = {k[len(VISION_TOWER):]: t for k, t in W.items() if k.startswith(VISION_TOWER)}
         _load_exact(self.siglip, sd, [r"position_ids$", r"(^|\.)head\."], "SiglipVisionModel")
-        if hasattr(self.siglip.vision_model, "head"):
+        if hasattr(getattr(self.siglip, "vision_model", self.siglip), "head"):
             self.notes.append("SigLIP has a pooling head despite vision_use_head=False (unused: last_hidden_state is read)")
         self.llm = self._gemma(GemmaConfig, GemmaModel, g.llm, LLM_PREFIX, "prefix LM")
         self.expert = self._gemma(GemmaConfig, GemmaModel, g.expert, EXPERT_PREFIX, "action expert")

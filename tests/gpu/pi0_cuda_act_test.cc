@@ -161,7 +161,8 @@ TEST_P(Pi0CudaActTest, RepeatedActsAreIdentical) {
   for (Pi0Model* model : {m->f32_model.get(), m->bf16_model.get()}) {
     const auto a = RunAct(*model, ids, mask, options, obs);
     const auto b = RunAct(*model, ids, mask, options, obs);
-    ASSERT_TRUE(a.ok() && b.ok());
+    ASSERT_TRUE(a.ok()) << model->backend()->Name() << ": " << a.status();
+    ASSERT_TRUE(b.ok()) << model->backend()->Name() << ": " << b.status();
     EXPECT_EQ(*a, *b) << model->backend()->Name();
   }
 }

@@ -105,8 +105,8 @@ TEST(SyntheticTest, ScalesFollowTheDocumentedRoles) {
       {e + "layers.1.self_attn.o_proj.weight", 0.0, 0.5 / std::sqrt(64.0 * 2)},
       {l + "layers.0.input_layernorm.weight", 0.0, 0.1},
       {v + "encoder.layers.0.layer_norm1.weight", 1.0, 0.05},
-      {v + "encoder.layers.0.mlp.fc1.weight", 0.0, 1.0 / std::sqrt(48.0)},
-      {v + "encoder.layers.0.mlp.fc2.weight", 0.0, 0.5 / std::sqrt(96.0 * 2)},
+      {v + "encoder.layers.0.mlp.fc1.weight", 0.0, 1.0 / std::sqrt(64.0)},
+      {v + "encoder.layers.0.mlp.fc2.weight", 0.0, 0.5 / std::sqrt(128.0 * 2)},
       {v + "embeddings.patch_embedding.weight", 0.0, 1.0 / std::sqrt(3.0 * 8 * 8)},
       {"action_time_mlp_in.weight", 0.0, 1.0 / std::sqrt(64.0)},
   };
