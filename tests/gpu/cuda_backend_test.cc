@@ -57,10 +57,42 @@ uint64_t TestSeed() {
   return DeriveSeed(static_cast<uint64_t>(unit->random_seed()) + 17, name.data(), name.size());
 }
 
+// Sets an environment variable for its lifetime (the backend reads its switches at creation).
+class ScopedEnv {
+ public:
+  ScopedEnv(const char* name, const char* value) : name_(name) {
+    const char* old = std::getenv(name);
+    had_ = old != nullptr;
+    if (had_) old_ = old;
+    setenv(name, value, 1);
+  }
+  ~ScopedEnv() {
+    if (had_) {
+      setenv(name_, old_.c_str(), 1);
+    } else {
+      unsetenv(name_);
+    }
+  }
+
+ private:
+  const char* name_;
+  bool had_ = false;
+  std::string old_;
+};
+
+// The op tests run on a backend with the small-M GEMM kernel on (it is opt-in), so every op that
+// can take it checks it against the reference; BLURR_CUDA_SMALL_M_GEMM=0 in the environment
+// still wins (the A/B runs of gpu-check).
+const char* SmallMForOpTests() {
+  const char* env = std::getenv("BLURR_CUDA_SMALL_M_GEMM");
+  return env != nullptr && *env != '\0' ? env : "1";
+}
+
 class CudaOpTest : public ::testing::TestWithParam<DType> {
  protected:
   void SetUp() override {
     BLURR_SKIP_WITHOUT_CUDA();
+    const ScopedEnv small_m("BLURR_CUDA_SMALL_M_GEMM", SmallMForOpTests());
     auto cuda = CreateCudaBackend(0, GetParam());
     ASSERT_TRUE(cuda.ok()) << cuda.status();
     cuda_ = *std::move(cuda);
@@ -578,18 +610,24 @@ TEST_P(CudaOpTest, SmallMGemmSplitKIsDeterministicAndReplays) {
   }
 }
 
-// BLURR_CUDA_SMALL_M_GEMM=0 sends every GEMM to cuBLASLt (the A/B switch of the benchmarks).
-TEST(CudaSmallMGemmSwitchTest, EnvironmentTurnsTheKernelOff) {
+// The small-M kernel is opt-in: unset or BLURR_CUDA_SMALL_M_GEMM=0 sends every GEMM to cuBLASLt,
+// =1 turns the kernel on.
+TEST(CudaSmallMGemmSwitchTest, KernelIsOffUnlessTheEnvironmentTurnsItOn) {
   BLURR_SKIP_WITHOUT_CUDA();
-  const char* old = std::getenv("BLURR_CUDA_SMALL_M_GEMM");
-  const std::string saved = old != nullptr ? old : "";
-  setenv("BLURR_CUDA_SMALL_M_GEMM", "0", 1);
-  auto off = CreateCudaBackend(0, DType::kBF16);
-  if (old != nullptr) {
-    setenv("BLURR_CUDA_SMALL_M_GEMM", saved.c_str(), 1);
-  } else {
-    unsetenv("BLURR_CUDA_SMALL_M_GEMM");
+  {
+    const ScopedEnv on("BLURR_CUDA_SMALL_M_GEMM", "1");
+    auto b = CreateCudaBackend(0, DType::kBF16);
+    ASSERT_TRUE(b.ok()) << b.status();
+    EXPECT_TRUE(GetCudaBackendInfo(**b)->small_m_gemm);
   }
+  {
+    const ScopedEnv unset("BLURR_CUDA_SMALL_M_GEMM", "");
+    auto b = CreateCudaBackend(0, DType::kBF16);
+    ASSERT_TRUE(b.ok()) << b.status();
+    EXPECT_FALSE(GetCudaBackendInfo(**b)->small_m_gemm);
+  }
+  const ScopedEnv zero("BLURR_CUDA_SMALL_M_GEMM", "0");
+  auto off = CreateCudaBackend(0, DType::kBF16);
   ASSERT_TRUE(off.ok()) << off.status();
   EXPECT_FALSE(GetCudaBackendInfo(**off)->small_m_gemm);
   Rng rng(5);
@@ -612,15 +650,10 @@ TEST(CudaSmallMGemmSwitchTest, EnvironmentTurnsTheKernelOff) {
 // reference at the pi0 suffix shape (51 queries, 8 heads over one KV head, head dim 256).
 TEST(CudaTcAttentionSwitchTest, EnvironmentSelectsTheKernelAndBothMatch) {
   BLURR_SKIP_WITHOUT_CUDA();
-  const char* old = std::getenv("BLURR_CUDA_TC_ATTENTION");
-  const std::string saved = old != nullptr ? old : "";
-  setenv("BLURR_CUDA_TC_ATTENTION", "0", 1);
-  auto off = CreateCudaBackend(0, DType::kBF16);
-  if (old != nullptr) {
-    setenv("BLURR_CUDA_TC_ATTENTION", saved.c_str(), 1);
-  } else {
-    unsetenv("BLURR_CUDA_TC_ATTENTION");
-  }
+  auto off = [] {
+    const ScopedEnv zero("BLURR_CUDA_TC_ATTENTION", "0");
+    return CreateCudaBackend(0, DType::kBF16);
+  }();
   ASSERT_TRUE(off.ok()) << off.status();
   auto on = CreateCudaBackend(0, DType::kBF16);
   ASSERT_TRUE(on.ok()) << on.status();
@@ -1084,7 +1117,7 @@ TEST(CudaStickyErrorTest, AFaultIsReportedAndPoisonsTheBackend) {
       {
         auto backend = CreateCudaBackend(0, DType::kF32).value();
         // A tensor pointing at unmapped device memory.
-        auto bogus = WrapStorage(reinterpret_cast<void*>(uintptr_t{1} << 40), 1 << 20, Device::Cuda(0), nullptr);
+        auto bogus = WrapStorage(reinterpret_cast<void*>(uintptr_t{0x1000}), 1 << 20, Device::Cuda(0), nullptr);
         const Tensor x = Tensor::FromStorage(bogus, 0, DType::kF32, {64, 1024}).value();
         Tensor w = backend->Allocate(DType::kF32, {1024}).value();
         Tensor out = backend->Allocate(DType::kF32, {64, 1024}).value();

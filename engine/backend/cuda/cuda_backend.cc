@@ -72,9 +72,11 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //                            switch for measuring it against the library
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core MQA kernel of the fused attention (off: the SIMT kernel)
-bool EnvSwitch(const char* name) {
+// An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
+// 1/on/true turn it on (anything else counts as on).
+bool EnvSwitch(const char* name, bool default_on) {
   const char* v = std::getenv(name);
-  if (v == nullptr) return true;
+  if (v == nullptr || *v == '\0') return default_on;
   const absl::string_view s(v);
   return !(s == "0" || s == "off" || s == "OFF" || s == "false");
 }
@@ -404,7 +406,7 @@ class CudaBackend final : public Backend {
     return ctx_->Check(cudaStreamSynchronize(stream()), "Synchronize: cudaStreamSynchronize");
   }
 
-  // ---- stage timing: CUDA events on the stream (no host wait) ----------------------------------------
+  // ---- stage timing: CUDA events on the stream (no host wait when marking) -----------------------------
   absl::Status MarkTime(int slot) override {
     BLURR_RETURN_IF_ERROR(CheckTimeSlot("MarkTime", slot));
     BLURR_RETURN_IF_ERROR(NotCapturing("MarkTime"));
@@ -422,13 +424,13 @@ class CudaBackend final : public Backend {
       return absl::FailedPreconditionError("SecondsBetween: a slot was never marked");
     }
     ScopedDevice scoped(device_.index);
-    float ms = 0;
-    const cudaError_t e = cudaEventElapsedTime(&ms, time_marks_[from_slot], time_marks_[to_slot]);
-    if (e == cudaErrorNotReady) {
-      (void)cudaGetLastError();
-      return absl::FailedPreconditionError("SecondsBetween: the device has not reached both marks yet");
+    // A mark recorded after the last host wait (the chunk's download) may still be in flight.
+    for (int slot : {from_slot, to_slot}) {
+      BLURR_RETURN_IF_ERROR(ctx_->Check(cudaEventSynchronize(time_marks_[slot]), "SecondsBetween: cudaEventSynchronize"));
     }
-    BLURR_RETURN_IF_ERROR(ctx_->Check(e, "SecondsBetween: cudaEventElapsedTime"));
+    float ms = 0;
+    BLURR_RETURN_IF_ERROR(ctx_->Check(cudaEventElapsedTime(&ms, time_marks_[from_slot], time_marks_[to_slot]),
+                                      "SecondsBetween: cudaEventElapsedTime"));
     return static_cast<double>(ms) * 1e-3;
   }
 
@@ -1190,9 +1192,12 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->staging_ = std::make_unique<PinnedStaging>();
   BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(backend->staging_->Init(),
                                                   absl::StrCat("CreateCudaBackend: ", name, ": pinned staging")));
-  backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM");
-  backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL");
-  backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION");
+  // The small-M kernel is opt-in (BLURR_CUDA_SMALL_M_GEMM=1): measured on an H100 (RESULTS.md,
+  // 2026-12-13) it ran ~100-400 us per expert projection against ~1.5-3 us floors, and the pi0
+  // preset took 179 ms with it against 16.6 ms on cuBLASLt. It stays built and tested.
+  backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM", /*default_on=*/false);
+  backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
+  backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes));
   for (cudaEvent_t& event : backend->time_marks_) {
     BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaEventCreate(&event), "CreateCudaBackend: cudaEventCreate"));

@@ -358,20 +358,30 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
     if (!last) return;
     __threadfence();
     if (active) {
+      // Splits outermost: each split's loads of every accumulator are independent and overlap;
+      // the sums still run in split order (deterministic). (Summing each output over its splits
+      // innermost serialized one L2 round trip per split and output: ~100 us per launch.)
 #pragma unroll
       for (int i = 0; i < 2; ++i)
 #pragma unroll
         for (int j = 0; j < MT; ++j)
 #pragma unroll
-          for (int e = 0; e < 4; ++e) {
-            const int m = 8 * j + 2 * t + (e & 1);
-            float s = 0.0f;
-            if (m < p.m) {
-              const int n = WeightRow(p, tile, warp, 16 * i + g + 8 * (e >> 1));
-              for (int q = 0; q < p.splits; ++q) s += __ldcg(&p.partials[(static_cast<int64_t>(q) * p.m + m) * p.n + n]);
+          for (int e = 0; e < 4; ++e) acc[i][j][e] = 0.0f;
+      for (int q = 0; q < p.splits; ++q) {
+        const float* part = p.partials + static_cast<int64_t>(q) * p.m * p.n;
+#pragma unroll
+        for (int i = 0; i < 2; ++i)
+#pragma unroll
+          for (int j = 0; j < MT; ++j)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) {
+              const int m = 8 * j + 2 * t + (e & 1);
+              if (m < p.m) {
+                const int n = WeightRow(p, tile, warp, 16 * i + g + 8 * (e >> 1));
+                acc[i][j][e] += __ldcg(&part[static_cast<int64_t>(m) * p.n + n]);
+              }
             }
-            acc[i][j][e] = s;
-          }
+      }
     }
     if (p.norm_w != nullptr && threadIdx.x < p.m) {
       float total = 0.0f;
