@@ -559,7 +559,7 @@ std::optional<Failure> Run() {
                 r.latency.median > 0 ? 100.0 * f.total() / r.latency.median : 0.0);
   }
   std::printf(
-      "stage medians in ms (host clock around synchronized stages; with prefix_reuse=none the prefix runs "
+      "stage medians in ms (the backend's marks between stages: CUDA events on a GPU; with prefix_reuse=none the prefix runs "
       "inside denoise); peak GB = the backend's peak allocation; floor = sum over stages of max(FLOPs / 790 "
       "TFLOP/s, weight bytes / 3.0 TB/s), %%floor = floor / median\n");
   for (size_t i = 0; i < rows.size(); ++i) {
