@@ -32,6 +32,7 @@
 #include <vector>
 
 #include "absl/status/status.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/string_view.h"
@@ -609,7 +610,8 @@ class CudaBackend final : public Backend {
     ScopedDevice scoped(device_.index);
     if (small_m_gemm_ && act_ == DType::kBF16 && gpu::SmallMQkvRopeSupports(t, kdim, num_heads, num_kv_heads, head_dim)) {
       const gpu::SmallMGemmPlan plan =
-          gpu::PlanSmallMGemm(t, width, kdim, false, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters, kSplitKRowSq);
+          gpu::PlanSmallMGemm(t, width, kdim, false, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters, kSplitKRowSq,
+                              small_m_max_splits_);
       if (plan.ok && Aligned16(x.raw()) && Aligned16(w.raw()) && Aligned16(norm_w.raw()) && Aligned16(q.raw()) &&
           Aligned16(k.raw()) && Aligned16(v.raw())) {
         ++small_m_launches_;
@@ -875,7 +877,8 @@ class CudaBackend final : public Backend {
     const bool small_m = small_m_gemm_ && act_ == DType::kBF16 && k > 0 && gpu::SmallMGemmSupports(m, n, k, gated);
     gpu::SmallMGemmPlan plan;
     if (small_m) {
-      plan = gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters, kSplitKRowSq);
+      plan = gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters, kSplitKRowSq,
+                                 small_m_max_splits_);
     }
     // Whether the small-M kernel runs (it gates and normalizes in the kernel); else the gated
     // product h [M, N] and the normalized x go through scratch.
@@ -1135,7 +1138,8 @@ class CudaBackend final : public Backend {
   std::shared_ptr<DeviceStorage> splitk_;  // small-M split-K partials, then kSplitKCounters counters (zeroed)
   std::unique_ptr<LtGemm> lt_;
   std::unique_ptr<PinnedStaging> staging_;
-  bool small_m_gemm_ = true;
+  bool small_m_gemm_ = false;
+  int small_m_max_splits_ = 64;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: a probe of the split-K cost
   bool dependent_launch_ = true;
   bool tc_attention_ = true;
   int64_t small_m_launches_ = 0;
@@ -1196,6 +1200,14 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   // 2026-12-13) it ran ~100-400 us per expert projection against ~1.5-3 us floors, and the pi0
   // preset took 179 ms with it against 16.6 ms on cuBLASLt. It stays built and tested.
   backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM", /*default_on=*/false);
+  if (const char* v = std::getenv("BLURR_CUDA_SMALL_M_MAX_SPLITS"); v != nullptr && *v != '\0') {
+    int splits = 0;
+    if (!absl::SimpleAtoi(v, &splits) || splits < 1 || splits > 64) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("CreateCudaBackend: BLURR_CUDA_SMALL_M_MAX_SPLITS must be an integer in [1, 64], got '", v, "'"));
+    }
+    backend->small_m_max_splits_ = splits;
+  }
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes));

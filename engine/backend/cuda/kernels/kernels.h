@@ -71,8 +71,10 @@ struct SmallMGemmPlan {
 // Splits K until the grid covers about two waves of `num_sms`, within the workspace the caller
 // has: `max_workspace_bytes` of fp32 partials [splits, M, N], `max_counters` arrival counters (one
 // per tile) and `max_row_sq` floats of row statistics (tiles * splits * 64, fused norm only).
+// `max_splits` caps the splits (a probe of the split-K cost) but never below K / 1024, the deepest
+// slice a CTA stages.
 SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, size_t max_workspace_bytes,
-                              size_t max_counters, size_t max_row_sq);
+                              size_t max_counters, size_t max_row_sq, int max_splits = 64);
 struct SmallMGemmWorkspace {
   float* partials = nullptr;    // max_workspace_bytes
   unsigned* counters = nullptr;  // max_counters, zero before the first launch (every launch leaves them zero)
