@@ -103,11 +103,8 @@ __device__ __forceinline__ void Mma(float (&d)[4], uint32_t a0, uint32_t a1, uin
       : "r"(a0), "r"(a1), "r"(a2), "r"(a3), "r"(b0), "r"(b1));
 }
 
-template <typename TY>
-__device__ __forceinline__ float Finish(float v, int m, int n, const SmallMParams& p) {
-  if (p.bias != nullptr) v += ToFloat(static_cast<const TY*>(p.bias)[n]);
-  if (p.accumulate) return ToFloat(static_cast<const TY*>(p.y)[static_cast<int64_t>(m) * p.n + n]) + v;
-  switch (p.act) {
+__device__ __forceinline__ float Activate(float v, Act act) {
+  switch (act) {
     case Act::kNone:
       return v;
     case Act::kGeluTanh:
@@ -134,24 +131,23 @@ __device__ __forceinline__ int WeightRow(const SmallMParams& p, int tile, int wa
   return warp < 2 ? f : half + f;
 }
 
-// RoPE epilogue of a first-half warp: its sums a (rows n) and the partner sums b (rows n + half,
+// RoPE epilogue of a first-half warp: its sums a (rows nrow) and the partner sums b (rows n + half,
 // `partner` in the exchange layout), rotated for q and k heads, copied for v, to q / k / v. The
 // angle pos / max_wavelength^(2i/HD) is formed in double (as the reference), reduced to [−π, π]
 // in double, and its cos / sin taken in float: ~1e-7 from the reference's double cos / sin, far
-// below the bf16 result's rounding.
+// below the bf16 result's rounding. `pos` holds the positions of the thread's rows (read up front:
+// a global load inside these branches would be one serialized round trip per element).
 template <int MT, typename TY>
-__device__ __forceinline__ void RopeEpilogue(const SmallMParams& p, int tile, int warp, int lane,
-                                             const float (&acc)[2][MT][4], const float* partner) {
-  const int g = lane >> 2;
-  const int t = lane & 3;
+__device__ __forceinline__ void RopeEpilogue(const SmallMParams& p, const int (&nrow)[2][2], const int (&pos)[MT][2],
+                                             int t, int lane, const float (&acc)[2][MT][4], const float* partner) {
   const int head_dim = 2 * p.rope_half;
   const int rotated = p.q_width + p.kv_width;  // q and k columns get RoPE, v does not
 #pragma unroll
   for (int i = 0; i < 2; ++i)
 #pragma unroll
     for (int hr = 0; hr < 2; ++hr) {
-      const int n = WeightRow(p, tile, warp, 16 * i + g + 8 * hr);  // a first-half row
-      const int d = n % head_dim;                                   // < rope_half
+      const int n = nrow[i][hr];  // a first-half row
+      const int d = n % head_dim;  // < rope_half
       double timescale = 0.0;
       if (n < rotated) {
         const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(d)), static_cast<double>(head_dim));
@@ -183,7 +179,7 @@ __device__ __forceinline__ void RopeEpilogue(const SmallMParams& p, int tile, in
           float a = acc[i][j][e];
           float b = partner[((i * MT + j) * 4 + e) * 32 + lane];
           if (n < rotated) {
-            const double angle = __ddiv_rn(static_cast<double>(p.positions[m]), timescale);
+            const double angle = __ddiv_rn(static_cast<double>(pos[j][lo]), timescale);
             const double reduced = angle - 6.283185307179586 * rint(angle * 0.15915494309189535);
             float sn, cs;
             sincosf(static_cast<float>(reduced), &sn, &cs);
@@ -331,20 +327,36 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
   asm volatile("griddepcontrol.launch_dependents;");
 
   // Accumulator (i, j, e) holds D[row][col] for weight row 16 i + g + 8 (e >= 2) of the warp and
-  // x row 8 j + 2 t + (e & 1).
+  // x row 8 j + 2 t + (e & 1). The rows are computed once here; below, every global load of the
+  // epilogues (partials, row sums, bias, the old y, positions) is issued in a branch-free group
+  // (rows >= M clamped to M - 1 and never stored): a load inside a per-element branch costs one
+  // serialized round trip each, which made a launch ~100-400 us (measured 2026-12-13).
+  int nrow[2][2];  // [i][hr]: weight row of the thread's rows g + 8 hr of m16 tile i
+#pragma unroll
+  for (int i = 0; i < 2; ++i)
+#pragma unroll
+    for (int hr = 0; hr < 2; ++hr) nrow[i][hr] = WeightRow(p, tile, warp, active ? 16 * i + g + 8 * hr : 0);
+  int mrow[MT][2];  // [j][lo]: x row, clamped
+  bool mvalid[MT][2];
+#pragma unroll
+  for (int j = 0; j < MT; ++j)
+#pragma unroll
+    for (int lo = 0; lo < 2; ++lo) {
+      const int m = 8 * j + 2 * t + lo;
+      mvalid[j][lo] = m < p.m;
+      mrow[j][lo] = min(m, p.m - 1);
+    }
+
   if (p.splits > 1) {
     if (active) {
+      float* part = p.partials + static_cast<int64_t>(split) * p.m * p.n;
 #pragma unroll
       for (int i = 0; i < 2; ++i)
 #pragma unroll
         for (int j = 0; j < MT; ++j)
 #pragma unroll
           for (int e = 0; e < 4; ++e) {
-            const int m = 8 * j + 2 * t + (e & 1);
-            if (m < p.m) {
-              const int n = WeightRow(p, tile, warp, 16 * i + g + 8 * (e >> 1));
-              p.partials[(static_cast<int64_t>(split) * p.m + m) * p.n + n] = acc[i][j][e];
-            }
+            if (mvalid[j][e & 1]) part[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]] = acc[i][j][e];
           }
     }
     if (p.norm_w != nullptr && threadIdx.x < p.m) {
@@ -358,9 +370,7 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
     if (!last) return;
     __threadfence();
     if (active) {
-      // Splits outermost: each split's loads of every accumulator are independent and overlap;
-      // the sums still run in split order (deterministic). (Summing each output over its splits
-      // innermost serialized one L2 round trip per split and output: ~100 us per launch.)
+      // Splits in order (deterministic); each split's loads of all accumulators in one group.
 #pragma unroll
       for (int i = 0; i < 2; ++i)
 #pragma unroll
@@ -370,23 +380,30 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
       for (int q = 0; q < p.splits; ++q) {
         const float* part = p.partials + static_cast<int64_t>(q) * p.m * p.n;
 #pragma unroll
-        for (int i = 0; i < 2; ++i)
+        for (int i = 0; i < 2; ++i) {  // half the accumulators per group: fewer live registers
+          float v[MT][4];
 #pragma unroll
           for (int j = 0; j < MT; ++j)
 #pragma unroll
             for (int e = 0; e < 4; ++e) {
-              const int m = 8 * j + 2 * t + (e & 1);
-              if (m < p.m) {
-                const int n = WeightRow(p, tile, warp, 16 * i + g + 8 * (e >> 1));
-                acc[i][j][e] += __ldcg(&part[static_cast<int64_t>(m) * p.n + n]);
-              }
+              v[j][e] = __ldcg(&part[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]]);
             }
+#pragma unroll
+          for (int j = 0; j < MT; ++j)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) acc[i][j][e] += v[j][e];
+        }
       }
     }
     if (p.norm_w != nullptr && threadIdx.x < p.m) {
+      const float* sq = p.row_sq + static_cast<int64_t>(tile) * p.splits * kMaxM + threadIdx.x;
       float total = 0.0f;
-      for (int q = 0; q < p.splits; ++q) {
-        total += __ldcg(&p.row_sq[(static_cast<int64_t>(tile) * p.splits + q) * kMaxM + threadIdx.x]);
+      for (int q0 = 0; q0 < p.splits; q0 += 8) {
+        float v[8];
+#pragma unroll
+        for (int u = 0; u < 8; ++u) v[u] = __ldcg(&sq[static_cast<int64_t>(min(q0 + u, p.splits - 1)) * kMaxM]);
+#pragma unroll
+        for (int u = 0; u < 8; ++u) total += q0 + u < p.splits ? v[u] : 0.0f;
       }
       row_sq[threadIdx.x] = total;
     }
@@ -411,16 +428,44 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
   if (!p.gated && p.rope_half == 0) {
     if (!active) return;
     TY* y = static_cast<TY*>(p.y);
+    float bias[2][2] = {{0.0f, 0.0f}, {0.0f, 0.0f}};
+    if (p.bias != nullptr) {
+#pragma unroll
+      for (int i = 0; i < 2; ++i)
+#pragma unroll
+        for (int hr = 0; hr < 2; ++hr) bias[i][hr] = ToFloat(static_cast<const TY*>(p.bias)[nrow[i][hr]]);
+    }
+    if (p.accumulate) {
+#pragma unroll
+      for (int i = 0; i < 2; ++i) {
+        float old[MT][4];
+#pragma unroll
+        for (int j = 0; j < MT; ++j)
+#pragma unroll
+          for (int e = 0; e < 4; ++e) {
+            old[j][e] = ToFloat(y[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]]);
+          }
+#pragma unroll
+        for (int j = 0; j < MT; ++j)
+#pragma unroll
+          for (int e = 0; e < 4; ++e) {
+            if (mvalid[j][e & 1]) {
+              y[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]] =
+                  FromFloat<TY>(old[j][e] + (acc[i][j][e] + bias[i][e >> 1]));
+            }
+          }
+      }
+      return;
+    }
 #pragma unroll
     for (int i = 0; i < 2; ++i)
 #pragma unroll
       for (int j = 0; j < MT; ++j)
 #pragma unroll
         for (int e = 0; e < 4; ++e) {
-          const int m = 8 * j + 2 * t + (e & 1);
-          if (m < p.m) {
-            const int n = WeightRow(p, tile, warp, 16 * i + g + 8 * (e >> 1));
-            y[static_cast<int64_t>(m) * p.n + n] = FromFloat<TY>(Finish<TY>(acc[i][j][e], m, n, p));
+          if (mvalid[j][e & 1]) {
+            y[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]] =
+                FromFloat<TY>(Activate(acc[i][j][e] + bias[i][e >> 1], p.act));
           }
         }
     return;
@@ -442,28 +487,39 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
   __syncthreads();
   if (warp >= 2 || !active) return;
   if (p.rope_half > 0) {
-    RopeEpilogue<MT, TY>(p, tile, warp, lane, acc, up + warp * kPerWarp);
+    int pos[MT][2];
+#pragma unroll
+    for (int j = 0; j < MT; ++j)
+#pragma unroll
+      for (int lo = 0; lo < 2; ++lo) pos[j][lo] = p.positions[mrow[j][lo]];
+    RopeEpilogue<MT, TY>(p, nrow, pos, t, lane, acc, up + warp * kPerWarp);
     return;
   }
   const int half = p.n / 2;
   const TY* bias = static_cast<const TY*>(p.bias);
   TY* y = static_cast<TY*>(p.y);
+  float bias_gate[2][2] = {{0.0f, 0.0f}, {0.0f, 0.0f}};
+  float bias_up[2][2] = {{0.0f, 0.0f}, {0.0f, 0.0f}};
+  if (bias != nullptr) {
+#pragma unroll
+    for (int i = 0; i < 2; ++i)
+#pragma unroll
+      for (int hr = 0; hr < 2; ++hr) {
+        bias_gate[i][hr] = ToFloat(bias[nrow[i][hr]]);
+        bias_up[i][hr] = ToFloat(bias[half + nrow[i][hr]]);
+      }
+  }
 #pragma unroll
   for (int i = 0; i < 2; ++i)
 #pragma unroll
     for (int j = 0; j < MT; ++j)
 #pragma unroll
       for (int e = 0; e < 4; ++e) {
-        const int m = 8 * j + 2 * t + (e & 1);
-        if (m < p.m) {
-          const int f = WeightRow(p, tile, warp, 16 * i + g + 8 * (e >> 1));
-          float gate = acc[i][j][e];
-          float upv = up[warp * kPerWarp + ((i * MT + j) * 4 + e) * 32 + lane];
-          if (bias != nullptr) {
-            gate += ToFloat(bias[f]);
-            upv += ToFloat(bias[half + f]);
-          }
-          y[static_cast<int64_t>(m) * half + f] = FromFloat<TY>(GeluTanh(gate) * upv);
+        if (mvalid[j][e & 1]) {
+          const int f = nrow[i][e >> 1];
+          const float gate = acc[i][j][e] + bias_gate[i][e >> 1];
+          const float upv = up[warp * kPerWarp + ((i * MT + j) * 4 + e) * 32 + lane] + bias_up[i][e >> 1];
+          y[static_cast<int64_t>(mrow[j][e & 1]) * half + f] = FromFloat<TY>(GeluTanh(gate) * upv);
         }
       }
 }
@@ -548,7 +604,7 @@ bool SmallMGemmSupports(int64_t m, int64_t n, int64_t k, bool gated) {
 }
 
 SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, size_t max_workspace_bytes,
-                              size_t max_counters, size_t max_row_sq) {
+                              size_t max_counters, size_t max_row_sq, int max_splits) {
   SmallMGemmPlan plan;
   const int64_t rows_per_tile = gated ? kCtaRows / 2 : kCtaRows;
   const int64_t out_rows = gated ? n / 2 : n;
@@ -560,7 +616,8 @@ SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int n
   const int64_t min_splits = (k + kMaxSplitK - 1) / kMaxSplitK;
   int64_t splits = std::max<int64_t>(min_splits, (target + plan.tiles - 1) / plan.tiles);
   splits = std::min<int64_t>(splits, std::max<int64_t>(min_splits, k / kMinSplitK));
-  splits = std::min<int64_t>(std::max<int64_t>(splits, 1), kMaxSplits);
+  splits = std::min<int64_t>(std::max<int64_t>(splits, 1), std::min(kMaxSplits, std::max(max_splits, 1)));
+  splits = std::max(splits, min_splits);
   auto fits = [&](int64_t s) {
     return s == 1 || (static_cast<size_t>(s * m * n) * sizeof(float) <= max_workspace_bytes &&
                       static_cast<size_t>(plan.tiles) <= max_counters &&
