@@ -69,11 +69,31 @@ __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constan
     row_m[tid] = -INFINITY;
     row_l[tid] = 0.0f;
   }
-  for (int e = tid; e < kBM * HD; e += S::kThreads) {
-    const int r = e / HD;
-    const int d = e - r * HD;
-    const int64_t i = i0 + r;
-    qs[r * kQS + d] = i < a.tq ? ToFloat(a.q[i * q_stride + int64_t{h} * HD + d]) : 0.0f;
+  // Staging loads are issued as one unrolled batch into registers, then stored (out-of-range rows
+  // read a clamped row and store zeros): a loop that stores each load before issuing the next
+  // waits one round trip per element (measured 2026-12-13: this kernel at 3% of its floor).
+  constexpr int kBatch = 16;  // loads in flight per thread (bounds the registers)
+  {
+    constexpr int kIters = (kBM * HD + S::kThreads - 1) / S::kThreads;
+#pragma unroll 1
+    for (int b0 = 0; b0 < kIters; b0 += kBatch) {
+      float v[kBatch];
+#pragma unroll
+      for (int u = 0; u < kBatch; ++u) {
+        const int e = min(tid + (b0 + u) * S::kThreads, kBM * HD - 1);
+        const int r = e / HD;
+        const int64_t i = i0 + r < a.tq ? i0 + r : a.tq - 1;
+        v[u] = b0 + u < kIters ? ToFloat(a.q[i * q_stride + int64_t{h} * HD + (e - r * HD)]) : 0.0f;
+      }
+#pragma unroll
+      for (int u = 0; u < kBatch; ++u) {
+        const int e = tid + (b0 + u) * S::kThreads;
+        if (b0 + u < kIters && e < kBM * HD) {
+          const int r = e / HD;
+          qs[r * kQS + (e - r * HD)] = i0 + r < a.tq ? v[u] : 0.0f;
+        }
+      }
+    }
   }
   __syncthreads();
   if (tid < 32) {
@@ -103,19 +123,37 @@ __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constan
 
   for (int tile = tile_begin; tile < tile_end; ++tile) {
     const int j0 = tile * kBN;
-    // 1. stage k and v
-    for (int e = tid; e < kBN * HD; e += S::kThreads) {
-      const int r = e / HD;
-      const int d = e - r * HD;
-      const int j = j0 + r;
-      const bool ok = j < kv_max && (a.key_valid == nullptr || a.key_valid[j] != 0);
-      const int64_t offset = static_cast<int64_t>(j) * kv_stride + int64_t{g} * HD + d;
-      ks[r * kQS + d] = ok ? ToFloat(a.k[offset]) : 0.0f;
-      vs[r * kVS + d] = ok ? ToFloat(a.v[offset]) : 0.0f;
-    }
+    // 1. stage k and v: the tile's key flags first, then each of k and v as one batch of loads
     if (tid < kBN) {
       const int j = j0 + tid;
       key_ok[tid] = (j < kv_max && (a.key_valid == nullptr || a.key_valid[j] != 0)) ? 1 : 0;
+    }
+    __syncthreads();
+    constexpr int kKvIters = (kBN * HD + S::kThreads - 1) / S::kThreads;
+#pragma unroll 1
+    for (int which = 0; which < 2; ++which) {
+      const T* src = which == 0 ? a.k : a.v;
+      float* dst = which == 0 ? ks : vs;
+      const int ld = which == 0 ? kQS : kVS;
+#pragma unroll 1
+      for (int b0 = 0; b0 < kKvIters; b0 += kBatch) {
+        float v[kBatch];
+#pragma unroll
+        for (int u = 0; u < kBatch; ++u) {
+          const int e = min(tid + (b0 + u) * S::kThreads, kBN * HD - 1);
+          const int r = e / HD;
+          const int64_t j = j0 + r < a.tk ? j0 + r : a.tk - 1;  // in bounds; zeros are stored when !key_ok
+          v[u] = b0 + u < kKvIters ? ToFloat(src[j * kv_stride + int64_t{g} * HD + (e - r * HD)]) : 0.0f;
+        }
+#pragma unroll
+        for (int u = 0; u < kBatch; ++u) {
+          const int e = tid + (b0 + u) * S::kThreads;
+          if (b0 + u < kKvIters && e < kBN * HD) {
+            const int r = e / HD;
+            dst[r * ld + (e - r * HD)] = key_ok[r] != 0 ? v[u] : 0.0f;
+          }
+        }
+      }
     }
     __syncthreads();
     // 2. masked, scaled scores into the p tile

@@ -15,7 +15,9 @@
 //   3. O [16 × HD] += P·V: the S accumulators, rounded to bf16, are already P's A fragments (the
 //      C layout of m16n8 equals the A layout of m16n8k16 per k16 half); V is the B operand by
 //      ldmatrix.trans of its rows.
-// Keys no row of the block may see are staged as zeros (V in particular: 0 · NaN would be NaN).
+// Keys no row of the block may see are staged as zeros (V in particular: 0 · NaN would be NaN):
+// Q, K and V go to shared memory by cp.async (zero-filled where a row or key is out), the tile's
+// key flags once per tile.
 // At the end O / l is stored (zeros for l = 0), or with several splits the unnormalized O and the
 // (max, sum) go to the split-KV scratch in the layout of the SIMT kernel's combine, row (h, i).
 // Accumulation and statistics are fp32; P is rounded to bf16 for the PV product (as flash
@@ -72,6 +74,19 @@ __device__ __forceinline__ void LdMatrixX4Trans(uint32_t (&r)[4], const bf16* p)
                : "r"(SmemAddr(p)));
 }
 
+// 16 bytes global -> shared without registers (cp.async, L2 only); `fill` false writes 16 zero
+// bytes instead (src-size 0: nothing is read). Loads stay in flight together until CpAsyncWaitAll:
+// a staging loop of plain loads waited one round trip per iteration (measured 2026-12-13: this
+// kernel at 2-3% of its floor).
+__device__ __forceinline__ void CpAsync16(void* smem, const void* gmem, bool fill) {
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;" ::"r"(SmemAddr(smem)), "l"(gmem), "r"(fill ? 16 : 0)
+               : "memory");
+}
+
+__device__ __forceinline__ void CpAsyncWaitAll() {
+  asm volatile("cp.async.commit_group;\n\tcp.async.wait_group 0;" ::: "memory");
+}
+
 __device__ __forceinline__ void Mma16816(float (&d)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1) {
   asm volatile(
       "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, {%8, %9}, "
@@ -95,6 +110,7 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   bf16* vs = ks + kKeys * kS;                    // [kKeys][kS]
   __shared__ int row_len_s[kRows];
   __shared__ int kv_max_s;
+  __shared__ unsigned char key_ok_s[kKeys];  // the tile's keys that some row may see (staged, not read per element)
 
   const int tid = threadIdx.x;
   const int warp = tid >> 5;
@@ -109,13 +125,14 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
     const int r = r0 + tid;
     row_len_s[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.num_heads], p.tk) : 0;
   }
+#pragma unroll
   for (int e = tid; e < kRows * (HD / 8); e += kThreads) {
     const int r = e / (HD / 8);
     const int c = (e % (HD / 8)) * 8;
-    uint4 val = make_uint4(0, 0, 0, 0);
-    if (r0 + r < rows_total) val = *reinterpret_cast<const uint4*>(p.q + static_cast<int64_t>(r0 + r) * HD + c);
-    *reinterpret_cast<uint4*>(qs + r * kS + c) = val;
+    const bool in = r0 + r < rows_total;
+    CpAsync16(qs + r * kS + c, p.q + static_cast<int64_t>(in ? r0 + r : rows_total - 1) * HD + c, in);
   }
+  CpAsyncWaitAll();
   __syncthreads();
   if (tid < 32) {
     const int len = WarpMax64(row_len_s);
@@ -142,21 +159,22 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   const bf16* q_warp = qs + (warp * 16) * kS;
   for (int tile = tile_begin; tile < tile_end; ++tile) {
     const int j0 = tile * kKeys;
-    __syncthreads();  // the previous tile's K / V are consumed
+    __syncthreads();  // the previous tile's K / V (and key flags) are consumed
+    if (tid < kKeys) {
+      const int j = j0 + tid;
+      key_ok_s[tid] = j < kv_max && (p.key_valid == nullptr || p.key_valid[j] != 0) ? 1 : 0;
+    }
+    __syncthreads();
+#pragma unroll
     for (int e = tid; e < kKeys * (HD / 8); e += kThreads) {
       const int r = e / (HD / 8);
       const int c = (e % (HD / 8)) * 8;
-      const int j = j0 + r;
-      const bool ok = j < kv_max && (p.key_valid == nullptr || p.key_valid[j] != 0);
-      uint4 kv = make_uint4(0, 0, 0, 0);
-      uint4 vv = make_uint4(0, 0, 0, 0);
-      if (ok) {
-        kv = *reinterpret_cast<const uint4*>(p.k + static_cast<int64_t>(j) * HD + c);
-        vv = *reinterpret_cast<const uint4*>(p.v + static_cast<int64_t>(j) * HD + c);
-      }
-      *reinterpret_cast<uint4*>(ks + r * kS + c) = kv;
-      *reinterpret_cast<uint4*>(vs + r * kS + c) = vv;
+      const bool ok = key_ok_s[r] != 0;
+      const int64_t j = min(j0 + r, p.tk - 1);  // a row in bounds; nothing is read when !ok
+      CpAsync16(ks + r * kS + c, p.k + j * HD + c, ok);
+      CpAsync16(vs + r * kS + c, p.v + j * HD + c, ok);
     }
+    CpAsyncWaitAll();
     __syncthreads();
 
     // 1. S = Q·Kᵀ for 16 rows × 32 keys (four n8 key tiles).
@@ -184,9 +202,9 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
     for (int n = 0; n < 4; ++n)
 #pragma unroll
       for (int e = 0; e < 4; ++e) {
-        const int j = j0 + 8 * n + 2 * t + (e & 1);
+        const int key = 8 * n + 2 * t + (e & 1);
         const int len = e < 2 ? len0 : len1;
-        const bool visible = j < len && (p.key_valid == nullptr || p.key_valid[j] != 0);
+        const bool visible = j0 + key < len && key_ok_s[key] != 0;
         s[n][e] = visible ? s[n][e] * p.scale : -INFINITY;
         tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[n][e]);
       }
