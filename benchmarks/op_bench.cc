@@ -50,7 +50,9 @@ ABSL_FLAG(int, text_tokens, 48, "instruction tokens in the prefix");
 ABSL_FLAG(int, steps, 10, "flow steps (for the per-Act column)");
 ABSL_FLAG(int, reps, 50, "timed launches per case");
 ABSL_FLAG(int, warmup, 5, "untimed launches per case first");
-ABSL_FLAG(std::string, only, "", "run only cases whose name contains this");
+ABSL_FLAG(std::string, only, "",
+          "run only cases whose \"stage op\" contains this (op without its variant in parentheses: "
+          "\"expert down\", \"prefix attention\")");
 ABSL_FLAG(std::string, json_out, "", "also write the table as JSON to this file");
 
 namespace blurr {
@@ -145,6 +147,11 @@ absl::Status Run() {
 
   std::vector<Case> cases;
   std::vector<Tensor> keep;  // activations live until the end
+  // --only: cases whose "stage op" does not contain it allocate nothing.
+  const std::string only = absl::GetFlag(FLAGS_only);
+  auto wanted = [&](const std::string& stage, const std::string& name) {
+    return only.empty() || absl::StrCat(stage, " ", name).find(only) != std::string::npos;
+  };
   auto act = [&](Shape shape) -> absl::StatusOr<Tensor> {
     BLURR_ASSIGN_OR_RETURN(Tensor t, bench.Random(dt, std::move(shape)));
     keep.push_back(t);
@@ -155,6 +162,7 @@ absl::Status Run() {
   // A Gemm y [m, out] = x [m, k] · w [n, k]ᵀ (+ bias): a case over cold weight copies.
   auto add_gemm = [&](const std::string& stage, const std::string& name, int64_t m, int64_t n, int64_t k,
                       bool bias, GemmEpilogue epi, GemmOutput out, double per_act) -> absl::Status {
+    if (!wanted(stage, name)) return absl::OkStatus();
     BLURR_ASSIGN_OR_RETURN(std::vector<Tensor> ws, bench.Cold(dt, {n, k}));
     Tensor bvec;
     if (bias) {
@@ -171,6 +179,7 @@ absl::Status Run() {
   // RmsNorm then a Gemm (what RunLayer does above kFusedMaxRows), or the fused op at or below it.
   auto add_norm_gemm = [&](const std::string& stage, const std::string& name, int64_t m, int64_t n, int64_t k,
                            GemmEpilogue epi, double per_act) -> absl::Status {
+    if (!wanted(stage, name)) return absl::OkStatus();
     BLURR_ASSIGN_OR_RETURN(std::vector<Tensor> ws, bench.Cold(dt, {n, k}));
     BLURR_ASSIGN_OR_RETURN(Tensor nw, act({k}));
     BLURR_ASSIGN_OR_RETURN(Tensor x, act({m, k}));
@@ -200,6 +209,7 @@ absl::Status Run() {
   };
   // The attention input of a Gemma layer: norm + qkv projection + RoPE + K/V write.
   auto add_qkv = [&](const std::string& stage, const GemmaConfig& gc, int64_t m, double per_act) -> absl::Status {
+    if (!wanted(stage, "qkv+rope")) return absl::OkStatus();
     const int64_t n = gc.qkv_dim(), k = gc.width;
     BLURR_ASSIGN_OR_RETURN(std::vector<Tensor> ws, bench.Cold(dt, {n, k}));
     BLURR_ASSIGN_OR_RETURN(Tensor nw, act({k}));
@@ -233,6 +243,7 @@ absl::Status Run() {
   // Attention of tq queries over tk keys (every key valid, kv_len = tk: the cost of a full row).
   auto add_attention = [&](const std::string& stage, const std::string& name, int64_t tq, int64_t tk, int nh,
                            int nkv, int hd, AttentionImpl impl, double per_act) -> absl::Status {
+    if (!wanted(stage, name)) return absl::OkStatus();
     BLURR_ASSIGN_OR_RETURN(Tensor q, act({tq, int64_t{nh} * hd}));
     BLURR_ASSIGN_OR_RETURN(Tensor k, act({tk, int64_t{nkv} * hd}));
     BLURR_ASSIGN_OR_RETURN(Tensor v, act({tk, int64_t{nkv} * hd}));
@@ -255,12 +266,14 @@ absl::Status Run() {
   {
     const double L = vc.depth;
     const int64_t d = vc.width;
-    BLURR_ASSIGN_OR_RETURN(Tensor x, act({tv, d}));
-    BLURR_ASSIGN_OR_RETURN(Tensor y, act({tv, d}));
-    BLURR_ASSIGN_OR_RETURN(Tensor w, act({d}));
-    BLURR_ASSIGN_OR_RETURN(Tensor bb, act({d}));
-    cases.push_back({"vision", "layernorm", 8.0 * tv * d, es * 2.0 * tv * d, 2 * L,
-                     [=](int) { return b->LayerNorm(x, w, bb, vc.layer_norm_eps, y); }, 1});
+    if (wanted("vision", "layernorm")) {
+      BLURR_ASSIGN_OR_RETURN(Tensor x, act({tv, d}));
+      BLURR_ASSIGN_OR_RETURN(Tensor y, act({tv, d}));
+      BLURR_ASSIGN_OR_RETURN(Tensor w, act({d}));
+      BLURR_ASSIGN_OR_RETURN(Tensor bb, act({d}));
+      cases.push_back({"vision", "layernorm", 8.0 * tv * d, es * 2.0 * tv * d, 2 * L,
+                       [=](int) { return b->LayerNorm(x, w, bb, vc.layer_norm_eps, y); }, 1});
+    }
     BLURR_RETURN_IF_ERROR(add_gemm("vision", "qkv", tv, 3 * d, d, true, GemmEpilogue::kNone, GemmOutput::kOverwrite, L));
     BLURR_RETURN_IF_ERROR(add_attention("vision", "attention (fused, per image)", t_img, t_img, vc.num_heads,
                                         vc.num_heads, vc.head_dim(), fused, L * cams));
@@ -297,10 +310,8 @@ absl::Status Run() {
                                    GemmOutput::kAccumulate, L));
   }
 
-  const std::string only = absl::GetFlag(FLAGS_only);
   std::vector<Result> results;
   for (const Case& c : cases) {
-    if (!only.empty() && absl::StrCat(c.stage, " ", c.name).find(only) == std::string::npos) continue;
     absl::StatusOr<double> sec = bench.Time(c, warmup, reps);
     if (!sec.ok()) return absl::Status(sec.status().code(), absl::StrCat(c.stage, " ", c.name, ": ", sec.status().message()));
     results.push_back({c, *sec});
