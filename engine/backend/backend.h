@@ -112,10 +112,11 @@ class Backend {
   // mark b, read once the device has passed both (after Synchronize() or a CopyToHost). On a device
   // with its own clock (CUDA events) marking costs no host wait, so an Act's stages are timed
   // without stopping the stream between them. The default waits for the device (Synchronize) and
-  // reads the host's steady clock. Not during a capture.
+  // reads the host's steady clock. Not during a capture. Slots are checked here; a backend with
+  // its own clock overrides RecordMark / MarkSeconds.
   static constexpr int kTimeSlots = 8;
-  virtual absl::Status MarkTime(int slot);
-  virtual absl::StatusOr<double> SecondsBetween(int from_slot, int to_slot);
+  absl::Status MarkTime(int slot);
+  absl::StatusOr<double> SecondsBetween(int from_slot, int to_slot);
 
   // ---- ops --------------------------------------------------------------------------------
   // Dtypes: weights and most activations are in activation_dtype(). These may be F32 whatever the
@@ -192,11 +193,13 @@ class Backend {
   virtual absl::Status EulerUpdate(const Tensor& x, const Tensor& v, float dt) = 0;
 
  protected:
-  static absl::Status CheckTimeSlot(absl::string_view op, int slot);
+  // MarkTime / SecondsBetween past their checks (valid slots; both marked for MarkSeconds).
+  virtual absl::Status RecordMark(int slot);
+  virtual absl::StatusOr<double> MarkSeconds(int from_slot, int to_slot);
 
  private:
   std::array<std::chrono::steady_clock::time_point, kTimeSlots> host_marks_{};
-  std::array<bool, kTimeSlots> host_marked_{};
+  std::array<bool, kTimeSlots> marked_{};
 };
 
 // Creates the backend for `device` with weights and activations in `activation_dtype`: the CPU

@@ -408,22 +408,14 @@ class CudaBackend final : public Backend {
   }
 
   // ---- stage timing: CUDA events on the stream (no host wait when marking) -----------------------------
-  absl::Status MarkTime(int slot) override {
-    BLURR_RETURN_IF_ERROR(CheckTimeSlot("MarkTime", slot));
+  absl::Status RecordMark(int slot) override {
     BLURR_RETURN_IF_ERROR(NotCapturing("MarkTime"));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
-    BLURR_RETURN_IF_ERROR(ctx_->Check(cudaEventRecord(time_marks_[slot], stream()), "MarkTime: cudaEventRecord"));
-    time_marked_[slot] = true;
-    return absl::OkStatus();
+    return ctx_->Check(cudaEventRecord(time_marks_[slot], stream()), "MarkTime: cudaEventRecord");
   }
 
-  absl::StatusOr<double> SecondsBetween(int from_slot, int to_slot) override {
-    BLURR_RETURN_IF_ERROR(CheckTimeSlot("SecondsBetween", from_slot));
-    BLURR_RETURN_IF_ERROR(CheckTimeSlot("SecondsBetween", to_slot));
-    if (!time_marked_[from_slot] || !time_marked_[to_slot]) {
-      return absl::FailedPreconditionError("SecondsBetween: a slot was never marked");
-    }
+  absl::StatusOr<double> MarkSeconds(int from_slot, int to_slot) override {
     ScopedDevice scoped(device_.index);
     // A mark recorded after the last host wait (the chunk's download) may still be in flight.
     for (int slot : {from_slot, to_slot}) {
@@ -1145,7 +1137,6 @@ class CudaBackend final : public Backend {
   int64_t small_m_launches_ = 0;
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
-  std::array<bool, kTimeSlots> time_marked_{};
 };
 
 absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_index, DType activation_dtype) {
