@@ -346,6 +346,10 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
       mvalid[j][lo] = m < p.m;
       mrow[j][lo] = min(m, p.m - 1);
     }
+  // Element (m, n) of accumulator (i, j, e) in an [M, N] matrix (y, or one split's partials).
+  auto OutIndex = [&](int i, int j, int e) {
+    return static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1];
+  };
 
   if (p.splits > 1) {
     if (active) {
@@ -356,7 +360,7 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
         for (int j = 0; j < MT; ++j)
 #pragma unroll
           for (int e = 0; e < 4; ++e) {
-            if (mvalid[j][e & 1]) part[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]] = acc[i][j][e];
+            if (mvalid[j][e & 1]) part[OutIndex(i, j, e)] = acc[i][j][e];
           }
     }
     if (p.norm_w != nullptr && threadIdx.x < p.m) {
@@ -386,7 +390,7 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
           for (int j = 0; j < MT; ++j)
 #pragma unroll
             for (int e = 0; e < 4; ++e) {
-              v[j][e] = __ldcg(&part[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]]);
+              v[j][e] = __ldcg(&part[OutIndex(i, j, e)]);
             }
 #pragma unroll
           for (int j = 0; j < MT; ++j)
@@ -435,39 +439,25 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
 #pragma unroll
         for (int hr = 0; hr < 2; ++hr) bias[i][hr] = ToFloat(static_cast<const TY*>(p.bias)[nrow[i][hr]]);
     }
-    if (p.accumulate) {
 #pragma unroll
-      for (int i = 0; i < 2; ++i) {
-        float old[MT][4];
-#pragma unroll
-        for (int j = 0; j < MT; ++j)
-#pragma unroll
-          for (int e = 0; e < 4; ++e) {
-            old[j][e] = ToFloat(y[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]]);
-          }
+    for (int i = 0; i < 2; ++i) {  // half the accumulators at a time: fewer live registers
+      float old[MT][4] = {};
+      if (p.accumulate) {
 #pragma unroll
         for (int j = 0; j < MT; ++j)
 #pragma unroll
-          for (int e = 0; e < 4; ++e) {
-            if (mvalid[j][e & 1]) {
-              y[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]] =
-                  FromFloat<TY>(old[j][e] + (acc[i][j][e] + bias[i][e >> 1]));
-            }
-          }
+          for (int e = 0; e < 4; ++e) old[j][e] = ToFloat(y[OutIndex(i, j, e)]);
       }
-      return;
-    }
-#pragma unroll
-    for (int i = 0; i < 2; ++i)
 #pragma unroll
       for (int j = 0; j < MT; ++j)
 #pragma unroll
         for (int e = 0; e < 4; ++e) {
           if (mvalid[j][e & 1]) {
-            y[static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1]] =
-                FromFloat<TY>(Activate(acc[i][j][e] + bias[i][e >> 1], p.act));
+            const float v = acc[i][j][e] + bias[i][e >> 1];
+            y[OutIndex(i, j, e)] = FromFloat<TY>(p.accumulate ? old[j][e] + v : Activate(v, p.act));
           }
         }
+    }
     return;
   }
 
