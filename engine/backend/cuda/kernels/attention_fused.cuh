@@ -38,6 +38,38 @@ struct FlashParams {
   float* partial_ml;  // [splits][NH][Tq][2]
 };
 
+// Stages a [kRows, HD] tile into shared memory as float: row r of the tile is row row0 + r of src
+// (row stride `stride`, the head's columns at src), stored at dst + r * ld, or zeros where
+// keep(r) is false. The loads go out in batches of 16 per thread before any store (out-of-range
+// rows read row rows - 1 instead): a loop that stores each load before issuing the next waits one
+// round trip per element (measured 2026-12-13: this kernel at 3% of its floor).
+template <int kRows, int HD, int kThreads, typename T, typename Keep>
+__device__ __forceinline__ void StageTile(const T* src, int64_t stride, int64_t row0, int64_t rows, float* dst,
+                                          int ld, Keep keep) {
+  constexpr int kBatch = 16;  // loads in flight per thread (bounds the registers)
+  constexpr int kIters = (kRows * HD + kThreads - 1) / kThreads;
+  const int tid = threadIdx.x;
+#pragma unroll 1
+  for (int b0 = 0; b0 < kIters; b0 += kBatch) {
+    float v[kBatch];
+#pragma unroll
+    for (int u = 0; u < kBatch; ++u) {
+      const int e = min(tid + (b0 + u) * kThreads, kRows * HD - 1);
+      const int r = e / HD;
+      const int64_t row = row0 + r < rows ? row0 + r : rows - 1;
+      v[u] = b0 + u < kIters ? ToFloat(src[row * stride + (e - r * HD)]) : 0.0f;
+    }
+#pragma unroll
+    for (int u = 0; u < kBatch; ++u) {
+      const int e = tid + (b0 + u) * kThreads;
+      if (b0 + u < kIters && e < kRows * HD) {
+        const int r = e / HD;
+        dst[r * ld + (e - r * HD)] = keep(r) ? v[u] : 0.0f;
+      }
+    }
+  }
+}
+
 template <typename T, int HD>
 __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constant__ FlashParams<T> p) {
   using S = FlashShape<HD>;
@@ -69,42 +101,13 @@ __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constan
     row_m[tid] = -INFINITY;
     row_l[tid] = 0.0f;
   }
-  // Staging loads are issued as one unrolled batch into registers, then stored (out-of-range rows
-  // read a clamped row and store zeros): a loop that stores each load before issuing the next
-  // waits one round trip per element (measured 2026-12-13: this kernel at 3% of its floor).
-  constexpr int kBatch = 16;  // loads in flight per thread (bounds the registers)
-  {
-    constexpr int kIters = (kBM * HD + S::kThreads - 1) / S::kThreads;
-#pragma unroll 1
-    for (int b0 = 0; b0 < kIters; b0 += kBatch) {
-      float v[kBatch];
-#pragma unroll
-      for (int u = 0; u < kBatch; ++u) {
-        const int e = min(tid + (b0 + u) * S::kThreads, kBM * HD - 1);
-        const int r = e / HD;
-        const int64_t i = i0 + r < a.tq ? i0 + r : a.tq - 1;
-        v[u] = b0 + u < kIters ? ToFloat(a.q[i * q_stride + int64_t{h} * HD + (e - r * HD)]) : 0.0f;
-      }
-#pragma unroll
-      for (int u = 0; u < kBatch; ++u) {
-        const int e = tid + (b0 + u) * S::kThreads;
-        if (b0 + u < kIters && e < kBM * HD) {
-          const int r = e / HD;
-          qs[r * kQS + (e - r * HD)] = i0 + r < a.tq ? v[u] : 0.0f;
-        }
-      }
-    }
-  }
+  StageTile<kBM, HD, S::kThreads>(a.q + int64_t{h} * HD, q_stride, i0, a.tq, qs, kQS,
+                                  [&](int r) { return i0 + r < a.tq; });
   __syncthreads();
-  if (tid < 32) {
-    const int len = WarpMax64(row_len);
-    if (tid == 0) kv_max_s = len;
-  }
-  __syncthreads();
-  const int kv_max = kv_max_s;
-  const int tiles = (kv_max + kBN - 1) / kBN;
-  const int tile_begin = static_cast<int>(blockIdx.z) * p.tiles_per_split;
-  const int tile_end = min(tiles, tile_begin + p.tiles_per_split);
+  const KeyTileRange range = BlockKeyTiles(row_len, &kv_max_s, kBN, p.tiles_per_split);
+  const int kv_max = range.kv_max;
+  const int tile_begin = range.begin;
+  const int tile_end = range.end;
 
   // Thread layouts: scores (2 rows x 4 keys), softmax (4 threads a row), output (4 rows x kCols).
   const int s_row = 2 * (tid / 8);
@@ -123,38 +126,16 @@ __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constan
 
   for (int tile = tile_begin; tile < tile_end; ++tile) {
     const int j0 = tile * kBN;
-    // 1. stage k and v: the tile's key flags first, then each of k and v as one batch of loads
+    // 1. stage k and v: the tile's key flags first, then k and v
     if (tid < kBN) {
       const int j = j0 + tid;
       key_ok[tid] = (j < kv_max && (a.key_valid == nullptr || a.key_valid[j] != 0)) ? 1 : 0;
     }
     __syncthreads();
-    constexpr int kKvIters = (kBN * HD + S::kThreads - 1) / S::kThreads;
-#pragma unroll 1
-    for (int which = 0; which < 2; ++which) {
-      const T* src = which == 0 ? a.k : a.v;
-      float* dst = which == 0 ? ks : vs;
-      const int ld = which == 0 ? kQS : kVS;
-#pragma unroll 1
-      for (int b0 = 0; b0 < kKvIters; b0 += kBatch) {
-        float v[kBatch];
-#pragma unroll
-        for (int u = 0; u < kBatch; ++u) {
-          const int e = min(tid + (b0 + u) * S::kThreads, kBN * HD - 1);
-          const int r = e / HD;
-          const int64_t j = j0 + r < a.tk ? j0 + r : a.tk - 1;  // in bounds; zeros are stored when !key_ok
-          v[u] = b0 + u < kKvIters ? ToFloat(src[j * kv_stride + int64_t{g} * HD + (e - r * HD)]) : 0.0f;
-        }
-#pragma unroll
-        for (int u = 0; u < kBatch; ++u) {
-          const int e = tid + (b0 + u) * S::kThreads;
-          if (b0 + u < kKvIters && e < kBN * HD) {
-            const int r = e / HD;
-            dst[r * ld + (e - r * HD)] = key_ok[r] != 0 ? v[u] : 0.0f;
-          }
-        }
-      }
-    }
+    // Keys no row may see are staged as zeros (their cache rows may hold anything, NaN included).
+    auto key_kept = [&](int r) { return key_ok[r] != 0; };
+    StageTile<kBN, HD, S::kThreads>(a.k + int64_t{g} * HD, kv_stride, j0, a.tk, ks, kQS, key_kept);
+    StageTile<kBN, HD, S::kThreads>(a.v + int64_t{g} * HD, kv_stride, j0, a.tk, vs, kVS, key_kept);
     __syncthreads();
     // 2. masked, scaled scores into the p tile
     {

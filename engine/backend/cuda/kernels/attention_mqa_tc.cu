@@ -134,15 +134,10 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   }
   CpAsyncWaitAll();
   __syncthreads();
-  if (tid < 32) {
-    const int len = WarpMax64(row_len_s);
-    if (tid == 0) kv_max_s = len;
-  }
-  __syncthreads();
-  const int kv_max = kv_max_s;
-  const int tiles = (kv_max + kKeys - 1) / kKeys;
-  const int tile_begin = static_cast<int>(blockIdx.z) * p.tiles_per_split;
-  const int tile_end = min(tiles, tile_begin + p.tiles_per_split);
+  const KeyTileRange range = BlockKeyTiles(row_len_s, &kv_max_s, kKeys, p.tiles_per_split);
+  const int kv_max = range.kv_max;
+  const int tile_begin = range.begin;
+  const int tile_end = range.end;
 
   // This thread's two rows (g and g + 8 of the warp's slab) and their visible key counts.
   const int lr0 = warp * 16 + g;

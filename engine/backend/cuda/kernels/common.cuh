@@ -99,6 +99,28 @@ __device__ __forceinline__ int WarpMax64(const int* v) {
   return m;
 }
 
+// The key tiles an attention block walks: those of its split (blockIdx.z, `tiles_per_split` each)
+// up to the longest of its 64 row lengths in shared memory (reduced by warp 0 through `kv_max_s`).
+// Every thread calls it (it synchronizes) after the row lengths are stored and synchronized.
+struct KeyTileRange {
+  int kv_max;      // the block's longest row
+  int begin, end;  // [begin, end) of its split's tiles
+};
+__device__ __forceinline__ KeyTileRange BlockKeyTiles(const int* row_len, int* kv_max_s, int tile_keys,
+                                                      int tiles_per_split) {
+  if (threadIdx.x < 32) {
+    const int len = WarpMax64(row_len);
+    if (threadIdx.x == 0) *kv_max_s = len;
+  }
+  __syncthreads();
+  KeyTileRange range;
+  range.kv_max = *kv_max_s;
+  const int tiles = (range.kv_max + tile_keys - 1) / tile_keys;
+  range.begin = static_cast<int>(blockIdx.z) * tiles_per_split;
+  range.end = min(tiles, range.begin + tiles_per_split);
+  return range;
+}
+
 // Grid for a grid-stride loop over n items (n > 0).
 inline unsigned GridFor(int64_t n, int threads) {
   constexpr int64_t kMaxBlocks = int64_t{1} << 16;
