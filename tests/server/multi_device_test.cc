@@ -25,20 +25,13 @@ class MultiDeviceTest : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
     std::string error;
-    server_ = ServerProcess::Start({"--seed", "7", "--device", "cpu:0,cpu:1,cpu:2", "--warmup_acts", "1",
-                                    "--max_queue", std::to_string(kMaxQueue)},
-                                   &error)
-                  .release();
-    ASSERT_NE(server_, nullptr) << error;
-    channel_ = new std::shared_ptr<grpc::Channel>(Connect(server_->address()));
-    for (int i = 0; i < 600 && HealthStatus(*channel_, "") != grpc::health::v1::HealthCheckResponse::SERVING; ++i) {
-      absl::SleepFor(absl::Milliseconds(50));
-    }
-    auto stub = PolicyStub(*channel_);
-    v1::GetServerInfoResponse info;
-    auto ctx = Context();
-    ASSERT_TRUE(stub->GetServerInfo(ctx.get(), {}, &info).ok());
-    shape_ = new ModelShape(ShapeOf(info));
+    std::optional<ServingServer> s = StartServing({"--seed", "7", "--device", "cpu:0,cpu:1,cpu:2", "--warmup_acts", "1",
+                                                   "--max_queue", std::to_string(kMaxQueue)},
+                                                  &error);
+    ASSERT_TRUE(s.has_value()) << error;
+    server_ = s->process.release();
+    channel_ = new std::shared_ptr<grpc::Channel>(std::move(s->channel));
+    shape_ = new ModelShape(std::move(s->shape));
   }
   static void TearDownTestSuite() {
     delete shape_;

@@ -31,21 +31,13 @@ class ServerTest : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
     std::string error;
-    server_ = ServerProcess::Start({"--seed", "7", "--max_receive_bytes", std::to_string(kMaxReceiveBytes),
-                                    "--warmup_acts", "1", "--max_queue", "256"},
-                                   &error)
-                  .release();
-    ASSERT_NE(server_, nullptr) << error;
-    channel_ = new std::shared_ptr<grpc::Channel>(Connect(server_->address()));
-    // Wait for SERVING (warm-up is one Act), bounded.
-    for (int i = 0; i < 600 && HealthStatus(*channel_, "") != grpc::health::v1::HealthCheckResponse::SERVING; ++i) {
-      absl::SleepFor(absl::Milliseconds(50));
-    }
-    auto stub = PolicyStub(*channel_);
-    v1::GetServerInfoResponse info;
-    auto ctx = Context();
-    ASSERT_TRUE(stub->GetServerInfo(ctx.get(), {}, &info).ok());
-    shape_ = new ModelShape(ShapeOf(info));
+    const std::vector<std::string> args = {"--seed", "7", "--max_receive_bytes", std::to_string(kMaxReceiveBytes),
+                                           "--warmup_acts", "1", "--max_queue", "256"};
+    std::optional<ServingServer> s = StartServing(args, &error);
+    ASSERT_TRUE(s.has_value()) << error;
+    server_ = s->process.release();
+    channel_ = new std::shared_ptr<grpc::Channel>(std::move(s->channel));
+    shape_ = new ModelShape(std::move(s->shape));
   }
   static void TearDownTestSuite() {
     delete shape_;

@@ -237,6 +237,25 @@ std::unique_ptr<grpc::ClientContext> Context(absl::Duration deadline) {
   return ctx;
 }
 
+std::optional<ServingServer> StartServing(const std::vector<std::string>& args, std::string* error) {
+  ServingServer s;
+  s.process = ServerProcess::Start(args, error);
+  if (s.process == nullptr) return std::nullopt;
+  s.channel = Connect(s.process->address());
+  // Wait for SERVING (warm-up runs first), bounded.
+  for (int i = 0; i < 600 && HealthStatus(s.channel, "") != grpc::health::v1::HealthCheckResponse::SERVING; ++i) {
+    absl::SleepFor(absl::Milliseconds(50));
+  }
+  v1::GetServerInfoResponse info;
+  auto ctx = Context();
+  if (const grpc::Status st = PolicyStub(s.channel)->GetServerInfo(ctx.get(), {}, &info); !st.ok()) {
+    *error = absl::StrCat("GetServerInfo: ", st.error_message());
+    return std::nullopt;
+  }
+  s.shape = ShapeOf(info);
+  return s;
+}
+
 ModelShape ShapeOf(const v1::GetServerInfoResponse& info) {
   ModelShape s;
   s.cameras.assign(info.cameras().begin(), info.cameras().end());

@@ -96,6 +96,16 @@ std::optional<double> MetricValue(const std::string& exposition, const std::stri
 grpc::health::v1::HealthCheckResponse::ServingStatus HealthStatus(const std::shared_ptr<grpc::Channel>& channel,
                                                                   const std::string& service);
 
+// A server started with `args` (ServerProcess::Start), a channel to it once it reports SERVING
+// (bounded wait, 30 s) and the model's shape from GetServerInfo: what a suite-wide fixture holds.
+struct ServingServer {
+  std::unique_ptr<ServerProcess> process;
+  std::shared_ptr<grpc::Channel> channel;
+  ModelShape shape;
+};
+// nullopt with *error set when the server did not start or GetServerInfo failed.
+std::optional<ServingServer> StartServing(const std::vector<std::string>& args, std::string* error);
+
 // Runs `cmd` with /bin/sh; true when it exits 0.
 bool Shell(const std::string& cmd);
 

@@ -9,6 +9,7 @@
 #include <gtest/gtest.h>
 
 #include "absl/synchronization/notification.h"
+#include "runtime_test_util.h"
 
 namespace blurr {
 namespace {
@@ -149,18 +150,7 @@ struct FakeDevice {
     return ran;
   }
   // Parks the worker until the returned notification is notified (work piles up in the queue).
-  std::shared_ptr<absl::Notification> Block() {
-    auto release = std::make_shared<absl::Notification>();
-    auto started = std::make_shared<absl::Notification>();
-    EngineTask task;
-    task.run = [release, started](absl::Status) {
-      started->Notify();
-      release->WaitForNotification();
-    };
-    EXPECT_TRUE(scheduler->SubmitTask(std::move(task), QueueLimit::kBypass).ok());
-    started->WaitForNotification();
-    return release;
-  }
+  std::shared_ptr<absl::Notification> Block() { return testing_util::BlockWorker(*scheduler); }
 };
 
 class DeviceSetTest : public ::testing::Test {

@@ -6,11 +6,13 @@
 #include <gtest/gtest.h>
 
 #include "absl/synchronization/notification.h"
+#include "runtime_test_util.h"
 
 namespace blurr {
 namespace {
 
 using ::testing::ElementsAre;
+using testing_util::BlockWorker;
 using ::testing::HasSubstr;
 
 std::shared_ptr<StoredEpisode> MakeStored(const std::string& id) {
@@ -44,20 +46,6 @@ std::unique_ptr<Scheduler> MakeScheduler(Recorder* recorder, SchedulerOptions op
   auto s = Scheduler::Create(std::move(options), [recorder]() -> absl::StatusOr<ActBatchFn> { return recorder->fn(); });
   EXPECT_TRUE(s.ok()) << s.status();
   return *std::move(s);
-}
-
-// Parks the worker until the returned notification is notified (so work piles up in the queue).
-std::shared_ptr<absl::Notification> BlockWorker(Scheduler& s) {
-  auto release = std::make_shared<absl::Notification>();
-  auto started = std::make_shared<absl::Notification>();
-  EngineTask task;
-  task.run = [release, started](absl::Status) {
-    started->Notify();
-    release->WaitForNotification();
-  };
-  EXPECT_TRUE(s.SubmitTask(std::move(task), QueueLimit::kBypass).ok());
-  started->WaitForNotification();
-  return release;
 }
 
 struct Collected {
