@@ -92,7 +92,7 @@ struct Pi0Model::Arena {
   // for images up to that size; a larger image gets its slot's own buffer once (raw_large), kept
   // and reused by later Acts.
   Tensor raw_rgb;
-  std::vector<Tensor> raw_large;
+  std::vector<std::shared_ptr<Storage>> raw_large;
   // prefix (P rows)
   Tensor prefix_embed;  // (P, C) image tokens and text embeddings, kept across steps
   Tensor px, ph;        // (P, C)
@@ -418,19 +418,22 @@ absl::Status Pi0Model::PreprocessImages(absl::Span<const int> slots, const ActRe
       continue;
     }
     const int64_t bytes = int64_t{cam.height} * cam.width * 3;
-    Tensor region = ar.raw_rgb.Row(static_cast<int64_t>(i));
+    const Tensor slot = ar.raw_rgb.Row(static_cast<int64_t>(i));
+    std::shared_ptr<Storage> storage = slot.storage();
+    size_t offset = slot.byte_offset();
     if (bytes > kRawImageBytes) {
-      Tensor& large = ar.raw_large[i];
-      if (!large.defined() || large.numel() < bytes) {
+      std::shared_ptr<Storage>& large = ar.raw_large[i];
+      if (large == nullptr || large->bytes() < static_cast<size_t>(bytes)) {
         BLURR_LOG(INFO) << "camera slot " << i << ": a " << cam.width << "x" << cam.height
                         << " image is larger than the arena's upload buffer; allocating " << bytes << " bytes for it";
-        large = Tensor();  // the old buffer first (stream-ordered free)
-        BLURR_ASSIGN_OR_RETURN(large, backend_->Allocate(DType::kU8, {bytes}));
+        large.reset();  // the old buffer first (stream-ordered free)
+        BLURR_ASSIGN_OR_RETURN(large, backend_->AllocateStorage(static_cast<size_t>(bytes)));
       }
-      region = large;
+      storage = large;
+      offset = 0;
     }
-    BLURR_ASSIGN_OR_RETURN(const Tensor raw, Tensor::FromStorage(region.storage(), region.byte_offset(), DType::kU8,
-                                                                 {cam.height, cam.width, 3}));
+    BLURR_ASSIGN_OR_RETURN(const Tensor raw,
+                           Tensor::FromStorage(std::move(storage), offset, DType::kU8, {cam.height, cam.width, 3}));
     BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(cam.rgb, raw));
     BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(raw, ar.images.Row(static_cast<int64_t>(i))));
   }
