@@ -183,9 +183,7 @@ absl::Status Run() {
     BLURR_ASSIGN_OR_RETURN(std::vector<Tensor> ws, bench.Cold(dt, {n, k}));
     BLURR_ASSIGN_OR_RETURN(Tensor nw, act({k}));
     BLURR_ASSIGN_OR_RETURN(Tensor x, act({m, k}));
-    BLURR_ASSIGN_OR_RETURN(Tensor xn, act({m, k}));
     const bool gated = epi == GemmEpilogue::kGeluTanhGate;
-    BLURR_ASSIGN_OR_RETURN(Tensor hbuf, act({m, n}));
     BLURR_ASSIGN_OR_RETURN(Tensor y, act({m, gated ? n / 2 : n}));
     const double bytes = es * (n * k + m * k + m * (gated ? n / 2 : n));
     const float eps = 1e-6f;
@@ -194,6 +192,8 @@ absl::Status Run() {
                        [=](int i) { return b->RmsNormGemm(x, nw, eps, ws[i], Tensor(), epi, y); },
                        static_cast<int>(ws.size())});
     } else {
+      BLURR_ASSIGN_OR_RETURN(Tensor xn, act({m, k}));
+      BLURR_ASSIGN_OR_RETURN(Tensor hbuf, act({m, n}));
       cases.push_back({stage, name + " (norm, gemm" + (gated ? ", gate)" : ")"), gemm_flops(m, n, k),
                        bytes + es * (2 * m * k + (gated ? 2 * m * n : 0)), per_act,
                        [=](int i) -> absl::Status {
@@ -214,8 +214,6 @@ absl::Status Run() {
     BLURR_ASSIGN_OR_RETURN(std::vector<Tensor> ws, bench.Cold(dt, {n, k}));
     BLURR_ASSIGN_OR_RETURN(Tensor nw, act({k}));
     BLURR_ASSIGN_OR_RETURN(Tensor x, act({m, k}));
-    BLURR_ASSIGN_OR_RETURN(Tensor xn, act({m, k}));
-    BLURR_ASSIGN_OR_RETURN(Tensor qkv, act({m, n}));
     BLURR_ASSIGN_OR_RETURN(Tensor q, act({m, gc.q_dim()}));
     BLURR_ASSIGN_OR_RETURN(Tensor kk, act({m, gc.kv_dim()}));
     BLURR_ASSIGN_OR_RETURN(Tensor v, act({m, gc.kv_dim()}));
@@ -229,6 +227,8 @@ absl::Status Run() {
                        [=](int i) { return b->RmsNormQkvRope(x, nw, eps, ws[i], pos, nh, nkv, hd, wl, q, kk, v); },
                        static_cast<int>(ws.size())});
     } else {
+      BLURR_ASSIGN_OR_RETURN(Tensor xn, act({m, k}));
+      BLURR_ASSIGN_OR_RETURN(Tensor qkv, act({m, n}));
       cases.push_back({stage, "qkv+rope (norm, gemm, split)", gemm_flops(m, n, k), bytes + es * (2 * m * k + 2 * m * n),
                        per_act,
                        [=](int i) -> absl::Status {
