@@ -479,15 +479,18 @@ absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, const st
   if (!use_graph) return body();
   auto& graphs = arena_->graphs;
   auto it = graphs.find(key);
-  if (it == graphs.end()) {
-    BLURR_RETURN_IF_ERROR(backend_->BeginCapture());
-    const absl::Status recorded = body();
-    absl::StatusOr<std::unique_ptr<CapturedGraph>> graph = backend_->EndCapture();
-    BLURR_RETURN_IF_ERROR(recorded);
-    if (!graph.ok()) return graph.status();
-    it = graphs.emplace(key, *std::move(graph)).first;
-  }
-  return backend_->Replay(*it->second);
+  if (it != graphs.end()) return backend_->Replay(*it->second);
+  // First run of this stage shape: run it eagerly (this Act's result), then record it without
+  // running it. The eager run is where the backend does its one-time work (GEMM plans and their
+  // timing, scratch growth), none of which may happen during a capture.
+  BLURR_RETURN_IF_ERROR(body());
+  BLURR_RETURN_IF_ERROR(backend_->BeginCapture());
+  const absl::Status recorded = body();
+  absl::StatusOr<std::unique_ptr<CapturedGraph>> graph = backend_->EndCapture();
+  BLURR_RETURN_IF_ERROR(recorded);
+  if (!graph.ok()) return graph.status();
+  graphs.emplace(key, *std::move(graph));
+  return absl::OkStatus();
 }
 
 absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> token_ids,

@@ -158,7 +158,8 @@ class Pi0Model {
   absl::Status PreprocessImages(absl::Span<const int> slots, const ActRequest& request);
   // SigLIP + projector over the first n preprocessed images → out_rows (n·T, C).
   absl::Status RunVision(int64_t n, AttentionImpl impl, const Tensor& out_rows);
-  // Runs `body` directly, or (use_graph) replays the graph recorded for `key`, recording it first.
+  // Runs `body` directly, or (use_graph) replays the graph recorded for `key`; a key's first run
+  // runs `body` eagerly and then records it (not replayed: the eager run was this Act's).
   absl::Status RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body);
   // One Gemma layer over up to two segments sharing one attention (the joint pass of spec 2.5).
   absl::Status RunLayer(int layer, Segment* prefix, Segment* suffix, const AttentionMask& mask_all,

@@ -646,6 +646,54 @@ TEST(CudaSmallMGemmSwitchTest, KernelIsOffUnlessTheEnvironmentTurnsItOn) {
   EXPECT_LE(RelL2(Download(**off, y), HostValues(ref)), 1e-2);
 }
 
+// cuBLASLt autotuning (on unless BLURR_CUDA_LT_AUTOTUNE=0): a plan made during a capture takes the
+// heuristic's first algorithm and is timed at its first use outside one; tuned or not, every
+// result matches the reference, and the graph recorded before the timing still replays.
+TEST(CudaLtAutotuneTest, PlansAreTimedOutsideCapturesAndResultsMatch) {
+  BLURR_SKIP_WITHOUT_CUDA();
+  auto off = [] {
+    const ScopedEnv zero("BLURR_CUDA_LT_AUTOTUNE", "0");
+    return CreateCudaBackend(0, DType::kBF16);
+  }();
+  ASSERT_TRUE(off.ok()) << off.status();
+  auto on = CreateCudaBackend(0, DType::kBF16);
+  ASSERT_TRUE(on.ok()) << on.status();
+  EXPECT_FALSE(GetCudaBackendInfo(**off)->gemm_autotune);
+  EXPECT_TRUE(GetCudaBackendInfo(**on)->gemm_autotune);
+  Rng rng(11);
+  const int64_t m = 77, n = 320, k = 576;
+  const std::vector<float> x = AsStored(RandomValues(rng, m * k), DType::kBF16);
+  const std::vector<float> w = AsStored(RandomValues(rng, n * k, 1.0f / 24.0f), DType::kBF16);
+  const std::vector<float> bias = AsStored(RandomValues(rng, n), DType::kBF16);
+  auto cpu = CreateCpuBackend().value();
+  Tensor ref = HostF32({m, n}, std::vector<float>(static_cast<size_t>(m * n), 0.0f));
+  ASSERT_TRUE(cpu->Gemm(HostF32({m, k}, x), HostF32({n, k}, w), HostF32({n}, bias), GemmEpilogue::kNone,
+                        GemmOutput::kOverwrite, ref)
+                  .ok());
+  for (Backend* b : {off->get(), on->get()}) {
+    SCOPED_TRACE(GetCudaBackendInfo(*b)->gemm_autotune ? "autotune on" : "autotune off");
+    Tensor xd = Upload(*b, DType::kBF16, {m, k}, x);
+    Tensor wd = Upload(*b, DType::kBF16, {n, k}, w);
+    Tensor bd = Upload(*b, DType::kBF16, {n}, bias);
+    Tensor y_graph = b->Allocate(DType::kBF16, {m, n}).value();
+    Tensor y_eager = b->Allocate(DType::kBF16, {m, n}).value();
+    ASSERT_TRUE(b->BeginCapture().ok());
+    ASSERT_TRUE(b->Gemm(xd, wd, bd, GemmEpilogue::kNone, GemmOutput::kOverwrite, y_graph).ok());
+    auto graph = b->EndCapture();
+    ASSERT_TRUE(graph.ok()) << graph.status();
+    EXPECT_EQ(GetCudaBackendInfo(*b)->gemm_tuned_plans, 0u) << "nothing is timed during a capture";
+    ASSERT_TRUE(b->Gemm(xd, wd, bd, GemmEpilogue::kNone, GemmOutput::kOverwrite, y_eager).ok());
+    ASSERT_TRUE(b->Replay(**graph).ok());
+    const CudaBackendInfo info = *GetCudaBackendInfo(*b);
+    EXPECT_EQ(info.gemm_plans, 1u);
+    EXPECT_LE(info.gemm_tuned_plans, 1u);
+    EXPECT_LE(info.gemm_retuned_plans, info.gemm_tuned_plans);
+    if (!info.gemm_autotune) EXPECT_EQ(info.gemm_tuned_plans, 0u);
+    EXPECT_LE(RelL2(Download(*b, y_eager), HostValues(ref)), 1e-2);
+    EXPECT_LE(RelL2(Download(*b, y_graph), HostValues(ref)), 1e-2);
+  }
+}
+
 // BLURR_CUDA_TC_ATTENTION=0 keeps the fused attention on the SIMT kernel; both kernels match the
 // reference at the pi0 suffix shape (51 queries, 8 heads over one KV head, head dim 256).
 TEST(CudaTcAttentionSwitchTest, EnvironmentSelectsTheKernelAndBothMatch) {

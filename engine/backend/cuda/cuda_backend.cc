@@ -310,6 +310,9 @@ class CudaBackend final : public Backend {
     info.device_index = device_.index;
     info.multiprocessors = num_sms_;
     info.gemm_plans = lt_->num_plans();
+    info.gemm_autotune = lt_autotune_;
+    info.gemm_tuned_plans = lt_->num_tuned_plans();
+    info.gemm_retuned_plans = lt_->num_retuned_plans();
     info.scratch_bytes = scratch_bytes_;
     info.workspace_bytes = kWorkspaceBytes;
     info.small_m_gemm = small_m_gemm_;
@@ -1131,6 +1134,7 @@ class CudaBackend final : public Backend {
   std::unique_ptr<LtGemm> lt_;
   std::unique_ptr<PinnedStaging> staging_;
   bool small_m_gemm_ = false;
+  bool lt_autotune_ = true;
   int small_m_max_splits_ = 64;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: a probe of the split-K cost
   bool dependent_launch_ = true;
   bool tc_attention_ = true;
@@ -1201,7 +1205,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   }
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
-  BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes));
+  backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
+  BLURR_ASSIGN_OR_RETURN(backend->lt_,
+                         LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes, backend->lt_autotune_));
   for (cudaEvent_t& event : backend->time_marks_) {
     BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaEventCreate(&event), "CreateCudaBackend: cudaEventCreate"));
   }

@@ -42,6 +42,9 @@ struct CudaBackendInfo {
   int device_index = 0;
   int multiprocessors = 0;
   size_t gemm_plans = 0;          // cached cuBLASLt plans
+  bool gemm_autotune = true;      // plans time the heuristic's candidates (BLURR_CUDA_LT_AUTOTUNE)
+  size_t gemm_tuned_plans = 0;    // plans whose algorithm was chosen by timing
+  size_t gemm_retuned_plans = 0;  // of those, plans not on the heuristic's first choice
   size_t scratch_bytes = 0;       // op scratch reserved now (grows outside capture only)
   size_t workspace_bytes = 0;     // cuBLASLt workspace
   bool small_m_gemm = false;      // the small-M GEMM kernel is enabled (BLURR_CUDA_SMALL_M_GEMM=1; off by default)

@@ -1,5 +1,7 @@
 #include "engine/backend/cuda/lt_gemm.h"
 
+#include <algorithm>
+#include <string>
 #include <utility>
 
 #include "absl/strings/str_cat.h"
@@ -42,14 +44,15 @@ LtGemm::Plan::~Plan() {
   if (desc != nullptr) cublasLtMatmulDescDestroy(desc);
 }
 
-absl::StatusOr<std::unique_ptr<LtGemm>> LtGemm::Create(void* workspace, size_t workspace_bytes) {
+absl::StatusOr<std::unique_ptr<LtGemm>> LtGemm::Create(void* workspace, size_t workspace_bytes, bool autotune) {
   cublasLtHandle_t handle = nullptr;
   BLURR_RETURN_IF_ERROR(LtStatus(cublasLtCreate(&handle), "cublasLtCreate"));
-  return std::unique_ptr<LtGemm>(new LtGemm(handle, workspace, workspace_bytes));
+  return std::unique_ptr<LtGemm>(new LtGemm(handle, workspace, workspace_bytes, autotune));
 }
 
 LtGemm::~LtGemm() {
   plans_.clear();
+  if (tune_stream_ != nullptr) (void)cudaStreamDestroy(tune_stream_);
   if (handle_ != nullptr) cublasLtDestroy(handle_);
 }
 
@@ -98,18 +101,110 @@ absl::StatusOr<std::unique_ptr<LtGemm::Plan>> LtGemm::MakePlan(const Key& key, c
   BLURR_RETURN_IF_ERROR(LtStatus(SetPref(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES, align_y), where + ": ALIGN_C"));
   BLURR_RETURN_IF_ERROR(LtStatus(SetPref(pref, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES, align_y), where + ": ALIGN_D"));
 
-  cublasLtMatmulHeuristicResult_t result = {};
+  const int wanted = autotune_ ? kCandidates : 1;
+  std::vector<cublasLtMatmulHeuristicResult_t> results(static_cast<size_t>(wanted));
   int found = 0;
   const cublasStatus_t status =
       cublasLtMatmulAlgoGetHeuristic(handle_, plan->desc, plan->w_layout, plan->x_layout, plan->y_layout,
-                                     plan->y_layout, pref, 1, &result, &found);
+                                     plan->y_layout, pref, wanted, results.data(), &found);
   if (status == CUBLAS_STATUS_NOT_SUPPORTED || (status == CUBLAS_STATUS_SUCCESS && found == 0)) {
     return absl::NotFoundError(absl::StrCat(where, ": the cuBLASLt heuristic offers no algorithm"));
   }
   BLURR_RETURN_IF_ERROR(LtStatus(status, where + ": AlgoGetHeuristic"));
-  BLURR_RETURN_IF_ERROR(LtStatus(result.state, where + ": heuristic result"));
-  plan->algo = result.algo;
+  BLURR_RETURN_IF_ERROR(LtStatus(results[0].state, where + ": heuristic result"));
+  for (int i = 0; i < found; ++i) {
+    if (results[static_cast<size_t>(i)].state == CUBLAS_STATUS_SUCCESS) plan->candidates.push_back(results[static_cast<size_t>(i)]);
+  }
+  plan->algo = plan->candidates.front().algo;
+  plan->tuned = plan->candidates.size() < 2;  // nothing to choose between
   return plan;
+}
+
+absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t stream) {
+  plan.tuned = true;  // timed at most once, whatever happens below
+  const std::string where = absl::StrCat("cuBLASLt tuning M=", args.m, " N=", args.n, " K=", args.k);
+  auto cuda = [&](cudaError_t e, const char* what) -> absl::Status {
+    if (e == cudaSuccess) return absl::OkStatus();
+    return absl::InternalError(absl::StrCat(where, ": ", what, ": ", cudaGetErrorName(e), ": ", cudaGetErrorString(e)));
+  };
+  // The caller's queued work first: the timed runs get the GPU (and the workspace) to themselves.
+  BLURR_RETURN_IF_ERROR(cuda(cudaStreamSynchronize(stream), "cudaStreamSynchronize"));
+  if (tune_stream_ == nullptr) {
+    BLURR_RETURN_IF_ERROR(cuda(cudaStreamCreateWithFlags(&tune_stream_, cudaStreamNonBlocking), "cudaStreamCreate"));
+  }
+  int device = 0, l2_bytes = 0;
+  BLURR_RETURN_IF_ERROR(cuda(cudaGetDevice(&device), "cudaGetDevice"));
+  BLURR_RETURN_IF_ERROR(cuda(cudaDeviceGetAttribute(&l2_bytes, cudaDevAttrL2CacheSize, device), "L2 size"));
+  const size_t element = args.cd_type == CUDA_R_32F ? 4 : 2;
+  const size_t out_bytes = static_cast<size_t>(args.m) * static_cast<size_t>(args.n) * element;
+  const size_t flush_bytes = std::max<size_t>(size_t{2} * static_cast<size_t>(l2_bytes), size_t{8} << 20);
+
+  // Temporary device memory (uncounted, freed before returning). Without room for it the plan
+  // keeps the heuristic's first choice: timing is an optimization, never a failure.
+  void* out = nullptr;
+  void* flush = nullptr;
+  if (cudaMalloc(&out, out_bytes) != cudaSuccess || cudaMalloc(&flush, flush_bytes) != cudaSuccess) {
+    (void)cudaGetLastError();
+    if (out != nullptr) (void)cudaFree(out);
+    return absl::OkStatus();
+  }
+  struct Buffers {
+    void* out;
+    void* flush;
+    ~Buffers() {
+      (void)cudaFree(flush);
+      (void)cudaFree(out);
+    }
+  } buffers{out, flush};
+  constexpr int kReps = 5;
+  cudaEvent_t events[2 * kReps] = {};
+  struct Events {
+    cudaEvent_t* e;
+    ~Events() {
+      for (int i = 0; i < 2 * kReps; ++i)
+        if (e[i] != nullptr) (void)cudaEventDestroy(e[i]);
+    }
+  } event_guard{events};
+  for (cudaEvent_t& e : events) BLURR_RETURN_IF_ERROR(cuda(cudaEventCreate(&e), "cudaEventCreate"));
+  BLURR_RETURN_IF_ERROR(cuda(cudaMemsetAsync(out, 0, out_bytes, tune_stream_), "cudaMemsetAsync"));
+
+  const float alpha = 1.0f;
+  const float beta = args.accumulate ? 1.0f : 0.0f;
+  auto matmul = [&](const cublasLtMatmulAlgo_t& algo) {
+    return cublasLtMatmul(handle_, plan.desc, &alpha, args.w, plan.w_layout, args.x, plan.x_layout, &beta, out,
+                          plan.y_layout, out, plan.y_layout, &algo, workspace_, workspace_bytes_, tune_stream_);
+  };
+  float best_ms = 0.0f;
+  size_t best = 0;
+  bool any = false;
+  for (size_t c = 0; c < plan.candidates.size(); ++c) {
+    const cublasLtMatmulAlgo_t& algo = plan.candidates[c].algo;
+    if (matmul(algo) != CUBLAS_STATUS_SUCCESS) continue;  // warm-up; a candidate that cannot run is skipped
+    bool ran = true;
+    for (int r = 0; r < kReps && ran; ++r) {
+      BLURR_RETURN_IF_ERROR(cuda(cudaMemsetAsync(flush, r, flush_bytes, tune_stream_), "L2 flush"));
+      BLURR_RETURN_IF_ERROR(cuda(cudaEventRecord(events[2 * r], tune_stream_), "cudaEventRecord"));
+      ran = matmul(algo) == CUBLAS_STATUS_SUCCESS;
+      BLURR_RETURN_IF_ERROR(cuda(cudaEventRecord(events[2 * r + 1], tune_stream_), "cudaEventRecord"));
+    }
+    BLURR_RETURN_IF_ERROR(cuda(cudaStreamSynchronize(tune_stream_), "cudaStreamSynchronize"));
+    if (!ran) continue;
+    float ms[kReps];
+    for (int r = 0; r < kReps; ++r) {
+      BLURR_RETURN_IF_ERROR(cuda(cudaEventElapsedTime(&ms[r], events[2 * r], events[2 * r + 1]), "cudaEventElapsedTime"));
+    }
+    std::nth_element(ms, ms + kReps / 2, ms + kReps);
+    const float median = ms[kReps / 2];
+    if (!any || median < best_ms) {
+      any = true;
+      best_ms = median;
+      best = c;
+    }
+  }
+  ++tuned_plans_;
+  if (any && best != 0) ++retuned_plans_;
+  if (any) plan.algo = plan.candidates[best].algo;
+  return absl::OkStatus();
 }
 
 absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t stream) {
@@ -143,6 +238,11 @@ absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t
   if (plan.has_bias) {
     BLURR_RETURN_IF_ERROR(
         LtStatus(SetDesc(plan.desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, args.bias), "cuBLASLt: BIAS_POINTER"));
+  }
+  if (!plan.tuned) {
+    cudaStreamCaptureStatus capture = cudaStreamCaptureStatusNone;
+    if (cudaStreamIsCapturing(stream, &capture) != cudaSuccess) (void)cudaGetLastError();
+    if (capture == cudaStreamCaptureStatusNone) BLURR_RETURN_IF_ERROR(Tune(plan, args, stream));
   }
   const float alpha = 1.0f;
   const float beta = args.accumulate ? 1.0f : 0.0f;

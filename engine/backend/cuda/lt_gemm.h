@@ -12,8 +12,14 @@
 // combination, used for v_t.
 //
 // Plans: one per (M, N, K, dtypes, bias?, gelu?, accumulate?, pointer alignments), holding the
-// matmul descriptor, the three layouts and the heuristic's algorithm, created on first use and
-// reused for the life of the backend (never re-created per call). The alignments are part of the
+// matmul descriptor, the three layouts and the chosen algorithm, created on first use and reused
+// for the life of the backend (never re-created per call). With autotuning (the default) the
+// algorithm is the fastest of the heuristic's first kCandidates, each timed on the plan's own shape
+// on a private stream (its output in a temporary buffer, the L2 flushed before every timed run, as
+// the weights of an Act come from HBM); without it, or while the caller's stream is capturing (a
+// capture enqueues nothing that runs), it is the heuristic's first, and a plan made during a
+// capture is timed at its first use outside one. Timing synchronizes the caller's stream first
+// (once per plan: at a model's first Act), so the timed runs have the GPU to themselves. The alignments are part of the
 // key because the heuristic only offers algorithms valid for the alignment it was told (cuBLASLt
 // assumes 256-byte pointers otherwise; row views of a tensor are less aligned). Per call only the
 // bias pointer is written into the cached descriptor. A fused GELU (CUBLASLT_EPILOGUE_GELU[_BIAS])
@@ -31,6 +37,7 @@
 #include <cstdint>
 #include <memory>
 #include <utility>
+#include <vector>
 
 #include "absl/container/flat_hash_map.h"
 #include "absl/status/status.h"
@@ -54,7 +61,8 @@ class LtGemm {
  public:
   // The workspace (device memory of `workspace_bytes`) stays owned by the caller and must outlive
   // this object and every graph that captured a Run().
-  static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes);
+  // `autotune`: time the heuristic's candidates per plan (above) instead of taking its first.
+  static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes, bool autotune);
   ~LtGemm();
   LtGemm(const LtGemm&) = delete;
   LtGemm& operator=(const LtGemm&) = delete;
@@ -68,6 +76,11 @@ class LtGemm {
   absl::StatusOr<Outcome> Run(const LtGemmArgs& args, cudaStream_t stream);
 
   size_t num_plans() const { return plans_.size(); }
+  // Plans whose algorithm was chosen by timing, and of those, how many are not the heuristic's first.
+  size_t num_tuned_plans() const { return tuned_plans_; }
+  size_t num_retuned_plans() const { return retuned_plans_; }
+
+  static constexpr int kCandidates = 16;  // heuristic results timed per plan
 
  private:
   struct Key {
@@ -89,6 +102,9 @@ class LtGemm {
     cublasLtMatrixLayout_t x_layout = nullptr;  // B: K x M, ld K
     cublasLtMatrixLayout_t y_layout = nullptr;  // C = D: N x M, ld N
     cublasLtMatmulAlgo_t algo = {};
+    // The heuristic's candidates (algo = candidates[0] until timed) and whether they were timed.
+    std::vector<cublasLtMatmulHeuristicResult_t> candidates;
+    bool tuned = false;
     bool has_bias = false;
     bool gelu_fused = false;
     bool supported = true;  // false: the heuristic found nothing (desc and layouts may be null)
@@ -98,14 +114,20 @@ class LtGemm {
     ~Plan();
   };
 
-  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes)
-      : handle_(handle), workspace_(workspace), workspace_bytes_(workspace_bytes) {}
+  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes, bool autotune)
+      : handle_(handle), workspace_(workspace), workspace_bytes_(workspace_bytes), autotune_(autotune) {}
   // Builds a plan; NOT_FOUND when the heuristic offers no algorithm.
   absl::StatusOr<std::unique_ptr<Plan>> MakePlan(const Key& key, const void* bias, bool gelu);
+  // Times plan's candidates on args' operands (outputs to a temporary buffer) and keeps the fastest.
+  absl::Status Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t stream);
 
   cublasLtHandle_t handle_;
   void* workspace_;
   size_t workspace_bytes_;
+  bool autotune_;
+  cudaStream_t tune_stream_ = nullptr;  // created at the first Tune
+  size_t tuned_plans_ = 0;
+  size_t retuned_plans_ = 0;
   absl::flat_hash_map<Key, std::unique_ptr<Plan>> plans_;
 };
 
