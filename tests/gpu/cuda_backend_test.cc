@@ -425,13 +425,14 @@ TEST_P(CudaOpTest, GemmOnUnalignedRowViews) {
   EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, y), 0u);
 }
 
-// The small-M kernel (bf16, M <= 64, K % 32 == 0, N % 32 == 0) against the reference at the
-// boundaries of its tiling: M in n8 tiles (1, 7, 8, 9, 51, 64), N not a multiple of the 128-row CTA
-// tile, K from one chunk to deep split-K, every epilogue and output mode. In f32 the same calls go
+// The small-M kernel (bf16, M <= 64, K % 32 == 0, N % 16 == 0) against the reference at the
+// boundaries of its tiling: M in n8 tiles (1, 7, 8, 9, 51, 64), N not a multiple of the 64-row
+// tile, K from one chunk to the deepest split (8 CTAs of 1024), every epilogue and output mode. In f32 the same calls go
 // to cuBLASLt (the kernel is bf16 only).
 TEST_P(CudaOpTest, SmallMGemmAtTilingBoundaries) {
-  const GemmShape shapes[] = {{1, 32, 32},    {7, 96, 64},    {8, 160, 1024},  {9, 2560, 1024},
-                              {51, 1024, 4096}, {51, 8192, 1024}, {64, 224, 2048}, {33, 32, 4096}};
+  const GemmShape shapes[] = {{1, 32, 32},      {7, 96, 64},      {8, 160, 1024},  {9, 2560, 1024},
+                              {51, 1024, 4096}, {51, 8192, 1024}, {64, 224, 2048}, {33, 32, 4096},
+                              {51, 48, 8192},   {3, 16, 96}};
   const int64_t launches0 = GetCudaBackendInfo(*cuda_)->small_m_gemm_launches;
   int64_t expected_launches = 0;
   for (const GemmShape& s : shapes) {
@@ -503,7 +504,7 @@ TEST_P(CudaOpTest, GemmGatedEpilogue) {
 }
 
 // RmsNormGemm against the reference RmsNorm then Gemm: fused into the small-M kernel (bf16,
-// M <= 64; the row statistics travel with the split-K partials) and through scratch otherwise
+// M <= 64; each CTA's row sums of squares are summed over its cluster) and through scratch otherwise
 // (f32, more rows, shapes the kernel does not take), for each epilogue the model uses.
 TEST_P(CudaOpTest, RmsNormGemmMatchesNormThenGemm) {
   const GemmShape shapes[] = {{1, 64, 32},     {51, 2560, 1024}, {51, 8192, 1024}, {64, 128, 4096},
@@ -534,7 +535,7 @@ TEST_P(CudaOpTest, RmsNormGemmMatchesNormThenGemm) {
 }
 
 // RmsNormQkvRope against the reference RmsNorm → Gemm → SplitQkvRope: the small-M kernel's RoPE
-// mode (bf16, head_dim a multiple of 128, with and without query heads, one split or several)
+// mode (bf16, head_dim a multiple of 64, with and without query heads, one split or several)
 // writes q and KV-cache rows straight from its epilogue; other shapes go through scratch. Rows
 // around the cache view stay untouched.
 TEST_P(CudaOpTest, RmsNormQkvRopeMatchesTheThreeOps) {
@@ -543,7 +544,7 @@ TEST_P(CudaOpTest, RmsNormQkvRopeMatchesTheThreeOps) {
     int nh, nkv, hd;
   };
   const Case cases[] = {{51, 1024, 8, 1, 256}, {1, 1024, 8, 1, 256}, {64, 2048, 8, 1, 256}, {51, 1024, 0, 1, 256},
-                        {9, 256, 2, 2, 128},   {7, 64, 4, 1, 16},    {70, 96, 2, 1, 128}};
+                        {9, 256, 2, 2, 128},   {7, 64, 4, 1, 16},    {70, 96, 2, 1, 128},  {5, 128, 2, 1, 64}};
   for (const Case& c : cases) {
     const std::string what = absl::StrCat("T=", c.t, " K=", c.k, " NH=", c.nh, " NKV=", c.nkv, " HD=", c.hd);
     const int64_t qw = int64_t{c.nh} * c.hd, kvw = int64_t{c.nkv} * c.hd, width = qw + 2 * kvw;
@@ -587,9 +588,9 @@ TEST_P(CudaOpTest, RmsNormQkvRopeMatchesTheThreeOps) {
             absl::StatusCode::kInvalidArgument);
 }
 
-// Split-K partials are summed in split order by whichever CTA arrives last, and the arrival
-// counters reset themselves: results are bitwise repeatable, eagerly and in graph replays.
-TEST_P(CudaOpTest, SmallMGemmSplitKIsDeterministicAndReplays) {
+// The cluster's partial tiles are summed in rank order through distributed shared memory: results
+// are bitwise repeatable, eagerly and in graph replays.
+TEST_P(CudaOpTest, SmallMGemmClusterSumIsDeterministicAndReplays) {
   const int64_t m = 51, n = 1024, k = 4096;
   const Tensor x = Dev({m, k}, Rand(m * k)), w = Dev({n, k}, Rand(n * k, 1.0f / 64.0f));
   Tensor y1 = cuda_->Allocate(dt(), {m, n}).value();
@@ -688,7 +689,9 @@ TEST(CudaLtAutotuneTest, PlansAreTimedOutsideCapturesAndResultsMatch) {
     EXPECT_EQ(info.gemm_plans, 1u);
     EXPECT_LE(info.gemm_tuned_plans, 1u);
     EXPECT_LE(info.gemm_retuned_plans, info.gemm_tuned_plans);
-    if (!info.gemm_autotune) EXPECT_EQ(info.gemm_tuned_plans, 0u);
+    if (!info.gemm_autotune) {
+      EXPECT_EQ(info.gemm_tuned_plans, 0u);
+    }
     EXPECT_LE(RelL2(Download(*b, y_eager), HostValues(ref)), 1e-2);
     EXPECT_LE(RelL2(Download(*b, y_graph), HostValues(ref)), 1e-2);
   }

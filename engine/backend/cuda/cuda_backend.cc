@@ -62,9 +62,6 @@ constexpr size_t kInitialScratchBytes = size_t{32} << 20;  // covers pi0's naive
 constexpr size_t kScratchGranule = size_t{1} << 20;
 constexpr size_t kMaxSplitScratchBytes = size_t{256} << 20;  // the fused attention may grow scratch to this
 constexpr size_t kScratchAlign = 256;
-constexpr size_t kSplitKWorkspaceBytes = size_t{16} << 20;  // small-M GEMM partials (pi0's largest: 10.5 MB)
-constexpr size_t kSplitKCounters = 4096;                    // small-M GEMM arrival counters (tiles)
-constexpr size_t kSplitKRowSq = size_t{1} << 18;            // small-M GEMM row statistics (floats)
 
 size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 
@@ -464,7 +461,7 @@ class CudaBackend final : public Backend {
     const cudaError_t instantiate = cudaGraphInstantiate(&exec, graph, 0);
     (void)cudaGraphDestroy(graph);
     BLURR_RETURN_IF_ERROR(ctx_->Check(instantiate, "EndCapture: cudaGraphInstantiate"));
-    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_, splitk_};
+    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_};
     return std::unique_ptr<CapturedGraph>(std::make_unique<CudaGraph>(ctx_, exec, std::move(keep)));
   }
 
@@ -605,15 +602,14 @@ class CudaBackend final : public Backend {
     ScopedDevice scoped(device_.index);
     if (small_m_gemm_ && act_ == DType::kBF16 && gpu::SmallMQkvRopeSupports(t, kdim, num_heads, num_kv_heads, head_dim)) {
       const gpu::SmallMGemmPlan plan =
-          gpu::PlanSmallMGemm(t, width, kdim, false, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters, kSplitKRowSq,
-                              small_m_max_splits_);
+          gpu::PlanSmallMGemm(t, width, kdim, false, num_sms_, small_m_max_splits_);
       if (plan.ok && Aligned16(x.raw()) && Aligned16(w.raw()) && Aligned16(norm_w.raw()) && Aligned16(q.raw()) &&
           Aligned16(k.raw()) && Aligned16(v.raw())) {
         ++small_m_launches_;
         return Launched(kOp, gpu::SmallMQkvRope<bf16>(Ptr<bf16>(x), Ptr<bf16>(norm_w), eps, Ptr<bf16>(w), t, kdim,
                                                       Ptr<int32_t>(positions), num_heads, num_kv_heads, head_dim,
                                                       max_wavelength, MutPtr<bf16>(q), MutPtr<bf16>(k),
-                                                      MutPtr<bf16>(v), plan, SplitKWorkspace(), dependent_launch_,
+                                                      MutPtr<bf16>(v), plan, dependent_launch_,
                                                       stream()));
       }
     }
@@ -872,8 +868,7 @@ class CudaBackend final : public Backend {
     const bool small_m = small_m_gemm_ && act_ == DType::kBF16 && k > 0 && gpu::SmallMGemmSupports(m, n, k, gated);
     gpu::SmallMGemmPlan plan;
     if (small_m) {
-      plan = gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, kSplitKWorkspaceBytes, kSplitKCounters, kSplitKRowSq,
-                                 small_m_max_splits_);
+      plan = gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, small_m_max_splits_);
     }
     // Whether the small-M kernel runs (it gates and normalizes in the kernel); else the gated
     // product h [M, N] and the normalized x go through scratch.
@@ -914,8 +909,7 @@ class CudaBackend final : public Backend {
                                                 norm != nullptr ? static_cast<const bf16*>(norm->w) : nullptr,
                                                 norm != nullptr ? norm->eps : 0.0f, static_cast<const bf16*>(w),
                                                 static_cast<const TY*>(bias_y), m, n, k, accumulate, ToAct(epilogue),
-                                                gated, static_cast<TY*>(y), plan, SplitKWorkspace(),
-                                                dependent_launch_, stream()));
+                                                gated, static_cast<TY*>(y), plan, dependent_launch_, stream()));
       });
     }
     if (norm != nullptr) {  // x is act_ here (validation): normalize it into scratch
@@ -937,14 +931,6 @@ class CudaBackend final : public Backend {
   }
 
   static bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
-  gpu::SmallMGemmWorkspace SplitKWorkspace() const {
-    char* base = static_cast<char*>(splitk_->data());
-    gpu::SmallMGemmWorkspace ws;
-    ws.partials = reinterpret_cast<float*>(base);
-    ws.counters = reinterpret_cast<unsigned*>(base + kSplitKWorkspaceBytes);
-    ws.row_sq = reinterpret_cast<float*>(base + kSplitKWorkspaceBytes + kSplitKCounters * sizeof(unsigned));
-    return ws;
-  }
 
   // cuBLASLt (or the fallback kernel) with an elementwise epilogue; x_ab in act_, bias in y's dtype.
   absl::Status RunLibraryGemm(absl::string_view op, const void* x_ab, const void* w, const void* bias_y, int64_t m,
@@ -1130,12 +1116,11 @@ class CudaBackend final : public Backend {
   std::shared_ptr<DeviceStorage> workspace_;
   std::shared_ptr<DeviceStorage> scratch_;
   size_t scratch_bytes_ = 0;
-  std::shared_ptr<DeviceStorage> splitk_;  // small-M split-K partials, then kSplitKCounters counters (zeroed)
   std::unique_ptr<LtGemm> lt_;
   std::unique_ptr<PinnedStaging> staging_;
   bool small_m_gemm_ = false;
   bool lt_autotune_ = true;
-  int small_m_max_splits_ = 64;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: a probe of the split-K cost
+  int small_m_max_splits_ = 8;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: caps the cluster (a probe of the split cost)
   bool dependent_launch_ = true;
   bool tc_attention_ = true;
   int64_t small_m_launches_ = 0;
@@ -1183,23 +1168,19 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->workspace_, AllocateDeviceStorage(backend->ctx_, kWorkspaceBytes, false, false));
   BLURR_ASSIGN_OR_RETURN(backend->scratch_, AllocateDeviceStorage(backend->ctx_, kInitialScratchBytes, false, false));
   backend->scratch_bytes_ = kInitialScratchBytes;
-  BLURR_ASSIGN_OR_RETURN(backend->splitk_,
-                         AllocateDeviceStorage(backend->ctx_,
-                                               kSplitKWorkspaceBytes + kSplitKCounters * sizeof(unsigned) +
-                                                   kSplitKRowSq * sizeof(float),
-                                               /*counted=*/false, /*zero=*/true));
   backend->staging_ = std::make_unique<PinnedStaging>();
   BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(backend->staging_->Init(),
                                                   absl::StrCat("CreateCudaBackend: ", name, ": pinned staging")));
-  // The small-M kernel is opt-in (BLURR_CUDA_SMALL_M_GEMM=1): measured on an H100 (RESULTS.md,
-  // 2026-12-13) it ran ~100-400 us per expert projection against ~1.5-3 us floors, and the pi0
-  // preset took 179 ms with it against 16.6 ms on cuBLASLt. It stays built and tested.
+  // The small-M kernel is opt-in (BLURR_CUDA_SMALL_M_GEMM=1): its split-K predecessor measured
+  // ~100-400 us per expert projection on an H100 (RESULTS.md, 2026-12-13) against ~1.5-3 us floors;
+  // the cluster-reduced kernel that replaced it stays opt-in until it is measured faster than
+  // cuBLASLt.
   backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM", /*default_on=*/false);
   if (const char* v = std::getenv("BLURR_CUDA_SMALL_M_MAX_SPLITS"); v != nullptr && *v != '\0') {
     int splits = 0;
-    if (!absl::SimpleAtoi(v, &splits) || splits < 1 || splits > 64) {
+    if (!absl::SimpleAtoi(v, &splits) || splits < 1 || splits > 8) {
       return absl::InvalidArgumentError(
-          absl::StrCat("CreateCudaBackend: BLURR_CUDA_SMALL_M_MAX_SPLITS must be an integer in [1, 64], got '", v, "'"));
+          absl::StrCat("CreateCudaBackend: BLURR_CUDA_SMALL_M_MAX_SPLITS must be an integer in [1, 8], got '", v, "'"));
     }
     backend->small_m_max_splits_ = splits;
   }
@@ -1234,7 +1215,6 @@ CudaBackend::~CudaBackend() {
   }
   lt_.reset();
   staging_.reset();  // after the stream synchronize above: no copy reads the ring any more
-  splitk_.reset();
   scratch_.reset();
   workspace_.reset();
 }

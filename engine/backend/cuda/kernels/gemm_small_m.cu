@@ -7,32 +7,40 @@
 // SMs idle or wait on one K loop. Here every SM streams a disjoint part of w at full width.
 //
 // Design:
-//   * CTA = 4 warps = 128 output features (32 per warp, two m16 tiles of mma.sync m16n8k16 with
-//     w as the row-major A operand and x as the column-major B operand: D[n][m]); all of M (up to
-//     eight n8 tiles) per warp, so every weight is loaded exactly once in the whole grid.
-//   * The K loop is split over CTAs (grid.y = splits) until the grid covers about two waves;
-//     each CTA first stages its K-slice of x in shared memory (zero rows above M), which all four
-//     warps read (x is small and stays in L2; w is not staged at all).
+//   * A tile is 64 output features (weight rows) × all of M. A CTA = 4 warps, one m16 tile of
+//     mma.sync m16n8k16 per warp (w as the row-major A operand, x as the column-major B operand:
+//     D[n][m]), all of M (up to eight n8 tiles) per warp, so every weight is loaded exactly once.
+//   * K is split over the CTAs of a thread-block cluster (1, 2, 4 or 8 CTAs, the smallest that
+//     gives the grid one CTA per SM): grid = (cluster size, tiles). Each CTA stages its K-slice of
+//     x in shared memory (zero rows above M), streams its slice of the tile's weights, and leaves
+//     its fp32 partial tile in its own shared memory. After a cluster barrier, CTA s of the
+//     cluster owns 1/size of the tile's outputs: it sums them over the cluster's partials through
+//     distributed shared memory in rank order (so results are bitwise repeatable), applies the
+//     epilogue and stores. Nothing goes through global memory but w, x and y: no workspace, no
+//     counters, and the reduction is spread over every CTA instead of a last one per tile (the
+//     split-K kernel before this one was measured at 95-423 us per expert projection on an H100,
+//     its serial reduction of 16 splits in one CTA per tile among the causes).
 //   * w is loaded straight from global memory into mma fragments with 16-byte loads: the dot
 //     product does not care in which order k is summed, so both operands use the same
 //     permutation of k within a 32-wide chunk: thread (group g, lane-in-group t) loads the 8
 //     contiguous values k = 8t..8t+7 of its rows and feeds words 0,1 to the first mma k16 step
 //     and words 2,3 to the second. A and B agree on the permutation, so D is exact.
 //   * A ring of kRing chunks of w per warp is in flight (loads for chunk c + kRing are issued as
-//     chunk c is consumed), enough bytes in flight per SM to cover HBM latency.
-//   * Split-K is reduced deterministically: each CTA writes its fp32 partial to the workspace,
-//     the last CTA of a column tile (a per-tile arrival counter) sums the splits in split order,
-//     applies the epilogue, and resets the counter for the next launch (graph replays included).
-//   * Optional fused RMSNorm of x (Gemma's (1 + w) form): x·(1 + w) is staged, each row's sum of
-//     squares travels with the split-K partials, and the sums are scaled by rsqrt(mean + eps)
-//     before the epilogue (the bf16 rounding falls on x·(1 + w) instead of the normalized row).
-//   * RoPE mode (SmallMQkvRope): for a fused q|k|v projection with head_dim % 128 == 0, a CTA takes
-//     64 first-half rows of one head (warps 0, 1) and their second-half partners (warps 2, 3), and
-//     writes q, k (rotated at the row's position) and v straight to their destinations (a K/V cache).
-//   * Epilogues: + bias, then act (gelu-tanh, silu) or + the old y (accumulate); or the gated
-//     form: w is [gate; up] (N = 2F), a CTA takes 64 gate rows (warps 0, 1) and the same 64 up
-//     rows (warps 2, 3), and writes y [M, F] = gelu_tanh(gate + b) ⊙ (up + b) (the up halves pass
-//     through shared memory).
+//     chunk c is consumed): 32 KiB per CTA, enough to cover HBM latency with one CTA per SM. The
+//     first ring is fetched before griddepcontrol.wait: with programmatic dependent launch it
+//     overlaps the previous kernel's tail (w is never written by the kernel before).
+//   * Optional fused RMSNorm of x (Gemma's (1 + w) form): x·(1 + w) is staged, each CTA keeps its
+//     slice's sum of squares per row, the cluster sums them in rank order, and the reduced sums are
+//     scaled by rsqrt(mean + eps) before the epilogue (the bf16 rounding falls on x·(1 + w)
+//     instead of the normalized row).
+//   * The tile's 64 rows are mapped per mode: plain, 64 consecutive features; gated (w is
+//     [gate; up], N = 2F), 32 gate rows and the same 32 up rows, and y [M, F] =
+//     gelu_tanh(gate + b) ⊙ (up + b); RoPE (SmallMQkvRope, a fused q|k|v projection with head_dim
+//     % 64 == 0), 32 first-half rows of one head and their second-half partners, written rotated
+//     (q, k) or copied (v) straight to their destinations (a K/V cache). Plain epilogues: + bias,
+//     then act (gelu-tanh, silu) or + the old y (accumulate).
+#include <cooperative_groups.h>
+
 #include <algorithm>
 
 #include "engine/backend/cuda/kernels/common.cuh"
@@ -40,16 +48,18 @@
 namespace blurr::gpu {
 namespace {
 
+namespace cg = cooperative_groups;
+
 constexpr int kWarps = 4;
 constexpr int kThreads = kWarps * 32;
-constexpr int kWarpRows = 32;                 // output features per warp
-constexpr int kCtaRows = kWarps * kWarpRows;  // 128
-constexpr int kChunk = 32;                    // k per ring slot
-constexpr int kRing = 4;                      // chunks of w in flight per warp
-constexpr int kMinSplitK = 128;               // smallest K-slice a CTA takes
-constexpr int kMaxSplitK = 1024;              // largest K-slice (bounds the x stage)
-constexpr int kMaxSplits = 64;
+constexpr int kTileRows = 16 * kWarps;  // 64 weight rows per tile
+constexpr int kHalfRows = kTileRows / 2;  // paired modes: 32 rows and their 32 partners
+constexpr int kChunk = 32;              // k per ring slot
+constexpr int kRing = 8;                // chunks of w in flight per warp
+constexpr int kMaxCluster = 8;          // portable cluster size
+constexpr int kMaxSliceK = 1024;        // deepest K-slice a CTA stages
 constexpr int kMaxM = 64;
+constexpr int kRedStride = kTileRows + 4;  // partial tile row stride (floats): conflict-free stores
 
 // x stage row stride in elements: 16-byte reads of two rows by a quarter warp hit disjoint banks
 // when the row stride is an odd multiple of 64 bytes.
@@ -59,18 +69,24 @@ __host__ __device__ constexpr size_t StageBytes(int m_tiles, int ks) {
   return static_cast<size_t>(m_tiles) * 8 * StageStride(ks) * sizeof(bf16);
 }
 
+// The partial tile [m][row] (fp32) after the x stage, 16-byte aligned.
+__host__ __device__ constexpr size_t RedOffset(int m_tiles, int ks) { return (StageBytes(m_tiles, ks) + 15) / 16 * 16; }
+
+__host__ __device__ constexpr size_t SmemBytes(int m_tiles, int ks) {
+  return RedOffset(m_tiles, ks) + static_cast<size_t>(m_tiles) * 8 * kRedStride * sizeof(float);
+}
+
+enum class Mode { kPlain, kGated, kRope };
+
 struct SmallMParams {
   const bf16* x;
   const bf16* w;
   const void* bias;  // TY [N] or null
   void* y;           // TY [M, N] (gated: [M, N / 2])
-  float* partials;   // [splits][M][N] when splits > 1
-  unsigned* counters;  // [tiles] when splits > 1, zero between launches
   const bf16* norm_w;  // [K]: x is RMS-normalized with (1 + norm_w) first; null: no norm
   float eps;
-  float* row_sq;       // [tiles][splits][kMaxM] sum-of-squares partials (norm with splits > 1)
-  // RoPE mode (rope_half > 0): w is a fused q|k|v projection of heads of 2·rope_half rows; the
-  // result goes to q [M, q_width], k, v [M, kv_width] with half-split RoPE on q and k.
+  // RoPE mode: w is a fused q|k|v projection of heads of 2·rope_half rows; the result goes to
+  // q [M, q_width], k, v [M, kv_width] with half-split RoPE on q and k.
   int rope_half;
   int q_width, kv_width;
   const int32_t* positions;  // [M]
@@ -79,10 +95,9 @@ struct SmallMParams {
   void* k_out;
   void* v_out;
   int m, n, k;
-  int split_k;  // K-slice per CTA (multiple of kChunk)
-  int splits;
+  int slice_chunks;  // chunks of kChunk per CTA's K-slice
   bool accumulate;
-  bool gated;
+  Mode mode;
   Act act;
 };
 
@@ -115,147 +130,126 @@ __device__ __forceinline__ float Activate(float v, Act act) {
   return v;
 }
 
-// The weight row (output feature) of warp `warp`'s local row r (0..31) in CTA tile `tile`. In the
-// paired modes warps 2, 3 take the partners of warps 0, 1's rows: the up rows of their gate rows
-// (gated), the second-half rows of their first-half rows within a head (RoPE).
-__device__ __forceinline__ int WeightRow(const SmallMParams& p, int tile, int warp, int r) {
-  if (p.rope_half > 0) {
-    const int tiles_per_head = p.rope_half / (kCtaRows / 2);
-    const int head = tile / tiles_per_head;
-    const int sub = tile % tiles_per_head;
-    return head * 2 * p.rope_half + sub * (kCtaRows / 2) + (warp & 1) * kWarpRows + r + (warp >= 2 ? p.rope_half : 0);
+// The weight row of tile-local row r (0..63), or -1 past the end of w (plain mode's last tile).
+__device__ __forceinline__ int WeightRow(const SmallMParams& p, int tile, int r) {
+  switch (p.mode) {
+    case Mode::kPlain: {
+      const int row = tile * kTileRows + r;
+      return row < p.n ? row : -1;
+    }
+    case Mode::kGated: {
+      const int f = tile * kHalfRows + (r % kHalfRows);
+      return r < kHalfRows ? f : p.n / 2 + f;
+    }
+    case Mode::kRope: {
+      const int tiles_per_head = p.rope_half / kHalfRows;
+      const int head = tile / tiles_per_head;
+      const int sub = tile % tiles_per_head;
+      return head * 2 * p.rope_half + sub * kHalfRows + (r % kHalfRows) + (r < kHalfRows ? 0 : p.rope_half);
+    }
   }
-  if (!p.gated) return tile * kCtaRows + warp * kWarpRows + r;
-  const int half = p.n / 2;  // F
-  const int f = tile * (kCtaRows / 2) + (warp & 1) * kWarpRows + r;
-  return warp < 2 ? f : half + f;
+  return -1;
 }
 
-// RoPE epilogue of a first-half warp: its sums a (rows nrow) and the partner sums b (rows n + half,
-// `partner` in the exchange layout), rotated for q and k heads, copied for v, to q / k / v. The
-// angle pos / max_wavelength^(2i/HD) is formed in double (as the reference), reduced to [−π, π]
-// in double, and its cos / sin taken in float: ~1e-7 from the reference's double cos / sin, far
-// below the bf16 result's rounding. `pos` holds the positions of the thread's rows (read up front:
-// a global load inside these branches would be one serialized round trip per element).
-template <int MT, typename TY>
-__device__ __forceinline__ void RopeEpilogue(const SmallMParams& p, const int (&nrow)[2][2], const int (&pos)[MT][2],
-                                             int t, int lane, const float (&acc)[2][MT][4], const float* partner) {
+// RoPE of one (first-half row n, partner) pair at x row m: rotated for q and k, copied for v. The
+// angle pos / max_wavelength^(2i/HD) is formed in double (as the reference), reduced to [−π, π] in
+// double, and its cos / sin taken in float: ~1e-7 from the reference's double cos / sin, far below
+// the bf16 result's rounding.
+template <typename TY>
+__device__ __forceinline__ void StoreRope(const SmallMParams& p, int n, int m, int pos, float a, float b) {
   const int head_dim = 2 * p.rope_half;
   const int rotated = p.q_width + p.kv_width;  // q and k columns get RoPE, v does not
-#pragma unroll
-  for (int i = 0; i < 2; ++i)
-#pragma unroll
-    for (int hr = 0; hr < 2; ++hr) {
-      const int n = nrow[i][hr];  // a first-half row
-      const int d = n % head_dim;  // < rope_half
-      double timescale = 0.0;
-      if (n < rotated) {
-        const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(d)), static_cast<double>(head_dim));
-        timescale = pow(p.max_wavelength, exponent);
-      }
-      TY* dst;
-      int64_t stride;
-      int col;
-      if (n < p.q_width) {
-        dst = static_cast<TY*>(p.q_out);
-        stride = p.q_width;
-        col = n;
-      } else if (n < rotated) {
-        dst = static_cast<TY*>(p.k_out);
-        stride = p.kv_width;
-        col = n - p.q_width;
-      } else {
-        dst = static_cast<TY*>(p.v_out);
-        stride = p.kv_width;
-        col = n - rotated;
-      }
-#pragma unroll
-      for (int j = 0; j < MT; ++j)
-#pragma unroll
-        for (int lo = 0; lo < 2; ++lo) {
-          const int e = 2 * hr + lo;
-          const int m = 8 * j + 2 * t + lo;
-          if (m >= p.m) continue;
-          float a = acc[i][j][e];
-          float b = partner[((i * MT + j) * 4 + e) * 32 + lane];
-          if (n < rotated) {
-            const double angle = __ddiv_rn(static_cast<double>(pos[j][lo]), timescale);
-            const double reduced = angle - 6.283185307179586 * rint(angle * 0.15915494309189535);
-            float sn, cs;
-            sincosf(static_cast<float>(reduced), &sn, &cs);
-            const float ra = a * cs - b * sn;
-            const float rb = b * cs + a * sn;
-            a = ra;
-            b = rb;
-          }
-          TY* row = dst + static_cast<int64_t>(m) * stride;
-          row[col] = FromFloat<TY>(a);
-          row[col + p.rope_half] = FromFloat<TY>(b);
-        }
-    }
+  TY* dst;
+  int64_t stride;
+  int col;
+  if (n < p.q_width) {
+    dst = static_cast<TY*>(p.q_out);
+    stride = p.q_width;
+    col = n;
+  } else if (n < rotated) {
+    dst = static_cast<TY*>(p.k_out);
+    stride = p.kv_width;
+    col = n - p.q_width;
+  } else {
+    dst = static_cast<TY*>(p.v_out);
+    stride = p.kv_width;
+    col = n - rotated;
+  }
+  if (n < rotated) {
+    const int d = n % head_dim;  // < rope_half
+    const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(d)), static_cast<double>(head_dim));
+    const double timescale = pow(p.max_wavelength, exponent);
+    const double angle = __ddiv_rn(static_cast<double>(pos), timescale);
+    const double reduced = angle - 6.283185307179586 * rint(angle * 0.15915494309189535);
+    float sn, cs;
+    sincosf(static_cast<float>(reduced), &sn, &cs);
+    const float ra = a * cs - b * sn;
+    const float rb = b * cs + a * sn;
+    a = ra;
+    b = rb;
+  }
+  TY* row = dst + static_cast<int64_t>(m) * stride;
+  row[col] = FromFloat<TY>(a);
+  row[col + p.rope_half] = FromFloat<TY>(b);
 }
 
 template <int MT, typename TY>
-__global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
+__global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_constant__ SmallMParams p) {
   extern __shared__ __align__(16) unsigned char smem_raw[];
+  constexpr int kRowsM = MT * 8;  // staged x rows (zeros above M)
+  cg::cluster_group cluster = cg::this_cluster();
+  const int split = static_cast<int>(cluster.block_rank());
+  const int cluster_size = static_cast<int>(cluster.num_blocks());
+  const int tile = blockIdx.y;
+  const int chunks_total = p.k / kChunk;
+  const int c_begin = min(split * p.slice_chunks, chunks_total);
+  const int chunks = min(p.slice_chunks, chunks_total - c_begin);  // may be 0 for the last ranks
+  const int k0 = c_begin * kChunk;
+  const int ks = chunks * kChunk;
+  const int ld = StageStride(p.slice_chunks * kChunk);
   bf16* xs = reinterpret_cast<bf16*>(smem_raw);
-  const int tile = blockIdx.x;
-  const int split = blockIdx.y;
-  const int k0 = split * p.split_k;
-  const int ks = min(p.split_k, p.k - k0);
-  const int ld = StageStride(p.split_k);
+  float* red = reinterpret_cast<float*>(smem_raw + RedOffset(MT, p.slice_chunks * kChunk));  // [kRowsM][kRedStride]
+  __shared__ float row_sq[kMaxM];
+  __shared__ float row_scale[kMaxM];
+
   const int warp = threadIdx.x >> 5;
   const int lane = threadIdx.x & 31;
   const int g = lane >> 2;  // mma group: row within an 8-row slab
   const int t = lane & 3;   // thread within the group: k-octet
 
-  float acc[2][MT][4];
+  float acc[MT][4];
 #pragma unroll
-  for (int i = 0; i < 2; ++i)
+  for (int j = 0; j < MT; ++j)
 #pragma unroll
-    for (int j = 0; j < MT; ++j)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) acc[i][j][e] = 0.0f;
+    for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
 
-  const int rows_limit = p.gated ? p.n / 2 : p.n;
-  const int first_local = (p.gated ? tile * (kCtaRows / 2) + (warp & 1) * kWarpRows : tile * kCtaRows + warp * kWarpRows);
-  const bool active = first_local < rows_limit;  // N is a multiple of 32: a warp is all in or all out
-  // Row pointers of the four 8-row slabs this thread loads: tile i (0, 1), half h (rows g, g + 8).
-  const bf16* wp[2][2];
-#pragma unroll
-  for (int i = 0; i < 2; ++i)
-#pragma unroll
-    for (int h = 0; h < 2; ++h) {
-      wp[i][h] = p.w + static_cast<int64_t>(WeightRow(p, tile, warp, active ? 16 * i + 8 * h + g : 0)) * p.k + k0 + 8 * t;
-    }
-  const int chunks = ks / kChunk;
-  uint4 ring[kRing][2][2];
-  // The first ring of weights does not depend on the previous kernel: with programmatic dependent
-  // launch it is fetched while that kernel finishes. griddepcontrol.wait then blocks until the
-  // previous grid has completed and its writes (x, y, the counters) are visible; without the
-  // launch attribute it returns at once.
+  // The warp's 16 rows: rows g (lo) and g + 8 (hi) of its m16 tile. Rows past the end of w (plain
+  // mode's last tile; N % 16 == 0, so a warp is all in or all out) load nothing.
+  const int row_lo = WeightRow(p, tile, 16 * warp + g);
+  const int row_hi = WeightRow(p, tile, 16 * warp + g + 8);
+  const bool active = row_lo >= 0;
+  const bf16* w_lo = p.w + static_cast<int64_t>(active ? row_lo : 0) * p.k + k0 + 8 * t;
+  const bf16* w_hi = p.w + static_cast<int64_t>(active ? row_hi : 0) * p.k + k0 + 8 * t;
+  uint4 ring[kRing][2];
   if (active) {
 #pragma unroll
     for (int u = 0; u < kRing; ++u) {
       if (u < chunks) {
-#pragma unroll
-        for (int i = 0; i < 2; ++i)
-#pragma unroll
-          for (int h = 0; h < 2; ++h) ring[u][i][h] = LoadStreaming(wp[i][h] + u * kChunk);
+        ring[u][0] = LoadStreaming(w_lo + u * kChunk);
+        ring[u][1] = LoadStreaming(w_hi + u * kChunk);
       }
     }
   }
+  // With programmatic dependent launch this blocks until the previous grid has completed and its
+  // writes (x, y) are visible; without the launch attribute it returns at once.
   asm volatile("griddepcontrol.wait;" ::: "memory");
 
   // Stage x[:, k0 : k0 + ks] (rows >= M as zeros), 16 bytes per thread per step. With the fused
-  // norm the staged values are x·(1 + norm_w) and each row's sum of squares of x over the slice
-  // is kept (a warp per row, its lanes in a fixed order: deterministic); the 1/rms factor, which
-  // needs the whole row, is applied to the sums after the K reduction.
-  __shared__ float row_sq[kMaxM];
-  __shared__ float row_scale[kMaxM];
+  // norm the staged values are x·(1 + norm_w) and each row's sum of squares of x over the slice is
+  // kept (a warp per row, its lanes in a fixed order: deterministic).
   const int vec_per_row = ks / 8;
   if (p.norm_w == nullptr) {
-    const int total = MT * 8 * vec_per_row;
+    const int total = kRowsM * vec_per_row;
     for (int e = threadIdx.x; e < total; e += kThreads) {
       const int r = e / vec_per_row;
       const int c = (e % vec_per_row) * 8;
@@ -264,7 +258,7 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
       *reinterpret_cast<uint4*>(xs + r * ld + c) = v;
     }
   } else {
-    for (int r = warp; r < MT * 8; r += kWarps) {
+    for (int r = warp; r < kRowsM; r += kWarps) {
       float sq = 0.0f;
       for (int v = lane; v < vec_per_row; v += 32) {
         const int c = v * 8;
@@ -299,22 +293,17 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
         const int c = c0 + u;
         if (c < chunks) {
           const bf16* xrow = xs + g * ld + c * kChunk + 8 * t;
+          const uint4& lo = ring[u][0];  // row g
+          const uint4& hi = ring[u][1];  // row g + 8
 #pragma unroll
           for (int j = 0; j < MT; ++j) {
             const uint4 b = *reinterpret_cast<const uint4*>(xrow + j * 8 * ld);
-#pragma unroll
-            for (int i = 0; i < 2; ++i) {
-              const uint4& lo = ring[u][i][0];  // rows g
-              const uint4& hi = ring[u][i][1];  // rows g + 8
-              Mma(acc[i][j], lo.x, hi.x, lo.y, hi.y, b.x, b.y);
-              Mma(acc[i][j], lo.z, hi.z, lo.w, hi.w, b.z, b.w);
-            }
+            Mma(acc[j], lo.x, hi.x, lo.y, hi.y, b.x, b.y);
+            Mma(acc[j], lo.z, hi.z, lo.w, hi.w, b.z, b.w);
           }
           if (c + kRing < chunks) {
-#pragma unroll
-            for (int i = 0; i < 2; ++i)
-#pragma unroll
-              for (int h = 0; h < 2; ++h) ring[u][i][h] = LoadStreaming(wp[i][h] + (c + kRing) * kChunk);
+            ring[u][0] = LoadStreaming(w_lo + (c + kRing) * kChunk);
+            ring[u][1] = LoadStreaming(w_hi + (c + kRing) * kChunk);
           }
         }
       }
@@ -326,206 +315,90 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(SmallMParams p) {
   // it reads anything this grid writes).
   asm volatile("griddepcontrol.launch_dependents;");
 
-  // Accumulator (i, j, e) holds D[row][col] for weight row 16 i + g + 8 (e >= 2) of the warp and
-  // x row 8 j + 2 t + (e & 1). The rows are computed once here; below, every global load of the
-  // epilogues (partials, row sums, bias, the old y, positions) is issued in a branch-free group
-  // (rows >= M clamped to M - 1 and never stored): a load inside a per-element branch costs one
-  // serialized round trip each, which made a launch ~100-400 us (measured 2026-12-13).
-  int nrow[2][2];  // [i][hr]: weight row of the thread's rows g + 8 hr of m16 tile i
-#pragma unroll
-  for (int i = 0; i < 2; ++i)
-#pragma unroll
-    for (int hr = 0; hr < 2; ++hr) nrow[i][hr] = WeightRow(p, tile, warp, active ? 16 * i + g + 8 * hr : 0);
-  int mrow[MT][2];  // [j][lo]: x row, clamped
-  bool mvalid[MT][2];
+  // The partial tile to shared memory: accumulator (j, e) is weight row 16·warp + g + 8 (e >= 2)
+  // of the tile and x row 8 j + 2 t + (e & 1).
 #pragma unroll
   for (int j = 0; j < MT; ++j)
 #pragma unroll
-    for (int lo = 0; lo < 2; ++lo) {
-      const int m = 8 * j + 2 * t + lo;
-      mvalid[j][lo] = m < p.m;
-      mrow[j][lo] = min(m, p.m - 1);
+    for (int e = 0; e < 4; ++e) {
+      red[(8 * j + 2 * t + (e & 1)) * kRedStride + 16 * warp + g + 8 * (e >> 1)] = acc[j][e];
     }
-  // Element (m, n) of accumulator (i, j, e) in an [M, N] matrix (y, or one split's partials).
-  auto OutIndex = [&](int i, int j, int e) {
-    return static_cast<int64_t>(mrow[j][e & 1]) * p.n + nrow[i][e >> 1];
-  };
+  cluster.sync();  // every CTA's partial tile (and row sums) is complete and visible to the cluster
 
-  if (p.splits > 1) {
-    if (active) {
-      float* part = p.partials + static_cast<int64_t>(split) * p.m * p.n;
-#pragma unroll
-      for (int i = 0; i < 2; ++i)
-#pragma unroll
-        for (int j = 0; j < MT; ++j)
-#pragma unroll
-          for (int e = 0; e < 4; ++e) {
-            if (mvalid[j][e & 1]) part[OutIndex(i, j, e)] = acc[i][j][e];
-          }
-    }
-    if (p.norm_w != nullptr && threadIdx.x < p.m) {
-      p.row_sq[(static_cast<int64_t>(tile) * p.splits + split) * kMaxM + threadIdx.x] = row_sq[threadIdx.x];
-    }
-    __threadfence();
-    __syncthreads();
-    __shared__ bool last;
-    if (threadIdx.x == 0) last = atomicAdd(&p.counters[tile], 1u) == static_cast<unsigned>(p.splits - 1);
-    __syncthreads();
-    if (!last) return;
-    __threadfence();
-    if (active) {
-      // Splits in order (deterministic); each split's loads of all accumulators in one group.
-#pragma unroll
-      for (int i = 0; i < 2; ++i)
-#pragma unroll
-        for (int j = 0; j < MT; ++j)
-#pragma unroll
-          for (int e = 0; e < 4; ++e) acc[i][j][e] = 0.0f;
-      for (int q = 0; q < p.splits; ++q) {
-        const float* part = p.partials + static_cast<int64_t>(q) * p.m * p.n;
-#pragma unroll
-        for (int i = 0; i < 2; ++i) {  // half the accumulators per group: fewer live registers
-          float v[MT][4];
-#pragma unroll
-          for (int j = 0; j < MT; ++j)
-#pragma unroll
-            for (int e = 0; e < 4; ++e) {
-              v[j][e] = __ldcg(&part[OutIndex(i, j, e)]);
-            }
-#pragma unroll
-          for (int j = 0; j < MT; ++j)
-#pragma unroll
-            for (int e = 0; e < 4; ++e) acc[i][j][e] += v[j][e];
-        }
-      }
-    }
-    if (p.norm_w != nullptr && threadIdx.x < p.m) {
-      const float* sq = p.row_sq + static_cast<int64_t>(tile) * p.splits * kMaxM + threadIdx.x;
-      float total = 0.0f;
-      for (int q0 = 0; q0 < p.splits; q0 += 8) {
-        float v[8];
-#pragma unroll
-        for (int u = 0; u < 8; ++u) v[u] = __ldcg(&sq[static_cast<int64_t>(min(q0 + u, p.splits - 1)) * kMaxM]);
-#pragma unroll
-        for (int u = 0; u < 8; ++u) total += q0 + u < p.splits ? v[u] : 0.0f;
-      }
-      row_sq[threadIdx.x] = total;
-    }
-    if (threadIdx.x == 0) p.counters[tile] = 0;
-  }
-
-  // The fused norm: every sum of row m times rsqrt(mean(x_m²) + eps).
+  // Row scales of the fused norm: the cluster's sums of squares in rank order.
   if (p.norm_w != nullptr) {
     if (threadIdx.x < kMaxM) {
-      row_scale[threadIdx.x] =
-          threadIdx.x < p.m ? rsqrtf(row_sq[threadIdx.x] / static_cast<float>(p.k) + p.eps) : 0.0f;
+      float total = 0.0f;
+      if (threadIdx.x < p.m) {
+        for (int q = 0; q < cluster_size; ++q) total += *cluster.map_shared_rank(&row_sq[threadIdx.x], q);
+      }
+      row_scale[threadIdx.x] = threadIdx.x < p.m ? rsqrtf(total / static_cast<float>(p.k) + p.eps) : 0.0f;
     }
     __syncthreads();
-#pragma unroll
-    for (int i = 0; i < 2; ++i)
-#pragma unroll
-      for (int j = 0; j < MT; ++j)
-#pragma unroll
-        for (int e = 0; e < 4; ++e) acc[i][j][e] *= row_scale[8 * j + 2 * t + (e & 1)];
   }
+  const float* peers[kMaxCluster];
+#pragma unroll
+  for (int q = 0; q < kMaxCluster; ++q) peers[q] = cluster.map_shared_rank(red, min(q, cluster_size - 1));
+  // The sum over the cluster of the partial tile at [m][r], in rank order (all loads issued first).
+  auto reduce = [&](int m, int r) {
+    float v[kMaxCluster];
+#pragma unroll
+    for (int q = 0; q < kMaxCluster; ++q) v[q] = peers[q][m * kRedStride + r];
+    float s = 0.0f;
+#pragma unroll
+    for (int q = 0; q < kMaxCluster; ++q) s += q < cluster_size ? v[q] : 0.0f;
+    return p.norm_w != nullptr ? s * row_scale[m] : s;
+  };
 
-  if (!p.gated && p.rope_half == 0) {
-    if (!active) return;
-    TY* y = static_cast<TY*>(p.y);
-    float bias[2][2] = {{0.0f, 0.0f}, {0.0f, 0.0f}};
-    if (p.bias != nullptr) {
-#pragma unroll
-      for (int i = 0; i < 2; ++i)
-#pragma unroll
-        for (int hr = 0; hr < 2; ++hr) bias[i][hr] = ToFloat(static_cast<const TY*>(p.bias)[nrow[i][hr]]);
+  // This CTA's share of the outputs: `owned` consecutive rows (plain) or row pairs (paired modes)
+  // of the tile from `first`, all M; consecutive threads take consecutive rows (coalesced stores).
+  const bool paired = p.mode != Mode::kPlain;
+  const int units = paired ? kHalfRows : kTileRows;
+  const int owned = units / cluster_size;
+  const int first = split * owned;
+  for (int e = threadIdx.x; e < owned * p.m; e += kThreads) {
+    const int r = first + e % owned;
+    const int m = e / owned;
+    if (!paired) {
+      const int n = WeightRow(p, tile, r);
+      if (n < 0) continue;
+      float v = reduce(m, r);
+      if (p.bias != nullptr) v += ToFloat(static_cast<const TY*>(p.bias)[n]);
+      TY* out = static_cast<TY*>(p.y) + static_cast<int64_t>(m) * p.n + n;
+      *out = FromFloat<TY>(p.accumulate ? ToFloat(*out) + v : Activate(v, p.act));
+    } else if (p.mode == Mode::kGated) {
+      const int half = p.n / 2;
+      const int f = WeightRow(p, tile, r);  // the gate row = the output feature
+      float gate = reduce(m, r);
+      float up = reduce(m, r + kHalfRows);
+      if (p.bias != nullptr) {
+        gate += ToFloat(static_cast<const TY*>(p.bias)[f]);
+        up += ToFloat(static_cast<const TY*>(p.bias)[half + f]);
+      }
+      static_cast<TY*>(p.y)[static_cast<int64_t>(m) * half + f] = FromFloat<TY>(GeluTanh(gate) * up);
+    } else {
+      StoreRope<TY>(p, WeightRow(p, tile, r), m, p.positions[m], reduce(m, r), reduce(m, r + kHalfRows));
     }
-#pragma unroll
-    for (int i = 0; i < 2; ++i) {  // half the accumulators at a time: fewer live registers
-      float old[MT][4] = {};
-      if (p.accumulate) {
-#pragma unroll
-        for (int j = 0; j < MT; ++j)
-#pragma unroll
-          for (int e = 0; e < 4; ++e) old[j][e] = ToFloat(y[OutIndex(i, j, e)]);
-      }
-#pragma unroll
-      for (int j = 0; j < MT; ++j)
-#pragma unroll
-        for (int e = 0; e < 4; ++e) {
-          if (mvalid[j][e & 1]) {
-            const float v = acc[i][j][e] + bias[i][e >> 1];
-            y[OutIndex(i, j, e)] = FromFloat<TY>(p.accumulate ? old[j][e] + v : Activate(v, p.act));
-          }
-        }
-    }
-    return;
   }
-
-  // Paired modes: warps 2, 3 hand their sums (up rows, second-half rows) to warps 0, 1 through
-  // shared memory (the x stage is free again once every warp is past its K loop).
-  __syncthreads();
-  float* up = reinterpret_cast<float*>(smem_raw);  // [2 warps][2][MT][4][32 lanes]
-  constexpr int kPerWarp = 2 * MT * 4 * 32;
-  if (warp >= 2 && active) {
-#pragma unroll
-    for (int i = 0; i < 2; ++i)
-#pragma unroll
-      for (int j = 0; j < MT; ++j)
-#pragma unroll
-        for (int e = 0; e < 4; ++e) up[(warp - 2) * kPerWarp + ((i * MT + j) * 4 + e) * 32 + lane] = acc[i][j][e];
-  }
-  __syncthreads();
-  if (warp >= 2 || !active) return;
-  if (p.rope_half > 0) {
-    int pos[MT][2];
-#pragma unroll
-    for (int j = 0; j < MT; ++j)
-#pragma unroll
-      for (int lo = 0; lo < 2; ++lo) pos[j][lo] = p.positions[mrow[j][lo]];
-    RopeEpilogue<MT, TY>(p, nrow, pos, t, lane, acc, up + warp * kPerWarp);
-    return;
-  }
-  const int half = p.n / 2;
-  const TY* bias = static_cast<const TY*>(p.bias);
-  TY* y = static_cast<TY*>(p.y);
-  float bias_gate[2][2] = {{0.0f, 0.0f}, {0.0f, 0.0f}};
-  float bias_up[2][2] = {{0.0f, 0.0f}, {0.0f, 0.0f}};
-  if (bias != nullptr) {
-#pragma unroll
-    for (int i = 0; i < 2; ++i)
-#pragma unroll
-      for (int hr = 0; hr < 2; ++hr) {
-        bias_gate[i][hr] = ToFloat(bias[nrow[i][hr]]);
-        bias_up[i][hr] = ToFloat(bias[half + nrow[i][hr]]);
-      }
-  }
-#pragma unroll
-  for (int i = 0; i < 2; ++i)
-#pragma unroll
-    for (int j = 0; j < MT; ++j)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        if (mvalid[j][e & 1]) {
-          const int f = nrow[i][e >> 1];
-          const float gate = acc[i][j][e] + bias_gate[i][e >> 1];
-          const float upv = up[warp * kPerWarp + ((i * MT + j) * 4 + e) * 32 + lane] + bias_up[i][e >> 1];
-          y[static_cast<int64_t>(mrow[j][e & 1]) * half + f] = FromFloat<TY>(GeluTanh(gate) * upv);
-        }
-      }
+  cluster.sync();  // no CTA leaves while a peer may still read its shared memory
 }
 
 template <int MT, typename TY>
 cudaError_t LaunchMt(const SmallMParams& p, const SmallMGemmPlan& plan, bool dependent_launch, cudaStream_t stream) {
   cudaLaunchConfig_t config = {};
-  config.gridDim = dim3(static_cast<unsigned>(plan.tiles), static_cast<unsigned>(plan.splits));
+  config.gridDim = dim3(static_cast<unsigned>(plan.splits), static_cast<unsigned>(plan.tiles));
   config.blockDim = dim3(kThreads);
   config.dynamicSmemBytes = plan.smem_bytes;
   config.stream = stream;
-  cudaLaunchAttribute attribute = {};
-  attribute.id = cudaLaunchAttributeProgrammaticStreamSerialization;
-  attribute.val.programmaticStreamSerializationAllowed = 1;
-  config.attrs = &attribute;
-  config.numAttrs = dependent_launch ? 1 : 0;
+  cudaLaunchAttribute attributes[2] = {};
+  attributes[0].id = cudaLaunchAttributeClusterDimension;
+  attributes[0].val.clusterDim.x = static_cast<unsigned>(plan.splits);
+  attributes[0].val.clusterDim.y = 1;
+  attributes[0].val.clusterDim.z = 1;
+  attributes[1].id = cudaLaunchAttributeProgrammaticStreamSerialization;
+  attributes[1].val.programmaticStreamSerializationAllowed = 1;
+  config.attrs = attributes;
+  config.numAttrs = dependent_launch ? 2 : 1;
   return cudaLaunchKernelEx(&config, SmallMGemmKernel<MT, TY>, p);
 }
 
@@ -547,7 +420,7 @@ cudaError_t Dispatch(const SmallMParams& p, const SmallMGemmPlan& plan, bool dep
 template <int MT, typename TY>
 cudaError_t RaiseSmem() {
   return cudaFuncSetAttribute(SmallMGemmKernel<MT, TY>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                              static_cast<int>(StageBytes(8, kMaxSplitK)));
+                              static_cast<int>(SmemBytes(8, kMaxSliceK)));
 }
 
 template <typename TY>
@@ -560,68 +433,50 @@ cudaError_t RaiseSmemAll() {
   return cudaSuccess;
 }
 
-// The fields every mode shares; false when a split-K plan lacks its workspace.
-bool BaseParams(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t n, int64_t k,
-                const SmallMGemmPlan& plan, const SmallMGemmWorkspace& workspace, SmallMParams* p) {
-  if (plan.splits > 1 && (workspace.partials == nullptr || workspace.counters == nullptr ||
-                          (norm_w != nullptr && workspace.row_sq == nullptr))) {
-    return false;
-  }
-  *p = {};
-  p->x = x;
-  p->w = w;
-  p->partials = workspace.partials;
-  p->counters = workspace.counters;
-  p->norm_w = norm_w;
-  p->eps = eps;
-  p->row_sq = workspace.row_sq;
-  p->m = static_cast<int>(m);
-  p->n = static_cast<int>(n);
-  p->k = static_cast<int>(k);
-  p->split_k = plan.split_k;
-  p->splits = plan.splits;
-  p->act = Act::kNone;
-  return true;
+// The fields every mode shares.
+SmallMParams BaseParams(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t n, int64_t k,
+                        const SmallMGemmPlan& plan) {
+  SmallMParams p = {};
+  p.x = x;
+  p.w = w;
+  p.norm_w = norm_w;
+  p.eps = eps;
+  p.m = static_cast<int>(m);
+  p.n = static_cast<int>(n);
+  p.k = static_cast<int>(k);
+  p.slice_chunks = plan.split_k / kChunk;
+  p.mode = Mode::kPlain;
+  p.act = Act::kNone;
+  return p;
 }
 
 }  // namespace
 
 bool SmallMGemmSupports(int64_t m, int64_t n, int64_t k, bool gated) {
   static_assert(kSmallMGemmMaxM == kMaxM, "the shared row statistics hold kMaxM rows");
-  if (m < 1 || m > kSmallMGemmMaxM || k < kChunk || k % kChunk != 0 || k > INT32_MAX / 2) return false;
-  if (n < 32 || n % 32 != 0 || n > INT32_MAX / 2 || m * n > INT32_MAX) return false;
-  return !gated || n % 64 == 0;  // each half a whole number of warps
+  if (m < 1 || m > kSmallMGemmMaxM || k < kChunk || k % kChunk != 0 || k > kMaxCluster * kMaxSliceK) return false;
+  if (n < 16 || n % 16 != 0 || n > INT32_MAX / 2 || m * n > INT32_MAX) return false;
+  return !gated || n % (2 * kHalfRows) == 0;  // whole tiles of 32 gate + 32 up rows
 }
 
-SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, size_t max_workspace_bytes,
-                              size_t max_counters, size_t max_row_sq, int max_splits) {
+SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, int max_splits) {
   SmallMGemmPlan plan;
-  const int64_t rows_per_tile = gated ? kCtaRows / 2 : kCtaRows;
   const int64_t out_rows = gated ? n / 2 : n;
+  const int64_t rows_per_tile = gated ? kHalfRows : kTileRows;
   plan.tiles = static_cast<int>((out_rows + rows_per_tile - 1) / rows_per_tile);
   const int64_t chunks = k / kChunk;
-  // Splits: enough CTAs for about two waves, each at least kMinSplitK deep, none deeper than
-  // kMaxSplitK; fewer when the partials would not fit the workspace (or the counters).
-  const int64_t target = 2 * static_cast<int64_t>(std::max(num_sms, 1));
-  const int64_t min_splits = (k + kMaxSplitK - 1) / kMaxSplitK;
-  int64_t splits = std::max<int64_t>(min_splits, (target + plan.tiles - 1) / plan.tiles);
-  splits = std::min<int64_t>(splits, std::max<int64_t>(min_splits, k / kMinSplitK));
-  splits = std::min<int64_t>(std::max<int64_t>(splits, 1), std::min(kMaxSplits, std::max(max_splits, 1)));
-  splits = std::max(splits, min_splits);
-  auto fits = [&](int64_t s) {
-    return s == 1 || (static_cast<size_t>(s * m * n) * sizeof(float) <= max_workspace_bytes &&
-                      static_cast<size_t>(plan.tiles) <= max_counters &&
-                      static_cast<size_t>(plan.tiles * s * kMaxM) <= max_row_sq);
-  };
-  while (splits > min_splits && !fits(splits)) --splits;
+  // Cluster size: the smallest power of two (at most 8, at most max_splits, no more than the
+  // chunks) that gives the grid about one CTA per SM, and at least what keeps a slice within
+  // kMaxSliceK.
+  const int cap = std::max(1, std::min(kMaxCluster, max_splits));
+  int64_t splits = 1;
+  while (splits < cap && plan.tiles * splits < std::max(num_sms, 1) && splits * 2 <= chunks) splits *= 2;
+  while (splits < kMaxCluster && (chunks + splits - 1) / splits * kChunk > kMaxSliceK) splits *= 2;
   const int64_t chunks_per_split = (chunks + splits - 1) / splits;
+  plan.splits = static_cast<int>(splits);
   plan.split_k = static_cast<int>(chunks_per_split * kChunk);
-  plan.splits = static_cast<int>((chunks + chunks_per_split - 1) / chunks_per_split);
-  plan.workspace_bytes = plan.splits > 1 ? static_cast<size_t>(plan.splits) * m * n * sizeof(float) : 0;
-  // The paired epilogues (gated, RoPE) exchange two warps' sums through the same memory.
-  plan.smem_bytes = std::max(StageBytes(static_cast<int>((m + 7) / 8), plan.split_k),
-                             static_cast<size_t>(2 * 2 * 8 * 4 * 32) * sizeof(float));
-  plan.ok = plan.split_k <= kMaxSplitK && fits(plan.splits);
+  plan.smem_bytes = SmemBytes(static_cast<int>((m + 7) / 8), plan.split_k);
+  plan.ok = plan.split_k <= kMaxSliceK && plan.tiles <= 65535;
   return plan;
 }
 
@@ -634,16 +489,15 @@ cudaError_t InitSmallMGemm() {
 template <typename TY>
 cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16* w, const TY* bias, int64_t m,
                        int64_t n, int64_t k, bool accumulate, Act act, bool gated, TY* y, const SmallMGemmPlan& plan,
-                       const SmallMGemmWorkspace& workspace, bool dependent_launch, cudaStream_t stream) {
+                       bool dependent_launch, cudaStream_t stream) {
   if (!plan.ok || !SmallMGemmSupports(m, n, k, gated) || (gated && (accumulate || act != Act::kNone))) {
     return cudaErrorInvalidValue;
   }
-  SmallMParams p;
-  if (!BaseParams(x, norm_w, eps, w, m, n, k, plan, workspace, &p)) return cudaErrorInvalidValue;
+  SmallMParams p = BaseParams(x, norm_w, eps, w, m, n, k, plan);
   p.bias = bias;
   p.y = y;
   p.accumulate = accumulate;
-  p.gated = gated;
+  p.mode = gated ? Mode::kGated : Mode::kPlain;
   p.act = act;
   return Dispatch<TY>(p, plan, dependent_launch, stream);
 }
@@ -652,13 +506,13 @@ template <typename TY>
 cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t k,
                           const int32_t* positions, int num_heads, int num_kv_heads, int head_dim,
                           float max_wavelength, TY* q, TY* k_out, TY* v_out, const SmallMGemmPlan& plan,
-                          const SmallMGemmWorkspace& workspace, bool dependent_launch, cudaStream_t stream) {
+                          bool dependent_launch, cudaStream_t stream) {
   const int64_t n = int64_t{num_heads + 2 * num_kv_heads} * head_dim;
   if (!plan.ok || !SmallMQkvRopeSupports(m, k, num_heads, num_kv_heads, head_dim) || positions == nullptr) {
     return cudaErrorInvalidValue;
   }
-  SmallMParams p;
-  if (!BaseParams(x, norm_w, eps, w, m, n, k, plan, workspace, &p)) return cudaErrorInvalidValue;
+  SmallMParams p = BaseParams(x, norm_w, eps, w, m, n, k, plan);
+  p.mode = Mode::kRope;
   p.rope_half = head_dim / 2;
   p.q_width = num_heads * head_dim;
   p.kv_width = num_kv_heads * head_dim;
@@ -671,20 +525,18 @@ cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf
 }
 
 bool SmallMQkvRopeSupports(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim) {
-  if (num_heads < 0 || num_kv_heads < 1 || head_dim <= 0 || head_dim % kCtaRows != 0) return false;
+  if (num_heads < 0 || num_kv_heads < 1 || head_dim <= 0 || head_dim % (2 * kHalfRows) != 0) return false;
   const int64_t n = int64_t{num_heads + 2 * num_kv_heads} * head_dim;
   return SmallMGemmSupports(m, n, k, /*gated=*/false);
 }
 
 template cudaError_t SmallMQkvRope<bf16>(const bf16*, const bf16*, float, const bf16*, int64_t, int64_t,
                                          const int32_t*, int, int, int, float, bf16*, bf16*, bf16*,
-                                         const SmallMGemmPlan&, const SmallMGemmWorkspace&, bool, cudaStream_t);
+                                         const SmallMGemmPlan&, bool, cudaStream_t);
 
 template cudaError_t SmallMGemm<float>(const bf16*, const bf16*, float, const bf16*, const float*, int64_t, int64_t,
-                                       int64_t, bool, Act, bool, float*, const SmallMGemmPlan&,
-                                       const SmallMGemmWorkspace&, bool, cudaStream_t);
+                                       int64_t, bool, Act, bool, float*, const SmallMGemmPlan&, bool, cudaStream_t);
 template cudaError_t SmallMGemm<bf16>(const bf16*, const bf16*, float, const bf16*, const bf16*, int64_t, int64_t,
-                                      int64_t, bool, Act, bool, bf16*, const SmallMGemmPlan&, const SmallMGemmWorkspace&,
-                                      bool, cudaStream_t);
+                                      int64_t, bool, Act, bool, bf16*, const SmallMGemmPlan&, bool, cudaStream_t);
 
 }  // namespace blurr::gpu

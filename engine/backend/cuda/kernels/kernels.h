@@ -54,54 +54,47 @@ cudaError_t GemmFallback(const TAB* x, const TAB* w, const TY* bias, int64_t m, 
 
 // ---- small-M GEMM (gemm_small_m.cu) ---------------------------------------------------------
 // y [M, N] = x [M, K] . w [N, K]^T in bf16 with fp32 accumulation for M <= 64 (tensor cores, w
-// streamed once, deterministic split-K): + bias [N] (TY, may be null), then act, or y += when
-// accumulate (act kNone). Gated: w is [gate; up] (N = 2F) and y [M, F] = gelu_tanh(gate + bias[:F])
-// * (up + bias[F:]) (no act, no accumulate). x, w, y 16-byte aligned.
+// streamed once, K split over a thread-block cluster and reduced in distributed shared memory in
+// a fixed order): + bias [N] (TY, may be null), then act, or y += when accumulate (act kNone).
+// Gated: w is [gate; up] (N = 2F) and y [M, F] = gelu_tanh(gate + bias[:F]) * (up + bias[F:]) (no
+// act, no accumulate). x, w, y 16-byte aligned.
 inline constexpr int64_t kSmallMGemmMaxM = 64;
-// Whether the kernel takes this problem: 1 <= M <= 64, K a multiple of 32, N of 32 (gated: 64).
+// Whether the kernel takes this problem: 1 <= M <= 64, K a multiple of 32 up to 8192, N a
+// multiple of 16 (gated: of 64).
 bool SmallMGemmSupports(int64_t m, int64_t n, int64_t k, bool gated);
 struct SmallMGemmPlan {
-  int tiles = 0;            // CTAs along the output features
-  int splits = 1;           // CTAs along K
-  int split_k = 0;          // K per split (a multiple of 32)
+  int tiles = 0;            // tiles of 64 weight rows (gated: 32 gate + 32 up rows)
+  int splits = 1;           // CTAs per cluster along K (1, 2, 4 or 8)
+  int split_k = 0;          // K per CTA (a multiple of 32)
   size_t smem_bytes = 0;    // dynamic shared memory per CTA
-  size_t workspace_bytes = 0;  // fp32 partials when splits > 1
   bool ok = false;          // false: the problem does not fit the limits (use another GEMM)
 };
-// Splits K until the grid covers about two waves of `num_sms`, within the workspace the caller
-// has: `max_workspace_bytes` of fp32 partials [splits, M, N], `max_counters` arrival counters (one
-// per tile) and `max_row_sq` floats of row statistics (tiles * splits * 64, fused norm only).
-// `max_splits` caps the splits (a probe of the split-K cost) but never below K / 1024, the deepest
-// slice a CTA stages.
-SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, size_t max_workspace_bytes,
-                              size_t max_counters, size_t max_row_sq, int max_splits = 64);
-struct SmallMGemmWorkspace {
-  float* partials = nullptr;    // max_workspace_bytes
-  unsigned* counters = nullptr;  // max_counters, zero before the first launch (every launch leaves them zero)
-  float* row_sq = nullptr;      // max_row_sq
-};
+// The smallest cluster (a power of two up to 8) that gives the grid about one CTA per SM of
+// `num_sms`; `max_splits` caps it (a probe of the split cost) but never below K / 1024, the
+// deepest slice a CTA stages.
+SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, int max_splits = 8);
 // Raises the dynamic shared-memory limit of every instantiation on the current device.
 cudaError_t InitSmallMGemm();
 // The fused q|k|v projection of RmsNorm(x) (norm_w may be null: no norm) split into q [M, NH HD],
 // k, v [M, NKV HD] with half-split RoPE on q and k at positions [M] (SplitQkvRope's contract) in
 // the kernel's epilogue; k and v may be row views of a KV cache. Takes what
-// SmallMQkvRopeSupports admits (the small-M GEMM's limits and head_dim % 128 == 0), with a plan of
+// SmallMQkvRopeSupports admits (the small-M GEMM's limits and head_dim % 64 == 0), with a plan of
 // PlanSmallMGemm(m, (NH + 2 NKV) HD, k, false, ...). Instantiated for bf16.
 bool SmallMQkvRopeSupports(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim);
 template <typename TY>
 cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t k,
                           const int32_t* positions, int num_heads, int num_kv_heads, int head_dim,
                           float max_wavelength, TY* q, TY* k_out, TY* v_out, const SmallMGemmPlan& plan,
-                          const SmallMGemmWorkspace& workspace, bool dependent_launch, cudaStream_t stream);
+                          bool dependent_launch, cudaStream_t stream);
 // With norm_w [K] (may be null) x is first RMS-normalized: x * rsqrt(mean(x^2) + eps) * (1 + norm_w).
-// The workspace may be empty when plan.splits == 1. With `dependent_launch` the
-// kernel is launched as a programmatic dependent of the previous kernel in the stream (it fetches
-// its first weights while that kernel drains, then waits for it before reading x or y): w must not
-// be written by the kernel before it. Instantiated for TY = float, bf16.
+// With `dependent_launch` the kernel is launched as a programmatic dependent of the previous
+// kernel in the stream (it fetches its first weights while that kernel drains, then waits for it
+// before reading x or y): w must not be written by the kernel before it. Instantiated for
+// TY = float, bf16.
 template <typename TY>
 cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16* w, const TY* bias, int64_t m,
                        int64_t n, int64_t k, bool accumulate, Act act, bool gated, TY* y, const SmallMGemmPlan& plan,
-                       const SmallMGemmWorkspace& workspace, bool dependent_launch, cudaStream_t stream);
+                       bool dependent_launch, cudaStream_t stream);
 
 // ---- norms (norm.cu) -------------------------------------------------------------------------
 // out [M, C] = x * rsqrt(mean(x^2) + eps) * (1 + w). out may alias x.
