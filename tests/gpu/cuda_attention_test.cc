@@ -2,7 +2,9 @@
 // pi0's shapes (the prefix of 1 and 3 cameras over the MQA head dim 256, the 51 suffix queries over
 // P + 51 keys with the pi0 kv_len pattern, the joint pass of the baseline, SigLIP's 256 x 256 over
 // 16 heads of 72) and odd sizes (GQA, tiles cut mid-way, kv_len 0, fully masked rows, no keys at
-// all). Key padding comes from key_valid; keys no query may see hold NaN, which must not leak.
+// all). Key padding comes from key_valid; keys no query may see hold NaN, which must not leak. In
+// BF16 the fused cases of head dims 64, 72, 128 and 256 run the tensor-core kernel (MQA, GQA and
+// MHA alike), the others the SIMT one.
 // Outputs are poisoned and guarded (gpu_test_util.h).
 #include <cmath>
 #include <cstdint>
@@ -248,6 +250,7 @@ TEST_P(CudaAttentionTest, OddSizesAndMasks) {
   Check(Odd("mqa_130x200_hd128", *rng_, 130, 200, 4, 1, 128, false));
   Check(Odd("mqa_3x5_hd256", *rng_, 3, 5, 8, 1, 256, true));
   Check(Odd("gqa_129x33_hd72", *rng_, 129, 33, 6, 3, 72, true));
+  Check(Odd("gqa_90x300_hd128", *rng_, 90, 300, 4, 2, 128, true));
   Check(Odd("one_query_one_key", *rng_, 1, 1, 1, 1, 16, false));
   AttnCase all_masked = Odd("every_row_masked", *rng_, 9, 40, 2, 1, 16, true);
   for (uint8_t& v : all_masked.key_valid) v = 0;

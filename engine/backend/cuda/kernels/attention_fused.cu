@@ -92,7 +92,7 @@ FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int
       static_cast<int64_t>(kSharedPerSm / (smem + kSharedReservedPerBlock)), 1, kMaxBlocksPerSm);
   const int64_t resident = int64_t{num_sms} * per_sm;
   const int64_t blocks =
-      mqa ? MqaAttentionBlocks(tq, num_heads) : (tq + kFusedQueryTile - 1) / kFusedQueryTile * num_heads;
+      mqa ? MqaAttentionBlocks(tq, num_heads, num_kv_heads) : (tq + kFusedQueryTile - 1) / kFusedQueryTile * num_heads;
   if (blocks >= resident) return plan;
   int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles, kMaxSplits});
   while (splits > 1) {

@@ -40,9 +40,10 @@ inline size_t FlashPartialFloats(int splits, int num_heads, long long tq, int he
          static_cast<size_t>(head_dim + 2);
 }
 
-// The tensor-core kernel for multi-query attention in bf16 (attention_mqa_tc.cu): one KV head,
-// head dims 128 and 256. It folds the query heads into rows (blocks of 64 of the Tq·NH rows) and
-// writes split-KV partials in the layout above, so the combine kernel serves both.
+// The tensor-core kernel in bf16 (attention_mqa_tc.cu): multi-query, grouped-query and multi-head
+// attention, head dims 64, 72, 128 and 256. It folds the query heads of each KV head into rows
+// (blocks of 64 of the Tq·G rows, one grid row per KV head) and writes split-KV partials in the
+// layout above, so the combine kernel serves both.
 bool MqaTensorCoreAttention(bool bf16_operands, int num_heads, int num_kv_heads, int head_dim);
 // Its 16-byte loads need q, k, v and out 16-byte aligned (row views of the arena are).
 inline bool MqaOperandsAligned(const void* q, const void* k, const void* v, const void* out) {
@@ -50,7 +51,7 @@ inline bool MqaOperandsAligned(const void* q, const void* k, const void* v, cons
            reinterpret_cast<uintptr_t>(out)) %
           16) == 0;
 }
-int64_t MqaAttentionBlocks(int64_t tq, int num_heads);
+int64_t MqaAttentionBlocks(int64_t tq, int num_heads, int num_kv_heads);
 size_t MqaAttentionSmemBytes(int head_dim);
 cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
                                cudaStream_t stream);

@@ -1,12 +1,15 @@
-// The fused attention on tensor cores for multi-query attention in bf16 (one KV head: π0's Gemma
-// and action expert; head dims 128 and 256): flash-style, online softmax, mma.sync m16n8k16.
+// The fused attention on tensor cores in bf16: flash-style, online softmax, mma.sync m16n8k16.
+// Serves multi-query (one KV head: π0's Gemma and action expert, head dims 128 and 256),
+// grouped-query and multi-head attention (SigLIP: 16 heads of head dim 72).
 //
-// Design. With one KV head every query head reads the same K and V, so the heads are folded into
-// the rows: q [Tq, NH·HD] is the matrix Q [Tq·NH, HD] (row r = query i·NH + head h, contiguous),
-// out likewise, and the problem is single-head attention of R = Tq·NH rows, row r seeing the keys
-// of query r / NH. A block of 4 warps owns 64 rows (16 per warp) and walks 32-key tiles of its
-// split, K and V staged in shared memory as bf16 (row stride HD + 8: the 16-byte rows of an
-// ldmatrix land on distinct banks). Per tile and warp:
+// Design. The G = NH / NKV query heads that share a KV head read the same K and V, so they are
+// folded into the rows: for KV head c, the query rows (i, h = c·G + u), u < G, form the matrix
+// Q_c [Tq·G, HD] (row r = i·G + u), and the problem is single-head attention of R = Tq·G rows per
+// KV head (grid.y), row r seeing the keys of query r / G. With one KV head the rows are simply
+// q [Tq, NH·HD] read as [Tq·NH, HD]. A block of 4 warps owns 64 rows (16 per warp) and walks
+// 32-key tiles of its split, K and V staged in shared memory as bf16 (row stride HDP + 8, HDP the
+// head dim rounded up to 16 with zero columns: the 16-byte rows of an ldmatrix land on distinct
+// banks). Per tile and warp:
 //   1. S [16 × 32] = Q·Kᵀ over HD/16 k-steps (Q fragments by ldmatrix from the staged Q tile, K as
 //      the column-major B operand by ldmatrix of its rows); scaled; invisible entries replaced by
 //      −inf (never multiplied, so NaN in unused cache rows cannot enter);
@@ -37,11 +40,12 @@ constexpr int kKeys = 32;           // keys per tile
 
 template <int HD>
 struct MqaShape {
-  static constexpr int kStride = HD + 8;  // bf16 elements per staged row
+  static constexpr int kPadded = (HD + 15) / 16 * 16;  // HDP: columns HD..HDP-1 are zeros
+  static constexpr int kStride = kPadded + 8;  // bf16 elements per staged row
   static constexpr size_t kSmemBytes = static_cast<size_t>(kRows + 2 * kKeys) * kStride * sizeof(bf16);
-  static constexpr int kSteps = HD / 16;  // k-steps of Q·Kᵀ
-  static constexpr int kDimTiles = HD / 8;  // n8 tiles of O
-  static_assert(HD % 64 == 0, "16-byte staging and paired ldmatrix need HD % 64 == 0");
+  static constexpr int kSteps = kPadded / 16;  // k-steps of Q·Kᵀ
+  static constexpr int kDimTiles = kPadded / 8;  // n8 tiles of O (those past HD are not stored)
+  static_assert(HD % 8 == 0 && kDimTiles % 2 == 0, "16-byte staging and paired ldmatrix");
 };
 
 struct MqaParams {
@@ -51,7 +55,8 @@ struct MqaParams {
   bf16* out;
   const int32_t* kv_len;
   const uint8_t* key_valid;
-  int tq, tk, num_heads;
+  int tq, tk, num_heads, num_kv_heads;
+  int group;  // query heads per KV head (G)
   float scale;
   int num_splits, tiles_per_split;
   float* partial_o;
@@ -117,20 +122,34 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   const int lane = tid & 31;
   const int g = lane >> 2;
   const int t = lane & 3;
-  const int rows_total = p.tq * p.num_heads;
+  const int rows_total = p.tq * p.group;
   const int r0 = blockIdx.x * kRows;
+  const int kv_head = blockIdx.y;
+  // Folded row r is query r / G, head kv_head·G + r % G: its row of q and out (both [Tq, NH·HD]).
+  auto qrow = [&](int r) {
+    return static_cast<int64_t>(r / p.group) * p.num_heads + kv_head * p.group + r % p.group;
+  };
+  // Key j of this KV head: its row of k and v ([Tk, NKV·HD]).
+  auto krow = [&](int64_t j) { return j * p.num_kv_heads + kv_head; };
 
+  // Padding columns HD..HDP-1 of every staged row are zeros (staging never writes them).
+  if constexpr (S::kPadded > HD) {
+    constexpr int kPad = S::kPadded - HD;
+    for (int e = tid; e < (kRows + 2 * kKeys) * kPad; e += kThreads) {
+      qs[(e / kPad) * kS + HD + e % kPad] = __float2bfloat16_rn(0.0f);  // qs, ks, vs are contiguous
+    }
+  }
   // Row lengths and the block's longest; Q staged (rows beyond R as zeros).
   if (tid < kRows) {
     const int r = r0 + tid;
-    row_len_s[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.num_heads], p.tk) : 0;
+    row_len_s[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.group], p.tk) : 0;
   }
 #pragma unroll
   for (int e = tid; e < kRows * (HD / 8); e += kThreads) {
     const int r = e / (HD / 8);
     const int c = (e % (HD / 8)) * 8;
     const bool in = r0 + r < rows_total;
-    CpAsync16(qs + r * kS + c, p.q + static_cast<int64_t>(in ? r0 + r : rows_total - 1) * HD + c, in);
+    CpAsync16(qs + r * kS + c, p.q + qrow(in ? r0 + r : rows_total - 1) * HD + c, in);
   }
   CpAsyncWaitAll();
   __syncthreads();
@@ -165,7 +184,7 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
       const int r = e / (HD / 8);
       const int c = (e % (HD / 8)) * 8;
       const bool ok = key_ok_s[r] != 0;
-      const int64_t j = min(j0 + r, p.tk - 1);  // a row in bounds; nothing is read when !ok
+      const int64_t j = krow(min(j0 + r, p.tk - 1));  // a row in bounds; nothing is read when !ok
       CpAsync16(ks + r * kS + c, p.k + j * HD + c, ok);
       CpAsync16(vs + r * kS + c, p.v + j * HD + c, ok);
     }
@@ -263,19 +282,23 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
     if (r >= rows_total) continue;
     if (p.num_splits == 1) {
       const float inv = l_run[h] > 0.0f ? 1.0f / l_run[h] : 0.0f;
-      bf16* dst = p.out + static_cast<int64_t>(r) * HD;
+      bf16* dst = p.out + qrow(r) * HD;
 #pragma unroll
       for (int n = 0; n < S::kDimTiles; ++n) {
-        *reinterpret_cast<uint32_t*>(dst + 8 * n + 2 * t) = PackBf16(o[n][2 * h] * inv, o[n][2 * h + 1] * inv);
+        if (8 * n < HD) {
+          *reinterpret_cast<uint32_t*>(dst + 8 * n + 2 * t) = PackBf16(o[n][2 * h] * inv, o[n][2 * h + 1] * inv);
+        }
       }
     } else {
-      const int i = r / p.num_heads;
-      const int head = r % p.num_heads;
+      const int i = r / p.group;
+      const int head = kv_head * p.group + r % p.group;
       const int64_t prow = (static_cast<int64_t>(blockIdx.z) * p.num_heads + head) * p.tq + i;
       float* po = p.partial_o + prow * HD;
 #pragma unroll
       for (int n = 0; n < S::kDimTiles; ++n) {
-        *reinterpret_cast<float2*>(po + 8 * n + 2 * t) = make_float2(o[n][2 * h], o[n][2 * h + 1]);
+        if (8 * n < HD) {
+          *reinterpret_cast<float2*>(po + 8 * n + 2 * t) = make_float2(o[n][2 * h], o[n][2 * h + 1]);
+        }
       }
       if (t == 0) {
         p.partial_ml[prow * 2] = m_run[h];
@@ -288,7 +311,11 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
 template <int HD>
 cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
                       cudaStream_t stream) {
-  const int64_t rows = args.tq * args.num_heads;
+  if (args.num_kv_heads < 1 || args.num_heads % args.num_kv_heads != 0 || args.num_kv_heads > 65535) {
+    return cudaErrorInvalidValue;
+  }
+  const int group = args.num_heads / args.num_kv_heads;
+  const int64_t rows = args.tq * group;
   const int64_t blocks = (rows + kRows - 1) / kRows;
   const int64_t k_tiles = (args.tk + kKeys - 1) / kKeys;
   if (rows > INT32_MAX || args.tk > INT32_MAX || blocks > INT32_MAX || plan.num_splits > 65535) {
@@ -304,6 +331,8 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
   p.tq = static_cast<int>(args.tq);
   p.tk = static_cast<int>(args.tk);
   p.num_heads = args.num_heads;
+  p.num_kv_heads = args.num_kv_heads;
+  p.group = group;
   p.scale = args.scale;
   p.num_splits = plan.num_splits;
   p.tiles_per_split = plan.num_splits > 1 ? plan.tiles_per_split : static_cast<int>(std::max<int64_t>(k_tiles, 1));
@@ -314,7 +343,8 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
     p.partial_o = scratch;
     p.partial_ml = scratch + static_cast<size_t>(plan.num_splits) * args.num_heads * args.tq * HD;
   }
-  const dim3 grid(static_cast<unsigned>(blocks), 1, static_cast<unsigned>(plan.num_splits));
+  const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(args.num_kv_heads),
+                  static_cast<unsigned>(plan.num_splits));
   MqaFlashKernel<HD><<<grid, kThreads, MqaShape<HD>::kSmemBytes, stream>>>(p);
   return cudaGetLastError();
 }
@@ -322,13 +352,19 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
 }  // namespace
 
 bool MqaTensorCoreAttention(bool bf16_operands, int num_heads, int num_kv_heads, int head_dim) {
-  return bf16_operands && num_kv_heads == 1 && num_heads >= 1 && (head_dim == 128 || head_dim == 256);
+  return bf16_operands && num_kv_heads >= 1 && num_heads >= 1 && num_heads % num_kv_heads == 0 &&
+         MqaAttentionSmemBytes(head_dim) != 0;
 }
 
-int64_t MqaAttentionBlocks(int64_t tq, int num_heads) { return (tq * num_heads + kRows - 1) / kRows; }
+int64_t MqaAttentionBlocks(int64_t tq, int num_heads, int num_kv_heads) {
+  const int64_t group = num_heads / std::max(num_kv_heads, 1);
+  return (tq * group + kRows - 1) / kRows * num_kv_heads;
+}
 
 size_t MqaAttentionSmemBytes(int head_dim) {
   switch (head_dim) {
+    case 64: return MqaShape<64>::kSmemBytes;
+    case 72: return MqaShape<72>::kSmemBytes;
     case 128: return MqaShape<128>::kSmemBytes;
     case 256: return MqaShape<256>::kSmemBytes;
     default: return 0;
@@ -338,6 +374,8 @@ size_t MqaAttentionSmemBytes(int head_dim) {
 cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
                                cudaStream_t stream) {
   switch (args.head_dim) {
+    case 64: return LaunchMqa<64>(args, plan, scratch, stream);
+    case 72: return LaunchMqa<72>(args, plan, scratch, stream);
     case 128: return LaunchMqa<128>(args, plan, scratch, stream);
     case 256: return LaunchMqa<256>(args, plan, scratch, stream);
     default: return cudaErrorInvalidValue;
@@ -345,11 +383,17 @@ cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAtten
 }
 
 cudaError_t InitMqaAttention() {
-  const cudaError_t a = cudaFuncSetAttribute(MqaFlashKernel<128>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                             static_cast<int>(MqaShape<128>::kSmemBytes));
-  if (a != cudaSuccess) return a;
-  return cudaFuncSetAttribute(MqaFlashKernel<256>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                              static_cast<int>(MqaShape<256>::kSmemBytes));
+  for (cudaError_t e : {cudaFuncSetAttribute(MqaFlashKernel<64>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                             static_cast<int>(MqaShape<64>::kSmemBytes)),
+                        cudaFuncSetAttribute(MqaFlashKernel<72>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                             static_cast<int>(MqaShape<72>::kSmemBytes)),
+                        cudaFuncSetAttribute(MqaFlashKernel<128>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                             static_cast<int>(MqaShape<128>::kSmemBytes)),
+                        cudaFuncSetAttribute(MqaFlashKernel<256>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                             static_cast<int>(MqaShape<256>::kSmemBytes))}) {
+    if (e != cudaSuccess) return e;
+  }
+  return cudaSuccess;
 }
 
 }  // namespace blurr::gpu
