@@ -4,6 +4,8 @@
 // Design: memory-bound one-pass grid-stride loops with int64 indices, one element per thread per
 // iteration, fp32 arithmetic. They are cheap next to the GEMMs around them; when they show up in a
 // profile the next step is fusing them into those GEMMs' epilogues, not vectorizing them here.
+#include <atomic>
+
 #include "engine/backend/cuda/kernels/common.cuh"
 
 namespace blurr::gpu {
@@ -13,11 +15,13 @@ constexpr int kThreads = 256;
 
 template <typename TIn, typename TOut>
 __global__ void ConvertKernel(const TIn* in, int64_t n, TOut* out) {
+  AwaitPriorGrid();
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) out[i] = FromFloat<TOut>(ToFloat(in[i]));
 }
 
 template <typename T>
 __global__ void AddKernel(const T* a, const T* b, int64_t n, int64_t c, bool broadcast_b, T* out) {
+  AwaitPriorGrid();
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) {
     const float bv = ToFloat(b[broadcast_b ? i % c : i]);
     out[i] = FromFloat<T>(ToFloat(a[i]) + bv);
@@ -26,6 +30,7 @@ __global__ void AddKernel(const T* a, const T* b, int64_t n, int64_t c, bool bro
 
 template <typename T>
 __global__ void ActivationKernel(const T* x, int64_t n, Act act, T* out) {
+  AwaitPriorGrid();
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) {
     const float v = ToFloat(x[i]);
     float r = v;
@@ -45,6 +50,7 @@ __global__ void ActivationKernel(const T* x, int64_t n, Act act, T* out) {
 
 template <typename T>
 __global__ void GeluTanhGateKernel(const T* gate_up, int64_t m, int64_t f, T* out) {
+  AwaitPriorGrid();
   const int64_t n = m * f;
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) {
     const int64_t row = i / f;
@@ -55,6 +61,7 @@ __global__ void GeluTanhGateKernel(const T* gate_up, int64_t m, int64_t f, T* ou
 }
 
 __global__ void EulerUpdateKernel(float* x, const float* v, int64_t n, float dt) {
+  AwaitPriorGrid();
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) x[i] = __fadd_rn(x[i], __fmul_rn(dt, v[i]));
 }
 
@@ -63,42 +70,44 @@ __global__ void EulerUpdateKernel(float* x, const float* v, int64_t n, float dt)
 template <typename TIn, typename TOut>
 cudaError_t Convert(const TIn* in, int64_t n, TOut* out, cudaStream_t stream) {
   if (n <= 0) return cudaSuccess;
-  ConvertKernel<<<GridFor(n, kThreads), kThreads, 0, stream>>>(in, n, out);
-  return cudaGetLastError();
+  return LaunchKernel(ConvertKernel<TIn, TOut>, GridFor(n, kThreads), kThreads, 0, stream, in, n, out);
 }
 
 template <typename T>
 cudaError_t Add(const T* a, const T* b, int64_t m, int64_t c, bool broadcast_b, T* out, cudaStream_t stream) {
   const int64_t n = m * c;
   if (n <= 0) return cudaSuccess;
-  AddKernel<<<GridFor(n, kThreads), kThreads, 0, stream>>>(a, b, n, c, broadcast_b, out);
-  return cudaGetLastError();
+  return LaunchKernel(AddKernel<T>, GridFor(n, kThreads), kThreads, 0, stream, a, b, n, c, broadcast_b, out);
 }
 
 template <typename T>
 cudaError_t Activation(const T* x, int64_t n, Act act, T* out, cudaStream_t stream) {
   if (n <= 0) return cudaSuccess;
   if (act == Act::kNone && x == out) return cudaSuccess;
-  ActivationKernel<<<GridFor(n, kThreads), kThreads, 0, stream>>>(x, n, act, out);
-  return cudaGetLastError();
+  return LaunchKernel(ActivationKernel<T>, GridFor(n, kThreads), kThreads, 0, stream, x, n, act, out);
 }
 
 template <typename T>
 cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream) {
   if (m <= 0 || f <= 0) return cudaSuccess;
-  GeluTanhGateKernel<<<GridFor(m * f, kThreads), kThreads, 0, stream>>>(gate_up, m, f, out);
-  return cudaGetLastError();
+  return LaunchKernel(GeluTanhGateKernel<T>, GridFor(m * f, kThreads), kThreads, 0, stream, gate_up, m, f, out);
 }
 
 cudaError_t EulerUpdate(float* x, const float* v, int64_t n, float dt, cudaStream_t stream) {
   if (n <= 0) return cudaSuccess;
-  EulerUpdateKernel<<<GridFor(n, kThreads), kThreads, 0, stream>>>(x, v, n, dt);
-  return cudaGetLastError();
+  return LaunchKernel(EulerUpdateKernel, GridFor(n, kThreads), kThreads, 0, stream, x, v, n, dt);
 }
 
 namespace {
 __global__ void NoopKernel() {}
 }  // namespace
+
+namespace {
+std::atomic<bool> dependent_launch{false};
+}  // namespace
+
+void SetDependentLaunch(bool on) { dependent_launch.store(on, std::memory_order_relaxed); }
+bool DependentLaunchEnabled() { return dependent_launch.load(std::memory_order_relaxed); }
 
 cudaError_t CheckKernelImage() {
   cudaFuncAttributes attributes;

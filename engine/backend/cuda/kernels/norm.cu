@@ -13,6 +13,7 @@ namespace {
 
 template <typename T>
 __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* out) {
+  AwaitPriorGrid();
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const T* xr = x + row * c;
@@ -31,6 +32,7 @@ __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* o
 
 template <typename T>
 __global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, int64_t c, T* out) {
+  AwaitPriorGrid();
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const T* xr = x + row * c;
@@ -56,8 +58,7 @@ template <typename T>
 cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
-  RmsNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, eps, c, out);
-  return cudaGetLastError();
+  return LaunchKernel(RmsNormKernel<T>, static_cast<unsigned>(m), RowThreads(c), 0, stream, x, w, eps, c, out);
 }
 
 template <typename T>
@@ -65,8 +66,7 @@ cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, 
                       cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
-  LayerNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, b, eps, c, out);
-  return cudaGetLastError();
+  return LaunchKernel(LayerNormKernel<T>, static_cast<unsigned>(m), RowThreads(c), 0, stream, x, w, b, eps, c, out);
 }
 
 template cudaError_t RmsNorm<float>(const float*, const float*, float, int64_t, int64_t, float*, cudaStream_t);
