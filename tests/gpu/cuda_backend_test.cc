@@ -736,9 +736,10 @@ TEST(CudaTcAttentionSwitchTest, EnvironmentSelectsTheKernelAndBothMatch) {
   }
 }
 
+// cuBLASLt plans (M = 65: above the small-M kernel's reach, so bf16 takes cuBLASLt too).
 TEST_P(CudaOpTest, GemmPlansAreCachedNotRecreated) {
-  const Tensor x = Dev({33, 64}, Rand(33 * 64)), w = Dev({48, 64}, Rand(48 * 64, 0.1f)), b = Dev({48}, Rand(48));
-  Tensor y = cuda_->Allocate(dt(), {33, 48}).value();
+  const Tensor x = Dev({65, 64}, Rand(65 * 64)), w = Dev({48, 64}, Rand(48 * 64, 0.1f)), b = Dev({48}, Rand(48));
+  Tensor y = cuda_->Allocate(dt(), {65, 48}).value();
   ASSERT_TRUE(cuda_->Gemm(x, w, b, GemmEpilogue::kNone, GemmOutput::kOverwrite, y).ok());
   const size_t plans = GetCudaBackendInfo(*cuda_)->gemm_plans;
   EXPECT_GE(plans, 1u);
