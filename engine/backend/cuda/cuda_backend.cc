@@ -1185,7 +1185,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
     backend->small_m_max_splits_ = splits;
   }
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
-  gpu::SetDependentLaunch(backend->dependent_launch_);  // every kernel launcher (kernels/common.cuh)
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->lt_,

@@ -49,7 +49,7 @@ struct CudaBackendInfo {
   size_t workspace_bytes = 0;     // cuBLASLt workspace
   bool small_m_gemm = false;      // the small-M GEMM kernel is enabled (BLURR_CUDA_SMALL_M_GEMM=1; off by default)
   int64_t small_m_gemm_launches = 0;  // GEMMs it ran (graph replays not counted)
-  bool dependent_launch = true;   // kernels are launched as programmatic dependents (BLURR_CUDA_PDL)
+  bool dependent_launch = true;   // it is launched with programmatic dependent launch (BLURR_CUDA_PDL)
   bool tc_attention = true;       // the fused attention may use the tensor-core MQA kernel (BLURR_CUDA_TC_ATTENTION)
 };
 // INVALID_ARGUMENT when `backend` is not a CUDA backend.

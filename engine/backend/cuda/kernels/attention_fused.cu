@@ -37,7 +37,6 @@ size_t FlashSmemBytes(int head_dim) {
 template <typename T>
 __global__ void FlashCombineKernel(const float* partial_o, const float* partial_ml, int splits, int num_heads,
                                    int64_t tq, int head_dim, T* out) {
-  AwaitPriorGrid();
   __shared__ float weight[kMaxSplits];
   __shared__ float inv_sum;
   const int64_t i = blockIdx.x;
@@ -135,8 +134,9 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
   const float* partial_ml =
       scratch + static_cast<size_t>(plan.num_splits) * args.num_heads * static_cast<size_t>(args.tq) * args.head_dim;
   const dim3 grid(static_cast<unsigned>(args.tq), static_cast<unsigned>(args.num_heads));
-  return LaunchKernel(FlashCombineKernel<T>, grid, kCombineThreads, 0, stream, partial_o, partial_ml, plan.num_splits,
-                      args.num_heads, args.tq, args.head_dim, args.out);
+  FlashCombineKernel<T><<<grid, kCombineThreads, 0, stream>>>(partial_o, partial_ml, plan.num_splits,
+                                                               args.num_heads, args.tq, args.head_dim, args.out);
+  return cudaGetLastError();
 }
 
 cudaError_t InitFusedAttention() {

@@ -107,7 +107,6 @@ __device__ __forceinline__ uint32_t PackBf16(float lo, float hi) {
 
 template <int HD>
 __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant__ MqaParams p) {
-  AwaitPriorGrid();
   using S = MqaShape<HD>;
   constexpr int kS = S::kStride;
   extern __shared__ __align__(16) unsigned char smem_raw[];
@@ -346,7 +345,8 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
   }
   const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(args.num_kv_heads),
                   static_cast<unsigned>(plan.num_splits));
-  return LaunchKernel(MqaFlashKernel<HD>, grid, kThreads, MqaShape<HD>::kSmemBytes, stream, p);
+  MqaFlashKernel<HD><<<grid, kThreads, MqaShape<HD>::kSmemBytes, stream>>>(p);
+  return cudaGetLastError();
 }
 
 }  // namespace

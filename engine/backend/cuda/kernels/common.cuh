@@ -10,38 +10,10 @@
 #include <cuda_runtime.h>
 
 #include <cstdint>
-#include <utility>
 
 #include "engine/backend/cuda/kernels/kernels.h"
 
 namespace blurr::gpu {
-
-// Programmatic dependent launch. Every kernel of the backend begins with AwaitPriorGrid: it
-// blocks until the previous kernel in the stream has completed and its writes are visible (a
-// no-op for a kernel launched without the attribute), then lets the next kernel be scheduled. So
-// with LaunchKernel (which sets the attribute when DependentLaunchEnabled()) the next kernel's
-// launch and block scheduling overlap this one's run instead of following its last block, while
-// every read and write of a kernel still happens after everything before it in the stream.
-__device__ __forceinline__ void AwaitPriorGrid() {
-  asm volatile("griddepcontrol.wait;" ::: "memory");
-  asm volatile("griddepcontrol.launch_dependents;" ::: "memory");
-}
-
-template <typename... Params, typename... Args>
-cudaError_t LaunchKernel(void (*kernel)(Params...), dim3 grid, dim3 block, size_t smem, cudaStream_t stream,
-                         Args&&... args) {
-  cudaLaunchConfig_t config = {};
-  config.gridDim = grid;
-  config.blockDim = block;
-  config.dynamicSmemBytes = smem;
-  config.stream = stream;
-  cudaLaunchAttribute attribute = {};
-  attribute.id = cudaLaunchAttributeProgrammaticStreamSerialization;
-  attribute.val.programmaticStreamSerializationAllowed = 1;
-  config.attrs = &attribute;
-  config.numAttrs = DependentLaunchEnabled() ? 1 : 0;
-  return cudaLaunchKernelEx(&config, kernel, std::forward<Args>(args)...);
-}
 
 __device__ __forceinline__ float ToFloat(float v) { return v; }
 __device__ __forceinline__ float ToFloat(__nv_bfloat16 v) { return __bfloat162float(v); }

@@ -4,8 +4,6 @@
 // Design: memory-bound one-pass grid-stride loops with int64 indices, one element per thread per
 // iteration, fp32 arithmetic. They are cheap next to the GEMMs around them; when they show up in a
 // profile the next step is fusing them into those GEMMs' epilogues, not vectorizing them here.
-#include <atomic>
-
 #include "engine/backend/cuda/kernels/common.cuh"
 
 namespace blurr::gpu {
@@ -15,13 +13,11 @@ constexpr int kThreads = 256;
 
 template <typename TIn, typename TOut>
 __global__ void ConvertKernel(const TIn* in, int64_t n, TOut* out) {
-  AwaitPriorGrid();
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) out[i] = FromFloat<TOut>(ToFloat(in[i]));
 }
 
 template <typename T>
 __global__ void AddKernel(const T* a, const T* b, int64_t n, int64_t c, bool broadcast_b, T* out) {
-  AwaitPriorGrid();
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) {
     const float bv = ToFloat(b[broadcast_b ? i % c : i]);
     out[i] = FromFloat<T>(ToFloat(a[i]) + bv);
@@ -30,7 +26,6 @@ __global__ void AddKernel(const T* a, const T* b, int64_t n, int64_t c, bool bro
 
 template <typename T>
 __global__ void ActivationKernel(const T* x, int64_t n, Act act, T* out) {
-  AwaitPriorGrid();
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) {
     const float v = ToFloat(x[i]);
     float r = v;
@@ -50,7 +45,6 @@ __global__ void ActivationKernel(const T* x, int64_t n, Act act, T* out) {
 
 template <typename T>
 __global__ void GeluTanhGateKernel(const T* gate_up, int64_t m, int64_t f, T* out) {
-  AwaitPriorGrid();
   const int64_t n = m * f;
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) {
     const int64_t row = i / f;
@@ -61,7 +55,6 @@ __global__ void GeluTanhGateKernel(const T* gate_up, int64_t m, int64_t f, T* ou
 }
 
 __global__ void EulerUpdateKernel(float* x, const float* v, int64_t n, float dt) {
-  AwaitPriorGrid();
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) x[i] = __fadd_rn(x[i], __fmul_rn(dt, v[i]));
 }
 
@@ -70,44 +63,42 @@ __global__ void EulerUpdateKernel(float* x, const float* v, int64_t n, float dt)
 template <typename TIn, typename TOut>
 cudaError_t Convert(const TIn* in, int64_t n, TOut* out, cudaStream_t stream) {
   if (n <= 0) return cudaSuccess;
-  return LaunchKernel(ConvertKernel<TIn, TOut>, GridFor(n, kThreads), kThreads, 0, stream, in, n, out);
+  ConvertKernel<<<GridFor(n, kThreads), kThreads, 0, stream>>>(in, n, out);
+  return cudaGetLastError();
 }
 
 template <typename T>
 cudaError_t Add(const T* a, const T* b, int64_t m, int64_t c, bool broadcast_b, T* out, cudaStream_t stream) {
   const int64_t n = m * c;
   if (n <= 0) return cudaSuccess;
-  return LaunchKernel(AddKernel<T>, GridFor(n, kThreads), kThreads, 0, stream, a, b, n, c, broadcast_b, out);
+  AddKernel<<<GridFor(n, kThreads), kThreads, 0, stream>>>(a, b, n, c, broadcast_b, out);
+  return cudaGetLastError();
 }
 
 template <typename T>
 cudaError_t Activation(const T* x, int64_t n, Act act, T* out, cudaStream_t stream) {
   if (n <= 0) return cudaSuccess;
   if (act == Act::kNone && x == out) return cudaSuccess;
-  return LaunchKernel(ActivationKernel<T>, GridFor(n, kThreads), kThreads, 0, stream, x, n, act, out);
+  ActivationKernel<<<GridFor(n, kThreads), kThreads, 0, stream>>>(x, n, act, out);
+  return cudaGetLastError();
 }
 
 template <typename T>
 cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream) {
   if (m <= 0 || f <= 0) return cudaSuccess;
-  return LaunchKernel(GeluTanhGateKernel<T>, GridFor(m * f, kThreads), kThreads, 0, stream, gate_up, m, f, out);
+  GeluTanhGateKernel<<<GridFor(m * f, kThreads), kThreads, 0, stream>>>(gate_up, m, f, out);
+  return cudaGetLastError();
 }
 
 cudaError_t EulerUpdate(float* x, const float* v, int64_t n, float dt, cudaStream_t stream) {
   if (n <= 0) return cudaSuccess;
-  return LaunchKernel(EulerUpdateKernel, GridFor(n, kThreads), kThreads, 0, stream, x, v, n, dt);
+  EulerUpdateKernel<<<GridFor(n, kThreads), kThreads, 0, stream>>>(x, v, n, dt);
+  return cudaGetLastError();
 }
 
 namespace {
 __global__ void NoopKernel() {}
 }  // namespace
-
-namespace {
-std::atomic<bool> dependent_launch{false};
-}  // namespace
-
-void SetDependentLaunch(bool on) { dependent_launch.store(on, std::memory_order_relaxed); }
-bool DependentLaunchEnabled() { return dependent_launch.load(std::memory_order_relaxed); }
 
 cudaError_t CheckKernelImage() {
   cudaFuncAttributes attributes;

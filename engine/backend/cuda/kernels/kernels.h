@@ -199,10 +199,5 @@ cudaError_t TimeEmbedding(const float* times, int64_t count, int64_t dim, float 
 // cudaSuccess when this binary has machine code for the current device (a trivial kernel's
 // attributes can be read), else the error (cudaErrorNoKernelImageForDevice, ...).
 cudaError_t CheckKernelImage();
-// Whether the kernels are launched as programmatic dependents of the previous kernel (the
-// backend sets it from BLURR_CUDA_PDL at creation; off until set). Safe either way: every kernel
-// waits for its predecessor before touching memory.
-void SetDependentLaunch(bool on);
-bool DependentLaunchEnabled();
 
 }  // namespace blurr::gpu

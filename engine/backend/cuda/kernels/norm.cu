@@ -13,7 +13,6 @@ namespace {
 
 template <typename T>
 __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* out) {
-  AwaitPriorGrid();
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const T* xr = x + row * c;
@@ -32,7 +31,6 @@ __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* o
 
 template <typename T>
 __global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, int64_t c, T* out) {
-  AwaitPriorGrid();
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const T* xr = x + row * c;
@@ -58,7 +56,8 @@ template <typename T>
 cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
-  return LaunchKernel(RmsNormKernel<T>, static_cast<unsigned>(m), RowThreads(c), 0, stream, x, w, eps, c, out);
+  RmsNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, eps, c, out);
+  return cudaGetLastError();
 }
 
 template <typename T>
@@ -66,7 +65,8 @@ cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, 
                       cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
-  return LaunchKernel(LayerNormKernel<T>, static_cast<unsigned>(m), RowThreads(c), 0, stream, x, w, b, eps, c, out);
+  LayerNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, b, eps, c, out);
+  return cudaGetLastError();
 }
 
 template cudaError_t RmsNorm<float>(const float*, const float*, float, int64_t, int64_t, float*, cudaStream_t);

@@ -19,7 +19,6 @@ constexpr int kThreads = 128;
 template <typename T>
 __global__ void SplitQkvRopeKernel(const T* qkv, const int32_t* positions, int num_heads, int num_kv_heads,
                                    int head_dim, double max_wavelength, T* q, T* k, T* v) {
-  AwaitPriorGrid();
   const int64_t r = blockIdx.x;
   const int64_t q_width = int64_t{num_heads} * head_dim;
   const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
@@ -59,8 +58,9 @@ cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, int64_t t, int 
                          int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream) {
   if (t <= 0) return cudaSuccess;
   if (t > INT32_MAX) return cudaErrorInvalidValue;
-  return LaunchKernel(SplitQkvRopeKernel<T>, static_cast<unsigned>(t), kThreads, 0, stream, qkv, positions, num_heads,
-                      num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v);
+  SplitQkvRopeKernel<<<static_cast<unsigned>(t), kThreads, 0, stream>>>(
+      qkv, positions, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v);
+  return cudaGetLastError();
 }
 
 template cudaError_t SplitQkvRope<float>(const float*, const int32_t*, int64_t, int, int, int, float, float*, float*,
