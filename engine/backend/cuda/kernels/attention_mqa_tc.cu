@@ -63,9 +63,6 @@ struct MqaParams {
   float* partial_ml;
 };
 
-__device__ __forceinline__ uint32_t SmemAddr(const void* p) {
-  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
-}
 
 __device__ __forceinline__ void LdMatrixX4(uint32_t (&r)[4], const bf16* p) {
   asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0, %1, %2, %3}, [%4];"
@@ -79,18 +76,6 @@ __device__ __forceinline__ void LdMatrixX4Trans(uint32_t (&r)[4], const bf16* p)
                : "r"(SmemAddr(p)));
 }
 
-// 16 bytes global -> shared without registers (cp.async, L2 only); `fill` false writes 16 zero
-// bytes instead (src-size 0: nothing is read). Loads stay in flight together until CpAsyncWaitAll:
-// a staging loop of plain loads waited one round trip per iteration (measured 2026-12-13: this
-// kernel at 2-3% of its floor).
-__device__ __forceinline__ void CpAsync16(void* smem, const void* gmem, bool fill) {
-  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;" ::"r"(SmemAddr(smem)), "l"(gmem), "r"(fill ? 16 : 0)
-               : "memory");
-}
-
-__device__ __forceinline__ void CpAsyncWaitAll() {
-  asm volatile("cp.async.commit_group;\n\tcp.async.wait_group 0;" ::: "memory");
-}
 
 __device__ __forceinline__ void Mma16816(float (&d)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1) {
   asm volatile(

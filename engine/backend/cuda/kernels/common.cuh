@@ -121,6 +121,23 @@ __device__ __forceinline__ KeyTileRange BlockKeyTiles(const int* row_len, int* k
   return range;
 }
 
+__device__ __forceinline__ uint32_t SmemAddr(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+
+// 16 bytes global -> shared without registers (cp.async, L2 only); `fill` false writes 16 zero
+// bytes instead (src-size 0: nothing is read). Loads stay in flight together until CpAsyncWaitAll:
+// a staging loop of plain loads waits one round trip per iteration (measured 2026-12-13: the
+// MQA attention at 2-3% of its floor).
+__device__ __forceinline__ void CpAsync16(void* smem, const void* gmem, bool fill) {
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;" ::"r"(SmemAddr(smem)), "l"(gmem), "r"(fill ? 16 : 0)
+               : "memory");
+}
+
+__device__ __forceinline__ void CpAsyncWaitAll() {
+  asm volatile("cp.async.commit_group;\n\tcp.async.wait_group 0;" ::: "memory");
+}
+
 // Grid for a grid-stride loop over n items (n > 0).
 inline unsigned GridFor(int64_t n, int threads) {
   constexpr int64_t kMaxBlocks = int64_t{1} << 16;

@@ -211,6 +211,7 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
   float* red = reinterpret_cast<float*>(smem_raw + RedOffset(MT, p.slice_chunks * kChunk));  // [kRowsM][kRedStride]
   __shared__ float row_sq[kMaxM];
   __shared__ float row_scale[kMaxM];
+  __shared__ __align__(16) bf16 norm_s[kMaxSliceK];  // the slice of norm_w (fused norm)
 
   const int warp = threadIdx.x >> 5;
   const int lane = threadIdx.x & 31;
@@ -244,47 +245,47 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
   // writes (x, y) are visible; without the launch attribute it returns at once.
   asm volatile("griddepcontrol.wait;" ::: "memory");
 
-  // Stage x[:, k0 : k0 + ks] (rows >= M as zeros), 16 bytes per thread per step. With the fused
-  // norm the staged values are x·(1 + norm_w) and each row's sum of squares of x over the slice is
-  // kept (a warp per row, its lanes in a fixed order: deterministic).
+  // Stage x[:, k0 : k0 + ks] (rows >= M as zeros) and the norm weights of the slice by cp.async,
+  // every load in flight at once (a loop of plain loads waited one L2 round trip per iteration:
+  // 28 of them per thread for a 512-deep slice). With the fused norm the staged rows are then
+  // scaled in place to x·(1 + norm_w), and each row's sum of squares of x over the slice is kept
+  // (a warp per row, its lanes in a fixed order: deterministic).
   const int vec_per_row = ks / 8;
-  if (p.norm_w == nullptr) {
-    const int total = kRowsM * vec_per_row;
-    for (int e = threadIdx.x; e < total; e += kThreads) {
-      const int r = e / vec_per_row;
-      const int c = (e % vec_per_row) * 8;
-      uint4 v = make_uint4(0, 0, 0, 0);
-      if (r < p.m) v = *reinterpret_cast<const uint4*>(p.x + static_cast<int64_t>(r) * p.k + k0 + c);
-      *reinterpret_cast<uint4*>(xs + r * ld + c) = v;
-    }
-  } else {
+  for (int e = threadIdx.x; e < kRowsM * vec_per_row; e += kThreads) {
+    const int r = e / vec_per_row;
+    const int c = (e % vec_per_row) * 8;
+    const bool in = r < p.m;
+    CpAsync16(xs + r * ld + c, p.x + static_cast<int64_t>(in ? r : 0) * p.k + k0 + c, in);
+  }
+  if (p.norm_w != nullptr) {
+    for (int v = threadIdx.x; v < vec_per_row; v += kThreads) CpAsync16(norm_s + v * 8, p.norm_w + k0 + v * 8, true);
+  }
+  CpAsyncWaitAll();
+  __syncthreads();
+  if (p.norm_w != nullptr) {
     for (int r = warp; r < kRowsM; r += kWarps) {
       float sq = 0.0f;
       for (int v = lane; v < vec_per_row; v += 32) {
-        const int c = v * 8;
-        uint4 raw = make_uint4(0, 0, 0, 0);
-        if (r < p.m) {
-          raw = *reinterpret_cast<const uint4*>(p.x + static_cast<int64_t>(r) * p.k + k0 + c);
-          const uint4 wraw = *reinterpret_cast<const uint4*>(p.norm_w + k0 + c);
-          const bf16* xv = reinterpret_cast<const bf16*>(&raw);
-          const bf16* wv = reinterpret_cast<const bf16*>(&wraw);
-          uint4 scaled;
-          bf16* sv = reinterpret_cast<bf16*>(&scaled);
+        uint4* cell = reinterpret_cast<uint4*>(xs + r * ld + v * 8);
+        uint4 raw = *cell;
+        const uint4 wraw = *reinterpret_cast<const uint4*>(norm_s + v * 8);
+        const bf16* xv = reinterpret_cast<const bf16*>(&raw);
+        const bf16* wv = reinterpret_cast<const bf16*>(&wraw);
+        uint4 scaled;
+        bf16* sv = reinterpret_cast<bf16*>(&scaled);
 #pragma unroll
-          for (int q = 0; q < 8; ++q) {
-            const float f = __bfloat162float(xv[q]);
-            sq += f * f;
-            sv[q] = __float2bfloat16_rn(f * (1.0f + __bfloat162float(wv[q])));
-          }
-          raw = scaled;
+        for (int q = 0; q < 8; ++q) {
+          const float f = __bfloat162float(xv[q]);
+          sq += f * f;
+          sv[q] = __float2bfloat16_rn(f * (1.0f + __bfloat162float(wv[q])));
         }
-        *reinterpret_cast<uint4*>(xs + r * ld + c) = raw;
+        *cell = scaled;
       }
       sq = WarpSum(sq);
       if (lane == 0) row_sq[r] = sq;
     }
+    __syncthreads();
   }
-  __syncthreads();
 
   if (active) {
     for (int c0 = 0; c0 < chunks; c0 += kRing) {
@@ -325,17 +326,20 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
     }
   cluster.sync();  // every CTA's partial tile (and row sums) is complete and visible to the cluster
 
-  // Row scales of the fused norm: the cluster's sums of squares in rank order.
-  if (p.norm_w != nullptr) {
-    if (threadIdx.x < kMaxM) {
+  // Row scales: 1, or with the fused norm rsqrt(mean + eps) of the cluster's sums of squares in
+  // rank order (multiplied in unconditionally below: no branch between an element's loads).
+  if (threadIdx.x < kMaxM) {
+    float scale = 1.0f;
+    if (p.norm_w != nullptr) {
       float total = 0.0f;
       if (threadIdx.x < p.m) {
         for (int q = 0; q < cluster_size; ++q) total += *cluster.map_shared_rank(&row_sq[threadIdx.x], q);
       }
-      row_scale[threadIdx.x] = threadIdx.x < p.m ? rsqrtf(total / static_cast<float>(p.k) + p.eps) : 0.0f;
+      scale = threadIdx.x < p.m ? rsqrtf(total / static_cast<float>(p.k) + p.eps) : 0.0f;
     }
-    __syncthreads();
+    row_scale[threadIdx.x] = scale;
   }
+  __syncthreads();
   const float* peers[kMaxCluster];
 #pragma unroll
   for (int q = 0; q < kMaxCluster; ++q) peers[q] = cluster.map_shared_rank(red, min(q, cluster_size - 1));
@@ -347,37 +351,77 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
     float s = 0.0f;
 #pragma unroll
     for (int q = 0; q < kMaxCluster; ++q) s += q < cluster_size ? v[q] : 0.0f;
-    return p.norm_w != nullptr ? s * row_scale[m] : s;
+    return s * row_scale[m];
   };
 
   // This CTA's share of the outputs: `owned` consecutive rows (plain) or row pairs (paired modes)
   // of the tile from `first`, all M; consecutive threads take consecutive rows (coalesced stores).
+  // Elements go in groups of kGroup per thread, every load of a group (the cluster's partials,
+  // bias, the old y, positions) issued before any is used: indices are clamped into range and
+  // the out-of-range elements are simply not stored.
   const bool paired = p.mode != Mode::kPlain;
   const int units = paired ? kHalfRows : kTileRows;
   const int owned = units / cluster_size;
   const int first = split * owned;
-  for (int e = threadIdx.x; e < owned * p.m; e += kThreads) {
-    const int r = first + e % owned;
-    const int m = e / owned;
-    if (!paired) {
-      const int n = WeightRow(p, tile, r);
-      if (n < 0) continue;
-      float v = reduce(m, r);
-      if (p.bias != nullptr) v += ToFloat(static_cast<const TY*>(p.bias)[n]);
-      TY* out = static_cast<TY*>(p.y) + static_cast<int64_t>(m) * p.n + n;
-      *out = FromFloat<TY>(p.accumulate ? ToFloat(*out) + v : Activate(v, p.act));
+  const int total = owned * p.m;
+  constexpr int kGroup = 4;
+  for (int base = threadIdx.x; base < total; base += kThreads * kGroup) {
+    int r[kGroup], m[kGroup], n[kGroup];
+    bool store[kGroup];
+#pragma unroll
+    for (int u = 0; u < kGroup; ++u) {
+      const int e = base + u * kThreads;
+      const int ec = min(e, total - 1);
+      r[u] = first + ec % owned;
+      m[u] = ec / owned;
+      n[u] = WeightRow(p, tile, r[u]);  // plain: -1 past N; paired: the first row of the pair
+      store[u] = e < total && n[u] >= 0;
+      n[u] = max(n[u], 0);
+    }
+    float a[kGroup], b[kGroup];
+#pragma unroll
+    for (int u = 0; u < kGroup; ++u) {
+      a[u] = reduce(m[u], r[u]);
+      b[u] = reduce(m[u], paired ? r[u] + kHalfRows : r[u]);  // the partner row (plain: unused)
+    }
+    if (p.mode == Mode::kPlain) {
+      TY* y = static_cast<TY*>(p.y);
+      float bias[kGroup], old[kGroup];
+#pragma unroll
+      for (int u = 0; u < kGroup; ++u) {
+        bias[u] = p.bias != nullptr ? ToFloat(static_cast<const TY*>(p.bias)[n[u]]) : 0.0f;
+        old[u] = p.accumulate ? ToFloat(y[static_cast<int64_t>(m[u]) * p.n + n[u]]) : 0.0f;
+      }
+#pragma unroll
+      for (int u = 0; u < kGroup; ++u) {
+        const float v = a[u] + bias[u];
+        if (store[u]) {
+          y[static_cast<int64_t>(m[u]) * p.n + n[u]] = FromFloat<TY>(p.accumulate ? old[u] + v : Activate(v, p.act));
+        }
+      }
     } else if (p.mode == Mode::kGated) {
       const int half = p.n / 2;
-      const int f = WeightRow(p, tile, r);  // the gate row = the output feature
-      float gate = reduce(m, r);
-      float up = reduce(m, r + kHalfRows);
-      if (p.bias != nullptr) {
-        gate += ToFloat(static_cast<const TY*>(p.bias)[f]);
-        up += ToFloat(static_cast<const TY*>(p.bias)[half + f]);
+      float bias_gate[kGroup], bias_up[kGroup];
+#pragma unroll
+      for (int u = 0; u < kGroup; ++u) {
+        bias_gate[u] = p.bias != nullptr ? ToFloat(static_cast<const TY*>(p.bias)[n[u]]) : 0.0f;
+        bias_up[u] = p.bias != nullptr ? ToFloat(static_cast<const TY*>(p.bias)[half + n[u]]) : 0.0f;
       }
-      static_cast<TY*>(p.y)[static_cast<int64_t>(m) * half + f] = FromFloat<TY>(GeluTanh(gate) * up);
+#pragma unroll
+      for (int u = 0; u < kGroup; ++u) {
+        if (store[u]) {
+          static_cast<TY*>(p.y)[static_cast<int64_t>(m[u]) * half + n[u]] =
+              FromFloat<TY>(GeluTanh(a[u] + bias_gate[u]) * (b[u] + bias_up[u]));
+        }
+      }
     } else {
-      StoreRope<TY>(p, WeightRow(p, tile, r), m, p.positions[m], reduce(m, r), reduce(m, r + kHalfRows));
+      int pos[kGroup];
+#pragma unroll
+      for (int u = 0; u < kGroup; ++u) pos[u] = p.positions[m[u]];
+#pragma unroll
+      for (int u = 0; u < kGroup; ++u) {
+        if (store[u]) StoreRope<TY>(p, n[u], m[u], pos[u], a[u], b[u]);
+      }
     }
   }
   cluster.sync();  // no CTA leaves while a peer may still read its shared memory
