@@ -1,15 +1,39 @@
 // RMSNorm (Gemma's offset form, gain 1 + w) and LayerNorm (SigLIP).
 //
-// Design: one block per row; the statistics are fp32 block reductions over a strided pass (the CPU
-// reference accumulates in double: over rows of <= 4304 elements the fp32 tree sum stays within a
-// few ulp of it). LayerNorm takes two passes, mean then sum of squared deviations, so rows with a
-// large mean do not cancel. The row is re-read from global memory for each pass (it sits in L1/L2;
-// rows are at most a few KB). Each thread reads and writes only its own columns, after the
-// barriers of the reductions, so out may alias x.
+// Design: one block per row; the statistics are fp32 block reductions (the CPU reference
+// accumulates in double: over rows of <= 4304 elements the fp32 tree sum stays within a few ulp of
+// it). LayerNorm takes two passes, mean then sum of squared deviations, so rows with a large mean
+// do not cancel. A row of up to kCached values per thread (4096 at 256 threads: every row of π0)
+// is read once into registers, all its loads issued together (a strided loop that consumes each
+// load before the next waits one L2 round trip per iteration; measured 2026-12-13: LayerNorm at
+// 5.3 us a launch for a 256 x 1152 block), and the passes run over the registers; longer rows are
+// re-read from global memory (L1/L2) per pass. Both forms sum in the same order (thread t: columns
+// t, t + blockDim, ...), so they agree bitwise. Each thread reads and writes only its own columns,
+// after the barriers of the reductions, so out may alias x.
 #include "engine/backend/cuda/kernels/common.cuh"
 
 namespace blurr::gpu {
 namespace {
+
+constexpr int kCached = 16;  // values per thread held in registers
+
+// Row values of thread threadIdx.x: v[i] = row[threadIdx.x + i * blockDim.x] (0 past c). The
+// loads are unconditional (past c they re-read column c - 1) and all issued before any is
+// converted: a load and its use inside one `if` would wait for each load in turn.
+template <typename T>
+__device__ __forceinline__ void LoadRow(const T* row, int64_t c, float (&v)[kCached]) {
+  T raw[kCached];
+#pragma unroll
+  for (int i = 0; i < kCached; ++i) {
+    const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+    raw[i] = row[j < c ? j : c - 1];
+  }
+#pragma unroll
+  for (int i = 0; i < kCached; ++i) {
+    const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+    v[i] = j < c ? ToFloat(raw[i]) : 0.0f;
+  }
+}
 
 template <typename T>
 __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* out) {
@@ -17,6 +41,22 @@ __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* o
   const int64_t row = blockIdx.x;
   const T* xr = x + row * c;
   T* orow = out + row * c;
+  if (c <= static_cast<int64_t>(kCached) * blockDim.x) {
+    float v[kCached], g[kCached];
+    LoadRow(xr, c, v);
+    LoadRow(w, c, g);
+    float sum_sq = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kCached; ++i) sum_sq += v[i] * v[i];
+    sum_sq = BlockSum(sum_sq, shared);
+    const float inv_rms = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
+#pragma unroll
+    for (int i = 0; i < kCached; ++i) {
+      const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+      if (j < c) orow[j] = FromFloat<T>(v[i] * inv_rms * (1.0f + g[i]));
+    }
+    return;
+  }
   float sum_sq = 0.0f;
   for (int64_t j = threadIdx.x; j < c; j += blockDim.x) {
     const float v = ToFloat(xr[j]);
@@ -35,6 +75,31 @@ __global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, i
   const int64_t row = blockIdx.x;
   const T* xr = x + row * c;
   T* orow = out + row * c;
+  if (c <= static_cast<int64_t>(kCached) * blockDim.x) {
+    float v[kCached], g[kCached], o[kCached];
+    LoadRow(xr, c, v);
+    LoadRow(w, c, g);
+    LoadRow(b, c, o);
+    float sum = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kCached; ++i) sum += v[i];
+    const float mean = BlockSum(sum, shared) / static_cast<float>(c);
+    float sum_sq = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kCached; ++i) {
+      const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+      const float d = v[i] - mean;
+      sum_sq += j < c ? d * d : 0.0f;
+    }
+    sum_sq = BlockSum(sum_sq, shared);
+    const float inv_std = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
+#pragma unroll
+    for (int i = 0; i < kCached; ++i) {
+      const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+      if (j < c) orow[j] = FromFloat<T>((v[i] - mean) * inv_std * g[i] + o[i]);
+    }
+    return;
+  }
   float sum = 0.0f;
   for (int64_t j = threadIdx.x; j < c; j += blockDim.x) sum += ToFloat(xr[j]);
   const float mean = BlockSum(sum, shared) / static_cast<float>(c);
