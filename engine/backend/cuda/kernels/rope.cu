@@ -15,6 +15,7 @@ namespace blurr::gpu {
 namespace {
 
 constexpr int kThreads = 128;
+constexpr int kHeadGroup = 8;  // heads whose pairs a thread loads together
 
 template <typename T>
 __global__ void SplitQkvRopeKernel(const T* qkv, const int32_t* positions, int num_heads, int num_kv_heads,
@@ -40,13 +41,27 @@ __global__ void SplitQkvRopeKernel(const T* qkv, const int32_t* positions, int n
     const double angle = __ddiv_rn(pos, timescale);
     const double c = cos(angle);
     const double s = sin(angle);
-    for (int h = 0; h < num_heads + num_kv_heads; ++h) {
-      const T* hs = h < num_heads ? src + int64_t{h} * head_dim : src + q_width + int64_t{h - num_heads} * head_dim;
-      T* hd = h < num_heads ? q_row + int64_t{h} * head_dim : k_row + int64_t{h - num_heads} * head_dim;
-      const double x1 = ToFloat(hs[i]);
-      const double x2 = ToFloat(hs[i + half]);
-      hd[i] = FromFloat<T>(static_cast<float>(__dsub_rn(__dmul_rn(x1, c), __dmul_rn(x2, s))));
-      hd[i + half] = FromFloat<T>(static_cast<float>(__dadd_rn(__dmul_rn(x2, c), __dmul_rn(x1, s))));
+    // The heads' pairs in groups of kHeadGroup, every load of a group issued before any is used
+    // (heads past the last re-read it and are not stored): one load and use per head waited one
+    // L2 round trip per head.
+    const int heads = num_heads + num_kv_heads;
+    for (int h0 = 0; h0 < heads; h0 += kHeadGroup) {
+      double x1[kHeadGroup], x2[kHeadGroup];
+#pragma unroll
+      for (int u = 0; u < kHeadGroup; ++u) {
+        const int h = min(h0 + u, heads - 1);
+        const T* hs = h < num_heads ? src + int64_t{h} * head_dim : src + q_width + int64_t{h - num_heads} * head_dim;
+        x1[u] = ToFloat(hs[i]);
+        x2[u] = ToFloat(hs[i + half]);
+      }
+#pragma unroll
+      for (int u = 0; u < kHeadGroup; ++u) {
+        const int h = h0 + u;
+        if (h >= heads) break;
+        T* hd = h < num_heads ? q_row + int64_t{h} * head_dim : k_row + int64_t{h - num_heads} * head_dim;
+        hd[i] = FromFloat<T>(static_cast<float>(__dsub_rn(__dmul_rn(x1[u], c), __dmul_rn(x2[u], s))));
+        hd[i + half] = FromFloat<T>(static_cast<float>(__dadd_rn(__dmul_rn(x2[u], c), __dmul_rn(x1[u], s))));
+      }
     }
   }
 }
