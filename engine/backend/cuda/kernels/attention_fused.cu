@@ -34,31 +34,45 @@ size_t FlashSmemBytes(int head_dim) {
   }
 }
 
+// One block per (query, head): the splits' (max, sum) pairs are read by warp 0, one split per
+// lane (kMaxSplits == 32), reduced by shuffles; then every thread sums its output columns over the
+// splits in split order, 8 splits' loads in flight at a time (one load and use per split waited an
+// L2 round trip each: the pi0 suffix attention runs up to 12 splits).
 template <typename T>
 __global__ void FlashCombineKernel(const float* partial_o, const float* partial_ml, int splits, int num_heads,
                                    int64_t tq, int head_dim, T* out) {
+  static_assert(kMaxSplits == 32, "one split per lane of warp 0");
   __shared__ float weight[kMaxSplits];
   __shared__ float inv_sum;
   const int64_t i = blockIdx.x;
   const int h = blockIdx.y;
   const int64_t split_rows = int64_t{num_heads} * tq;  // rows per split
   const int64_t row = int64_t{h} * tq + i;              // row within a split
-  if (threadIdx.x == 0) {
-    float m = -INFINITY;
-    for (int s = 0; s < splits; ++s) m = fmaxf(m, partial_ml[(s * split_rows + row) * 2]);
-    float l = 0.0f;
-    for (int s = 0; s < splits; ++s) {
-      const float w = m == -INFINITY ? 0.0f : expf(partial_ml[(s * split_rows + row) * 2] - m);
-      weight[s] = w;
-      l += w * partial_ml[(s * split_rows + row) * 2 + 1];
-    }
-    inv_sum = l > 0.0f ? 1.0f / l : 0.0f;
+  if (threadIdx.x < 32) {
+    const int s = threadIdx.x;
+    const int sc = min(s, splits - 1);
+    const float ms = partial_ml[(sc * split_rows + row) * 2];
+    const float ls = partial_ml[(sc * split_rows + row) * 2 + 1];
+    const float m = WarpMax(s < splits ? ms : -INFINITY);
+    const float w = s < splits && m != -INFINITY ? expf(ms - m) : 0.0f;
+    weight[s] = w;
+    const float l = WarpSum(w * (s < splits ? ls : 0.0f));
+    if (s == 0) inv_sum = l > 0.0f ? 1.0f / l : 0.0f;
   }
   __syncthreads();
   T* o = out + i * int64_t{num_heads} * head_dim + int64_t{h} * head_dim;
+  constexpr int kBatch = 8;
   for (int d = threadIdx.x; d < head_dim; d += blockDim.x) {
     float acc = 0.0f;
-    for (int s = 0; s < splits; ++s) acc += weight[s] * partial_o[(s * split_rows + row) * head_dim + d];
+    for (int s0 = 0; s0 < splits; s0 += kBatch) {
+      float v[kBatch];
+#pragma unroll
+      for (int u = 0; u < kBatch; ++u) {
+        v[u] = partial_o[(min(s0 + u, splits - 1) * split_rows + row) * head_dim + d];
+      }
+#pragma unroll
+      for (int u = 0; u < kBatch; ++u) acc += s0 + u < splits ? weight[s0 + u] * v[u] : 0.0f;
+    }
     o[d] = FromFloat<T>(acc * inv_sum);
   }
 }
