@@ -24,6 +24,7 @@
 #include <gtest/gtest.h>
 
 #include "absl/status/status.h"
+#include "absl/status/statusor.h"
 #include "absl/strings/str_cat.h"
 #include "engine/backend/backend.h"
 #include "engine/backend/cpu/cpu_backend.h"
@@ -647,18 +648,31 @@ TEST(CudaSmallMGemmSwitchTest, KernelIsOffUnlessTheEnvironmentTurnsItOn) {
   EXPECT_LE(RelL2(Download(**off, y), HostValues(ref)), 1e-2);
 }
 
+// Two bf16 backends: one created with the switch `name`=0, one with the default environment.
+struct SwitchPair {
+  absl::StatusOr<std::unique_ptr<Backend>> off;
+  absl::StatusOr<std::unique_ptr<Backend>> on;
+};
+SwitchPair OffAndDefault(const char* name) {
+  SwitchPair pair;
+  {
+    const ScopedEnv zero(name, "0");
+    pair.off = CreateCudaBackend(0, DType::kBF16);
+  }
+  pair.on = CreateCudaBackend(0, DType::kBF16);
+  return pair;
+}
+
 // cuBLASLt autotuning (on unless BLURR_CUDA_LT_AUTOTUNE=0): a plan made during a capture takes the
 // heuristic's first algorithm and is timed at its first use outside one; tuned or not, every
 // result matches the reference, and the graph recorded before the timing still replays.
 TEST(CudaLtAutotuneTest, PlansAreTimedOutsideCapturesAndResultsMatch) {
   BLURR_SKIP_WITHOUT_CUDA();
-  auto off = [] {
-    const ScopedEnv zero("BLURR_CUDA_LT_AUTOTUNE", "0");
-    return CreateCudaBackend(0, DType::kBF16);
-  }();
-  ASSERT_TRUE(off.ok()) << off.status();
-  auto on = CreateCudaBackend(0, DType::kBF16);
-  ASSERT_TRUE(on.ok()) << on.status();
+  SwitchPair backends = OffAndDefault("BLURR_CUDA_LT_AUTOTUNE");
+  ASSERT_TRUE(backends.off.ok()) << backends.off.status();
+  ASSERT_TRUE(backends.on.ok()) << backends.on.status();
+  auto& off = backends.off;
+  auto& on = backends.on;
   EXPECT_FALSE(GetCudaBackendInfo(**off)->gemm_autotune);
   EXPECT_TRUE(GetCudaBackendInfo(**on)->gemm_autotune);
   Rng rng(11);
@@ -701,13 +715,11 @@ TEST(CudaLtAutotuneTest, PlansAreTimedOutsideCapturesAndResultsMatch) {
 // reference at the pi0 suffix shape (51 queries, 8 heads over one KV head, head dim 256).
 TEST(CudaTcAttentionSwitchTest, EnvironmentSelectsTheKernelAndBothMatch) {
   BLURR_SKIP_WITHOUT_CUDA();
-  auto off = [] {
-    const ScopedEnv zero("BLURR_CUDA_TC_ATTENTION", "0");
-    return CreateCudaBackend(0, DType::kBF16);
-  }();
-  ASSERT_TRUE(off.ok()) << off.status();
-  auto on = CreateCudaBackend(0, DType::kBF16);
-  ASSERT_TRUE(on.ok()) << on.status();
+  SwitchPair backends = OffAndDefault("BLURR_CUDA_TC_ATTENTION");
+  ASSERT_TRUE(backends.off.ok()) << backends.off.status();
+  ASSERT_TRUE(backends.on.ok()) << backends.on.status();
+  auto& off = backends.off;
+  auto& on = backends.on;
   EXPECT_FALSE(GetCudaBackendInfo(**off)->tc_attention);
   EXPECT_TRUE(GetCudaBackendInfo(**on)->tc_attention);
   const int64_t tq = 51, tk = 355;
