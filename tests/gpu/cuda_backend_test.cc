@@ -7,6 +7,7 @@
 //
 // Every test skips when no CUDA device is present.
 #include "engine/backend/cuda/cuda_backend.h"
+#include "engine/backend/cuda/kernels/kernels.h"
 
 #include <cuda_runtime.h>
 
@@ -646,6 +647,53 @@ TEST(CudaSmallMGemmSwitchTest, KernelIsOffUnlessTheEnvironmentTurnsItOn) {
                         GemmOutput::kOverwrite, ref)
                   .ok());
   EXPECT_LE(RelL2(Download(**off, y), HostValues(ref)), 1e-2);
+}
+
+// The planners are host code: these run everywhere, GPU or not (CI included). H100: 132 SMs.
+TEST(CudaPlannerTest, SmallMClustersGiveAboutOneCtaPerSmAtThePi0ExpertShapes) {
+  struct Expect {
+    int64_t m, n, k;
+    bool gated;
+    int tiles, splits, split_k;
+  };
+  const Expect cases[] = {{51, 2560, 1024, false, 40, 4, 256},  // q|k|v
+                          {51, 1024, 2048, false, 16, 8, 256},  // o
+                          {51, 8192, 1024, true, 128, 2, 512},  // gate|up
+                          {51, 1024, 4096, false, 16, 8, 512},  // down
+                          {1, 16, 32, false, 1, 1, 32},         // one chunk: no split
+                          {9, 48, 8192, false, 1, 8, 1024}};    // the deepest K
+  for (const Expect& c : cases) {
+    const gpu::SmallMGemmPlan plan = gpu::PlanSmallMGemm(c.m, c.n, c.k, c.gated, 132);
+    const std::string what = absl::StrCat("M=", c.m, " N=", c.n, " K=", c.k);
+    EXPECT_TRUE(plan.ok) << what;
+    EXPECT_EQ(plan.tiles, c.tiles) << what;
+    EXPECT_EQ(plan.splits, c.splits) << what;
+    EXPECT_EQ(plan.split_k, c.split_k) << what;
+    EXPECT_GE(static_cast<int64_t>(plan.splits) * plan.split_k, c.k) << what;
+  }
+  // A cap on the cluster never makes a slice deeper than 1024.
+  const gpu::SmallMGemmPlan capped = gpu::PlanSmallMGemm(51, 1024, 4096, false, 132, /*max_splits=*/1);
+  EXPECT_EQ(capped.splits, 4);
+  EXPECT_EQ(capped.split_k, 1024);
+  EXPECT_FALSE(gpu::SmallMGemmSupports(51, 1024, 8192 + 32, false));
+  EXPECT_FALSE(gpu::SmallMGemmSupports(51, 1000, 1024, false));
+  EXPECT_FALSE(gpu::SmallMGemmSupports(51, 96, 1024, /*gated=*/true));
+}
+
+TEST(CudaPlannerTest, FusedAttentionSplitsRespectTheMinimumDepth) {
+  // The pi0 suffix: 51 queries x 8 heads over 355 keys (12 tiles), tensor-core kernel: 7 blocks.
+  const size_t scratch = size_t{64} << 20;
+  const gpu::FusedAttentionPlan wide = gpu::PlanFusedAttention(51, 355, 8, 1, 256, true, 132, scratch);
+  EXPECT_EQ(wide.num_splits, 12);
+  EXPECT_EQ(wide.tiles_per_split, 1);
+  const gpu::FusedAttentionPlan deep = gpu::PlanFusedAttention(51, 355, 8, 1, 256, true, 132, scratch, 4);
+  EXPECT_EQ(deep.num_splits, 3);
+  EXPECT_EQ(deep.tiles_per_split, 4);
+  EXPECT_LT(deep.scratch_bytes, wide.scratch_bytes);
+  // Deeper than the keys: one split, no scratch.
+  const gpu::FusedAttentionPlan one = gpu::PlanFusedAttention(51, 355, 8, 1, 256, true, 132, scratch, 64);
+  EXPECT_EQ(one.num_splits, 1);
+  EXPECT_EQ(one.scratch_bytes, 0u);
 }
 
 // Two bf16 backends: one created with the switch `name`=0, one with the default environment.

@@ -315,6 +315,7 @@ class CudaBackend final : public Backend {
     info.small_m_gemm = small_m_gemm_;
     info.dependent_launch = dependent_launch_;
     info.tc_attention = tc_attention_;
+    info.attention_min_tiles_per_split = attention_min_tiles_;
     info.small_m_gemm_launches = small_m_launches_;
     return info;
   }
@@ -724,7 +725,7 @@ class CudaBackend final : public Backend {
           const gpu::FusedAttentionPlan plan = gpu::PlanFusedAttention(
               tq, tk, num_heads, num_kv_heads, head_dim,
               tc_attention_ && act_ == DType::kBF16 && gpu::MqaOperandsAligned(q.raw(), k.raw(), v.raw(), out.raw()),
-              num_sms_, limit);
+              num_sms_, limit, attention_min_tiles_);
           float* partials = nullptr;
           if (plan.scratch_bytes > 0) {
             BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, plan.scratch_bytes));
@@ -1120,6 +1121,7 @@ class CudaBackend final : public Backend {
   std::unique_ptr<PinnedStaging> staging_;
   bool small_m_gemm_ = false;
   bool lt_autotune_ = true;
+  int attention_min_tiles_ = 1;  // BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT: key tiles per split at least
   int small_m_max_splits_ = 8;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: caps the cluster (a probe of the split cost)
   bool dependent_launch_ = true;
   bool tc_attention_ = true;
@@ -1186,6 +1188,14 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   }
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
+  if (const char* v = std::getenv("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT"); v != nullptr && *v != '\0') {
+    int tiles = 0;
+    if (!absl::SimpleAtoi(v, &tiles) || tiles < 1 || tiles > 64) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "CreateCudaBackend: BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT must be an integer in [1, 64], got '", v, "'"));
+    }
+    backend->attention_min_tiles_ = tiles;
+  }
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->lt_,
                          LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes, backend->lt_autotune_));

@@ -95,7 +95,8 @@ cudaError_t Dispatch(const AttentionArgs<T>& args, const FusedAttentionPlan& pla
 bool FusedAttentionSupportsHeadDim(int head_dim) { return FlashSmemBytes(head_dim) != 0; }
 
 FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
-                                      bool bf16_operands, int num_sms, size_t max_scratch_bytes) {
+                                      bool bf16_operands, int num_sms, size_t max_scratch_bytes,
+                                      int min_tiles_per_split) {
   FusedAttentionPlan plan;
   const int64_t k_tiles = (tk + kFusedKeyTile - 1) / kFusedKeyTile;
   plan.tiles_per_split = static_cast<int>(k_tiles);
@@ -108,7 +109,8 @@ FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int
   const int64_t blocks =
       mqa ? MqaAttentionBlocks(tq, num_heads, num_kv_heads) : (tq + kFusedQueryTile - 1) / kFusedQueryTile * num_heads;
   if (blocks >= resident) return plan;
-  int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles, kMaxSplits});
+  int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles, kMaxSplits,
+                                      std::max<int64_t>(1, k_tiles / std::max(min_tiles_per_split, 1))});
   while (splits > 1) {
     const int64_t per_split = (k_tiles + splits - 1) / splits;
     const int64_t used = (k_tiles + per_split - 1) / per_split;  // no empty trailing split
