@@ -32,6 +32,7 @@
 #include <vector>
 
 #include "absl/status/status.h"
+#include "absl/status/statusor.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
@@ -65,11 +66,14 @@ constexpr size_t kScratchAlign = 256;
 
 size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 
-// On/off switches read once at backend creation, on unless set to 0 / off / false:
-//   BLURR_CUDA_SMALL_M_GEMM  the small-M GEMM kernel (off: every GEMM goes to cuBLASLt), the A/B
-//                            switch for measuring it against the library
-//   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM
-//   BLURR_CUDA_TC_ATTENTION  the tensor-core MQA kernel of the fused attention (off: the SIMT kernel)
+// Switches read once at backend creation:
+//   BLURR_CUDA_SMALL_M_GEMM  the small-M GEMM kernel (off by default: every GEMM goes to cuBLASLt),
+//                            the A/B switch for measuring it against the library
+//   BLURR_CUDA_SMALL_M_MAX_SPLITS  1-8, caps the small-M kernel's cluster (a probe of the split cost)
+//   BLURR_CUDA_LT_AUTOTUNE   cuBLASLt plans time the heuristic's candidates (on)
+//   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
+//   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
+//   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (a probe; default 1)
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
 bool EnvSwitch(const char* name, bool default_on) {
@@ -77,6 +81,19 @@ bool EnvSwitch(const char* name, bool default_on) {
   if (v == nullptr || *v == '\0') return default_on;
   const absl::string_view s(v);
   return !(s == "0" || s == "off" || s == "OFF" || s == "false");
+}
+
+// An integer setting from the environment: unset means `default_value`; anything but an integer
+// in [lo, hi] is INVALID_ARGUMENT naming the variable.
+absl::StatusOr<int> EnvInt(const char* name, int default_value, int lo, int hi) {
+  const char* v = std::getenv(name);
+  if (v == nullptr || *v == '\0') return default_value;
+  int value = 0;
+  if (!absl::SimpleAtoi(v, &value) || value < lo || value > hi) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("CreateCudaBackend: ", name, " must be an integer in [", lo, ", ", hi, "], got '", v, "'"));
+  }
+  return value;
 }
 
 gpu::Act ToAct(GemmEpilogue epilogue) {
@@ -1178,24 +1195,12 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   // the cluster-reduced kernel that replaced it stays opt-in until it is measured faster than
   // cuBLASLt.
   backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM", /*default_on=*/false);
-  if (const char* v = std::getenv("BLURR_CUDA_SMALL_M_MAX_SPLITS"); v != nullptr && *v != '\0') {
-    int splits = 0;
-    if (!absl::SimpleAtoi(v, &splits) || splits < 1 || splits > 8) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("CreateCudaBackend: BLURR_CUDA_SMALL_M_MAX_SPLITS must be an integer in [1, 8], got '", v, "'"));
-    }
-    backend->small_m_max_splits_ = splits;
-  }
+  BLURR_ASSIGN_OR_RETURN(backend->small_m_max_splits_,
+                         EnvInt("BLURR_CUDA_SMALL_M_MAX_SPLITS", backend->small_m_max_splits_, 1, 8));
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
-  if (const char* v = std::getenv("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT"); v != nullptr && *v != '\0') {
-    int tiles = 0;
-    if (!absl::SimpleAtoi(v, &tiles) || tiles < 1 || tiles > 64) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          "CreateCudaBackend: BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT must be an integer in [1, 64], got '", v, "'"));
-    }
-    backend->attention_min_tiles_ = tiles;
-  }
+  BLURR_ASSIGN_OR_RETURN(backend->attention_min_tiles_,
+                         EnvInt("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", backend->attention_min_tiles_, 1, 64));
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->lt_,
                          LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes, backend->lt_autotune_));
