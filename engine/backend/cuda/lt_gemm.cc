@@ -113,11 +113,20 @@ absl::StatusOr<std::unique_ptr<LtGemm::Plan>> LtGemm::MakePlan(const Key& key, c
   BLURR_RETURN_IF_ERROR(LtStatus(status, where + ": AlgoGetHeuristic"));
   BLURR_RETURN_IF_ERROR(LtStatus(results[0].state, where + ": heuristic result"));
   for (int i = 0; i < found; ++i) {
-    if (results[static_cast<size_t>(i)].state == CUBLAS_STATUS_SUCCESS) plan->candidates.push_back(results[static_cast<size_t>(i)]);
+    const cublasLtMatmulHeuristicResult_t& result = results[static_cast<size_t>(i)];
+    if (result.state == CUBLAS_STATUS_SUCCESS) plan->candidates.push_back(result);
   }
   plan->algo = plan->candidates.front().algo;
   plan->tuned = plan->candidates.size() < 2;  // nothing to choose between
   return plan;
+}
+
+cublasStatus_t LtGemm::Enqueue(const Plan& plan, const cublasLtMatmulAlgo_t& algo, const LtGemmArgs& args, void* y,
+                               cudaStream_t stream) {
+  const float alpha = 1.0f;
+  const float beta = args.accumulate ? 1.0f : 0.0f;
+  return cublasLtMatmul(handle_, plan.desc, &alpha, args.w, plan.w_layout, args.x, plan.x_layout, &beta, y,
+                        plan.y_layout, y, plan.y_layout, &algo, workspace_, workspace_bytes_, stream);
 }
 
 absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t stream) {
@@ -168,12 +177,7 @@ absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t strea
   for (cudaEvent_t& e : events) BLURR_RETURN_IF_ERROR(cuda(cudaEventCreate(&e), "cudaEventCreate"));
   BLURR_RETURN_IF_ERROR(cuda(cudaMemsetAsync(out, 0, out_bytes, tune_stream_), "cudaMemsetAsync"));
 
-  const float alpha = 1.0f;
-  const float beta = args.accumulate ? 1.0f : 0.0f;
-  auto matmul = [&](const cublasLtMatmulAlgo_t& algo) {
-    return cublasLtMatmul(handle_, plan.desc, &alpha, args.w, plan.w_layout, args.x, plan.x_layout, &beta, out,
-                          plan.y_layout, out, plan.y_layout, &algo, workspace_, workspace_bytes_, tune_stream_);
-  };
+  auto matmul = [&](const cublasLtMatmulAlgo_t& algo) { return Enqueue(plan, algo, args, out, tune_stream_); };
   float best_ms = 0.0f;
   size_t best = 0;
   bool any = false;
@@ -191,7 +195,8 @@ absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t strea
     if (!ran) continue;
     float ms[kReps];
     for (int r = 0; r < kReps; ++r) {
-      BLURR_RETURN_IF_ERROR(cuda(cudaEventElapsedTime(&ms[r], events[2 * r], events[2 * r + 1]), "cudaEventElapsedTime"));
+      BLURR_RETURN_IF_ERROR(
+          cuda(cudaEventElapsedTime(&ms[r], events[2 * r], events[2 * r + 1]), "cudaEventElapsedTime"));
     }
     std::nth_element(ms, ms + kReps / 2, ms + kReps);
     const float median = ms[kReps / 2];
@@ -244,12 +249,8 @@ absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t
     if (cudaStreamIsCapturing(stream, &capture) != cudaSuccess) (void)cudaGetLastError();
     if (capture == cudaStreamCaptureStatusNone) BLURR_RETURN_IF_ERROR(Tune(plan, args, stream));
   }
-  const float alpha = 1.0f;
-  const float beta = args.accumulate ? 1.0f : 0.0f;
-  BLURR_RETURN_IF_ERROR(LtStatus(
-      cublasLtMatmul(handle_, plan.desc, &alpha, args.w, plan.w_layout, args.x, plan.x_layout, &beta, args.y,
-                     plan.y_layout, args.y, plan.y_layout, &plan.algo, workspace_, workspace_bytes_, stream),
-      absl::StrCat("cublasLtMatmul M=", args.m, " N=", args.n, " K=", args.k)));
+  BLURR_RETURN_IF_ERROR(LtStatus(Enqueue(plan, plan.algo, args, args.y, stream),
+                                 absl::StrCat("cublasLtMatmul M=", args.m, " N=", args.n, " K=", args.k)));
   return args.gelu && !plan.gelu_fused ? Outcome::kDoneApplyActivation : Outcome::kDone;
 }
 

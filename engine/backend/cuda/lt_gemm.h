@@ -19,13 +19,14 @@
 // the weights of an Act come from HBM); without it, or while the caller's stream is capturing (a
 // capture enqueues nothing that runs), it is the heuristic's first, and a plan made during a
 // capture is timed at its first use outside one. Timing synchronizes the caller's stream first
-// (once per plan: at a model's first Act), so the timed runs have the GPU to themselves. The alignments are part of the
-// key because the heuristic only offers algorithms valid for the alignment it was told (cuBLASLt
-// assumes 256-byte pointers otherwise; row views of a tensor are less aligned). Per call only the
-// bias pointer is written into the cached descriptor. A fused GELU (CUBLASLT_EPILOGUE_GELU[_BIAS])
-// that the heuristic cannot serve falls back to a plain plan, and Run() reports that the caller must
-// apply the activation itself; a problem with no algorithm at all is cached as unsupported and
-// reported so, and the caller runs its own kernel (the heuristic is asked once per key either way).
+// (once per plan: at a model's first Act), so the timed runs have the GPU to themselves. The
+// alignments are part of the key because the heuristic only offers algorithms valid for the
+// alignment it was told (cuBLASLt assumes 256-byte pointers otherwise; row views of a tensor are
+// less aligned). Per call only the bias pointer is written into the cached descriptor. A fused
+// GELU (CUBLASLT_EPILOGUE_GELU[_BIAS]) that the heuristic cannot serve falls back to a plain
+// plan, and Run() reports that the caller must apply the activation itself; a problem with no
+// algorithm at all is cached as unsupported and reported so, and the caller runs its own kernel
+// (the heuristic is asked once per key either way).
 //
 // Not thread-safe: the backend serializes its ops.
 #pragma once
@@ -118,6 +119,9 @@ class LtGemm {
       : handle_(handle), workspace_(workspace), workspace_bytes_(workspace_bytes), autotune_(autotune) {}
   // Builds a plan; NOT_FOUND when the heuristic offers no algorithm.
   absl::StatusOr<std::unique_ptr<Plan>> MakePlan(const Key& key, const void* bias, bool gelu);
+  // One cublasLtMatmul of `plan` with `algo` on args' operands into y (C = D = y), on `stream`.
+  cublasStatus_t Enqueue(const Plan& plan, const cublasLtMatmulAlgo_t& algo, const LtGemmArgs& args, void* y,
+                         cudaStream_t stream);
   // Times plan's candidates on args' operands (outputs to a temporary buffer) and keeps the fastest.
   absl::Status Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t stream);
 
