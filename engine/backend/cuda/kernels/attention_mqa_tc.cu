@@ -334,6 +334,13 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
   return cudaGetLastError();
 }
 
+// The kernel of head dim HD may use its whole shared-memory tile.
+template <int HD>
+cudaError_t RaiseSmem() {
+  return cudaFuncSetAttribute(MqaFlashKernel<HD>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                              static_cast<int>(MqaShape<HD>::kSmemBytes));
+}
+
 }  // namespace
 
 bool MqaTensorCoreAttention(bool bf16_operands, int num_heads, int num_kv_heads, int head_dim) {
@@ -368,14 +375,7 @@ cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAtten
 }
 
 cudaError_t InitMqaAttention() {
-  for (cudaError_t e : {cudaFuncSetAttribute(MqaFlashKernel<64>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                             static_cast<int>(MqaShape<64>::kSmemBytes)),
-                        cudaFuncSetAttribute(MqaFlashKernel<72>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                             static_cast<int>(MqaShape<72>::kSmemBytes)),
-                        cudaFuncSetAttribute(MqaFlashKernel<128>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                             static_cast<int>(MqaShape<128>::kSmemBytes)),
-                        cudaFuncSetAttribute(MqaFlashKernel<256>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                             static_cast<int>(MqaShape<256>::kSmemBytes))}) {
+  for (cudaError_t e : {RaiseSmem<64>(), RaiseSmem<72>(), RaiseSmem<128>(), RaiseSmem<256>()}) {
     if (e != cudaSuccess) return e;
   }
   return cudaSuccess;
