@@ -17,7 +17,10 @@ namespace {
 
 constexpr int kCached = 16;  // values per thread held in registers
 
-// Row values of thread threadIdx.x: v[i] = row[threadIdx.x + i * blockDim.x] (0 past c). The
+// The column of a thread's i-th cached value.
+__device__ __forceinline__ int64_t CachedColumn(int i) { return threadIdx.x + static_cast<int64_t>(i) * blockDim.x; }
+
+// Row values of thread threadIdx.x: v[i] = row[CachedColumn(i)] (0 past c). The
 // loads are unconditional (past c they re-read column c - 1) and all issued before any is
 // converted: a load and its use inside one `if` would wait for each load in turn.
 template <typename T>
@@ -25,12 +28,12 @@ __device__ __forceinline__ void LoadRow(const T* row, int64_t c, float (&v)[kCac
   T raw[kCached];
 #pragma unroll
   for (int i = 0; i < kCached; ++i) {
-    const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+    const int64_t j = CachedColumn(i);
     raw[i] = row[j < c ? j : c - 1];
   }
 #pragma unroll
   for (int i = 0; i < kCached; ++i) {
-    const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+    const int64_t j = CachedColumn(i);
     v[i] = j < c ? ToFloat(raw[i]) : 0.0f;
   }
 }
@@ -52,7 +55,7 @@ __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* o
     const float inv_rms = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
 #pragma unroll
     for (int i = 0; i < kCached; ++i) {
-      const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+      const int64_t j = CachedColumn(i);
       if (j < c) orow[j] = FromFloat<T>(v[i] * inv_rms * (1.0f + g[i]));
     }
     return;
@@ -87,7 +90,7 @@ __global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, i
     float sum_sq = 0.0f;
 #pragma unroll
     for (int i = 0; i < kCached; ++i) {
-      const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+      const int64_t j = CachedColumn(i);
       const float d = v[i] - mean;
       sum_sq += j < c ? d * d : 0.0f;
     }
@@ -95,7 +98,7 @@ __global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, i
     const float inv_std = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
 #pragma unroll
     for (int i = 0; i < kCached; ++i) {
-      const int64_t j = threadIdx.x + static_cast<int64_t>(i) * blockDim.x;
+      const int64_t j = CachedColumn(i);
       if (j < c) orow[j] = FromFloat<T>((v[i] - mean) * inv_std * g[i] + o[i]);
     }
     return;
