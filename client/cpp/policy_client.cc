@@ -147,6 +147,12 @@ absl::StatusOr<Response> PolicyClient::CallWithRetry(const CallOptions& call, ab
   std::optional<absl::BitGen> rng;  // seeded only when a retry needs jitter
   for (int n = 1;; ++n) {
     std::unique_ptr<grpc::ClientContext> context = MakeContext(deadline, episode_id);
+    // gRPC keeps deadlines to the millisecond, so a call sent after its deadline can still come back
+    // OK from a fast server; an attempt that is already late is not sent.
+    if (absl::Now() >= deadline) {
+      return absl::DeadlineExceededError(absl::StrCat("the call's deadline passed before attempt ", n,
+                                                      " was sent; give it a longer timeout"));
+    }
     Response response;
     grpc::Status status = attempt(context.get(), &response);
     if (status.ok()) return response;

@@ -321,8 +321,9 @@ TEST_F(EndToEndTest, BadInputGetsTheRightCode) {
   start.set_episode_id(std::string(129, 'x'));
   EXPECT_EQ(client_->StartEpisode(start).status().code(), absl::StatusCode::kInvalidArgument);
 
-  // A deadline that cannot be met is the client's DEADLINE_EXCEEDED, not retried.
-  auto late = client_->Act(Request(id), {.timeout = absl::Microseconds(1)});
+  // A deadline that has passed before the call goes out is the client's DEADLINE_EXCEEDED. (A
+  // microsecond was not enough: gRPC rounds deadlines up to the millisecond, and a fast Act made it.)
+  auto late = client_->Act(Request(id), {.timeout = absl::Nanoseconds(1)});
   EXPECT_EQ(late.status().code(), absl::StatusCode::kDeadlineExceeded) << late.status();
   EXPECT_TRUE(client_->EndEpisode(id).ok());
 }

@@ -33,6 +33,7 @@ struct SeenCall {
 class FakeService final : public v1::PolicyService::Service {
  public:
   std::atomic<int> unavailable_left{0};
+  std::atomic<bool> stall_acts{false};  // Act answers only once the client has given up on it
 
   std::vector<SeenCall> calls() {
     absl::MutexLock lock(&mu_);
@@ -64,6 +65,10 @@ class FakeService final : public v1::PolicyService::Service {
   }
   grpc::Status Act(grpc::ServerContext* c, const v1::ActRequest* q, v1::ActResponse* r) override {
     if (auto s = Enter("Act", c); !s.ok()) return s;
+    if (stall_acts.load()) {
+      while (!c->IsCancelled()) absl::SleepFor(absl::Milliseconds(1));
+      return grpc::Status(grpc::StatusCode::CANCELLED, "the client gave up");
+    }
     return Chunk(*q, r);
   }
   grpc::Status BatchAct(grpc::ServerContext* c, const v1::BatchActRequest* q, v1::BatchActResponse* r) override {
@@ -257,6 +262,22 @@ TEST(PolicyClientDeadlineTest, DeadlineBoundsRetries) {
   EXPECT_TRUE(info.status().code() == absl::StatusCode::kUnavailable ||
               info.status().code() == absl::StatusCode::kDeadlineExceeded)
       << info.status();
+}
+
+TEST_F(PolicyClientTest, AnUnansweredActEndsAtItsDeadlineAndIsNotRetried) {
+  service_.stall_acts = true;
+  auto client = Client();
+  auto late = client->Act(Request("ep-1", 1, {1, 2}), {.timeout = absl::Milliseconds(200)});
+  EXPECT_EQ(late.status().code(), absl::StatusCode::kDeadlineExceeded) << late.status();
+  EXPECT_EQ(service_.calls().size(), 1u);
+}
+
+TEST_F(PolicyClientTest, AnAttemptPastItsDeadlineIsNotSent) {
+  auto client = Client();
+  auto late = client->Act(Request("ep-1", 1, {1, 2}), {.timeout = absl::Nanoseconds(1)});
+  EXPECT_EQ(late.status().code(), absl::StatusCode::kDeadlineExceeded) << late.status();
+  EXPECT_THAT(late.status().message(), HasSubstr("longer timeout"));
+  EXPECT_TRUE(service_.calls().empty());
 }
 
 TEST_F(PolicyClientTest, BatchActItemsSucceedOrFailOnTheirOwn) {
