@@ -225,12 +225,28 @@ TEST(SchedulerTest, ShutdownFinishesQueuedWorkThenRefuses) {
   auto ep = MakeStored("a");
   for (int i = 0; i < 5; ++i) ASSERT_TRUE(s->SubmitAct(Job(ep, "k", "x", &out)).ok());
   std::thread stopper([&] { s->Shutdown(); });
-  absl::SleepFor(absl::Milliseconds(20));
+  // Probe with tasks until one is refused: then Shutdown has begun, however slowly the thread started.
+  std::atomic<int> probes_run{0};
+  int probes_accepted = 0;
+  for (;;) {
+    EngineTask probe;
+    probe.run = [&](absl::Status st) {
+      if (st.ok()) ++probes_run;
+    };
+    const absl::Status st = s->SubmitTask(std::move(probe), QueueLimit::kBypass);
+    if (!st.ok()) {
+      EXPECT_EQ(st.code(), absl::StatusCode::kUnavailable) << st;
+      break;
+    }
+    ++probes_accepted;
+    absl::SleepFor(absl::Milliseconds(1));
+  }
   const absl::Status refused = s->SubmitAct(Job(ep, "k", "late", &out));
   EXPECT_EQ(refused.code(), absl::StatusCode::kUnavailable);
   release->Notify();
   stopper.join();
   EXPECT_EQ(out.count(), 5);
+  EXPECT_EQ(probes_run.load(), probes_accepted);  // accepted before the shutdown: finished, not dropped
   EXPECT_EQ(ep->in_use.load(), 0);
 }
 
