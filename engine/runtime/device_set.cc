@@ -158,6 +158,14 @@ int DeviceSet::Place(absl::string_view id) const {
   return LeastLoadedDevice(Loads());
 }
 
+absl::StatusOr<int> DeviceSet::PlaceAndSubmit(absl::string_view id,
+                                              const std::function<EngineTask(int device)>& make_task) {
+  absl::MutexLock lock(&placement_mu_);
+  const int device = Place(id);
+  BLURR_RETURN_IF_ERROR(members_[device].scheduler->SubmitTask(make_task(device)));
+  return device;
+}
+
 absl::Status DeviceSet::SubmitAct(ActJob job) {
   const int device = job.episode->device;
   return members_[device].scheduler->SubmitAct(std::move(job));

@@ -33,6 +33,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
+#include "absl/synchronization/mutex.h"
 #include "absl/types/span.h"
 #include "engine/core/tensor.h"
 #include "engine/runtime/engine.h"
@@ -89,6 +90,11 @@ class DeviceSet {
   // Where a StartEpisode for `id` runs: the device of the live episode with that ID, else the
   // least-loaded device.
   int Place(absl::string_view id) const;
+  // Places a StartEpisode for `id` (as Place) and queues `make_task(device)` on that device's
+  // scheduler, one placement at a time: the next placement sees this one's task in the loads, so
+  // a burst of StartEpisodes spreads over the devices instead of piling onto the one that looked
+  // idle to all of them. Returns the device, or the scheduler's refusal.
+  absl::StatusOr<int> PlaceAndSubmit(absl::string_view id, const std::function<EngineTask(int device)>& make_task);
 
   // Queues an Act on the scheduler of its episode's device (`job.episode` must be set); the
   // scheduler's errors (RESOURCE_EXHAUSTED when that device's queue is full, UNAVAILABLE).
@@ -106,6 +112,7 @@ class DeviceSet {
  private:
   const std::vector<Member> members_;
   EpisodeStore* const store_;
+  absl::Mutex placement_mu_;  // serializes PlaceAndSubmit
 };
 
 }  // namespace blurr

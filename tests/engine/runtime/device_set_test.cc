@@ -3,11 +3,13 @@
 // episode store with one pool per device.
 #include "engine/runtime/device_set.h"
 
+#include <atomic>
 #include <thread>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include "absl/strings/str_cat.h"
 #include "absl/synchronization/notification.h"
 #include "runtime_test_util.h"
 
@@ -245,6 +247,65 @@ TEST_F(DeviceSetTest, LiveEpisodesStayOnTheirDevice) {
   EXPECT_EQ(store_->DeviceStats()[0].episodes, 1);
   EXPECT_EQ(set_->Place("sticky"), 0);
   release->Notify();
+}
+
+TEST_F(DeviceSetTest, ConcurrentPlacementsSpreadOverTheDevices) {
+  // Every worker busy, room for two queued items each: six StartEpisodes placed at once must land
+  // two on each device. Placements that read the same loads would stack onto one device and
+  // overflow its queue (without the lock in PlaceAndSubmit, this test fails).
+  std::vector<std::shared_ptr<absl::Notification>> releases;
+  for (auto& d : devices_) releases.push_back(d->Block());
+  constexpr int kStarts = 2 * kDevices;
+  std::atomic<int> ran{0};
+  std::vector<absl::StatusOr<int>> placed(kStarts, absl::UnknownError("not placed"));
+  std::vector<std::thread> threads;
+  for (int i = 0; i < kStarts; ++i) {
+    threads.emplace_back([&, i] {
+      placed[i] = set_->PlaceAndSubmit(absl::StrCat("ep-", i), [&](int device) {
+        absl::SleepFor(absl::Milliseconds(5));  // widens the gap between placing and queueing
+        EngineTask task;
+        task.run = [&ran, device](absl::Status st) {
+          EXPECT_TRUE(st.ok()) << "device " << device << ": " << st;
+          ++ran;
+        };
+        return task;
+      });
+    });
+  }
+  for (std::thread& t : threads) t.join();
+  const std::vector<DeviceLoad> loads = set_->Loads();
+  for (auto& r : releases) r->Notify();  // before any check can return: the workers must not stay parked
+  for (auto& d : devices_) d->scheduler->Shutdown();
+  std::vector<int> per_device(kDevices, 0);
+  int accepted = 0;
+  for (const absl::StatusOr<int>& p : placed) {
+    EXPECT_TRUE(p.ok()) << p.status();
+    if (p.ok()) ++per_device[*p], ++accepted;
+  }
+  EXPECT_THAT(per_device, ElementsAre(2, 2, 2));
+  for (const DeviceLoad& l : loads) EXPECT_EQ(l.queued_work, 3);  // the blocker and two starts
+  EXPECT_EQ(ran.load(), accepted);
+}
+
+TEST_F(DeviceSetTest, PlaceAndSubmitKeepsALiveEpisodeOnItsDeviceAndPassesRefusalsOn) {
+  Insert("live", 10, 2);
+  absl::Notification done;
+  absl::StatusOr<int> placed = set_->PlaceAndSubmit("live", [&](int device) {
+    EXPECT_EQ(device, 2);
+    EngineTask task;
+    task.run = [&done](absl::Status) { done.Notify(); };
+    return task;
+  });
+  ASSERT_TRUE(placed.ok()) << placed.status();
+  EXPECT_EQ(*placed, 2);
+  ASSERT_TRUE(done.WaitForNotificationWithTimeout(absl::Seconds(30)));
+  devices_[2]->scheduler->Shutdown();
+  placed = set_->PlaceAndSubmit("live", [](int) {
+    EngineTask task;
+    task.run = [](absl::Status) {};
+    return task;
+  });
+  EXPECT_EQ(placed.status().code(), absl::StatusCode::kUnavailable) << placed.status();
 }
 
 TEST_F(DeviceSetTest, ActsRunOnTheirEpisodesDevice) {
