@@ -18,9 +18,12 @@
 //   3. O [16 × HD] += P·V: the S accumulators, rounded to bf16, are already P's A fragments (the
 //      C layout of m16n8 equals the A layout of m16n8k16 per k16 half); V is the B operand by
 //      ldmatrix.trans of its rows.
-// Keys no row of the block may see are staged as zeros (V in particular: 0 · NaN would be NaN):
-// Q, K and V go to shared memory by cp.async (zero-filled where a row or key is out), the tile's
-// key flags once per tile.
+// Keys no row of the block may see stay out of V (0 · NaN would be NaN): Q, K and V go to shared
+// memory by cp.async, keys at or past the block's longest row zero-filled without a read; padding
+// keys (key_valid 0) inside that range are copied, then zeroed in V in the rare tile that has one.
+// K and V are double-buffered: tile n + 1's copies (and its key flags, one byte per key read into a
+// register) are in flight while tile n is computed, so a split of several tiles waits for memory
+// about once instead of once per tile.
 // At the end O / l is stored (zeros for l = 0), or with several splits the unnormalized O and the
 // (max, sum) go to the split-KV scratch in the layout of the SIMT kernel's combine, row (h, i).
 // Accumulation and statistics are fp32; P is rounded to bf16 for the PV product (as flash
@@ -42,7 +45,9 @@ template <int HD>
 struct MqaShape {
   static constexpr int kPadded = (HD + 15) / 16 * 16;  // HDP: columns HD..HDP-1 are zeros
   static constexpr int kStride = kPadded + 8;  // bf16 elements per staged row
-  static constexpr size_t kSmemBytes = static_cast<size_t>(kRows + 2 * kKeys) * kStride * sizeof(bf16);
+  // Q, then K and V twice each (the tile in use and the next one in flight).
+  static constexpr int kStagedRows = kRows + 4 * kKeys;
+  static constexpr size_t kSmemBytes = static_cast<size_t>(kStagedRows) * kStride * sizeof(bf16);
   static constexpr int kSteps = kPadded / 16;  // k-steps of Q·Kᵀ
   static constexpr int kDimTiles = kPadded / 8;  // n8 tiles of O (those past HD are not stored)
   static_assert(HD % 8 == 0 && kDimTiles % 2 == 0, "16-byte staging and paired ldmatrix");
@@ -85,6 +90,14 @@ __device__ __forceinline__ void Mma16816(float (&d)[4], const uint32_t (&a)[4], 
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
 }
 
+// One byte from global memory, zero-extended, as a plain register: nothing in the code around it
+// depends on its value until it is compared.
+__device__ __forceinline__ uint32_t LoadByte(const uint8_t* p) {
+  uint32_t v;
+  asm volatile("ld.global.nc.u8 %0, [%1];" : "=r"(v) : "l"(p));
+  return v;
+}
+
 __device__ __forceinline__ uint32_t PackBf16(float lo, float hi) {
   const __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);  // .x = lo (low half)
   return *reinterpret_cast<const uint32_t*>(&v);
@@ -96,11 +109,11 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   constexpr int kS = S::kStride;
   extern __shared__ __align__(16) unsigned char smem_raw[];
   bf16* qs = reinterpret_cast<bf16*>(smem_raw);  // [kRows][kS]
-  bf16* ks = qs + kRows * kS;                    // [kKeys][kS]
-  bf16* vs = ks + kKeys * kS;                    // [kKeys][kS]
+  bf16* ks_buf = qs + kRows * kS;                // [2][kKeys][kS]
+  bf16* vs_buf = ks_buf + 2 * kKeys * kS;        // [2][kKeys][kS]
   __shared__ int row_len_s[kRows];
   __shared__ int kv_max_s;
-  __shared__ unsigned char key_ok_s[kKeys];  // the tile's keys that some row may see (staged, not read per element)
+  __shared__ unsigned char key_ok_s[2][kKeys];  // per buffer: the tile's keys that some row may see
 
   const int tid = threadIdx.x;
   const int warp = tid >> 5;
@@ -120,15 +133,11 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   // Padding columns HD..HDP-1 of every staged row are zeros (staging never writes them).
   if constexpr (S::kPadded > HD) {
     constexpr int kPad = S::kPadded - HD;
-    for (int e = tid; e < (kRows + 2 * kKeys) * kPad; e += kThreads) {
+    for (int e = tid; e < S::kStagedRows * kPad; e += kThreads) {
       qs[(e / kPad) * kS + HD + e % kPad] = __float2bfloat16_rn(0.0f);  // qs, ks, vs are contiguous
     }
   }
-  // Row lengths and the block's longest; Q staged (rows beyond R as zeros).
-  if (tid < kRows) {
-    const int r = r0 + tid;
-    row_len_s[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.group], p.tk) : 0;
-  }
+  // Q staged (rows beyond R as zeros) while the row lengths and the block's longest are read.
 #pragma unroll
   for (int e = tid; e < kRows * (HD / 8); e += kThreads) {
     const int r = e / (HD / 8);
@@ -136,12 +145,46 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
     const bool in = r0 + r < rows_total;
     CpAsync16(qs + r * kS + c, p.q + qrow(in ? r0 + r : rows_total - 1) * HD + c, in);
   }
-  CpAsyncWaitAll();
+  CpAsyncCommit();
+  if (tid < kRows) {
+    const int r = r0 + tid;
+    row_len_s[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.group], p.tk) : 0;
+  }
   __syncthreads();
   const KeyTileRange range = BlockKeyTiles(row_len_s, &kv_max_s, kKeys, p.tiles_per_split);
   const int kv_max = range.kv_max;
   const int tile_begin = range.begin;
   const int tile_end = range.end;
+
+  // K / V of a tile into buffer b by cp.async, one group; keys at or past kv_max (no row of the
+  // block sees them) are zero-filled without a read. Keys below it that key_valid marks as
+  // padding are read and then zeroed in V before use (below), so their flags need no round trip
+  // before the copy is issued.
+  auto stage = [&](int tile, int b) {
+    const int j0 = tile * kKeys;
+    bf16* kd = ks_buf + b * kKeys * kS;
+    bf16* vd = vs_buf + b * kKeys * kS;
+#pragma unroll
+    for (int e = tid; e < kKeys * (HD / 8); e += kThreads) {
+      const int r = e / (HD / 8);
+      const int c = (e % (HD / 8)) * 8;
+      const bool in = j0 + r < kv_max;
+      const int64_t j = krow(min(j0 + r, p.tk - 1));  // a row in bounds; nothing is read when !in
+      CpAsync16(kd + r * kS + c, p.k + j * HD + c, in);
+      CpAsync16(vd + r * kS + c, p.v + j * HD + c, in);
+    }
+    CpAsyncCommit();
+  };
+  // Key `tid` of a tile (threads below kKeys): is it in the block's range, and its key_valid byte
+  // (1 without a mask). The byte is loaded without a branch on anything loaded and only compared a
+  // tile later, so no thread waits for it before the barrier of the tile in between.
+  bool flag_in = false;
+  uint32_t flag_raw = 1;
+  auto fetch_flag = [&](int tile) {
+    const int j = tile * kKeys + tid;
+    flag_in = tid < kKeys && j < kv_max;
+    if (p.key_valid != nullptr) flag_raw = LoadByte(p.key_valid + min(j, p.tk - 1));
+  };
 
   // This thread's two rows (g and g + 8 of the warp's slab) and their visible key counts.
   const int lr0 = warp * 16 + g;
@@ -156,25 +199,38 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
     for (int e = 0; e < 4; ++e) o[n][e] = 0.0f;
 
   const bf16* q_warp = qs + (warp * 16) * kS;
+  // Two-stage pipeline: tile n + 1's copies are in flight while tile n is computed.
+  if (tile_begin < tile_end) {
+    stage(tile_begin, 0);
+    fetch_flag(tile_begin);
+  }
   for (int tile = tile_begin; tile < tile_end; ++tile) {
     const int j0 = tile * kKeys;
-    __syncthreads();  // the previous tile's K / V (and key flags) are consumed
-    if (tid < kKeys) {
-      const int j = j0 + tid;
-      key_ok_s[tid] = j < kv_max && (p.key_valid == nullptr || p.key_valid[j] != 0) ? 1 : 0;
+    const int b = (tile - tile_begin) & 1;
+    // Buffer b's flags were last read two tiles ago, buffer b ^ 1 (tile - 1) is consumed: both are
+    // behind the barrier that ended the previous iteration.
+    if (tid < kKeys) key_ok_s[b][tid] = flag_in && flag_raw != 0 ? 1 : 0;
+    if (tile + 1 < tile_end) {
+      stage(tile + 1, b ^ 1);
+      fetch_flag(tile + 1);
+    } else {
+      CpAsyncCommit();  // an empty group: the wait below still means "this tile has landed"
     }
-    __syncthreads();
-#pragma unroll
-    for (int e = tid; e < kKeys * (HD / 8); e += kThreads) {
-      const int r = e / (HD / 8);
-      const int c = (e % (HD / 8)) * 8;
-      const bool ok = key_ok_s[r] != 0;
-      const int64_t j = krow(min(j0 + r, p.tk - 1));  // a row in bounds; nothing is read when !ok
-      CpAsync16(ks + r * kS + c, p.k + j * HD + c, ok);
-      CpAsync16(vs + r * kS + c, p.v + j * HD + c, ok);
+    CpAsyncWait<1>();  // this tile's group (and, the first time, Q's) has landed
+    // Padding keys inside the block's range were copied like the others: their V rows (maybe NaN)
+    // are zeroed, since P = 0 times NaN is NaN. Rare: only tiles with such a key pay the pass.
+    const bool hole = tid < kKeys && j0 + tid < kv_max && key_ok_s[b][tid] == 0;
+    if (__syncthreads_or(hole)) {
+      bf16* vd = vs_buf + b * kKeys * kS;
+      for (int e = tid; e < kKeys * (HD / 8); e += kThreads) {
+        const int r = e / (HD / 8);
+        if (key_ok_s[b][r] == 0) *reinterpret_cast<uint4*>(vd + r * kS + (e % (HD / 8)) * 8) = make_uint4(0, 0, 0, 0);
+      }
+      __syncthreads();
     }
-    CpAsyncWaitAll();
-    __syncthreads();
+    const bf16* ks = ks_buf + b * kKeys * kS;
+    const bf16* vs = vs_buf + b * kKeys * kS;
+    const unsigned char* key_ok = key_ok_s[b];
 
     // 1. S = Q·Kᵀ for 16 rows × 32 keys (four n8 key tiles).
     float s[4][4];
@@ -188,10 +244,10 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
       LdMatrixX4(a, q_warp + (lane % 16) * kS + step * 16 + (lane / 16) * 8);
 #pragma unroll
       for (int pair = 0; pair < 2; ++pair) {  // key tiles 2·pair, 2·pair + 1
-        uint32_t b[4];
-        LdMatrixX4(b, ks + (pair * 16 + (lane % 8) + (lane / 16) * 8) * kS + step * 16 + ((lane / 8) % 2) * 8);
-        Mma16816(s[2 * pair], a, b[0], b[1]);
-        Mma16816(s[2 * pair + 1], a, b[2], b[3]);
+        uint32_t kb[4];
+        LdMatrixX4(kb, ks + (pair * 16 + (lane % 8) + (lane / 16) * 8) * kS + step * 16 + ((lane / 8) % 2) * 8);
+        Mma16816(s[2 * pair], a, kb[0], kb[1]);
+        Mma16816(s[2 * pair + 1], a, kb[2], kb[3]);
       }
     }
 
@@ -203,7 +259,7 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
       for (int e = 0; e < 4; ++e) {
         const int key = 8 * n + 2 * t + (e & 1);
         const int len = e < 2 ? len0 : len1;
-        const bool visible = j0 + key < len && key_ok_s[key] != 0;
+        const bool visible = j0 + key < len && key_ok[key] != 0;
         s[n][e] = visible ? s[n][e] * p.scale : -INFINITY;
         tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[n][e]);
       }
@@ -252,13 +308,15 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
       const bf16* v_half = vs + (half * 16) * kS;
 #pragma unroll
       for (int np = 0; np < S::kDimTiles / 2; ++np) {  // dim tiles 2·np, 2·np + 1
-        uint32_t b[4];
-        LdMatrixX4Trans(b, v_half + ((lane % 8) + ((lane / 8) % 2) * 8) * kS + np * 16 + (lane / 16) * 8);
-        Mma16816(o[2 * np], pa, b[0], b[1]);
-        Mma16816(o[2 * np + 1], pa, b[2], b[3]);
+        uint32_t vb[4];
+        LdMatrixX4Trans(vb, v_half + ((lane % 8) + ((lane / 8) % 2) * 8) * kS + np * 16 + (lane / 16) * 8);
+        Mma16816(o[2 * np], pa, vb[0], vb[1]);
+        Mma16816(o[2 * np + 1], pa, vb[2], vb[3]);
       }
     }
+    __syncthreads();  // buffer b (K, V, flags) is consumed before the next iteration refills it
   }
+  CpAsyncWait<0>();  // nothing in flight at exit (a block with no tiles still staged Q)
 
   // O[n][e]: row g + 8·(e >= 2), dim 8n + 2t + (e & 1).
 #pragma unroll

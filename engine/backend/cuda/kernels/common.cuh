@@ -138,6 +138,16 @@ __device__ __forceinline__ void CpAsyncWaitAll() {
   asm volatile("cp.async.commit_group;\n\tcp.async.wait_group 0;" ::: "memory");
 }
 
+// Closes this thread's current group of cp.async copies (a group with no copies is legal: it keeps
+// the count of a pipeline uniform).
+__device__ __forceinline__ void CpAsyncCommit() { asm volatile("cp.async.commit_group;" ::: "memory"); }
+
+// Waits until at most `kPending` of this thread's committed groups are still in flight.
+template <int kPending>
+__device__ __forceinline__ void CpAsyncWait() {
+  asm volatile("cp.async.wait_group %0;" ::"n"(kPending) : "memory");
+}
+
 // Grid for a grid-stride loop over n items (n > 0).
 inline unsigned GridFor(int64_t n, int threads) {
   constexpr int64_t kMaxBlocks = int64_t{1} << 16;
