@@ -759,6 +759,64 @@ TEST(CudaLtAutotuneTest, PlansAreTimedOutsideCapturesAndResultsMatch) {
   }
 }
 
+// Split-K candidates (on unless BLURR_CUDA_LT_SPLIT_K=0): at the action expert's shapes (M = 51)
+// cuBLASLt accepts split-K variants of its heuristic's picks, the timing may choose one, and every
+// result matches the reference: the o and down projections accumulating into the residual, the
+// gate/up projection with a bias.
+TEST(CudaLtSplitKTest, SmallMPlansTimeSplitKVariantsAndResultsMatch) {
+  BLURR_SKIP_WITHOUT_CUDA();
+  SwitchPair backends = OffAndDefault("BLURR_CUDA_LT_SPLIT_K");
+  ASSERT_TRUE(backends.off.ok()) << backends.off.status();
+  ASSERT_TRUE(backends.on.ok()) << backends.on.status();
+  struct Shape {
+    int64_t n, k;
+    bool bias;
+    GemmOutput output;
+  };
+  const Shape shapes[] = {{1024, 2048, false, GemmOutput::kAccumulate},
+                          {1024, 4096, false, GemmOutput::kAccumulate},
+                          {2048, 1024, true, GemmOutput::kOverwrite}};
+  const int64_t m = 51;
+  auto cpu = CreateCpuBackend().value();
+  for (Backend* b : {backends.off->get(), backends.on->get()}) {
+    const bool split_k = GetCudaBackendInfo(*b)->gemm_split_k;
+    SCOPED_TRACE(split_k ? "split-K on" : "split-K off");
+    Rng rng(23);
+    for (const Shape& sh : shapes) {
+      SCOPED_TRACE(absl::StrCat("N=", sh.n, " K=", sh.k));
+      const std::vector<float> x = AsStored(RandomValues(rng, m * sh.k), DType::kBF16);
+      const std::vector<float> w = AsStored(RandomValues(rng, sh.n * sh.k, 1.0f / 32.0f), DType::kBF16);
+      const std::vector<float> bias = AsStored(RandomValues(rng, sh.n), DType::kBF16);
+      const std::vector<float> y0 = AsStored(RandomValues(rng, m * sh.n), DType::kBF16);
+      Tensor ref = HostF32({m, sh.n}, y0);
+      ASSERT_TRUE(cpu->Gemm(HostF32({m, sh.k}, x), HostF32({sh.n, sh.k}, w),
+                            sh.bias ? HostF32({sh.n}, bias) : Tensor(), GemmEpilogue::kNone, sh.output, ref)
+                      .ok());
+      Tensor xd = Upload(*b, DType::kBF16, {m, sh.k}, x);
+      Tensor wd = Upload(*b, DType::kBF16, {sh.n, sh.k}, w);
+      Tensor bd = sh.bias ? Upload(*b, DType::kBF16, {sh.n}, bias) : Tensor();
+      // Twice: the first run times the candidates, the second runs the chosen one.
+      for (int run = 0; run < 2; ++run) {
+        Tensor y = Upload(*b, DType::kBF16, {m, sh.n}, y0);
+        ASSERT_TRUE(b->Gemm(xd, wd, bd, GemmEpilogue::kNone, sh.output, y).ok());
+        EXPECT_LE(RelL2(Download(*b, y), HostValues(ref)), 1e-2) << "run " << run;
+      }
+    }
+    const CudaBackendInfo info = *GetCudaBackendInfo(*b);
+    EXPECT_EQ(info.gemm_plans, 3u);
+    EXPECT_LE(info.gemm_split_k_plans, info.gemm_tuned_plans);
+    if (split_k) {
+      EXPECT_GT(info.gemm_split_k_candidates, 0u) << "cuBLASLt accepted no split-K variant at M = 51";
+    } else {
+      EXPECT_EQ(info.gemm_split_k_candidates, 0u);
+      EXPECT_EQ(info.gemm_split_k_plans, 0u);
+    }
+    std::fprintf(stderr, "%s: %zu plans, %zu tuned, %zu split-K candidates, %zu plans on split-K\n",
+                 split_k ? "split-K on" : "split-K off", info.gemm_plans, info.gemm_tuned_plans,
+                 info.gemm_split_k_candidates, info.gemm_split_k_plans);
+  }
+}
+
 // BLURR_CUDA_TC_ATTENTION=0 keeps the fused attention on the SIMT kernel; both kernels match the
 // reference at the pi0 suffix shape (51 queries, 8 heads over one KV head, head dim 256).
 TEST(CudaTcAttentionSwitchTest, EnvironmentSelectsTheKernelAndBothMatch) {

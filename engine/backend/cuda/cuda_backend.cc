@@ -71,6 +71,7 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //                            the A/B switch for measuring it against the library
 //   BLURR_CUDA_SMALL_M_MAX_SPLITS  1-8, caps the small-M kernel's cluster (a probe of the split cost)
 //   BLURR_CUDA_LT_AUTOTUNE   cuBLASLt plans time the heuristic's candidates (on)
+//   BLURR_CUDA_LT_SPLIT_K    small-M plans also time split-K variants of them (on; needs autotuning)
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (a probe; default 1)
@@ -327,6 +328,9 @@ class CudaBackend final : public Backend {
     info.gemm_autotune = lt_autotune_;
     info.gemm_tuned_plans = lt_->num_tuned_plans();
     info.gemm_retuned_plans = lt_->num_retuned_plans();
+    info.gemm_split_k = lt_split_k_;
+    info.gemm_split_k_candidates = lt_->num_split_k_candidates();
+    info.gemm_split_k_plans = lt_->num_split_k_plans();
     info.scratch_bytes = scratch_bytes_;
     info.workspace_bytes = kWorkspaceBytes;
     info.small_m_gemm = small_m_gemm_;
@@ -1138,6 +1142,7 @@ class CudaBackend final : public Backend {
   std::unique_ptr<PinnedStaging> staging_;
   bool small_m_gemm_ = false;
   bool lt_autotune_ = true;
+  bool lt_split_k_ = true;
   int attention_min_tiles_ = 1;  // BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT: key tiles per split at least
   int small_m_max_splits_ = 8;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: caps the cluster (a probe of the split cost)
   bool dependent_launch_ = true;
@@ -1202,8 +1207,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->attention_min_tiles_,
                          EnvInt("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", backend->attention_min_tiles_, 1, 64));
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
-  BLURR_ASSIGN_OR_RETURN(backend->lt_,
-                         LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes, backend->lt_autotune_));
+  backend->lt_split_k_ = EnvSwitch("BLURR_CUDA_LT_SPLIT_K", /*default_on=*/true);
+  BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes,
+                                                      backend->lt_autotune_, backend->lt_split_k_));
   for (cudaEvent_t& event : backend->time_marks_) {
     BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaEventCreate(&event), "CreateCudaBackend: cudaEventCreate"));
   }

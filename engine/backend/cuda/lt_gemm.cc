@@ -44,10 +44,11 @@ LtGemm::Plan::~Plan() {
   if (desc != nullptr) cublasLtMatmulDescDestroy(desc);
 }
 
-absl::StatusOr<std::unique_ptr<LtGemm>> LtGemm::Create(void* workspace, size_t workspace_bytes, bool autotune) {
+absl::StatusOr<std::unique_ptr<LtGemm>> LtGemm::Create(void* workspace, size_t workspace_bytes, bool autotune,
+                                                       bool split_k) {
   cublasLtHandle_t handle = nullptr;
   BLURR_RETURN_IF_ERROR(LtStatus(cublasLtCreate(&handle), "cublasLtCreate"));
-  return std::unique_ptr<LtGemm>(new LtGemm(handle, workspace, workspace_bytes, autotune));
+  return std::unique_ptr<LtGemm>(new LtGemm(handle, workspace, workspace_bytes, autotune, split_k));
 }
 
 LtGemm::~LtGemm() {
@@ -116,9 +117,67 @@ absl::StatusOr<std::unique_ptr<LtGemm::Plan>> LtGemm::MakePlan(const Key& key, c
     const cublasLtMatmulHeuristicResult_t& result = results[static_cast<size_t>(i)];
     if (result.state == CUBLAS_STATUS_SUCCESS) plan->candidates.push_back(result);
   }
+  if (autotune_ && split_k_ && key.m <= kSplitKMaxM) AddSplitKCandidates(*plan, key.k);
   plan->algo = plan->candidates.front().algo;
   plan->tuned = plan->candidates.size() < 2;  // nothing to choose between
   return plan;
+}
+
+void LtGemm::AddSplitKCandidates(Plan& plan, int64_t k) {
+  std::vector<cublasLtMatmulHeuristicResult_t> added;
+  const size_t bases = std::min<size_t>(plan.candidates.size(), kSplitKBases);
+  for (size_t i = 0; i < bases; ++i) {
+    const cublasLtMatmulAlgo_t base = plan.candidates[i].algo;
+    size_t written = 0;
+    int32_t splits_now = 1;
+    int32_t can_split = 0;
+    uint32_t schemes = 0;
+    if (cublasLtMatmulAlgoConfigGetAttribute(&base, CUBLASLT_ALGO_CONFIG_SPLITK_NUM, &splits_now, sizeof(splits_now),
+                                             &written) != CUBLAS_STATUS_SUCCESS ||
+        splits_now > 1) {
+      continue;  // already split by the heuristic (it is timed as it is)
+    }
+    if (cublasLtMatmulAlgoCapGetAttribute(&base, CUBLASLT_ALGO_CAP_SPLITK_SUPPORT, &can_split, sizeof(can_split),
+                                          &written) != CUBLAS_STATUS_SUCCESS ||
+        can_split == 0 ||
+        cublasLtMatmulAlgoCapGetAttribute(&base, CUBLASLT_ALGO_CAP_REDUCTION_SCHEME_MASK, &schemes, sizeof(schemes),
+                                          &written) != CUBLAS_STATUS_SUCCESS) {
+      continue;
+    }
+    // fp32 partials in the workspace, else the in-place reduction in split order (never the bf16
+    // partials of OUTPUT_TYPE: a second rounding).
+    uint32_t scheme = CUBLASLT_REDUCTION_SCHEME_NONE;
+    if ((schemes & CUBLASLT_REDUCTION_SCHEME_COMPUTE_TYPE) != 0) {
+      scheme = CUBLASLT_REDUCTION_SCHEME_COMPUTE_TYPE;
+    } else if ((schemes & CUBLASLT_REDUCTION_SCHEME_INPLACE) != 0) {
+      scheme = CUBLASLT_REDUCTION_SCHEME_INPLACE;
+    } else {
+      continue;
+    }
+    for (int32_t splits : {2, 4, 8, 16}) {
+      if (k / splits < kSplitKMinSlice) break;
+      cublasLtMatmulAlgo_t algo = base;
+      if (cublasLtMatmulAlgoConfigSetAttribute(&algo, CUBLASLT_ALGO_CONFIG_SPLITK_NUM, &splits, sizeof(splits)) !=
+              CUBLAS_STATUS_SUCCESS ||
+          cublasLtMatmulAlgoConfigSetAttribute(&algo, CUBLASLT_ALGO_CONFIG_REDUCTION_SCHEME, &scheme,
+                                               sizeof(scheme)) != CUBLAS_STATUS_SUCCESS) {
+        continue;
+      }
+      cublasLtMatmulHeuristicResult_t checked = {};
+      if (cublasLtMatmulAlgoCheck(handle_, plan.desc, plan.w_layout, plan.x_layout, plan.y_layout, plan.y_layout,
+                                  &algo, &checked) != CUBLAS_STATUS_SUCCESS ||
+          checked.workspaceSize > workspace_bytes_) {
+        continue;
+      }
+      checked.algo = algo;  // the check reports on the algo, it does not copy it
+      checked.state = CUBLAS_STATUS_SUCCESS;
+      added.push_back(checked);
+    }
+  }
+  if (added.empty()) return;
+  plan.first_split_k = plan.candidates.size();
+  plan.candidates.insert(plan.candidates.end(), added.begin(), added.end());
+  split_k_candidates_ += added.size();
 }
 
 cublasStatus_t LtGemm::Enqueue(const Plan& plan, const cublasLtMatmulAlgo_t& algo, const LtGemmArgs& args, void* y,
@@ -208,6 +267,7 @@ absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t strea
   }
   ++tuned_plans_;
   if (any && best != 0) ++retuned_plans_;
+  if (any && best >= plan.first_split_k) ++split_k_plans_;
   if (any) plan.algo = plan.candidates[best].algo;
   return absl::OkStatus();
 }

@@ -16,7 +16,13 @@
 // for the life of the backend (never re-created per call). With autotuning (the default) the
 // algorithm is the fastest of the heuristic's first kCandidates, each timed on the plan's own shape
 // on a private stream (its output in a temporary buffer, the L2 flushed before every timed run, as
-// the weights of an Act come from HBM); without it, or while the caller's stream is capturing (a
+// the weights of an Act come from HBM). For small M (at most kSplitKMaxM rows, the action
+// expert's 51) the timed set also holds split-K variants of the heuristic's first kSplitKBases
+// candidates (K split 2, 4, 8 or 16 ways, slices of at least kSplitKMinSlice, reduced in fp32 in
+// the workspace, else in order in place: both deterministic), each validated by
+// cublasLtMatmulAlgoCheck and within the workspace: at M = 51 the heuristic's picks leave most SMs
+// idle on a K loop (10-35% of HBM bandwidth measured), and splitting K is how the library fills
+// them. Without autotuning, or while the caller's stream is capturing (a
 // capture enqueues nothing that runs), it is the heuristic's first, and a plan made during a
 // capture is timed at its first use outside one. Timing synchronizes the caller's stream first
 // (once per plan: at a model's first Act), so the timed runs have the GPU to themselves. The
@@ -62,8 +68,10 @@ class LtGemm {
  public:
   // The workspace (device memory of `workspace_bytes`) stays owned by the caller and must outlive
   // this object and every graph that captured a Run().
-  // `autotune`: time the heuristic's candidates per plan (above) instead of taking its first.
-  static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes, bool autotune);
+  // `autotune`: time the heuristic's candidates per plan (above) instead of taking its first;
+  // `split_k`: add the split-K variants to the timed candidates of small-M plans.
+  static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes, bool autotune,
+                                                        bool split_k = true);
   ~LtGemm();
   LtGemm(const LtGemm&) = delete;
   LtGemm& operator=(const LtGemm&) = delete;
@@ -80,8 +88,14 @@ class LtGemm {
   // Plans whose algorithm was chosen by timing, and of those, how many are not the heuristic's first.
   size_t num_tuned_plans() const { return tuned_plans_; }
   size_t num_retuned_plans() const { return retuned_plans_; }
+  // Split-K variants added to plans' candidates, and tuned plans that chose one.
+  size_t num_split_k_candidates() const { return split_k_candidates_; }
+  size_t num_split_k_plans() const { return split_k_plans_; }
 
   static constexpr int kCandidates = 16;  // heuristic results timed per plan
+  static constexpr int64_t kSplitKMaxM = 128;
+  static constexpr int kSplitKBases = 4;
+  static constexpr int64_t kSplitKMinSlice = 256;
 
  private:
   struct Key {
@@ -105,6 +119,7 @@ class LtGemm {
     cublasLtMatmulAlgo_t algo = {};
     // The heuristic's candidates (algo = candidates[0] until timed) and whether they were timed.
     std::vector<cublasLtMatmulHeuristicResult_t> candidates;
+    size_t first_split_k = SIZE_MAX;  // candidates from here on are our split-K variants
     bool tuned = false;
     bool has_bias = false;
     bool gelu_fused = false;
@@ -115,10 +130,16 @@ class LtGemm {
     ~Plan();
   };
 
-  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes, bool autotune)
-      : handle_(handle), workspace_(workspace), workspace_bytes_(workspace_bytes), autotune_(autotune) {}
+  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes, bool autotune, bool split_k)
+      : handle_(handle),
+        workspace_(workspace),
+        workspace_bytes_(workspace_bytes),
+        autotune_(autotune),
+        split_k_(split_k) {}
   // Builds a plan; NOT_FOUND when the heuristic offers no algorithm.
   absl::StatusOr<std::unique_ptr<Plan>> MakePlan(const Key& key, const void* bias, bool gelu);
+  // Appends the split-K variants of plan's first candidates that cuBLASLt accepts for `k`.
+  void AddSplitKCandidates(Plan& plan, int64_t k);
   // One cublasLtMatmul of `plan` with `algo` on args' operands into y (C = D = y), on `stream`.
   cublasStatus_t Enqueue(const Plan& plan, const cublasLtMatmulAlgo_t& algo, const LtGemmArgs& args, void* y,
                          cudaStream_t stream);
@@ -129,9 +150,12 @@ class LtGemm {
   void* workspace_;
   size_t workspace_bytes_;
   bool autotune_;
+  bool split_k_;
   cudaStream_t tune_stream_ = nullptr;  // created at the first Tune
   size_t tuned_plans_ = 0;
   size_t retuned_plans_ = 0;
+  size_t split_k_candidates_ = 0;
+  size_t split_k_plans_ = 0;
   absl::flat_hash_map<Key, std::unique_ptr<Plan>> plans_;
 };
 
