@@ -71,7 +71,7 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //                            the A/B switch for measuring it against the library
 //   BLURR_CUDA_SMALL_M_MAX_SPLITS  1-8, caps the small-M kernel's cluster (a probe of the split cost)
 //   BLURR_CUDA_LT_AUTOTUNE   cuBLASLt plans time the heuristic's candidates (on)
-//   BLURR_CUDA_LT_SPLIT_K    small-M plans also time split-K variants of them (on; needs autotuning)
+//   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (a probe; default 1)

@@ -16,13 +16,14 @@
 // for the life of the backend (never re-created per call). With autotuning (the default) the
 // algorithm is the fastest of the heuristic's first kCandidates, each timed on the plan's own shape
 // on a private stream (its output in a temporary buffer, the L2 flushed before every timed run, as
-// the weights of an Act come from HBM). For small M (at most kSplitKMaxM rows, the action
-// expert's 51) the timed set also holds split-K variants of the heuristic's first kSplitKBases
+// the weights of an Act come from HBM). For M up to kSplitKMaxM (every GEMM of a batch-1 pi0 Act:
+// the expert's 51 rows, SigLIP's 256 per camera, the prefix's ~300-820) the timed set also holds
+// split-K variants of the heuristic's first kSplitKBases
 // candidates (K split 2, 4, 8 or 16 ways, slices of at least kSplitKMinSlice, reduced in fp32 in
 // the workspace, else in order in place: both deterministic), each validated by
-// cublasLtMatmulAlgoCheck and within the workspace: at M = 51 the heuristic's picks leave most SMs
-// idle on a K loop (10-35% of HBM bandwidth measured), and splitting K is how the library fills
-// them. Without autotuning, or while the caller's stream is capturing (a
+// cublasLtMatmulAlgoCheck and within the workspace: at these M the output has too few tiles for
+// 132 SMs (M = 51: 10-35% of HBM bandwidth measured; the prefix's o projection at M = 304 is ~48
+// tiles of 128 x 128), and splitting K is how the library fills them. Without autotuning, or while the caller's stream is capturing (a
 // capture enqueues nothing that runs), it is the heuristic's first, and a plan made during a
 // capture is timed at its first use outside one. Timing synchronizes the caller's stream first
 // (once per plan: at a model's first Act), so the timed runs have the GPU to themselves. The
@@ -69,7 +70,7 @@ class LtGemm {
   // The workspace (device memory of `workspace_bytes`) stays owned by the caller and must outlive
   // this object and every graph that captured a Run().
   // `autotune`: time the heuristic's candidates per plan (above) instead of taking its first;
-  // `split_k`: add the split-K variants to the timed candidates of small-M plans.
+  // `split_k`: add the split-K variants to the timed candidates of plans of M <= kSplitKMaxM.
   static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes, bool autotune,
                                                         bool split_k = true);
   ~LtGemm();
@@ -93,7 +94,7 @@ class LtGemm {
   size_t num_split_k_plans() const { return split_k_plans_; }
 
   static constexpr int kCandidates = 16;  // heuristic results timed per plan
-  static constexpr int64_t kSplitKMaxM = 128;
+  static constexpr int64_t kSplitKMaxM = 1024;
   static constexpr int kSplitKBases = 4;
   static constexpr int64_t kSplitKMinSlice = 256;
 
