@@ -36,3 +36,16 @@ if(BLURR_BUILD_TESTS)
                    -P ${CMAKE_CURRENT_SOURCE_DIR}/opbench_smoke_test.cmake)
   set_tests_properties(blurr_opbench_smoke_test PROPERTIES TIMEOUT 300)
 endif()
+
+# blurr-launch-bench: the cost of one kernel launch inside a CUDA graph (CUDA builds only; run by
+# scripts/gpu-check on the GPU machine).
+if(BLURR_HAVE_CUDA)
+  add_library(blurr_launch_kernels STATIC launch_kernels.cu)
+  target_include_directories(blurr_launch_kernels PUBLIC ${PROJECT_SOURCE_DIR})
+  target_link_libraries(blurr_launch_kernels PUBLIC CUDA::cudart)
+  set_target_properties(blurr_launch_kernels PROPERTIES CUDA_STANDARD 17 CUDA_STANDARD_REQUIRED ON)
+  add_executable(blurr-launch-bench launch_bench.cc)
+  target_link_libraries(blurr-launch-bench PRIVATE blurr_launch_kernels blurr_cli absl::flags absl::status
+                                                   absl::statusor absl::strings nlohmann_json::nlohmann_json)
+  blurr_target_warnings(blurr-launch-bench)
+endif()

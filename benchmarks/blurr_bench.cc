@@ -163,6 +163,7 @@ struct RowResult {
   WeightBytes weight_bytes;
   int prefix_tokens = 0;
   int text_tokens = 0;
+  int64_t graph_kernels = -1;  // kernel launches per Act in its CUDA graphs (-1: no graphs)
   size_t peak_alloc_bytes = 0;
   std::optional<size_t> device_used_bytes;
   double wall_s = 0;
@@ -316,6 +317,7 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
     r.weight_bytes =
         CountActWeightBytes(m.config(), out->work, r.resolved.precision == Precision::kFp32 ? 4.0 : 2.0);
     r.prefix_tokens = out->work.prefix_tokens;
+    r.graph_kernels = out->graph_kernels;
     if (time_limit_s > 0 &&
         std::chrono::duration<double>(std::chrono::steady_clock::now() - row_start).count() > time_limit_s) {
       break;
@@ -521,6 +523,7 @@ std::optional<Failure> Run() {
     }
     row["prefix_tokens"] = r.prefix_tokens;
     row["text_tokens"] = r.text_tokens;
+    row["graph_kernels"] = r.graph_kernels >= 0 ? json(r.graph_kernels) : json(nullptr);
     row["peak_alloc_bytes"] = r.peak_alloc_bytes;
     row["device_used_bytes"] = r.device_used_bytes ? json(*r.device_used_bytes) : json(nullptr);
     row["wall_s"] = r.wall_s;
@@ -563,7 +566,10 @@ std::optional<Failure> Run() {
       "inside denoise); peak GB = the backend's peak allocation; floor = sum over stages of max(FLOPs / 790 "
       "TFLOP/s, weight bytes / 3.0 TB/s), %%floor = floor / median\n");
   for (size_t i = 0; i < rows.size(); ++i) {
-    std::printf("  %-17s %d cam: %s\n", rows[i].name.c_str(), rows[i].cameras, results[i]->resolved.ToString().c_str());
+    const RowResult& r = *results[i];
+    const std::string kernels = r.graph_kernels >= 0 ? absl::StrCat(", ", r.graph_kernels, " kernels per Act in graphs") : "";
+    std::printf("  %-17s %d cam: %s%s\n", rows[i].name.c_str(), rows[i].cameras, r.resolved.ToString().c_str(),
+                kernels.c_str());
   }
   return std::nullopt;
 }

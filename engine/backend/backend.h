@@ -61,6 +61,8 @@ struct AttentionMask {
 class CapturedGraph {
  public:
   virtual ~CapturedGraph() = default;
+  // Kernel launches in the recording (what one Replay() runs), or -1 when the backend cannot say.
+  virtual int64_t kernel_nodes() const { return -1; }
 };
 
 struct BackendMemoryStats {

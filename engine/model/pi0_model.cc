@@ -475,11 +475,19 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
   return backend_->Gemm(h, w_.proj_w, w_.proj_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, out_rows);
 }
 
-absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body) {
+absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body,
+                                int64_t* graph_kernels) {
   if (!use_graph) return body();
+  auto count = [graph_kernels](const CapturedGraph& g) {
+    const int64_t n = g.kernel_nodes();
+    *graph_kernels = n < 0 || *graph_kernels < 0 ? -1 : *graph_kernels + n;
+  };
   auto& graphs = arena_->graphs;
   auto it = graphs.find(key);
-  if (it != graphs.end()) return backend_->Replay(*it->second);
+  if (it != graphs.end()) {
+    count(*it->second);
+    return backend_->Replay(*it->second);
+  }
   // First run of this stage shape: run it eagerly (this Act's result), then record it without
   // running it. The eager run is where the backend does its one-time work (GEMM plans and their
   // timing, scratch growth), none of which may happen during a capture.
@@ -489,6 +497,7 @@ absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, const st
   absl::StatusOr<std::unique_ptr<CapturedGraph>> graph = backend_->EndCapture();
   BLURR_RETURN_IF_ERROR(recorded);
   if (!graph.ok()) return graph.status();
+  count(**graph);
   graphs.emplace(key, *std::move(graph));
   return absl::OkStatus();
 }
@@ -740,13 +749,14 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   if (use_graphs && !backend_->SupportsGraphs()) {
     return absl::FailedPreconditionError(absl::StrCat("graphs=on but backend ", backend_->Name(), " has no graphs"));
   }
+  if (use_graphs) result.graph_kernels = 0;
   // Everything a stage's recording depends on besides the arena's contents.
   const std::string shape_key =
       absl::StrCat(slots.size(), "/", p, "/", n_txt, "/", text_first, "/", opt.num_steps, "/",
                    static_cast<int>(opt.prefix_reuse), "/", static_cast<int>(opt.attention), "/", sc.compact_prefix,
                    sc.kv_only_last_prefix_layer, sc.cache_state_kv, sc.precompute_time_proj);
   auto timed_stage = [&](const char* name, double* seconds, const std::function<absl::Status()>& body) {
-    BLURR_RETURN_IF_ERROR(RunStage(absl::StrCat(name, ":", shape_key), use_graphs, body));
+    BLURR_RETURN_IF_ERROR(RunStage(absl::StrCat(name, ":", shape_key), use_graphs, body, &result.graph_kernels));
     return end_stage(seconds);
   };
 

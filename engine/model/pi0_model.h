@@ -99,6 +99,9 @@ struct ActResult {
   ActTimings timings;
   FlopCount flops;
   ActWork work;
+  // Kernel launches of the CUDA graphs this Act replayed (or recorded, on a stage's first run);
+  // -1 with graphs off or when the backend cannot count them.
+  int64_t graph_kernels = -1;
 };
 
 // What an episode caches on the model's backend (design.md section 5): built once by
@@ -159,8 +162,10 @@ class Pi0Model {
   // SigLIP + projector over the first n preprocessed images → out_rows (n·T, C).
   absl::Status RunVision(int64_t n, AttentionImpl impl, const Tensor& out_rows);
   // Runs `body` directly, or (use_graph) replays the graph recorded for `key`; a key's first run
-  // runs `body` eagerly and then records it (not replayed: the eager run was this Act's).
-  absl::Status RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body);
+  // runs `body` eagerly and then records it (not replayed: the eager run was this Act's). With a
+  // graph its kernel launches are added to *graph_kernels (which turns -1 if they are unknown).
+  absl::Status RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body,
+                        int64_t* graph_kernels);
   // One Gemma layer over up to two segments sharing one attention (the joint pass of spec 2.5).
   absl::Status RunLayer(int layer, Segment* prefix, Segment* suffix, const AttentionMask& mask_all,
                         int query_row0, int query_rows, int key_rows, AttentionImpl impl);

@@ -91,9 +91,10 @@ Models* GetModels(const std::string& name) {
 
 absl::StatusOr<std::vector<float>> RunAct(Pi0Model& model, const std::vector<int32_t>& ids,
                                           const std::vector<uint8_t>& mask, const InferenceOptions& options,
-                                          const testing_util::Observation& obs) {
+                                          const testing_util::Observation& obs, int64_t* graph_kernels = nullptr) {
   BLURR_ASSIGN_OR_RETURN(Pi0Episode episode, model.PrepareEpisode(ids, mask, options));
   BLURR_ASSIGN_OR_RETURN(ActResult result, model.Act(episode, obs.Request()));
+  if (graph_kernels != nullptr) *graph_kernels = result.graph_kernels;
   return result.actions;
 }
 
@@ -147,7 +148,8 @@ TEST_P(Pi0CudaActTest, ChunkMatchesTheCpuReference) {
   }
 }
 
-// Repeated Acts reuse the model's buffers: the same inputs give the same chunk bit for bit.
+// Repeated Acts reuse the model's buffers: the same inputs give the same chunk bit for bit, and
+// with graphs on both report the same kernel count (recorded by the first, replayed by the second).
 TEST_P(Pi0CudaActTest, RepeatedActsAreIdentical) {
   const auto& [config_name, preset] = GetParam();
   if (config_name != "pi0-tiny") GTEST_SKIP() << "covered by pi0-tiny";
@@ -159,11 +161,20 @@ TEST_P(Pi0CudaActTest, RepeatedActsAreIdentical) {
   const testing_util::Observation obs = RandomObservation(m->config, 9);
   const InferenceOptions options = InferenceOptionsFromPreset(preset).value();
   for (Pi0Model* model : {m->f32_model.get(), m->bf16_model.get()}) {
-    const auto a = RunAct(*model, ids, mask, options, obs);
-    const auto b = RunAct(*model, ids, mask, options, obs);
+    int64_t kernels_a = 0, kernels_b = 0;
+    const auto a = RunAct(*model, ids, mask, options, obs, &kernels_a);
+    const auto b = RunAct(*model, ids, mask, options, obs, &kernels_b);
     ASSERT_TRUE(a.ok()) << model->backend()->Name() << ": " << a.status();
     ASSERT_TRUE(b.ok()) << model->backend()->Name() << ": " << b.status();
     EXPECT_EQ(*a, *b) << model->backend()->Name();
+    if (options.graphs == CudaGraphs::kOn) {
+      EXPECT_GT(kernels_a, 0) << model->backend()->Name();
+      EXPECT_EQ(kernels_b, kernels_a) << model->backend()->Name();
+      std::printf("[ %-10s %-8s ] %s: %lld kernels per Act in graphs\n", config_name.c_str(), preset.c_str(),
+                  model->backend()->Name().c_str(), static_cast<long long>(kernels_a));
+    } else {
+      EXPECT_EQ(kernels_a, -1) << model->backend()->Name();
+    }
   }
 }
 

@@ -294,8 +294,9 @@ class PinnedStaging {
 // reads and writes (scratch, cuBLASLt workspace), so they stay alive while it can be replayed.
 class CudaGraph final : public CapturedGraph {
  public:
-  CudaGraph(std::shared_ptr<DeviceContext> context, cudaGraphExec_t exec, std::vector<std::shared_ptr<Storage>> keep)
-      : context_(std::move(context)), exec_(exec), keep_(std::move(keep)) {}
+  CudaGraph(std::shared_ptr<DeviceContext> context, cudaGraphExec_t exec, std::vector<std::shared_ptr<Storage>> keep,
+            int64_t kernel_nodes)
+      : context_(std::move(context)), exec_(exec), keep_(std::move(keep)), kernel_nodes_(kernel_nodes) {}
   ~CudaGraph() override {
     ScopedDevice scoped(context_->device());
     if (cudaError_t e = cudaGraphExecDestroy(exec_); e != cudaSuccess && e != cudaErrorCudartUnloading) {
@@ -304,12 +305,38 @@ class CudaGraph final : public CapturedGraph {
   }
   const DeviceContext* context() const { return context_.get(); }
   cudaGraphExec_t exec() const { return exec_; }
+  int64_t kernel_nodes() const override { return kernel_nodes_; }
 
  private:
   std::shared_ptr<DeviceContext> context_;
   cudaGraphExec_t exec_;
   std::vector<std::shared_ptr<Storage>> keep_;
+  int64_t kernel_nodes_;
 };
+
+// The kernel nodes of a captured graph (cuBLASLt's kernels included), or -1 if CUDA cannot list them.
+int64_t CountKernelNodes(cudaGraph_t graph) {
+  size_t count = 0;
+  if (cudaGraphGetNodes(graph, nullptr, &count) != cudaSuccess) {
+    (void)cudaGetLastError();
+    return -1;
+  }
+  std::vector<cudaGraphNode_t> nodes(count);
+  if (count > 0 && cudaGraphGetNodes(graph, nodes.data(), &count) != cudaSuccess) {
+    (void)cudaGetLastError();
+    return -1;
+  }
+  int64_t kernels = 0;
+  for (size_t i = 0; i < count; ++i) {
+    cudaGraphNodeType type = cudaGraphNodeTypeEmpty;
+    if (cudaGraphNodeGetType(nodes[i], &type) != cudaSuccess) {
+      (void)cudaGetLastError();
+      return -1;
+    }
+    if (type == cudaGraphNodeTypeKernel) ++kernels;
+  }
+  return kernels;
+}
 
 class CudaBackend final : public Backend {
  public:
@@ -479,12 +506,13 @@ class CudaBackend final : public Backend {
       return ctx_->Check(end, "EndCapture: cudaStreamEndCapture (an op during the capture failed or was not "
                               "capturable)");
     }
+    const int64_t kernels = CountKernelNodes(graph);
     cudaGraphExec_t exec = nullptr;
     const cudaError_t instantiate = cudaGraphInstantiate(&exec, graph, 0);
     (void)cudaGraphDestroy(graph);
     BLURR_RETURN_IF_ERROR(ctx_->Check(instantiate, "EndCapture: cudaGraphInstantiate"));
     std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_};
-    return std::unique_ptr<CapturedGraph>(std::make_unique<CudaGraph>(ctx_, exec, std::move(keep)));
+    return std::unique_ptr<CapturedGraph>(std::make_unique<CudaGraph>(ctx_, exec, std::move(keep), kernels));
   }
 
   absl::Status Replay(const CapturedGraph& graph) override {

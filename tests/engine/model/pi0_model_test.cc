@@ -46,6 +46,7 @@ class Pi0ModelTest : public ::testing::Test {
     auto r = m_->model->Act(*ep, obs.Request());
     EXPECT_TRUE(r.ok()) << r.status();
     if (!r.ok()) return {};
+    EXPECT_EQ(r->graph_kernels, -1) << "the CPU backend runs no graphs";
     return r->actions;
   }
 
