@@ -318,6 +318,10 @@ TEST_F(PolicyClientTest, StreamActAnswersInOrderAndSurvivesAnError) {
 TEST_F(PolicyClientTest, LoadRunsEveryRobotAndCountsErrors) {
   PolicyClientOptions o;
   o.target = target_;
+  // Each robot opens its own channel; on a loaded CI machine a first connection attempt can fail
+  // and gRPC then waits ~1 s before reconnecting: retries that span it keep this test about the
+  // load runner. (Seen once in CI: a robot's StartEpisode never reached the server.)
+  o.retry = {.max_attempts = 12, .initial_backoff = absl::Milliseconds(100), .max_backoff = absl::Milliseconds(500)};
   LoadOptions load;
   load.robots = 3;
   load.duration = absl::Milliseconds(300);
@@ -329,7 +333,7 @@ TEST_F(PolicyClientTest, LoadRunsEveryRobotAndCountsErrors) {
   ASSERT_TRUE(report.ok()) << report.status();
   EXPECT_GT(report->acts_ok, 3);
   EXPECT_LE(report->acts_ok, 60);  // bounded by max_acts_per_robot
-  EXPECT_TRUE(report->errors.empty());
+  for (const auto& [code, n] : report->errors) ADD_FAILURE() << n << " call(s) failed with " << code;
   EXPECT_EQ(report->client.count, report->acts_ok);
   EXPECT_NEAR(report->engine.p50, 0.001, 1e-9);
   EXPECT_GT(report->client.p50, 0.0);
