@@ -164,6 +164,9 @@ struct RowResult {
   int prefix_tokens = 0;
   int text_tokens = 0;
   int64_t graph_kernels = -1;  // kernel launches per Act in its CUDA graphs (-1: no graphs)
+  // Host time of the row's first Act: what a cold start costs on top of a warm Act (the GEMM plans
+  // and their timing, scratch growth and graph capture that earlier rows did not already do).
+  double first_act_s = 0;
   size_t peak_alloc_bytes = 0;
   std::optional<size_t> device_used_bytes;
   double wall_s = 0;
@@ -291,7 +294,9 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
   const ActRequest request{cameras, in.state, noise};
   for (int i = 0; i < warmup; ++i) {
     rng.FillNormal(noise.data(), noise.size(), 1.0f);
+    const auto t0 = std::chrono::steady_clock::now();
     BLURR_ASSIGN_OR_RETURN(ActResult warm, m.Act(episode, request));
+    if (i == 0) r.first_act_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     (void)warm;
   }
   std::vector<double> lat, host, pre, vis, pfx, den, post;
@@ -306,6 +311,7 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
     if (!out.ok()) return out.status();
     lat.push_back(seconds);
     host.push_back(std::chrono::duration<double>(t1 - t0).count());
+    if (warmup == 0 && i == 0) r.first_act_s = host.back();
     const ActTimings& t = out->timings;
     pre.push_back(t.preprocess);
     vis.push_back(t.vision);
@@ -524,6 +530,7 @@ std::optional<Failure> Run() {
     row["prefix_tokens"] = r.prefix_tokens;
     row["text_tokens"] = r.text_tokens;
     row["graph_kernels"] = r.graph_kernels >= 0 ? json(r.graph_kernels) : json(nullptr);
+    row["first_act_ms"] = r.first_act_s * 1e3;
     row["peak_alloc_bytes"] = r.peak_alloc_bytes;
     row["device_used_bytes"] = r.device_used_bytes ? json(*r.device_used_bytes) : json(nullptr);
     row["wall_s"] = r.wall_s;
@@ -567,7 +574,9 @@ std::optional<Failure> Run() {
       "TFLOP/s, weight bytes / 3.0 TB/s), %%floor = floor / median\n");
   for (size_t i = 0; i < rows.size(); ++i) {
     const RowResult& r = *results[i];
-    const std::string kernels = r.graph_kernels >= 0 ? absl::StrCat(", ", r.graph_kernels, " kernels per Act in graphs") : "";
+    const std::string kernels =
+        absl::StrCat(r.graph_kernels >= 0 ? absl::StrCat(", ", r.graph_kernels, " kernels per Act in graphs") : "",
+                     absl::StrFormat(", first Act %.1f ms", r.first_act_s * 1e3));
     std::printf("  %-17s %d cam: %s%s\n", rows[i].name.c_str(), rows[i].cameras, r.resolved.ToString().c_str(),
                 kernels.c_str());
   }
