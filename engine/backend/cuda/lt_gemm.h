@@ -18,13 +18,13 @@
 // on a private stream (its output in a temporary buffer, the L2 flushed before every timed run, as
 // the weights of an Act come from HBM). For M up to kSplitKMaxM (every GEMM of a batch-1 pi0 Act:
 // the expert's 51 rows, SigLIP's 256 per camera, the prefix's ~300-820) the timed set also holds
-// split-K variants of the heuristic's first kSplitKBases
-// candidates (K split 2, 4, 8 or 16 ways, slices of at least kSplitKMinSlice, reduced in fp32 in
-// the workspace, else in order in place: both deterministic), each validated by
-// cublasLtMatmulAlgoCheck and within the workspace: at these M the output has too few tiles for
-// 132 SMs (M = 51: 10-35% of HBM bandwidth measured; the prefix's o projection at M = 304 is ~48
-// tiles of 128 x 128), and splitting K is how the library fills them. Without autotuning, or while the caller's stream is capturing (a
-// capture enqueues nothing that runs), it is the heuristic's first, and a plan made during a
+// split-K variants of the heuristic's first kSplitKBases candidates (K split 2, 4, 8 or 16 ways,
+// slices of at least kSplitKMinSlice, reduced in fp32 in the workspace, else in order in place:
+// both deterministic), each validated by cublasLtMatmulAlgoCheck and within the workspace: at these
+// M the output has too few tiles for 132 SMs (M = 51: 10-35% of HBM bandwidth measured; the
+// prefix's o projection at M = 304 is ~48 tiles of 128 x 128), and splitting K is how the library
+// fills them. Without autotuning, or while the caller's stream is capturing (a capture enqueues
+// nothing that runs), it is the heuristic's first, and a plan made during a
 // capture is timed at its first use outside one. Timing synchronizes the caller's stream first
 // (once per plan: at a model's first Act), so the timed runs have the GPU to themselves. The
 // alignments are part of the key because the heuristic only offers algorithms valid for the
