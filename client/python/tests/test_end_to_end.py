@@ -191,12 +191,13 @@ def test_bad_input_gets_the_right_code(client):
         client.start_episode("pick", options={"num_steps": 51})
     assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
     with pytest.raises(PolicyError) as e:
-        client.act(episode.id, {cam: image(1)}, s, timeout=1e-6)
+        # 1 ns: spent before the call is sent, so the client refuses it itself. (With 1 us a fast
+        # machine could send it with a sub-microsecond timeout, which gRPC rounds up to a
+        # millisecond on the wire, and a fast Act could come back OK: the C++ test did, once.)
+        client.act(episode.id, {cam: image(1)}, s, timeout=1e-9)
     assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
-    # The episode survived every refusal. The 1 µs call may still have run: gRPC rounds a timeout
-    # up on the wire (to a millisecond or more), so the server can launch the Act before its own
-    # copy of the deadline passes while the client has already given up. Either way one index.
-    assert episode.act(image(1), s).first_step_index in (0, 1)
+    # The episode survived every refusal; the late call was never sent, so this is its first Act.
+    assert episode.act(image(1), s).first_step_index == 0
     episode.end()
 
 
