@@ -311,7 +311,6 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
     if (!out.ok()) return out.status();
     lat.push_back(seconds);
     host.push_back(std::chrono::duration<double>(t1 - t0).count());
-    if (warmup == 0 && i == 0) r.first_act_s = host.back();
     const ActTimings& t = out->timings;
     pre.push_back(t.preprocess);
     vis.push_back(t.vision);
@@ -330,6 +329,7 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
     }
   }
   r.wall_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - row_start).count();
+  if (warmup == 0 && !host.empty()) r.first_act_s = host.front();  // no warm-up: the first timed Act
   r.acts = static_cast<int>(lat.size());
   r.latency = Summarize(lat);
   r.host_latency = Summarize(host);
@@ -574,11 +574,11 @@ std::optional<Failure> Run() {
       "TFLOP/s, weight bytes / 3.0 TB/s), %%floor = floor / median\n");
   for (size_t i = 0; i < rows.size(); ++i) {
     const RowResult& r = *results[i];
-    const std::string kernels =
+    const std::string extra =
         absl::StrCat(r.graph_kernels >= 0 ? absl::StrCat(", ", r.graph_kernels, " kernels per Act in graphs") : "",
                      absl::StrFormat(", first Act %.1f ms", r.first_act_s * 1e3));
     std::printf("  %-17s %d cam: %s%s\n", rows[i].name.c_str(), rows[i].cameras, r.resolved.ToString().c_str(),
-                kernels.c_str());
+                extra.c_str());
   }
   return std::nullopt;
 }

@@ -432,57 +432,58 @@ grpc::ServerUnaryReactor* PolicyService::StartEpisode(grpc::CallbackServerContex
   const std::string id = request->episode_id().empty() ? store_->GenerateId() : request->episode_id();
   const uint64_t seed = request->has_noise_seed() ? request->noise_seed() : RandomSeed();
   const std::string preset = request->options().preset().empty() ? options_.default_preset : request->options().preset();
-  const absl::Time deadline = CallDeadline(*context);
-  const InferenceOptions requested = *options;
+  // The StartEpisode on the device it is placed on, run by that device's worker.
+  auto start = [this, call, request, response, id, seed, preset, requested = *options](int device,
+                                                                                   absl::Status admission) {
+    if (!admission.ok()) return call->Reply(admission);
+    Engine& engine = *devices_->member(device).engine;
+    absl::StatusOr<std::unique_ptr<Episode>> episode = engine.StartEpisode(request->instruction(), requested, seed);
+    if (!episode.ok()) return call->Reply(episode.status());
+    const Pi0Config& c = engine.config();
+    const Episode& e = **episode;
+    const size_t bytes =
+        EpisodeFootprintBytes(e, static_cast<size_t>(c.action_horizon) * engine.robot_action_dim());
+    response->set_episode_id(id);
+    response->set_image_width(c.vision.image_size);
+    response->set_image_height(c.vision.image_size);
+    response->set_resize_method(kResizeMethod);
+    for (const std::string& cam : c.camera_names) response->add_cameras(cam);
+    response->set_state_dim(engine.robot_state_dim());
+    response->set_action_dim(engine.robot_action_dim());
+    response->set_horizon(c.action_horizon);
+    response->set_model_action_dim(c.action_dim);
+    *response->mutable_resolved_options() = InferenceOptionsToProto(e.model.options, preset);
+    response->mutable_model()->set_name(c.name);
+    response->mutable_model()->set_identity(engine.model_identity());
+    response->mutable_model()->set_family("pi0");
+    response->set_noise_seed(seed);
+    response->set_instruction_tokens(e.prompt.num_valid);
+    response->set_instruction_truncated(e.prompt.truncated);
+    response->set_device(devices_->member(device).name);
+    absl::StatusOr<EpisodeStore::InsertResult> inserted = store_->Insert(id, *std::move(episode), bytes, device);
+    metrics_->SetEpisodes(store_->DeviceStats());
+    if (!inserted.ok()) {
+      UpdateDeviceMemory(device);
+      return call->Reply(inserted.status());
+    }
+    response->set_replaced(inserted->replaced);
+    // The replaced and evicted episodes of this device are freed here, on its worker; those of
+    // other devices (evicted to keep the server's episode count) on theirs.
+    std::vector<std::shared_ptr<StoredEpisode>> elsewhere;
+    for (std::shared_ptr<StoredEpisode>& removed : inserted->removed) {
+      if (removed->device != device) elsewhere.push_back(std::move(removed));
+    }
+    inserted->removed.clear();
+    ReleaseEpisodes(std::move(elsewhere));
+    UpdateDeviceMemory(device);
+    call->Reply(absl::OkStatus());
+  };
   // Placed and queued in one step, so concurrent StartEpisodes see each other's tasks as load.
   auto make_task = [&](int device) {
     EngineTask task;
-    task.deadline = deadline;
+    task.deadline = CallDeadline(*context);
     task.cancelled = call->cancelled();
-    task.run = [this, call, request, response, id, seed, preset, device, requested](absl::Status admission) {
-      if (!admission.ok()) return call->Reply(admission);
-      Engine& engine = *devices_->member(device).engine;
-      absl::StatusOr<std::unique_ptr<Episode>> episode = engine.StartEpisode(request->instruction(), requested, seed);
-      if (!episode.ok()) return call->Reply(episode.status());
-      const Pi0Config& c = engine.config();
-      const Episode& e = **episode;
-      const size_t bytes =
-          EpisodeFootprintBytes(e, static_cast<size_t>(c.action_horizon) * engine.robot_action_dim());
-      response->set_episode_id(id);
-      response->set_image_width(c.vision.image_size);
-      response->set_image_height(c.vision.image_size);
-      response->set_resize_method(kResizeMethod);
-      for (const std::string& cam : c.camera_names) response->add_cameras(cam);
-      response->set_state_dim(engine.robot_state_dim());
-      response->set_action_dim(engine.robot_action_dim());
-      response->set_horizon(c.action_horizon);
-      response->set_model_action_dim(c.action_dim);
-      *response->mutable_resolved_options() = InferenceOptionsToProto(e.model.options, preset);
-      response->mutable_model()->set_name(c.name);
-      response->mutable_model()->set_identity(engine.model_identity());
-      response->mutable_model()->set_family("pi0");
-      response->set_noise_seed(seed);
-      response->set_instruction_tokens(e.prompt.num_valid);
-      response->set_instruction_truncated(e.prompt.truncated);
-      response->set_device(devices_->member(device).name);
-      absl::StatusOr<EpisodeStore::InsertResult> inserted = store_->Insert(id, *std::move(episode), bytes, device);
-      metrics_->SetEpisodes(store_->DeviceStats());
-      if (!inserted.ok()) {
-        UpdateDeviceMemory(device);
-        return call->Reply(inserted.status());
-      }
-      response->set_replaced(inserted->replaced);
-      // The replaced and evicted episodes of this device are freed here, on its worker; those of
-      // other devices (evicted to keep the server's episode count) on theirs.
-      std::vector<std::shared_ptr<StoredEpisode>> elsewhere;
-      for (std::shared_ptr<StoredEpisode>& removed : inserted->removed) {
-        if (removed->device != device) elsewhere.push_back(std::move(removed));
-      }
-      inserted->removed.clear();
-      ReleaseEpisodes(std::move(elsewhere));
-      UpdateDeviceMemory(device);
-      call->Reply(absl::OkStatus());
-    };
+    task.run = [start, device](absl::Status admission) { start(device, std::move(admission)); };
     return task;
   };
   if (absl::StatusOr<int> placed = devices_->PlaceAndSubmit(id, make_task); !placed.ok()) call->Reply(placed.status());

@@ -171,10 +171,6 @@ absl::Status DeviceSet::SubmitAct(ActJob job) {
   return members_[device].scheduler->SubmitAct(std::move(job));
 }
 
-absl::Status DeviceSet::SubmitTask(int device, EngineTask task, QueueLimit limit) {
-  return members_[device].scheduler->SubmitTask(std::move(task), limit);
-}
-
 absl::Status DeviceSet::End(absl::string_view id, std::function<void(std::shared_ptr<StoredEpisode>)> on_worker) {
   BLURR_ASSIGN_OR_RETURN(std::shared_ptr<StoredEpisode> ended, store_->End(id));
   const int device = ended->device;

@@ -99,8 +99,6 @@ class DeviceSet {
   // Queues an Act on the scheduler of its episode's device (`job.episode` must be set); the
   // scheduler's errors (RESOURCE_EXHAUSTED when that device's queue is full, UNAVAILABLE).
   absl::Status SubmitAct(ActJob job);
-  // Queues a task on `device`'s scheduler.
-  absl::Status SubmitTask(int device, EngineTask task, QueueLimit limit = QueueLimit::kEnforce);
   // Removes the episode from the store (NOT_FOUND as EpisodeStore::End) and runs `on_worker` with
   // it on its device's worker, after the Acts already queued there (inline, on this thread, when
   // that scheduler has stopped).
