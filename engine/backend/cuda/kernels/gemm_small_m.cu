@@ -7,15 +7,21 @@
 // SMs idle or wait on one K loop. Here every SM streams a disjoint part of w at full width.
 //
 // Design:
-//   * A tile is 64 output features (weight rows) × all of M. A CTA = 4 warps, one m16 tile of
-//     mma.sync m16n8k16 per warp (w as the row-major A operand, x as the column-major B operand:
-//     D[n][m]), all of M (up to eight n8 tiles) per warp, so every weight is loaded exactly once.
+//   * A tile is 64 output features (weight rows) × all of M. A CTA = 8 warps: 4 m16 slabs of
+//     mma.sync m16n8k16 (w as the row-major A operand, x as the column-major B operand: D[n][m]),
+//     all of M (up to eight n8 tiles) per warp, each slab's K-slice halved between two warps, so
+//     every weight is loaded exactly once. The halves add in shared memory in a fixed order.
+//     (The 4-warp version left one warp per scheduler at one CTA per SM: ncu on an H100 showed
+//     8-12% achieved occupancy and 7-10 cycles per issued instruction, every dependent
+//     instruction paying its full latency; its projections ran at 5-15% of HBM bandwidth.)
 //   * K is split over the CTAs of a thread-block cluster (1, 2, 4 or 8 CTAs, the smallest that
 //     gives the grid one CTA per SM): grid = (cluster size, tiles). Each CTA stages its K-slice of
 //     x in shared memory (zero rows above M), streams its slice of the tile's weights, and leaves
-//     its fp32 partial tile in its own shared memory. After a cluster barrier, CTA s of the
+//     its fp32 partial tile in its own shared memory (over the x stage, which is done with by
+//     then). After a cluster barrier, CTA s of the
 //     cluster owns 1/size of the tile's outputs: it sums them over the cluster's partials through
-//     distributed shared memory in rank order (so results are bitwise repeatable), applies the
+//     distributed shared memory in rank order (predicated loads, only the cluster's ranks; so
+//     results are bitwise repeatable), applies the
 //     epilogue and stores. Nothing goes through global memory but w, x and y: no workspace, no
 //     counters, and the reduction is spread over every CTA instead of a last one per tile (the
 //     split-K kernel before this one was measured at 95-423 us per expert projection on an H100,
@@ -50,12 +56,15 @@ namespace {
 
 namespace cg = cooperative_groups;
 
-constexpr int kWarps = 4;
-constexpr int kThreads = kWarps * 32;
-constexpr int kTileRows = 16 * kWarps;  // 64 weight rows per tile
+constexpr int kRowWarps = 4;                  // m16 slabs of a tile: 64 weight rows
+constexpr int kKParts = 2;                    // parts of the CTA's K-slice, a warp each per slab
+constexpr int kAllWarps = kRowWarps * kKParts;
+constexpr int kThreads = kAllWarps * 32;
+constexpr int kTileRows = 16 * kRowWarps;  // 64 weight rows per tile
+static_assert(kAllWarps == 8, "the x stage and the norm pass give each warp MT of the 8·MT staged rows");
 constexpr int kHalfRows = kTileRows / 2;  // paired modes: 32 rows and their 32 partners
 constexpr int kChunk = 32;              // k per ring slot
-constexpr int kRing = 8;                // chunks of w in flight per warp
+constexpr int kRing = 4;                // chunks of w in flight per warp (8 warps: 32 KiB per CTA)
 constexpr int kMaxCluster = 8;          // portable cluster size
 constexpr int kMaxSliceK = 1024;        // deepest K-slice a CTA stages
 constexpr int kMaxM = 64;
@@ -69,11 +78,10 @@ __host__ __device__ constexpr size_t StageBytes(int m_tiles, int ks) {
   return static_cast<size_t>(m_tiles) * 8 * StageStride(ks) * sizeof(bf16);
 }
 
-// The partial tile [m][row] (fp32) after the x stage, 16-byte aligned.
-__host__ __device__ constexpr size_t RedOffset(int m_tiles, int ks) { return (StageBytes(m_tiles, ks) + 15) / 16 * 16; }
-
+// The x stage, reused after the main loop for the CTA's partial tile [m][row] (fp32).
 __host__ __device__ constexpr size_t SmemBytes(int m_tiles, int ks) {
-  return RedOffset(m_tiles, ks) + static_cast<size_t>(m_tiles) * 8 * kRedStride * sizeof(float);
+  const size_t red = static_cast<size_t>(m_tiles) * 8 * kRedStride * sizeof(float);
+  return StageBytes(m_tiles, ks) > red ? StageBytes(m_tiles, ks) : red;
 }
 
 enum class Mode { kPlain, kGated, kRope };
@@ -153,11 +161,11 @@ __device__ __forceinline__ int WeightRow(const SmallMParams& p, int tile, int r)
 
 // RoPE of one (first-half row n, partner) pair at x row m: rotated for q and k, copied for v. The
 // angle pos / max_wavelength^(2i/HD) is formed in double (as the reference), reduced to [−π, π] in
-// double, and its cos / sin taken in float: ~1e-7 from the reference's double cos / sin, far below
-// the bf16 result's rounding.
+// double, and its cos / sin taken by the hardware's fast sine and cosine: within ~4e-7 (absolute)
+// of the reference's double cos / sin on [−π, π], far below the bf16 result's rounding.
 template <typename TY>
-__device__ __forceinline__ void StoreRope(const SmallMParams& p, int n, int m, int pos, float a, float b) {
-  const int head_dim = 2 * p.rope_half;
+__device__ __forceinline__ void StoreRope(const SmallMParams& p, int n, int m, int pos, double timescale, float a,
+                                          float b) {
   const int rotated = p.q_width + p.kv_width;  // q and k columns get RoPE, v does not
   TY* dst;
   int64_t stride;
@@ -176,13 +184,10 @@ __device__ __forceinline__ void StoreRope(const SmallMParams& p, int n, int m, i
     col = n - rotated;
   }
   if (n < rotated) {
-    const int d = n % head_dim;  // < rope_half
-    const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(d)), static_cast<double>(head_dim));
-    const double timescale = pow(p.max_wavelength, exponent);
     const double angle = __ddiv_rn(static_cast<double>(pos), timescale);
     const double reduced = angle - 6.283185307179586 * rint(angle * 0.15915494309189535);
     float sn, cs;
-    sincosf(static_cast<float>(reduced), &sn, &cs);
+    __sincosf(static_cast<float>(reduced), &sn, &cs);  // |reduced| <= pi: no slow-path range reduction
     const float ra = a * cs - b * sn;
     const float rb = b * cs + a * sn;
     a = ra;
@@ -193,10 +198,29 @@ __device__ __forceinline__ void StoreRope(const SmallMParams& p, int n, int m, i
   row[col + p.rope_half] = FromFloat<TY>(b);
 }
 
+// A 4-byte load from distributed shared memory (a shared::cluster address from mapa) when `pred`
+// holds, else 0. Predicated in PTX so that a group of these stays straight-line code: all of a
+// group's loads are in flight before the first is used.
+__device__ __forceinline__ float LoadClusterOr0(uint32_t addr, bool pred) {
+  float v;
+  asm volatile(
+      "{\n\t.reg .pred q;\n\tsetp.ne.b32 q, %2, 0;\n\tmov.b32 %0, 0;\n\t@q ld.shared::cluster.f32 %0, [%1];\n\t}"
+      : "=f"(v)
+      : "r"(addr), "r"(static_cast<int>(pred)));
+  return v;
+}
+
+__device__ __forceinline__ uint32_t MapToRank(const void* local, int rank) {
+  uint32_t out;
+  asm volatile("mapa.shared::cluster.u32 %0, %1, %2;"
+               : "=r"(out)
+               : "r"(static_cast<uint32_t>(__cvta_generic_to_shared(local))), "r"(rank));
+  return out;
+}
+
 template <int MT, typename TY>
-__global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_constant__ SmallMParams p) {
+__global__ void __launch_bounds__(kThreads, 2) SmallMGemmKernel(const __grid_constant__ SmallMParams p) {
   extern __shared__ __align__(16) unsigned char smem_raw[];
-  constexpr int kRowsM = MT * 8;  // staged x rows (zeros above M)
   cg::cluster_group cluster = cg::this_cluster();
   const int split = static_cast<int>(cluster.block_rank());
   const int cluster_size = static_cast<int>(cluster.num_blocks());
@@ -205,18 +229,24 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
   const int c_begin = min(split * p.slice_chunks, chunks_total);
   const int chunks = min(p.slice_chunks, chunks_total - c_begin);  // may be 0 for the last ranks
   const int k0 = c_begin * kChunk;
-  const int ks = chunks * kChunk;
   const int ld = StageStride(p.slice_chunks * kChunk);
   bf16* xs = reinterpret_cast<bf16*>(smem_raw);
-  float* red = reinterpret_cast<float*>(smem_raw + RedOffset(MT, p.slice_chunks * kChunk));  // [kRowsM][kRedStride]
+  // After the main loop the partial tile [kRowsM][kRedStride] (fp32) takes the x stage's place.
+  float* red = reinterpret_cast<float*>(smem_raw);
   __shared__ float row_sq[kMaxM];
   __shared__ float row_scale[kMaxM];
+  __shared__ double rope_timescale[kHalfRows];
   __shared__ __align__(16) bf16 norm_s[kMaxSliceK];  // the slice of norm_w (fused norm)
 
   const int warp = threadIdx.x >> 5;
   const int lane = threadIdx.x & 31;
   const int g = lane >> 2;  // mma group: row within an 8-row slab
   const int t = lane & 3;   // thread within the group: k-octet
+  const int row_warp = warp % kRowWarps;   // which m16 slab of the tile's 64 rows
+  const int k_part = warp / kRowWarps;     // which part of the CTA's K-slice
+  const int part_chunks = (chunks + kKParts - 1) / kKParts;
+  const int my_begin = min(k_part * part_chunks, chunks);
+  const int my_chunks = min(part_chunks, chunks - my_begin);
 
   float acc[MT][4];
 #pragma unroll
@@ -224,76 +254,100 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
 #pragma unroll
     for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
 
-  // The warp's 16 rows: rows g (lo) and g + 8 (hi) of its m16 tile. Rows past the end of w (plain
+  // The warp's 16 rows: rows g (lo) and g + 8 (hi) of its m16 slab. Rows past the end of w (plain
   // mode's last tile; N % 16 == 0, so a warp is all in or all out) load nothing.
-  const int row_lo = WeightRow(p, tile, 16 * warp + g);
-  const int row_hi = WeightRow(p, tile, 16 * warp + g + 8);
+  const int row_lo = WeightRow(p, tile, 16 * row_warp + g);
+  const int row_hi = WeightRow(p, tile, 16 * row_warp + g + 8);
   const bool active = row_lo >= 0;
-  const bf16* w_lo = p.w + static_cast<int64_t>(active ? row_lo : 0) * p.k + k0 + 8 * t;
-  const bf16* w_hi = p.w + static_cast<int64_t>(active ? row_hi : 0) * p.k + k0 + 8 * t;
+  const int64_t koff = k0 + my_begin * kChunk + 8 * t;
+  const bf16* w_lo = p.w + static_cast<int64_t>(active ? row_lo : 0) * p.k + koff;
+  const bf16* w_hi = p.w + static_cast<int64_t>(active ? row_hi : 0) * p.k + koff;
   uint4 ring[kRing][2];
   if (active) {
 #pragma unroll
     for (int u = 0; u < kRing; ++u) {
-      if (u < chunks) {
+      if (u < my_chunks) {
         ring[u][0] = LoadStreaming(w_lo + u * kChunk);
         ring[u][1] = LoadStreaming(w_hi + u * kChunk);
       }
     }
+  }
+  // RoPE: the timescales max_wavelength^(2d / HD) of the tile's 32 first-half rows, in double as
+  // the reference forms them (one pow per row per CTA instead of one per output element).
+  if (p.mode == Mode::kRope && threadIdx.x < kHalfRows) {
+    const int head_dim = 2 * p.rope_half;
+    const int d = (tile % (p.rope_half / kHalfRows)) * kHalfRows + static_cast<int>(threadIdx.x);
+    const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(d)), static_cast<double>(head_dim));
+    rope_timescale[threadIdx.x] = pow(p.max_wavelength, exponent);
   }
   // With programmatic dependent launch this blocks until the previous grid has completed and its
   // writes (x, y) are visible; without the launch attribute it returns at once.
   asm volatile("griddepcontrol.wait;" ::: "memory");
 
   // Stage x[:, k0 : k0 + ks] (rows >= M as zeros) and the norm weights of the slice by cp.async,
-  // every load in flight at once (a loop of plain loads waited one L2 round trip per iteration:
-  // 28 of them per thread for a 512-deep slice). With the fused norm the staged rows are then
-  // scaled in place to x·(1 + norm_w), and each row's sum of squares of x over the slice is kept
-  // (a warp per row, its lanes in a fixed order: deterministic).
-  const int vec_per_row = ks / 8;
-  for (int e = threadIdx.x; e < kRowsM * vec_per_row; e += kThreads) {
-    const int r = e / vec_per_row;
-    const int c = (e % vec_per_row) * 8;
+  // every load in flight at once: warp w stages rows w, w + 8, ... (MT rows), its lanes along the
+  // row (no index division).
+  const int vec_per_row = chunks * (kChunk / 8);
+#pragma unroll
+  for (int i = 0; i < MT; ++i) {
+    const int r = warp + kAllWarps * i;
     const bool in = r < p.m;
-    CpAsync16(xs + r * ld + c, p.x + static_cast<int64_t>(in ? r : 0) * p.k + k0 + c, in);
+    const bf16* src = p.x + static_cast<int64_t>(in ? r : 0) * p.k + k0;
+    for (int v = lane; v < vec_per_row; v += 32) CpAsync16(xs + r * ld + v * 8, src + v * 8, in);
   }
   if (p.norm_w != nullptr) {
     for (int v = threadIdx.x; v < vec_per_row; v += kThreads) CpAsync16(norm_s + v * 8, p.norm_w + k0 + v * 8, true);
   }
   CpAsyncWaitAll();
   __syncthreads();
+  // Fused norm: the warp's MT staged rows are scaled in place to x·(1 + norm_w), and each row's
+  // sum of squares of x over the slice is kept (lanes in a fixed order: deterministic). The MT
+  // rows' sums are reduced across the warp together, one shuffle chain for all of them.
   if (p.norm_w != nullptr) {
-    for (int r = warp; r < kRowsM; r += kWarps) {
-      float sq = 0.0f;
-      for (int v = lane; v < vec_per_row; v += 32) {
-        uint4* cell = reinterpret_cast<uint4*>(xs + r * ld + v * 8);
-        uint4 raw = *cell;
-        const uint4 wraw = *reinterpret_cast<const uint4*>(norm_s + v * 8);
+    float sq[MT];
+#pragma unroll
+    for (int i = 0; i < MT; ++i) sq[i] = 0.0f;
+    for (int v = lane; v < vec_per_row; v += 32) {
+      const uint4 wraw = *reinterpret_cast<const uint4*>(norm_s + v * 8);
+      const bf16* wv = reinterpret_cast<const bf16*>(&wraw);
+      float scale[8];
+#pragma unroll
+      for (int q = 0; q < 8; ++q) scale[q] = 1.0f + __bfloat162float(wv[q]);
+#pragma unroll
+      for (int i = 0; i < MT; ++i) {
+        const uint4 raw = *reinterpret_cast<const uint4*>(xs + (warp + kAllWarps * i) * ld + v * 8);
         const bf16* xv = reinterpret_cast<const bf16*>(&raw);
-        const bf16* wv = reinterpret_cast<const bf16*>(&wraw);
         uint4 scaled;
         bf16* sv = reinterpret_cast<bf16*>(&scaled);
 #pragma unroll
         for (int q = 0; q < 8; ++q) {
           const float f = __bfloat162float(xv[q]);
-          sq += f * f;
-          sv[q] = __float2bfloat16_rn(f * (1.0f + __bfloat162float(wv[q])));
+          sq[i] += f * f;
+          sv[q] = __float2bfloat16_rn(f * scale[q]);
         }
-        *cell = scaled;
+        *reinterpret_cast<uint4*>(xs + (warp + kAllWarps * i) * ld + v * 8) = scaled;
       }
-      sq = WarpSum(sq);
-      if (lane == 0) row_sq[r] = sq;
+    }
+#pragma unroll
+    for (int offset = 16; offset > 0; offset >>= 1)
+#pragma unroll
+      for (int i = 0; i < MT; ++i) sq[i] += __shfl_xor_sync(0xffffffffu, sq[i], offset);
+    if (lane == 0) {
+#pragma unroll
+      for (int i = 0; i < MT; ++i) row_sq[warp + kAllWarps * i] = sq[i];
     }
     __syncthreads();
   }
 
   if (active) {
-    for (int c0 = 0; c0 < chunks; c0 += kRing) {
+    const bf16* xbase = xs + g * ld + my_begin * kChunk + 8 * t;
+#pragma unroll 1
+    for (int c0 = 0; c0 < my_chunks; c0 += kRing) {
 #pragma unroll
       for (int u = 0; u < kRing; ++u) {
         const int c = c0 + u;
-        if (c < chunks) {
-          const bf16* xrow = xs + g * ld + c * kChunk + 8 * t;
+        if (c < my_chunks) {
+          const bf16* xrow = xbase + c * kChunk;
           const uint4& lo = ring[u][0];  // row g
           const uint4& hi = ring[u][1];  // row g + 8
 #pragma unroll
@@ -302,7 +356,7 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
             Mma(acc[j], lo.x, hi.x, lo.y, hi.y, b.x, b.y);
             Mma(acc[j], lo.z, hi.z, lo.w, hi.w, b.z, b.w);
           }
-          if (c + kRing < chunks) {
+          if (c + kRing < my_chunks) {
             ring[u][0] = LoadStreaming(w_lo + (c + kRing) * kChunk);
             ring[u][1] = LoadStreaming(w_hi + (c + kRing) * kChunk);
           }
@@ -316,18 +370,27 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
   // it reads anything this grid writes).
   asm volatile("griddepcontrol.launch_dependents;");
 
-  // The partial tile to shared memory: accumulator (j, e) is weight row 16·warp + g + 8 (e >= 2)
-  // of the tile and x row 8 j + 2 t + (e & 1).
+  // The CTA's partial tile over the x stage's memory (every warp is done reading x): the first
+  // K-part stores, then the others add theirs in part order (deterministic). Accumulator (j, e) is
+  // weight row 16·row_warp + g + 8 (e >= 2) of the tile and x row 8 j + 2 t + (e & 1).
+  __syncthreads();
+#pragma unroll 1
+  for (int part = 0; part < kKParts; ++part) {
+    if (k_part == part) {
 #pragma unroll
-  for (int j = 0; j < MT; ++j)
+      for (int j = 0; j < MT; ++j)
 #pragma unroll
-    for (int e = 0; e < 4; ++e) {
-      red[(8 * j + 2 * t + (e & 1)) * kRedStride + 16 * warp + g + 8 * (e >> 1)] = acc[j][e];
+        for (int e = 0; e < 4; ++e) {
+          float* cell = red + (8 * j + 2 * t + (e & 1)) * kRedStride + 16 * row_warp + g + 8 * (e >> 1);
+          *cell = part == 0 ? acc[j][e] : *cell + acc[j][e];
+        }
     }
+    if (part + 1 < kKParts) __syncthreads();
+  }
   cluster.sync();  // every CTA's partial tile (and row sums) is complete and visible to the cluster
 
   // Row scales: 1, or with the fused norm rsqrt(mean + eps) of the cluster's sums of squares in
-  // rank order (multiplied in unconditionally below: no branch between an element's loads).
+  // rank order.
   if (threadIdx.x < kMaxM) {
     float scale = 1.0f;
     if (p.norm_w != nullptr) {
@@ -340,28 +403,32 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
     row_scale[threadIdx.x] = scale;
   }
   __syncthreads();
-  const float* peers[kMaxCluster];
+  uint32_t peers[kMaxCluster];
 #pragma unroll
-  for (int q = 0; q < kMaxCluster; ++q) peers[q] = cluster.map_shared_rank(red, min(q, cluster_size - 1));
-  // The sum over the cluster of the partial tile at [m][r], in rank order (all loads issued first).
+  for (int q = 0; q < kMaxCluster; ++q) peers[q] = MapToRank(red, min(q, cluster_size - 1));
+  // The sum over the cluster of the partial tile at [m][r], in rank order: the cluster_size loads
+  // (predicated, so no branch between them) all issued before the first add.
   auto reduce = [&](int m, int r) {
+    const uint32_t offset = static_cast<uint32_t>((m * kRedStride + r) * sizeof(float));
     float v[kMaxCluster];
 #pragma unroll
-    for (int q = 0; q < kMaxCluster; ++q) v[q] = peers[q][m * kRedStride + r];
+    for (int q = 0; q < kMaxCluster; ++q) v[q] = LoadClusterOr0(peers[q] + offset, q < cluster_size);
     float s = 0.0f;
 #pragma unroll
-    for (int q = 0; q < kMaxCluster; ++q) s += q < cluster_size ? v[q] : 0.0f;
+    for (int q = 0; q < kMaxCluster; ++q) s += v[q];
     return s * row_scale[m];
   };
 
   // This CTA's share of the outputs: `owned` consecutive rows (plain) or row pairs (paired modes)
   // of the tile from `first`, all M; consecutive threads take consecutive rows (coalesced stores).
-  // Elements go in groups of kGroup per thread, every load of a group (the cluster's partials,
-  // bias, the old y, positions) issued before any is used: indices are clamped into range and
-  // the out-of-range elements are simply not stored.
+  // `owned` is a power of two (64 or 32 over a cluster of 1-8): element e is row first + e % owned
+  // of x row e / owned, by mask and shift. Elements go in groups of kGroup per thread, every load
+  // of a group (the cluster's partials, bias, the old y) issued before any is used: indices are
+  // clamped into range and the out-of-range elements are simply not stored.
   const bool paired = p.mode != Mode::kPlain;
   const int units = paired ? kHalfRows : kTileRows;
   const int owned = units / cluster_size;
+  const int owned_shift = __ffs(owned) - 1;
   const int first = split * owned;
   const int total = owned * p.m;
   constexpr int kGroup = 4;
@@ -372,17 +439,18 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
     for (int u = 0; u < kGroup; ++u) {
       const int e = base + u * kThreads;
       const int ec = min(e, total - 1);
-      r[u] = first + ec % owned;
-      m[u] = ec / owned;
+      r[u] = first + (ec & (owned - 1));
+      m[u] = ec >> owned_shift;
       n[u] = WeightRow(p, tile, r[u]);  // plain: -1 past N; paired: the first row of the pair
       store[u] = e < total && n[u] >= 0;
       n[u] = max(n[u], 0);
     }
     float a[kGroup], b[kGroup];
 #pragma unroll
-    for (int u = 0; u < kGroup; ++u) {
-      a[u] = reduce(m[u], r[u]);
-      b[u] = reduce(m[u], paired ? r[u] + kHalfRows : r[u]);  // the partner row (plain: unused)
+    for (int u = 0; u < kGroup; ++u) a[u] = reduce(m[u], r[u]);
+    if (paired) {
+#pragma unroll
+      for (int u = 0; u < kGroup; ++u) b[u] = reduce(m[u], r[u] + kHalfRows);  // the partner row
     }
     if (p.mode == Mode::kPlain) {
       TY* y = static_cast<TY*>(p.y);
@@ -420,7 +488,7 @@ __global__ void __launch_bounds__(kThreads) SmallMGemmKernel(const __grid_consta
       for (int u = 0; u < kGroup; ++u) pos[u] = p.positions[m[u]];
 #pragma unroll
       for (int u = 0; u < kGroup; ++u) {
-        if (store[u]) StoreRope<TY>(p, n[u], m[u], pos[u], a[u], b[u]);
+        if (store[u]) StoreRope<TY>(p, n[u], m[u], pos[u], rope_timescale[r[u] % kHalfRows], a[u], b[u]);
       }
     }
   }
