@@ -48,6 +48,7 @@ using gpu_test::MakeGuarded;
 using gpu_test::MakeGuardedWith;
 using gpu_test::RandomValues;
 using gpu_test::ReadChecked;
+using gpu_test::ScopedEnv;
 using gpu_test::RelL2;
 using gpu_test::Upload;
 using gpu_test::UploadRaw;
@@ -58,29 +59,6 @@ uint64_t TestSeed() {
                                         unit->current_test_info()->name());
   return DeriveSeed(static_cast<uint64_t>(unit->random_seed()) + 17, name.data(), name.size());
 }
-
-// Sets an environment variable for its lifetime (the backend reads its switches at creation).
-class ScopedEnv {
- public:
-  ScopedEnv(const char* name, const char* value) : name_(name) {
-    const char* old = std::getenv(name);
-    had_ = old != nullptr;
-    if (had_) old_ = old;
-    setenv(name, value, 1);
-  }
-  ~ScopedEnv() {
-    if (had_) {
-      setenv(name_, old_.c_str(), 1);
-    } else {
-      unsetenv(name_);
-    }
-  }
-
- private:
-  const char* name_;
-  bool had_ = false;
-  std::string old_;
-};
 
 // The op tests run on a backend with the small-M GEMM kernel on (it is opt-in), so every op that
 // can take it checks it against the reference; BLURR_CUDA_SMALL_M_GEMM=0 in the environment
@@ -670,6 +648,9 @@ TEST(CudaPlannerTest, SmallMClustersGiveAboutOneCtaPerSmAtThePi0ExpertShapes) {
     EXPECT_EQ(plan.splits, c.splits) << what;
     EXPECT_EQ(plan.split_k, c.split_k) << what;
     EXPECT_GE(static_cast<int64_t>(plan.splits) * plan.split_k, c.k) << what;
+    // Slices up to 512 deep leave room for two CTAs per SM (228 KiB of shared memory on an H100,
+    // 1 KiB reserved per CTA, ~3 KiB of static arrays): 16 warps to hide latency.
+    if (plan.split_k <= 512) EXPECT_LE(2 * (plan.smem_bytes + 4096), size_t{228} << 10) << what;
   }
   // A cap on the cluster never makes a slice deeper than 1024.
   const gpu::SmallMGemmPlan capped = gpu::PlanSmallMGemm(51, 1024, 4096, false, 132, /*max_splits=*/1);

@@ -4,7 +4,9 @@
 // and for the full pi0 widths (SigLIP So400m/14 at 224, Gemma-2B, Gemma-300M, 50 x 32; depth 2 per
 // stack and a 1024-token vocabulary to keep the CPU side affordable), with 1, 2 and 3 cameras
 // (the others absent) and each preset's options (baseline, pi0, blurr). The CPU runs the same
-// options in fp32 with graphs off.
+// options in fp32 with graphs off. BF16 runs on both GEMM paths for M <= 64: the backend's default
+// and the other one (the small-M kernel on or off, BLURR_CUDA_SMALL_M_GEMM), so whichever is the
+// default, the whole Act is checked through both.
 #include <cmath>
 #include <cstdio>
 #include <map>
@@ -30,6 +32,7 @@ namespace blurr {
 namespace {
 
 using gpu_test::RelL2;
+using gpu_test::ScopedEnv;
 using testing_util::RandomObservation;
 using testing_util::RandomPrompt;
 
@@ -53,8 +56,19 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model;
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 on the other small-M GEMM setting
+  std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
+
+bool SmallMOn(const Backend& backend) {
+  const auto info = GetCudaBackendInfo(backend);
+  return info.ok() && info->small_m_gemm;
+}
+
+int64_t SmallMLaunches(const Backend& backend) {
+  const auto info = GetCudaBackendInfo(backend);
+  return info.ok() ? info->small_m_gemm_launches : -1;
+}
 
 std::map<std::string, std::unique_ptr<Models>>& Cache() {
   static auto* cache = new std::map<std::string, std::unique_ptr<Models>>();
@@ -78,8 +92,17 @@ Models* GetModels(const std::string& name) {
   if (!f32.ok() || !bf16.ok()) return nullptr;
   m->cuda_f32 = *std::move(f32);
   m->cuda_bf16 = *std::move(bf16);
+  {
+    const ScopedEnv other("BLURR_CUDA_SMALL_M_GEMM", SmallMOn(*m->cuda_bf16) ? "0" : "1");
+    auto alt = CreateCudaBackend(0, DType::kBF16);
+    EXPECT_TRUE(alt.ok()) << alt.status();
+    if (!alt.ok()) return nullptr;
+    m->cuda_bf16_alt = *std::move(alt);
+  }
+  EXPECT_NE(SmallMOn(*m->cuda_bf16), SmallMOn(*m->cuda_bf16_alt));
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
-                                std::pair{m->cuda_bf16.get(), &m->bf16_model}}) {
+                                std::pair{m->cuda_bf16.get(), &m->bf16_model},
+                                std::pair{m->cuda_bf16_alt.get(), &m->bf16_alt_model}}) {
     auto created = Pi0Model::Create(m->config, m->weights, backend);
     EXPECT_TRUE(created.ok()) << backend->Name() << ": " << created.status();
     if (!created.ok()) return nullptr;
@@ -123,6 +146,8 @@ TEST_P(Pi0CudaActTest, ChunkMatchesTheCpuReference) {
   std::vector<int32_t> ids;
   std::vector<uint8_t> mask;
   RandomPrompt(c, 9, 31, ids, mask);
+  const int64_t small_m_launches0 =
+      SmallMLaunches(SmallMOn(*m->cuda_bf16) ? *m->cuda_bf16 : *m->cuda_bf16_alt);
   for (int cameras = 1; cameras <= c.max_cameras(); ++cameras) {
     SCOPED_TRACE(absl::StrCat(config_name, " preset ", preset, ", ", cameras, " camera(s)"));
     testing_util::Observation obs = RandomObservation(c, 100 + cameras);
@@ -138,13 +163,29 @@ TEST_P(Pi0CudaActTest, ChunkMatchesTheCpuReference) {
     const double f32_err = RelL2(*f32, *want);
     EXPECT_LE(f32_err, kF32Tol) << "CUDA f32";
 
-    const auto bf16 = RunAct(*m->bf16_model, ids, mask, bf16_options, obs);
-    ASSERT_TRUE(bf16.ok()) << bf16.status();
-    EXPECT_EQ(gpu_test::CountNonFinite(*bf16), 0u);
-    const double bf16_err = RelL2(*bf16, *want);
-    EXPECT_LE(bf16_err, kBf16Tol) << "CUDA bf16";
-    std::printf("[ %-10s %-8s %d cam ] rel L2 vs cpu: f32 %.3g, bf16 %.3g\n", config_name.c_str(), preset.c_str(),
-                cameras, f32_err, bf16_err);
+    // bf16 on both GEMM paths: [0] the default backend, [1] the other small-M setting.
+    double bf16_err[2] = {0.0, 0.0};
+    bool small_m[2] = {false, false};
+    Pi0Model* bf16_models[2] = {m->bf16_model.get(), m->bf16_alt_model.get()};
+    for (int path = 0; path < 2; ++path) {
+      Backend& backend = *bf16_models[path]->backend();
+      small_m[path] = SmallMOn(backend);
+      SCOPED_TRACE(small_m[path] ? "bf16, small-M GEMM kernel on" : "bf16, small-M GEMM kernel off");
+      const auto bf16 = RunAct(*bf16_models[path], ids, mask, bf16_options, obs);
+      ASSERT_TRUE(bf16.ok()) << bf16.status();
+      EXPECT_EQ(gpu_test::CountNonFinite(*bf16), 0u);
+      bf16_err[path] = RelL2(*bf16, *want);
+      EXPECT_LE(bf16_err[path], kBf16Tol) << "CUDA bf16";
+    }
+    std::printf("[ %-10s %-8s %d cam ] rel L2 vs cpu: f32 %.3g, bf16 %.3g (small-M %s), bf16 %.3g (small-M %s)\n",
+                config_name.c_str(), preset.c_str(), cameras, f32_err, bf16_err[0], small_m[0] ? "on" : "off",
+                bf16_err[1], small_m[1] ? "on" : "off");
+  }
+  // At the full widths every expert projection fits the small-M kernel: where it is on, these
+  // Acts used it (with graphs a launch is counted when captured: each camera count is a new shape).
+  if (config_name == "pi0-depth2") {
+    EXPECT_GT(SmallMLaunches(SmallMOn(*m->cuda_bf16) ? *m->cuda_bf16 : *m->cuda_bf16_alt), small_m_launches0)
+        << "the small-M kernel is on but no Act launched it";
   }
 }
 
