@@ -650,7 +650,9 @@ TEST(CudaPlannerTest, SmallMClustersGiveAboutOneCtaPerSmAtThePi0ExpertShapes) {
     EXPECT_GE(static_cast<int64_t>(plan.splits) * plan.split_k, c.k) << what;
     // Slices up to 512 deep leave room for two CTAs per SM (228 KiB of shared memory on an H100,
     // 1 KiB reserved per CTA, ~3 KiB of static arrays): 16 warps to hide latency.
-    if (plan.split_k <= 512) EXPECT_LE(2 * (plan.smem_bytes + 4096), size_t{228} << 10) << what;
+    if (plan.split_k <= 512) {
+      EXPECT_LE(2 * (plan.smem_bytes + 4096), size_t{228} << 10) << what;
+    }
   }
   // A cap on the cluster never makes a slice deeper than 1024.
   const gpu::SmallMGemmPlan capped = gpu::PlanSmallMGemm(51, 1024, 4096, false, 132, /*max_splits=*/1);
@@ -675,6 +677,27 @@ TEST(CudaPlannerTest, FusedAttentionSplitsRespectTheMinimumDepth) {
   const gpu::FusedAttentionPlan one = gpu::PlanFusedAttention(51, 355, 8, 1, 256, true, 132, scratch, 64);
   EXPECT_EQ(one.num_splits, 1);
   EXPECT_EQ(one.scratch_bytes, 0u);
+  EXPECT_FALSE(wide.few_rows);
+}
+
+TEST(CudaPlannerTest, FewRowsAttentionTakesOnlyTheSuffixShapes) {
+  const size_t scratch = size_t{64} << 20;
+  auto few = [&](int64_t tq, int64_t tk, int nh, int nkv, int hd) {
+    return gpu::PlanFusedAttention(tq, tk, nh, nkv, hd, true, 132, scratch, 1, /*few_rows_kernel=*/true);
+  };
+  // The expert's suffix (50 or 51 queries x 8 heads over 1-3 cameras' prefix): 25-26 blocks of 16.
+  for (int64_t tk : {355, 611, 867}) {
+    const gpu::FusedAttentionPlan plan = few(51, tk, 8, 1, 256);
+    EXPECT_TRUE(plan.few_rows) << tk;
+    EXPECT_EQ(plan.num_splits, 1) << tk;
+    EXPECT_EQ(plan.scratch_bytes, 0u) << tk;
+  }
+  EXPECT_FALSE(few(304, 304, 8, 1, 256).few_rows);   // the prefix: 152 blocks, more than one wave
+  EXPECT_FALSE(few(256, 256, 16, 16, 72).few_rows);  // SigLIP: 256 blocks
+  EXPECT_FALSE(few(51, 100, 8, 1, 256).few_rows);    // 7 key tiles: too few for 4 warps
+  EXPECT_FALSE(few(51, 355, 8, 1, 96).few_rows);     // no tensor-core kernel for head dim 96
+  EXPECT_FALSE(gpu::PlanFusedAttention(51, 355, 8, 1, 256, false, 132, scratch, 1, true).few_rows);  // not bf16
+  EXPECT_FALSE(gpu::PlanFusedAttention(51, 355, 8, 1, 256, true, 132, scratch).few_rows);  // not asked for
 }
 
 // Two bf16 backends: one created with the switch `name`=0, one with the default environment.

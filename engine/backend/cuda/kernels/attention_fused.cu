@@ -96,11 +96,15 @@ bool FusedAttentionSupportsHeadDim(int head_dim) { return FlashSmemBytes(head_di
 
 FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
                                       bool bf16_operands, int num_sms, size_t max_scratch_bytes,
-                                      int min_tiles_per_split) {
+                                      int min_tiles_per_split, bool few_rows_kernel) {
   FusedAttentionPlan plan;
   const int64_t k_tiles = (tk + kFusedKeyTile - 1) / kFusedKeyTile;
   plan.tiles_per_split = static_cast<int>(k_tiles);
   const bool mqa = MqaTensorCoreAttention(bf16_operands, num_heads, num_kv_heads, head_dim);
+  if (mqa && few_rows_kernel && MqaFewRowsAttentionApplies(tq, tk, num_heads, num_kv_heads, head_dim, num_sms)) {
+    plan.few_rows = true;
+    return plan;
+  }
   const size_t smem = mqa ? MqaAttentionSmemBytes(head_dim) : FlashSmemBytes(head_dim);
   if (tq <= 0 || k_tiles <= 1 || smem == 0 || num_sms <= 0) return plan;
   const int64_t per_sm = std::clamp<int64_t>(
@@ -136,6 +140,7 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
   if constexpr (std::is_same_v<T, bf16>) {
     if (MqaTensorCoreAttention(args.tensor_cores && MqaOperandsAligned(args.q, args.k, args.v, args.out),
                                args.num_heads, args.num_kv_heads, args.head_dim)) {
+      if (plan.few_rows) return LaunchMqaFewRowsAttention(args, stream);
       launched = LaunchMqaAttention(args, plan, scratch, stream);
     } else {
       launched = Dispatch(args, plan, scratch, stream);

@@ -390,6 +390,326 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
   return cudaGetLastError();
 }
 
+// ---- few rows: one block of 16 folded rows, its warps splitting the keys -----------------------
+//
+// For problems with few query rows per KV head (the action expert's suffix: 50 queries x 8 heads
+// = 400 rows over ~355 keys), 64-row blocks leave most SMs idle unless the keys are split across
+// blocks, and then every split writes an fp32 [rows, HD] partial (~10x the K/V bytes) that a
+// second kernel combines. Here a block owns 16 folded rows and its 4 warps take every 4th
+// 16-key tile each, each warp with its own double-buffered K/V in shared memory (tile n + 4's
+// copies in flight while tile n is computed). At the end the warps' (max, sum, O) are combined in
+// shared memory in warp order (bitwise repeatable): one kernel, no global partials.
+// Masking as in the kernel above: invisible keys get -inf by selection; keys at or past the
+// block's longest row are zero-filled without a read, padding keys inside it are copied and their
+// V rows zeroed before use (P = 0 times NaN is NaN).
+constexpr int kFrWarps = 4;
+constexpr int kFrThreads = kFrWarps * 32;
+constexpr int kFrRows = 16;  // folded rows per block: one m16 tile
+constexpr int kFrKeys = 16;  // keys per tile: one k16 step of P·V
+
+template <int HD>
+struct FewRowsShape {
+  static constexpr int kPadded = (HD + 15) / 16 * 16;
+  static constexpr int kStride = kPadded + 8;
+  static constexpr int kWarpRows = 4 * kFrKeys;  // K and V, two buffers each
+  static constexpr size_t kQBytes = static_cast<size_t>(kFrRows) * kStride * sizeof(bf16);
+  static constexpr size_t kWarpBytes = static_cast<size_t>(kWarpRows) * kStride * sizeof(bf16);
+  static constexpr size_t kSmemBytes = kQBytes + kFrWarps * kWarpBytes;
+  static constexpr int kSteps = kPadded / 16;
+  static constexpr int kDimTiles = kPadded / 8;
+  // The combine reuses the warps' K/V buffers for their scaled O, [warp][row][kPadded] fp32.
+  static_assert(static_cast<size_t>(kFrWarps) * kFrRows * kPadded * sizeof(float) <= kFrWarps * kWarpBytes,
+                "the combine buffer fits the K/V buffers");
+};
+
+template <int HD>
+__global__ void __launch_bounds__(kFrThreads) MqaFewRowsKernel(const __grid_constant__ MqaParams p) {
+  using S = FewRowsShape<HD>;
+  constexpr int kS = S::kStride;
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  bf16* qs = reinterpret_cast<bf16*>(smem_raw);  // [kFrRows][kS]
+  bf16* warp_bufs = qs + kFrRows * kS;           // per warp: K0, K1, V0, V1, each [kFrKeys][kS]
+  __shared__ int row_len_s[kFrRows];
+  __shared__ float stat_m[kFrWarps][kFrRows];
+  __shared__ float stat_l[kFrWarps][kFrRows];
+  __shared__ float row_m_s[kFrRows];
+  __shared__ float row_inv_s[kFrRows];
+
+  const int tid = threadIdx.x;
+  const int warp = tid >> 5;
+  const int lane = tid & 31;
+  const int g = lane >> 2;
+  const int t = lane & 3;
+  const int rows_total = p.tq * p.group;
+  const int r0 = blockIdx.x * kFrRows;
+  const int kv_head = blockIdx.y;
+  auto qrow = [&](int r) {
+    return static_cast<int64_t>(r / p.group) * p.num_heads + kv_head * p.group + r % p.group;
+  };
+  auto krow = [&](int64_t j) { return j * p.num_kv_heads + kv_head; };
+
+  if constexpr (S::kPadded > HD) {  // padding columns of every staged row are zeros
+    constexpr int kPad = S::kPadded - HD;
+    for (int e = tid; e < (kFrRows + kFrWarps * S::kWarpRows) * kPad; e += kFrThreads) {
+      qs[(e / kPad) * kS + HD + e % kPad] = __float2bfloat16_rn(0.0f);
+    }
+  }
+#pragma unroll
+  for (int e = tid; e < kFrRows * (HD / 8); e += kFrThreads) {
+    const int r = e / (HD / 8);
+    const int c = (e % (HD / 8)) * 8;
+    const bool in = r0 + r < rows_total;
+    CpAsync16(qs + r * kS + c, p.q + qrow(in ? r0 + r : rows_total - 1) * HD + c, in);
+  }
+  CpAsyncCommit();
+  if (tid < kFrRows) {
+    const int r = r0 + tid;
+    row_len_s[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.group], p.tk) : 0;
+  }
+  __syncthreads();
+  int kv_max = 0;
+#pragma unroll
+  for (int i = 0; i < kFrRows; ++i) kv_max = max(kv_max, row_len_s[i]);
+  const int tiles = (kv_max + kFrKeys - 1) / kFrKeys;
+
+  bf16* wb = warp_bufs + warp * S::kWarpRows * kS;
+  // K / V of a tile into buffer b by this warp's cp.async, one group.
+  auto stage = [&](int tile, int b) {
+    const int j0 = tile * kFrKeys;
+    bf16* kd = wb + b * kFrKeys * kS;
+    bf16* vd = wb + (2 + b) * kFrKeys * kS;
+#pragma unroll
+    for (int e = lane; e < kFrKeys * (HD / 8); e += 32) {
+      const int r = e / (HD / 8);
+      const int c = (e % (HD / 8)) * 8;
+      const bool in = j0 + r < kv_max;
+      const int64_t j = krow(min(j0 + r, p.tk - 1));
+      CpAsync16(kd + r * kS + c, p.k + j * HD + c, in);
+      CpAsync16(vd + r * kS + c, p.v + j * HD + c, in);
+    }
+    CpAsyncCommit();
+  };
+  // Lane l < 16: key l of a tile, its key_valid byte (1 without a mask), compared a tile later.
+  auto load_flag = [&](int tile) {
+    uint32_t raw = 1;
+    if (p.key_valid != nullptr) raw = LoadByte(p.key_valid + min(tile * kFrKeys + (lane & 15), p.tk - 1));
+    return raw;
+  };
+
+  const int len0 = row_len_s[g];
+  const int len1 = row_len_s[g + 8];
+  float m_run[2] = {-INFINITY, -INFINITY};
+  float l_run[2] = {0.0f, 0.0f};
+  float o[S::kDimTiles][4];
+#pragma unroll
+  for (int n = 0; n < S::kDimTiles; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) o[n][e] = 0.0f;
+
+  uint32_t flag_raw = 1;
+  if (warp < tiles) {
+    stage(warp, 0);
+    flag_raw = load_flag(warp);
+  } else {
+    CpAsyncCommit();  // an empty group keeps the count: the wait below still means "Q has landed"
+  }
+  CpAsyncWait<1>();  // Q (every thread's part of it)
+  __syncthreads();
+
+  int it = 0;
+  for (int tile = warp; tile < tiles; tile += kFrWarps, ++it) {
+    const int j0 = tile * kFrKeys;
+    const int b = it & 1;
+    // Keys of this tile that the flags allow and the block's range holds, one bit each.
+    const unsigned ok_bits =
+        __ballot_sync(0xffffffffu, lane < kFrKeys && j0 + lane < kv_max && flag_raw != 0) & 0xffffu;
+    uint32_t next_flag = 1;
+    if (tile + kFrWarps < tiles) {
+      stage(tile + kFrWarps, b ^ 1);
+      next_flag = load_flag(tile + kFrWarps);
+    } else {
+      CpAsyncCommit();
+    }
+    CpAsyncWait<1>();  // this tile's copies (this lane's)
+    __syncwarp();      // ... and every lane's
+    const bf16* kt = wb + b * kFrKeys * kS;
+    bf16* vt = wb + (2 + b) * kFrKeys * kS;
+    // Padding keys inside the range were copied: zero their V rows (maybe NaN) before P·V.
+    const unsigned in_range_bits = kv_max - j0 >= kFrKeys ? 0xffffu : ((1u << (kv_max - j0)) - 1u);
+    if (ok_bits != in_range_bits) {
+      for (int e = lane; e < kFrKeys * (HD / 8); e += 32) {
+        const int r = e / (HD / 8);
+        if (((in_range_bits & ~ok_bits) >> r) & 1u) {
+          *reinterpret_cast<uint4*>(vt + r * kS + (e % (HD / 8)) * 8) = make_uint4(0, 0, 0, 0);
+        }
+      }
+      __syncwarp();
+    }
+
+    // 1. S = Q·Kᵀ for 16 rows × 16 keys (two n8 key tiles).
+    float s[2][4];
+#pragma unroll
+    for (int n = 0; n < 2; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) s[n][e] = 0.0f;
+#pragma unroll
+    for (int step = 0; step < S::kSteps; ++step) {
+      uint32_t a[4];
+      LdMatrixX4(a, qs + (lane % 16) * kS + step * 16 + (lane / 16) * 8);
+      uint32_t kb[4];
+      LdMatrixX4(kb, kt + ((lane % 8) + (lane / 16) * 8) * kS + step * 16 + ((lane / 8) % 2) * 8);
+      Mma16816(s[0], a, kb[0], kb[1]);
+      Mma16816(s[1], a, kb[2], kb[3]);
+    }
+
+    // 2. Scale, mask, online softmax. s[n][e]: row g + 8·(e >= 2), key j0 + 8n + 2t + (e & 1).
+    float tile_max[2] = {-INFINITY, -INFINITY};
+#pragma unroll
+    for (int n = 0; n < 2; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const int key = 8 * n + 2 * t + (e & 1);
+        const int len = e < 2 ? len0 : len1;
+        const bool visible = j0 + key < len && ((ok_bits >> key) & 1u) != 0;
+        s[n][e] = visible ? s[n][e] * p.scale : -INFINITY;
+        tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[n][e]);
+      }
+    float alpha[2];
+#pragma unroll
+    for (int h = 0; h < 2; ++h) {
+      tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 1));
+      tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 2));
+      const float m_new = fmaxf(m_run[h], tile_max[h]);
+      const float m_use = m_new == -INFINITY ? 0.0f : m_new;
+      alpha[h] = __expf(m_run[h] - m_use);
+      m_run[h] = m_new;
+      tile_max[h] = m_use;
+    }
+    float row_sum[2] = {0.0f, 0.0f};
+#pragma unroll
+    for (int n = 0; n < 2; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const float pv = __expf(s[n][e] - tile_max[e >> 1]);
+        s[n][e] = pv;
+        row_sum[e >> 1] += pv;
+      }
+#pragma unroll
+    for (int h = 0; h < 2; ++h) {
+      row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 1);
+      row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 2);
+      l_run[h] = l_run[h] * alpha[h] + row_sum[h];
+    }
+#pragma unroll
+    for (int n = 0; n < S::kDimTiles; ++n) {
+      o[n][0] *= alpha[0];
+      o[n][1] *= alpha[0];
+      o[n][2] *= alpha[1];
+      o[n][3] *= alpha[1];
+    }
+
+    // 3. O += P·V over the tile's 16 keys (one k16 step).
+    uint32_t pa[4];
+    pa[0] = PackBf16(s[0][0], s[0][1]);  // row g, keys 2t, 2t+1
+    pa[1] = PackBf16(s[0][2], s[0][3]);  // row g + 8
+    pa[2] = PackBf16(s[1][0], s[1][1]);  // row g, keys 8 + 2t
+    pa[3] = PackBf16(s[1][2], s[1][3]);  // row g + 8, keys 8 + 2t
+#pragma unroll
+    for (int np = 0; np < S::kDimTiles / 2; ++np) {
+      uint32_t vb[4];
+      LdMatrixX4Trans(vb, vt + ((lane % 8) + ((lane / 8) % 2) * 8) * kS + np * 16 + (lane / 16) * 8);
+      Mma16816(o[2 * np], pa, vb[0], vb[1]);
+      Mma16816(o[2 * np + 1], pa, vb[2], vb[3]);
+    }
+    __syncwarp();  // buffer b is consumed before the next iteration but one refills it
+    flag_raw = next_flag;
+  }
+  CpAsyncWait<0>();
+
+  // Combine the warps: per row the max over the warps, the sum of their sums and of their O, each
+  // scaled to that max, in warp order.
+  if (t == 0) {
+#pragma unroll
+    for (int h = 0; h < 2; ++h) {
+      stat_m[warp][g + 8 * h] = m_run[h];
+      stat_l[warp][g + 8 * h] = l_run[h];
+    }
+  }
+  __syncthreads();  // the stats are written, and every warp is done with its K/V buffers
+  if (tid < kFrRows) {
+    float m_all = -INFINITY;
+#pragma unroll
+    for (int w = 0; w < kFrWarps; ++w) m_all = fmaxf(m_all, stat_m[w][tid]);
+    const float m_use = m_all == -INFINITY ? 0.0f : m_all;
+    float l_all = 0.0f;
+#pragma unroll
+    for (int w = 0; w < kFrWarps; ++w) l_all += stat_l[w][tid] * __expf(stat_m[w][tid] - m_use);
+    row_m_s[tid] = m_use;
+    row_inv_s[tid] = l_all > 0.0f ? 1.0f / l_all : 0.0f;
+  }
+  __syncthreads();
+  float* comb = reinterpret_cast<float*>(warp_bufs);  // [kFrWarps][kFrRows][kPadded]
+#pragma unroll
+  for (int h = 0; h < 2; ++h) {
+    const int row = g + 8 * h;
+    const float scale = __expf(m_run[h] - row_m_s[row]);  // 0 for a warp that saw no key of the row
+    float* dst = comb + (warp * kFrRows + row) * S::kPadded;
+#pragma unroll
+    for (int n = 0; n < S::kDimTiles; ++n) {
+      *reinterpret_cast<float2*>(dst + 8 * n + 2 * t) = make_float2(o[n][2 * h] * scale, o[n][2 * h + 1] * scale);
+    }
+  }
+  __syncthreads();
+  for (int e = tid; e < kFrRows * (HD / 2); e += kFrThreads) {
+    const int row = e / (HD / 2);
+    const int d = (e % (HD / 2)) * 2;
+    if (r0 + row >= rows_total) continue;
+    float2 sum = make_float2(0.0f, 0.0f);
+#pragma unroll
+    for (int w = 0; w < kFrWarps; ++w) {
+      const float2 v = *reinterpret_cast<const float2*>(comb + (w * kFrRows + row) * S::kPadded + d);
+      sum.x += v.x;
+      sum.y += v.y;
+    }
+    const float inv = row_inv_s[row];
+    *reinterpret_cast<uint32_t*>(p.out + qrow(r0 + row) * HD + d) = PackBf16(sum.x * inv, sum.y * inv);
+  }
+}
+
+template <int HD>
+cudaError_t LaunchFewRows(const AttentionArgs<bf16>& args, cudaStream_t stream) {
+  if (args.num_kv_heads < 1 || args.num_heads % args.num_kv_heads != 0 || args.num_kv_heads > 65535) {
+    return cudaErrorInvalidValue;
+  }
+  const int group = args.num_heads / args.num_kv_heads;
+  const int64_t rows = args.tq * group;
+  const int64_t blocks = (rows + kFrRows - 1) / kFrRows;
+  if (rows > INT32_MAX || args.tk > INT32_MAX || blocks > INT32_MAX) return cudaErrorInvalidValue;
+  MqaParams p = {};
+  p.q = args.q;
+  p.k = args.k;
+  p.v = args.v;
+  p.out = args.out;
+  p.kv_len = args.kv_len;
+  p.key_valid = args.key_valid;
+  p.tq = static_cast<int>(args.tq);
+  p.tk = static_cast<int>(args.tk);
+  p.num_heads = args.num_heads;
+  p.num_kv_heads = args.num_kv_heads;
+  p.group = group;
+  p.scale = args.scale;
+  p.num_splits = 1;
+  const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(args.num_kv_heads));
+  MqaFewRowsKernel<HD><<<grid, kFrThreads, FewRowsShape<HD>::kSmemBytes, stream>>>(p);
+  return cudaGetLastError();
+}
+
+template <int HD>
+cudaError_t RaiseFewRowsSmem() {
+  return cudaFuncSetAttribute(MqaFewRowsKernel<HD>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                              static_cast<int>(FewRowsShape<HD>::kSmemBytes));
+}
+
 // The kernel of head dim HD may use its whole shared-memory tile.
 template <int HD>
 cudaError_t RaiseSmem() {
@@ -431,10 +751,33 @@ cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAtten
 }
 
 cudaError_t InitMqaAttention() {
-  for (cudaError_t e : {RaiseSmem<64>(), RaiseSmem<72>(), RaiseSmem<128>(), RaiseSmem<256>()}) {
+  for (cudaError_t e : {RaiseSmem<64>(), RaiseSmem<72>(), RaiseSmem<128>(), RaiseSmem<256>(), RaiseFewRowsSmem<64>(),
+                        RaiseFewRowsSmem<72>(), RaiseFewRowsSmem<128>(), RaiseFewRowsSmem<256>()}) {
     if (e != cudaSuccess) return e;
   }
   return cudaSuccess;
+}
+
+bool MqaFewRowsAttentionApplies(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
+                                int num_sms) {
+  if (MqaAttentionSmemBytes(head_dim) == 0 || num_kv_heads < 1 || num_heads % num_kv_heads != 0 || tq <= 0) {
+    return false;
+  }
+  const int64_t group = num_heads / num_kv_heads;
+  const int64_t blocks = (tq * group + kFrRows - 1) / kFrRows * num_kv_heads;
+  const int64_t key_tiles = (tk + kFrKeys - 1) / kFrKeys;
+  // One wave of 16-row blocks, and at least two key tiles for each of a block's warps.
+  return blocks <= num_sms && key_tiles >= 2 * kFrWarps;
+}
+
+cudaError_t LaunchMqaFewRowsAttention(const AttentionArgs<bf16>& args, cudaStream_t stream) {
+  switch (args.head_dim) {
+    case 64: return LaunchFewRows<64>(args, stream);
+    case 72: return LaunchFewRows<72>(args, stream);
+    case 128: return LaunchFewRows<128>(args, stream);
+    case 256: return LaunchFewRows<256>(args, stream);
+    default: return cudaErrorInvalidValue;
+  }
 }
 
 }  // namespace blurr::gpu
