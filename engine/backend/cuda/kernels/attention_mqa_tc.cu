@@ -101,6 +101,112 @@ __device__ __forceinline__ uint32_t PackBf16(float lo, float hi) {
   return *reinterpret_cast<const uint32_t*>(&v);
 }
 
+// Folded row r of KV head `kv_head` is query r / G, head kv_head·G + r % G: its row of q and out
+// (both [Tq, NH·HD]).
+__device__ __forceinline__ int64_t FoldedQueryRow(const MqaParams& p, int kv_head, int r) {
+  return static_cast<int64_t>(r / p.group) * p.num_heads + kv_head * p.group + r % p.group;
+}
+
+// The prologue both kernels share, for a block of R folded rows from r0 run by kBlockThreads
+// threads: the padding columns HD..HDP-1 of its kStagedRows staged rows (Q first, then K / V,
+// contiguous at stride kStride) zeroed, since staging never writes them; Q staged by cp.async as
+// one group (rows past the end as zeros); the rows' visible key counts in row_len. Ends with a
+// barrier: the lengths are visible, Q may still be in flight.
+template <int HD, int kPadded, int kStride, int kStagedRows, int R, int kBlockThreads>
+__device__ __forceinline__ void MqaPrologue(const MqaParams& p, int r0, int kv_head, bf16* qs, int* row_len) {
+  const int tid = threadIdx.x;
+  const int rows_total = p.tq * p.group;
+  if constexpr (kPadded > HD) {
+    constexpr int kPad = kPadded - HD;
+    for (int e = tid; e < kStagedRows * kPad; e += kBlockThreads) {
+      qs[(e / kPad) * kStride + HD + e % kPad] = __float2bfloat16_rn(0.0f);
+    }
+  }
+#pragma unroll
+  for (int e = tid; e < R * (HD / 8); e += kBlockThreads) {
+    const int r = e / (HD / 8);
+    const int c = (e % (HD / 8)) * 8;
+    const bool in = r0 + r < rows_total;
+    CpAsync16(qs + r * kStride + c, p.q + FoldedQueryRow(p, kv_head, in ? r0 + r : rows_total - 1) * HD + c, in);
+  }
+  CpAsyncCommit();
+  if (tid < R) {
+    const int r = r0 + tid;
+    row_len[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.group], p.tk) : 0;
+  }
+  __syncthreads();
+}
+
+// Step 2 of a tile for one warp: scale the scores s[NT][4] (s[n][e]: row g + 8·(e >= 2), key
+// 8n + 2t + (e & 1) of the tile), replace the keys `visible(key, e >= 2)` rejects by −inf, update
+// the running (max, sum) of the thread's two rows, turn s into P, and rescale O. While a row has
+// seen nothing its max is −inf and exp is taken against 0 (p = 0, rescale 0: never NaN).
+template <int NT, int DT, typename Visible>
+__device__ __forceinline__ void OnlineSoftmaxTile(float (&s)[NT][4], float scale, int t, Visible visible,
+                                                  float (&m_run)[2], float (&l_run)[2], float (&o)[DT][4]) {
+  float tile_max[2] = {-INFINITY, -INFINITY};
+#pragma unroll
+  for (int n = 0; n < NT; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) {
+      const int key = 8 * n + 2 * t + (e & 1);
+      s[n][e] = visible(key, e >= 2) ? s[n][e] * scale : -INFINITY;
+      tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[n][e]);
+    }
+  float alpha[2];
+#pragma unroll
+  for (int h = 0; h < 2; ++h) {
+    tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 1));
+    tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 2));
+    const float m_new = fmaxf(m_run[h], tile_max[h]);
+    const float m_use = m_new == -INFINITY ? 0.0f : m_new;
+    alpha[h] = __expf(m_run[h] - m_use);  // exp(-inf) = 0 on the first visible tile
+    m_run[h] = m_new;
+    tile_max[h] = m_use;
+  }
+  float row_sum[2] = {0.0f, 0.0f};
+#pragma unroll
+  for (int n = 0; n < NT; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) {
+      const float pv = __expf(s[n][e] - tile_max[e >> 1]);  // s = -inf -> 0
+      s[n][e] = pv;
+      row_sum[e >> 1] += pv;
+    }
+#pragma unroll
+  for (int h = 0; h < 2; ++h) {
+    row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 1);
+    row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 2);
+    l_run[h] = l_run[h] * alpha[h] + row_sum[h];
+  }
+#pragma unroll
+  for (int n = 0; n < DT; ++n) {
+    o[n][0] *= alpha[0];
+    o[n][1] *= alpha[0];
+    o[n][2] *= alpha[1];
+    o[n][3] *= alpha[1];
+  }
+}
+
+// The launch parameters both kernels share (the split-KV fields left for the caller).
+MqaParams BaseMqaParams(const AttentionArgs<bf16>& args, int group) {
+  MqaParams p = {};
+  p.q = args.q;
+  p.k = args.k;
+  p.v = args.v;
+  p.out = args.out;
+  p.kv_len = args.kv_len;
+  p.key_valid = args.key_valid;
+  p.tq = static_cast<int>(args.tq);
+  p.tk = static_cast<int>(args.tk);
+  p.num_heads = args.num_heads;
+  p.num_kv_heads = args.num_kv_heads;
+  p.group = group;
+  p.scale = args.scale;
+  p.num_splits = 1;
+  return p;
+}
+
 template <int HD>
 __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant__ MqaParams p) {
   using S = MqaShape<HD>;
@@ -121,34 +227,12 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   const int rows_total = p.tq * p.group;
   const int r0 = blockIdx.x * kRows;
   const int kv_head = blockIdx.y;
-  // Folded row r is query r / G, head kv_head·G + r % G: its row of q and out (both [Tq, NH·HD]).
-  auto qrow = [&](int r) {
-    return static_cast<int64_t>(r / p.group) * p.num_heads + kv_head * p.group + r % p.group;
-  };
+  auto qrow = [&](int r) { return FoldedQueryRow(p, kv_head, r); };
   // Key j of this KV head: its row of k and v ([Tk, NKV·HD]).
   auto krow = [&](int64_t j) { return j * p.num_kv_heads + kv_head; };
 
-  // Padding columns HD..HDP-1 of every staged row are zeros (staging never writes them).
-  if constexpr (S::kPadded > HD) {
-    constexpr int kPad = S::kPadded - HD;
-    for (int e = tid; e < S::kStagedRows * kPad; e += kThreads) {
-      qs[(e / kPad) * kS + HD + e % kPad] = __float2bfloat16_rn(0.0f);  // qs, ks, vs are contiguous
-    }
-  }
-  // Q staged (rows beyond R as zeros) while the row lengths and the block's longest are read.
-#pragma unroll
-  for (int e = tid; e < kRows * (HD / 8); e += kThreads) {
-    const int r = e / (HD / 8);
-    const int c = (e % (HD / 8)) * 8;
-    const bool in = r0 + r < rows_total;
-    CpAsync16(qs + r * kS + c, p.q + qrow(in ? r0 + r : rows_total - 1) * HD + c, in);
-  }
-  CpAsyncCommit();
-  if (tid < kRows) {
-    const int r = r0 + tid;
-    row_len_s[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.group], p.tk) : 0;
-  }
-  __syncthreads();
+  // Q staged (qs, ks, vs are contiguous) while the row lengths and the block's longest are read.
+  MqaPrologue<HD, S::kPadded, kS, S::kStagedRows, kRows, kThreads>(p, r0, kv_head, qs, row_len_s);
   const KeyTileRange range = BlockKeyTiles(row_len_s, &kv_max_s, kKeys, p.tiles_per_split);
   const int kv_max = range.kv_max;
   const int tile_begin = range.begin;
@@ -249,51 +333,10 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
       }
     }
 
-    // 2. Scale, mask, online softmax. s[n][e]: row g + 8·(e >= 2), key j0 + 8n + 2t + (e & 1).
-    float tile_max[2] = {-INFINITY, -INFINITY};
-#pragma unroll
-    for (int n = 0; n < 4; ++n)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        const int key = 8 * n + 2 * t + (e & 1);
-        const int len = e < 2 ? len0 : len1;
-        const bool visible = j0 + key < len && key_ok[key] != 0;
-        s[n][e] = visible ? s[n][e] * p.scale : -INFINITY;
-        tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[n][e]);
-      }
-    float alpha[2];
-#pragma unroll
-    for (int h = 0; h < 2; ++h) {
-      tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 1));
-      tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 2));
-      const float m_new = fmaxf(m_run[h], tile_max[h]);
-      const float m_use = m_new == -INFINITY ? 0.0f : m_new;
-      alpha[h] = __expf(m_run[h] - m_use);  // exp(-inf) = 0 on the first visible tile
-      m_run[h] = m_new;
-      tile_max[h] = m_use;
-    }
-    float row_sum[2] = {0.0f, 0.0f};
-#pragma unroll
-    for (int n = 0; n < 4; ++n)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        const float pv = __expf(s[n][e] - tile_max[e >> 1]);  // s = -inf -> 0
-        s[n][e] = pv;
-        row_sum[e >> 1] += pv;
-      }
-#pragma unroll
-    for (int h = 0; h < 2; ++h) {
-      row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 1);
-      row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 2);
-      l_run[h] = l_run[h] * alpha[h] + row_sum[h];
-    }
-#pragma unroll
-    for (int n = 0; n < S::kDimTiles; ++n) {
-      o[n][0] *= alpha[0];
-      o[n][1] *= alpha[0];
-      o[n][2] *= alpha[1];
-      o[n][3] *= alpha[1];
-    }
+    // 2. Scale, mask, online softmax.
+    OnlineSoftmaxTile(
+        s, p.scale, t, [&](int key, bool hi) { return j0 + key < (hi ? len1 : len0) && key_ok[key] != 0; }, m_run,
+        l_run, o);
 
     // 3. O += P·V over two k16 halves of the tile's keys.
 #pragma unroll
@@ -362,19 +405,7 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
   if (rows > INT32_MAX || args.tk > INT32_MAX || blocks > INT32_MAX || plan.num_splits > 65535) {
     return cudaErrorInvalidValue;
   }
-  MqaParams p;
-  p.q = args.q;
-  p.k = args.k;
-  p.v = args.v;
-  p.out = args.out;
-  p.kv_len = args.kv_len;
-  p.key_valid = args.key_valid;
-  p.tq = static_cast<int>(args.tq);
-  p.tk = static_cast<int>(args.tk);
-  p.num_heads = args.num_heads;
-  p.num_kv_heads = args.num_kv_heads;
-  p.group = group;
-  p.scale = args.scale;
+  MqaParams p = BaseMqaParams(args, group);
   p.num_splits = plan.num_splits;
   p.tiles_per_split = plan.num_splits > 1 ? plan.tiles_per_split : static_cast<int>(std::max<int64_t>(k_tiles, 1));
   p.partial_o = nullptr;
@@ -443,30 +474,11 @@ __global__ void __launch_bounds__(kFrThreads) MqaFewRowsKernel(const __grid_cons
   const int rows_total = p.tq * p.group;
   const int r0 = blockIdx.x * kFrRows;
   const int kv_head = blockIdx.y;
-  auto qrow = [&](int r) {
-    return static_cast<int64_t>(r / p.group) * p.num_heads + kv_head * p.group + r % p.group;
-  };
+  auto qrow = [&](int r) { return FoldedQueryRow(p, kv_head, r); };
   auto krow = [&](int64_t j) { return j * p.num_kv_heads + kv_head; };
 
-  if constexpr (S::kPadded > HD) {  // padding columns of every staged row are zeros
-    constexpr int kPad = S::kPadded - HD;
-    for (int e = tid; e < (kFrRows + kFrWarps * S::kWarpRows) * kPad; e += kFrThreads) {
-      qs[(e / kPad) * kS + HD + e % kPad] = __float2bfloat16_rn(0.0f);
-    }
-  }
-#pragma unroll
-  for (int e = tid; e < kFrRows * (HD / 8); e += kFrThreads) {
-    const int r = e / (HD / 8);
-    const int c = (e % (HD / 8)) * 8;
-    const bool in = r0 + r < rows_total;
-    CpAsync16(qs + r * kS + c, p.q + qrow(in ? r0 + r : rows_total - 1) * HD + c, in);
-  }
-  CpAsyncCommit();
-  if (tid < kFrRows) {
-    const int r = r0 + tid;
-    row_len_s[tid] = r < rows_total ? ClampKvLen(p.kv_len[r / p.group], p.tk) : 0;
-  }
-  __syncthreads();
+  MqaPrologue<HD, S::kPadded, kS, kFrRows + kFrWarps * S::kWarpRows, kFrRows, kFrThreads>(p, r0, kv_head, qs,
+                                                                                         row_len_s);
   int kv_max = 0;
 #pragma unroll
   for (int i = 0; i < kFrRows; ++i) kv_max = max(kv_max, row_len_s[i]);
@@ -562,51 +574,11 @@ __global__ void __launch_bounds__(kFrThreads) MqaFewRowsKernel(const __grid_cons
       Mma16816(s[1], a, kb[2], kb[3]);
     }
 
-    // 2. Scale, mask, online softmax. s[n][e]: row g + 8·(e >= 2), key j0 + 8n + 2t + (e & 1).
-    float tile_max[2] = {-INFINITY, -INFINITY};
-#pragma unroll
-    for (int n = 0; n < 2; ++n)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        const int key = 8 * n + 2 * t + (e & 1);
-        const int len = e < 2 ? len0 : len1;
-        const bool visible = j0 + key < len && ((ok_bits >> key) & 1u) != 0;
-        s[n][e] = visible ? s[n][e] * p.scale : -INFINITY;
-        tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[n][e]);
-      }
-    float alpha[2];
-#pragma unroll
-    for (int h = 0; h < 2; ++h) {
-      tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 1));
-      tile_max[h] = fmaxf(tile_max[h], __shfl_xor_sync(0xffffffffu, tile_max[h], 2));
-      const float m_new = fmaxf(m_run[h], tile_max[h]);
-      const float m_use = m_new == -INFINITY ? 0.0f : m_new;
-      alpha[h] = __expf(m_run[h] - m_use);
-      m_run[h] = m_new;
-      tile_max[h] = m_use;
-    }
-    float row_sum[2] = {0.0f, 0.0f};
-#pragma unroll
-    for (int n = 0; n < 2; ++n)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        const float pv = __expf(s[n][e] - tile_max[e >> 1]);
-        s[n][e] = pv;
-        row_sum[e >> 1] += pv;
-      }
-#pragma unroll
-    for (int h = 0; h < 2; ++h) {
-      row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 1);
-      row_sum[h] += __shfl_xor_sync(0xffffffffu, row_sum[h], 2);
-      l_run[h] = l_run[h] * alpha[h] + row_sum[h];
-    }
-#pragma unroll
-    for (int n = 0; n < S::kDimTiles; ++n) {
-      o[n][0] *= alpha[0];
-      o[n][1] *= alpha[0];
-      o[n][2] *= alpha[1];
-      o[n][3] *= alpha[1];
-    }
+    // 2. Scale, mask, online softmax.
+    OnlineSoftmaxTile(
+        s, p.scale, t,
+        [&](int key, bool hi) { return j0 + key < (hi ? len1 : len0) && ((ok_bits >> key) & 1u) != 0; }, m_run,
+        l_run, o);
 
     // 3. O += P·V over the tile's 16 keys (one k16 step).
     uint32_t pa[4];
@@ -685,20 +657,7 @@ cudaError_t LaunchFewRows(const AttentionArgs<bf16>& args, cudaStream_t stream) 
   const int64_t rows = args.tq * group;
   const int64_t blocks = (rows + kFrRows - 1) / kFrRows;
   if (rows > INT32_MAX || args.tk > INT32_MAX || blocks > INT32_MAX) return cudaErrorInvalidValue;
-  MqaParams p = {};
-  p.q = args.q;
-  p.k = args.k;
-  p.v = args.v;
-  p.out = args.out;
-  p.kv_len = args.kv_len;
-  p.key_valid = args.key_valid;
-  p.tq = static_cast<int>(args.tq);
-  p.tk = static_cast<int>(args.tk);
-  p.num_heads = args.num_heads;
-  p.num_kv_heads = args.num_kv_heads;
-  p.group = group;
-  p.scale = args.scale;
-  p.num_splits = 1;
+  const MqaParams p = BaseMqaParams(args, group);
   const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(args.num_kv_heads));
   MqaFewRowsKernel<HD><<<grid, kFrThreads, FewRowsShape<HD>::kSmemBytes, stream>>>(p);
   return cudaGetLastError();
