@@ -137,6 +137,67 @@ __device__ __forceinline__ void MqaPrologue(const MqaParams& p, int r0, int kv_h
   __syncthreads();
 }
 
+// Keys j0 .. j0 + kTileKeys - 1 of KV head `kv_head` (key j is row j·NKV + kv_head of k and v,
+// [Tk, NKV·HD]) into kd / vd (row stride kStride) by cp.async, the copies spread over kCopiers
+// threads (`copier` is this thread's index among them); keys at or past `limit` are zero-filled
+// without a read. Closes the group.
+template <int HD, int kStride, int kTileKeys, int kCopiers>
+__device__ __forceinline__ void StageKvTile(const MqaParams& p, int kv_head, int j0, int limit, int copier, bf16* kd,
+                                            bf16* vd) {
+#pragma unroll
+  for (int e = copier; e < kTileKeys * (HD / 8); e += kCopiers) {
+    const int r = e / (HD / 8);
+    const int c = (e % (HD / 8)) * 8;
+    const bool in = j0 + r < limit;
+    const int64_t j = static_cast<int64_t>(min(j0 + r, p.tk - 1)) * p.num_kv_heads + kv_head;  // read only if in
+    CpAsync16(kd + r * kStride + c, p.k + j * HD + c, in);
+    CpAsync16(vd + r * kStride + c, p.v + j * HD + c, in);
+  }
+  CpAsyncCommit();
+}
+
+// Step 1 of a tile for one warp: S [16 × 8·NT] = Q·Kᵀ over kSteps k16 steps, the warp's 16 Q rows
+// from q and the tile's 8·NT keys from k (both staged at row stride kStride), by ldmatrix.
+template <int kSteps, int kStride, int NT>
+__device__ __forceinline__ void QkTile(float (&s)[NT][4], const bf16* q, const bf16* k, int lane) {
+  static_assert(NT % 2 == 0, "key tiles go in pairs (one ldmatrix.x4 each)");
+#pragma unroll
+  for (int n = 0; n < NT; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) s[n][e] = 0.0f;
+#pragma unroll
+  for (int step = 0; step < kSteps; ++step) {
+    uint32_t a[4];
+    LdMatrixX4(a, q + (lane % 16) * kStride + step * 16 + (lane / 16) * 8);
+#pragma unroll
+    for (int pair = 0; pair < NT / 2; ++pair) {  // key tiles 2·pair, 2·pair + 1
+      uint32_t kb[4];
+      LdMatrixX4(kb, k + (pair * 16 + (lane % 8) + (lane / 16) * 8) * kStride + step * 16 + ((lane / 8) % 2) * 8);
+      Mma16816(s[2 * pair], a, kb[0], kb[1]);
+      Mma16816(s[2 * pair + 1], a, kb[2], kb[3]);
+    }
+  }
+}
+
+// Step 3 for one k16 step of keys: O += P·V, P the (exponentiated) scores of key tiles 2·half and
+// 2·half + 1, rounded to bf16 (the C layout of m16n8 is the A layout of m16n8k16), V's 16 rows of
+// those keys from v (row stride kStride) as the B operand by ldmatrix.trans.
+template <int kStride, int NT, int DT>
+__device__ __forceinline__ void PvStep(float (&o)[DT][4], const float (&s)[NT][4], int half, const bf16* v, int lane) {
+  uint32_t pa[4];
+  pa[0] = PackBf16(s[2 * half][0], s[2 * half][1]);          // row g, keys 2t, 2t+1
+  pa[1] = PackBf16(s[2 * half][2], s[2 * half][3]);          // row g + 8
+  pa[2] = PackBf16(s[2 * half + 1][0], s[2 * half + 1][1]);  // row g, keys 8 + 2t
+  pa[3] = PackBf16(s[2 * half + 1][2], s[2 * half + 1][3]);  // row g + 8, keys 8 + 2t
+#pragma unroll
+  for (int np = 0; np < DT / 2; ++np) {  // dim tiles 2·np, 2·np + 1
+    uint32_t vb[4];
+    LdMatrixX4Trans(vb, v + ((lane % 8) + ((lane / 8) % 2) * 8) * kStride + np * 16 + (lane / 16) * 8);
+    Mma16816(o[2 * np], pa, vb[0], vb[1]);
+    Mma16816(o[2 * np + 1], pa, vb[2], vb[3]);
+  }
+}
+
 // Step 2 of a tile for one warp: scale the scores s[NT][4] (s[n][e]: row g + 8·(e >= 2), key
 // 8n + 2t + (e & 1) of the tile), replace the keys `visible(key, e >= 2)` rejects by −inf, update
 // the running (max, sum) of the thread's two rows, turn s into P, and rescale O. While a row has
@@ -188,23 +249,32 @@ __device__ __forceinline__ void OnlineSoftmaxTile(float (&s)[NT][4], float scale
   }
 }
 
-// The launch parameters both kernels share (the split-KV fields left for the caller).
-MqaParams BaseMqaParams(const AttentionArgs<bf16>& args, int group) {
-  MqaParams p = {};
-  p.q = args.q;
-  p.k = args.k;
-  p.v = args.v;
-  p.out = args.out;
-  p.kv_len = args.kv_len;
-  p.key_valid = args.key_valid;
-  p.tq = static_cast<int>(args.tq);
-  p.tk = static_cast<int>(args.tk);
-  p.num_heads = args.num_heads;
-  p.num_kv_heads = args.num_kv_heads;
-  p.group = group;
-  p.scale = args.scale;
-  p.num_splits = 1;
-  return p;
+// The launch parameters both kernels share (the split-KV fields left for the caller) and their
+// grid's x extent, blocks of `rows_per_block` folded rows; cudaErrorInvalidValue when the heads do
+// not group or a count does not fit the kernels' int arithmetic or the grid.
+cudaError_t BaseMqaParams(const AttentionArgs<bf16>& args, int rows_per_block, MqaParams* p, int64_t* blocks) {
+  if (args.num_kv_heads < 1 || args.num_heads % args.num_kv_heads != 0 || args.num_kv_heads > 65535) {
+    return cudaErrorInvalidValue;
+  }
+  const int group = args.num_heads / args.num_kv_heads;
+  const int64_t rows = args.tq * group;
+  *blocks = (rows + rows_per_block - 1) / rows_per_block;
+  if (rows > INT32_MAX || args.tk > INT32_MAX || *blocks > INT32_MAX) return cudaErrorInvalidValue;
+  *p = {};
+  p->q = args.q;
+  p->k = args.k;
+  p->v = args.v;
+  p->out = args.out;
+  p->kv_len = args.kv_len;
+  p->key_valid = args.key_valid;
+  p->tq = static_cast<int>(args.tq);
+  p->tk = static_cast<int>(args.tk);
+  p->num_heads = args.num_heads;
+  p->num_kv_heads = args.num_kv_heads;
+  p->group = group;
+  p->scale = args.scale;
+  p->num_splits = 1;
+  return cudaSuccess;
 }
 
 template <int HD>
@@ -228,8 +298,6 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   const int r0 = blockIdx.x * kRows;
   const int kv_head = blockIdx.y;
   auto qrow = [&](int r) { return FoldedQueryRow(p, kv_head, r); };
-  // Key j of this KV head: its row of k and v ([Tk, NKV·HD]).
-  auto krow = [&](int64_t j) { return j * p.num_kv_heads + kv_head; };
 
   // Q staged (qs, ks, vs are contiguous) while the row lengths and the block's longest are read.
   MqaPrologue<HD, S::kPadded, kS, S::kStagedRows, kRows, kThreads>(p, r0, kv_head, qs, row_len_s);
@@ -243,19 +311,8 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   // padding are read and then zeroed in V before use (below), so their flags need no round trip
   // before the copy is issued.
   auto stage = [&](int tile, int b) {
-    const int j0 = tile * kKeys;
-    bf16* kd = ks_buf + b * kKeys * kS;
-    bf16* vd = vs_buf + b * kKeys * kS;
-#pragma unroll
-    for (int e = tid; e < kKeys * (HD / 8); e += kThreads) {
-      const int r = e / (HD / 8);
-      const int c = (e % (HD / 8)) * 8;
-      const bool in = j0 + r < kv_max;
-      const int64_t j = krow(min(j0 + r, p.tk - 1));  // a row in bounds; nothing is read when !in
-      CpAsync16(kd + r * kS + c, p.k + j * HD + c, in);
-      CpAsync16(vd + r * kS + c, p.v + j * HD + c, in);
-    }
-    CpAsyncCommit();
+    StageKvTile<HD, kS, kKeys, kThreads>(p, kv_head, tile * kKeys, kv_max, tid, ks_buf + b * kKeys * kS,
+                                         vs_buf + b * kKeys * kS);
   };
   // Key `tid` of a tile (threads below kKeys): is it in the block's range, and its key_valid byte
   // (1 without a mask). The byte is loaded without a branch on anything loaded and only compared a
@@ -316,22 +373,7 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
 
     // 1. S = Q·Kᵀ for 16 rows × 32 keys (four n8 key tiles).
     float s[4][4];
-#pragma unroll
-    for (int n = 0; n < 4; ++n)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) s[n][e] = 0.0f;
-#pragma unroll
-    for (int step = 0; step < S::kSteps; ++step) {
-      uint32_t a[4];
-      LdMatrixX4(a, q_warp + (lane % 16) * kS + step * 16 + (lane / 16) * 8);
-#pragma unroll
-      for (int pair = 0; pair < 2; ++pair) {  // key tiles 2·pair, 2·pair + 1
-        uint32_t kb[4];
-        LdMatrixX4(kb, ks + (pair * 16 + (lane % 8) + (lane / 16) * 8) * kS + step * 16 + ((lane / 8) % 2) * 8);
-        Mma16816(s[2 * pair], a, kb[0], kb[1]);
-        Mma16816(s[2 * pair + 1], a, kb[2], kb[3]);
-      }
-    }
+    QkTile<S::kSteps, kS>(s, q_warp, ks, lane);
 
     // 2. Scale, mask, online softmax.
     OnlineSoftmaxTile(
@@ -340,21 +382,7 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
 
     // 3. O += P·V over two k16 halves of the tile's keys.
 #pragma unroll
-    for (int half = 0; half < 2; ++half) {
-      uint32_t pa[4];
-      pa[0] = PackBf16(s[2 * half][0], s[2 * half][1]);          // row g, keys 2t, 2t+1
-      pa[1] = PackBf16(s[2 * half][2], s[2 * half][3]);          // row g + 8
-      pa[2] = PackBf16(s[2 * half + 1][0], s[2 * half + 1][1]);  // row g, keys 8 + 2t
-      pa[3] = PackBf16(s[2 * half + 1][2], s[2 * half + 1][3]);  // row g + 8, keys 8 + 2t
-      const bf16* v_half = vs + (half * 16) * kS;
-#pragma unroll
-      for (int np = 0; np < S::kDimTiles / 2; ++np) {  // dim tiles 2·np, 2·np + 1
-        uint32_t vb[4];
-        LdMatrixX4Trans(vb, v_half + ((lane % 8) + ((lane / 8) % 2) * 8) * kS + np * 16 + (lane / 16) * 8);
-        Mma16816(o[2 * np], pa, vb[0], vb[1]);
-        Mma16816(o[2 * np + 1], pa, vb[2], vb[3]);
-      }
-    }
+    for (int half = 0; half < 2; ++half) PvStep<kS>(o, s, half, vs + (half * 16) * kS, lane);
     __syncthreads();  // buffer b (K, V, flags) is consumed before the next iteration refills it
   }
   CpAsyncWait<0>();  // nothing in flight at exit (a block with no tiles still staged Q)
@@ -395,21 +423,13 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
 template <int HD>
 cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
                       cudaStream_t stream) {
-  if (args.num_kv_heads < 1 || args.num_heads % args.num_kv_heads != 0 || args.num_kv_heads > 65535) {
-    return cudaErrorInvalidValue;
-  }
-  const int group = args.num_heads / args.num_kv_heads;
-  const int64_t rows = args.tq * group;
-  const int64_t blocks = (rows + kRows - 1) / kRows;
+  MqaParams p;
+  int64_t blocks = 0;
+  if (const cudaError_t e = BaseMqaParams(args, kRows, &p, &blocks); e != cudaSuccess) return e;
+  if (plan.num_splits > 65535) return cudaErrorInvalidValue;
   const int64_t k_tiles = (args.tk + kKeys - 1) / kKeys;
-  if (rows > INT32_MAX || args.tk > INT32_MAX || blocks > INT32_MAX || plan.num_splits > 65535) {
-    return cudaErrorInvalidValue;
-  }
-  MqaParams p = BaseMqaParams(args, group);
   p.num_splits = plan.num_splits;
   p.tiles_per_split = plan.num_splits > 1 ? plan.tiles_per_split : static_cast<int>(std::max<int64_t>(k_tiles, 1));
-  p.partial_o = nullptr;
-  p.partial_ml = nullptr;
   if (plan.num_splits > 1) {
     if (scratch == nullptr || plan.tiles_per_split < 1) return cudaErrorInvalidValue;
     p.partial_o = scratch;
@@ -475,7 +495,6 @@ __global__ void __launch_bounds__(kFrThreads) MqaFewRowsKernel(const __grid_cons
   const int r0 = blockIdx.x * kFrRows;
   const int kv_head = blockIdx.y;
   auto qrow = [&](int r) { return FoldedQueryRow(p, kv_head, r); };
-  auto krow = [&](int64_t j) { return j * p.num_kv_heads + kv_head; };
 
   MqaPrologue<HD, S::kPadded, kS, kFrRows + kFrWarps * S::kWarpRows, kFrRows, kFrThreads>(p, r0, kv_head, qs,
                                                                                          row_len_s);
@@ -487,19 +506,8 @@ __global__ void __launch_bounds__(kFrThreads) MqaFewRowsKernel(const __grid_cons
   bf16* wb = warp_bufs + warp * S::kWarpRows * kS;
   // K / V of a tile into buffer b by this warp's cp.async, one group.
   auto stage = [&](int tile, int b) {
-    const int j0 = tile * kFrKeys;
-    bf16* kd = wb + b * kFrKeys * kS;
-    bf16* vd = wb + (2 + b) * kFrKeys * kS;
-#pragma unroll
-    for (int e = lane; e < kFrKeys * (HD / 8); e += 32) {
-      const int r = e / (HD / 8);
-      const int c = (e % (HD / 8)) * 8;
-      const bool in = j0 + r < kv_max;
-      const int64_t j = krow(min(j0 + r, p.tk - 1));
-      CpAsync16(kd + r * kS + c, p.k + j * HD + c, in);
-      CpAsync16(vd + r * kS + c, p.v + j * HD + c, in);
-    }
-    CpAsyncCommit();
+    StageKvTile<HD, kS, kFrKeys, 32>(p, kv_head, tile * kFrKeys, kv_max, lane, wb + b * kFrKeys * kS,
+                                     wb + (2 + b) * kFrKeys * kS);
   };
   // Lane l < 16: key l of a tile, its key_valid byte (1 without a mask), compared a tile later.
   auto load_flag = [&](int tile) {
@@ -560,19 +568,7 @@ __global__ void __launch_bounds__(kFrThreads) MqaFewRowsKernel(const __grid_cons
 
     // 1. S = Q·Kᵀ for 16 rows × 16 keys (two n8 key tiles).
     float s[2][4];
-#pragma unroll
-    for (int n = 0; n < 2; ++n)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) s[n][e] = 0.0f;
-#pragma unroll
-    for (int step = 0; step < S::kSteps; ++step) {
-      uint32_t a[4];
-      LdMatrixX4(a, qs + (lane % 16) * kS + step * 16 + (lane / 16) * 8);
-      uint32_t kb[4];
-      LdMatrixX4(kb, kt + ((lane % 8) + (lane / 16) * 8) * kS + step * 16 + ((lane / 8) % 2) * 8);
-      Mma16816(s[0], a, kb[0], kb[1]);
-      Mma16816(s[1], a, kb[2], kb[3]);
-    }
+    QkTile<S::kSteps, kS>(s, qs, kt, lane);
 
     // 2. Scale, mask, online softmax.
     OnlineSoftmaxTile(
@@ -581,18 +577,7 @@ __global__ void __launch_bounds__(kFrThreads) MqaFewRowsKernel(const __grid_cons
         l_run, o);
 
     // 3. O += P·V over the tile's 16 keys (one k16 step).
-    uint32_t pa[4];
-    pa[0] = PackBf16(s[0][0], s[0][1]);  // row g, keys 2t, 2t+1
-    pa[1] = PackBf16(s[0][2], s[0][3]);  // row g + 8
-    pa[2] = PackBf16(s[1][0], s[1][1]);  // row g, keys 8 + 2t
-    pa[3] = PackBf16(s[1][2], s[1][3]);  // row g + 8, keys 8 + 2t
-#pragma unroll
-    for (int np = 0; np < S::kDimTiles / 2; ++np) {
-      uint32_t vb[4];
-      LdMatrixX4Trans(vb, vt + ((lane % 8) + ((lane / 8) % 2) * 8) * kS + np * 16 + (lane / 16) * 8);
-      Mma16816(o[2 * np], pa, vb[0], vb[1]);
-      Mma16816(o[2 * np + 1], pa, vb[2], vb[3]);
-    }
+    PvStep<kS>(o, s, 0, vt, lane);
     __syncwarp();  // buffer b is consumed before the next iteration but one refills it
     flag_raw = next_flag;
   }
@@ -650,14 +635,9 @@ __global__ void __launch_bounds__(kFrThreads) MqaFewRowsKernel(const __grid_cons
 
 template <int HD>
 cudaError_t LaunchFewRows(const AttentionArgs<bf16>& args, cudaStream_t stream) {
-  if (args.num_kv_heads < 1 || args.num_heads % args.num_kv_heads != 0 || args.num_kv_heads > 65535) {
-    return cudaErrorInvalidValue;
-  }
-  const int group = args.num_heads / args.num_kv_heads;
-  const int64_t rows = args.tq * group;
-  const int64_t blocks = (rows + kFrRows - 1) / kFrRows;
-  if (rows > INT32_MAX || args.tk > INT32_MAX || blocks > INT32_MAX) return cudaErrorInvalidValue;
-  const MqaParams p = BaseMqaParams(args, group);
+  MqaParams p;
+  int64_t blocks = 0;
+  if (const cudaError_t e = BaseMqaParams(args, kFrRows, &p, &blocks); e != cudaSuccess) return e;
   const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(args.num_kv_heads));
   MqaFewRowsKernel<HD><<<grid, kFrThreads, FewRowsShape<HD>::kSmemBytes, stream>>>(p);
   return cudaGetLastError();
