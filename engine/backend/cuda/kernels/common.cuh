@@ -134,10 +134,6 @@ __device__ __forceinline__ void CpAsync16(void* smem, const void* gmem, bool fil
                : "memory");
 }
 
-__device__ __forceinline__ void CpAsyncWaitAll() {
-  asm volatile("cp.async.commit_group;\n\tcp.async.wait_group 0;" ::: "memory");
-}
-
 // Closes this thread's current group of cp.async copies (a group with no copies is legal: it keeps
 // the count of a pipeline uniform).
 __device__ __forceinline__ void CpAsyncCommit() { asm volatile("cp.async.commit_group;" ::: "memory"); }
@@ -146,6 +142,12 @@ __device__ __forceinline__ void CpAsyncCommit() { asm volatile("cp.async.commit_
 template <int kPending>
 __device__ __forceinline__ void CpAsyncWait() {
   asm volatile("cp.async.wait_group %0;" ::"n"(kPending) : "memory");
+}
+
+// Closes the current group and waits for every copy this thread issued.
+__device__ __forceinline__ void CpAsyncWaitAll() {
+  CpAsyncCommit();
+  CpAsyncWait<0>();
 }
 
 // Grid for a grid-stride loop over n items (n > 0).

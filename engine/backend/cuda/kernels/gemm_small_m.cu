@@ -231,7 +231,7 @@ __global__ void __launch_bounds__(kThreads, 2) SmallMGemmKernel(const __grid_con
   const int k0 = c_begin * kChunk;
   const int ld = StageStride(p.slice_chunks * kChunk);
   bf16* xs = reinterpret_cast<bf16*>(smem_raw);
-  // After the main loop the partial tile [kRowsM][kRedStride] (fp32) takes the x stage's place.
+  // After the main loop the partial tile [8·MT][kRedStride] (fp32) takes the x stage's place.
   float* red = reinterpret_cast<float*>(smem_raw);
   __shared__ float row_sq[kMaxM];
   __shared__ float row_scale[kMaxM];
