@@ -45,7 +45,7 @@ if(BLURR_HAVE_CUDA)
   target_link_libraries(blurr_launch_kernels PUBLIC CUDA::cudart)
   set_target_properties(blurr_launch_kernels PROPERTIES CUDA_STANDARD 17 CUDA_STANDARD_REQUIRED ON)
   add_executable(blurr-launch-bench launch_bench.cc)
-  target_link_libraries(blurr-launch-bench PRIVATE blurr_launch_kernels blurr_cli absl::flags absl::status
+  target_link_libraries(blurr-launch-bench PRIVATE blurr_launch_kernels blurr_backend_cuda blurr_cli absl::flags absl::status
                                                    absl::statusor absl::strings nlohmann_json::nlohmann_json)
   blurr_target_warnings(blurr-launch-bench)
 endif()

@@ -23,6 +23,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/str_cat.h"
 #include "benchmarks/launch_kernels.h"
+#include "engine/backend/cuda/cuda_device.h"
 #include "nlohmann/json.hpp"
 #include "tools/cli_flags.h"
 
@@ -34,13 +35,10 @@ ABSL_FLAG(std::string, json_out, "", "also write the rows as JSON to this file")
 namespace blurr {
 namespace {
 
-absl::Status Check(cudaError_t e, const char* what) {
-  if (e == cudaSuccess) return absl::OkStatus();
-  return absl::InternalError(absl::StrCat(what, ": ", cudaGetErrorName(e), ": ", cudaGetErrorString(e)));
-}
+using cuda_internal::CudaStatus;
 
 #define BLURR_CUDA_OR_RETURN(expr) \
-  if (absl::Status _s = Check((expr), #expr); !_s.ok()) return _s
+  if (absl::Status _s = CudaStatus((expr), #expr); !_s.ok()) return _s
 
 struct Row {
   std::string name;
@@ -61,7 +59,7 @@ absl::StatusOr<Row> TimeGraph(const std::string& name, int kernels, int reps, cu
   const cudaError_t ended = cudaStreamEndCapture(stream, &graph);
   if (launched != cudaSuccess) {
     if (graph != nullptr) (void)cudaGraphDestroy(graph);
-    return Check(launched, "a launch during the capture");
+    return CudaStatus(launched, "a launch during the capture");
   }
   BLURR_CUDA_OR_RETURN(ended);
   const cudaError_t instantiated = cudaGraphInstantiate(&exec, graph, 0);
