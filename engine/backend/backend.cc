@@ -1,5 +1,7 @@
 #include "engine/backend/backend.h"
 
+#include <utility>
+
 #include "absl/strings/str_cat.h"
 #include "engine/core/status.h"
 
@@ -40,6 +42,38 @@ absl::StatusOr<double> Backend::SecondsBetween(int from_slot, int to_slot) {
     return absl::FailedPreconditionError("SecondsBetween: a slot was never marked");
   }
   return MarkSeconds(from_slot, to_slot);
+}
+
+absl::Status Backend::CopyMany(absl::Span<const CopyPair> copies) {
+  auto bytes_of = [](const Tensor& t) {
+    const char* p = static_cast<const char*>(t.raw());
+    return std::pair<const char*, const char*>(p, p + t.nbytes());
+  };
+  auto overlap = [](std::pair<const char*, const char*> a, std::pair<const char*, const char*> b) {
+    return a.first < b.second && b.first < a.second;
+  };
+  for (size_t i = 0; i < copies.size(); ++i) {
+    if (!copies[i].src.defined() || !copies[i].dst.defined()) {
+      return absl::InvalidArgumentError(absl::StrCat("CopyMany: copy ", i, " has an undefined tensor"));
+    }
+  }
+  for (size_t i = 0; i < copies.size(); ++i) {
+    const auto dst = bytes_of(copies[i].dst);
+    if (dst.first == dst.second) continue;
+    for (size_t j = 0; j < copies.size(); ++j) {
+      if (j == i) continue;
+      if (overlap(dst, bytes_of(copies[j].dst)) || overlap(dst, bytes_of(copies[j].src))) {
+        return absl::InvalidArgumentError(absl::StrCat("CopyMany: the dst of copy ", i, " overlaps copy ", j,
+                                                       " (copies run together: give each its own bytes)"));
+      }
+    }
+  }
+  return CopyManyChecked(copies);
+}
+
+absl::Status Backend::CopyManyChecked(absl::Span<const CopyPair> copies) {
+  for (const CopyPair& c : copies) BLURR_RETURN_IF_ERROR(Copy(c.src, c.dst));
+  return absl::OkStatus();
 }
 
 absl::Status Backend::RecordMark(int slot) {

@@ -21,6 +21,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
+#include "absl/types/span.h"
 #include "engine/core/tensor.h"
 
 namespace blurr {
@@ -94,6 +95,14 @@ class Backend {
   virtual absl::Status CopyToHost(const Tensor& src, const Tensor& host_dst) = 0;
   // Device-to-device copy of equal shapes and dtypes.
   virtual absl::Status Copy(const Tensor& src, const Tensor& dst) = 0;
+  // Several device-to-device copies, each as Copy(src, dst), in one call: a backend may run them
+  // together (the CUDA backend: one kernel per 64 copies instead of a cudaMemcpyAsync each). No
+  // copy's dst may overlap another copy's src or dst (INVALID_ARGUMENT, nothing copied).
+  struct CopyPair {
+    Tensor src;
+    Tensor dst;
+  };
+  absl::Status CopyMany(absl::Span<const CopyPair> copies);
   virtual absl::Status Synchronize() = 0;
 
   // ---- graphs (the `graphs` inference option) ---------------------------------------------------
@@ -195,6 +204,8 @@ class Backend {
   virtual absl::Status EulerUpdate(const Tensor& x, const Tensor& v, float dt) = 0;
 
  protected:
+  // CopyMany past its overlap check; the default runs Copy on each pair in order.
+  virtual absl::Status CopyManyChecked(absl::Span<const CopyPair> copies);
   // MarkTime / SecondsBetween past their checks (valid slots; both marked for MarkSeconds).
   virtual absl::Status RecordMark(int slot);
   virtual absl::StatusOr<double> MarkSeconds(int from_slot, int to_slot);

@@ -1,5 +1,6 @@
 #include "engine/model/pi0_model.h"
 
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <utility>
@@ -513,7 +514,9 @@ absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> to
     return absl::InvalidArgumentError(absl::StrCat("expected ", c.max_token_len, " token ids and mask entries, got ",
                                                    token_ids.size(), " and ", token_mask.size()));
   }
+  static std::atomic<uint64_t> next_serial{1};
   Pi0Episode ep;
+  ep.serial = next_serial.fetch_add(1, std::memory_order_relaxed);
   ep.options = options;
   ep.shortcuts = shortcuts;
   ep.token_ids.assign(token_ids.begin(), token_ids.end());
@@ -562,7 +565,9 @@ absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> to
 
   if (options.instruction_cache == InstructionCache::kOn && ep.num_text_tokens > 0) {
     // BLURR's instruction cache: the text block attends only to itself, so its K/V for every
-    // layer depends on the instruction alone; compute it once here.
+    // layer depends on the instruction alone; compute it once here. It runs in the arena's rows,
+    // so whatever an Act left there is gone.
+    resident_caches_.clear();
     Arena& ar = *arena_;
     const GemmaConfig& g = c.llm;
     const int n = ep.num_text_tokens;
@@ -714,17 +719,27 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   // option each stage is recorded once per shape and replayed for every episode.
   ActResult result;
   ActTimings& tm = result.timings;
-  if (n_txt > 0 && !text_first) {
-    BLURR_RETURN_IF_ERROR(backend_->Copy(episode.text_embed, ar.prefix_embed.Slice(txt_row0, txt_row0 + n_txt)));
-  }
-  if (text_first && n_txt > 0) {
-    for (int l = 0; l < g.depth; ++l) {
-      BLURR_RETURN_IF_ERROR(backend_->Copy(episode.instruction_kv.Row(l).Row(0), ar.k_cache[l].Slice(0, n_txt)));
-      BLURR_RETURN_IF_ERROR(backend_->Copy(episode.instruction_kv.Row(l).Row(1), ar.v_cache[l].Slice(0, n_txt)));
+  // An Act writes the image, prefix-query and suffix rows, never the rows these copies fill, so
+  // after an Act of this episode with this layout they still hold exactly these values (a robot's
+  // Acts come one after another): skip them. Cleared until this Act has succeeded.
+  const std::string resident =
+      absl::StrCat(episode.serial, "/", text_first, "/", txt_row0, "/", n_txt, "/", opt.num_steps, "/",
+                   sc.precompute_time_proj);
+  result.episode_caches_resident = resident == resident_caches_;
+  resident_caches_.clear();
+  if (!result.episode_caches_resident) {
+    std::vector<Backend::CopyPair> copies;
+    if (n_txt > 0 && !text_first) {
+      copies.push_back({episode.text_embed, ar.prefix_embed.Slice(txt_row0, txt_row0 + n_txt)});
     }
-  }
-  if (sc.precompute_time_proj) {
-    BLURR_RETURN_IF_ERROR(backend_->Copy(episode.time_proj, ar.time_proj.Slice(0, opt.num_steps)));
+    if (text_first && n_txt > 0) {
+      for (int l = 0; l < g.depth; ++l) {
+        copies.push_back({episode.instruction_kv.Row(l).Row(0), ar.k_cache[l].Slice(0, n_txt)});
+        copies.push_back({episode.instruction_kv.Row(l).Row(1), ar.v_cache[l].Slice(0, n_txt)});
+      }
+    }
+    if (sc.precompute_time_proj) copies.push_back({episode.time_proj, ar.time_proj.Slice(0, opt.num_steps)});
+    BLURR_RETURN_IF_ERROR(backend_->CopyMany(copies));
   }
   BLURR_RETURN_IF_ERROR(PreprocessImages(slots, request));
   // Stage times are read from the backend's marks at the end (events on a GPU: the stream is
@@ -855,6 +870,7 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
 
   result.work = ActWork{static_cast<int>(slots.size()), p, p - pq0, opt.num_steps, opt.prefix_reuse, sc};
   result.flops = CountActFlops(c, result.work);
+  resident_caches_ = resident;
   return result;
 }
 

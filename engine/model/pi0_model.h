@@ -102,6 +102,9 @@ struct ActResult {
   // Kernel launches of the CUDA graphs this Act replayed (or recorded, on a stage's first run);
   // -1 with graphs off or when the backend cannot count them.
   int64_t graph_kernels = -1;
+  // The episode's caches (instruction K/V, text embeddings, time projections) were still in the
+  // arena from this episode's previous Act, so none was copied.
+  bool episode_caches_resident = false;
 };
 
 // What an episode caches on the model's backend (design.md section 5): built once by
@@ -117,6 +120,8 @@ struct Pi0Episode {
   Tensor time_proj;          // (N, E): time_emb(t_k)·W_τᵀ + b, when precomputed
   Tensor instruction_kv;     // (L, 2, num_text_tokens, NKV·HD) with InstructionCache::kOn
   double prepare_flops = 0;
+  // Unique per PrepareEpisode in the process (never 0): tells the arena whose caches it holds.
+  uint64_t serial = 0;
   size_t device_bytes() const;
 };
 
@@ -178,6 +183,10 @@ class Pi0Model {
   size_t weight_bytes_ = 0;
   size_t arena_bytes_ = 0;
   std::shared_ptr<Arena> arena_;
+  // What of an episode the arena still holds from the last Act (empty: nothing known). An Act of
+  // the same episode with the same layout skips the cache copies; any other Act or a
+  // PrepareEpisode (both write those rows) clears it first.
+  std::string resident_caches_;
   int last_prefix_rows_ = 0;
   int last_image_rows_ = 0;
   int last_image_row0_ = 0;

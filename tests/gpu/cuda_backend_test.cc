@@ -303,6 +303,59 @@ TEST_P(CudaOpTest, CopyErrors) {
   EXPECT_EQ(cuda_->Copy(dev, cuda_->Allocate(dt(), {12}).value()).code(), absl::StatusCode::kInvalidArgument);
 }
 
+// CopyMany runs its copies as one kernel per 64: 150 regions of every alignment (odd sizes and
+// offsets take the byte path, multiples of 16 the word path) land exactly, the bytes between them
+// are untouched, and a captured batch replays with the sources' new contents.
+TEST_P(CudaOpTest, CopyManyEqualsOneCopyEachAndReplays) {
+  constexpr int64_t kBlock = 1 << 20;
+  std::vector<uint8_t> src_bytes(kBlock), dst_bytes(kBlock, 0xA5);
+  for (uint8_t& b : src_bytes) b = static_cast<uint8_t>(rng_->NextU64());
+  Tensor src = UploadRaw(*cuda_, DType::kU8, {kBlock}, src_bytes);
+  Tensor dst = UploadRaw(*cuda_, DType::kU8, {kBlock}, dst_bytes);
+  std::vector<Backend::CopyPair> copies;
+  std::vector<uint8_t> expected = dst_bytes;
+  int64_t at = 0;
+  for (int i = 0; i < 150; ++i) {
+    const bool aligned = i % 3 != 0;
+    const int64_t bytes = i == 7 ? 0 : aligned ? 16 * static_cast<int64_t>(1 + rng_->NextU64() % 300)
+                                               : static_cast<int64_t>(1 + rng_->NextU64() % 3000);
+    const int64_t from = aligned ? 16 * static_cast<int64_t>(rng_->NextU64() % ((kBlock - bytes) / 16))
+                                 : static_cast<int64_t>(rng_->NextU64() % (kBlock - bytes));
+    at = aligned ? (at + 15) / 16 * 16 : at + 1;  // the unaligned ones start off a 16-byte boundary
+    ASSERT_LE(at + bytes, kBlock);
+    copies.push_back({src.Slice(from, from + bytes), dst.Slice(at, at + bytes)});
+    std::copy_n(src_bytes.begin() + from, bytes, expected.begin() + at);
+    at += bytes + 5;
+  }
+  ASSERT_TRUE(cuda_->CopyMany(copies).ok());
+  Tensor back = Tensor::Host(DType::kU8, {kBlock}).value();
+  ASSERT_TRUE(cuda_->CopyToHost(dst, back).ok());
+  EXPECT_EQ(std::memcmp(back.raw(), expected.data(), kBlock), 0);
+
+  // Typed rows (the instruction K/V's layout): a captured batch reads the sources at replay.
+  Tensor k = Dev({6, 64}, Rand(6 * 64));
+  Tensor v = Dev({6, 64}, Rand(6 * 64));
+  Tensor cache = cuda_->Allocate(dt(), {20, 64}).value();
+  ASSERT_TRUE(cuda_->BeginCapture().ok());
+  const absl::Status captured = cuda_->CopyMany({{k, cache.Slice(1, 7)}, {v, cache.Slice(9, 15)}});
+  auto graph = cuda_->EndCapture();
+  ASSERT_TRUE(captured.ok()) << captured;
+  ASSERT_TRUE(graph.ok()) << graph.status();
+  const std::vector<float> k2 = Rand(6 * 64), v2 = Rand(6 * 64);
+  ASSERT_TRUE(cuda_->CopyFromHost(HostF32({6, 64}, k2), k).ok());
+  ASSERT_TRUE(cuda_->CopyFromHost(HostF32({6, 64}, v2), v).ok());
+  ASSERT_TRUE(cuda_->Replay(**graph).ok());
+  EXPECT_EQ(Download(*cuda_, cache.Slice(1, 7)), k2);
+  EXPECT_EQ(Download(*cuda_, cache.Slice(9, 15)), v2);
+  EXPECT_EQ(Download(*cuda_, cache.Slice(7, 9)), std::vector<float>(2 * 64, 0.0f));
+
+  const DType other = dt() == DType::kF32 ? DType::kBF16 : DType::kF32;
+  EXPECT_EQ(cuda_->CopyMany({{k, cuda_->Allocate(other, {6, 64}).value()}}).code(),
+            absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(cuda_->CopyMany({{k, cache.Slice(0, 6)}, {v, cache.Slice(5, 11)}}).code(),
+            absl::StatusCode::kInvalidArgument);
+}
+
 // ---- GEMM ------------------------------------------------------------------------------------
 
 struct GemmShape {
@@ -974,7 +1027,9 @@ TEST_P(CudaOpTest, SplitQkvRopeIntoKvCacheRows) {
 }
 
 TEST_P(CudaOpTest, GeluTanhGateAndActivations) {
-  for (auto [m, f] : {std::pair<int64_t, int64_t>{1, 1}, {5, 7}, {51, 4096}, {300, 128}}) {
+  // Widths that are a multiple of the 16-byte vector take the vector kernel (the prefix's
+  // 304 x 16384 among them), the others the scalar one.
+  for (auto [m, f] : {std::pair<int64_t, int64_t>{1, 1}, {5, 7}, {3, 12}, {51, 4096}, {300, 128}, {304, 16384}}) {
     const std::vector<float> gu = Rand(m * 2 * f, 1.5f);
     Tensor ref = HostF32({m, f}, std::vector<float>(m * f));
     ASSERT_TRUE(cpu_->GeluTanhGate(HostF32({m, 2 * f}, gu), ref).ok());

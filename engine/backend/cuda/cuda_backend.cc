@@ -438,19 +438,35 @@ class CudaBackend final : public Backend {
 
   absl::Status Copy(const Tensor& src, const Tensor& dst) override {
     constexpr absl::string_view kOp = "Copy";
-    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(kOp, "src", src));
-    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(kOp, "dst", dst));
-    if (src.dtype() != dst.dtype()) {
-      return absl::InvalidArgumentError(absl::StrCat("Copy: dtypes differ: src ", DTypeName(src.dtype()), ", dst ",
-                                                     DTypeName(dst.dtype())));
-    }
-    BLURR_RETURN_IF_ERROR(CheckCopyShapes(kOp, src, dst));
+    BLURR_RETURN_IF_ERROR(CheckDeviceCopy(kOp, src, dst));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (src.nbytes() == 0 || src.raw() == dst.raw()) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
     return ctx_->Check(cudaMemcpyAsync(dst.raw(), src.raw(), src.nbytes(), cudaMemcpyDeviceToDevice, stream()),
                        "Copy: cudaMemcpyAsync");
   }
+
+ protected:
+  // One kernel per kMaxCopyRegions copies (Backend::CopyMany has checked the overlaps).
+  absl::Status CopyManyChecked(absl::Span<const CopyPair> copies) override {
+    constexpr absl::string_view kOp = "CopyMany";
+    std::vector<gpu::CopyRegion> regions;
+    regions.reserve(copies.size());
+    for (const CopyPair& c : copies) {
+      BLURR_RETURN_IF_ERROR(CheckDeviceCopy(kOp, c.src, c.dst));
+      if (c.src.nbytes() == 0 || c.src.raw() == c.dst.raw()) continue;
+      regions.push_back({c.src.raw(), c.dst.raw(), static_cast<int64_t>(c.src.nbytes())});
+    }
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    for (size_t i = 0; i < regions.size(); i += gpu::kMaxCopyRegions) {
+      const int n = static_cast<int>(std::min<size_t>(gpu::kMaxCopyRegions, regions.size() - i));
+      BLURR_RETURN_IF_ERROR(Launched(kOp, gpu::CopyRegions(regions.data() + i, n, stream())));
+    }
+    return absl::OkStatus();
+  }
+
+ public:
 
   absl::Status Synchronize() override {
     BLURR_RETURN_IF_ERROR(NotCapturing("Synchronize"));
@@ -868,6 +884,17 @@ class CudaBackend final : public Backend {
 
   absl::Status Launched(absl::string_view op, cudaError_t error) {
     return ctx_->Check(error, absl::StrCat(op, ": kernel launch"));
+  }
+
+  // Copy's arguments: device tensors of one dtype and equal shapes.
+  absl::Status CheckDeviceCopy(absl::string_view op, const Tensor& src, const Tensor& dst) const {
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(op, "src", src));
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensor(op, "dst", dst));
+    if (src.dtype() != dst.dtype()) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": dtypes differ: src ", DTypeName(src.dtype()), ", dst ",
+                                                     DTypeName(dst.dtype())));
+    }
+    return CheckCopyShapes(op, src, dst);
   }
 
   absl::Status NotCapturing(absl::string_view op) const {

@@ -259,6 +259,60 @@ TEST_F(Pi0ModelTest, InstructionCacheRunsBothReuseModesAlike) {
   EXPECT_GT(RelL2(Run(obs, CpuOptions(3)), a), 1e-6);
 }
 
+// An episode's caches (instruction K/V, text embeddings, time projections) are copied into the
+// arena only when the arena may no longer hold them: a robot's consecutive Acts skip the copies,
+// and every result equals the one computed with the copies.
+TEST_F(Pi0ModelTest, EpisodeCachesAreCopiedOnlyWhenTheArenaMayHaveLostThem) {
+  std::vector<int32_t> other_ids;
+  std::vector<uint8_t> other_mask;
+  RandomPrompt(m_->config, 7, 23, other_ids, other_mask);
+  const auto obs = RandomObservation(m_->config, 12);
+  auto one_camera = obs;
+  one_camera.cameras[1] = CameraInput{};  // fewer image rows: the text rows move (without the cache)
+  InferenceOptions cached = CpuOptions(3);
+  cached.instruction_cache = InstructionCache::kOn;
+  for (const InferenceOptions& options : {CpuOptions(3), cached}) {
+    SCOPED_TRACE(options.instruction_cache == InstructionCache::kOn ? "instruction cache" : "pi0");
+    auto a = m_->model->PrepareEpisode(ids_, mask_, options);
+    auto b = m_->model->PrepareEpisode(other_ids, other_mask, options);
+    ASSERT_TRUE(a.ok() && b.ok());
+    EXPECT_NE(a->serial, b->serial);
+    int call = 0;
+    auto act = [&](const Pi0Episode& ep, const testing_util::Observation& o, bool resident) {
+      SCOPED_TRACE(::testing::Message() << "Act " << ++call);
+      auto r = m_->model->Act(ep, o.Request());
+      EXPECT_TRUE(r.ok()) << r.status();
+      if (!r.ok()) return std::vector<float>{};
+      EXPECT_EQ(r->episode_caches_resident, resident);
+      return r->actions;
+    };
+    const std::vector<float> first = act(*a, obs, false);
+    ASSERT_FALSE(first.empty());
+    EXPECT_EQ(act(*a, obs, true), first);
+    const std::vector<float> other = act(*b, obs, false);
+    EXPECT_NE(other, first);
+    EXPECT_EQ(act(*a, obs, false), first);
+    EXPECT_EQ(act(*a, obs, true), first);
+    // A rejected request writes nothing: the caches stay.
+    auto bad = obs;
+    bad.state.pop_back();
+    EXPECT_FALSE(m_->model->Act(*a, bad.Request()).ok());
+    EXPECT_EQ(act(*a, obs, true), first);
+    // Preparing an episode with the instruction cache runs it in the arena.
+    const bool cache = options.instruction_cache == InstructionCache::kOn;
+    ASSERT_TRUE(m_->model->PrepareEpisode(other_ids, other_mask, options).ok());
+    EXPECT_EQ(act(*a, obs, !cache), first);
+    // Fewer image rows move the text rows after them (compaction drops the absent camera's
+    // tokens); with the instruction cache the text rows come first and stay where they are.
+    const std::vector<float> fewer = act(*a, one_camera, cache);
+    EXPECT_NE(fewer, first);
+    EXPECT_EQ(act(*a, obs, cache), first);
+    const std::vector<float> other_fewer = act(*b, one_camera, false);
+    EXPECT_EQ(act(*b, one_camera, true), other_fewer);
+    EXPECT_EQ(act(*a, one_camera, false), fewer);
+  }
+}
+
 TEST_F(Pi0ModelTest, BadRequestsAreRejectedWithClearErrors) {
   auto obs = RandomObservation(m_->config, 12);
   auto ep = m_->model->PrepareEpisode(ids_, mask_, CpuOptions()).value();

@@ -43,6 +43,16 @@ template <typename T>
 cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream);
 // x[i] += dt * v[i] (no fused multiply-add, as the CPU reference).
 cudaError_t EulerUpdate(float* x, const float* v, int64_t n, float dt, cudaStream_t stream);
+// Up to kMaxCopyRegions device-to-device copies in one launch (an Act's per-episode caches: ~40
+// small copies that would otherwise each be a cudaMemcpyAsync). No region's dst may overlap another
+// region. 16-byte words where a region's src, dst and size allow, single bytes otherwise.
+struct CopyRegion {
+  const void* src;
+  void* dst;
+  int64_t bytes;
+};
+constexpr int kMaxCopyRegions = 64;
+cudaError_t CopyRegions(const CopyRegion* regions, int count, cudaStream_t stream);
 
 // ---- GEMM fallback (gemm_fallback.cu) ------------------------------------------------------
 // y [M, N] = act(x [M, K] . w [N, K]^T + bias), or y += x w^T + bias when accumulate (act kNone);

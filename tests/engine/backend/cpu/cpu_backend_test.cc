@@ -323,6 +323,31 @@ TEST_F(CpuBackendTest, CopyBytesAndDeviceCopy) {
   ExpectInvalid(backend_->Copy(src, Alloc(DType::kBF16, {4, 7})), {"Copy", "f32", "bf16"});
 }
 
+TEST_F(CpuBackendTest, CopyManyCopiesEachPairAndRejectsOverlaps) {
+  Tensor a = Random({3, 5});
+  Tensor b = Random({2, 4});
+  Tensor block = Alloc(DType::kF32, {8, 4});  // two destinations in one storage
+  Guarded out = Output({3, 5});
+  ASSERT_TRUE(backend_->CopyMany({{a, out.out}, {b, block.Slice(1, 3)}, {b, block.Slice(5, 7)}}).ok());
+  EXPECT_EQ(std::memcmp(a.raw(), out.out.raw(), a.nbytes()), 0);
+  ExpectGuardsIntact(out);
+  EXPECT_EQ(std::memcmp(b.raw(), block.Slice(1, 3).raw(), b.nbytes()), 0);
+  EXPECT_EQ(std::memcmp(b.raw(), block.Slice(5, 7).raw(), b.nbytes()), 0);
+  for (int64_t r : {0, 3, 4, 7}) {
+    for (int64_t j = 0; j < 4; ++j) EXPECT_EQ(block.data<float>()[r * 4 + j], 0.0f) << "row " << r;
+  }
+  EXPECT_TRUE(backend_->CopyMany({}).ok());
+
+  // Overlapping destinations, or a destination over another copy's source: refused, nothing copied.
+  Tensor fresh = Alloc(DType::kF32, {8, 4});
+  ExpectInvalid(backend_->CopyMany({{b, fresh.Slice(0, 2)}, {b, fresh.Slice(1, 3)}}), {"CopyMany", "overlaps"});
+  ExpectInvalid(backend_->CopyMany({{b, fresh.Slice(4, 6)}, {fresh.Slice(5, 7), block.Slice(0, 2)}}),
+                {"CopyMany", "overlaps"});
+  for (int64_t i = 0; i < fresh.numel(); ++i) ASSERT_EQ(fresh.data<float>()[i], 0.0f);
+  ExpectInvalid(backend_->CopyMany({{b, Tensor()}}), {"CopyMany", "undefined"});
+  ExpectInvalid(backend_->CopyMany({{a, Alloc(DType::kF32, {3, 4})}}), {"Copy", "[3, 5]", "[3, 4]"});
+}
+
 // ---- GEMM --------------------------------------------------------------------------------------
 
 struct GemmShape {
