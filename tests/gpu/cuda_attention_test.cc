@@ -4,9 +4,9 @@
 // 16 heads of 72) and odd sizes (GQA, tiles cut mid-way, kv_len 0, fully masked rows, no keys at
 // all). Key padding comes from key_valid; keys no query may see hold NaN, which must not leak. In
 // BF16 the fused cases of head dims 64, 72, 128 and 256 run the tensor-core kernel (MQA, GQA and
-// MHA alike), the others the SIMT one; with the few-rows variant on (a third parameter), the cases
-// of at most one wave of 16-row blocks and 8+ key tiles (the suffix shapes, two GQA cases, the
-// ragged long keys) run that kernel instead.
+// MHA alike), the others the SIMT one; with the cluster combine on (a third parameter), the
+// tensor-core cases that split their keys (the suffix shapes, SigLIP, the prefix, the GQA and ragged
+// cases) merge their splits in a thread-block cluster instead of global partials and a combine kernel.
 // Outputs are poisoned and guarded (gpu_test_util.h).
 #include <cmath>
 #include <cstdint>
@@ -146,24 +146,24 @@ bool SeesAnyKey(const AttnCase& c, int64_t i) {
   return false;
 }
 
-// dtype, implementation, and for the fused bf16 kernels whether the few-rows variant is on
-// (BLURR_CUDA_FEW_ROWS_ATTENTION: the suffix shapes then run it, the others the split-KV kernel).
+// dtype, implementation, and for the fused bf16 kernels whether the splits merge in a cluster
+// (BLURR_CUDA_ATTN_CLUSTER_COMBINE).
 using Param = std::tuple<DType, AttentionImpl, bool>;
 
 std::string ParamName(const ::testing::TestParamInfo<Param>& info) {
   return absl::StrCat(DTypeName(std::get<0>(info.param)),
                       std::get<1>(info.param) == AttentionImpl::kNaive ? "_naive" : "_fused",
-                      std::get<2>(info.param) ? "_few_rows" : "");
+                      std::get<2>(info.param) ? "_cluster" : "");
 }
 
 class CudaAttentionTest : public ::testing::TestWithParam<Param> {
  protected:
   void SetUp() override {
     BLURR_SKIP_WITHOUT_CUDA();
-    if (few_rows() && (dt() != DType::kBF16 || impl() != AttentionImpl::kFused)) {
-      GTEST_SKIP() << "the few-rows variant is a fused bf16 kernel";
+    if (cluster() && (dt() != DType::kBF16 || impl() != AttentionImpl::kFused)) {
+      GTEST_SKIP() << "the cluster combine is the fused bf16 tensor-core kernel's";
     }
-    const ScopedEnv few_rows_env("BLURR_CUDA_FEW_ROWS_ATTENTION", few_rows() ? "1" : "0");
+    const ScopedEnv cluster_env("BLURR_CUDA_ATTN_CLUSTER_COMBINE", cluster() ? "1" : "0");
     auto cuda = CreateCudaBackend(0, dt());
     ASSERT_TRUE(cuda.ok()) << cuda.status();
     cuda_ = *std::move(cuda);
@@ -175,7 +175,7 @@ class CudaAttentionTest : public ::testing::TestWithParam<Param> {
 
   DType dt() const { return std::get<0>(GetParam()); }
   AttentionImpl impl() const { return std::get<1>(GetParam()); }
-  bool few_rows() const { return std::get<2>(GetParam()); }
+  bool cluster() const { return std::get<2>(GetParam()); }
   double Tol() const { return dt() == DType::kF32 ? 1e-5 : 1e-2; }
 
   // Runs `c` on both backends and compares; returns the device output.
@@ -263,7 +263,7 @@ TEST_P(CudaAttentionTest, OddSizesAndMasks) {
   Check(Odd("mqa_3x5_hd256", *rng_, 3, 5, 8, 1, 256, true));
   Check(Odd("gqa_129x33_hd72", *rng_, 129, 33, 6, 3, 72, true));
   Check(Odd("gqa_90x300_hd128", *rng_, 90, 300, 4, 2, 128, true));
-  Check(Odd("gqa_40x300_hd72", *rng_, 40, 300, 6, 3, 72, true));  // few-rows at head dim 72 (padded to 80)
+  Check(Odd("gqa_40x300_hd72", *rng_, 40, 300, 6, 3, 72, true));  // split GQA at head dim 72 (padded to 80)
   Check(Odd("one_query_one_key", *rng_, 1, 1, 1, 1, 16, false));
   AttnCase all_masked = Odd("every_row_masked", *rng_, 9, 40, 2, 1, 16, true);
   for (uint8_t& v : all_masked.key_valid) v = 0;

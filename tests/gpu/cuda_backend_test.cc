@@ -730,27 +730,40 @@ TEST(CudaPlannerTest, FusedAttentionSplitsRespectTheMinimumDepth) {
   const gpu::FusedAttentionPlan one = gpu::PlanFusedAttention(51, 355, 8, 1, 256, true, 132, scratch, 64);
   EXPECT_EQ(one.num_splits, 1);
   EXPECT_EQ(one.scratch_bytes, 0u);
-  EXPECT_FALSE(wide.few_rows);
+  EXPECT_FALSE(wide.cluster_combine);
 }
 
-TEST(CudaPlannerTest, FewRowsAttentionTakesOnlyTheSuffixShapes) {
+TEST(CudaPlannerTest, ClusterCombineSplitsAtMostEightWaysWithoutScratch) {
   const size_t scratch = size_t{64} << 20;
-  auto few = [&](int64_t tq, int64_t tk, int nh, int nkv, int hd) {
-    return gpu::PlanFusedAttention(tq, tk, nh, nkv, hd, true, 132, scratch, 1, /*few_rows_kernel=*/true);
+  auto cluster = [&](int64_t tq, int64_t tk, int nh, int nkv, int hd, int min_tiles = 1) {
+    return gpu::PlanFusedAttention(tq, tk, nh, nkv, hd, true, 132, scratch, min_tiles, /*cluster_combine=*/true);
   };
-  // The expert's suffix (50 or 51 queries x 8 heads over 1-3 cameras' prefix): 25-26 blocks of 16.
-  for (int64_t tk : {355, 611, 867}) {
-    const gpu::FusedAttentionPlan plan = few(51, tk, 8, 1, 256);
-    EXPECT_TRUE(plan.few_rows) << tk;
-    EXPECT_EQ(plan.num_splits, 1) << tk;
-    EXPECT_EQ(plan.scratch_bytes, 0u) << tk;
+  struct Expected {
+    int64_t tq, tk;
+    int nh, nkv, hd, splits, tiles;
+  };
+  // The expert's suffix over 1-3 cameras' prefix (7 blocks), the prefix (38 blocks), SigLIP (64).
+  for (const Expected& e : {Expected{51, 355, 8, 1, 256, 6, 2}, Expected{51, 611, 8, 1, 256, 7, 3},
+                            Expected{51, 867, 8, 1, 256, 7, 4}, Expected{304, 304, 8, 1, 256, 5, 2},
+                            Expected{256, 256, 16, 16, 72, 8, 1}}) {
+    const gpu::FusedAttentionPlan plan = cluster(e.tq, e.tk, e.nh, e.nkv, e.hd);
+    EXPECT_TRUE(plan.cluster_combine) << e.tq << "x" << e.tk;
+    EXPECT_EQ(plan.num_splits, e.splits) << e.tq << "x" << e.tk;
+    EXPECT_EQ(plan.tiles_per_split, e.tiles) << e.tq << "x" << e.tk;
+    EXPECT_LE(plan.num_splits, gpu::kMaxClusterSplits);
+    EXPECT_EQ(plan.scratch_bytes, 0u) << e.tq << "x" << e.tk;
   }
-  EXPECT_FALSE(few(304, 304, 8, 1, 256).few_rows);   // the prefix: 152 blocks, more than one wave
-  EXPECT_FALSE(few(256, 256, 16, 16, 72).few_rows);  // SigLIP: 256 blocks
-  EXPECT_FALSE(few(51, 100, 8, 1, 256).few_rows);    // 7 key tiles: too few for 4 warps
-  EXPECT_FALSE(few(51, 355, 8, 1, 96).few_rows);     // no tensor-core kernel for head dim 96
-  EXPECT_FALSE(gpu::PlanFusedAttention(51, 355, 8, 1, 256, false, 132, scratch, 1, true).few_rows);  // not bf16
-  EXPECT_FALSE(gpu::PlanFusedAttention(51, 355, 8, 1, 256, true, 132, scratch).few_rows);  // not asked for
+  // Nothing to merge: one split, no cluster.
+  const gpu::FusedAttentionPlan one = cluster(51, 355, 8, 1, 256, 64);
+  EXPECT_EQ(one.num_splits, 1);
+  EXPECT_FALSE(one.cluster_combine);
+  // The SIMT kernel (not bf16, or a head dim without the tensor-core kernel) keeps global partials.
+  const gpu::FusedAttentionPlan simt = gpu::PlanFusedAttention(51, 355, 8, 1, 256, false, 132, scratch, 1, true);
+  EXPECT_FALSE(simt.cluster_combine);
+  EXPECT_GT(simt.num_splits, 1);
+  EXPECT_GT(simt.scratch_bytes, 0u);
+  EXPECT_FALSE(cluster(51, 355, 8, 1, 96).cluster_combine);
+  EXPECT_FALSE(gpu::PlanFusedAttention(51, 355, 8, 1, 256, true, 132, scratch).cluster_combine);  // not asked for
 }
 
 // Two bf16 backends: one created with the switch `name`=0, one with the default environment.

@@ -4,9 +4,10 @@
 // and for the full pi0 widths (SigLIP So400m/14 at 224, Gemma-2B, Gemma-300M, 50 x 32; depth 2 per
 // stack and a 1024-token vocabulary to keep the CPU side affordable), with 1, 2 and 3 cameras
 // (the others absent) and each preset's options (baseline, pi0, blurr). The CPU runs the same
-// options in fp32 with graphs off. BF16 runs on both GEMM paths for M <= 64: the backend's default
-// and the other one (the small-M kernel on or off, BLURR_CUDA_SMALL_M_GEMM), so whichever is the
-// default, the whole Act is checked through both.
+// options in fp32 with graphs off. BF16 runs on two backends: the default one and one with the
+// other setting of both opt-in paths (the small-M GEMM kernel, BLURR_CUDA_SMALL_M_GEMM, and the
+// attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE), so whichever is the default, the
+// whole Act is checked through both.
 #include <cmath>
 #include <cstdio>
 #include <map>
@@ -65,6 +66,11 @@ bool SmallMOn(const Backend& backend) {
   return info.ok() && info->small_m_gemm;
 }
 
+bool ClusterCombineOn(const Backend& backend) {
+  const auto info = GetCudaBackendInfo(backend);
+  return info.ok() && info->attention_cluster_combine;
+}
+
 int64_t SmallMLaunches(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
   return info.ok() ? info->small_m_gemm_launches : -1;
@@ -94,12 +100,14 @@ Models* GetModels(const std::string& name) {
   m->cuda_bf16 = *std::move(bf16);
   {
     const ScopedEnv other("BLURR_CUDA_SMALL_M_GEMM", SmallMOn(*m->cuda_bf16) ? "0" : "1");
+    const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;
     m->cuda_bf16_alt = *std::move(alt);
   }
   EXPECT_NE(SmallMOn(*m->cuda_bf16), SmallMOn(*m->cuda_bf16_alt));
+  EXPECT_NE(ClusterCombineOn(*m->cuda_bf16), ClusterCombineOn(*m->cuda_bf16_alt));
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
                                 std::pair{m->cuda_bf16.get(), &m->bf16_model},
                                 std::pair{m->cuda_bf16_alt.get(), &m->bf16_alt_model}}) {
@@ -170,7 +178,8 @@ TEST_P(Pi0CudaActTest, ChunkMatchesTheCpuReference) {
     for (int path = 0; path < 2; ++path) {
       Backend& backend = *bf16_models[path]->backend();
       small_m[path] = SmallMOn(backend);
-      SCOPED_TRACE(small_m[path] ? "bf16, small-M GEMM kernel on" : "bf16, small-M GEMM kernel off");
+      SCOPED_TRACE(absl::StrCat("bf16, small-M GEMM ", small_m[path] ? "on" : "off", ", cluster combine ",
+                                ClusterCombineOn(backend) ? "on" : "off"));
       const auto bf16 = RunAct(*bf16_models[path], ids, mask, bf16_options, obs);
       ASSERT_TRUE(bf16.ok()) << bf16.status();
       EXPECT_EQ(gpu_test::CountNonFinite(*bf16), 0u);

@@ -75,8 +75,9 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (a probe; default 1)
-//   BLURR_CUDA_FEW_ROWS_ATTENTION  the tensor-core attention's few-rows variant for problems of at
-//                            most one wave of 16-row blocks (the expert's suffix; off until measured)
+//   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
+//                            cluster per row block, instead of global partials and a combine
+//                            kernel (off until measured)
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
 bool EnvSwitch(const char* name, bool default_on) {
@@ -366,7 +367,7 @@ class CudaBackend final : public Backend {
     info.dependent_launch = dependent_launch_;
     info.tc_attention = tc_attention_;
     info.attention_min_tiles_per_split = attention_min_tiles_;
-    info.few_rows_attention = few_rows_attention_;
+    info.attention_cluster_combine = attention_cluster_combine_;
     info.small_m_gemm_launches = small_m_launches_;
     return info;
   }
@@ -793,7 +794,7 @@ class CudaBackend final : public Backend {
           const gpu::FusedAttentionPlan plan = gpu::PlanFusedAttention(
               tq, tk, num_heads, num_kv_heads, head_dim,
               tc_attention_ && act_ == DType::kBF16 && gpu::MqaOperandsAligned(q.raw(), k.raw(), v.raw(), out.raw()),
-              num_sms_, limit, attention_min_tiles_, few_rows_attention_);
+              num_sms_, limit, attention_min_tiles_, attention_cluster_combine_);
           float* partials = nullptr;
           if (plan.scratch_bytes > 0) {
             BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, plan.scratch_bytes));
@@ -1205,7 +1206,7 @@ class CudaBackend final : public Backend {
   int small_m_max_splits_ = 8;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: caps the cluster (a probe of the split cost)
   bool dependent_launch_ = true;
   bool tc_attention_ = true;
-  bool few_rows_attention_ = false;  // BLURR_CUDA_FEW_ROWS_ATTENTION
+  bool attention_cluster_combine_ = false;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
   int64_t small_m_launches_ = 0;
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
@@ -1264,7 +1265,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
   // Opt-in until a GPU run measures it against the split-KV kernel (session 6 wrote it without one).
-  backend->few_rows_attention_ = EnvSwitch("BLURR_CUDA_FEW_ROWS_ATTENTION", /*default_on=*/false);
+  backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->attention_min_tiles_,
                          EnvInt("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", backend->attention_min_tiles_, 1, 64));
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);

@@ -96,15 +96,11 @@ bool FusedAttentionSupportsHeadDim(int head_dim) { return FlashSmemBytes(head_di
 
 FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
                                       bool bf16_operands, int num_sms, size_t max_scratch_bytes,
-                                      int min_tiles_per_split, bool few_rows_kernel) {
+                                      int min_tiles_per_split, bool cluster_combine) {
   FusedAttentionPlan plan;
   const int64_t k_tiles = (tk + kFusedKeyTile - 1) / kFusedKeyTile;
   plan.tiles_per_split = static_cast<int>(k_tiles);
   const bool mqa = MqaTensorCoreAttention(bf16_operands, num_heads, num_kv_heads, head_dim);
-  if (mqa && few_rows_kernel && MqaFewRowsAttentionApplies(tq, tk, num_heads, num_kv_heads, head_dim, num_sms)) {
-    plan.few_rows = true;
-    return plan;
-  }
   const size_t smem = mqa ? MqaAttentionSmemBytes(head_dim) : FlashSmemBytes(head_dim);
   if (tq <= 0 || k_tiles <= 1 || smem == 0 || num_sms <= 0) return plan;
   const int64_t per_sm = std::clamp<int64_t>(
@@ -113,11 +109,20 @@ FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int
   const int64_t blocks =
       mqa ? MqaAttentionBlocks(tq, num_heads, num_kv_heads) : (tq + kFusedQueryTile - 1) / kFusedQueryTile * num_heads;
   if (blocks >= resident) return plan;
-  int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles, kMaxSplits,
+  const bool cluster = mqa && cluster_combine;
+  int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles,
+                                      cluster ? int64_t{kMaxClusterSplits} : int64_t{kMaxSplits},
                                       std::max<int64_t>(1, k_tiles / std::max(min_tiles_per_split, 1))});
   while (splits > 1) {
     const int64_t per_split = (k_tiles + splits - 1) / splits;
     const int64_t used = (k_tiles + per_split - 1) / per_split;  // no empty trailing split
+    if (cluster) {  // the partials stay in the cluster's shared memory
+      if (used <= 1) break;
+      plan.num_splits = static_cast<int>(used);
+      plan.tiles_per_split = static_cast<int>(per_split);
+      plan.cluster_combine = true;
+      return plan;
+    }
     const size_t bytes = FlashPartialFloats(static_cast<int>(used), num_heads, tq, head_dim) * sizeof(float);
     if (bytes <= max_scratch_bytes) {
       plan.num_splits = static_cast<int>(used);
@@ -137,19 +142,20 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
   if (args.num_kv_heads <= 0 || args.num_heads % args.num_kv_heads != 0) return cudaErrorInvalidValue;
   if (plan.num_splits < 1 || plan.num_splits > kMaxSplits) return cudaErrorInvalidValue;
   cudaError_t launched = cudaSuccess;
+  bool tensor_cores = false;
   if constexpr (std::is_same_v<T, bf16>) {
-    if (MqaTensorCoreAttention(args.tensor_cores && MqaOperandsAligned(args.q, args.k, args.v, args.out),
-                               args.num_heads, args.num_kv_heads, args.head_dim)) {
-      if (plan.few_rows) return LaunchMqaFewRowsAttention(args, stream);
-      launched = LaunchMqaAttention(args, plan, scratch, stream);
-    } else {
-      launched = Dispatch(args, plan, scratch, stream);
-    }
+    tensor_cores = MqaTensorCoreAttention(args.tensor_cores && MqaOperandsAligned(args.q, args.k, args.v, args.out),
+                                          args.num_heads, args.num_kv_heads, args.head_dim);
+  }
+  // Only the tensor-core kernel merges its splits in a cluster (the plan was made for it).
+  if (plan.cluster_combine && !tensor_cores) return cudaErrorInvalidValue;
+  if constexpr (std::is_same_v<T, bf16>) {
+    launched = tensor_cores ? LaunchMqaAttention(args, plan, scratch, stream) : Dispatch(args, plan, scratch, stream);
   } else {
     launched = Dispatch(args, plan, scratch, stream);
   }
   if (launched != cudaSuccess) return launched;
-  if (plan.num_splits == 1) return cudaSuccess;
+  if (plan.num_splits == 1 || plan.cluster_combine) return cudaSuccess;
   if (args.tq > INT32_MAX) return cudaErrorInvalidValue;
   const float* partial_o = scratch;
   const float* partial_ml =

@@ -56,12 +56,6 @@ size_t MqaAttentionSmemBytes(int head_dim);
 cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
                                cudaStream_t stream);
 cudaError_t InitMqaAttention();
-// The few-rows variant (same file): blocks of 16 folded rows whose 4 warps split the keys and
-// combine in shared memory, one kernel and no split-KV scratch. For problems of at most one wave
-// of such blocks with at least 8 tiles of 16 keys (the action expert's suffix).
-bool MqaFewRowsAttentionApplies(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
-                                int num_sms);
-cudaError_t LaunchMqaFewRowsAttention(const AttentionArgs<bf16>& args, cudaStream_t stream);
 
 // Defined in attention_fused.cuh, instantiated in attention_fused_hd<HD>.cu.
 template <typename T, int HD>

@@ -28,6 +28,8 @@
 // (max, sum) go to the split-KV scratch in the layout of the SIMT kernel's combine, row (h, i).
 // Accumulation and statistics are fp32; P is rounded to bf16 for the PV product (as flash
 // attention implementations do), within the bf16 tolerance of the tests.
+#include <cooperative_groups.h>
+
 #include <algorithm>
 
 #include "engine/backend/cuda/kernels/attention_fused_impl.h"
@@ -51,6 +53,9 @@ struct MqaShape {
   static constexpr int kSteps = kPadded / 16;  // k-steps of Q·Kᵀ
   static constexpr int kDimTiles = kPadded / 8;  // n8 tiles of O (those past HD are not stored)
   static_assert(HD % 8 == 0 && kDimTiles % 2 == 0, "16-byte staging and paired ldmatrix");
+  // The cluster combine's fp32 partial [kRows][kOStride] and (max, sum) over the staging buffers.
+  static constexpr int kOStride = HD + 8;
+  static_assert((kRows * kOStride + 2 * kRows) * sizeof(float) <= kSmemBytes, "the partial fits the staging");
 };
 
 struct MqaParams {
@@ -64,8 +69,9 @@ struct MqaParams {
   int group;  // query heads per KV head (G)
   float scale;
   int num_splits, tiles_per_split;
-  float* partial_o;
+  float* partial_o;   // split-KV partials in global scratch (num_splits > 1, no cluster combine)
   float* partial_ml;
+  int cluster_combine;  // the num_splits blocks of a row block are one cluster and merge in DSMEM
 };
 
 __device__ __forceinline__ void LdMatrixX4(uint32_t (&r)[4], const bf16* p) {
@@ -107,7 +113,7 @@ __device__ __forceinline__ int64_t FoldedQueryRow(const MqaParams& p, int kv_hea
   return static_cast<int64_t>(r / p.group) * p.num_heads + kv_head * p.group + r % p.group;
 }
 
-// The prologue both kernels share, for a block of R folded rows from r0 run by kBlockThreads
+// The prologue for a block of R folded rows from r0 run by kBlockThreads
 // threads: the padding columns HD..HDP-1 of its kStagedRows staged rows (Q first, then K / V,
 // contiguous at stride kStride) zeroed, since staging never writes them; Q staged by cp.async as
 // one group (rows past the end as zeros); the rows' visible key counts in row_len. Ends with a
@@ -249,8 +255,7 @@ __device__ __forceinline__ void OnlineSoftmaxTile(float (&s)[NT][4], float scale
   }
 }
 
-// The launch parameters both kernels share (the split-KV fields left for the caller) and their
-// grid's x extent, blocks of `rows_per_block` folded rows; cudaErrorInvalidValue when the heads do
+// The launch parameters (the split-KV fields left for the caller) and the grid's x extent, blocks of `rows_per_block` folded rows; cudaErrorInvalidValue when the heads do
 // not group or a count does not fit the kernels' int arithmetic or the grid.
 cudaError_t BaseMqaParams(const AttentionArgs<bf16>& args, int rows_per_block, MqaParams* p, int64_t* blocks) {
   if (args.num_kv_heads < 1 || args.num_heads % args.num_kv_heads != 0 || args.num_kv_heads > 65535) {
@@ -275,6 +280,104 @@ cudaError_t BaseMqaParams(const AttentionArgs<bf16>& args, int rows_per_block, M
   p->scale = args.scale;
   p->num_splits = 1;
   return cudaSuccess;
+}
+
+// The largest cluster of splits (the portable cluster size).
+constexpr int kMaxClusterSplits = 8;
+
+// The split-KV merge inside a cluster, in place of global partials and a combine kernel: the
+// p.num_splits blocks of one row block (blockIdx.z, one cluster along z) leave their unnormalized
+// O and (max, sum) in their own shared memory, over the staging buffers, which are done with;
+// after a cluster barrier, block s of the cluster merges rows [s·R/S, (s+1)·R/S) over the
+// cluster's partials through distributed shared memory, in split order with the weights of
+// FlashCombineKernel (exp(m_s − max), 1 / Σ w_s·l_s), and stores them. A second barrier keeps
+// every block's shared memory alive until its peers have read it.
+template <int HD, int kOStride, int DT>
+__device__ __forceinline__ void ClusterCombine(const MqaParams& p, const float (&o)[DT][4], const float (&m_run)[2],
+                                               const float (&l_run)[2], float* po, int r0, int kv_head) {
+  namespace cg = cooperative_groups;
+  static_assert(HD % 4 == 0, "float4 columns");
+  cg::cluster_group cluster = cg::this_cluster();
+  __shared__ float weight_s[kRows][kMaxClusterSplits];
+  __shared__ float inv_s[kRows];
+  float* pm = po + kRows * kOStride;  // [kRows] max
+  float* pl = pm + kRows;             // [kRows] sum
+  const int tid = threadIdx.x;
+  const int warp = tid >> 5;
+  const int lane = tid & 31;
+  const int g = lane >> 2;
+  const int t = lane & 3;
+  __syncthreads();  // every warp is done with the staged K / V the partials go over
+#pragma unroll
+  for (int h = 0; h < 2; ++h) {
+    const int lr = warp * 16 + g + 8 * h;
+#pragma unroll
+    for (int n = 0; n < DT; ++n) {
+      if (8 * n < HD) *reinterpret_cast<float2*>(po + lr * kOStride + 8 * n + 2 * t) = make_float2(o[n][2 * h], o[n][2 * h + 1]);
+    }
+    if (t == 0) {
+      pm[lr] = m_run[h];
+      pl[lr] = l_run[h];
+    }
+  }
+  cluster.sync();  // release / acquire: every block's partials are visible to the cluster
+
+  const int splits = p.num_splits;
+  const int rank = static_cast<int>(cluster.block_rank());
+  const int per_rank = (kRows + splits - 1) / splits;
+  const int lo = rank * per_rank;
+  const int hi = min(kRows, lo + per_rank);
+  const int rows_total = p.tq * p.group;
+  if (tid < hi - lo) {
+    const int row = lo + tid;
+    float ms[kMaxClusterSplits], ls[kMaxClusterSplits];
+    float m = -INFINITY;
+#pragma unroll
+    for (int s = 0; s < kMaxClusterSplits; ++s) {
+      if (s < splits) {
+        ms[s] = cluster.map_shared_rank(pm, s)[row];
+        ls[s] = cluster.map_shared_rank(pl, s)[row];
+        m = fmaxf(m, ms[s]);
+      }
+    }
+    float l = 0.0f;
+#pragma unroll
+    for (int s = 0; s < kMaxClusterSplits; ++s) {
+      const float w = s < splits && m != -INFINITY ? expf(ms[s] - m) : 0.0f;
+      weight_s[row][s] = w;
+      if (s < splits) l += w * ls[s];
+    }
+    inv_s[row] = l > 0.0f ? 1.0f / l : 0.0f;
+  }
+  __syncthreads();
+  constexpr int kChunks = HD / 4;  // float4 columns of a row
+  for (int e = tid; e < (hi - lo) * kChunks; e += kThreads) {
+    const int row = lo + e / kChunks;
+    const int c = (e % kChunks) * 4;
+    if (r0 + row >= rows_total) continue;
+    float4 v[kMaxClusterSplits];
+#pragma unroll
+    for (int s = 0; s < kMaxClusterSplits; ++s) {
+      if (s < splits) v[s] = *reinterpret_cast<const float4*>(cluster.map_shared_rank(po, s) + row * kOStride + c);
+    }
+    float4 acc = make_float4(0.0f, 0.0f, 0.0f, 0.0f);
+#pragma unroll
+    for (int s = 0; s < kMaxClusterSplits; ++s) {
+      if (s < splits) {
+        const float w = weight_s[row][s];
+        acc.x += w * v[s].x;
+        acc.y += w * v[s].y;
+        acc.z += w * v[s].z;
+        acc.w += w * v[s].w;
+      }
+    }
+    const float inv = inv_s[row];
+    uint2 packed;
+    packed.x = PackBf16(acc.x * inv, acc.y * inv);
+    packed.y = PackBf16(acc.z * inv, acc.w * inv);
+    *reinterpret_cast<uint2*>(p.out + FoldedQueryRow(p, kv_head, r0 + row) * HD + c) = packed;
+  }
+  cluster.sync();  // no block leaves while a peer may still read its shared memory
 }
 
 template <int HD>
@@ -386,6 +489,10 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
     __syncthreads();  // buffer b (K, V, flags) is consumed before the next iteration refills it
   }
   CpAsyncWait<0>();  // nothing in flight at exit (a block with no tiles still staged Q)
+  if (p.cluster_combine) {
+    ClusterCombine<HD, S::kOStride>(p, o, m_run, l_run, reinterpret_cast<float*>(smem_raw), r0, kv_head);
+    return;
+  }
 
   // O[n][e]: row g + 8·(e >= 2), dim 8n + 2t + (e & 1).
 #pragma unroll
@@ -430,223 +537,34 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
   const int64_t k_tiles = (args.tk + kKeys - 1) / kKeys;
   p.num_splits = plan.num_splits;
   p.tiles_per_split = plan.num_splits > 1 ? plan.tiles_per_split : static_cast<int>(std::max<int64_t>(k_tiles, 1));
-  if (plan.num_splits > 1) {
-    if (scratch == nullptr || plan.tiles_per_split < 1) return cudaErrorInvalidValue;
+  const bool cluster = plan.num_splits > 1 && plan.cluster_combine;
+  if (cluster && plan.num_splits > kMaxClusterSplits) return cudaErrorInvalidValue;
+  if (plan.num_splits > 1 && plan.tiles_per_split < 1) return cudaErrorInvalidValue;
+  if (plan.num_splits > 1 && !cluster) {
+    if (scratch == nullptr) return cudaErrorInvalidValue;
     p.partial_o = scratch;
     p.partial_ml = scratch + static_cast<size_t>(plan.num_splits) * args.num_heads * args.tq * HD;
   }
+  p.cluster_combine = cluster ? 1 : 0;
   const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(args.num_kv_heads),
                   static_cast<unsigned>(plan.num_splits));
-  MqaFlashKernel<HD><<<grid, kThreads, MqaShape<HD>::kSmemBytes, stream>>>(p);
-  return cudaGetLastError();
-}
-
-// ---- few rows: one block of 16 folded rows, its warps splitting the keys -----------------------
-//
-// For problems with few query rows per KV head (the action expert's suffix: 50 queries x 8 heads
-// = 400 rows over ~355 keys), 64-row blocks leave most SMs idle unless the keys are split across
-// blocks, and then every split writes an fp32 [rows, HD] partial (~10x the K/V bytes) that a
-// second kernel combines. Here a block owns 16 folded rows and its 4 warps take every 4th
-// 16-key tile each, each warp with its own double-buffered K/V in shared memory (tile n + 4's
-// copies in flight while tile n is computed). At the end the warps' (max, sum, O) are combined in
-// shared memory in warp order (bitwise repeatable): one kernel, no global partials.
-// Masking as in the kernel above: invisible keys get -inf by selection; keys at or past the
-// block's longest row are zero-filled without a read, padding keys inside it are copied and their
-// V rows zeroed before use (P = 0 times NaN is NaN).
-constexpr int kFrWarps = 4;
-constexpr int kFrThreads = kFrWarps * 32;
-constexpr int kFrRows = 16;  // folded rows per block: one m16 tile
-constexpr int kFrKeys = 16;  // keys per tile: one k16 step of P·V
-
-template <int HD>
-struct FewRowsShape {
-  static constexpr int kPadded = (HD + 15) / 16 * 16;
-  static constexpr int kStride = kPadded + 8;
-  static constexpr int kWarpRows = 4 * kFrKeys;  // K and V, two buffers each
-  static constexpr size_t kQBytes = static_cast<size_t>(kFrRows) * kStride * sizeof(bf16);
-  static constexpr size_t kWarpBytes = static_cast<size_t>(kWarpRows) * kStride * sizeof(bf16);
-  static constexpr size_t kSmemBytes = kQBytes + kFrWarps * kWarpBytes;
-  static constexpr int kSteps = kPadded / 16;
-  static constexpr int kDimTiles = kPadded / 8;
-  // The combine reuses the warps' K/V buffers for their scaled O, [warp][row][kPadded] fp32.
-  static_assert(static_cast<size_t>(kFrWarps) * kFrRows * kPadded * sizeof(float) <= kFrWarps * kWarpBytes,
-                "the combine buffer fits the K/V buffers");
-};
-
-template <int HD>
-__global__ void __launch_bounds__(kFrThreads) MqaFewRowsKernel(const __grid_constant__ MqaParams p) {
-  using S = FewRowsShape<HD>;
-  constexpr int kS = S::kStride;
-  extern __shared__ __align__(16) unsigned char smem_raw[];
-  bf16* qs = reinterpret_cast<bf16*>(smem_raw);  // [kFrRows][kS]
-  bf16* warp_bufs = qs + kFrRows * kS;           // per warp: K0, K1, V0, V1, each [kFrKeys][kS]
-  __shared__ int row_len_s[kFrRows];
-  __shared__ float stat_m[kFrWarps][kFrRows];
-  __shared__ float stat_l[kFrWarps][kFrRows];
-  __shared__ float row_m_s[kFrRows];
-  __shared__ float row_inv_s[kFrRows];
-
-  const int tid = threadIdx.x;
-  const int warp = tid >> 5;
-  const int lane = tid & 31;
-  const int g = lane >> 2;
-  const int t = lane & 3;
-  const int rows_total = p.tq * p.group;
-  const int r0 = blockIdx.x * kFrRows;
-  const int kv_head = blockIdx.y;
-  auto qrow = [&](int r) { return FoldedQueryRow(p, kv_head, r); };
-
-  MqaPrologue<HD, S::kPadded, kS, kFrRows + kFrWarps * S::kWarpRows, kFrRows, kFrThreads>(p, r0, kv_head, qs,
-                                                                                         row_len_s);
-  int kv_max = 0;
-#pragma unroll
-  for (int i = 0; i < kFrRows; ++i) kv_max = max(kv_max, row_len_s[i]);
-  const int tiles = (kv_max + kFrKeys - 1) / kFrKeys;
-
-  bf16* wb = warp_bufs + warp * S::kWarpRows * kS;
-  // K / V of a tile into buffer b by this warp's cp.async, one group.
-  auto stage = [&](int tile, int b) {
-    StageKvTile<HD, kS, kFrKeys, 32>(p, kv_head, tile * kFrKeys, kv_max, lane, wb + b * kFrKeys * kS,
-                                     wb + (2 + b) * kFrKeys * kS);
-  };
-  // Lane l < 16: key l of a tile, its key_valid byte (1 without a mask), compared a tile later.
-  auto load_flag = [&](int tile) {
-    uint32_t raw = 1;
-    if (p.key_valid != nullptr) raw = LoadByte(p.key_valid + min(tile * kFrKeys + (lane & 15), p.tk - 1));
-    return raw;
-  };
-
-  const int len0 = row_len_s[g];
-  const int len1 = row_len_s[g + 8];
-  float m_run[2] = {-INFINITY, -INFINITY};
-  float l_run[2] = {0.0f, 0.0f};
-  float o[S::kDimTiles][4];
-#pragma unroll
-  for (int n = 0; n < S::kDimTiles; ++n)
-#pragma unroll
-    for (int e = 0; e < 4; ++e) o[n][e] = 0.0f;
-
-  uint32_t flag_raw = 1;
-  if (warp < tiles) {
-    stage(warp, 0);
-    flag_raw = load_flag(warp);
-  } else {
-    CpAsyncCommit();  // an empty group keeps the count: the wait below still means "Q has landed"
+  if (!cluster) {
+    MqaFlashKernel<HD><<<grid, kThreads, MqaShape<HD>::kSmemBytes, stream>>>(p);
+    return cudaGetLastError();
   }
-  CpAsyncWait<1>();  // Q (every thread's part of it)
-  __syncthreads();
-
-  int it = 0;
-  for (int tile = warp; tile < tiles; tile += kFrWarps, ++it) {
-    const int j0 = tile * kFrKeys;
-    const int b = it & 1;
-    // Keys of this tile that the flags allow and the block's range holds, one bit each.
-    const unsigned ok_bits =
-        __ballot_sync(0xffffffffu, lane < kFrKeys && j0 + lane < kv_max && flag_raw != 0) & 0xffffu;
-    uint32_t next_flag = 1;
-    if (tile + kFrWarps < tiles) {
-      stage(tile + kFrWarps, b ^ 1);
-      next_flag = load_flag(tile + kFrWarps);
-    } else {
-      CpAsyncCommit();
-    }
-    CpAsyncWait<1>();  // this tile's copies (this lane's)
-    __syncwarp();      // ... and every lane's
-    const bf16* kt = wb + b * kFrKeys * kS;
-    bf16* vt = wb + (2 + b) * kFrKeys * kS;
-    // Padding keys inside the range were copied: zero their V rows (maybe NaN) before P·V.
-    const unsigned in_range_bits = kv_max - j0 >= kFrKeys ? 0xffffu : ((1u << (kv_max - j0)) - 1u);
-    if (ok_bits != in_range_bits) {
-      for (int e = lane; e < kFrKeys * (HD / 8); e += 32) {
-        const int r = e / (HD / 8);
-        if (((in_range_bits & ~ok_bits) >> r) & 1u) {
-          *reinterpret_cast<uint4*>(vt + r * kS + (e % (HD / 8)) * 8) = make_uint4(0, 0, 0, 0);
-        }
-      }
-      __syncwarp();
-    }
-
-    // 1. S = Q·Kᵀ for 16 rows × 16 keys (two n8 key tiles).
-    float s[2][4];
-    QkTile<S::kSteps, kS>(s, qs, kt, lane);
-
-    // 2. Scale, mask, online softmax.
-    OnlineSoftmaxTile(
-        s, p.scale, t,
-        [&](int key, bool hi) { return j0 + key < (hi ? len1 : len0) && ((ok_bits >> key) & 1u) != 0; }, m_run,
-        l_run, o);
-
-    // 3. O += P·V over the tile's 16 keys (one k16 step).
-    PvStep<kS>(o, s, 0, vt, lane);
-    __syncwarp();  // buffer b is consumed before the next iteration but one refills it
-    flag_raw = next_flag;
-  }
-  CpAsyncWait<0>();
-
-  // Combine the warps: per row the max over the warps, the sum of their sums and of their O, each
-  // scaled to that max, in warp order.
-  if (t == 0) {
-#pragma unroll
-    for (int h = 0; h < 2; ++h) {
-      stat_m[warp][g + 8 * h] = m_run[h];
-      stat_l[warp][g + 8 * h] = l_run[h];
-    }
-  }
-  __syncthreads();  // the stats are written, and every warp is done with its K/V buffers
-  if (tid < kFrRows) {
-    float m_all = -INFINITY;
-#pragma unroll
-    for (int w = 0; w < kFrWarps; ++w) m_all = fmaxf(m_all, stat_m[w][tid]);
-    const float m_use = m_all == -INFINITY ? 0.0f : m_all;
-    float l_all = 0.0f;
-#pragma unroll
-    for (int w = 0; w < kFrWarps; ++w) l_all += stat_l[w][tid] * __expf(stat_m[w][tid] - m_use);
-    row_m_s[tid] = m_use;
-    row_inv_s[tid] = l_all > 0.0f ? 1.0f / l_all : 0.0f;
-  }
-  __syncthreads();
-  float* comb = reinterpret_cast<float*>(warp_bufs);  // [kFrWarps][kFrRows][kPadded]
-#pragma unroll
-  for (int h = 0; h < 2; ++h) {
-    const int row = g + 8 * h;
-    const float scale = __expf(m_run[h] - row_m_s[row]);  // 0 for a warp that saw no key of the row
-    float* dst = comb + (warp * kFrRows + row) * S::kPadded;
-#pragma unroll
-    for (int n = 0; n < S::kDimTiles; ++n) {
-      *reinterpret_cast<float2*>(dst + 8 * n + 2 * t) = make_float2(o[n][2 * h] * scale, o[n][2 * h + 1] * scale);
-    }
-  }
-  __syncthreads();
-  for (int e = tid; e < kFrRows * (HD / 2); e += kFrThreads) {
-    const int row = e / (HD / 2);
-    const int d = (e % (HD / 2)) * 2;
-    if (r0 + row >= rows_total) continue;
-    float2 sum = make_float2(0.0f, 0.0f);
-#pragma unroll
-    for (int w = 0; w < kFrWarps; ++w) {
-      const float2 v = *reinterpret_cast<const float2*>(comb + (w * kFrRows + row) * S::kPadded + d);
-      sum.x += v.x;
-      sum.y += v.y;
-    }
-    const float inv = row_inv_s[row];
-    *reinterpret_cast<uint32_t*>(p.out + qrow(r0 + row) * HD + d) = PackBf16(sum.x * inv, sum.y * inv);
-  }
-}
-
-template <int HD>
-cudaError_t LaunchFewRows(const AttentionArgs<bf16>& args, cudaStream_t stream) {
-  MqaParams p;
-  int64_t blocks = 0;
-  if (const cudaError_t e = BaseMqaParams(args, kFrRows, &p, &blocks); e != cudaSuccess) return e;
-  const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(args.num_kv_heads));
-  MqaFewRowsKernel<HD><<<grid, kFrThreads, FewRowsShape<HD>::kSmemBytes, stream>>>(p);
-  return cudaGetLastError();
-}
-
-template <int HD>
-cudaError_t RaiseFewRowsSmem() {
-  return cudaFuncSetAttribute(MqaFewRowsKernel<HD>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                              static_cast<int>(FewRowsShape<HD>::kSmemBytes));
+  cudaLaunchConfig_t config = {};
+  config.gridDim = grid;
+  config.blockDim = dim3(kThreads);
+  config.dynamicSmemBytes = MqaShape<HD>::kSmemBytes;
+  config.stream = stream;
+  cudaLaunchAttribute attribute = {};
+  attribute.id = cudaLaunchAttributeClusterDimension;
+  attribute.val.clusterDim.x = 1;
+  attribute.val.clusterDim.y = 1;
+  attribute.val.clusterDim.z = static_cast<unsigned>(plan.num_splits);
+  config.attrs = &attribute;
+  config.numAttrs = 1;
+  return cudaLaunchKernelEx(&config, MqaFlashKernel<HD>, p);
 }
 
 // The kernel of head dim HD may use its whole shared-memory tile.
@@ -690,33 +608,10 @@ cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAtten
 }
 
 cudaError_t InitMqaAttention() {
-  for (cudaError_t e : {RaiseSmem<64>(), RaiseSmem<72>(), RaiseSmem<128>(), RaiseSmem<256>(), RaiseFewRowsSmem<64>(),
-                        RaiseFewRowsSmem<72>(), RaiseFewRowsSmem<128>(), RaiseFewRowsSmem<256>()}) {
+  for (cudaError_t e : {RaiseSmem<64>(), RaiseSmem<72>(), RaiseSmem<128>(), RaiseSmem<256>()}) {
     if (e != cudaSuccess) return e;
   }
   return cudaSuccess;
-}
-
-bool MqaFewRowsAttentionApplies(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
-                                int num_sms) {
-  if (MqaAttentionSmemBytes(head_dim) == 0 || num_kv_heads < 1 || num_heads % num_kv_heads != 0 || tq <= 0) {
-    return false;
-  }
-  const int64_t group = num_heads / num_kv_heads;
-  const int64_t blocks = (tq * group + kFrRows - 1) / kFrRows * num_kv_heads;
-  const int64_t key_tiles = (tk + kFrKeys - 1) / kFrKeys;
-  // One wave of 16-row blocks, and at least two key tiles for each of a block's warps.
-  return blocks <= num_sms && key_tiles >= 2 * kFrWarps;
-}
-
-cudaError_t LaunchMqaFewRowsAttention(const AttentionArgs<bf16>& args, cudaStream_t stream) {
-  switch (args.head_dim) {
-    case 64: return LaunchFewRows<64>(args, stream);
-    case 72: return LaunchFewRows<72>(args, stream);
-    case 128: return LaunchFewRows<128>(args, stream);
-    case 256: return LaunchFewRows<256>(args, stream);
-    default: return cudaErrorInvalidValue;
-  }
 }
 
 }  // namespace blurr::gpu

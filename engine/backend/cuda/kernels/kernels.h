@@ -164,21 +164,24 @@ inline constexpr int kFusedKeyTile = 32;    // keys per inner iteration
 struct FusedAttentionPlan {
   int num_splits = 1;        // >1: partial results go to scratch and a combine kernel merges them
   int tiles_per_split = 0;   // key tiles of kFusedKeyTile keys per split
-  size_t scratch_bytes = 0;  // needed when num_splits > 1
-  bool few_rows = false;     // the tensor-core kernel's few-rows variant (one kernel, no splits)
+  size_t scratch_bytes = 0;  // needed when num_splits > 1 without the cluster combine
+  // The tensor-core kernel's splits of a row block run as one thread-block cluster and merge in
+  // distributed shared memory: one kernel, no scratch, at most kMaxClusterSplits splits.
+  bool cluster_combine = false;
 };
+inline constexpr int kMaxClusterSplits = 8;
 // Chooses the split for a device of `num_sms` multiprocessors, never needing more scratch than
 // `max_scratch_bytes` (falls back to fewer splits, down to 1 which needs none), each split at
 // least `min_tiles_per_split` key tiles deep (1: as many splits as fill the GPU; more trades
 // parallelism for less split-KV partial traffic: every split writes an fp32 [rows, HD] partial).
 // bf16 problems of head dim 64, 72, 128 or 256 with q/k/v/out 16-byte aligned (`bf16_operands`
 // says bf16 and aligned) run the tensor-core kernel, whose blocks are 64 of the Tq·G folded rows
-// of one KV head: the plan counts those. With `few_rows_kernel`, a tensor-core problem of at most
-// one wave of 16-row blocks (the action expert's suffix) takes the few-rows variant instead: blocks
-// of 16 rows whose warps split the keys and combine in shared memory (no splits, no scratch).
+// of one KV head: the plan counts those. With `cluster_combine`, a split tensor-core problem merges
+// its splits inside the kernel (FusedAttentionPlan::cluster_combine): at most kMaxClusterSplits
+// splits and no scratch.
 FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
                                       bool bf16_operands, int num_sms, size_t max_scratch_bytes,
-                                      int min_tiles_per_split = 1, bool few_rows_kernel = false);
+                                      int min_tiles_per_split = 1, bool cluster_combine = false);
 // Runs the fused kernel with `plan`; `scratch` holds plan.scratch_bytes (may be null when 1 split).
 template <typename T>
 cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPlan& plan, float* scratch,
