@@ -74,10 +74,10 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
-//   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (a probe; default 1)
+//   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
 //                            cluster per row block, instead of global partials and a combine
-//                            kernel (off until measured)
+//                            kernel (on: with depth 2, -0.25 ms on pi0, -0.21 ms on blurr, H100)
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
 bool EnvSwitch(const char* name, bool default_on) {
@@ -1202,11 +1202,11 @@ class CudaBackend final : public Backend {
   bool small_m_gemm_ = false;
   bool lt_autotune_ = true;
   bool lt_split_k_ = true;
-  int attention_min_tiles_ = 1;  // BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT: key tiles per split at least
+  int attention_min_tiles_ = 2;  // BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT: key tiles per split at least
   int small_m_max_splits_ = 8;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: caps the cluster (a probe of the split cost)
   bool dependent_launch_ = true;
   bool tc_attention_ = true;
-  bool attention_cluster_combine_ = false;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
+  bool attention_cluster_combine_ = true;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
   int64_t small_m_launches_ = 0;
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
@@ -1265,7 +1265,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
   // Opt-in until a GPU run measures it against the split-KV kernel (session 6 wrote it without one).
-  backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/false);
+  backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_min_tiles_,
                          EnvInt("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", backend->attention_min_tiles_, 1, 64));
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
