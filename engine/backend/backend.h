@@ -157,12 +157,23 @@ class Backend {
   // [T, 0]). When `positions` (i32 [T]) is defined, q and k get
   // half-split RoPE at those positions: x = [x1 | x2] → [x1·cos − x2·sin | x2·cos + x1·sin],
   // angle_i = pos / max_wavelength^(2i/HD). k and v may be row views of a KV cache.
+  // `positions` may instead be a table from RopeTable (u8 [T, RopeTableBytes(HD)]) of the same
+  // head_dim and max_wavelength: the same result, without computing the angles.
   virtual absl::Status SplitQkvRope(const Tensor& qkv, const Tensor& positions, int num_heads,
                                     int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
                                     const Tensor& k, const Tensor& v) = 0;
 
+  // The rotations of RoPE at positions i32 [T], for SplitQkvRope and RmsNormQkvRope to reuse:
+  // table u8 [T, RopeTableBytes(head_dim)], per row and pair i < HD/2 the (cos, sin) of
+  // angle_i as two doubles, computed exactly as those ops compute them from positions, so both
+  // give bit-identical results either way (the action expert rotates the same 51 positions in
+  // each of its ~200 RoPE splits per Act). An even head_dim and a positive finite max_wavelength.
+  virtual absl::Status RopeTable(const Tensor& positions, int head_dim, float max_wavelength, const Tensor& table) = 0;
+  static constexpr int64_t RopeTableBytes(int head_dim) { return int64_t{head_dim} / 2 * 2 * 8; }
+
   // RmsNorm(x) · wᵀ then SplitQkvRope, in one op (the attention input of a Gemma layer):
-  // x [T, K], norm_w [K], w [(NH + 2·NKV)·HD, K] (rows q | k | v), positions i32 [T] (RoPE always),
+  // x [T, K], norm_w [K], w [(NH + 2·NKV)·HD, K] (rows q | k | v), positions i32 [T] or a RopeTable
+  // (RoPE always),
   // q [T, NH·HD], k, v [T, NKV·HD] (may be KV-cache row views). num_heads may be 0.
   virtual absl::Status RmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
                                       const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,

@@ -95,9 +95,20 @@ absl::Status CheckQkvOutputs(absl::string_view op, int64_t t, int num_heads, int
   return absl::OkStatus();
 }
 
-// RoPE's arguments for T rows: positions [T], an even head_dim, a positive finite max_wavelength.
+// RoPE's arguments for T rows: positions i32 [T] or a RopeTable u8 [T, HD/2·16], an even
+// head_dim, a positive finite max_wavelength.
 absl::Status CheckRope(absl::string_view op, int64_t t, const Tensor& positions, int head_dim, float max_wavelength) {
-  if (!HasShape(positions, {t})) return ShapeError(op, "positions", absl::StrCat("[T=", t, "]"), positions);
+  if (positions.dtype() == DType::kU8) {
+    const int64_t bytes = Backend::RopeTableBytes(head_dim);
+    if (!HasShape(positions, {t, bytes})) {
+      return ShapeError(op, "positions (a RopeTable)", absl::StrCat("[T=", t, ", HD/2·16=", bytes, "]"), positions);
+    }
+  } else if (positions.dtype() != DType::kI32) {
+    return absl::InvalidArgumentError(absl::StrCat(op, ": positions must be i32 positions or a u8 RopeTable, got ",
+                                                   DTypeName(positions.dtype())));
+  } else if (!HasShape(positions, {t})) {
+    return ShapeError(op, "positions", absl::StrCat("[T=", t, "]"), positions);
+  }
   if (head_dim % 2 != 0) {
     return absl::InvalidArgumentError(absl::StrCat(op, ": RoPE needs an even head_dim, got ", head_dim));
   }
@@ -227,6 +238,21 @@ absl::Status CheckRmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float ep
   BLURR_RETURN_IF_ERROR(CheckInputNorm(kOp, norm_w, kdim, eps));
   BLURR_RETURN_IF_ERROR(CheckQkvOutputs(kOp, t, num_heads, num_kv_heads, head_dim, q, k, v));
   return CheckRope(kOp, t, positions, head_dim, max_wavelength);
+}
+
+absl::Status CheckRopeTable(const Tensor& positions, int head_dim, float max_wavelength, const Tensor& table) {
+  constexpr absl::string_view kOp = "RopeTable";
+  if (!positions.defined() || !table.defined()) {
+    return absl::InvalidArgumentError(absl::StrCat(kOp, ": positions and table must be defined"));
+  }
+  if (positions.dtype() != DType::kI32 || positions.rank() != 1) {
+    return ShapeError(kOp, "positions", "i32 [T]", positions);
+  }
+  if (table.dtype() != DType::kU8) {
+    return absl::InvalidArgumentError(absl::StrCat(kOp, ": table must be u8, got ", DTypeName(table.dtype())));
+  }
+  if (head_dim < 2) return absl::InvalidArgumentError(absl::StrCat(kOp, ": head_dim must be >= 2, got ", head_dim));
+  return CheckRope(kOp, positions.dim(0), table, head_dim, max_wavelength);
 }
 
 absl::Status CheckGeluTanhGate(const Tensor& gate_up, const Tensor& out) {

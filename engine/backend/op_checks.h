@@ -59,7 +59,8 @@ struct AddShape {
 absl::Status CheckAdd(const Tensor& a, const Tensor& b, const Tensor& out, AddShape* shape);
 
 // SplitQkvRope: num_heads >= 0, num_kv_heads, head_dim >= 1, qkv [T, (NH + 2·NKV)·HD],
-// q [T, NH·HD], k, v [T, NKV·HD]; with positions defined, RoPE's arguments: positions [T], an even
+// q [T, NH·HD], k, v [T, NKV·HD]; with positions defined, RoPE's arguments: positions i32 [T] or
+// a RopeTable u8 [T, RopeTableBytes(HD)], an even
 // head_dim, a positive finite max_wavelength.
 absl::Status CheckSplitQkvRope(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads,
                                int head_dim, float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v);
@@ -69,6 +70,10 @@ absl::Status CheckSplitQkvRope(const Tensor& qkv, const Tensor& positions, int n
 absl::Status CheckRmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
                                  const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                                  float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v);
+
+// RopeTable: positions i32 [T], table u8 [T, RopeTableBytes(HD)], an even head_dim >= 2 and a
+// positive finite max_wavelength.
+absl::Status CheckRopeTable(const Tensor& positions, int head_dim, float max_wavelength, const Tensor& table);
 
 // GeluTanhGate: gate_up [M, 2·F], out [M, F].
 absl::Status CheckGeluTanhGate(const Tensor& gate_up, const Tensor& out);

@@ -101,6 +101,7 @@ struct Pi0Model::Arena {
   Tensor pmlp;          // (P, 2F)
   Tensor pact;          // (P, F)
   Tensor prefix_pos;    // i32 (P)
+  Tensor prefix_rope;   // u8 (P, RopeTableBytes(HD)): RoPE's rotations at prefix_pos, once per Act
   // joint attention over [prefix | suffix]
   Tensor q, attn;                        // (P + S, NH·HD)
   std::vector<Tensor> k_cache, v_cache;  // per layer (P + S, NKV·HD)
@@ -112,6 +113,7 @@ struct Pi0Model::Arena {
   Tensor smlp;      // (S, 2Fe)
   Tensor sact;      // (S, Fe)
   Tensor suffix_pos;  // i32 (S)
+  Tensor suffix_rope;  // u8 (S, RopeTableBytes(HD)): at suffix_pos, once per Act for all steps
   // heads
   Tensor state;   // f32 (1, A)
   Tensor x_t;     // f32 (H, A)
@@ -129,7 +131,7 @@ struct Pi0Model::Segment {
   const GemmaLayerWeights* layers = nullptr;  // one per layer
   const GemmaConfig* cfg = nullptr;
   Tensor x, h, qkv, mlp, act;  // T rows each; x is the residual stream
-  Tensor positions;            // i32 (T)
+  Tensor positions;            // i32 (T), or their RopeTable (u8)
   int row0 = 0;                // first row in the KV cache and the joint q / attn buffers
   int kv_only_from_layer = 1 << 30;  // layers >= this only project K/V (outputs unused)
   int64_t rows() const { return x.dim(0); }
@@ -305,6 +307,7 @@ absl::Status Pi0Model::AllocateArena() {
   cv.Plan(&ar.pmlp, dt, {p, 2 * g.mlp_dim});
   cv.Plan(&ar.pact, dt, {p, g.mlp_dim});
   cv.Plan(&ar.prefix_pos, DType::kI32, {p});
+  cv.Plan(&ar.prefix_rope, DType::kU8, {p, Backend::RopeTableBytes(g.head_dim)});
   cv.Plan(&ar.q, dt, {p + s, g.q_dim()});
   cv.Plan(&ar.attn, dt, {p + s, g.q_dim()});
   ar.k_cache.resize(g.depth);
@@ -320,6 +323,7 @@ absl::Status Pi0Model::AllocateArena() {
   cv.Plan(&ar.smlp, dt, {s, 2 * ge.mlp_dim});
   cv.Plan(&ar.sact, dt, {s, ge.mlp_dim});
   cv.Plan(&ar.suffix_pos, DType::kI32, {s});
+  cv.Plan(&ar.suffix_rope, DType::kU8, {s, Backend::RopeTableBytes(ge.head_dim)});
   const int64_t h = c.action_horizon;
   cv.Plan(&ar.state, DType::kF32, {1, c.action_dim});
   cv.Plan(&ar.x_t, DType::kF32, {h, c.action_dim});
@@ -785,8 +789,16 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   // Prefix rows that run as queries: all of them, or only the images with the instruction cache.
   const int pq0 = text_first ? n_txt : 0;
   const int kv_only_layer = sc.kv_only_last_prefix_layer ? g.depth - 1 : g.depth;
+  // RoPE's rotations are computed once per Act (the first op of each stage that rotates) and read
+  // by every layer's split: the same positions in all 18 prefix layers and 180 expert layer-steps.
   Segment prefix{w_.llm.data(), &g, ar.px.Slice(pq0, p), ar.ph.Slice(pq0, p), ar.pqkv.Slice(pq0, p),
-                 ar.pmlp.Slice(pq0, p), ar.pact.Slice(pq0, p), ar.prefix_pos.Slice(pq0, p), pq0, kv_only_layer};
+                 ar.pmlp.Slice(pq0, p), ar.pact.Slice(pq0, p), ar.prefix_rope.Slice(pq0, p), pq0, kv_only_layer};
+  auto prefix_rope = [&]() {
+    return backend_->RopeTable(ar.prefix_pos.Slice(pq0, p), g.head_dim, config_.rope_max_wavelength, prefix.positions);
+  };
+  auto suffix_rope = [&]() {
+    return backend_->RopeTable(ar.suffix_pos, ge.head_dim, config_.rope_max_wavelength, ar.suffix_rope);
+  };
   auto run_prefix_input = [&]() { return backend_->Copy(ar.prefix_embed.Slice(pq0, p), prefix.x); };
   // The suffix segment: all S tokens; with the state token cached, all S in the first step (which
   // writes the state token's K/V into the cache: it never sees the actions, so it is final) and the
@@ -794,7 +806,7 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   const bool cache_state = opt.prefix_reuse == PrefixReuse::kPerAct && sc.cache_state_kv;
   auto suffix_from = [&](int r0) {
     return Segment{w_.expert.data(), &ge, ar.sx.Slice(r0, s), ar.sh.Slice(r0, s), ar.sqkv.Slice(r0, s),
-                   ar.smlp.Slice(r0, s), ar.sact.Slice(r0, s), ar.suffix_pos.Slice(r0, s), p + r0, 1 << 30};
+                   ar.smlp.Slice(r0, s), ar.sact.Slice(r0, s), ar.suffix_rope.Slice(r0, s), p + r0, 1 << 30};
   };
   Segment suffix = suffix_from(0);
   Segment actions_only = suffix_from(1);
@@ -815,6 +827,7 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   if (opt.prefix_reuse == PrefixReuse::kPerAct) {
     // ---- prefix once --------------------------------------------------------------------------
     BLURR_RETURN_IF_ERROR(timed_stage("prefix", &tm.prefix, [&]() -> absl::Status {
+      BLURR_RETURN_IF_ERROR(prefix_rope());
       BLURR_RETURN_IF_ERROR(run_prefix_input());
       for (int l = 0; l < g.depth; ++l) {
         const bool kv_only = l >= kv_only_layer;
@@ -823,6 +836,7 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
       return absl::OkStatus();
     }));
     BLURR_RETURN_IF_ERROR(timed_stage("denoise", &tm.denoise, [&]() -> absl::Status {
+      BLURR_RETURN_IF_ERROR(suffix_rope());
       for (int k = 0; k < opt.num_steps; ++k) {
         // With the state cached, its token runs only in the first step (exact: its K/V never
         // depends on the actions); later steps reuse its K/V from the cache rows.
@@ -841,6 +855,8 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   } else {
     // ---- the naive baseline: prefix and suffix in one joint pass at every step -----------------
     BLURR_RETURN_IF_ERROR(timed_stage("joint", &tm.denoise, [&]() -> absl::Status {
+      BLURR_RETURN_IF_ERROR(prefix_rope());
+      BLURR_RETURN_IF_ERROR(suffix_rope());
       for (int k = 0; k < opt.num_steps; ++k) {
         BLURR_RETURN_IF_ERROR(run_prefix_input());
         BLURR_RETURN_IF_ERROR(state_token());

@@ -19,6 +19,7 @@
 #include <cstring>
 #include <memory>
 #include <string>
+#include <tuple>
 #include <vector>
 
 #include <gmock/gmock.h>
@@ -1037,6 +1038,70 @@ TEST_P(CudaOpTest, SplitQkvRopeIntoKvCacheRows) {
     ExpectCacheRows(k_cache, rk, c.t, kvw, what + " k");
     ExpectCacheRows(v_cache, rv, c.t, kvw, what + " v");
   }
+}
+
+// RopeTable's rotations match the CPU's (the device's double pow / cos / sin within an ulp or
+// two of the host's), SplitQkvRope reading them gives bit for bit what it computes from the
+// positions, and RmsNormQkvRope with a table matches the reference.
+TEST_P(CudaOpTest, RopeTableRotationsAreTheSplitsOwn) {
+  for (auto [t, nh, nkv, hd] : {std::tuple<int64_t, int, int, int>{51, 8, 1, 256}, {304, 8, 1, 256}, {9, 2, 2, 6}}) {
+    const std::string what = absl::StrCat("T=", t, " NH=", nh, " NKV=", nkv, " HD=", hd);
+    std::vector<int32_t> pos(t);
+    for (int32_t& p : pos) p = static_cast<int32_t>(rng_->NextU64() % 1000);
+    const int64_t bytes = Backend::RopeTableBytes(hd);
+    Tensor host_pos = Tensor::Host(DType::kI32, {t}).value();
+    std::memcpy(host_pos.raw(), pos.data(), pos.size() * 4);
+    Tensor host_table = Tensor::Host(DType::kU8, {t, bytes}).value();
+    ASSERT_TRUE(cpu_->RopeTable(host_pos, hd, 10000.0f, host_table).ok());
+    const Tensor dev_pos = UploadRaw(*cuda_, DType::kI32, {t}, pos);
+    Tensor table = cuda_->Allocate(DType::kU8, {t, bytes}).value();
+    ASSERT_TRUE(cuda_->RopeTable(dev_pos, hd, 10000.0f, table).ok()) << what;
+    Tensor back = Tensor::Host(DType::kU8, {t, bytes}).value();
+    ASSERT_TRUE(cuda_->CopyToHost(table, back).ok());
+    const double* got = static_cast<const double*>(back.raw());
+    const double* want = static_cast<const double*>(host_table.raw());
+    for (int64_t e = 0; e < t * hd; ++e) ASSERT_NEAR(got[e], want[e], 1e-13) << what << " entry " << e;
+
+    const int64_t qw = int64_t{nh} * hd, kvw = int64_t{nkv} * hd, width = qw + 2 * kvw;
+    const Tensor qkv = Dev({t, width}, Rand(t * width));
+    std::vector<float> from_positions[3], from_table[3];
+    for (int use_table = 0; use_table < 2; ++use_table) {
+      Tensor q = cuda_->Allocate(dt(), {t, qw}).value(), k = cuda_->Allocate(dt(), {t, kvw}).value(),
+             v = cuda_->Allocate(dt(), {t, kvw}).value();
+      ASSERT_TRUE(cuda_->SplitQkvRope(qkv, use_table ? table : dev_pos, nh, nkv, hd, 10000.0f, q, k, v).ok()) << what;
+      std::vector<float>* out = use_table ? from_table : from_positions;
+      out[0] = Download(*cuda_, q);
+      out[1] = Download(*cuda_, k);
+      out[2] = Download(*cuda_, v);
+    }
+    for (int i = 0; i < 3; ++i) EXPECT_EQ(from_table[i], from_positions[i]) << what << " output " << i;
+
+    // RmsNormQkvRope with the table against the reference's norm, GEMM and split from positions.
+    const int64_t kdim = 64;
+    const std::vector<float> x = Rand(t * kdim, 2.0f), norm_w = Rand(kdim, 0.1f), w = Rand(width * kdim, 0.2f);
+    Tensor rq = HostF32({t, qw}, std::vector<float>(t * qw)), rk = HostF32({t, kvw}, std::vector<float>(t * kvw)),
+           rv = HostF32({t, kvw}, std::vector<float>(t * kvw));
+    ASSERT_TRUE(cpu_->RmsNormQkvRope(HostF32({t, kdim}, x), HostF32({kdim}, norm_w), 1e-6f, HostF32({width, kdim}, w),
+                                     host_pos, nh, nkv, hd, 10000.0f, rq, rk, rv)
+                    .ok());
+    Guarded q = Out({t, qw}), k = Out({t, kvw}), v = Out({t, kvw});
+    ASSERT_TRUE(cuda_->RmsNormQkvRope(Dev({t, kdim}, x), Dev({kdim}, norm_w), 1e-6f, Dev({width, kdim}, w), table, nh,
+                                      nkv, hd, 10000.0f, q.view, k.view, v.view)
+                    .ok())
+        << what;
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, q, what + " q"), HostValues(rq)), Tol()) << what;
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, k, what + " k"), HostValues(rk)), Tol()) << what;
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, v, what + " v"), HostValues(rv)), Tol()) << what;
+  }
+  // A table of another head dim is refused.
+  Tensor table = cuda_->Allocate(DType::kU8, {4, Backend::RopeTableBytes(8)}).value();
+  ASSERT_TRUE(cuda_->RopeTable(UploadRaw(*cuda_, DType::kI32, {4}, std::vector<int32_t>{0, 1, 2, 3}), 8, 10000.0f,
+                               table)
+                  .ok());
+  EXPECT_EQ(cuda_->SplitQkvRope(Dev({4, 48}, Rand(4 * 48)), table, 1, 1, 16, 10000.0f, cuda_->Allocate(dt(), {4, 16}).value(),
+                                cuda_->Allocate(dt(), {4, 16}).value(), cuda_->Allocate(dt(), {4, 16}).value())
+                .code(),
+            absl::StatusCode::kInvalidArgument);
 }
 
 TEST_P(CudaOpTest, GeluTanhGateAndActivations) {

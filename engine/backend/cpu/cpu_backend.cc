@@ -65,6 +65,18 @@ absl::Status CheckF32(absl::string_view op, absl::string_view arg, const Tensor&
   return CheckTensor(op, arg, t, DType::kF32);
 }
 
+// RoPE's positions: i32 positions, or a u8 RopeTable (read as doubles: 8-byte aligned).
+absl::Status CheckRopeInput(absl::string_view op, const Tensor& positions) {
+  if (positions.defined() && positions.dtype() == DType::kU8) {
+    BLURR_RETURN_IF_ERROR(CheckTensor(op, "positions (a RopeTable)", positions, DType::kU8));
+    if (reinterpret_cast<uintptr_t>(positions.raw()) % alignof(double) != 0) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": a RopeTable must be 8-byte aligned"));
+    }
+    return absl::OkStatus();
+  }
+  return CheckTensor(op, "positions", positions, DType::kI32);
+}
+
 // sgemm takes int dimensions.
 absl::Status CheckBlasDims(absl::string_view op, std::initializer_list<int64_t> dims) {
   for (int64_t d : dims) {
@@ -212,7 +224,7 @@ class CpuBackend final : public Backend {
                               const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                               float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
     constexpr absl::string_view kOp = "RmsNormQkvRope";
-    BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));
+    BLURR_RETURN_IF_ERROR(CheckRopeInput(kOp, positions));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "x", x));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "norm_w", norm_w));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "w", w));
@@ -264,12 +276,27 @@ class CpuBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "q", q));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "k", k));
     BLURR_RETURN_IF_ERROR(CheckF32(kOp, "v", v));
-    if (positions.defined()) BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));
+    if (positions.defined()) BLURR_RETURN_IF_ERROR(CheckRopeInput(kOp, positions));
     BLURR_RETURN_IF_ERROR(
         op_checks::CheckSplitQkvRope(qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v));
     const int64_t t = qkv.dim(0);
-    cpu::SplitQkvRope(qkv.data<float>(), positions.defined() ? positions.data<int32_t>() : nullptr, t, num_heads,
-                      num_kv_heads, head_dim, max_wavelength, q.data<float>(), k.data<float>(), v.data<float>());
+    const bool table = positions.defined() && positions.dtype() == DType::kU8;
+    cpu::SplitQkvRope(qkv.data<float>(), positions.defined() && !table ? positions.data<int32_t>() : nullptr,
+                      table ? static_cast<const double*>(positions.raw()) : nullptr, t, num_heads, num_kv_heads,
+                      head_dim, max_wavelength, q.data<float>(), k.data<float>(), v.data<float>());
+    return absl::OkStatus();
+  }
+
+  absl::Status RopeTable(const Tensor& positions, int head_dim, float max_wavelength, const Tensor& table) override {
+    constexpr absl::string_view kOp = "RopeTable";
+    BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));
+    BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "table", table, DType::kU8));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRopeTable(positions, head_dim, max_wavelength, table));
+    if (reinterpret_cast<uintptr_t>(table.raw()) % alignof(double) != 0) {
+      return absl::InvalidArgumentError("RopeTable: table must be 8-byte aligned (it holds doubles)");
+    }
+    cpu::RopeTable(positions.data<int32_t>(), positions.dim(0), head_dim, max_wavelength,
+                   static_cast<double*>(table.raw()));
     return absl::OkStatus();
   }
 

@@ -148,17 +148,41 @@ void Add(const float* a, const float* b, int64_t m, int64_t c, int64_t b_rows, f
   }
 }
 
-void SplitQkvRope(const float* qkv, const int32_t* positions, int64_t t, int num_heads, int num_kv_heads, int head_dim,
-                  float max_wavelength, float* q, float* k, float* v) {
-  const int64_t q_width = int64_t{num_heads} * head_dim;
-  const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
-  const int64_t row_width = q_width + 2 * kv_width;
+namespace {
+
+// timescale_i = max_wavelength^(2i/HD), in double.
+std::vector<double> RopeTimescales(int head_dim, float max_wavelength) {
   const int64_t half = head_dim / 2;
-  // timescale_i = max_wavelength^(2i/HD); angle_i = pos / timescale_i, all in double.
   std::vector<double> timescale(static_cast<size_t>(half));
   for (int64_t i = 0; i < half; ++i) {
     timescale[i] = std::pow(static_cast<double>(max_wavelength), 2.0 * static_cast<double>(i) / head_dim);
   }
+  return timescale;
+}
+
+}  // namespace
+
+void RopeTable(const int32_t* positions, int64_t t, int head_dim, float max_wavelength, double* table) {
+  const int64_t half = head_dim / 2;
+  const std::vector<double> timescale = RopeTimescales(head_dim, max_wavelength);
+  for (int64_t r = 0; r < t; ++r) {
+    for (int64_t i = 0; i < half; ++i) {
+      const double angle = static_cast<double>(positions[r]) / timescale[i];
+      table[(r * half + i) * 2] = std::cos(angle);
+      table[(r * half + i) * 2 + 1] = std::sin(angle);
+    }
+  }
+}
+
+void SplitQkvRope(const float* qkv, const int32_t* positions, const double* table, int64_t t, int num_heads,
+                  int num_kv_heads, int head_dim, float max_wavelength, float* q, float* k, float* v) {
+  const int64_t q_width = int64_t{num_heads} * head_dim;
+  const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+  const int64_t row_width = q_width + 2 * kv_width;
+  const int64_t half = head_dim / 2;
+  // angle_i = pos / timescale_i, all in double (or the table's rotations, computed the same way).
+  const std::vector<double> timescale =
+      positions != nullptr && table == nullptr ? RopeTimescales(head_dim, max_wavelength) : std::vector<double>();
   ParallelFor(t, row_width * 4, [&](int64_t begin, int64_t end) {
     std::vector<double> cos_a(static_cast<size_t>(half)), sin_a(static_cast<size_t>(half));
     for (int64_t r = begin; r < end; ++r) {
@@ -166,15 +190,20 @@ void SplitQkvRope(const float* qkv, const int32_t* positions, int64_t t, int num
       float* q_row = q + r * q_width;
       float* k_row = k + r * kv_width;
       std::memcpy(v + r * kv_width, src + q_width + kv_width, static_cast<size_t>(kv_width) * sizeof(float));
-      if (positions == nullptr) {
+      if (positions == nullptr && table == nullptr) {
         std::memcpy(q_row, src, static_cast<size_t>(q_width) * sizeof(float));
         std::memcpy(k_row, src + q_width, static_cast<size_t>(kv_width) * sizeof(float));
         continue;
       }
       for (int64_t i = 0; i < half; ++i) {
-        const double angle = static_cast<double>(positions[r]) / timescale[i];
-        cos_a[i] = std::cos(angle);
-        sin_a[i] = std::sin(angle);
+        if (table != nullptr) {
+          cos_a[i] = table[(r * half + i) * 2];
+          sin_a[i] = table[(r * half + i) * 2 + 1];
+        } else {
+          const double angle = static_cast<double>(positions[r]) / timescale[i];
+          cos_a[i] = std::cos(angle);
+          sin_a[i] = std::sin(angle);
+        }
       }
       // x = [x1 | x2] -> [x1·cos − x2·sin | x2·cos + x1·sin], per head.
       const auto rotate = [&](const float* head_src, float* head_dst) {

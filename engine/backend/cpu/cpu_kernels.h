@@ -47,10 +47,14 @@ void LayerNorm(const float* x, const float* w, const float* b, float eps, int64_
 void Add(const float* a, const float* b, int64_t m, int64_t c, int64_t b_rows, float* out);
 
 // qkv [T, (NH + 2·NKV)·HD] → q [T, NH·HD], k, v [T, NKV·HD]; half-split RoPE on q and k at
-// positions [T] unless positions is null. NH may be 0 (q is empty). Requires HD even when positions
-// is set.
-void SplitQkvRope(const float* qkv, const int32_t* positions, int64_t t, int num_heads, int num_kv_heads, int head_dim,
-                  float max_wavelength, float* q, float* k, float* v);
+// positions [T] unless positions is null, or with the rotations of `table` ([T][HD/2] pairs of
+// (cos, sin), RopeTable's) when it is not null. NH may be 0 (q is empty). Requires HD even when
+// RoPE is on.
+void SplitQkvRope(const float* qkv, const int32_t* positions, const double* table, int64_t t, int num_heads,
+                  int num_kv_heads, int head_dim, float max_wavelength, float* q, float* k, float* v);
+
+// table [T][HD/2][2] = (cos, sin) of pos_r / max_wavelength^(2i/HD), as SplitQkvRope computes them.
+void RopeTable(const int32_t* positions, int64_t t, int head_dim, float max_wavelength, double* table);
 
 // out [M, F] = gelu_tanh(gate_up[:, :F]) ⊙ gate_up[:, F:].
 void GeluTanhGate(const float* gate_up, int64_t m, int64_t f, float* out);

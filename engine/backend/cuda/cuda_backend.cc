@@ -646,10 +646,22 @@ class CudaBackend final : public Backend {
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), positions.defined() ? Ptr<int32_t>(positions) : nullptr,
-                                                t, num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
+      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions), t,
+                                                num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
                                                 MutPtr<T>(k), MutPtr<T>(v), stream()));
     });
+  }
+
+  absl::Status RopeTable(const Tensor& positions, int head_dim, float max_wavelength, const Tensor& table) override {
+    constexpr absl::string_view kOp = "RopeTable";
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "positions", positions, {DType::kI32}));
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "table", table, {DType::kU8}));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRopeTable(positions, head_dim, max_wavelength, table));
+    if (!Aligned16(table.raw())) return absl::InvalidArgumentError("RopeTable: table must be 16-byte aligned");
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return Launched(kOp, gpu::RopeTable(Ptr<int32_t>(positions), positions.dim(0), head_dim, max_wavelength,
+                                        static_cast<double2*>(table.raw()), stream()));
   }
 
   // Fused in the small-M kernel's RoPE mode when it takes the problem; otherwise RmsNormGemm into
@@ -670,7 +682,9 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    if (small_m_gemm_ && act_ == DType::kBF16 && gpu::SmallMQkvRopeSupports(t, kdim, num_heads, num_kv_heads, head_dim)) {
+    // The small-M kernel's epilogue computes its angles from positions (it reads no RopeTable).
+    if (small_m_gemm_ && act_ == DType::kBF16 && positions.dtype() == DType::kI32 &&
+        gpu::SmallMQkvRopeSupports(t, kdim, num_heads, num_kv_heads, head_dim)) {
       const gpu::SmallMGemmPlan plan =
           gpu::PlanSmallMGemm(t, width, kdim, false, num_sms_, small_m_max_splits_);
       if (plan.ok && Aligned16(x.raw()) && Aligned16(w.raw()) && Aligned16(norm_w.raw()) && Aligned16(q.raw()) &&
@@ -695,9 +709,9 @@ class CudaBackend final : public Backend {
     if (scratch_->data() != base) return absl::InternalError("RmsNormQkvRope: the scratch moved under the op");
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), Ptr<int32_t>(positions), t, num_heads, num_kv_heads,
-                                                head_dim, max_wavelength, MutPtr<T>(q), MutPtr<T>(k), MutPtr<T>(v),
-                                                stream()));
+      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions), t,
+                                                num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
+                                                MutPtr<T>(k), MutPtr<T>(v), stream()));
     });
   }
 
@@ -1141,7 +1155,21 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckAct(op, "k", k));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "v", v));
     if (!positions.defined()) return absl::OkStatus();
-    return CheckDeviceTensorOf(op, "positions", positions, {DType::kI32});
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(op, "positions", positions, {DType::kI32, DType::kU8}));
+    if (positions.dtype() == DType::kU8 && !Aligned16(positions.raw())) {
+      return absl::InvalidArgumentError(absl::StrCat(op, ": a RopeTable must be 16-byte aligned"));
+    }
+    return absl::OkStatus();
+  }
+
+  // SplitQkvRope's RoPE source: i32 positions, or a u8 RopeTable of (cos, sin) pairs.
+  static const int32_t* RopePositions(const Tensor& positions) {
+    return positions.defined() && positions.dtype() == DType::kI32 ? static_cast<const int32_t*>(positions.raw())
+                                                                    : nullptr;
+  }
+  static const double2* RopeRotations(const Tensor& positions) {
+    return positions.defined() && positions.dtype() == DType::kU8 ? static_cast<const double2*>(positions.raw())
+                                                                   : nullptr;
   }
 
   // The kernels put the query heads on a grid dimension.

@@ -117,10 +117,15 @@ cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, 
 
 // ---- RoPE (rope.cu) --------------------------------------------------------------------------
 // qkv [T, (NH + 2 NKV) HD] -> q [T, NH HD], k, v [T, NKV HD]; half-split RoPE on q and k at
-// positions [T] unless positions is null (HD even then). NH may be 0.
+// positions [T] unless positions is null (HD even then), or with the rotations of `table`
+// (RopeTable's, [T][HD/2] (cos, sin)) when it is not null: bit-identical results. NH may be 0.
 template <typename T>
-cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, int64_t t, int num_heads, int num_kv_heads,
-                         int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream);
+cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* table, int64_t t, int num_heads,
+                         int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream);
+// table [T][HD/2] = (cos, sin) of positions[r] / max_wavelength^(2i/HD), computed as SplitQkvRope
+// computes them (one thread per pair).
+cudaError_t RopeTable(const int32_t* positions, int64_t t, int head_dim, float max_wavelength, double2* table,
+                      cudaStream_t stream);
 
 // ---- softmax (softmax.cu) --------------------------------------------------------------------
 // Row-wise softmax of x [R, N] into out (may alias x); a row that is all -inf becomes zeros.

@@ -813,6 +813,58 @@ TEST_F(CpuBackendTest, SplitQkvRopeMatchesReference) {
   }
 }
 
+std::vector<uint8_t> TensorBytes(const Tensor& t) {
+  const uint8_t* p = static_cast<const uint8_t*>(t.raw());
+  return std::vector<uint8_t>(p, p + t.nbytes());
+}
+
+// A RopeTable in place of the positions gives bit-identical results, in both ops that rotate.
+TEST_F(CpuBackendTest, RopeTableInPlaceOfPositionsIsBitIdentical) {
+  const HeadShape heads[] = {{8, 1, 256}, {2, 2, 72}, {0, 1, 16}};
+  for (const HeadShape& hs : heads) {
+    SCOPED_TRACE(absl::StrCat("NH=", hs.nh, " NKV=", hs.nkv, " HD=", hs.hd));
+    const int64_t t = 51, qw = int64_t{hs.nh} * hs.hd, kvw = int64_t{hs.nkv} * hs.hd;
+    std::vector<int32_t> pos(static_cast<size_t>(t));
+    for (auto& p : pos) p = static_cast<int32_t>(rng_.NextU64() % 900);
+    Tensor positions = I32(pos);
+    Tensor table = Alloc(DType::kU8, {t, Backend::RopeTableBytes(hs.hd)});
+    ASSERT_TRUE(backend_->RopeTable(positions, hs.hd, 10000.0f, table).ok());
+    const double* cs = static_cast<const double*>(table.raw());
+    EXPECT_EQ(cs[0], std::cos(pos[0] / 1.0));  // pair 0: timescale 1
+    Tensor qkv = Random({t, qw + 2 * kvw});
+    Tensor q1 = Alloc(DType::kF32, {t, qw}), k1 = Alloc(DType::kF32, {t, kvw}), v1 = Alloc(DType::kF32, {t, kvw});
+    Tensor q2 = Alloc(DType::kF32, {t, qw}), k2 = Alloc(DType::kF32, {t, kvw}), v2 = Alloc(DType::kF32, {t, kvw});
+    ASSERT_TRUE(backend_->SplitQkvRope(qkv, positions, hs.nh, hs.nkv, hs.hd, 10000.0f, q1, k1, v1).ok());
+    ASSERT_TRUE(backend_->SplitQkvRope(qkv, table, hs.nh, hs.nkv, hs.hd, 10000.0f, q2, k2, v2).ok());
+    EXPECT_EQ(TensorBytes(q1), TensorBytes(q2));
+    EXPECT_EQ(TensorBytes(k1), TensorBytes(k2));
+    EXPECT_EQ(TensorBytes(v1), TensorBytes(v2));
+    if (hs.nh == 0) continue;
+    const int64_t kdim = 24;
+    Tensor x = Random({t, kdim}, 2.0f), norm_w = Random({kdim}, 0.1f), w = Random({qw + 2 * kvw, kdim}, 0.3f);
+    ASSERT_TRUE(backend_->RmsNormQkvRope(x, norm_w, 1e-6f, w, positions, hs.nh, hs.nkv, hs.hd, 10000.0f, q1, k1, v1).ok());
+    ASSERT_TRUE(backend_->RmsNormQkvRope(x, norm_w, 1e-6f, w, table, hs.nh, hs.nkv, hs.hd, 10000.0f, q2, k2, v2).ok());
+    EXPECT_EQ(TensorBytes(q1), TensorBytes(q2));
+    EXPECT_EQ(TensorBytes(k1), TensorBytes(k2));
+  }
+  // A table of the wrong shape, dtype or head dim is refused with what to fix.
+  Tensor positions = I32({1, 2, 3});
+  ExpectInvalid(backend_->RopeTable(positions, 16, 10000.0f, Alloc(DType::kU8, {3, 100})), {"RopeTable", "[T=3, HD/2"});
+  ExpectInvalid(backend_->RopeTable(positions, 15, 10000.0f, Alloc(DType::kU8, {3, 112})), {"RopeTable", "even"});
+  ExpectInvalid(backend_->RopeTable(positions, 16, 0.0f, Alloc(DType::kU8, {3, 128})), {"RopeTable", "max_wavelength"});
+  ExpectInvalid(backend_->RopeTable(positions, 16, 10000.0f, Alloc(DType::kF32, {3, 32})), {"RopeTable", "u8"});
+  ExpectInvalid(backend_->RopeTable(Alloc(DType::kF32, {3}), 16, 10000.0f, Alloc(DType::kU8, {3, 128})),
+                {"RopeTable", "positions"});
+  Tensor table = Alloc(DType::kU8, {3, 128});
+  ASSERT_TRUE(backend_->RopeTable(positions, 16, 10000.0f, table).ok());
+  Tensor qkv = Random({3, 48}), q = Alloc(DType::kF32, {3, 16}), k = Alloc(DType::kF32, {3, 16}),
+         v = Alloc(DType::kF32, {3, 16});
+  EXPECT_TRUE(backend_->SplitQkvRope(qkv, table, 1, 1, 16, 10000.0f, q, k, v).ok());
+  ExpectInvalid(backend_->SplitQkvRope(Random({3, 24}), table, 1, 1, 8, 10000.0f, Alloc(DType::kF32, {3, 8}),
+                                       Alloc(DType::kF32, {3, 8}), Alloc(DType::kF32, {3, 8})),
+                {"SplitQkvRope", "RopeTable", "[T=3, HD/2·16=64]"});
+}
+
 TEST_F(CpuBackendTest, RopeHandComputedAndPositionZero) {
   // HD = 4, pos = 1, base 10000: angles 1 and 0.01. q = [1, 2, 3, 4], k = [5, 6, 7, 8], v = [9..12].
   Tensor qkv = Alloc(DType::kF32, {2, 12});
