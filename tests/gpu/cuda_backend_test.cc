@@ -682,57 +682,6 @@ TEST(CudaSmallMGemmSwitchTest, KernelIsOffUnlessTheEnvironmentTurnsItOn) {
 }
 
 // The planners are host code: these run everywhere, GPU or not (CI included). H100: 132 SMs.
-// The small-M kernel built for one CTA per SM (BLURR_CUDA_SMALL_M_WIDE_REGISTERS) runs the same
-// arithmetic as the two-per-SM build: bit-identical results for every mode at the expert's M = 51
-// (the build that spills registers at the default bounds) and at M = 8.
-TEST(CudaSmallMWideRegistersTest, BothBuildsGiveBitIdenticalResults) {
-  BLURR_SKIP_WITHOUT_CUDA();
-  std::unique_ptr<Backend> builds[2];
-  for (int wide = 0; wide < 2; ++wide) {
-    const ScopedEnv on("BLURR_CUDA_SMALL_M_GEMM", "1");
-    const ScopedEnv regs("BLURR_CUDA_SMALL_M_WIDE_REGISTERS", wide ? "1" : "0");
-    auto b = CreateCudaBackend(0, DType::kBF16);
-    ASSERT_TRUE(b.ok()) << b.status();
-    builds[wide] = *std::move(b);
-  }
-  Rng rng(11);
-  for (int64_t m : {51, 8}) {
-    const int64_t k = 1024, n = 512;
-    const std::vector<float> x = AsStored(RandomValues(rng, m * k), DType::kBF16);
-    const std::vector<float> w = AsStored(RandomValues(rng, n * k, 1.0f / 32.0f), DType::kBF16);
-    const std::vector<float> norm = AsStored(RandomValues(rng, k, 0.1f), DType::kBF16);
-    const std::vector<float> y0 = AsStored(RandomValues(rng, m * n), DType::kBF16);
-    const std::vector<float> wqkv = AsStored(RandomValues(rng, 768 * k, 1.0f / 32.0f), DType::kBF16);
-    std::vector<float> got[2][4];
-    for (int wide = 0; wide < 2; ++wide) {
-      Backend& b = *builds[wide];
-      const Tensor xd = Upload(b, DType::kBF16, {m, k}, x), wd = Upload(b, DType::kBF16, {n, k}, w);
-      Tensor plain = b.Allocate(DType::kBF16, {m, n}).value();
-      ASSERT_TRUE(b.Gemm(xd, wd, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, plain).ok());
-      Tensor acc = Upload(b, DType::kBF16, {m, n}, y0);
-      ASSERT_TRUE(b.Gemm(xd, wd, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, acc).ok());
-      Tensor gated = b.Allocate(DType::kBF16, {m, n / 2}).value();
-      ASSERT_TRUE(b.RmsNormGemm(xd, Upload(b, DType::kBF16, {k}, norm), 1e-6f, wd, Tensor(),
-                                GemmEpilogue::kGeluTanhGate, gated)
-                      .ok());
-      // q | k | v of one 256-wide query head and one K/V head: the RoPE epilogue at positions.
-      std::vector<int32_t> pos(m);
-      for (int64_t i = 0; i < m; ++i) pos[i] = static_cast<int32_t>(300 + i);
-      Tensor q = b.Allocate(DType::kBF16, {m, 256}).value(), kk = b.Allocate(DType::kBF16, {m, 256}).value(),
-             v = b.Allocate(DType::kBF16, {m, 256}).value();
-      ASSERT_TRUE(b.RmsNormQkvRope(xd, Upload(b, DType::kBF16, {k}, norm), 1e-6f, Upload(b, DType::kBF16, {768, k}, wqkv),
-                                   UploadRaw(b, DType::kI32, {m}, pos), 1, 1, 256, 10000.0f, q, kk, v)
-                      .ok());
-      got[wide][0] = Download(b, plain);
-      got[wide][1] = Download(b, acc);
-      got[wide][2] = Download(b, gated);
-      got[wide][3] = Download(b, q);
-      EXPECT_GT(GetCudaBackendInfo(b)->small_m_gemm_launches, 0);
-    }
-    for (int i = 0; i < 4; ++i) EXPECT_EQ(got[0][i], got[1][i]) << "M=" << m << " mode " << i;
-  }
-}
-
 TEST(CudaPlannerTest, SmallMClustersGiveAboutOneCtaPerSmAtThePi0ExpertShapes) {
   struct Expect {
     int64_t m, n, k;

@@ -70,8 +70,6 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_SMALL_M_GEMM  the small-M GEMM kernel (off by default: every GEMM goes to cuBLASLt),
 //                            the A/B switch for measuring it against the library
 //   BLURR_CUDA_SMALL_M_MAX_SPLITS  1-8, caps the small-M kernel's cluster (a probe of the split cost)
-//   BLURR_CUDA_SMALL_M_WIDE_REGISTERS  the small-M kernel built for one CTA per SM (255 registers, no
-//                            spills) instead of two (128 registers); off (a probe)
 //   BLURR_CUDA_LT_AUTOTUNE   cuBLASLt plans time the heuristic's candidates (on)
 //   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
@@ -687,8 +685,8 @@ class CudaBackend final : public Backend {
     // The small-M kernel's epilogue computes its angles from positions (it reads no RopeTable).
     if (small_m_gemm_ && act_ == DType::kBF16 && positions.dtype() == DType::kI32 &&
         gpu::SmallMQkvRopeSupports(t, kdim, num_heads, num_kv_heads, head_dim)) {
-      gpu::SmallMGemmPlan plan = gpu::PlanSmallMGemm(t, width, kdim, false, num_sms_, small_m_max_splits_);
-      plan.min_blocks_per_sm = small_m_wide_registers_ ? 1 : 2;
+      const gpu::SmallMGemmPlan plan =
+          gpu::PlanSmallMGemm(t, width, kdim, false, num_sms_, small_m_max_splits_);
       if (plan.ok && Aligned16(x.raw()) && Aligned16(w.raw()) && Aligned16(norm_w.raw()) && Aligned16(q.raw()) &&
           Aligned16(k.raw()) && Aligned16(v.raw())) {
         ++small_m_launches_;
@@ -966,7 +964,6 @@ class CudaBackend final : public Backend {
     gpu::SmallMGemmPlan plan;
     if (small_m) {
       plan = gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, small_m_max_splits_);
-      plan.min_blocks_per_sm = small_m_wide_registers_ ? 1 : 2;
     }
     // Whether the small-M kernel runs (it gates and normalizes in the kernel); else the gated
     // product h [M, N] and the normalized x go through scratch.
@@ -1235,7 +1232,6 @@ class CudaBackend final : public Backend {
   bool lt_split_k_ = true;
   int attention_min_tiles_ = 2;  // BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT: key tiles per split at least
   int small_m_max_splits_ = 8;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: caps the cluster (a probe of the split cost)
-  bool small_m_wide_registers_ = false;  // BLURR_CUDA_SMALL_M_WIDE_REGISTERS: one CTA per SM, 255 registers
   bool dependent_launch_ = true;
   bool tc_attention_ = true;
   bool attention_cluster_combine_ = true;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
@@ -1292,7 +1288,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   // the cluster-reduced kernel that replaced it stays opt-in until it is measured faster than
   // cuBLASLt.
   backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM", /*default_on=*/false);
-  backend->small_m_wide_registers_ = EnvSwitch("BLURR_CUDA_SMALL_M_WIDE_REGISTERS", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->small_m_max_splits_,
                          EnvInt("BLURR_CUDA_SMALL_M_MAX_SPLITS", backend->small_m_max_splits_, 1, 8));
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);

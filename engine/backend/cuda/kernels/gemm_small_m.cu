@@ -218,11 +218,8 @@ __device__ __forceinline__ uint32_t MapToRank(const void* local, int rank) {
   return out;
 }
 
-// kMinBlocks: the launch bounds' CTAs per SM, 2 (at most 128 registers; M > 48 then spills 24-40
-// bytes) or 1 (up to 255 registers, no spills, half the warps per SM): which one is faster is
-// measured (BLURR_CUDA_SMALL_M_WIDE_REGISTERS picks 1).
-template <int MT, typename TY, int kMinBlocks>
-__global__ void __launch_bounds__(kThreads, kMinBlocks) SmallMGemmKernel(const __grid_constant__ SmallMParams p) {
+template <int MT, typename TY>
+__global__ void __launch_bounds__(kThreads, 2) SmallMGemmKernel(const __grid_constant__ SmallMParams p) {
   extern __shared__ __align__(16) unsigned char smem_raw[];
   cg::cluster_group cluster = cg::this_cluster();
   const int split = static_cast<int>(cluster.block_rank());
@@ -500,7 +497,6 @@ __global__ void __launch_bounds__(kThreads, kMinBlocks) SmallMGemmKernel(const _
 
 template <int MT, typename TY>
 cudaError_t LaunchMt(const SmallMParams& p, const SmallMGemmPlan& plan, bool dependent_launch, cudaStream_t stream) {
-  if (plan.min_blocks_per_sm != 1 && plan.min_blocks_per_sm != 2) return cudaErrorInvalidValue;
   cudaLaunchConfig_t config = {};
   config.gridDim = dim3(static_cast<unsigned>(plan.splits), static_cast<unsigned>(plan.tiles));
   config.blockDim = dim3(kThreads);
@@ -515,8 +511,7 @@ cudaError_t LaunchMt(const SmallMParams& p, const SmallMGemmPlan& plan, bool dep
   attributes[1].val.programmaticStreamSerializationAllowed = 1;
   config.attrs = attributes;
   config.numAttrs = dependent_launch ? 2 : 1;
-  return plan.min_blocks_per_sm == 1 ? cudaLaunchKernelEx(&config, SmallMGemmKernel<MT, TY, 1>, p)
-                                     : cudaLaunchKernelEx(&config, SmallMGemmKernel<MT, TY, 2>, p);
+  return cudaLaunchKernelEx(&config, SmallMGemmKernel<MT, TY>, p);
 }
 
 template <typename TY>
@@ -536,13 +531,8 @@ cudaError_t Dispatch(const SmallMParams& p, const SmallMGemmPlan& plan, bool dep
 
 template <int MT, typename TY>
 cudaError_t RaiseSmem() {
-  for (const void* kernel : {reinterpret_cast<const void*>(SmallMGemmKernel<MT, TY, 1>),
-                             reinterpret_cast<const void*>(SmallMGemmKernel<MT, TY, 2>)}) {
-    const cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                               static_cast<int>(SmemBytes(8, kMaxSliceK)));
-    if (e != cudaSuccess) return e;
-  }
-  return cudaSuccess;
+  return cudaFuncSetAttribute(SmallMGemmKernel<MT, TY>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                              static_cast<int>(SmemBytes(8, kMaxSliceK)));
 }
 
 template <typename TY>

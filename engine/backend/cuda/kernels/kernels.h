@@ -78,7 +78,6 @@ struct SmallMGemmPlan {
   int split_k = 0;          // K per CTA (a multiple of 32)
   size_t smem_bytes = 0;    // dynamic shared memory per CTA
   bool ok = false;          // false: the problem does not fit the limits (use another GEMM)
-  int min_blocks_per_sm = 2;  // the kernel's launch bounds: 2 (128 registers) or 1 (255)
 };
 // The smallest cluster (a power of two up to 8) that gives the grid about one CTA per SM of
 // `num_sms`; `max_splits` caps it (a probe of the split cost) but never below K / 1024, the
