@@ -4,9 +4,10 @@
 // 16 heads of 72) and odd sizes (GQA, tiles cut mid-way, kv_len 0, fully masked rows, no keys at
 // all). Key padding comes from key_valid; keys no query may see hold NaN, which must not leak. In
 // BF16 the fused cases of head dims 64, 72, 128 and 256 run the tensor-core kernel (MQA, GQA and
-// MHA alike), the others the SIMT one; with the cluster combine on (a third parameter), the
-// tensor-core cases that split their keys (the suffix shapes, SigLIP, the prefix, the GQA and ragged
-// cases) merge their splits in a thread-block cluster instead of global partials and a combine kernel.
+// MHA alike), the others the SIMT one; with the cluster combine on (a third parameter, with its
+// row-block threshold lowered to 1), every tensor-core case that splits its keys (the suffix shapes,
+// SigLIP, the prefix, the GQA and ragged cases) merges its splits in a thread-block cluster instead
+// of global partials and a combine kernel.
 // Outputs are poisoned and guarded (gpu_test_util.h).
 #include <cmath>
 #include <cstdint>
@@ -164,6 +165,8 @@ class CudaAttentionTest : public ::testing::TestWithParam<Param> {
       GTEST_SKIP() << "the cluster combine is the fused bf16 tensor-core kernel's";
     }
     const ScopedEnv cluster_env("BLURR_CUDA_ATTN_CLUSTER_COMBINE", cluster() ? "1" : "0");
+    // Every split problem takes the cluster (by default only those of 16+ row blocks do).
+    const ScopedEnv cluster_blocks("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", cluster() ? "1" : "");
     auto cuda = CreateCudaBackend(0, dt());
     ASSERT_TRUE(cuda.ok()) << cuda.status();
     cuda_ = *std::move(cuda);

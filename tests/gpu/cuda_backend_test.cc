@@ -743,9 +743,8 @@ TEST(CudaPlannerTest, ClusterCombineSplitsAtMostEightWaysWithoutScratch) {
     int64_t tq, tk;
     int nh, nkv, hd, splits, tiles;
   };
-  // The expert's suffix over 1-3 cameras' prefix (7 blocks), the prefix (38 blocks), SigLIP (64).
-  for (const Expected& e : {Expected{51, 355, 8, 1, 256, 6, 2}, Expected{51, 611, 8, 1, 256, 7, 3},
-                            Expected{51, 867, 8, 1, 256, 7, 4}, Expected{304, 304, 8, 1, 256, 5, 2},
+  // The prefix of 1 and 2 cameras (38 and 70 blocks), SigLIP (64).
+  for (const Expected& e : {Expected{304, 304, 8, 1, 256, 5, 2}, Expected{560, 560, 8, 1, 256, 4, 5},
                             Expected{256, 256, 16, 16, 72, 8, 1}}) {
     const gpu::FusedAttentionPlan plan = cluster(e.tq, e.tk, e.nh, e.nkv, e.hd);
     EXPECT_TRUE(plan.cluster_combine) << e.tq << "x" << e.tk;
@@ -753,6 +752,18 @@ TEST(CudaPlannerTest, ClusterCombineSplitsAtMostEightWaysWithoutScratch) {
     EXPECT_EQ(plan.tiles_per_split, e.tiles) << e.tq << "x" << e.tk;
     EXPECT_LE(plan.num_splits, gpu::kMaxClusterSplits);
     EXPECT_EQ(plan.scratch_bytes, 0u) << e.tq << "x" << e.tk;
+  }
+  // The expert's suffix over 1-3 cameras' prefix: 7 blocks, fewer than kClusterCombineMinBlocks,
+  // keep the combine kernel.
+  for (int64_t tk : {355, 611, 867}) {
+    const gpu::FusedAttentionPlan plan = cluster(51, tk, 8, 1, 256, 2);
+    EXPECT_FALSE(plan.cluster_combine) << tk;
+    EXPECT_GT(plan.num_splits, 1) << tk;
+    EXPECT_GT(plan.scratch_bytes, 0u) << tk;
+    // ... unless the threshold is lowered (the attention tests run every split case that way).
+    const gpu::FusedAttentionPlan forced = gpu::PlanFusedAttention(51, tk, 8, 1, 256, true, 132, scratch, 2, true, 1);
+    EXPECT_TRUE(forced.cluster_combine) << tk;
+    EXPECT_EQ(forced.scratch_bytes, 0u) << tk;
   }
   // Nothing to merge: one split, no cluster.
   const gpu::FusedAttentionPlan one = cluster(51, 355, 8, 1, 256, 64);
@@ -1040,9 +1051,10 @@ TEST_P(CudaOpTest, SplitQkvRopeIntoKvCacheRows) {
   }
 }
 
-// RopeTable's rotations match the CPU's (the device's double pow / cos / sin within an ulp or
-// two of the host's), SplitQkvRope reading them gives bit for bit what it computes from the
-// positions, and RmsNormQkvRope with a table matches the reference.
+// RopeTable's rotations match the CPU's (the device's double pow differs from the host's in the
+// last bits, which angles of up to 1000 rad carry into cos / sin at ~1e-13: H100, session 7),
+// SplitQkvRope reading them gives bit for bit what it computes from the positions, and
+// RmsNormQkvRope with a table matches the reference.
 TEST_P(CudaOpTest, RopeTableRotationsAreTheSplitsOwn) {
   for (auto [t, nh, nkv, hd] : {std::tuple<int64_t, int, int, int>{51, 8, 1, 256}, {304, 8, 1, 256}, {9, 2, 2, 6}}) {
     const std::string what = absl::StrCat("T=", t, " NH=", nh, " NKV=", nkv, " HD=", hd);
@@ -1060,7 +1072,7 @@ TEST_P(CudaOpTest, RopeTableRotationsAreTheSplitsOwn) {
     ASSERT_TRUE(cuda_->CopyToHost(table, back).ok());
     const double* got = static_cast<const double*>(back.raw());
     const double* want = static_cast<const double*>(host_table.raw());
-    for (int64_t e = 0; e < t * hd; ++e) ASSERT_NEAR(got[e], want[e], 1e-13) << what << " entry " << e;
+    for (int64_t e = 0; e < t * hd; ++e) ASSERT_NEAR(got[e], want[e], 1e-11) << what << " entry " << e;
 
     const int64_t qw = int64_t{nh} * hd, kvw = int64_t{nkv} * hd, width = qw + 2 * kvw;
     const Tensor qkv = Dev({t, width}, Rand(t * width));

@@ -78,6 +78,8 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
 //                            cluster per row block, instead of global partials and a combine
 //                            kernel (on: with depth 2, -0.25 ms on pi0, -0.21 ms on blurr, H100)
+//   BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS  1-65535, the fewest row blocks that take the cluster combine
+//                            (default 16: the expert's 7 keep the combine kernel)
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
 bool EnvSwitch(const char* name, bool default_on) {
@@ -808,7 +810,7 @@ class CudaBackend final : public Backend {
           const gpu::FusedAttentionPlan plan = gpu::PlanFusedAttention(
               tq, tk, num_heads, num_kv_heads, head_dim,
               tc_attention_ && act_ == DType::kBF16 && gpu::MqaOperandsAligned(q.raw(), k.raw(), v.raw(), out.raw()),
-              num_sms_, limit, attention_min_tiles_, attention_cluster_combine_);
+              num_sms_, limit, attention_min_tiles_, attention_cluster_combine_, attention_cluster_min_blocks_);
           float* partials = nullptr;
           if (plan.scratch_bytes > 0) {
             BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, plan.scratch_bytes));
@@ -1235,6 +1237,7 @@ class CudaBackend final : public Backend {
   bool dependent_launch_ = true;
   bool tc_attention_ = true;
   bool attention_cluster_combine_ = true;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
+  int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int64_t small_m_launches_ = 0;
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
@@ -1294,6 +1297,8 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
   // Opt-in until a GPU run measures it against the split-KV kernel (session 6 wrote it without one).
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
+  BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
+                         EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));
   BLURR_ASSIGN_OR_RETURN(backend->attention_min_tiles_,
                          EnvInt("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", backend->attention_min_tiles_, 1, 64));
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);

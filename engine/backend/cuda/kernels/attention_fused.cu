@@ -96,7 +96,7 @@ bool FusedAttentionSupportsHeadDim(int head_dim) { return FlashSmemBytes(head_di
 
 FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
                                       bool bf16_operands, int num_sms, size_t max_scratch_bytes,
-                                      int min_tiles_per_split, bool cluster_combine) {
+                                      int min_tiles_per_split, bool cluster_combine, int cluster_min_blocks) {
   FusedAttentionPlan plan;
   const int64_t k_tiles = (tk + kFusedKeyTile - 1) / kFusedKeyTile;
   plan.tiles_per_split = static_cast<int>(k_tiles);
@@ -109,7 +109,11 @@ FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int
   const int64_t blocks =
       mqa ? MqaAttentionBlocks(tq, num_heads, num_kv_heads) : (tq + kFusedQueryTile - 1) / kFusedQueryTile * num_heads;
   if (blocks >= resident) return plan;
-  const bool cluster = mqa && cluster_combine;
+  // Few row blocks merge faster in a combine kernel spread over many blocks than in a cluster,
+  // where each of a block's ~10 rows is summed over the splits by one block (H100, session 7: the
+  // expert's 7 blocks, pi0 denoise 9.03 ms with the combine kernel, 9.24 ms with the cluster; the
+  // prefix's 38 and SigLIP's 64 blocks ran faster with the cluster).
+  const bool cluster = mqa && cluster_combine && blocks >= cluster_min_blocks;
   int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles,
                                       cluster ? int64_t{kMaxClusterSplits} : int64_t{kMaxSplits},
                                       std::max<int64_t>(1, k_tiles / std::max(min_tiles_per_split, 1))});
