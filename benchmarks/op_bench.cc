@@ -217,10 +217,14 @@ absl::Status Run() {
     BLURR_ASSIGN_OR_RETURN(Tensor q, act({m, gc.q_dim()}));
     BLURR_ASSIGN_OR_RETURN(Tensor kk, act({m, gc.kv_dim()}));
     BLURR_ASSIGN_OR_RETURN(Tensor v, act({m, gc.kv_dim()}));
-    BLURR_ASSIGN_OR_RETURN(Tensor pos, b->Allocate(DType::kI32, {m}));
-    keep.push_back(pos);
+    BLURR_ASSIGN_OR_RETURN(Tensor positions, b->Allocate(DType::kI32, {m}));
+    keep.push_back(positions);
     const float eps = gc.rms_norm_eps, wl = cfg.rope_max_wavelength;
     const int nh = gc.num_heads, nkv = gc.num_kv_heads, hd = gc.head_dim;
+    // RoPE from a table made once, as the Act does (the split then reads its rotations).
+    BLURR_ASSIGN_OR_RETURN(Tensor pos, b->Allocate(DType::kU8, {m, Backend::RopeTableBytes(hd)}));
+    keep.push_back(pos);
+    BLURR_RETURN_IF_ERROR(b->RopeTable(positions, hd, wl, pos));
     const double bytes = es * (n * k + m * k + m * n);
     if (m <= kFusedMaxRows) {
       cases.push_back({stage, "qkv+rope (fused norm)", gemm_flops(m, n, k), bytes, per_act,
