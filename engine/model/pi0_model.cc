@@ -704,18 +704,30 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   if (text_first) std::fill_n(kv_len.begin(), n_txt, n_txt);
   kv_len[p] = p + 1;  // the state token sees the prefix and itself
   for (int i = 1; i < s; ++i) kv_len[p + i] = p + s;
+  // An Act writes the image, prefix-query and suffix rows, never the rows that hold the episode's
+  // caches (instruction K/V, text embeddings, time projections) nor its layout inputs (positions,
+  // kv_len, key_valid, flow times), so after an Act of this episode with this layout they still
+  // hold exactly these values (a robot's Acts come one after another): skip their copies. The key
+  // is cleared until this Act has succeeded.
+  std::string resident = absl::StrCat(episode.serial, "/", text_first, "/", n_txt, "/", opt.num_steps, "/",
+                                      sc.precompute_time_proj, "/", p);
+  for (size_t i = 0; i < slots.size(); ++i) absl::StrAppend(&resident, "/", slots[i], image_valid[i] ? "v" : "m");
+  const bool caches_resident = resident == resident_caches_;
+  resident_caches_.clear();
   BLURR_RETURN_IF_ERROR(backend_->MarkTime(0));
-  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data(), ar.prefix_pos.Slice(0, p)));
-  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data() + p, ar.suffix_pos));
-  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.kv_len.Slice(0, p + s)));
-  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(valid.data(), ar.key_valid.Slice(0, p + s)));
+  if (!caches_resident) {
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data(), ar.prefix_pos.Slice(0, p)));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data() + p, ar.suffix_pos));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.kv_len.Slice(0, p + s)));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(valid.data(), ar.key_valid.Slice(0, p + s)));
+    if (!sc.precompute_time_proj) {
+      std::vector<float> times(static_cast<size_t>(opt.num_steps) * h);
+      for (int k = 0; k < opt.num_steps; ++k) std::fill_n(times.begin() + k * h, h, episode.times[k]);
+      BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(times.data(), ar.t_times.Slice(0, opt.num_steps)));
+    }
+  }
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(request.state.data(), ar.state));
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(request.noise.data(), ar.x_t));
-  if (!sc.precompute_time_proj) {
-    std::vector<float> times(static_cast<size_t>(opt.num_steps) * h);
-    for (int k = 0; k < opt.num_steps; ++k) std::fill_n(times.begin() + k * h, h, episode.times[k]);
-    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(times.data(), ar.t_times.Slice(0, opt.num_steps)));
-  }
   const AttentionMask mask{ar.kv_len, ar.key_valid};
 
   // ---- per-episode caches into the arena, images resized ---------------------------------------
@@ -723,15 +735,8 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
   // option each stage is recorded once per shape and replayed for every episode.
   ActResult result;
   ActTimings& tm = result.timings;
-  // An Act writes the image, prefix-query and suffix rows, never the rows these copies fill, so
-  // after an Act of this episode with this layout they still hold exactly these values (a robot's
-  // Acts come one after another): skip them. Cleared until this Act has succeeded.
-  const std::string resident =
-      absl::StrCat(episode.serial, "/", text_first, "/", txt_row0, "/", n_txt, "/", opt.num_steps, "/",
-                   sc.precompute_time_proj);
-  result.episode_caches_resident = resident == resident_caches_;
-  resident_caches_.clear();
-  if (!result.episode_caches_resident) {
+  result.episode_caches_resident = caches_resident;
+  if (!caches_resident) {
     std::vector<Backend::CopyPair> copies;
     if (n_txt > 0 && !text_first) {
       copies.push_back({episode.text_embed, ar.prefix_embed.Slice(txt_row0, txt_row0 + n_txt)});

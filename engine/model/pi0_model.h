@@ -102,8 +102,9 @@ struct ActResult {
   // Kernel launches of the CUDA graphs this Act replayed (or recorded, on a stage's first run);
   // -1 with graphs off or when the backend cannot count them.
   int64_t graph_kernels = -1;
-  // The episode's caches (instruction K/V, text embeddings, time projections) were still in the
-  // arena from this episode's previous Act, so none was copied.
+  // The episode's caches (instruction K/V, text embeddings, time projections) and its layout
+  // inputs (positions, kv_len, key_valid, flow times) were still in the arena from this episode's
+  // previous Act with the same camera layout, so none was copied.
   bool episode_caches_resident = false;
 };
 
@@ -184,8 +185,8 @@ class Pi0Model {
   size_t arena_bytes_ = 0;
   std::shared_ptr<Arena> arena_;
   // What of an episode the arena still holds from the last Act (empty: nothing known). An Act of
-  // the same episode with the same layout skips the cache copies; any other Act or a
-  // PrepareEpisode (both write those rows) clears it first.
+  // the same episode with the same layout skips the cache and layout copies; any other Act or a
+  // PrepareEpisode with the instruction cache (both write those rows) clears it first.
   std::string resident_caches_;
   int last_prefix_rows_ = 0;
   int last_image_rows_ = 0;

@@ -302,15 +302,38 @@ TEST_F(Pi0ModelTest, EpisodeCachesAreCopiedOnlyWhenTheArenaMayHaveLostThem) {
     const bool cache = options.instruction_cache == InstructionCache::kOn;
     ASSERT_TRUE(m_->model->PrepareEpisode(other_ids, other_mask, options).ok());
     EXPECT_EQ(act(*a, obs, !cache), first);
-    // Fewer image rows move the text rows after them (compaction drops the absent camera's
-    // tokens); with the instruction cache the text rows come first and stay where they are.
-    const std::vector<float> fewer = act(*a, one_camera, cache);
+    // Another camera layout (compaction drops the absent camera's tokens) changes the positions,
+    // kv_len and key_valid, and without the instruction cache moves the text rows too.
+    const std::vector<float> fewer = act(*a, one_camera, false);
     EXPECT_NE(fewer, first);
-    EXPECT_EQ(act(*a, obs, cache), first);
+    EXPECT_EQ(act(*a, obs, false), first);
     const std::vector<float> other_fewer = act(*b, one_camera, false);
     EXPECT_EQ(act(*b, one_camera, true), other_fewer);
     EXPECT_EQ(act(*a, one_camera, false), fewer);
   }
+  // Without compaction a masked camera keeps its rows but changes key_valid: its Act copies the
+  // layout again, and the chunks equal those of Acts that copied everything.
+  ExactShortcuts padded;
+  padded.compact_prefix = false;
+  auto ep = m_->model->PrepareEpisode(ids_, mask_, CpuOptions(3), padded);
+  ASSERT_TRUE(ep.ok()) << ep.status();
+  auto masked = obs;
+  masked.cameras[1].valid = false;
+  std::vector<float> chunk[2];
+  for (int round = 0; round < 2; ++round) {
+    for (int which = 0; which < 2; ++which) {
+      auto r = m_->model->Act(*ep, (which == 0 ? obs : masked).Request());
+      ASSERT_TRUE(r.ok()) << r.status();
+      EXPECT_FALSE(r->episode_caches_resident) << "round " << round << ", camera layout " << which;
+      if (round == 0) chunk[which] = r->actions;
+      if (round == 1) EXPECT_EQ(r->actions, chunk[which]) << "camera layout " << which;
+    }
+  }
+  EXPECT_NE(chunk[0], chunk[1]);
+  auto again = m_->model->Act(*ep, masked.Request());
+  ASSERT_TRUE(again.ok());
+  EXPECT_TRUE(again->episode_caches_resident);
+  EXPECT_EQ(again->actions, chunk[1]);
 }
 
 TEST_F(Pi0ModelTest, BadRequestsAreRejectedWithClearErrors) {
