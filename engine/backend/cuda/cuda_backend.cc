@@ -684,16 +684,15 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    // The small-M kernel's epilogue computes its angles from positions (it reads no RopeTable).
-    if (small_m_gemm_ && act_ == DType::kBF16 && positions.dtype() == DType::kI32 &&
-        gpu::SmallMQkvRopeSupports(t, kdim, num_heads, num_kv_heads, head_dim)) {
+    if (small_m_gemm_ && act_ == DType::kBF16 && gpu::SmallMQkvRopeSupports(t, kdim, num_heads, num_kv_heads, head_dim)) {
       const gpu::SmallMGemmPlan plan =
           gpu::PlanSmallMGemm(t, width, kdim, false, num_sms_, small_m_max_splits_);
       if (plan.ok && Aligned16(x.raw()) && Aligned16(w.raw()) && Aligned16(norm_w.raw()) && Aligned16(q.raw()) &&
           Aligned16(k.raw()) && Aligned16(v.raw())) {
         ++small_m_launches_;
         return Launched(kOp, gpu::SmallMQkvRope<bf16>(Ptr<bf16>(x), Ptr<bf16>(norm_w), eps, Ptr<bf16>(w), t, kdim,
-                                                      Ptr<int32_t>(positions), num_heads, num_kv_heads, head_dim,
+                                                      RopePositions(positions), RopeRotations(positions), num_heads,
+                                                      num_kv_heads, head_dim,
                                                       max_wavelength, MutPtr<bf16>(q), MutPtr<bf16>(k),
                                                       MutPtr<bf16>(v), plan, dependent_launch_,
                                                       stream()));

@@ -97,7 +97,8 @@ struct SmallMParams {
   // q [M, q_width], k, v [M, kv_width] with half-split RoPE on q and k.
   int rope_half;
   int q_width, kv_width;
-  const int32_t* positions;  // [M]
+  const int32_t* positions;  // [M], or null with rope_table
+  const double2* rope_table;  // [M][HD/2] (cos, sin) from RopeTable, or null
   double max_wavelength;
   void* q_out;
   void* k_out;
@@ -159,7 +160,8 @@ __device__ __forceinline__ int WeightRow(const SmallMParams& p, int tile, int r)
   return -1;
 }
 
-// RoPE of one (first-half row n, partner) pair at x row m: rotated for q and k, copied for v. The
+// RoPE of one (first-half row n, partner) pair at x row m: rotated for q and k, copied for v. With
+// a RopeTable the (cos, sin) are read from it (computed in double as the reference does). Else the
 // angle pos / max_wavelength^(2i/HD) is formed in double (as the reference), reduced to [−π, π] in
 // double, and its cos / sin taken by the hardware's fast sine and cosine: within ~4e-7 (absolute)
 // of the reference's double cos / sin on [−π, π], far below the bf16 result's rounding.
@@ -183,7 +185,15 @@ __device__ __forceinline__ void StoreRope(const SmallMParams& p, int n, int m, i
     stride = p.kv_width;
     col = n - rotated;
   }
-  if (n < rotated) {
+  if (n < rotated && p.rope_table != nullptr) {
+    const double2 cs = p.rope_table[static_cast<int64_t>(m) * p.rope_half + col % (2 * p.rope_half)];
+    const float c = static_cast<float>(cs.x);
+    const float sn = static_cast<float>(cs.y);
+    const float ra = a * c - b * sn;
+    const float rb = b * c + a * sn;
+    a = ra;
+    b = rb;
+  } else if (n < rotated) {
     const double angle = __ddiv_rn(static_cast<double>(pos), timescale);
     const double reduced = angle - 6.283185307179586 * rint(angle * 0.15915494309189535);
     float sn, cs;
@@ -274,7 +284,7 @@ __global__ void __launch_bounds__(kThreads, 2) SmallMGemmKernel(const __grid_con
   }
   // RoPE: the timescales max_wavelength^(2d / HD) of the tile's 32 first-half rows, in double as
   // the reference forms them (one pow per row per CTA instead of one per output element).
-  if (p.mode == Mode::kRope && threadIdx.x < kHalfRows) {
+  if (p.mode == Mode::kRope && p.rope_table == nullptr && threadIdx.x < kHalfRows) {
     const int head_dim = 2 * p.rope_half;
     const int d = (tile % (p.rope_half / kHalfRows)) * kHalfRows + static_cast<int>(threadIdx.x);
     const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(d)), static_cast<double>(head_dim));
@@ -485,7 +495,7 @@ __global__ void __launch_bounds__(kThreads, 2) SmallMGemmKernel(const __grid_con
     } else {
       int pos[kGroup];
 #pragma unroll
-      for (int u = 0; u < kGroup; ++u) pos[u] = p.positions[m[u]];
+      for (int u = 0; u < kGroup; ++u) pos[u] = p.positions != nullptr ? p.positions[m[u]] : 0;
 #pragma unroll
       for (int u = 0; u < kGroup; ++u) {
         if (store[u]) StoreRope<TY>(p, n[u], m[u], pos[u], rope_timescale[r[u] % kHalfRows], a[u], b[u]);
@@ -616,11 +626,12 @@ cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16*
 
 template <typename TY>
 cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t k,
-                          const int32_t* positions, int num_heads, int num_kv_heads, int head_dim,
-                          float max_wavelength, TY* q, TY* k_out, TY* v_out, const SmallMGemmPlan& plan,
-                          bool dependent_launch, cudaStream_t stream) {
+                          const int32_t* positions, const double2* rope_table, int num_heads, int num_kv_heads,
+                          int head_dim, float max_wavelength, TY* q, TY* k_out, TY* v_out,
+                          const SmallMGemmPlan& plan, bool dependent_launch, cudaStream_t stream) {
   const int64_t n = int64_t{num_heads + 2 * num_kv_heads} * head_dim;
-  if (!plan.ok || !SmallMQkvRopeSupports(m, k, num_heads, num_kv_heads, head_dim) || positions == nullptr) {
+  if (!plan.ok || !SmallMQkvRopeSupports(m, k, num_heads, num_kv_heads, head_dim) ||
+      (positions == nullptr) == (rope_table == nullptr)) {
     return cudaErrorInvalidValue;
   }
   SmallMParams p = BaseParams(x, norm_w, eps, w, m, n, k, plan);
@@ -629,6 +640,7 @@ cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf
   p.q_width = num_heads * head_dim;
   p.kv_width = num_kv_heads * head_dim;
   p.positions = positions;
+  p.rope_table = rope_table;
   p.max_wavelength = static_cast<double>(max_wavelength);
   p.q_out = q;
   p.k_out = k_out;
@@ -643,7 +655,7 @@ bool SmallMQkvRopeSupports(int64_t m, int64_t k, int num_heads, int num_kv_heads
 }
 
 template cudaError_t SmallMQkvRope<bf16>(const bf16*, const bf16*, float, const bf16*, int64_t, int64_t,
-                                         const int32_t*, int, int, int, float, bf16*, bf16*, bf16*,
+                                         const int32_t*, const double2*, int, int, int, float, bf16*, bf16*, bf16*,
                                          const SmallMGemmPlan&, bool, cudaStream_t);
 
 template cudaError_t SmallMGemm<float>(const bf16*, const bf16*, float, const bf16*, const float*, int64_t, int64_t,

@@ -86,16 +86,17 @@ SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int n
 // Raises the dynamic shared-memory limit of every instantiation on the current device.
 cudaError_t InitSmallMGemm();
 // The fused q|k|v projection of RmsNorm(x) (norm_w may be null: no norm) split into q [M, NH HD],
-// k, v [M, NKV HD] with half-split RoPE on q and k at positions [M] (SplitQkvRope's contract) in
-// the kernel's epilogue; k and v may be row views of a KV cache. Takes what
+// k, v [M, NKV HD] with half-split RoPE on q and k at positions [M] (SplitQkvRope's contract), or
+// with a RopeTable's rotations (exactly one of positions and rope_table non-null), in the kernel's
+// epilogue; k and v may be row views of a KV cache. Takes what
 // SmallMQkvRopeSupports admits (the small-M GEMM's limits and head_dim % 64 == 0), with a plan of
 // PlanSmallMGemm(m, (NH + 2 NKV) HD, k, false, ...). Instantiated for bf16.
 bool SmallMQkvRopeSupports(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim);
 template <typename TY>
 cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t k,
-                          const int32_t* positions, int num_heads, int num_kv_heads, int head_dim,
-                          float max_wavelength, TY* q, TY* k_out, TY* v_out, const SmallMGemmPlan& plan,
-                          bool dependent_launch, cudaStream_t stream);
+                          const int32_t* positions, const double2* rope_table, int num_heads, int num_kv_heads,
+                          int head_dim, float max_wavelength, TY* q, TY* k_out, TY* v_out,
+                          const SmallMGemmPlan& plan, bool dependent_launch, cudaStream_t stream);
 // With norm_w [K] (may be null) x is first RMS-normalized: x * rsqrt(mean(x^2) + eps) * (1 + norm_w).
 // With `dependent_launch` the kernel is launched as a programmatic dependent of the previous
 // kernel in the stream (it fetches its first weights while that kernel drains, then waits for it
