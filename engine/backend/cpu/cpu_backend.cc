@@ -65,14 +65,19 @@ absl::Status CheckF32(absl::string_view op, absl::string_view arg, const Tensor&
   return CheckTensor(op, arg, t, DType::kF32);
 }
 
-// RoPE's positions: i32 positions, or a u8 RopeTable (read as doubles: 8-byte aligned).
+// A u8 RopeTable on the cpu, read as doubles: 8-byte aligned.
+absl::Status CheckRopeTableTensor(absl::string_view op, absl::string_view arg, const Tensor& table) {
+  BLURR_RETURN_IF_ERROR(CheckTensor(op, arg, table, DType::kU8));
+  if (reinterpret_cast<uintptr_t>(table.raw()) % alignof(double) != 0) {
+    return absl::InvalidArgumentError(absl::StrCat(op, ": a RopeTable must be 8-byte aligned"));
+  }
+  return absl::OkStatus();
+}
+
+// RoPE's positions: i32 positions, or a u8 RopeTable.
 absl::Status CheckRopeInput(absl::string_view op, const Tensor& positions) {
   if (positions.defined() && positions.dtype() == DType::kU8) {
-    BLURR_RETURN_IF_ERROR(CheckTensor(op, "positions (a RopeTable)", positions, DType::kU8));
-    if (reinterpret_cast<uintptr_t>(positions.raw()) % alignof(double) != 0) {
-      return absl::InvalidArgumentError(absl::StrCat(op, ": a RopeTable must be 8-byte aligned"));
-    }
-    return absl::OkStatus();
+    return CheckRopeTableTensor(op, "positions (a RopeTable)", positions);
   }
   return CheckTensor(op, "positions", positions, DType::kI32);
 }
@@ -290,11 +295,8 @@ class CpuBackend final : public Backend {
   absl::Status RopeTable(const Tensor& positions, int head_dim, float max_wavelength, const Tensor& table) override {
     constexpr absl::string_view kOp = "RopeTable";
     BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));
-    BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "table", table, DType::kU8));
+    BLURR_RETURN_IF_ERROR(CheckRopeTableTensor(kOp, "table", table));
     BLURR_RETURN_IF_ERROR(op_checks::CheckRopeTable(positions, head_dim, max_wavelength, table));
-    if (reinterpret_cast<uintptr_t>(table.raw()) % alignof(double) != 0) {
-      return absl::InvalidArgumentError("RopeTable: table must be 8-byte aligned (it holds doubles)");
-    }
     cpu::RopeTable(positions.data<int32_t>(), positions.dim(0), head_dim, max_wavelength,
                    static_cast<double*>(table.raw()));
     return absl::OkStatus();

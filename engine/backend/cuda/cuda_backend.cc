@@ -1294,7 +1294,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                          EnvInt("BLURR_CUDA_SMALL_M_MAX_SPLITS", backend->small_m_max_splits_, 1, 8));
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
-  // Opt-in until a GPU run measures it against the split-KV kernel (session 6 wrote it without one).
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
                          EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));

@@ -54,8 +54,8 @@ struct CudaBackendInfo {
   int64_t small_m_gemm_launches = 0;  // GEMMs it ran (graph replays not counted)
   bool dependent_launch = true;   // it is launched with programmatic dependent launch (BLURR_CUDA_PDL)
   bool tc_attention = true;       // the fused attention may use the tensor-core MQA kernel (BLURR_CUDA_TC_ATTENTION)
-  int attention_min_tiles_per_split = 1;  // split-KV depth floor (BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT)
-  bool attention_cluster_combine = false;  // split-KV merged in a cluster (BLURR_CUDA_ATTN_CLUSTER_COMBINE)
+  int attention_min_tiles_per_split = 2;  // split-KV depth floor (BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT)
+  bool attention_cluster_combine = true;  // split-KV merged in a cluster (BLURR_CUDA_ATTN_CLUSTER_COMBINE)
 };
 // INVALID_ARGUMENT when `backend` is not a CUDA backend.
 absl::StatusOr<CudaBackendInfo> GetCudaBackendInfo(const Backend& backend);

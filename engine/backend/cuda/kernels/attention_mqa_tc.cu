@@ -282,9 +282,6 @@ cudaError_t BaseMqaParams(const AttentionArgs<bf16>& args, int rows_per_block, M
   return cudaSuccess;
 }
 
-// The largest cluster of splits (the portable cluster size).
-constexpr int kMaxClusterSplits = 8;
-
 // The split-KV merge inside a cluster, in place of global partials and a combine kernel: the
 // p.num_splits blocks of one row block (blockIdx.z, one cluster along z) leave their unnormalized
 // O and (max, sum) in their own shared memory, over the staging buffers, which are done with;

@@ -175,7 +175,7 @@ struct FusedAttentionPlan {
   // distributed shared memory: one kernel, no scratch, at most kMaxClusterSplits splits.
   bool cluster_combine = false;
 };
-inline constexpr int kMaxClusterSplits = 8;
+inline constexpr int kMaxClusterSplits = 8;  // the portable cluster size
 // Problems of fewer row blocks (before splitting) keep the combine kernel.
 inline constexpr int kClusterCombineMinBlocks = 16;
 // Chooses the split for a device of `num_sms` multiprocessors, never needing more scratch than
