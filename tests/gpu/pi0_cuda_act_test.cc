@@ -57,7 +57,7 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 on the other small-M GEMM setting
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 with the other small-M and cluster-combine settings
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
 
@@ -171,7 +171,7 @@ TEST_P(Pi0CudaActTest, ChunkMatchesTheCpuReference) {
     const double f32_err = RelL2(*f32, *want);
     EXPECT_LE(f32_err, kF32Tol) << "CUDA f32";
 
-    // bf16 on both GEMM paths: [0] the default backend, [1] the other small-M setting.
+    // bf16 on both paths: [0] the default backend, [1] the other small-M and cluster-combine settings.
     double bf16_err[2] = {0.0, 0.0};
     bool small_m[2] = {false, false};
     Pi0Model* bf16_models[2] = {m->bf16_model.get(), m->bf16_alt_model.get()};
