@@ -71,6 +71,29 @@ absl::Status Backend::CopyMany(absl::Span<const CopyPair> copies) {
   return CopyManyChecked(copies);
 }
 
+absl::Status Backend::DecoderLayer(const DecoderLayerOp& op) {
+  if (!op.x.defined() || op.x.rank() != 2) return absl::InvalidArgumentError("DecoderLayer: x must be [T, W]");
+  const int64_t t = op.x.dim(0);
+  if (!op.k_cache.defined() || !op.v_cache.defined() || op.k_cache.rank() != 2) {
+    return absl::InvalidArgumentError("DecoderLayer: k_cache and v_cache must be [Tk, NKV·HD]");
+  }
+  if (op.cache_row0 < 0 || op.key_rows < op.cache_row0 + t || op.key_rows > op.k_cache.dim(0)) {
+    return absl::InvalidArgumentError(absl::StrCat("DecoderLayer: cache rows [", op.cache_row0, ", ",
+                                                   op.cache_row0 + t, ") must lie in the key rows [0, ", op.key_rows,
+                                                   ") of a cache of ", op.k_cache.dim(0), " rows"));
+  }
+  const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
+  const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
+  BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
+                                       op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
+  BLURR_RETURN_IF_ERROR(Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows), op.mask,
+                                  op.num_heads, op.num_kv_heads, op.head_dim, op.scale, op.attention, op.attn));
+  BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
+  BLURR_RETURN_IF_ERROR(RmsNormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate,
+                                    op.act));
+  return Gemm(op.act, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x);
+}
+
 absl::Status Backend::CopyManyChecked(absl::Span<const CopyPair> copies) {
   for (const CopyPair& c : copies) BLURR_RETURN_IF_ERROR(Copy(c.src, c.dst));
   return absl::OkStatus();

@@ -58,6 +58,33 @@ struct AttentionMask {
   Tensor key_valid;  // u8 [Tk]; undefined means every key is valid
 };
 
+// One Gemma decoder layer for the rows of a single segment, all of which attend (the action
+// expert's suffix rows): Backend::DecoderLayer. T rows, width W, NH query heads and NKV KV heads
+// of HD, MLP width F.
+struct DecoderLayerOp {
+  // Weights: norms [W]; qkv_w [(NH + 2·NKV)·HD, W] (rows q | k | v); o_w [W, NH·HD];
+  // gate_up_w [2F, W] (rows gate | up); down_w [W, F].
+  Tensor attn_norm, qkv_w, o_w, ffw_norm, gate_up_w, down_w;
+  float eps = 1e-6f;
+  int num_heads = 0, num_kv_heads = 0, head_dim = 0;
+  float max_wavelength = 10000.0f;
+  float scale = 1.0f;  // attention scores = scale · q·kᵀ
+  AttentionImpl attention = AttentionImpl::kFused;
+  Tensor x;          // [T, W], the residual stream: read and updated
+  Tensor positions;  // RoPE positions i32 [T] or a RopeTable of them
+  // The layer's K/V caches [Tk, NKV·HD]: these rows' K/V are written to rows
+  // [cache_row0, cache_row0 + T), the attention reads rows [0, key_rows).
+  Tensor k_cache, v_cache;
+  int64_t cache_row0 = 0;
+  int64_t key_rows = 0;
+  AttentionMask mask;  // kv_len i32 [T] (these rows), key_valid u8 [key_rows] or undefined
+  // Working buffers (a backend may use fewer): q, attn [T, NH·HD]; act [T, F]. Their contents
+  // afterwards are unspecified.
+  Tensor q, attn, act;
+  // Optional: the next layer's qkv_w, which a backend may start fetching early.
+  Tensor next_qkv_w;
+};
+
 // A recorded sequence of ops (a CUDA graph) that Replay() runs again with the same buffers.
 class CapturedGraph {
  public:
@@ -213,6 +240,14 @@ class Backend {
 
   // x [H, A] += dt · v [H, A]    (both F32)
   virtual absl::Status EulerUpdate(const Tensor& x, const Tensor& v, float dt) = 0;
+
+  // The whole layer of `op` (backend.h's DecoderLayerOp):
+  //   q, k, v = RmsNormQkvRope(x, attn_norm, qkv_w, positions) (k, v into the cache rows);
+  //   x += Attention(q, k_cache[:key_rows], v_cache[:key_rows], mask) · o_wᵀ;
+  //   x += GeluTanhGate(RmsNorm(x, ffw_norm) · gate_up_wᵀ) · down_wᵀ.
+  // The default runs exactly those ops (RmsNormQkvRope, Attention, Gemm accumulate, RmsNormGemm
+  // with kGeluTanhGate, Gemm accumulate); a backend may run the layer as one kernel instead.
+  virtual absl::Status DecoderLayer(const DecoderLayerOp& op);
 
  protected:
   // CopyMany past its overlap check; the default runs Copy on each pair in order.

@@ -354,6 +354,41 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
                                 int query_row0, int query_rows, int key_rows, AttentionImpl impl) {
   Arena& ar = *arena_;
   const GemmaConfig& g = config_.llm;  // heads and head dim are shared by both experts
+  // One small segment whose rows are exactly the queries (the expert's suffix in the denoise):
+  // the whole layer is one backend op, which a backend may run as one kernel.
+  if (prefix == nullptr && suffix != nullptr && suffix->rows() <= kFusedMaxRows && query_row0 == suffix->row0 &&
+      query_rows == suffix->rows() && layer < suffix->kv_only_from_layer) {
+    const GemmaLayerWeights& w = suffix->layers[layer];
+    DecoderLayerOp op;
+    op.attn_norm = w.attn_norm;
+    op.qkv_w = w.qkv_w;
+    op.o_w = w.o_w;
+    op.ffw_norm = w.ffw_norm;
+    op.gate_up_w = w.gate_up_w;
+    op.down_w = w.down_w;
+    op.eps = suffix->cfg->rms_norm_eps;
+    op.num_heads = g.num_heads;
+    op.num_kv_heads = g.num_kv_heads;
+    op.head_dim = g.head_dim;
+    op.max_wavelength = config_.rope_max_wavelength;
+    op.scale = 1.0f / std::sqrt(static_cast<float>(g.head_dim));
+    op.attention = impl;
+    op.x = suffix->x;
+    op.positions = suffix->positions;
+    op.k_cache = ar.k_cache[layer];
+    op.v_cache = ar.v_cache[layer];
+    op.cache_row0 = suffix->row0;
+    op.key_rows = key_rows;
+    op.mask.kv_len = mask_all.kv_len.Slice(query_row0, query_row0 + query_rows);
+    if (mask_all.key_valid.defined()) op.mask.key_valid = mask_all.key_valid.Slice(0, key_rows);
+    op.q = ar.q.Slice(query_row0, query_row0 + query_rows);
+    op.attn = ar.attn.Slice(query_row0, query_row0 + query_rows);
+    op.act = suffix->act;
+    if (layer + 1 < suffix->cfg->depth && layer + 1 < suffix->kv_only_from_layer) {
+      op.next_qkv_w = suffix->layers[layer + 1].qkv_w;
+    }
+    return backend_->DecoderLayer(op);
+  }
   for (Segment* seg : {prefix, suffix}) {
     if (seg == nullptr) continue;
     const GemmaLayerWeights& w = seg->layers[layer];

@@ -21,6 +21,7 @@
 #include <algorithm>
 #include <array>
 #include <climits>
+#include <cmath>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -74,6 +75,9 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
+//   BLURR_CUDA_FUSED_LAYER   DecoderLayer (the action expert's layer in the denoise) as one
+//                            cooperative kernel, decoder_layer.cu (on; off: the composition of ops)
+//   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights (on)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
 //                            cluster per row block, instead of global partials and a combine
@@ -371,6 +375,8 @@ class CudaBackend final : public Backend {
     info.attention_min_tiles_per_split = attention_min_tiles_;
     info.attention_cluster_combine = attention_cluster_combine_;
     info.small_m_gemm_launches = small_m_launches_;
+    info.fused_layer = fused_layer_ && fused_layer_grid_ > 0;
+    info.fused_layer_launches = fused_layer_launches_;
     return info;
   }
 
@@ -533,7 +539,7 @@ class CudaBackend final : public Backend {
     const cudaError_t instantiate = cudaGraphInstantiate(&exec, graph, 0);
     (void)cudaGraphDestroy(graph);
     BLURR_RETURN_IF_ERROR(ctx_->Check(instantiate, "EndCapture: cudaGraphInstantiate"));
-    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_};
+    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_, layer_barrier_};
     return std::unique_ptr<CapturedGraph>(std::make_unique<CudaGraph>(ctx_, exec, std::move(keep), kernels));
   }
 
@@ -714,6 +720,51 @@ class CudaBackend final : public Backend {
                                                 num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
                                                 MutPtr<T>(k), MutPtr<T>(v), stream()));
     });
+  }
+
+  // The fused decoder layer kernel (decoder_layer.cu) when it serves the problem: bf16, the fused
+  // attention, a RopeTable, the kernel's shapes, contiguous 16-byte aligned operands. Anything
+  // else runs the composition of Backend::DecoderLayer, whose ops validate their arguments.
+  absl::Status DecoderLayer(const DecoderLayerOp& op) override {
+    constexpr absl::string_view kOp = "DecoderLayer";
+    if (!FusedLayerTakes(op)) return Backend::DecoderLayer(op);
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    gpu::DecoderLayerArgs a;
+    a.rows = static_cast<int>(op.x.dim(0));
+    a.width = static_cast<int>(op.x.dim(1));
+    a.num_heads = op.num_heads;
+    a.head_dim = op.head_dim;
+    a.mlp = static_cast<int>(op.down_w.dim(1));
+    a.eps = op.eps;
+    a.scale = op.scale;
+    a.x = MutPtr<bf16>(op.x);
+    a.attn_norm = Ptr<bf16>(op.attn_norm);
+    a.qkv_w = Ptr<bf16>(op.qkv_w);
+    a.o_w = Ptr<bf16>(op.o_w);
+    a.ffw_norm = Ptr<bf16>(op.ffw_norm);
+    a.gate_up_w = Ptr<bf16>(op.gate_up_w);
+    a.down_w = Ptr<bf16>(op.down_w);
+    a.rope = RopeRotations(op.positions);
+    a.k_cache = MutPtr<bf16>(op.k_cache);
+    a.v_cache = MutPtr<bf16>(op.v_cache);
+    a.cache_row0 = static_cast<int>(op.cache_row0);
+    a.key_rows = static_cast<int>(op.key_rows);
+    a.kv_len = Ptr<int32_t>(op.mask.kv_len);
+    a.key_valid = op.mask.key_valid.defined() ? Ptr<uint8_t>(op.mask.key_valid) : nullptr;
+    a.q = MutPtr<bf16>(op.q);
+    a.attn = MutPtr<bf16>(op.attn);
+    a.act = MutPtr<bf16>(op.act);
+    if (op.next_qkv_w.defined() && op.next_qkv_w.device() == device_ && op.next_qkv_w.dtype() == act_) {
+      a.prefetch_next = op.next_qkv_w.raw();
+      a.prefetch_next_bytes = op.next_qkv_w.nbytes();
+    }
+    a.prefetch = fused_layer_prefetch_;
+    BLURR_ASSIGN_OR_RETURN(void* scratch,
+                           Scratch(kOp, gpu::DecoderLayerScratchFloats(a, fused_layer_grid_) * sizeof(float)));
+    ++fused_layer_launches_;
+    return Launched(kOp, gpu::DecoderLayer(a, static_cast<float*>(scratch), static_cast<unsigned*>(layer_barrier_->data()),
+                                           fused_layer_grid_, stream()));
   }
 
   absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
@@ -1028,6 +1079,45 @@ class CudaBackend final : public Backend {
 
   static bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
 
+  // Does the fused decoder layer kernel serve `op` as it is (else the composition runs)?
+  bool FusedLayerTakes(const DecoderLayerOp& op) const {
+    if (!fused_layer_ || fused_layer_grid_ == 0 || act_ != DType::kBF16 || op.attention != AttentionImpl::kFused) {
+      return false;
+    }
+    auto on_device = [&](const Tensor& t, DType dtype, std::initializer_list<int64_t> shape) {
+      if (!t.defined() || t.device() != device_ || t.dtype() != dtype || !Aligned16(t.raw())) return false;
+      if (t.rank() != static_cast<int>(shape.size())) return false;
+      int i = 0;
+      for (int64_t d : shape) {
+        if (t.dim(i++) != d) return false;
+      }
+      return true;
+    };
+    if (!op.x.defined() || op.x.rank() != 2 || !op.down_w.defined() || op.down_w.rank() != 2) return false;
+    const int64_t t = op.x.dim(0), w = op.x.dim(1), f = op.down_w.dim(1);
+    const int64_t nh = op.num_heads, hd = op.head_dim, qw = nh * hd;
+    if (t < 1 || op.num_kv_heads != 1 || t > INT32_MAX || f > INT32_MAX || qw > INT32_MAX ||
+        !gpu::DecoderLayerSupported(static_cast<int>(t), static_cast<int>(w), op.num_heads, op.num_kv_heads,
+                                    op.head_dim, static_cast<int>(f))) {
+      return false;
+    }
+    if (!op.k_cache.defined() || op.k_cache.rank() != 2 || op.key_rows > op.k_cache.dim(0) || op.cache_row0 < 0 ||
+        op.cache_row0 + t > op.key_rows || op.key_rows > INT32_MAX) {
+      return false;
+    }
+    const int64_t tk = op.k_cache.dim(0);
+    const DType b = DType::kBF16;
+    return on_device(op.x, b, {t, w}) && on_device(op.attn_norm, b, {w}) && on_device(op.ffw_norm, b, {w}) &&
+           on_device(op.qkv_w, b, {qw + 2 * hd, w}) && on_device(op.o_w, b, {w, qw}) &&
+           on_device(op.gate_up_w, b, {2 * f, w}) && on_device(op.down_w, b, {w, f}) &&
+           on_device(op.positions, DType::kU8, {t, Backend::RopeTableBytes(op.head_dim)}) &&
+           on_device(op.k_cache, b, {tk, hd}) && on_device(op.v_cache, b, {tk, hd}) &&
+           on_device(op.mask.kv_len, DType::kI32, {t}) &&
+           (!op.mask.key_valid.defined() || on_device(op.mask.key_valid, DType::kU8, {op.key_rows})) &&
+           on_device(op.q, b, {t, qw}) && on_device(op.attn, b, {t, qw}) && on_device(op.act, b, {t, f}) &&
+           std::isfinite(op.scale) && std::isfinite(op.eps) && op.eps >= 0.0f;
+  }
+
   // cuBLASLt (or the fallback kernel) with an elementwise epilogue; x_ab in act_, bias in y's dtype.
   absl::Status RunLibraryGemm(absl::string_view op, const void* x_ab, const void* w, const void* bias_y, int64_t m,
                               int64_t n, int64_t k, GemmEpilogue epilogue, bool accumulate, void* y, DType y_dtype) {
@@ -1238,6 +1328,11 @@ class CudaBackend final : public Backend {
   bool attention_cluster_combine_ = true;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int64_t small_m_launches_ = 0;
+  bool fused_layer_ = true;           // BLURR_CUDA_FUSED_LAYER: DecoderLayer as one kernel
+  bool fused_layer_prefetch_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
+  int fused_layer_grid_ = 0;          // its CTAs (0: it cannot be resident on this device)
+  std::shared_ptr<DeviceStorage> layer_barrier_;  // its grid barrier {count, generation}, zeroed
+  int64_t fused_layer_launches_ = 0;
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
 };
@@ -1294,6 +1389,15 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                          EnvInt("BLURR_CUDA_SMALL_M_MAX_SPLITS", backend->small_m_max_splits_, 1, 8));
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
+  backend->fused_layer_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER", /*default_on=*/true);
+  backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/true);
+  if (backend->fused_layer_ && activation_dtype == DType::kBF16) {
+    BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(
+        gpu::InitDecoderLayer(), absl::StrCat("CreateCudaBackend: ", name, ": setting the fused layer's shared memory")));
+    backend->fused_layer_grid_ = gpu::DecoderLayerGrid(device_index);
+  }
+  BLURR_ASSIGN_OR_RETURN(backend->layer_barrier_,
+                         AllocateDeviceStorage(backend->ctx_, 2 * sizeof(unsigned), /*counted=*/false, /*zero=*/true));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
                          EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));

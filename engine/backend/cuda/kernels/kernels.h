@@ -199,6 +199,50 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
 // device; fails (cudaErrorInvalidValue) when the device cannot give one of them enough.
 cudaError_t InitFusedAttention();
 
+// ---- the fused decoder layer (decoder_layer.cu) ---------------------------------------------------
+// One whole Gemma decoder layer for the `rows` query rows of one segment (Pi0Model::RunLayer with a
+// single segment), bf16, as one cooperative kernel of `grid` CTAs:
+//   h = RmsNorm(x, attn_norm); q|k|v = h·qkv_wᵀ with RoPE (rope: RopeTable rows of these rows);
+//   k, v into the cache rows [cache_row0, cache_row0 + rows); attn = Attention(q, cache rows
+//   [0, key_rows), kv_len, key_valid, scale); x += attn·o_wᵀ; x += GeluTanhGate(RmsNorm(x,
+//   ffw_norm)·gate_up_wᵀ)·down_wᵀ.
+// q, attn [rows, NH·HD] and act [rows, mlp] are scratch the caller provides (their final contents
+// are the layer's intermediates); `scratch` holds DecoderLayerScratchFloats floats, `barrier` two
+// zero-initialized unsigned ints the kernel leaves zero-balanced (one pair per stream).
+// prefetch_next (optional) is L2-prefetched late in the layer: the next layer's q|k|v weights.
+struct DecoderLayerArgs {
+  int rows = 0, width = 0, num_heads = 0, head_dim = 0, mlp = 0;  // one KV head
+  float eps = 0.0f, scale = 1.0f;
+  bf16* x = nullptr;
+  const bf16* attn_norm = nullptr;
+  const bf16* qkv_w = nullptr;
+  const bf16* o_w = nullptr;
+  const bf16* ffw_norm = nullptr;
+  const bf16* gate_up_w = nullptr;
+  const bf16* down_w = nullptr;
+  const double2* rope = nullptr;
+  bf16* k_cache = nullptr;  // [key_rows, HD]
+  bf16* v_cache = nullptr;
+  int cache_row0 = 0, key_rows = 0;
+  const int32_t* kv_len = nullptr;     // [rows]
+  const uint8_t* key_valid = nullptr;  // [key_rows] or null
+  bf16* q = nullptr;
+  bf16* attn = nullptr;
+  bf16* act = nullptr;
+  const void* prefetch_next = nullptr;
+  size_t prefetch_next_bytes = 0;
+  bool prefetch = true;  // L2 prefetch of the o, gate_up and down weights at the start
+};
+// The shapes the kernel serves: 1..64 rows, width 256 / 512 / 1024, one KV head of 256, mlp a
+// multiple of 256, NH·HD a multiple of 256.
+bool DecoderLayerSupported(int rows, int width, int num_heads, int num_kv_heads, int head_dim, int mlp);
+size_t DecoderLayerScratchFloats(const DecoderLayerArgs& args, int grid);
+// The grid for `device` (one CTA per SM), or 0 when the kernel cannot be resident there.
+int DecoderLayerGrid(int device);
+cudaError_t DecoderLayer(const DecoderLayerArgs& args, float* scratch, unsigned* barrier, int grid,
+                         cudaStream_t stream);
+cudaError_t InitDecoderLayer();
+
 // ---- images (image.cu) ------------------------------------------------------------------------
 // rgb u8 [h, w, 3] -> out [3, S, S]: bilinear (half-pixel centres, edge clamp) into the
 // resized_h x resized_w box at (pad_top, pad_left), -1 elsewhere, values x/255*2-1. The

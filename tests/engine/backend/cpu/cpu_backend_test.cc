@@ -507,6 +507,65 @@ TEST_F(CpuBackendTest, RmsNormQkvRopeIsNormGemmThenSplit) {
                 {"norm_w"});
 }
 
+// Backend::DecoderLayer's default is exactly its five ops in order (bitwise), with the K/V of the
+// rows written into the cache rows [cache_row0, +T) and the attention over rows [0, key_rows).
+TEST_F(CpuBackendTest, DecoderLayerIsItsCompositionOfOps) {
+  const int64_t t = 5, w = 16, f = 12, prefix = 7, tk = prefix + t;
+  const int nh = 2, hd = 8;
+  const int64_t qw = nh * hd;
+  DecoderLayerOp op;
+  op.attn_norm = Random({w}, 0.1f);
+  op.ffw_norm = Random({w}, 0.1f);
+  op.qkv_w = Random({qw + 2 * hd, w}, 0.3f);
+  op.o_w = Random({w, qw}, 0.3f);
+  op.gate_up_w = Random({2 * f, w}, 0.3f);
+  op.down_w = Random({w, f}, 0.3f);
+  op.num_heads = nh;
+  op.num_kv_heads = 1;
+  op.head_dim = hd;
+  op.scale = 0.35f;
+  op.x = Random({t, w});
+  op.positions = Tensor::Host(DType::kI32, {t}).value();
+  for (int64_t i = 0; i < t; ++i) op.positions.data<int32_t>()[i] = static_cast<int32_t>(prefix + i);
+  op.k_cache = Random({tk + 2, hd});
+  op.v_cache = Random({tk + 2, hd});
+  op.cache_row0 = prefix;
+  op.key_rows = tk;
+  op.mask.kv_len = Tensor::Host(DType::kI32, {t}).value();
+  for (int64_t i = 0; i < t; ++i) op.mask.kv_len.data<int32_t>()[i] = static_cast<int32_t>(i == 0 ? prefix + 1 : tk);
+  op.q = Alloc(DType::kF32, {t, qw});
+  op.attn = Alloc(DType::kF32, {t, qw});
+  op.act = Alloc(DType::kF32, {t, f});
+  // The same ops by hand on copies.
+  Tensor x2 = Alloc(DType::kF32, {t, w}), kc = Alloc(DType::kF32, {tk + 2, hd}), vc = Alloc(DType::kF32, {tk + 2, hd});
+  ASSERT_TRUE(backend_->Copy(op.x, x2).ok());
+  ASSERT_TRUE(backend_->Copy(op.k_cache, kc).ok());
+  ASSERT_TRUE(backend_->Copy(op.v_cache, vc).ok());
+  Tensor q2 = Alloc(DType::kF32, {t, qw}), attn2 = Alloc(DType::kF32, {t, qw}), act2 = Alloc(DType::kF32, {t, f});
+  ASSERT_TRUE(backend_->RmsNormQkvRope(x2, op.attn_norm, op.eps, op.qkv_w, op.positions, nh, 1, hd, 10000.0f, q2,
+                                       kc.Slice(prefix, tk), vc.Slice(prefix, tk))
+                  .ok());
+  ASSERT_TRUE(backend_->Attention(q2, kc.Slice(0, tk), vc.Slice(0, tk), op.mask, nh, 1, hd, op.scale,
+                                  AttentionImpl::kFused, attn2)
+                  .ok());
+  ASSERT_TRUE(backend_->Gemm(attn2, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, x2).ok());
+  ASSERT_TRUE(
+      backend_->RmsNormGemm(x2, op.ffw_norm, op.eps, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, act2).ok());
+  ASSERT_TRUE(backend_->Gemm(act2, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, x2).ok());
+
+  ASSERT_TRUE(backend_->DecoderLayer(op).ok());
+  EXPECT_EQ(Values(op.x), Values(x2));
+  EXPECT_EQ(Values(op.k_cache), Values(kc));
+  EXPECT_EQ(Values(op.v_cache), Values(vc));
+
+  DecoderLayerOp bad = op;
+  bad.cache_row0 = tk - 2;  // the rows would run past the keys
+  ExpectInvalid(backend_->DecoderLayer(bad), {"DecoderLayer", "cache rows"});
+  bad = op;
+  bad.k_cache = Tensor();
+  ExpectInvalid(backend_->DecoderLayer(bad), {"DecoderLayer", "k_cache"});
+}
+
 TEST_F(CpuBackendTest, GemmAccumulateAddsToOutput) {
   const GemmShape shapes[] = {{1, 5, 17}, {51, 33, 72}, {67, 128, 17}};
   for (const GemmShape& s : shapes) {

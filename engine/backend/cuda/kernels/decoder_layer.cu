@@ -1,0 +1,569 @@
+// The fused decoder layer: one whole Gemma layer for a few rows (π0's action expert: 50 or 51 rows,
+// width 1024, 8 query heads and one KV head of 256, MLP 4096) as ONE cooperative kernel.
+//
+// Why: at 51 rows an expert layer is ~35 MB of weights (11.5 us of HBM on an H100) spread over ten
+// kernels of a few microseconds each (norm, qkv GEMM, RoPE split, attention, combine, o GEMM,
+// norm, gate_up GEMM, gate, down GEMM and its split-K reduce). In a CUDA graph each launch still
+// costs its ramp, its tail and its first DRAM round trip, and the HBM idles between them: the
+// graph measured ~51 us per layer-step (ncu: ~77 us cold), 9.2 of pi0's 14 ms.
+//
+// Design. One CTA of 8 warps per SM (cooperative launch: all CTAs are resident, so the phases can
+// meet at grid barriers), phases separated by a grid barrier:
+//   A   RMSNorm + q|k|v projection + RoPE: every working CTA stages the whole x [T, W] in shared
+//       memory, normalizes it there (the RmsNorm kernel's formula, rounded to bf16), then computes
+//       units of 32 features: 16 first-half rows of one head and their 16 second-half partners,
+//       so the rotation happens in the epilogue; q to scratch, k and v straight into the KV cache.
+//   B   attention: the tensor-core MQA block body (attention_mqa_tc.cuh), two 4-warp blocks per
+//       CTA (named barriers), (row block, key split) items, split-KV partials to scratch.
+//   B'  the split combine (FlashCombineKernel's weights) into attn [T, NH·HD].
+//   C   o projection: units of 32 output features × a K part of the attention output, fp32
+//       partials to scratch (K split so that the units fill the grid).
+//   C'  x += Σ partials (in part order), rounded to bf16: the residual.
+//   D   RMSNorm + gate|up projection + gelu-tanh gate: like A, units of 16 gate rows and the same 16
+//       up rows, act [T, F] to scratch.
+//   E   down projection, as C; E' as C'.
+// GEMM units: a warp owns one 16-row slab of weights and a quarter of the unit's K part; weights
+// go straight from global memory into mma.sync m16n8k16 A fragments with 16-byte loads (all of a
+// warp's loads issued before the first mma), the staged activations are the B operand (64 rows:
+// eight n8 tiles, rows past T zero). Both operands permute k the same way inside each 32-wide
+// chunk (thread t of a quad takes k = 8t..8t+7 as words for the two k16 steps), so the dot product
+// is exact. The quarters add in shared memory in a fixed order: results are bitwise repeatable.
+// At the start every CTA asks L2 to prefetch its share of the o, gate_up and down weights
+// (cp.async.bulk.prefetch.L2), so HBM streams them during A and B instead of idling at the
+// barriers; phase E prefetches the next layer's q|k|v weights when the caller names them.
+// Nothing is read through the non-coherent path that this kernel writes (x, q, the cache, attn,
+// act and the partials are staged by cp.async.cg / plain loads after a grid barrier).
+#include <algorithm>
+
+#include "engine/backend/cuda/kernels/attention_mqa_tc.cuh"
+
+namespace blurr::gpu {
+namespace {
+
+constexpr int kLayerThreads = 256;
+constexpr int kLayerWarps = kLayerThreads / 32;
+constexpr int kNTiles = 8;                  // n8 tiles of rows: T <= 64
+constexpr int kPanelRows = 8 * kNTiles;
+constexpr int kMaxPanelK = 1024;            // the deepest staged K part
+constexpr int kUnitFeatures = 32;           // two 16-row slabs per unit
+constexpr int kQuarters = kLayerWarps / 2;  // K parts of a unit (a warp per slab each)
+constexpr int kRedStride = kPanelRows + 4;  // floats per feature row of the quarter partials
+constexpr int kPrefetchPiece = 16 << 10;    // bytes per L2 prefetch instruction
+constexpr int kLayerHeadDim = 256;          // the one instantiated head dim
+
+// Panel row stride in elements for a K part of kp (a multiple of 64): an odd multiple of 64 bytes,
+// so the eight 16-byte loads of a quarter warp (two rows, four column groups) hit distinct banks.
+__host__ __device__ constexpr int PanelStride(int kp) { return kp + 32; }
+constexpr size_t kPanelBytes = size_t{kPanelRows} * PanelStride(kMaxPanelK) * sizeof(bf16);
+constexpr size_t kRedBytes = size_t{kQuarters} * kUnitFeatures * kRedStride * sizeof(float);
+constexpr size_t kGemmSmem = kPanelBytes + kRedBytes;
+constexpr size_t kAttnSmem = 2 * MqaShape<kLayerHeadDim>::kSmemBytes;
+constexpr size_t kLayerSmem = kGemmSmem > kAttnSmem ? kGemmSmem : kAttnSmem;
+
+struct LayerParams {
+  bf16* x;  // [T, W] in / out
+  const bf16* attn_norm;
+  const bf16* qkv_w;  // [(NH + 2)·HD, W]
+  const bf16* o_w;    // [W, NH·HD]
+  const bf16* ffw_norm;
+  const bf16* gate_up_w;  // [2F, W]
+  const bf16* down_w;     // [W, F]
+  const double2* rope;    // [T][HD/2]
+  bf16* q;                // [T, NH·HD]
+  bf16* k_rows;           // the cache rows of these T rows, [T, HD]
+  bf16* v_rows;
+  bf16* attn;  // [T, NH·HD]
+  bf16* act;   // [T, F]
+  float* partial;  // [parts][T][W]
+  unsigned* barrier;  // {count, generation}
+  const void* prefetch_next;
+  size_t prefetch_next_bytes;
+  MqaParams mqa;
+  int rows, width, heads, mlp;
+  float eps;
+  int c_parts, e_parts;  // K parts of the o and down projections
+  int row_blocks;        // attention row blocks (64 folded rows each)
+  int prefetch;
+};
+
+__device__ __forceinline__ uint4 LoadWeights(const bf16* p) {
+  uint4 v;
+  asm volatile("ld.global.nc.L1::no_allocate.v4.u32 {%0, %1, %2, %3}, [%4];"
+               : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
+               : "l"(p));
+  return v;
+}
+
+__device__ __forceinline__ float RoundBf16(float v) { return __bfloat162float(__float2bfloat16_rn(v)); }
+
+// Every CTA waits here until all have arrived; writes before it are visible to all after it.
+// {count, generation}: the last arriver resets the count and then bumps the generation the others
+// spin on (read before arriving, so it cannot be missed); both start at 0 and the count is 0 again
+// after every barrier, so the pair serves every launch without a reset.
+__device__ __forceinline__ void GridSync(unsigned* barrier) {
+  __syncthreads();
+  if (threadIdx.x == 0) {
+    volatile unsigned* generation = barrier + 1;
+    const unsigned seen = *generation;
+    __threadfence();
+    if (atomicAdd(barrier, 1u) == gridDim.x - 1) {
+      atomicExch(barrier, 0u);
+      __threadfence();
+      atomicAdd(barrier + 1, 1u);
+    } else {
+      while (*generation == seen) {
+      }
+    }
+    __threadfence();
+  }
+  __syncthreads();
+}
+
+// This CTA's share of [base, base + bytes) (bytes a multiple of 16, base 16-byte aligned) into L2.
+__device__ __forceinline__ void PrefetchL2Share(const void* base, size_t bytes) {
+  if (base == nullptr || bytes == 0) return;
+  const size_t share = ((bytes + gridDim.x - 1) / gridDim.x + 127) / 128 * 128;
+  const size_t b0 = share * blockIdx.x;
+  const size_t b1 = min(bytes, b0 + share);
+  for (size_t off = b0 + static_cast<size_t>(threadIdx.x) * kPrefetchPiece; off < b1;
+       off += static_cast<size_t>(kPrefetchPiece) * kLayerThreads) {
+    const unsigned n = static_cast<unsigned>(min(static_cast<size_t>(kPrefetchPiece), b1 - off));
+    asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(static_cast<const char*>(base) + off), "r"(n)
+                 : "memory");
+  }
+}
+
+// Panel rows [0, 64) × columns [0, kp) of a [T, lda] from column k0 (rows past T zero), by
+// cp.async (L2: `a` may have been written by this kernel before a grid barrier).
+__device__ __forceinline__ void StagePanel(const bf16* a, int64_t lda, int64_t k0, int kp, int rows, bf16* panel) {
+  const int stride = PanelStride(kp);
+  const int groups = kp / 8;
+  for (int e = threadIdx.x; e < kPanelRows * groups; e += kLayerThreads) {
+    const int r = e / groups;
+    const int c = (e - r * groups) * 8;
+    const bool in = r < rows;
+    CpAsync16(panel + r * stride + c, a + (in ? r : 0) * lda + k0 + c, in);
+  }
+  CpAsyncWaitAll();
+  __syncthreads();
+}
+
+// Gemma's RMSNorm of the staged rows in place: x · rsqrt(mean(x²) + eps) · (1 + w), rounded to
+// bf16 (RmsNormKernel's formula; a warp per row, the row's sum of squares in fp32).
+__device__ __forceinline__ void NormPanel(bf16* panel, int width, int rows, const bf16* norm_w, float eps) {
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
+  const int stride = PanelStride(width);
+  for (int r = warp; r < rows; r += kLayerWarps) {
+    bf16* row = panel + r * stride;
+    float ss = 0.0f;
+    for (int c = lane * 8; c < width; c += 256) {
+      const uint4 v = *reinterpret_cast<const uint4*>(row + c);
+      const bf16* e = reinterpret_cast<const bf16*>(&v);
+#pragma unroll
+      for (int i = 0; i < 8; ++i) {
+        const float f = __bfloat162float(e[i]);
+        ss += f * f;
+      }
+    }
+    ss = WarpSum(ss);
+    const float inv_rms = 1.0f / sqrtf(ss / static_cast<float>(width) + eps);
+    for (int c = lane * 8; c < width; c += 256) {
+      uint4 v = *reinterpret_cast<const uint4*>(row + c);
+      const uint4 gw = LoadWeights(norm_w + c);
+      bf16* e = reinterpret_cast<bf16*>(&v);
+      const bf16* g = reinterpret_cast<const bf16*>(&gw);
+#pragma unroll
+      for (int i = 0; i < 8; ++i) e[i] = __float2bfloat16_rn(__bfloat162float(e[i]) * inv_rms * (1.0f + __bfloat162float(g[i])));
+      *reinterpret_cast<uint4*>(row + c) = v;
+    }
+  }
+  __syncthreads();
+}
+
+// A warp's slab: acc[n] += w[16 rows][kw0 .. kw0 + 32·CH) · panel[8n .. 8n + 8][same]ᵀ, w the slab's
+// first row at the panel's column 0 (row stride ldw). All 2·CH weight loads are issued first.
+template <int CH>
+__device__ __forceinline__ void SlabDot(const bf16* w, int64_t ldw, const bf16* panel, int stride, int kw0,
+                                        float (&acc)[kNTiles][4], int lane) {
+  const int g = lane >> 2;
+  const int t = lane & 3;
+  uint4 wa[CH], wb[CH];
+#pragma unroll
+  for (int c = 0; c < CH; ++c) {
+    wa[c] = LoadWeights(w + g * ldw + kw0 + 32 * c + 8 * t);
+    wb[c] = LoadWeights(w + (g + 8) * ldw + kw0 + 32 * c + 8 * t);
+  }
+#pragma unroll
+  for (int c = 0; c < CH; ++c) {
+    const uint32_t a0[4] = {wa[c].x, wb[c].x, wa[c].y, wb[c].y};
+    const uint32_t a1[4] = {wa[c].z, wb[c].z, wa[c].w, wb[c].w};
+#pragma unroll
+    for (int n = 0; n < kNTiles; ++n) {
+      const uint4 xb = *reinterpret_cast<const uint4*>(panel + (8 * n + g) * stride + kw0 + 32 * c + 8 * t);
+      Mma16816(acc[n], a0, xb.x, xb.y);
+      Mma16816(acc[n], a1, xb.z, xb.w);
+    }
+  }
+}
+
+// One unit of 32 features over the staged panel (K part of kp columns starting at global column k0
+// of w [N, ldw]): slab a = rows fa .. fa + 15, slab b = rows fb .. fb + 15. Warp w takes slab w & 1
+// and panel columns [(w >> 1)·kp/4, +kp/4); the quarters are summed in shared memory in order and
+// epi(r, c, va, vb) gets row r < rows, c < 16, the dot products of features fa + c and fb + c.
+template <int CH, typename Epi>
+__device__ __forceinline__ void RunUnit(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
+                                        const bf16* panel, int stride, float* red, int rows, Epi epi) {
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
+  const int g = lane >> 2;
+  const int t = lane & 3;
+  const int slab = warp & 1;
+  const int quarter = warp >> 1;
+  float acc[kNTiles][4];
+#pragma unroll
+  for (int n = 0; n < kNTiles; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
+  SlabDot<CH>(w + (slab != 0 ? fb : fa) * ldw + k0, ldw, panel, stride, quarter * 32 * CH, acc, lane);
+  float* rq = red + quarter * kUnitFeatures * kRedStride;
+#pragma unroll
+  for (int n = 0; n < kNTiles; ++n) {
+    // acc[n][e]: feature g + 8·(e >= 2) of the slab, row 8n + 2t + (e & 1)
+    *reinterpret_cast<float2*>(rq + (slab * 16 + g) * kRedStride + 8 * n + 2 * t) = make_float2(acc[n][0], acc[n][1]);
+    *reinterpret_cast<float2*>(rq + (slab * 16 + g + 8) * kRedStride + 8 * n + 2 * t) =
+        make_float2(acc[n][2], acc[n][3]);
+  }
+  __syncthreads();
+  for (int e = threadIdx.x; e < rows * 16; e += kLayerThreads) {
+    const int r = e >> 4;
+    const int c = e & 15;
+    float va = 0.0f, vb = 0.0f;
+#pragma unroll
+    for (int q = 0; q < kQuarters; ++q) {
+      va += red[(q * kUnitFeatures + c) * kRedStride + r];
+      vb += red[(q * kUnitFeatures + 16 + c) * kRedStride + r];
+    }
+    epi(r, c, va, vb);
+  }
+  __syncthreads();  // the partials are read before the next unit overwrites them
+}
+
+template <typename Epi>
+__device__ __forceinline__ void RunUnitKp(int kp, const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
+                                          const bf16* panel, float* red, int rows, Epi epi) {
+  const int stride = PanelStride(kp);
+  if (kp == 1024) {
+    RunUnit<8>(w, ldw, fa, fb, k0, panel, stride, red, rows, epi);
+  } else if (kp == 512) {
+    RunUnit<4>(w, ldw, fa, fb, k0, panel, stride, red, rows, epi);
+  } else {
+    RunUnit<2>(w, ldw, fa, fb, k0, panel, stride, red, rows, epi);
+  }
+}
+
+// C / E: y_partial[part][T][N] for y = a [T, K] · w [N, K]ᵀ, units (32 features, K part) spread over
+// the grid, part-major so a CTA restages only when its part changes.
+__device__ __forceinline__ void PartialGemm(const bf16* a, const bf16* w, int n, int k, int parts, int rows,
+                                            bf16* panel, float* red, float* partial) {
+  const int units = n / kUnitFeatures;
+  const int kp = k / parts;
+  int staged = -1;
+  for (int idx = blockIdx.x; idx < units * parts; idx += gridDim.x) {
+    const int part = idx / units;
+    const int u = idx - part * units;
+    if (part != staged) {
+      StagePanel(a, k, static_cast<int64_t>(part) * kp, kp, rows, panel);
+      staged = part;
+    }
+    float* out = partial + static_cast<int64_t>(part) * rows * n;
+    const int fa = u * kUnitFeatures;
+    RunUnitKp(kp, w, k, fa, fa + 16, static_cast<int64_t>(part) * kp, panel, red, rows,
+              [&](int r, int c, float va, float vb) {
+                out[static_cast<int64_t>(r) * n + fa + c] = va;
+                out[static_cast<int64_t>(r) * n + fa + 16 + c] = vb;
+              });
+  }
+}
+
+// C' / E': x = bf16(x + Σ_part partial[part]), four columns per step.
+__device__ __forceinline__ void ReduceResidual(bf16* x, const float* partial, int parts, int rows, int width) {
+  const int64_t total = static_cast<int64_t>(rows) * width;
+  for (int64_t e = (static_cast<int64_t>(blockIdx.x) * kLayerThreads + threadIdx.x) * 4; e < total;
+       e += static_cast<int64_t>(gridDim.x) * kLayerThreads * 4) {
+    float4 s = *reinterpret_cast<const float4*>(partial + e);
+    for (int part = 1; part < parts; ++part) {
+      const float4 v = *reinterpret_cast<const float4*>(partial + part * total + e);
+      s.x += v.x;
+      s.y += v.y;
+      s.z += v.z;
+      s.w += v.w;
+    }
+    uint2 old = *reinterpret_cast<const uint2*>(x + e);
+    const bf16* o = reinterpret_cast<const bf16*>(&old);
+    uint2 packed;
+    packed.x = PackBf16(__bfloat162float(o[0]) + s.x, __bfloat162float(o[1]) + s.y);
+    packed.y = PackBf16(__bfloat162float(o[2]) + s.z, __bfloat162float(o[3]) + s.w);
+    *reinterpret_cast<uint2*>(x + e) = packed;
+  }
+}
+
+template <int HD>
+__global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __grid_constant__ LayerParams p) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  __shared__ MqaBlockShared mqa_shared[2];
+  bf16* panel = reinterpret_cast<bf16*>(smem);
+  float* red = reinterpret_cast<float*>(smem + kPanelBytes);
+  const int rows = p.rows;
+  const int width = p.width;
+  const int nh = p.heads;
+  const int f = p.mlp;
+  const int q_width = nh * HD;
+
+  // ---- 0: the later phases' weights into L2 while A and B run ------------------------------------
+  if (p.prefetch != 0) {
+    PrefetchL2Share(p.o_w, static_cast<size_t>(width) * q_width * sizeof(bf16));
+    PrefetchL2Share(p.gate_up_w, static_cast<size_t>(2) * f * width * sizeof(bf16));
+    PrefetchL2Share(p.down_w, static_cast<size_t>(width) * f * sizeof(bf16));
+  }
+
+  // ---- A: norm, q|k|v, RoPE -------------------------------------------------------------------------
+  {
+    constexpr int kUnitsPerHead = HD / kUnitFeatures;
+    const int units = (nh + 2) * kUnitsPerHead;
+    if (static_cast<int>(blockIdx.x) < units) {
+      StagePanel(p.x, width, 0, width, rows, panel);
+      NormPanel(panel, width, rows, p.attn_norm, p.eps);
+    }
+    for (int u = blockIdx.x; u < units; u += gridDim.x) {
+      const int head = u / kUnitsPerHead;
+      const int j = (u - head * kUnitsPerHead) * 16;  // the unit's first pair
+      const int64_t fa = static_cast<int64_t>(head) * HD + j;
+      RunUnitKp(width, p.qkv_w, width, fa, fa + HD / 2, 0, panel, red, rows, [&](int r, int c, float va, float vb) {
+        const int i = j + c;
+        if (head == nh + 1) {  // v: no rotation
+          p.v_rows[static_cast<int64_t>(r) * HD + i] = __float2bfloat16_rn(va);
+          p.v_rows[static_cast<int64_t>(r) * HD + HD / 2 + i] = __float2bfloat16_rn(vb);
+          return;
+        }
+        // SplitQkvRope's rotation of the bf16 projection, in double.
+        const double x1 = RoundBf16(va);
+        const double x2 = RoundBf16(vb);
+        const double2 cs = p.rope[static_cast<int64_t>(r) * (HD / 2) + i];
+        bf16* dst = head < nh ? p.q + static_cast<int64_t>(r) * q_width + static_cast<int64_t>(head) * HD
+                              : p.k_rows + static_cast<int64_t>(r) * HD;
+        dst[i] = __float2bfloat16_rn(static_cast<float>(__dsub_rn(__dmul_rn(x1, cs.x), __dmul_rn(x2, cs.y))));
+        dst[HD / 2 + i] = __float2bfloat16_rn(static_cast<float>(__dadd_rn(__dmul_rn(x2, cs.x), __dmul_rn(x1, cs.y))));
+      });
+    }
+  }
+  GridSync(p.barrier);
+
+  // ---- B: attention, two 4-warp blocks per CTA --------------------------------------------------
+  {
+    const int group = threadIdx.x / kThreads;
+    const int gtid = threadIdx.x - group * kThreads;
+    const int items = p.row_blocks * p.mqa.num_splits;
+    for (int item = blockIdx.x + group * gridDim.x; item < items; item += 2 * gridDim.x) {
+      const int split = item / p.row_blocks;
+      const int r0 = (item - split * p.row_blocks) * kRows;
+      MqaAccum<HD> acc;
+      MqaBlockAccumulate<HD>(p.mqa, r0, 0, split, smem + group * MqaShape<HD>::kSmemBytes, mqa_shared[group], gtid,
+                             MqaGroupSync{1 + group}, acc);
+      MqaBlockStore<HD>(p.mqa, r0, 0, split, acc, gtid);
+    }
+  }
+  GridSync(p.barrier);
+
+  // ---- B': combine the splits into attn [T, NH·HD] ------------------------------------------------
+  if (p.mqa.num_splits > 1) {
+    const int splits = p.mqa.num_splits;
+    constexpr int kQuads = HD / 4;
+    const int64_t total = static_cast<int64_t>(rows) * nh * kQuads;
+    for (int64_t e = static_cast<int64_t>(blockIdx.x) * kLayerThreads + threadIdx.x; e < total;
+         e += static_cast<int64_t>(gridDim.x) * kLayerThreads) {
+      const int c = static_cast<int>(e % kQuads) * 4;
+      const int64_t ri = e / kQuads;  // i·NH + head
+      const int head = static_cast<int>(ri % nh);
+      const int i = static_cast<int>(ri / nh);
+      float m = -INFINITY;
+      for (int s = 0; s < splits; ++s) {
+        m = fmaxf(m, p.mqa.partial_ml[((static_cast<int64_t>(s) * nh + head) * rows + i) * 2]);
+      }
+      float l = 0.0f;
+      float4 acc = make_float4(0.0f, 0.0f, 0.0f, 0.0f);
+      for (int s = 0; s < splits; ++s) {
+        const int64_t prow = (static_cast<int64_t>(s) * nh + head) * rows + i;
+        const float w = m == -INFINITY ? 0.0f : expf(p.mqa.partial_ml[prow * 2] - m);
+        l += w * p.mqa.partial_ml[prow * 2 + 1];
+        const float4 v = *reinterpret_cast<const float4*>(p.mqa.partial_o + prow * HD + c);
+        acc.x += w * v.x;
+        acc.y += w * v.y;
+        acc.z += w * v.z;
+        acc.w += w * v.w;
+      }
+      const float inv = l > 0.0f ? 1.0f / l : 0.0f;
+      uint2 packed;
+      packed.x = PackBf16(acc.x * inv, acc.y * inv);
+      packed.y = PackBf16(acc.z * inv, acc.w * inv);
+      *reinterpret_cast<uint2*>(p.attn + ri * HD + c) = packed;
+    }
+    GridSync(p.barrier);
+  }
+
+  // ---- C, C': x += attn · o_wᵀ ------------------------------------------------------------------
+  PartialGemm(p.attn, p.o_w, width, q_width, p.c_parts, rows, panel, red, p.partial);
+  GridSync(p.barrier);
+  ReduceResidual(p.x, p.partial, p.c_parts, rows, width);
+  GridSync(p.barrier);
+
+  // ---- D: norm, gate|up, gelu-tanh gate -----------------------------------------------------------
+  {
+    const int units = f / 16;
+    if (static_cast<int>(blockIdx.x) < units) {
+      StagePanel(p.x, width, 0, width, rows, panel);
+      NormPanel(panel, width, rows, p.ffw_norm, p.eps);
+    }
+    for (int u = blockIdx.x; u < units; u += gridDim.x) {
+      const int j = u * 16;
+      RunUnitKp(width, p.gate_up_w, width, j, static_cast<int64_t>(f) + j, 0, panel, red, rows,
+                [&](int r, int c, float va, float vb) {
+                  p.act[static_cast<int64_t>(r) * f + j + c] =
+                      __float2bfloat16_rn(GeluTanh(RoundBf16(va)) * RoundBf16(vb));
+                });
+    }
+  }
+  GridSync(p.barrier);
+
+  // ---- E, E': x += act · down_wᵀ ------------------------------------------------------------------
+  if (p.prefetch != 0) PrefetchL2Share(p.prefetch_next, p.prefetch_next_bytes);
+  PartialGemm(p.act, p.down_w, width, f, p.e_parts, rows, panel, red, p.partial);
+  GridSync(p.barrier);
+  ReduceResidual(p.x, p.partial, p.e_parts, rows, width);
+}
+
+bool ValidPart(int kp) { return kp == 1024 || kp == 512 || kp == 256; }
+
+// The K parts of a projection of n outputs and depth k: the most (a power of two) whose units still
+// fit one per CTA of the grid, with parts of 256, 512 or 1024 columns; 0 when none is valid.
+int PlanParts(int n, int k, int grid) {
+  const int units = n / kUnitFeatures;
+  int best = 0;
+  for (int parts = 1; parts <= 16; parts *= 2) {
+    if (k % parts != 0 || !ValidPart(k / parts)) continue;
+    if (best != 0 && units * parts > grid) break;
+    best = parts;
+  }
+  return best;
+}
+
+int AttentionSplits(const DecoderLayerArgs& a, int grid, int* tiles_per_split) {
+  const int tiles = std::max(1, (a.key_rows + kKeys - 1) / kKeys);
+  const int row_blocks = (a.rows * a.num_heads + kRows - 1) / kRows;
+  const int max_splits = std::max(1, 2 * grid / row_blocks);  // two blocks per CTA
+  const int per = (tiles + max_splits - 1) / max_splits;
+  *tiles_per_split = per;
+  return (tiles + per - 1) / per;
+}
+
+}  // namespace
+
+bool DecoderLayerSupported(int rows, int width, int num_heads, int num_kv_heads, int head_dim, int mlp) {
+  return rows >= 1 && rows <= kPanelRows && ValidPart(width) && num_heads >= 1 && num_kv_heads == 1 &&
+         head_dim == kLayerHeadDim && mlp >= 16 && mlp % 256 == 0 && (num_heads * head_dim) % 256 == 0 &&
+         width % kUnitFeatures == 0;
+}
+
+size_t DecoderLayerScratchFloats(const DecoderLayerArgs& a, int grid) {
+  const int c_parts = PlanParts(a.width, a.num_heads * a.head_dim, grid);
+  const int e_parts = PlanParts(a.width, a.mlp, grid);
+  int per = 0;
+  const int splits = AttentionSplits(a, grid, &per);
+  return static_cast<size_t>(std::max(c_parts, e_parts)) * a.rows * a.width +
+         FlashPartialFloats(splits, a.num_heads, a.rows, a.head_dim);
+}
+
+int DecoderLayerGrid(int device) {
+  int sms = 0, per_sm = 0;
+  if (cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device) != cudaSuccess ||
+      cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, DecoderLayerKernel<kLayerHeadDim>, kLayerThreads,
+                                                    kLayerSmem) != cudaSuccess) {
+    (void)cudaGetLastError();
+    return 0;
+  }
+  return per_sm >= 1 ? sms : 0;  // one CTA per SM: the GEMM phases are laid out for it
+}
+
+cudaError_t InitDecoderLayer() {
+  return cudaFuncSetAttribute(DecoderLayerKernel<kLayerHeadDim>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                              static_cast<int>(kLayerSmem));
+}
+
+cudaError_t DecoderLayer(const DecoderLayerArgs& a, float* scratch, unsigned* barrier, int grid, cudaStream_t stream) {
+  if (!DecoderLayerSupported(a.rows, a.width, a.num_heads, 1, a.head_dim, a.mlp) || grid < 1 || scratch == nullptr ||
+      barrier == nullptr || a.cache_row0 < 0 || a.cache_row0 + a.rows > a.key_rows) {
+    return cudaErrorInvalidValue;
+  }
+  LayerParams p = {};
+  p.x = a.x;
+  p.attn_norm = a.attn_norm;
+  p.qkv_w = a.qkv_w;
+  p.o_w = a.o_w;
+  p.ffw_norm = a.ffw_norm;
+  p.gate_up_w = a.gate_up_w;
+  p.down_w = a.down_w;
+  p.rope = a.rope;
+  p.q = a.q;
+  p.k_rows = a.k_cache + static_cast<int64_t>(a.cache_row0) * a.head_dim;
+  p.v_rows = a.v_cache + static_cast<int64_t>(a.cache_row0) * a.head_dim;
+  p.attn = a.attn;
+  p.act = a.act;
+  p.barrier = barrier;
+  p.prefetch_next = a.prefetch_next;
+  p.prefetch_next_bytes = a.prefetch_next_bytes / 16 * 16;
+  p.rows = a.rows;
+  p.width = a.width;
+  p.heads = a.num_heads;
+  p.mlp = a.mlp;
+  p.eps = a.eps;
+  p.c_parts = PlanParts(a.width, a.num_heads * a.head_dim, grid);
+  p.e_parts = PlanParts(a.width, a.mlp, grid);
+  p.row_blocks = (a.rows * a.num_heads + kRows - 1) / kRows;
+  p.prefetch = a.prefetch ? 1 : 0;
+  if (p.c_parts == 0 || p.e_parts == 0) return cudaErrorInvalidValue;
+  p.partial = scratch;
+  int tiles_per_split = 1;
+  const int splits = AttentionSplits(a, grid, &tiles_per_split);
+  MqaParams& m = p.mqa;
+  m.q = a.q;
+  m.k = a.k_cache;
+  m.v = a.v_cache;
+  m.out = a.attn;
+  m.kv_len = a.kv_len;
+  m.key_valid = a.key_valid;
+  m.tq = a.rows;
+  m.tk = a.key_rows;
+  m.num_heads = a.num_heads;
+  m.num_kv_heads = 1;
+  m.group = a.num_heads;
+  m.scale = a.scale;
+  m.num_splits = splits;
+  m.tiles_per_split = tiles_per_split;
+  m.partial_o = scratch + static_cast<size_t>(std::max(p.c_parts, p.e_parts)) * a.rows * a.width;
+  m.partial_ml = m.partial_o + static_cast<size_t>(splits) * a.num_heads * a.rows * a.head_dim;
+  m.cluster_combine = 0;
+
+  cudaLaunchConfig_t config = {};
+  config.gridDim = dim3(static_cast<unsigned>(grid));
+  config.blockDim = dim3(kLayerThreads);
+  config.dynamicSmemBytes = kLayerSmem;
+  config.stream = stream;
+  cudaLaunchAttribute attribute = {};
+  attribute.id = cudaLaunchAttributeCooperative;
+  attribute.val.cooperative = 1;
+  config.attrs = &attribute;
+  config.numAttrs = 1;
+  return cudaLaunchKernelEx(&config, DecoderLayerKernel<kLayerHeadDim>, p);
+}
+
+}  // namespace blurr::gpu

@@ -1,0 +1,298 @@
+// Backend::DecoderLayer on the CUDA backend: the fused decoder layer kernel (decoder_layer.cu, one
+// cooperative launch per layer) against the CPU reference's composition of ops in F32, at the
+// action expert's shape (50 and 51 rows, width 1024, 8 heads of 256, MLP 4096, behind a prefix of
+// 304 keys) and at small awkward ones (1 row, 64 rows, two or four heads, widths 256 and 512).
+// The K/V cache rows past the prefix hold NaN until the layer writes them, and padding keys
+// (key_valid 0) hold NaN too: neither may leak. Also: the kernel is what ran (launch counter), it
+// is bitwise repeatable eagerly and in graph replays, it agrees with the bf16 composition
+// (BLURR_CUDA_FUSED_LAYER=0), and problems it does not serve (F32, positions instead of a RoPE
+// table) take the composition with the same results.
+//
+// Every test skips when no CUDA device is present.
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <gtest/gtest.h>
+
+#include "absl/status/status.h"
+#include "absl/strings/str_cat.h"
+#include "engine/backend/backend.h"
+#include "engine/backend/cpu/cpu_backend.h"
+#include "engine/backend/cuda/cuda_backend.h"
+#include "engine/core/dtype.h"
+#include "engine/core/random.h"
+#include "engine/core/tensor.h"
+#include "gpu_test_util.h"
+
+namespace blurr {
+namespace {
+
+using gpu_test::AsStored;
+using gpu_test::Download;
+using gpu_test::HostF32;
+using gpu_test::HostValues;
+using gpu_test::RandomValues;
+using gpu_test::RelL2;
+using gpu_test::ScopedEnv;
+using gpu_test::Upload;
+using gpu_test::UploadRaw;
+
+struct LayerCase {
+  std::string name;
+  int64_t t = 0, w = 0, f = 0;
+  int nh = 1, hd = 256;
+  int64_t prefix = 0;     // cache rows before these rows (the prefix's keys)
+  int64_t pad_keys = 0;   // prefix keys marked padding (key_valid 0), spread over the prefix
+  bool state_row = true;  // row 0 sees only the prefix and itself (pi0's state token)
+};
+
+// The host-side inputs of one layer, values exactly representable in bf16.
+struct LayerInputs {
+  std::vector<float> x, attn_norm, qkv_w, o_w, ffw_norm, gate_up_w, down_w;
+  std::vector<float> k_cache, v_cache;  // [prefix + t, hd]: the prefix rows random, the rest NaN
+  std::vector<int32_t> positions, kv_len;
+  std::vector<uint8_t> key_valid;
+};
+
+LayerInputs MakeInputs(const LayerCase& c, Rng& rng) {
+  auto rnd = [&](size_t n, float stddev, float mean = 0.0f) {
+    return AsStored(RandomValues(rng, n, stddev, mean), DType::kBF16);
+  };
+  LayerInputs in;
+  const int64_t qw = int64_t{c.nh} * c.hd, tk = c.prefix + c.t;
+  in.x = rnd(c.t * c.w, 1.0f, 0.05f);
+  in.attn_norm = rnd(c.w, 0.2f);
+  in.ffw_norm = rnd(c.w, 0.2f);
+  in.qkv_w = rnd((qw + 2 * c.hd) * c.w, 1.0f / std::sqrt(static_cast<float>(c.w)));
+  in.o_w = rnd(c.w * qw, 1.0f / std::sqrt(static_cast<float>(qw)));
+  in.gate_up_w = rnd(2 * c.f * c.w, 1.0f / std::sqrt(static_cast<float>(c.w)));
+  in.down_w = rnd(c.w * c.f, 1.0f / std::sqrt(static_cast<float>(c.f)));
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  in.k_cache.assign(static_cast<size_t>(tk * c.hd), nan);
+  in.v_cache.assign(static_cast<size_t>(tk * c.hd), nan);
+  const std::vector<float> kp = rnd(c.prefix * c.hd, 1.0f), vp = rnd(c.prefix * c.hd, 1.0f);
+  std::copy(kp.begin(), kp.end(), in.k_cache.begin());
+  std::copy(vp.begin(), vp.end(), in.v_cache.begin());
+  in.key_valid.assign(static_cast<size_t>(tk), 1);
+  for (int64_t i = 0; i < c.pad_keys; ++i) {
+    const int64_t j = (i * 37 + 5) % c.prefix;
+    in.key_valid[j] = 0;
+    for (int64_t d = 0; d < c.hd; ++d) {
+      in.k_cache[j * c.hd + d] = nan;
+      in.v_cache[j * c.hd + d] = nan;
+    }
+  }
+  for (int64_t i = 0; i < c.t; ++i) in.positions.push_back(static_cast<int32_t>(c.prefix - c.pad_keys + i));
+  in.kv_len.assign(static_cast<size_t>(c.t), static_cast<int32_t>(tk));
+  if (c.state_row) in.kv_len[0] = static_cast<int32_t>(c.prefix + 1);
+  return in;
+}
+
+// Device tensors of a layer on `b` (dtype `dt`), with q / attn / act working buffers.
+struct LayerTensors {
+  DecoderLayerOp op;
+  Tensor table;
+};
+
+LayerTensors MakeOp(Backend& b, DType dt, const LayerCase& c, const LayerInputs& in, bool rope_table) {
+  const int64_t qw = int64_t{c.nh} * c.hd, tk = c.prefix + c.t;
+  LayerTensors lt;
+  DecoderLayerOp& op = lt.op;
+  op.attn_norm = Upload(b, dt, {c.w}, in.attn_norm);
+  op.ffw_norm = Upload(b, dt, {c.w}, in.ffw_norm);
+  op.qkv_w = Upload(b, dt, {qw + 2 * c.hd, c.w}, in.qkv_w);
+  op.o_w = Upload(b, dt, {c.w, qw}, in.o_w);
+  op.gate_up_w = Upload(b, dt, {2 * c.f, c.w}, in.gate_up_w);
+  op.down_w = Upload(b, dt, {c.w, c.f}, in.down_w);
+  op.eps = 1e-6f;
+  op.num_heads = c.nh;
+  op.num_kv_heads = 1;
+  op.head_dim = c.hd;
+  op.scale = 1.0f / std::sqrt(static_cast<float>(c.hd));
+  op.attention = AttentionImpl::kFused;
+  op.x = Upload(b, dt, {c.t, c.w}, in.x);
+  const Tensor positions = UploadRaw(b, DType::kI32, {c.t}, in.positions);
+  if (rope_table) {
+    lt.table = b.Allocate(DType::kU8, {c.t, Backend::RopeTableBytes(c.hd)}).value();
+    EXPECT_TRUE(b.RopeTable(positions, c.hd, 10000.0f, lt.table).ok());
+    op.positions = lt.table;
+  } else {
+    op.positions = positions;
+  }
+  op.k_cache = Upload(b, dt, {tk, c.hd}, in.k_cache);
+  op.v_cache = Upload(b, dt, {tk, c.hd}, in.v_cache);
+  op.cache_row0 = c.prefix;
+  op.key_rows = tk;
+  op.mask.kv_len = UploadRaw(b, DType::kI32, {c.t}, in.kv_len);
+  op.mask.key_valid = UploadRaw(b, DType::kU8, {tk}, in.key_valid);
+  op.q = b.Allocate(dt, {c.t, qw}).value();
+  op.attn = b.Allocate(dt, {c.t, qw}).value();
+  op.act = b.Allocate(dt, {c.t, c.f}).value();
+  op.next_qkv_w = op.qkv_w;  // a prefetch of weights already read: harmless, and exercised
+  return lt;
+}
+
+struct LayerResult {
+  std::vector<float> x, k_rows, v_rows;
+};
+
+LayerResult Read(Backend& b, const DecoderLayerOp& op, int64_t t) {
+  LayerResult r;
+  r.x = Download(b, op.x);
+  r.k_rows = Download(b, op.k_cache.Slice(op.cache_row0, op.cache_row0 + t));
+  r.v_rows = Download(b, op.v_cache.Slice(op.cache_row0, op.cache_row0 + t));
+  return r;
+}
+
+LayerResult CpuReference(const LayerCase& c, const LayerInputs& in) {
+  auto cpu = CreateCpuBackend().value();
+  LayerTensors lt = MakeOp(*cpu, DType::kF32, c, in, /*rope_table=*/false);
+  const absl::Status st = cpu->DecoderLayer(lt.op);
+  EXPECT_TRUE(st.ok()) << c.name << ": " << st;
+  return Read(*cpu, lt.op, c.t);
+}
+
+std::vector<LayerCase> Cases() {
+  return {
+      {"expert-51", 51, 1024, 4096, 8, 256, 304, 7, true},
+      {"expert-50", 50, 1024, 4096, 8, 256, 305, 0, false},
+      {"one-row", 1, 256, 512, 2, 256, 40, 3, true},
+      {"64-rows", 64, 512, 1024, 4, 256, 33, 2, true},
+      {"no-prefix", 9, 256, 256, 2, 256, 0, 0, false},
+  };
+}
+
+double MaxNonFiniteOrRel(const std::vector<float>& got, const std::vector<float>& want) {
+  if (gpu_test::CountNonFinite(got) != 0) return std::numeric_limits<double>::infinity();
+  return RelL2(got, want);
+}
+
+class CudaDecoderLayerTest : public ::testing::Test {
+ protected:
+  void SetUp() override { BLURR_SKIP_WITHOUT_CUDA(); }
+};
+
+TEST_F(CudaDecoderLayerTest, FusedKernelMatchesTheReferenceComposition) {
+  auto cuda = CreateCudaBackend(0, DType::kBF16);
+  ASSERT_TRUE(cuda.ok()) << cuda.status();
+  const CudaBackendInfo info = GetCudaBackendInfo(**cuda).value();
+  ASSERT_TRUE(info.fused_layer) << "the fused layer kernel is not available on this device";
+  Rng rng(2026'12'14);
+  for (const LayerCase& c : Cases()) {
+    const LayerInputs in = MakeInputs(c, rng);
+    const LayerResult ref = CpuReference(c, in);
+    LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);
+    const int64_t before = GetCudaBackendInfo(**cuda)->fused_layer_launches;
+    const absl::Status st = (*cuda)->DecoderLayer(lt.op);
+    ASSERT_TRUE(st.ok()) << c.name << ": " << st;
+    EXPECT_EQ(GetCudaBackendInfo(**cuda)->fused_layer_launches, before + 1) << c.name << ": the kernel did not run";
+    const LayerResult got = Read(**cuda, lt.op, c.t);
+    EXPECT_LE(MaxNonFiniteOrRel(got.x, ref.x), 2e-2) << c.name << " x";
+    EXPECT_LE(MaxNonFiniteOrRel(got.k_rows, ref.k_rows), 1e-2) << c.name << " k";
+    EXPECT_LE(MaxNonFiniteOrRel(got.v_rows, ref.v_rows), 1e-2) << c.name << " v";
+    // The prefix rows of the cache are untouched.
+    const std::vector<float> k_all = Download(**cuda, lt.op.k_cache);
+    for (int64_t i = 0; i < c.prefix * c.hd; ++i) {
+      const float want = in.k_cache[static_cast<size_t>(i)];
+      if (std::isnan(want)) {
+        ASSERT_TRUE(std::isnan(k_all[static_cast<size_t>(i)])) << c.name << " prefix element " << i;
+      } else {
+        ASSERT_EQ(k_all[static_cast<size_t>(i)], want) << c.name << " prefix element " << i;
+      }
+    }
+  }
+}
+
+TEST_F(CudaDecoderLayerTest, BitwiseRepeatableEagerAndInGraphReplays) {
+  auto cuda = CreateCudaBackend(0, DType::kBF16);
+  ASSERT_TRUE(cuda.ok()) << cuda.status();
+  Rng rng(7);
+  const LayerCase c = Cases()[0];
+  const LayerInputs in = MakeInputs(c, rng);
+  LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, true);
+  const Tensor x0 = Upload(**cuda, DType::kBF16, {c.t, c.w}, in.x);
+  auto run = [&]() -> LayerResult {
+    EXPECT_TRUE((*cuda)->Copy(x0, lt.op.x).ok());
+    EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok());
+    return Read(**cuda, lt.op, c.t);
+  };
+  const LayerResult first = run();
+  for (int i = 0; i < 3; ++i) {
+    const LayerResult again = run();
+    ASSERT_EQ(again.x, first.x) << "eager run " << i;
+    ASSERT_EQ(again.k_rows, first.k_rows) << "eager run " << i;
+  }
+  ASSERT_TRUE((*cuda)->BeginCapture().ok());
+  ASSERT_TRUE((*cuda)->Copy(x0, lt.op.x).ok());
+  ASSERT_TRUE((*cuda)->DecoderLayer(lt.op).ok());
+  auto graph = (*cuda)->EndCapture();
+  ASSERT_TRUE(graph.ok()) << graph.status();
+  for (int i = 0; i < 5; ++i) {
+    ASSERT_TRUE((*cuda)->Replay(**graph).ok());
+    const LayerResult replayed = Read(**cuda, lt.op, c.t);
+    ASSERT_EQ(replayed.x, first.x) << "replay " << i;
+    ASSERT_EQ(replayed.v_rows, first.v_rows) << "replay " << i;
+  }
+}
+
+TEST_F(CudaDecoderLayerTest, SwitchOffRunsTheCompositionAndBothAgree) {
+  absl::StatusOr<std::unique_ptr<Backend>> off;
+  {
+    const ScopedEnv zero("BLURR_CUDA_FUSED_LAYER", "0");
+    off = CreateCudaBackend(0, DType::kBF16);
+  }
+  auto on = CreateCudaBackend(0, DType::kBF16);
+  ASSERT_TRUE(off.ok()) << off.status();
+  ASSERT_TRUE(on.ok()) << on.status();
+  EXPECT_FALSE(GetCudaBackendInfo(**off)->fused_layer);
+  Rng rng(3);
+  const LayerCase c = Cases()[0];
+  const LayerInputs in = MakeInputs(c, rng);
+  LayerTensors a = MakeOp(**off, DType::kBF16, c, in, true);
+  LayerTensors b = MakeOp(**on, DType::kBF16, c, in, true);
+  ASSERT_TRUE((*off)->DecoderLayer(a.op).ok());
+  ASSERT_TRUE((*on)->DecoderLayer(b.op).ok());
+  EXPECT_EQ(GetCudaBackendInfo(**off)->fused_layer_launches, 0);
+  EXPECT_EQ(GetCudaBackendInfo(**on)->fused_layer_launches, 1);
+  const LayerResult ra = Read(**off, a.op, c.t), rb = Read(**on, b.op, c.t);
+  EXPECT_LE(MaxNonFiniteOrRel(rb.x, ra.x), 1e-2);
+  EXPECT_LE(MaxNonFiniteOrRel(rb.k_rows, ra.k_rows), 1e-2);
+}
+
+TEST_F(CudaDecoderLayerTest, ProblemsTheKernelDoesNotServeTakeTheComposition) {
+  Rng rng(5);
+  const LayerCase c = Cases()[2];
+  const LayerInputs in = MakeInputs(c, rng);
+  const LayerResult ref = CpuReference(c, in);
+  {  // F32 activations
+    auto f32 = CreateCudaBackend(0, DType::kF32);
+    ASSERT_TRUE(f32.ok()) << f32.status();
+    LayerTensors lt = MakeOp(**f32, DType::kF32, c, in, true);
+    ASSERT_TRUE((*f32)->DecoderLayer(lt.op).ok());
+    EXPECT_EQ(GetCudaBackendInfo(**f32)->fused_layer_launches, 0);
+    EXPECT_LE(MaxNonFiniteOrRel(Read(**f32, lt.op, c.t).x, ref.x), 1e-4);
+  }
+  {  // positions instead of a RoPE table
+    auto bf16 = CreateCudaBackend(0, DType::kBF16);
+    ASSERT_TRUE(bf16.ok()) << bf16.status();
+    LayerTensors lt = MakeOp(**bf16, DType::kBF16, c, in, false);
+    ASSERT_TRUE((*bf16)->DecoderLayer(lt.op).ok());
+    EXPECT_EQ(GetCudaBackendInfo(**bf16)->fused_layer_launches, 0);
+    EXPECT_LE(MaxNonFiniteOrRel(Read(**bf16, lt.op, c.t).x, ref.x), 2e-2);
+  }
+  {  // a bad cache range is INVALID_ARGUMENT from the composition's checks
+    auto bf16 = CreateCudaBackend(0, DType::kBF16);
+    ASSERT_TRUE(bf16.ok()) << bf16.status();
+    LayerTensors lt = MakeOp(**bf16, DType::kBF16, c, in, true);
+    lt.op.cache_row0 = lt.op.key_rows;  // the rows would lie past the keys
+    EXPECT_EQ((*bf16)->DecoderLayer(lt.op).code(), absl::StatusCode::kInvalidArgument);
+  }
+}
+
+}  // namespace
+}  // namespace blurr
