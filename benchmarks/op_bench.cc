@@ -314,6 +314,63 @@ absl::Status Run() {
                                    GemmOutput::kAccumulate, L));
   }
 
+  // ---- the expert's whole layer as one backend op (DecoderLayer: one kernel on CUDA in bf16) ----
+  if (wanted("layer", "expert (DecoderLayer)")) {
+    const int64_t w = ge.width, f = ge.mlp_dim, qw = ge.q_dim(), tk = p + s;
+    // Enough copies of the layer's weights to exceed L2, cycled like the other cases.
+    const int64_t layer_bytes = es * (ge.qkv_dim() * w + w * qw + 2 * f * w + w * f);
+    const int copies = static_cast<int>(std::max<int64_t>(1, (kColdBytes + layer_bytes - 1) / layer_bytes));
+    std::vector<DecoderLayerOp> ops;
+    BLURR_ASSIGN_OR_RETURN(Tensor x, act({h, w}));
+    BLURR_ASSIGN_OR_RETURN(Tensor kc, act({tk, ge.kv_dim()}));
+    BLURR_ASSIGN_OR_RETURN(Tensor vc, act({tk, ge.kv_dim()}));
+    BLURR_ASSIGN_OR_RETURN(Tensor q, act({h, qw}));
+    BLURR_ASSIGN_OR_RETURN(Tensor attn, act({h, qw}));
+    BLURR_ASSIGN_OR_RETURN(Tensor a, act({h, f}));
+    BLURR_ASSIGN_OR_RETURN(Tensor positions, b->Allocate(DType::kI32, {h}));
+    std::vector<int32_t> pos(h);
+    for (int64_t i = 0; i < h; ++i) pos[i] = static_cast<int32_t>(p + 1 + i);
+    BLURR_RETURN_IF_ERROR(b->CopyBytesFromHost(pos.data(), positions));
+    BLURR_ASSIGN_OR_RETURN(Tensor table, b->Allocate(DType::kU8, {h, Backend::RopeTableBytes(ge.head_dim)}));
+    BLURR_RETURN_IF_ERROR(b->RopeTable(positions, ge.head_dim, cfg.rope_max_wavelength, table));
+    BLURR_ASSIGN_OR_RETURN(Tensor kv_len, b->Allocate(DType::kI32, {h}));
+    const std::vector<int32_t> lens(h, static_cast<int32_t>(tk));
+    BLURR_RETURN_IF_ERROR(b->CopyBytesFromHost(lens.data(), kv_len));
+    keep.insert(keep.end(), {positions, table, kv_len});
+    for (int i = 0; i < copies; ++i) {
+      DecoderLayerOp op;
+      BLURR_ASSIGN_OR_RETURN(op.attn_norm, act({w}));
+      BLURR_ASSIGN_OR_RETURN(op.ffw_norm, act({w}));
+      BLURR_ASSIGN_OR_RETURN(op.qkv_w, act({ge.qkv_dim(), w}));
+      BLURR_ASSIGN_OR_RETURN(op.o_w, act({w, qw}));
+      BLURR_ASSIGN_OR_RETURN(op.gate_up_w, act({2 * f, w}));
+      BLURR_ASSIGN_OR_RETURN(op.down_w, act({w, f}));
+      op.eps = ge.rms_norm_eps;
+      op.num_heads = ge.num_heads;
+      op.num_kv_heads = ge.num_kv_heads;
+      op.head_dim = ge.head_dim;
+      op.max_wavelength = cfg.rope_max_wavelength;
+      op.scale = 1.0f / std::sqrt(static_cast<float>(ge.head_dim));
+      op.attention = fused;
+      op.x = x;
+      op.positions = table;
+      op.k_cache = kc;
+      op.v_cache = vc;
+      op.cache_row0 = p + 1;
+      op.key_rows = tk;
+      op.mask = AttentionMask{kv_len, Tensor()};
+      op.q = q;
+      op.attn = attn;
+      op.act = a;
+      ops.push_back(op);
+    }
+    for (int i = 0; i < copies; ++i) ops[i].next_qkv_w = ops[(i + 1) % copies].qkv_w;
+    const double flops = gemm_flops(h, ge.qkv_dim() + w + 2 * f, w) + gemm_flops(h, w, qw + f) + 4.0 * h * tk * qw;
+    const double bytes = static_cast<double>(layer_bytes) + es * (2.0 * tk * ge.kv_dim() + 4.0 * h * w);
+    cases.push_back({"layer", "expert (DecoderLayer)", flops, bytes, static_cast<double>(ge.depth) * steps,
+                     [b, ops](int i) { return b->DecoderLayer(ops[i]); }, copies});
+  }
+
   std::vector<Result> results;
   for (const Case& c : cases) {
     absl::StatusOr<double> sec = bench.Time(c, warmup, reps);
