@@ -28,9 +28,10 @@
 // eight n8 tiles, rows past T zero). Both operands permute k the same way inside each 32-wide
 // chunk (thread t of a quad takes k = 8t..8t+7 as words for the two k16 steps), so the dot product
 // is exact. The quarters add in shared memory in a fixed order: results are bitwise repeatable.
-// At the start every CTA asks L2 to prefetch its share of the o, gate_up and down weights
-// (cp.async.bulk.prefetch.L2), so HBM streams them during A and B instead of idling at the
-// barriers; phase E prefetches the next layer's q|k|v weights when the caller names them.
+// At the start every CTA asks L2 to prefetch its own q|k|v slabs (their latency then overlaps the
+// staging of x) and its share of the o, gate_up and down weights (cp.async.bulk.prefetch.L2), so
+// HBM streams them during A and B instead of idling at the barriers; phase E prefetches the next
+// layer's q|k|v weights when the caller names them.
 // Nothing is read through the non-coherent path that this kernel writes (x, q, the cache, attn,
 // act and the partials are staged by cp.async.cg / plain loads after a grid barrier).
 #include <algorithm>
@@ -320,8 +321,26 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   const int f = p.mlp;
   const int q_width = nh * HD;
 
-  // ---- 0: the later phases' weights into L2 while A and B run ------------------------------------
+  constexpr int kUnitsPerHead = HD / kUnitFeatures;
+  const int units_a = (nh + 2) * kUnitsPerHead;
+  // ---- 0: this CTA's q|k|v slabs, then the later phases' weights, into L2 ------------------------
+  // The slabs are asked for before x is staged and normalized, so their HBM latency overlaps that.
   if (p.prefetch != 0) {
+    for (int u = blockIdx.x; u < units_a; u += gridDim.x) {
+      const int head = u / kUnitsPerHead;
+      const int64_t fa = static_cast<int64_t>(head) * HD + (u - head * kUnitsPerHead) * 16;
+      const size_t slab_bytes = static_cast<size_t>(16) * width * sizeof(bf16);
+      if (threadIdx.x < 32) {
+        for (size_t off = threadIdx.x * static_cast<size_t>(kPrefetchPiece); off < slab_bytes;
+             off += 32 * static_cast<size_t>(kPrefetchPiece)) {
+          const unsigned n = static_cast<unsigned>(min(static_cast<size_t>(kPrefetchPiece), slab_bytes - off));
+          const char* a = reinterpret_cast<const char*>(p.qkv_w + fa * width) + off;
+          const char* b = reinterpret_cast<const char*>(p.qkv_w + (fa + HD / 2) * width) + off;
+          asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(a), "r"(n) : "memory");
+          asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(b), "r"(n) : "memory");
+        }
+      }
+    }
     PrefetchL2Share(p.o_w, static_cast<size_t>(width) * q_width * sizeof(bf16));
     PrefetchL2Share(p.gate_up_w, static_cast<size_t>(2) * f * width * sizeof(bf16));
     PrefetchL2Share(p.down_w, static_cast<size_t>(width) * f * sizeof(bf16));
@@ -329,8 +348,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
 
   // ---- A: norm, q|k|v, RoPE -------------------------------------------------------------------------
   {
-    constexpr int kUnitsPerHead = HD / kUnitFeatures;
-    const int units = (nh + 2) * kUnitsPerHead;
+    const int units = units_a;
     if (static_cast<int>(blockIdx.x) < units) {
       StagePanel(p.x, width, 0, width, rows, panel);
       NormPanel(panel, width, rows, p.attn_norm, p.eps);
