@@ -26,7 +26,7 @@ add_library(blurr_backend_cuda
 )
 target_link_libraries(blurr_backend_cuda
   PUBLIC blurr_backend
-  PRIVATE CUDA::cudart CUDA::cublasLt absl::flat_hash_map absl::hash absl::status absl::statusor absl::strings)
+  PRIVATE CUDA::cudart CUDA::cublasLt absl::flat_hash_map absl::hash absl::status absl::statusor absl::str_format absl::strings)
 set_target_properties(blurr_backend_cuda PROPERTIES
   CUDA_STANDARD 17
   CUDA_STANDARD_REQUIRED ON

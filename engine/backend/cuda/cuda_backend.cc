@@ -36,6 +36,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/string_view.h"
 #include "engine/backend/cuda/cuda_device.h"
@@ -78,6 +79,7 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_FUSED_LAYER   DecoderLayer (the action expert's layer in the denoise) as one
 //                            cooperative kernel, decoder_layer.cu (on; off: the composition of ops)
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights (on)
+//   BLURR_CUDA_FUSED_LAYER_PROFILE   its mean phase durations logged at teardown (off)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
 //                            cluster per row block, instead of global partials and a combine
@@ -539,7 +541,7 @@ class CudaBackend final : public Backend {
     const cudaError_t instantiate = cudaGraphInstantiate(&exec, graph, 0);
     (void)cudaGraphDestroy(graph);
     BLURR_RETURN_IF_ERROR(ctx_->Check(instantiate, "EndCapture: cudaGraphInstantiate"));
-    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_, layer_barrier_};
+    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_, layer_barrier_, layer_profile_};
     return std::unique_ptr<CapturedGraph>(std::make_unique<CudaGraph>(ctx_, exec, std::move(keep), kernels));
   }
 
@@ -760,6 +762,7 @@ class CudaBackend final : public Backend {
       a.prefetch_next_bytes = op.next_qkv_w.nbytes();
     }
     a.prefetch = fused_layer_prefetch_;
+    if (layer_profile_ != nullptr) a.profile = static_cast<unsigned long long*>(layer_profile_->data());
     BLURR_ASSIGN_OR_RETURN(void* scratch,
                            Scratch(kOp, gpu::DecoderLayerScratchFloats(a, fused_layer_grid_) * sizeof(float)));
     ++fused_layer_launches_;
@@ -1080,6 +1083,29 @@ class CudaBackend final : public Backend {
   static bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
 
   // Does the fused decoder layer kernel serve `op` as it is (else the composition runs)?
+  // BLURR_CUDA_FUSED_LAYER_PROFILE=1: the fused layer's mean phase durations (CTA 0's view, barrier
+  // waits included) over every launch this backend ran, logged at teardown.
+  void LogFusedLayerProfile() {
+    unsigned long long slots[32] = {};
+    if (cudaMemcpy(slots, layer_profile_->data(), sizeof(slots), cudaMemcpyDeviceToHost) != cudaSuccess) {
+      (void)cudaGetLastError();
+      return;
+    }
+    const unsigned long long n = slots[31];
+    if (n == 0) return;
+    static constexpr const char* kNames[8] = {"A norm+qkv+rope", "B attention", "B' combine", "C o-proj",
+                                              "C' residual",     "D norm+gate_up", "E down", "E' residual"};
+    std::string line = absl::StrCat(name_, ": fused layer phases, mean of ", n, " launches (us):");
+    double total = 0;
+    for (int i = 0; i < 8; ++i) {
+      const double us = static_cast<double>(slots[gpu::kDecoderLayerProfilePhases + i]) / static_cast<double>(n) * 1e-3;
+      total += us;
+      absl::StrAppend(&line, " ", kNames[i], " ", absl::StrFormat("%.2f", us), ";");
+    }
+    absl::StrAppend(&line, " total ", absl::StrFormat("%.2f", total));
+    BLURR_LOG(INFO) << line;
+  }
+
   bool FusedLayerTakes(const DecoderLayerOp& op) const {
     if (!fused_layer_ || fused_layer_grid_ == 0 || act_ != DType::kBF16 || op.attention != AttentionImpl::kFused) {
       return false;
@@ -1332,6 +1358,7 @@ class CudaBackend final : public Backend {
   bool fused_layer_prefetch_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
   int fused_layer_grid_ = 0;          // its CTAs (0: it cannot be resident on this device)
   std::shared_ptr<DeviceStorage> layer_barrier_;  // its grid barrier {count, generation}, zeroed
+  std::shared_ptr<DeviceStorage> layer_profile_;  // BLURR_CUDA_FUSED_LAYER_PROFILE=1: its phase sums
   int64_t fused_layer_launches_ = 0;
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
@@ -1398,6 +1425,10 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   }
   BLURR_ASSIGN_OR_RETURN(backend->layer_barrier_,
                          AllocateDeviceStorage(backend->ctx_, 2 * sizeof(unsigned), /*counted=*/false, /*zero=*/true));
+  if (EnvSwitch("BLURR_CUDA_FUSED_LAYER_PROFILE", /*default_on=*/false)) {
+    BLURR_ASSIGN_OR_RETURN(backend->layer_profile_, AllocateDeviceStorage(backend->ctx_, 32 * sizeof(unsigned long long),
+                                                                          /*counted=*/false, /*zero=*/true));
+  }
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
                          EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));
@@ -1428,6 +1459,7 @@ CudaBackend::~CudaBackend() {
     BLURR_LOG(ERROR) << name_ << ": synchronizing at teardown: " << cudaGetErrorName(e) << ": "
                      << cudaGetErrorString(e);
   }
+  if (layer_profile_ != nullptr) LogFusedLayerProfile();
   for (cudaEvent_t event : time_marks_) {
     if (event != nullptr) (void)cudaEventDestroy(event);
   }

@@ -85,6 +85,7 @@ struct LayerParams {
   int c_parts, e_parts;  // K parts of the o and down projections
   int row_blocks;        // attention row blocks (64 folded rows each)
   int prefetch;
+  unsigned long long* profile;  // null, or DecoderLayerArgs::profile
 };
 
 __device__ __forceinline__ uint4 LoadWeights(const bf16* p) {
@@ -118,6 +119,21 @@ __device__ __forceinline__ void GridSync(unsigned* barrier) {
     __threadfence();
   }
   __syncthreads();
+}
+
+// Phase marks of CTA 0 (DecoderLayerArgs::profile): the %globaltimer at mark i into slot i, and at
+// the last mark the phases' durations added to slots kDecoderLayerProfilePhases.. with the count in
+// slot 31.
+constexpr int kProfileMarks = 9;
+__device__ __forceinline__ void Mark(unsigned long long* profile, int i) {
+  if (profile == nullptr || blockIdx.x != 0 || threadIdx.x != 0) return;
+  unsigned long long now;
+  asm volatile("mov.u64 %0, %%globaltimer;" : "=l"(now));
+  profile[i] = now;
+  if (i == kProfileMarks - 1) {
+    for (int k = 1; k < kProfileMarks; ++k) profile[kDecoderLayerProfilePhases + k - 1] += profile[k] - profile[k - 1];
+    profile[31] += 1;
+  }
 }
 
 // This CTA's share of [base, base + bytes) (bytes a multiple of 16, base 16-byte aligned) into L2.
@@ -320,6 +336,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   const int nh = p.heads;
   const int f = p.mlp;
   const int q_width = nh * HD;
+  Mark(p.profile, 0);
 
   constexpr int kUnitsPerHead = HD / kUnitFeatures;
   const int units_a = (nh + 2) * kUnitsPerHead;
@@ -376,6 +393,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
     }
   }
   GridSync(p.barrier);
+  Mark(p.profile, 1);
 
   // ---- B: attention, two 4-warp blocks per CTA --------------------------------------------------
   {
@@ -392,6 +410,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
     }
   }
   GridSync(p.barrier);
+  Mark(p.profile, 2);
 
   // ---- B': combine the splits into attn [T, NH·HD] ------------------------------------------------
   if (p.mqa.num_splits > 1) {
@@ -428,12 +447,15 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
     }
     GridSync(p.barrier);
   }
+  Mark(p.profile, 3);
 
   // ---- C, C': x += attn · o_wᵀ ------------------------------------------------------------------
   PartialGemm(p.attn, p.o_w, width, q_width, p.c_parts, rows, panel, red, p.partial);
   GridSync(p.barrier);
+  Mark(p.profile, 4);
   ReduceResidual(p.x, p.partial, p.c_parts, rows, width);
   GridSync(p.barrier);
+  Mark(p.profile, 5);
 
   // ---- D: norm, gate|up, gelu-tanh gate -----------------------------------------------------------
   {
@@ -452,12 +474,15 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
     }
   }
   GridSync(p.barrier);
+  Mark(p.profile, 6);
 
   // ---- E, E': x += act · down_wᵀ ------------------------------------------------------------------
   if (p.prefetch != 0) PrefetchL2Share(p.prefetch_next, p.prefetch_next_bytes);
   PartialGemm(p.act, p.down_w, width, f, p.e_parts, rows, panel, red, p.partial);
   GridSync(p.barrier);
+  Mark(p.profile, 7);
   ReduceResidual(p.x, p.partial, p.e_parts, rows, width);
+  Mark(p.profile, 8);
 }
 
 bool ValidPart(int kp) { return kp == 1024 || kp == 512 || kp == 256; }
@@ -548,6 +573,7 @@ cudaError_t DecoderLayer(const DecoderLayerArgs& a, float* scratch, unsigned* ba
   p.e_parts = PlanParts(a.width, a.mlp, grid);
   p.row_blocks = (a.rows * a.num_heads + kRows - 1) / kRows;
   p.prefetch = a.prefetch ? 1 : 0;
+  p.profile = a.profile;
   if (p.c_parts == 0 || p.e_parts == 0) return cudaErrorInvalidValue;
   p.partial = scratch;
   int tiles_per_split = 1;

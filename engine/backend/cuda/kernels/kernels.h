@@ -232,7 +232,12 @@ struct DecoderLayerArgs {
   const void* prefetch_next = nullptr;
   size_t prefetch_next_bytes = 0;
   bool prefetch = true;  // L2 prefetch of the o, gate_up and down weights at the start
+  // Optional, 32 zeroed u64 in device memory: CTA 0 adds each phase's duration (ns, %globaltimer,
+  // barrier waits included) to slots kDecoderLayerProfilePhases + i (i < 8: A, B, B', C, C', D,
+  // E, E') and counts launches in slot 31.
+  unsigned long long* profile = nullptr;
 };
+inline constexpr int kDecoderLayerProfilePhases = 16;
 // The shapes the kernel serves: 1..64 rows, width 256 / 512 / 1024, one KV head of 256, mlp a
 // multiple of 256, NH·HD a multiple of 256.
 bool DecoderLayerSupported(int rows, int width, int num_heads, int num_kv_heads, int head_dim, int mlp);
