@@ -1,6 +1,6 @@
 # ctest -R blurr_opbench_smoke_test: runs blurr-opbench on the CPU at pi0-tiny shapes (two reps of
-# every case) and checks that the JSON it writes has every stage's rows with positive times. No
-# timing is checked.
+# every case) and checks that the JSON it writes has every stage's rows (the expert's whole layer as
+# the "layer" stage) with positive times. No timing is checked.
 #   cmake -DOPBENCH=/path/to/blurr-opbench -P opbench_smoke_test.cmake
 if(NOT OPBENCH)
   message(FATAL_ERROR "pass -DOPBENCH=<path of blurr-opbench>")
@@ -29,7 +29,7 @@ foreach(i RANGE ${last})
   list(APPEND stages "${stage}")
 endforeach()
 list(REMOVE_DUPLICATES stages)
-if(NOT stages STREQUAL "vision;prefix;expert")
-  message(FATAL_ERROR "blurr-opbench: stages ${stages}, expected vision;prefix;expert")
+if(NOT stages STREQUAL "vision;prefix;expert;layer")
+  message(FATAL_ERROR "blurr-opbench: stages ${stages}, expected vision;prefix;expert;layer")
 endif()
 message(STATUS "blurr-opbench: ${rows} rows OK\n${out}")
