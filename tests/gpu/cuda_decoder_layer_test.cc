@@ -5,8 +5,8 @@
 // The K/V cache rows past the prefix hold NaN until the layer writes them, and padding keys
 // (key_valid 0) hold NaN too: neither may leak. Also: the kernel is what ran (launch counter), it
 // is bitwise repeatable eagerly and in graph replays, it agrees with the bf16 composition
-// (BLURR_CUDA_FUSED_LAYER=0), and problems it does not serve (F32, positions instead of a RoPE
-// table) take the composition with the same results.
+// (the default, BLURR_CUDA_FUSED_LAYER unset; the kernel is opt-in), and problems it does not
+// serve (F32, positions instead of a RoPE table) take the composition with the same results.
 //
 // Every test skips when no CUDA device is present.
 #include <cmath>
@@ -128,7 +128,11 @@ LayerTensors MakeOp(Backend& b, DType dt, const LayerCase& c, const LayerInputs&
   op.v_cache = Upload(b, dt, {tk, c.hd}, in.v_cache);
   op.cache_row0 = c.prefix;
   op.key_rows = tk;
-  op.mask.kv_len = UploadRaw(b, DType::kI32, {c.t}, in.kv_len);
+  // kv_len as a view one element into a larger tensor: only 4-byte aligned, like the suffix's
+  // slice of the Act's kv_len after the first step.
+  std::vector<int32_t> padded_len = {0};
+  padded_len.insert(padded_len.end(), in.kv_len.begin(), in.kv_len.end());
+  op.mask.kv_len = UploadRaw(b, DType::kI32, {c.t + 1}, padded_len).Slice(1, c.t + 1);
   op.mask.key_valid = UploadRaw(b, DType::kU8, {tk}, in.key_valid);
   op.q = b.Allocate(dt, {c.t, qw}).value();
   op.attn = b.Allocate(dt, {c.t, qw}).value();
@@ -177,8 +181,14 @@ class CudaDecoderLayerTest : public ::testing::Test {
   void SetUp() override { BLURR_SKIP_WITHOUT_CUDA(); }
 };
 
+// A backend with the fused layer on (it is opt-in).
+absl::StatusOr<std::unique_ptr<Backend>> FusedBackend(DType dtype) {
+  const ScopedEnv on("BLURR_CUDA_FUSED_LAYER", "1");
+  return CreateCudaBackend(0, dtype);
+}
+
 TEST_F(CudaDecoderLayerTest, FusedKernelMatchesTheReferenceComposition) {
-  auto cuda = CreateCudaBackend(0, DType::kBF16);
+  auto cuda = FusedBackend(DType::kBF16);
   ASSERT_TRUE(cuda.ok()) << cuda.status();
   const CudaBackendInfo info = GetCudaBackendInfo(**cuda).value();
   ASSERT_TRUE(info.fused_layer) << "the fused layer kernel is not available on this device";
@@ -209,7 +219,7 @@ TEST_F(CudaDecoderLayerTest, FusedKernelMatchesTheReferenceComposition) {
 }
 
 TEST_F(CudaDecoderLayerTest, BitwiseRepeatableEagerAndInGraphReplays) {
-  auto cuda = CreateCudaBackend(0, DType::kBF16);
+  auto cuda = FusedBackend(DType::kBF16);
   ASSERT_TRUE(cuda.ok()) << cuda.status();
   Rng rng(7);
   const LayerCase c = Cases()[0];
@@ -240,16 +250,14 @@ TEST_F(CudaDecoderLayerTest, BitwiseRepeatableEagerAndInGraphReplays) {
   }
 }
 
+// Off by default (measured slower than the composition); =1 turns it on.
 TEST_F(CudaDecoderLayerTest, SwitchOffRunsTheCompositionAndBothAgree) {
-  absl::StatusOr<std::unique_ptr<Backend>> off;
-  {
-    const ScopedEnv zero("BLURR_CUDA_FUSED_LAYER", "0");
-    off = CreateCudaBackend(0, DType::kBF16);
-  }
-  auto on = CreateCudaBackend(0, DType::kBF16);
+  auto off = CreateCudaBackend(0, DType::kBF16);
+  auto on = FusedBackend(DType::kBF16);
   ASSERT_TRUE(off.ok()) << off.status();
   ASSERT_TRUE(on.ok()) << on.status();
   EXPECT_FALSE(GetCudaBackendInfo(**off)->fused_layer);
+  EXPECT_TRUE(GetCudaBackendInfo(**on)->fused_layer);
   Rng rng(3);
   const LayerCase c = Cases()[0];
   const LayerInputs in = MakeInputs(c, rng);
@@ -270,7 +278,7 @@ TEST_F(CudaDecoderLayerTest, ProblemsTheKernelDoesNotServeTakeTheComposition) {
   const LayerInputs in = MakeInputs(c, rng);
   const LayerResult ref = CpuReference(c, in);
   {  // F32 activations
-    auto f32 = CreateCudaBackend(0, DType::kF32);
+    auto f32 = FusedBackend(DType::kF32);
     ASSERT_TRUE(f32.ok()) << f32.status();
     LayerTensors lt = MakeOp(**f32, DType::kF32, c, in, true);
     ASSERT_TRUE((*f32)->DecoderLayer(lt.op).ok());
@@ -278,7 +286,7 @@ TEST_F(CudaDecoderLayerTest, ProblemsTheKernelDoesNotServeTakeTheComposition) {
     EXPECT_LE(MaxNonFiniteOrRel(Read(**f32, lt.op, c.t).x, ref.x), 1e-4);
   }
   {  // positions instead of a RoPE table
-    auto bf16 = CreateCudaBackend(0, DType::kBF16);
+    auto bf16 = FusedBackend(DType::kBF16);
     ASSERT_TRUE(bf16.ok()) << bf16.status();
     LayerTensors lt = MakeOp(**bf16, DType::kBF16, c, in, false);
     ASSERT_TRUE((*bf16)->DecoderLayer(lt.op).ok());
@@ -286,7 +294,7 @@ TEST_F(CudaDecoderLayerTest, ProblemsTheKernelDoesNotServeTakeTheComposition) {
     EXPECT_LE(MaxNonFiniteOrRel(Read(**bf16, lt.op, c.t).x, ref.x), 2e-2);
   }
   {  // a bad cache range is INVALID_ARGUMENT from the composition's checks
-    auto bf16 = CreateCudaBackend(0, DType::kBF16);
+    auto bf16 = FusedBackend(DType::kBF16);
     ASSERT_TRUE(bf16.ok()) << bf16.status();
     LayerTensors lt = MakeOp(**bf16, DType::kBF16, c, in, true);
     lt.op.cache_row0 = lt.op.key_rows;  // the rows would lie past the keys

@@ -5,8 +5,9 @@
 // stack and a 1024-token vocabulary to keep the CPU side affordable), with 1, 2 and 3 cameras
 // (the others absent) and each preset's options (baseline, pi0, blurr). The CPU runs the same
 // options in fp32 with graphs off. BF16 runs on two backends: the default one and one with the
-// other setting of both opt-in paths (the small-M GEMM kernel, BLURR_CUDA_SMALL_M_GEMM, and the
-// attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE), so whichever is the default, the
+// other setting of the opt-in paths (the small-M GEMM kernel, BLURR_CUDA_SMALL_M_GEMM, the
+// attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE, and the fused decoder layer,
+// BLURR_CUDA_FUSED_LAYER, which serves the full-width expert), so whichever is the default, the
 // whole Act is checked through both.
 #include <cmath>
 #include <cstdio>
@@ -57,13 +58,18 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 with the other small-M and cluster-combine settings
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 with the other small-M, cluster-combine and fused-layer settings
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
 
 bool SmallMOn(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
   return info.ok() && info->small_m_gemm;
+}
+
+bool FusedLayerOn(const Backend& backend) {
+  const auto info = GetCudaBackendInfo(backend);
+  return info.ok() && info->fused_layer;
 }
 
 bool ClusterCombineOn(const Backend& backend) {
@@ -101,6 +107,7 @@ Models* GetModels(const std::string& name) {
   {
     const ScopedEnv other("BLURR_CUDA_SMALL_M_GEMM", SmallMOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
+    const ScopedEnv other_layer("BLURR_CUDA_FUSED_LAYER", FusedLayerOn(*m->cuda_bf16) ? "0" : "1");
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;
@@ -108,6 +115,7 @@ Models* GetModels(const std::string& name) {
   }
   EXPECT_NE(SmallMOn(*m->cuda_bf16), SmallMOn(*m->cuda_bf16_alt));
   EXPECT_NE(ClusterCombineOn(*m->cuda_bf16), ClusterCombineOn(*m->cuda_bf16_alt));
+  EXPECT_NE(FusedLayerOn(*m->cuda_bf16), FusedLayerOn(*m->cuda_bf16_alt));
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
                                 std::pair{m->cuda_bf16.get(), &m->bf16_model},
                                 std::pair{m->cuda_bf16_alt.get(), &m->bf16_alt_model}}) {

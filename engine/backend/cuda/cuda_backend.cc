@@ -77,7 +77,8 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
 //   BLURR_CUDA_FUSED_LAYER   DecoderLayer (the action expert's layer in the denoise) as one
-//                            cooperative kernel, decoder_layer.cu (on; off: the composition of ops)
+//                            cooperative kernel, decoder_layer.cu (off: measured slower than the
+//                            composition of ops; =1 turns it on)
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights (on)
 //   BLURR_CUDA_FUSED_LAYER_PROFILE   its mean phase durations logged at teardown (off)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
@@ -766,8 +767,8 @@ class CudaBackend final : public Backend {
     BLURR_ASSIGN_OR_RETURN(void* scratch,
                            Scratch(kOp, gpu::DecoderLayerScratchFloats(a, fused_layer_grid_) * sizeof(float)));
     ++fused_layer_launches_;
-    return Launched(kOp, gpu::DecoderLayer(a, static_cast<float*>(scratch), static_cast<unsigned*>(layer_barrier_->data()),
-                                           fused_layer_grid_, stream()));
+    unsigned* barrier = static_cast<unsigned*>(layer_barrier_->data());
+    return Launched(kOp, gpu::DecoderLayer(a, static_cast<float*>(scratch), barrier, fused_layer_grid_, stream()));
   }
 
   absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
@@ -1110,8 +1111,14 @@ class CudaBackend final : public Backend {
     if (!fused_layer_ || fused_layer_grid_ == 0 || act_ != DType::kBF16 || op.attention != AttentionImpl::kFused) {
       return false;
     }
+    // The kernel reads kv_len and key_valid as scalars (the suffix's kv_len slice starts at row
+    // P + 1 after the first step: 4-byte aligned only); everything else with 16-byte accesses.
     auto on_device = [&](const Tensor& t, DType dtype, std::initializer_list<int64_t> shape) {
-      if (!t.defined() || t.device() != device_ || t.dtype() != dtype || !Aligned16(t.raw())) return false;
+      const size_t align = dtype == DType::kI32 ? 4 : (dtype == DType::kU8 && shape.size() == 1 ? 1 : 16);
+      if (!t.defined() || t.device() != device_ || t.dtype() != dtype ||
+          reinterpret_cast<uintptr_t>(t.raw()) % align != 0) {
+        return false;
+      }
       if (t.rank() != static_cast<int>(shape.size())) return false;
       int i = 0;
       for (int64_t d : shape) {
@@ -1354,7 +1361,7 @@ class CudaBackend final : public Backend {
   bool attention_cluster_combine_ = true;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int64_t small_m_launches_ = 0;
-  bool fused_layer_ = true;           // BLURR_CUDA_FUSED_LAYER: DecoderLayer as one kernel
+  bool fused_layer_ = false;          // BLURR_CUDA_FUSED_LAYER=1: DecoderLayer as one kernel
   bool fused_layer_prefetch_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
   int fused_layer_grid_ = 0;          // its CTAs (0: it cannot be resident on this device)
   std::shared_ptr<DeviceStorage> layer_barrier_;  // its grid barrier {count, generation}, zeroed
@@ -1416,7 +1423,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                          EnvInt("BLURR_CUDA_SMALL_M_MAX_SPLITS", backend->small_m_max_splits_, 1, 8));
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
-  backend->fused_layer_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER", /*default_on=*/true);
+  // Opt-in: measured slower than the composition of ops (H100, session 8: ~97 us per expert
+  // layer-step against ~50 us; pi0 14.52 vs 13.62 ms, blurr 6.09 vs 5.22 ms).
+  backend->fused_layer_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER", /*default_on=*/false);
   backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/true);
   if (backend->fused_layer_ && activation_dtype == DType::kBF16) {
     BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(

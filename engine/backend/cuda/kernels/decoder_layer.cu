@@ -166,51 +166,73 @@ __device__ __forceinline__ void StagePanel(const bf16* a, int64_t lda, int64_t k
 }
 
 // Gemma's RMSNorm of the staged rows in place: x · rsqrt(mean(x²) + eps) · (1 + w), rounded to
-// bf16 (RmsNormKernel's formula; a warp per row, the row's sum of squares in fp32).
+// bf16 (RmsNormKernel's formula; a warp per row, the row's sum of squares in fp32). A lane's gains
+// (the same columns in every row) are loaded once, before the rows.
+constexpr int kMaxNormVecs = kMaxPanelK / 256;  // 16-byte groups of a row per lane
 __device__ __forceinline__ void NormPanel(bf16* panel, int width, int rows, const bf16* norm_w, float eps) {
   const int warp = threadIdx.x >> 5;
   const int lane = threadIdx.x & 31;
   const int stride = PanelStride(width);
+  const int vecs = width / 256;
+  uint4 gain[kMaxNormVecs];
+#pragma unroll
+  for (int v = 0; v < kMaxNormVecs; ++v) {
+    if (v < vecs) gain[v] = LoadWeights(norm_w + lane * 8 + v * 256);
+  }
   for (int r = warp; r < rows; r += kLayerWarps) {
     bf16* row = panel + r * stride;
+    uint4 vals[kMaxNormVecs];
     float ss = 0.0f;
-    for (int c = lane * 8; c < width; c += 256) {
-      const uint4 v = *reinterpret_cast<const uint4*>(row + c);
-      const bf16* e = reinterpret_cast<const bf16*>(&v);
 #pragma unroll
-      for (int i = 0; i < 8; ++i) {
-        const float f = __bfloat162float(e[i]);
-        ss += f * f;
+    for (int v = 0; v < kMaxNormVecs; ++v) {
+      if (v < vecs) {
+        vals[v] = *reinterpret_cast<const uint4*>(row + lane * 8 + v * 256);
+        const bf16* e = reinterpret_cast<const bf16*>(&vals[v]);
+#pragma unroll
+        for (int i = 0; i < 8; ++i) {
+          const float f = __bfloat162float(e[i]);
+          ss += f * f;
+        }
       }
     }
     ss = WarpSum(ss);
     const float inv_rms = 1.0f / sqrtf(ss / static_cast<float>(width) + eps);
-    for (int c = lane * 8; c < width; c += 256) {
-      uint4 v = *reinterpret_cast<const uint4*>(row + c);
-      const uint4 gw = LoadWeights(norm_w + c);
-      bf16* e = reinterpret_cast<bf16*>(&v);
-      const bf16* g = reinterpret_cast<const bf16*>(&gw);
 #pragma unroll
-      for (int i = 0; i < 8; ++i) e[i] = __float2bfloat16_rn(__bfloat162float(e[i]) * inv_rms * (1.0f + __bfloat162float(g[i])));
-      *reinterpret_cast<uint4*>(row + c) = v;
+    for (int v = 0; v < kMaxNormVecs; ++v) {
+      if (v < vecs) {
+        bf16* e = reinterpret_cast<bf16*>(&vals[v]);
+        const bf16* g = reinterpret_cast<const bf16*>(&gain[v]);
+#pragma unroll
+        for (int i = 0; i < 8; ++i) {
+          e[i] = __float2bfloat16_rn(__bfloat162float(e[i]) * inv_rms * (1.0f + __bfloat162float(g[i])));
+        }
+        *reinterpret_cast<uint4*>(row + lane * 8 + v * 256) = vals[v];
+      }
     }
   }
   __syncthreads();
 }
 
-// A warp's slab: acc[n] += w[16 rows][kw0 .. kw0 + 32·CH) · panel[8n .. 8n + 8][same]ᵀ, w the slab's
-// first row at the panel's column 0 (row stride ldw). All 2·CH weight loads are issued first.
+// A warp's slab weights: w[16 rows][kw0 .. kw0 + 32·CH) into registers, w the slab's first row at
+// the panel's column 0 (row stride ldw); all 2·CH loads are issued before any is used.
 template <int CH>
-__device__ __forceinline__ void SlabDot(const bf16* w, int64_t ldw, const bf16* panel, int stride, int kw0,
-                                        float (&acc)[kNTiles][4], int lane) {
+__device__ __forceinline__ void SlabLoad(const bf16* w, int64_t ldw, int kw0, uint4 (&wa)[CH], uint4 (&wb)[CH],
+                                         int lane) {
   const int g = lane >> 2;
   const int t = lane & 3;
-  uint4 wa[CH], wb[CH];
 #pragma unroll
   for (int c = 0; c < CH; ++c) {
     wa[c] = LoadWeights(w + g * ldw + kw0 + 32 * c + 8 * t);
     wb[c] = LoadWeights(w + (g + 8) * ldw + kw0 + 32 * c + 8 * t);
   }
+}
+
+// acc[n] += the loaded slab · panel[8n .. 8n + 8][kw0 .. kw0 + 32·CH)ᵀ.
+template <int CH>
+__device__ __forceinline__ void SlabMma(const uint4 (&wa)[CH], const uint4 (&wb)[CH], const bf16* panel, int stride,
+                                        int kw0, float (&acc)[kNTiles][4], int lane) {
+  const int g = lane >> 2;
+  const int t = lane & 3;
 #pragma unroll
   for (int c = 0; c < CH; ++c) {
     const uint32_t a0[4] = {wa[c].x, wb[c].x, wa[c].y, wb[c].y};
@@ -224,25 +246,16 @@ __device__ __forceinline__ void SlabDot(const bf16* w, int64_t ldw, const bf16* 
   }
 }
 
-// One unit of 32 features over the staged panel (K part of kp columns starting at global column k0
-// of w [N, ldw]): slab a = rows fa .. fa + 15, slab b = rows fb .. fb + 15. Warp w takes slab w & 1
-// and panel columns [(w >> 1)·kp/4, +kp/4); the quarters are summed in shared memory in order and
-// epi(r, c, va, vb) gets row r < rows, c < 16, the dot products of features fa + c and fb + c.
-template <int CH, typename Epi>
-__device__ __forceinline__ void RunUnit(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
-                                        const bf16* panel, int stride, float* red, int rows, Epi epi) {
+// The quarters' partial dot products of a unit (acc of this warp) summed in shared memory in order,
+// then epi(r, c, va, vb) for row r < rows, c < 16: features fa + c and fb + c of the unit.
+template <typename Epi>
+__device__ __forceinline__ void ReduceUnit(const float (&acc)[kNTiles][4], float* red, int rows, Epi epi) {
   const int warp = threadIdx.x >> 5;
   const int lane = threadIdx.x & 31;
   const int g = lane >> 2;
   const int t = lane & 3;
   const int slab = warp & 1;
   const int quarter = warp >> 1;
-  float acc[kNTiles][4];
-#pragma unroll
-  for (int n = 0; n < kNTiles; ++n)
-#pragma unroll
-    for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
-  SlabDot<CH>(w + (slab != 0 ? fb : fa) * ldw + k0, ldw, panel, stride, quarter * 32 * CH, acc, lane);
   float* rq = red + quarter * kUnitFeatures * kRedStride;
 #pragma unroll
   for (int n = 0; n < kNTiles; ++n) {
@@ -264,6 +277,71 @@ __device__ __forceinline__ void RunUnit(const bf16* w, int64_t ldw, int64_t fa, 
     epi(r, c, va, vb);
   }
   __syncthreads();  // the partials are read before the next unit overwrites them
+}
+
+// A and D: x [T, W] staged and RMS-normalized, then units u (unit_rows(u) = {fa, fb}) of w [N, W]
+// with epi(u, r, c, va, vb). Each warp's weights for its CTA's first unit are requested before x is
+// staged, and the next unit's before the current one is reduced.
+template <int CH, typename UnitRows, typename Epi>
+__device__ __forceinline__ void NormGemmPhase(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
+                                              const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
+                                              float* red) {
+  if (static_cast<int>(blockIdx.x) >= units) return;
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
+  const int slab = warp & 1;
+  const int kw0 = (warp >> 1) * 32 * CH;
+  uint4 wa[CH], wb[CH];
+  auto load = [&](int u) {
+    const int2 f = unit_rows(u);
+    SlabLoad<CH>(w + static_cast<int64_t>(slab != 0 ? f.y : f.x) * width, width, kw0, wa, wb, lane);
+  };
+  load(blockIdx.x);
+  StagePanel(x, width, 0, width, rows, panel);
+  NormPanel(panel, width, rows, norm_w, eps);
+  for (int u = blockIdx.x; u < units; u += gridDim.x) {
+    float acc[kNTiles][4];
+#pragma unroll
+    for (int n = 0; n < kNTiles; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
+    SlabMma<CH>(wa, wb, panel, PanelStride(width), kw0, acc, lane);
+    if (u + static_cast<int>(gridDim.x) < units) load(u + gridDim.x);
+    ReduceUnit(acc, red, rows, [&](int r, int c, float va, float vb) { epi(u, r, c, va, vb); });
+  }
+}
+
+template <typename UnitRows, typename Epi>
+__device__ __forceinline__ void NormGemmPhaseKp(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
+                                                const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
+                                                float* red) {
+  if (width == 1024) {
+    NormGemmPhase<8>(x, width, rows, norm_w, eps, w, units, unit_rows, epi, panel, red);
+  } else if (width == 512) {
+    NormGemmPhase<4>(x, width, rows, norm_w, eps, w, units, unit_rows, epi, panel, red);
+  } else {
+    NormGemmPhase<2>(x, width, rows, norm_w, eps, w, units, unit_rows, epi, panel, red);
+  }
+}
+
+// One unit of 32 features over the staged panel (K part of kp columns starting at global column k0
+// of w [N, ldw]): slab a = rows fa .. fa + 15, slab b = rows fb .. fb + 15. Warp w takes slab w & 1
+// and panel columns [(w >> 1)·kp/4, +kp/4); ReduceUnit sums the quarters and calls epi.
+template <int CH, typename Epi>
+__device__ __forceinline__ void RunUnit(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
+                                        const bf16* panel, int stride, float* red, int rows, Epi epi) {
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
+  const int kw0 = (warp >> 1) * 32 * CH;
+  float acc[kNTiles][4];
+#pragma unroll
+  for (int n = 0; n < kNTiles; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
+  uint4 wa[CH], wb[CH];
+  SlabLoad<CH>(w + ((warp & 1) != 0 ? fb : fa) * ldw + k0, ldw, kw0, wa, wb, lane);
+  SlabMma<CH>(wa, wb, panel, stride, kw0, acc, lane);
+  ReduceUnit(acc, red, rows, epi);
 }
 
 template <typename Epi>
@@ -364,18 +442,16 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   }
 
   // ---- A: norm, q|k|v, RoPE -------------------------------------------------------------------------
-  {
-    const int units = units_a;
-    if (static_cast<int>(blockIdx.x) < units) {
-      StagePanel(p.x, width, 0, width, rows, panel);
-      NormPanel(panel, width, rows, p.attn_norm, p.eps);
-    }
-    for (int u = blockIdx.x; u < units; u += gridDim.x) {
-      const int head = u / kUnitsPerHead;
-      const int j = (u - head * kUnitsPerHead) * 16;  // the unit's first pair
-      const int64_t fa = static_cast<int64_t>(head) * HD + j;
-      RunUnitKp(width, p.qkv_w, width, fa, fa + HD / 2, 0, panel, red, rows, [&](int r, int c, float va, float vb) {
-        const int i = j + c;
+  NormGemmPhaseKp(
+      p.x, width, rows, p.attn_norm, p.eps, p.qkv_w, units_a,
+      [&](int u) {
+        const int head = u / kUnitsPerHead;
+        const int fa = head * HD + (u - head * kUnitsPerHead) * 16;
+        return make_int2(fa, fa + HD / 2);
+      },
+      [&](int u, int r, int c, float va, float vb) {
+        const int head = u / kUnitsPerHead;
+        const int i = (u - head * kUnitsPerHead) * 16 + c;  // the rotation pair
         if (head == nh + 1) {  // v: no rotation
           p.v_rows[static_cast<int64_t>(r) * HD + i] = __float2bfloat16_rn(va);
           p.v_rows[static_cast<int64_t>(r) * HD + HD / 2 + i] = __float2bfloat16_rn(vb);
@@ -389,9 +465,8 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
                               : p.k_rows + static_cast<int64_t>(r) * HD;
         dst[i] = __float2bfloat16_rn(static_cast<float>(__dsub_rn(__dmul_rn(x1, cs.x), __dmul_rn(x2, cs.y))));
         dst[HD / 2 + i] = __float2bfloat16_rn(static_cast<float>(__dadd_rn(__dmul_rn(x2, cs.x), __dmul_rn(x1, cs.y))));
-      });
-    }
-  }
+      },
+      panel, red);
   GridSync(p.barrier);
   Mark(p.profile, 1);
 
@@ -458,21 +533,12 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   Mark(p.profile, 5);
 
   // ---- D: norm, gate|up, gelu-tanh gate -----------------------------------------------------------
-  {
-    const int units = f / 16;
-    if (static_cast<int>(blockIdx.x) < units) {
-      StagePanel(p.x, width, 0, width, rows, panel);
-      NormPanel(panel, width, rows, p.ffw_norm, p.eps);
-    }
-    for (int u = blockIdx.x; u < units; u += gridDim.x) {
-      const int j = u * 16;
-      RunUnitKp(width, p.gate_up_w, width, j, static_cast<int64_t>(f) + j, 0, panel, red, rows,
-                [&](int r, int c, float va, float vb) {
-                  p.act[static_cast<int64_t>(r) * f + j + c] =
-                      __float2bfloat16_rn(GeluTanh(RoundBf16(va)) * RoundBf16(vb));
-                });
-    }
-  }
+  NormGemmPhaseKp(
+      p.x, width, rows, p.ffw_norm, p.eps, p.gate_up_w, f / 16, [&](int u) { return make_int2(u * 16, f + u * 16); },
+      [&](int u, int r, int c, float va, float vb) {
+        p.act[static_cast<int64_t>(r) * f + u * 16 + c] = __float2bfloat16_rn(GeluTanh(RoundBf16(va)) * RoundBf16(vb));
+      },
+      panel, red);
   GridSync(p.barrier);
   Mark(p.profile, 6);
 
