@@ -953,7 +953,8 @@ TEST_P(CudaOpTest, GemmPlansAreCachedNotRecreated) {
 // ---- norms, elementwise ------------------------------------------------------------------------
 
 TEST_P(CudaOpTest, RmsNormAndLayerNorm) {
-  const GemmShape shapes[] = {{1, 1, 0}, {5, 7, 0}, {77, 1000, 0}, {51, 1024, 0}, {13, 2048, 0}, {3, 4304, 0}};
+  const GemmShape shapes[] = {{1, 1, 0},     {5, 7, 0},     {77, 1000, 0}, {51, 1024, 0},
+                              {13, 2048, 0}, {3, 4304, 0},  {256, 1152, 0}, {2, 8200, 0}};
   for (const GemmShape& s : shapes) {
     const int64_t m = s.m, c = s.n;
     const std::string what = absl::StrCat("[", m, ", ", c, "]");
@@ -976,14 +977,16 @@ TEST_P(CudaOpTest, RmsNormAndLayerNorm) {
       EXPECT_LE(RelL2(ReadChecked(*cuda_, out, "LayerNorm " + what), HostValues(ref)), Tol()) << "LayerNorm " << what;
     }
   }
-  // In place (out aliases x).
-  const std::vector<float> x = Rand(9 * 300);
-  const std::vector<float> w = Rand(300, 0.1f);
-  Tensor ref = HostF32({9, 300}, std::vector<float>(9 * 300));
-  ASSERT_TRUE(cpu_->RmsNorm(HostF32({9, 300}, x), HostF32({300}, w), 1e-6f, ref).ok());
-  Guarded inout = MakeGuardedWith(*cuda_, dt(), {9, 300}, x);
-  ASSERT_TRUE(cuda_->RmsNorm(inout.view, Dev({300}, w), 1e-6f, inout.view).ok());
-  EXPECT_LE(RelL2(ReadChecked(*cuda_, inout, "RmsNorm in place"), HostValues(ref)), Tol());
+  // In place (out aliases x): the scalar kernel (300 columns) and bf16's vector kernel (1152).
+  for (const int64_t c : {int64_t{300}, int64_t{1152}}) {
+    const std::vector<float> x = Rand(9 * c);
+    const std::vector<float> w = Rand(c, 0.1f);
+    Tensor ref = HostF32({9, c}, std::vector<float>(9 * c));
+    ASSERT_TRUE(cpu_->RmsNorm(HostF32({9, c}, x), HostF32({c}, w), 1e-6f, ref).ok());
+    Guarded inout = MakeGuardedWith(*cuda_, dt(), {9, c}, x);
+    ASSERT_TRUE(cuda_->RmsNorm(inout.view, Dev({c}, w), 1e-6f, inout.view).ok());
+    EXPECT_LE(RelL2(ReadChecked(*cuda_, inout, "RmsNorm in place"), HostValues(ref)), Tol()) << c;
+  }
 }
 
 TEST_P(CudaOpTest, AddSameShapeAndRowBroadcast) {

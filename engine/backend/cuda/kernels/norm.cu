@@ -8,8 +8,12 @@
 // load before the next waits one L2 round trip per iteration; measured 2026-12-13: LayerNorm at
 // 5.3 us a launch for a 256 x 1152 block), and the passes run over the registers; longer rows are
 // re-read from global memory (L1/L2) per pass. Both forms sum in the same order (thread t: columns
-// t, t + blockDim, ...), so they agree bitwise. Each thread reads and writes only its own columns,
+// t, t + blockDim, ...), so they agree bitwise. bf16 rows of a multiple of 8 columns take the
+// 16-byte vector kernel (NormVecKernel) instead. Each thread reads and writes only its own columns,
 // after the barriers of the reductions, so out may alias x.
+#include <initializer_list>
+#include <type_traits>
+
 #include "engine/backend/cuda/kernels/common.cuh"
 
 namespace blurr::gpu {
@@ -118,12 +122,104 @@ __global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, i
   }
 }
 
+// bf16 rows of c % 8 == 0 columns (c <= 8192), 16-byte aligned: thread t owns the 8 columns
+// [8t, 8t + 8) as one 16-byte load of x and of each weight, all issued before the first reduction,
+// and one 16-byte store (the scalar kernels above load 16 values per thread whatever c is: at
+// c = 1024 three quarters of them re-read the last column; measured 4.1 us a launch for the
+// expert's 51 rows, H100, session 8). The same formulas as the kernels above; sums in a different
+// order (fp32 tree over 8-column partials).
+constexpr int kVec = 8;
+constexpr int kMaxVecColumns = kVec * 1024;
+
+struct Bf16x8 {
+  float v[kVec];
+};
+__device__ __forceinline__ Bf16x8 Unpack(uint4 u) {
+  Bf16x8 r;
+  const bf16* e = reinterpret_cast<const bf16*>(&u);
+#pragma unroll
+  for (int i = 0; i < kVec; ++i) r.v[i] = __bfloat162float(e[i]);
+  return r;
+}
+
+template <bool kLayerNorm>
+__global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const bf16* __restrict__ b, float eps, int c,
+                              bf16* out) {
+  __shared__ float shared[33];
+  const int64_t row = blockIdx.x;
+  const int col = threadIdx.x * kVec;
+  const bool in = col < c;
+  const uint4 zero = make_uint4(0, 0, 0, 0);
+  const uint4 xu = in ? *reinterpret_cast<const uint4*>(x + row * c + col) : zero;
+  const uint4 wu = in ? __ldg(reinterpret_cast<const uint4*>(w + col)) : zero;
+  const uint4 bu = kLayerNorm && in ? __ldg(reinterpret_cast<const uint4*>(b + col)) : zero;
+  const Bf16x8 v = Unpack(xu), g = Unpack(wu);
+  float o[kVec];
+  if constexpr (kLayerNorm) {
+    const Bf16x8 bb = Unpack(bu);
+    float sum = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) sum += v.v[i];
+    const float mean = BlockSum(sum, shared) / static_cast<float>(c);
+    float sum_sq = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) {
+      const float d = v.v[i] - mean;
+      sum_sq += in ? d * d : 0.0f;
+    }
+    sum_sq = BlockSum(sum_sq, shared);
+    const float inv_std = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) o[i] = (v.v[i] - mean) * inv_std * g.v[i] + bb.v[i];
+  } else {
+    float sum_sq = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) sum_sq += v.v[i] * v.v[i];
+    sum_sq = BlockSum(sum_sq, shared);
+    const float inv_rms = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) o[i] = v.v[i] * inv_rms * (1.0f + g.v[i]);
+  }
+  if (!in) return;
+  uint4 packed;
+  uint32_t* p = reinterpret_cast<uint32_t*>(&packed);
+#pragma unroll
+  for (int i = 0; i < kVec / 2; ++i) {
+    const __nv_bfloat162 pair = __floats2bfloat162_rn(o[2 * i], o[2 * i + 1]);
+    p[i] = *reinterpret_cast<const uint32_t*>(&pair);
+  }
+  *reinterpret_cast<uint4*>(out + row * c + col) = packed;
+}
+
+// Does the vector kernel take these rows? (bf16 only; pointers 16-byte aligned.)
+template <typename T>
+bool VecNormTakes(int64_t c, std::initializer_list<const void*> ptrs) {
+  if constexpr (!std::is_same_v<T, bf16>) {
+    return false;
+  } else {
+    if (c % kVec != 0 || c > kMaxVecColumns) return false;
+    for (const void* q : ptrs) {
+      if (q != nullptr && reinterpret_cast<uintptr_t>(q) % 16 != 0) return false;
+    }
+    return true;
+  }
+}
+
+inline int VecNormThreads(int64_t c) { return static_cast<int>((c / kVec + 31) / 32 * 32); }
+
 }  // namespace
 
 template <typename T>
 cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
+  if (VecNormTakes<T>(c, {x, w, out})) {
+    if constexpr (std::is_same_v<T, bf16>) {
+      NormVecKernel<false><<<static_cast<unsigned>(m), VecNormThreads(c), 0, stream>>>(x, w, nullptr, eps,
+                                                                                     static_cast<int>(c), out);
+      return cudaGetLastError();
+    }
+  }
   RmsNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, eps, c, out);
   return cudaGetLastError();
 }
@@ -133,6 +229,13 @@ cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, 
                       cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
+  if (VecNormTakes<T>(c, {x, w, b, out})) {
+    if constexpr (std::is_same_v<T, bf16>) {
+      NormVecKernel<true><<<static_cast<unsigned>(m), VecNormThreads(c), 0, stream>>>(x, w, b, eps,
+                                                                                    static_cast<int>(c), out);
+      return cudaGetLastError();
+    }
+  }
   LayerNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, b, eps, c, out);
   return cudaGetLastError();
 }
