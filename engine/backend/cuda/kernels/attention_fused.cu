@@ -48,6 +48,20 @@ __global__ void FlashCombineKernel(const float* partial_o, const float* partial_
   const int h = blockIdx.y;
   const int64_t split_rows = int64_t{num_heads} * tq;  // rows per split
   const int64_t row = int64_t{h} * tq + i;              // row within a split
+  constexpr int kBatch = 8;
+  // Up to 8 splits and two columns per thread (the pi0 suffix: 6 splits of head dim 256 at 128
+  // threads): the partial O values are loaded before the weights are known, so the block waits
+  // one L2 round trip instead of two. The same sums in the same order as the loop below.
+  const bool preload = splits <= kBatch && head_dim <= 2 * static_cast<int>(blockDim.x);
+  float pre[2][kBatch];
+  if (preload) {
+#pragma unroll
+    for (int c = 0; c < 2; ++c) {
+      const int d = min(static_cast<int>(threadIdx.x + c * blockDim.x), head_dim - 1);
+#pragma unroll
+      for (int u = 0; u < kBatch; ++u) pre[c][u] = partial_o[(min(u, splits - 1) * split_rows + row) * head_dim + d];
+    }
+  }
   if (threadIdx.x < 32) {
     const int s = threadIdx.x;
     const int sc = min(s, splits - 1);
@@ -61,7 +75,18 @@ __global__ void FlashCombineKernel(const float* partial_o, const float* partial_
   }
   __syncthreads();
   T* o = out + i * int64_t{num_heads} * head_dim + int64_t{h} * head_dim;
-  constexpr int kBatch = 8;
+  if (preload) {
+#pragma unroll
+    for (int c = 0; c < 2; ++c) {
+      const int d = static_cast<int>(threadIdx.x + c * blockDim.x);
+      if (d >= head_dim) break;
+      float acc = 0.0f;
+#pragma unroll
+      for (int u = 0; u < kBatch; ++u) acc += u < splits ? weight[u] * pre[c][u] : 0.0f;
+      o[d] = FromFloat<T>(acc * inv_sum);
+    }
+    return;
+  }
   for (int d = threadIdx.x; d < head_dim; d += blockDim.x) {
     float acc = 0.0f;
     for (int s0 = 0; s0 < splits; s0 += kBatch) {
