@@ -150,6 +150,16 @@ __device__ __forceinline__ void CpAsyncWaitAll() {
   CpAsyncWait<0>();
 }
 
+// 16 bytes of data no kernel writes while this one runs (weights), through the non-coherent path
+// and past L1 (L1::no_allocate: streamed once, it would only evict what is reused).
+__device__ __forceinline__ uint4 LoadStreaming(const void* p) {
+  uint4 v;
+  asm volatile("ld.global.nc.L1::no_allocate.v4.u32 {%0, %1, %2, %3}, [%4];"
+               : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
+               : "l"(p));
+  return v;
+}
+
 // Grid for a grid-stride loop over n items (n > 0).
 inline unsigned GridFor(int64_t n, int threads) {
   constexpr int64_t kMaxBlocks = int64_t{1} << 16;

@@ -88,14 +88,6 @@ struct LayerParams {
   unsigned long long* profile;  // null, or DecoderLayerArgs::profile
 };
 
-__device__ __forceinline__ uint4 LoadWeights(const bf16* p) {
-  uint4 v;
-  asm volatile("ld.global.nc.L1::no_allocate.v4.u32 {%0, %1, %2, %3}, [%4];"
-               : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
-               : "l"(p));
-  return v;
-}
-
 __device__ __forceinline__ float RoundBf16(float v) { return __bfloat162float(__float2bfloat16_rn(v)); }
 
 // Every CTA waits here until all have arrived; writes before it are visible to all after it.
@@ -177,7 +169,7 @@ __device__ __forceinline__ void NormPanel(bf16* panel, int width, int rows, cons
   uint4 gain[kMaxNormVecs];
 #pragma unroll
   for (int v = 0; v < kMaxNormVecs; ++v) {
-    if (v < vecs) gain[v] = LoadWeights(norm_w + lane * 8 + v * 256);
+    if (v < vecs) gain[v] = LoadStreaming(norm_w + lane * 8 + v * 256);
   }
   for (int r = warp; r < rows; r += kLayerWarps) {
     bf16* row = panel + r * stride;
@@ -222,8 +214,8 @@ __device__ __forceinline__ void SlabLoad(const bf16* w, int64_t ldw, int kw0, ui
   const int t = lane & 3;
 #pragma unroll
   for (int c = 0; c < CH; ++c) {
-    wa[c] = LoadWeights(w + g * ldw + kw0 + 32 * c + 8 * t);
-    wb[c] = LoadWeights(w + (g + 8) * ldw + kw0 + 32 * c + 8 * t);
+    wa[c] = LoadStreaming(w + g * ldw + kw0 + 32 * c + 8 * t);
+    wb[c] = LoadStreaming(w + (g + 8) * ldw + kw0 + 32 * c + 8 * t);
   }
 }
 
