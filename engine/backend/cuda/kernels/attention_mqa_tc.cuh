@@ -20,8 +20,10 @@
 //      C layout of m16n8 equals the A layout of m16n8k16 per k16 half); V is the B operand by
 //      ldmatrix.trans of its rows.
 // Keys no row of the block may see stay out of V (0 · NaN would be NaN): Q, K and V go to shared
-// memory by cp.async, keys at or past the block's longest row zero-filled without a read; padding
-// keys (key_valid 0) inside that range are copied, then zeroed in V in the rare tile that has one.
+// memory by cp.async, keys past the cache zero-filled without a read; every key inside the cache
+// is copied, and those no row may see (key_valid 0, or at or past the block's longest row) are
+// zeroed in V in the tiles that have one. So the split's first tile is copied at once, before Q,
+// instead of after the row lengths have been read (one memory round trip less per launch).
 // K and V are double-buffered: tile n + 1's copies (and its key flags, one byte per key read into a
 // register) are in flight while tile n is computed, so a split of several tiles waits for memory
 // about once instead of once per tile.
@@ -308,6 +310,29 @@ __device__ __forceinline__ void MqaBlockAccumulate(const MqaParams& p, int r0, i
   const int g = lane >> 2;
   const int t = lane & 3;
 
+  // K / V of a tile into buffer b by cp.async, one group; keys past the cache (j >= Tk) are
+  // zero-filled without a read. Every key inside the cache is copied, whether or not a row of the
+  // block may see it: the split's first tile is requested before the block's longest row is known,
+  // so its copy overlaps the read of the row lengths instead of waiting for it. Keys no row may
+  // see (at or past the block's longest row, or key_valid 0) are then zeroed in V before use
+  // (below): P = 0 times a NaN left in an unused cache row would be NaN.
+  auto stage = [&](int tile, int b) {
+    StageKvTile<HD, kS, kKeys, kThreads>(p, kv_head, tile * kKeys, p.tk, tid, ks_buf + b * kKeys * kS,
+                                         vs_buf + b * kKeys * kS);
+  };
+  // Key `tid` of a tile (threads below kKeys): its key_valid byte (1 without a mask), loaded
+  // without a branch on anything loaded and only compared a tile later, so no thread waits for it
+  // before the barrier of the tile in between; and whether it is inside the block's range.
+  uint32_t flag_raw = 1;
+  auto load_flag = [&](int tile) {
+    if (p.key_valid != nullptr) flag_raw = LoadByte(p.key_valid + min(tile * kKeys + tid, p.tk - 1));
+  };
+  const int tile_begin = split * p.tiles_per_split;
+  if (tile_begin * kKeys < p.tk) {
+    stage(tile_begin, 0);
+    load_flag(tile_begin);
+  }
+
   // Q staged (qs, ks, vs are contiguous) while the row lengths and the block's longest are read.
   MqaPrologue<HD, S::kPadded, kS, S::kStagedRows, kRows, kThreads>(p, r0, kv_head, qs, sh.row_len, tid, sync);
   if (tid < 32) {
@@ -317,27 +342,9 @@ __device__ __forceinline__ void MqaBlockAccumulate(const MqaParams& p, int r0, i
   sync.Sync();
   const int kv_max = sh.kv_max;
   const int tiles = (kv_max + kKeys - 1) / kKeys;
-  const int tile_begin = split * p.tiles_per_split;
   const int tile_end = min(tiles, tile_begin + p.tiles_per_split);
-
-  // K / V of a tile into buffer b by cp.async, one group; keys at or past kv_max (no row of the
-  // block sees them) are zero-filled without a read. Keys below it that key_valid marks as
-  // padding are read and then zeroed in V before use (below), so their flags need no round trip
-  // before the copy is issued.
-  auto stage = [&](int tile, int b) {
-    StageKvTile<HD, kS, kKeys, kThreads>(p, kv_head, tile * kKeys, kv_max, tid, ks_buf + b * kKeys * kS,
-                                         vs_buf + b * kKeys * kS);
-  };
-  // Key `tid` of a tile (threads below kKeys): is it in the block's range, and its key_valid byte
-  // (1 without a mask). The byte is loaded without a branch on anything loaded and only compared a
-  // tile later, so no thread waits for it before the barrier of the tile in between.
-  bool flag_in = false;
-  uint32_t flag_raw = 1;
-  auto fetch_flag = [&](int tile) {
-    const int j = tile * kKeys + tid;
-    flag_in = tid < kKeys && j < kv_max;
-    if (p.key_valid != nullptr) flag_raw = LoadByte(p.key_valid + min(j, p.tk - 1));
-  };
+  auto in_range = [&](int tile) { return tid < kKeys && tile * kKeys + tid < kv_max; };
+  bool flag_in = in_range(tile_begin);
 
   // This thread's two rows (g and g + 8 of the warp's slab) and their visible key counts.
   const int lr0 = warp * 16 + g;
@@ -351,11 +358,8 @@ __device__ __forceinline__ void MqaBlockAccumulate(const MqaParams& p, int r0, i
     for (int e = 0; e < 4; ++e) acc.o[n][e] = 0.0f;
 
   const bf16* q_warp = qs + (warp * 16) * kS;
-  // Two-stage pipeline: tile n + 1's copies are in flight while tile n is computed.
-  if (tile_begin < tile_end) {
-    stage(tile_begin, 0);
-    fetch_flag(tile_begin);
-  }
+  // Two-stage pipeline: tile n + 1's copies are in flight while tile n is computed (the first
+  // tile's were issued above, before Q's: the first wait below covers both).
   for (int tile = tile_begin; tile < tile_end; ++tile) {
     const int j0 = tile * kKeys;
     const int b = (tile - tile_begin) & 1;
@@ -364,14 +368,16 @@ __device__ __forceinline__ void MqaBlockAccumulate(const MqaParams& p, int r0, i
     if (tid < kKeys) sh.key_ok[b][tid] = flag_in && flag_raw != 0 ? 1 : 0;
     if (tile + 1 < tile_end) {
       stage(tile + 1, b ^ 1);
-      fetch_flag(tile + 1);
+      load_flag(tile + 1);
+      flag_in = in_range(tile + 1);
     } else {
       CpAsyncCommit();  // an empty group: the wait below still means "this tile has landed"
     }
     CpAsyncWait<1>();  // this tile's group (and, the first time, Q's) has landed
-    // Padding keys inside the block's range were copied like the others: their V rows (maybe NaN)
-    // are zeroed, since P = 0 times NaN is NaN. Rare: only tiles with such a key pay the pass.
-    const bool hole = tid < kKeys && j0 + tid < kv_max && sh.key_ok[b][tid] == 0;
+    // Copied keys no row may see (padding, or past the block's longest row: the block's last
+    // tile when that row does not reach the end of the cache) have their V rows (maybe NaN)
+    // zeroed, since P = 0 times NaN is NaN. Only tiles with such a key pay the pass.
+    const bool hole = tid < kKeys && j0 + tid < p.tk && sh.key_ok[b][tid] == 0;
     if (sync.Or(hole)) {
       bf16* vd = vs_buf + b * kKeys * kS;
       for (int e = tid; e < kKeys * (HD / 8); e += kThreads) {
