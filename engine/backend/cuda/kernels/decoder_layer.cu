@@ -35,6 +35,7 @@
 // Nothing is read through the non-coherent path that this kernel writes (x, q, the cache, attn,
 // act and the partials are staged by cp.async.cg / plain loads after a grid barrier).
 #include <algorithm>
+#include <type_traits>
 
 #include "engine/backend/cuda/kernels/attention_mqa_tc.cuh"
 
@@ -128,18 +129,23 @@ __device__ __forceinline__ void Mark(unsigned long long* profile, int i) {
   }
 }
 
+// [base + b0, base + b1) into L2 in kPrefetchPiece requests, spread over `threads` threads of which
+// this is `thread` (b0 and b1 multiples of 16, base 16-byte aligned).
+__device__ __forceinline__ void PrefetchL2Range(const void* base, size_t b0, size_t b1, int thread, int threads) {
+  for (size_t off = b0 + static_cast<size_t>(thread) * kPrefetchPiece; off < b1;
+       off += static_cast<size_t>(kPrefetchPiece) * threads) {
+    const unsigned n = static_cast<unsigned>(min(static_cast<size_t>(kPrefetchPiece), b1 - off));
+    asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(static_cast<const char*>(base) + off), "r"(n)
+                 : "memory");
+  }
+}
+
 // This CTA's share of [base, base + bytes) (bytes a multiple of 16, base 16-byte aligned) into L2.
 __device__ __forceinline__ void PrefetchL2Share(const void* base, size_t bytes) {
   if (base == nullptr || bytes == 0) return;
   const size_t share = ((bytes + gridDim.x - 1) / gridDim.x + 127) / 128 * 128;
   const size_t b0 = share * blockIdx.x;
-  const size_t b1 = min(bytes, b0 + share);
-  for (size_t off = b0 + static_cast<size_t>(threadIdx.x) * kPrefetchPiece; off < b1;
-       off += static_cast<size_t>(kPrefetchPiece) * kLayerThreads) {
-    const unsigned n = static_cast<unsigned>(min(static_cast<size_t>(kPrefetchPiece), b1 - off));
-    asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(static_cast<const char*>(base) + off), "r"(n)
-                 : "memory");
-  }
+  PrefetchL2Range(base, b0, min(bytes, b0 + share), threadIdx.x, kLayerThreads);
 }
 
 // Panel rows [0, 64) × columns [0, kp) of a [T, lda] from column k0 (rows past T zero), by
@@ -275,9 +281,9 @@ __device__ __forceinline__ void ReduceUnit(const float (&acc)[kNTiles][4], float
 // with epi(u, r, c, va, vb). Each warp's weights for its CTA's first unit are requested before x is
 // staged, and the next unit's before the current one is reduced.
 template <int CH, typename UnitRows, typename Epi>
-__device__ __forceinline__ void NormGemmPhase(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
-                                              const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
-                                              float* red) {
+__device__ __forceinline__ void NormGemmPhaseCh(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
+                                                const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
+                                                float* red) {
   if (static_cast<int>(blockIdx.x) >= units) return;
   const int warp = threadIdx.x >> 5;
   const int lane = threadIdx.x & 31;
@@ -303,16 +309,16 @@ __device__ __forceinline__ void NormGemmPhase(const bf16* x, int width, int rows
   }
 }
 
-template <typename UnitRows, typename Epi>
-__device__ __forceinline__ void NormGemmPhaseKp(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
-                                                const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
-                                                float* red) {
-  if (width == 1024) {
-    NormGemmPhase<8>(x, width, rows, norm_w, eps, w, units, unit_rows, epi, panel, red);
-  } else if (width == 512) {
-    NormGemmPhase<4>(x, width, rows, norm_w, eps, w, units, unit_rows, epi, panel, red);
+// f(std::integral_constant<int, CH>) for a K part of kp = 128·CH columns (1024, 512 or 256): the
+// warp's quarter is CH chunks of 32.
+template <typename F>
+__device__ __forceinline__ void WithChunks(int kp, F f) {
+  if (kp == 1024) {
+    f(std::integral_constant<int, 8>{});
+  } else if (kp == 512) {
+    f(std::integral_constant<int, 4>{});
   } else {
-    NormGemmPhase<2>(x, width, rows, norm_w, eps, w, units, unit_rows, epi, panel, red);
+    f(std::integral_constant<int, 2>{});
   }
 }
 
@@ -320,8 +326,8 @@ __device__ __forceinline__ void NormGemmPhaseKp(const bf16* x, int width, int ro
 // of w [N, ldw]): slab a = rows fa .. fa + 15, slab b = rows fb .. fb + 15. Warp w takes slab w & 1
 // and panel columns [(w >> 1)·kp/4, +kp/4); ReduceUnit sums the quarters and calls epi.
 template <int CH, typename Epi>
-__device__ __forceinline__ void RunUnit(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
-                                        const bf16* panel, int stride, float* red, int rows, Epi epi) {
+__device__ __forceinline__ void RunUnitCh(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
+                                          const bf16* panel, int stride, float* red, int rows, Epi epi) {
   const int warp = threadIdx.x >> 5;
   const int lane = threadIdx.x & 31;
   const int kw0 = (warp >> 1) * 32 * CH;
@@ -336,17 +342,21 @@ __device__ __forceinline__ void RunUnit(const bf16* w, int64_t ldw, int64_t fa, 
   ReduceUnit(acc, red, rows, epi);
 }
 
+template <typename UnitRows, typename Epi>
+__device__ __forceinline__ void NormGemmPhase(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
+                                              const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
+                                              float* red) {
+  WithChunks(width, [&](auto ch) {
+    NormGemmPhaseCh<decltype(ch)::value>(x, width, rows, norm_w, eps, w, units, unit_rows, epi, panel, red);
+  });
+}
+
 template <typename Epi>
-__device__ __forceinline__ void RunUnitKp(int kp, const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
-                                          const bf16* panel, float* red, int rows, Epi epi) {
-  const int stride = PanelStride(kp);
-  if (kp == 1024) {
-    RunUnit<8>(w, ldw, fa, fb, k0, panel, stride, red, rows, epi);
-  } else if (kp == 512) {
-    RunUnit<4>(w, ldw, fa, fb, k0, panel, stride, red, rows, epi);
-  } else {
-    RunUnit<2>(w, ldw, fa, fb, k0, panel, stride, red, rows, epi);
-  }
+__device__ __forceinline__ void RunUnit(int kp, const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
+                                        const bf16* panel, float* red, int rows, Epi epi) {
+  WithChunks(kp, [&](auto ch) {
+    RunUnitCh<decltype(ch)::value>(w, ldw, fa, fb, k0, panel, PanelStride(kp), red, rows, epi);
+  });
 }
 
 // C / E: y_partial[part][T][N] for y = a [T, K] · w [N, K]ᵀ, units (32 features, K part) spread over
@@ -365,11 +375,11 @@ __device__ __forceinline__ void PartialGemm(const bf16* a, const bf16* w, int n,
     }
     float* out = partial + static_cast<int64_t>(part) * rows * n;
     const int fa = u * kUnitFeatures;
-    RunUnitKp(kp, w, k, fa, fa + 16, static_cast<int64_t>(part) * kp, panel, red, rows,
-              [&](int r, int c, float va, float vb) {
-                out[static_cast<int64_t>(r) * n + fa + c] = va;
-                out[static_cast<int64_t>(r) * n + fa + 16 + c] = vb;
-              });
+    RunUnit(kp, w, k, fa, fa + 16, static_cast<int64_t>(part) * kp, panel, red, rows,
+            [&](int r, int c, float va, float vb) {
+              out[static_cast<int64_t>(r) * n + fa + c] = va;
+              out[static_cast<int64_t>(r) * n + fa + 16 + c] = vb;
+            });
   }
 }
 
@@ -410,22 +420,21 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
 
   constexpr int kUnitsPerHead = HD / kUnitFeatures;
   const int units_a = (nh + 2) * kUnitsPerHead;
+  // Phase A's unit u: 16 first-half rows of one head of qkv_w and their 16 second-half partners.
+  auto qkv_unit_rows = [](int u) {
+    const int head = u / kUnitsPerHead;
+    const int fa = head * HD + (u - head * kUnitsPerHead) * 16;
+    return make_int2(fa, fa + HD / 2);
+  };
   // ---- 0: this CTA's q|k|v slabs, then the later phases' weights, into L2 ------------------------
   // The slabs are asked for before x is staged and normalized, so their HBM latency overlaps that.
   if (p.prefetch != 0) {
     for (int u = blockIdx.x; u < units_a; u += gridDim.x) {
-      const int head = u / kUnitsPerHead;
-      const int64_t fa = static_cast<int64_t>(head) * HD + (u - head * kUnitsPerHead) * 16;
+      const int2 f = qkv_unit_rows(u);
       const size_t slab_bytes = static_cast<size_t>(16) * width * sizeof(bf16);
       if (threadIdx.x < 32) {
-        for (size_t off = threadIdx.x * static_cast<size_t>(kPrefetchPiece); off < slab_bytes;
-             off += 32 * static_cast<size_t>(kPrefetchPiece)) {
-          const unsigned n = static_cast<unsigned>(min(static_cast<size_t>(kPrefetchPiece), slab_bytes - off));
-          const char* a = reinterpret_cast<const char*>(p.qkv_w + fa * width) + off;
-          const char* b = reinterpret_cast<const char*>(p.qkv_w + (fa + HD / 2) * width) + off;
-          asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(a), "r"(n) : "memory");
-          asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(b), "r"(n) : "memory");
-        }
+        PrefetchL2Range(p.qkv_w + static_cast<int64_t>(f.x) * width, 0, slab_bytes, threadIdx.x, 32);
+        PrefetchL2Range(p.qkv_w + static_cast<int64_t>(f.y) * width, 0, slab_bytes, threadIdx.x, 32);
       }
     }
     PrefetchL2Share(p.o_w, static_cast<size_t>(width) * q_width * sizeof(bf16));
@@ -434,13 +443,8 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   }
 
   // ---- A: norm, q|k|v, RoPE -------------------------------------------------------------------------
-  NormGemmPhaseKp(
-      p.x, width, rows, p.attn_norm, p.eps, p.qkv_w, units_a,
-      [&](int u) {
-        const int head = u / kUnitsPerHead;
-        const int fa = head * HD + (u - head * kUnitsPerHead) * 16;
-        return make_int2(fa, fa + HD / 2);
-      },
+  NormGemmPhase(
+      p.x, width, rows, p.attn_norm, p.eps, p.qkv_w, units_a, qkv_unit_rows,
       [&](int u, int r, int c, float va, float vb) {
         const int head = u / kUnitsPerHead;
         const int i = (u - head * kUnitsPerHead) * 16 + c;  // the rotation pair
@@ -525,7 +529,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   Mark(p.profile, 5);
 
   // ---- D: norm, gate|up, gelu-tanh gate -----------------------------------------------------------
-  NormGemmPhaseKp(
+  NormGemmPhase(
       p.x, width, rows, p.ffw_norm, p.eps, p.gate_up_w, f / 16, [&](int u) { return make_int2(u * 16, f + u * 16); },
       [&](int u, int r, int c, float va, float vb) {
         p.act[static_cast<int64_t>(r) * f + u * 16 + c] = __float2bfloat16_rn(GeluTanh(RoundBf16(va)) * RoundBf16(vb));

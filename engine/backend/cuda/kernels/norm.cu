@@ -191,18 +191,13 @@ __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const b
   *reinterpret_cast<uint4*>(out + row * c + col) = packed;
 }
 
-// Does the vector kernel take these rows? (bf16 only; pointers 16-byte aligned.)
-template <typename T>
+// Does the vector kernel take bf16 rows of c columns at these pointers (16-byte aligned)?
 bool VecNormTakes(int64_t c, std::initializer_list<const void*> ptrs) {
-  if constexpr (!std::is_same_v<T, bf16>) {
-    return false;
-  } else {
-    if (c % kVec != 0 || c > kMaxVecColumns) return false;
-    for (const void* q : ptrs) {
-      if (q != nullptr && reinterpret_cast<uintptr_t>(q) % 16 != 0) return false;
-    }
-    return true;
+  if (c % kVec != 0 || c > kMaxVecColumns) return false;
+  for (const void* q : ptrs) {
+    if (q != nullptr && reinterpret_cast<uintptr_t>(q) % 16 != 0) return false;
   }
+  return true;
 }
 
 inline int VecNormThreads(int64_t c) { return static_cast<int>((c / kVec + 31) / 32 * 32); }
@@ -213,8 +208,8 @@ template <typename T>
 cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
-  if (VecNormTakes<T>(c, {x, w, out})) {
-    if constexpr (std::is_same_v<T, bf16>) {
+  if constexpr (std::is_same_v<T, bf16>) {
+    if (VecNormTakes(c, {x, w, out})) {
       NormVecKernel<false><<<static_cast<unsigned>(m), VecNormThreads(c), 0, stream>>>(x, w, nullptr, eps,
                                                                                      static_cast<int>(c), out);
       return cudaGetLastError();
@@ -229,8 +224,8 @@ cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, 
                       cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
-  if (VecNormTakes<T>(c, {x, w, b, out})) {
-    if constexpr (std::is_same_v<T, bf16>) {
+  if constexpr (std::is_same_v<T, bf16>) {
+    if (VecNormTakes(c, {x, w, b, out})) {
       NormVecKernel<true><<<static_cast<unsigned>(m), VecNormThreads(c), 0, stream>>>(x, w, b, eps,
                                                                                     static_cast<int>(c), out);
       return cudaGetLastError();
