@@ -1115,16 +1115,8 @@ class CudaBackend final : public Backend {
     // P + 1 after the first step: 4-byte aligned only); everything else with 16-byte accesses.
     auto on_device = [&](const Tensor& t, DType dtype, std::initializer_list<int64_t> shape) {
       const size_t align = dtype == DType::kI32 ? 4 : (dtype == DType::kU8 && shape.size() == 1 ? 1 : 16);
-      if (!t.defined() || t.device() != device_ || t.dtype() != dtype ||
-          reinterpret_cast<uintptr_t>(t.raw()) % align != 0) {
-        return false;
-      }
-      if (t.rank() != static_cast<int>(shape.size())) return false;
-      int i = 0;
-      for (int64_t d : shape) {
-        if (t.dim(i++) != d) return false;
-      }
-      return true;
+      return t.defined() && t.device() == device_ && t.dtype() == dtype && t.shape() == Shape(shape) &&
+             reinterpret_cast<uintptr_t>(t.raw()) % align == 0;
     };
     if (!op.x.defined() || op.x.rank() != 2 || !op.down_w.defined() || op.down_w.rank() != 2) return false;
     const int64_t t = op.x.dim(0), w = op.x.dim(1), f = op.down_w.dim(1);
