@@ -15,6 +15,7 @@
 #include <limits>
 #include <memory>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -270,6 +271,41 @@ TEST_F(CudaDecoderLayerTest, SwitchOffRunsTheCompositionAndBothAgree) {
   const LayerResult ra = Read(**off, a.op, c.t), rb = Read(**on, b.op, c.t);
   EXPECT_LE(MaxNonFiniteOrRel(rb.x, ra.x), 1e-2);
   EXPECT_LE(MaxNonFiniteOrRel(rb.k_rows, ra.k_rows), 1e-2);
+}
+
+// The kernel's switches change where work happens, not the sums: the residuals added by the last K
+// part of each unit (default) or in phases of their own, with or without the L2 prefetches, are
+// bitwise the same layer; the split-KV depth changes the attention's splits, each within tolerance.
+TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
+  Rng rng(2026'12'18);
+  for (const LayerCase& c : Cases()) {
+    const LayerInputs in = MakeInputs(c, rng);
+    const LayerResult ref = CpuReference(c, in);
+    auto run = [&](std::vector<std::pair<const char*, const char*>> env) -> LayerResult {
+      std::vector<std::unique_ptr<ScopedEnv>> set;
+      for (const auto& [name, value] : env) set.push_back(std::make_unique<ScopedEnv>(name, value));
+      auto cuda = FusedBackend(DType::kBF16);
+      EXPECT_TRUE(cuda.ok()) << cuda.status();
+      if (!cuda.ok()) return {};
+      LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);
+      const absl::Status st = (*cuda)->DecoderLayer(lt.op);
+      EXPECT_TRUE(st.ok()) << c.name << ": " << st;
+      EXPECT_EQ(GetCudaBackendInfo(**cuda)->fused_layer_launches, 1) << c.name << ": the kernel did not run";
+      return Read(**cuda, lt.op, c.t);
+    };
+    const LayerResult base = run({});
+    const LayerResult phases = run({{"BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", "0"}});
+    EXPECT_EQ(phases.x, base.x) << c.name << ": C' / E' against the last-part residuals";
+    EXPECT_EQ(phases.k_rows, base.k_rows) << c.name;
+    const LayerResult prefetch =
+        run({{"BLURR_CUDA_FUSED_LAYER_PREFETCH", "1"}, {"BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", "0"}});
+    EXPECT_EQ(prefetch.x, base.x) << c.name << ": the L2 prefetches";
+    for (const char* tiles : {"1", "4"}) {
+      const LayerResult split = run({{"BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", tiles}});
+      EXPECT_LE(MaxNonFiniteOrRel(split.x, ref.x), 2e-2) << c.name << ": splits of at least " << tiles << " tiles";
+      EXPECT_LE(MaxNonFiniteOrRel(split.v_rows, ref.v_rows), 1e-2) << c.name;
+    }
+  }
 }
 
 TEST_F(CudaDecoderLayerTest, ProblemsTheKernelDoesNotServeTakeTheComposition) {

@@ -79,7 +79,11 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_FUSED_LAYER   DecoderLayer (the action expert's layer in the denoise) as one
 //                            cooperative kernel, decoder_layer.cu (off: measured slower than the
 //                            composition of ops; =1 turns it on)
-//   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights (on)
+//   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights at
+//                            its start (off: measured slower in the Act)
+//   BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT  its L2 prefetch of the next layer's q|k|v weights (on)
+//   BLURR_CUDA_FUSED_LAYER_TILE_REDUCE  the o / down projections' residuals added by the last K part
+//                            of each unit instead of in phases of their own (on; off: C' and E')
 //   BLURR_CUDA_FUSED_LAYER_PROFILE   its mean phase durations logged at teardown (off)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
@@ -758,11 +762,14 @@ class CudaBackend final : public Backend {
     a.q = MutPtr<bf16>(op.q);
     a.attn = MutPtr<bf16>(op.attn);
     a.act = MutPtr<bf16>(op.act);
-    if (op.next_qkv_w.defined() && op.next_qkv_w.device() == device_ && op.next_qkv_w.dtype() == act_) {
+    if (fused_layer_prefetch_next_ && op.next_qkv_w.defined() && op.next_qkv_w.device() == device_ &&
+        op.next_qkv_w.dtype() == act_) {
       a.prefetch_next = op.next_qkv_w.raw();
       a.prefetch_next_bytes = op.next_qkv_w.nbytes();
     }
     a.prefetch = fused_layer_prefetch_;
+    a.min_tiles_per_split = attention_min_tiles_;
+    a.tile_reduce = fused_layer_tile_reduce_;
     if (layer_profile_ != nullptr) a.profile = static_cast<unsigned long long*>(layer_profile_->data());
     BLURR_ASSIGN_OR_RETURN(void* scratch,
                            Scratch(kOp, gpu::DecoderLayerScratchFloats(a, fused_layer_grid_) * sizeof(float)));
@@ -1094,14 +1101,19 @@ class CudaBackend final : public Backend {
     }
     const unsigned long long n = slots[31];
     if (n == 0) return;
+    // Interval 2p: phase p's work in CTA 0; 2p + 1: its grid barrier (p < 7); 14: E'.
     static constexpr const char* kNames[8] = {"A norm+qkv+rope", "B attention", "B' combine", "C o-proj",
                                               "C' residual",     "D norm+gate_up", "E down", "E' residual"};
-    std::string line = absl::StrCat(name_, ": fused layer phases, mean of ", n, " launches (us):");
+    std::string line = absl::StrCat(name_, ": fused layer phases, mean of ", n, " launches (us, work + barrier):");
     double total = 0;
-    for (int i = 0; i < 8; ++i) {
-      const double us = static_cast<double>(slots[gpu::kDecoderLayerProfilePhases + i]) / static_cast<double>(n) * 1e-3;
-      total += us;
-      absl::StrAppend(&line, " ", kNames[i], " ", absl::StrFormat("%.2f", us), ";");
+    for (int i = 0; i < gpu::kDecoderLayerProfileIntervals; i += 2) {
+      const auto us = [&](int k) {
+        return static_cast<double>(slots[gpu::kDecoderLayerProfilePhases + k]) / static_cast<double>(n) * 1e-3;
+      };
+      const double work = us(i);
+      const double wait = i + 1 < gpu::kDecoderLayerProfileIntervals ? us(i + 1) : 0.0;
+      total += work + wait;
+      absl::StrAppend(&line, " ", kNames[i / 2], " ", absl::StrFormat("%.2f + %.2f", work, wait), ";");
     }
     absl::StrAppend(&line, " total ", absl::StrFormat("%.2f", total));
     BLURR_LOG(INFO) << line;
@@ -1354,7 +1366,9 @@ class CudaBackend final : public Backend {
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int64_t small_m_launches_ = 0;
   bool fused_layer_ = false;          // BLURR_CUDA_FUSED_LAYER=1: DecoderLayer as one kernel
-  bool fused_layer_prefetch_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
+  bool fused_layer_prefetch_ = false;      // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
+  bool fused_layer_prefetch_next_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT: of the next layer's q|k|v
+  bool fused_layer_tile_reduce_ = true;    // BLURR_CUDA_FUSED_LAYER_TILE_REDUCE: residuals by the last part
   int fused_layer_grid_ = 0;          // its CTAs (0: it cannot be resident on this device)
   std::shared_ptr<DeviceStorage> layer_barrier_;  // its grid barrier {count, generation}, zeroed
   std::shared_ptr<DeviceStorage> layer_profile_;  // BLURR_CUDA_FUSED_LAYER_PROFILE=1: its phase sums
@@ -1418,14 +1432,19 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   // Opt-in: measured slower than the composition of ops (H100, session 8: ~97 us per expert
   // layer-step against ~50 us; pi0 14.52 vs 13.62 ms, blurr 6.09 vs 5.22 ms).
   backend->fused_layer_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER", /*default_on=*/false);
-  backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/true);
+  // Off: in the Act the start-of-layer prefetch of the o, gate_up and down weights cost 1.9 ms per
+  // pi0 Act (H100, session 8: 20.83 vs 18.96 ms).
+  backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/false);
+  backend->fused_layer_prefetch_next_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", /*default_on=*/true);
+  backend->fused_layer_tile_reduce_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", /*default_on=*/true);
   if (backend->fused_layer_ && activation_dtype == DType::kBF16) {
     BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(
         gpu::InitDecoderLayer(), absl::StrCat("CreateCudaBackend: ", name, ": setting the fused layer's shared memory")));
     backend->fused_layer_grid_ = gpu::DecoderLayerGrid(device_index);
   }
   BLURR_ASSIGN_OR_RETURN(backend->layer_barrier_,
-                         AllocateDeviceStorage(backend->ctx_, 2 * sizeof(unsigned), /*counted=*/false, /*zero=*/true));
+                         AllocateDeviceStorage(backend->ctx_, gpu::kDecoderLayerBarrierWords * sizeof(unsigned),
+                                               /*counted=*/false, /*zero=*/true));
   if (EnvSwitch("BLURR_CUDA_FUSED_LAYER_PROFILE", /*default_on=*/false)) {
     BLURR_ASSIGN_OR_RETURN(backend->layer_profile_, AllocateDeviceStorage(backend->ctx_, 32 * sizeof(unsigned long long),
                                                                           /*counted=*/false, /*zero=*/true));

@@ -77,7 +77,7 @@ struct LayerParams {
   bf16* attn;  // [T, NH·HD]
   bf16* act;   // [T, F]
   float* partial;  // [parts][T][W]
-  unsigned* barrier;  // {count, generation}
+  unsigned* barrier;  // {count, generation}, then one arrival counter per o / down unit
   const void* prefetch_next;
   size_t prefetch_next_bytes;
   MqaParams mqa;
@@ -85,39 +85,46 @@ struct LayerParams {
   float eps;
   int c_parts, e_parts;  // K parts of the o and down projections
   int row_blocks;        // attention row blocks (64 folded rows each)
-  int prefetch;
+  int prefetch;          // L2 prefetch of the o, gate_up and down weights at the start
+  int tile_reduce;       // the last K part of an o / down unit adds the residual (no C' / E' phase)
   unsigned long long* profile;  // null, or DecoderLayerArgs::profile
 };
 
 __device__ __forceinline__ float RoundBf16(float v) { return __bfloat162float(__float2bfloat16_rn(v)); }
 
 // Every CTA waits here until all have arrived; writes before it are visible to all after it.
-// {count, generation}: the last arriver resets the count and then bumps the generation the others
-// spin on (read before arriving, so it cannot be missed); both start at 0 and the count is 0 again
-// after every barrier, so the pair serves every launch without a reset.
+// {count, generation}: thread 0 of each CTA reads the generation, then arrives with a release-acquire
+// add on the count (its CTA's writes, ordered before it by __syncthreads, are released with it); the
+// last arriver resets the count and publishes generation + 1 with a release store, which the others
+// wait for with acquire loads. Both start at 0 and the count is 0 again after every barrier, so the
+// pair serves every launch without a reset. (No fence.sc: the ordering is the atomics' own.)
 __device__ __forceinline__ void GridSync(unsigned* barrier) {
   __syncthreads();
   if (threadIdx.x == 0) {
-    volatile unsigned* generation = barrier + 1;
-    const unsigned seen = *generation;
-    __threadfence();
-    if (atomicAdd(barrier, 1u) == gridDim.x - 1) {
-      atomicExch(barrier, 0u);
-      __threadfence();
-      atomicAdd(barrier + 1, 1u);
+    unsigned* count = barrier;
+    unsigned* generation = barrier + 1;
+    unsigned seen, prev;
+    asm volatile("ld.relaxed.gpu.global.u32 %0, [%1];" : "=r"(seen) : "l"(generation) : "memory");
+    asm volatile("atom.acq_rel.gpu.global.add.u32 %0, [%1], 1;" : "=r"(prev) : "l"(count) : "memory");
+    if (prev == gridDim.x - 1) {
+      asm volatile("st.relaxed.gpu.global.u32 [%0], 0;" ::"l"(count) : "memory");
+      asm volatile("st.release.gpu.global.u32 [%0], %1;" ::"l"(generation), "r"(seen + 1) : "memory");
     } else {
-      while (*generation == seen) {
-      }
+      unsigned now;
+      do {
+        asm volatile("ld.acquire.gpu.global.u32 %0, [%1];" : "=r"(now) : "l"(generation) : "memory");
+      } while (now == seen);
     }
-    __threadfence();
   }
   __syncthreads();
 }
 
-// Phase marks of CTA 0 (DecoderLayerArgs::profile): the %globaltimer at mark i into slot i, and at
-// the last mark the phases' durations added to slots kDecoderLayerProfilePhases.. with the count in
-// slot 31.
-constexpr int kProfileMarks = 9;
+// Phase marks of CTA 0 (DecoderLayerArgs::profile): the %globaltimer at mark i into slot i (every
+// mark runs in every launch, in order: a phase that does not run takes no time), and at the last
+// mark the intervals' durations added to slots kDecoderLayerProfilePhases.. with the count in slot
+// 31. Marks 2i + 1 end phase i's work in CTA 0, marks 2i + 2 its grid barrier.
+constexpr int kProfileMarks = kDecoderLayerProfileIntervals + 1;
+static_assert(kDecoderLayerProfilePhases + kDecoderLayerProfileIntervals <= 31, "the profile's 32 slots");
 __device__ __forceinline__ void Mark(unsigned long long* profile, int i) {
   if (profile == nullptr || blockIdx.x != 0 || threadIdx.x != 0) return;
   unsigned long long now;
@@ -211,35 +218,59 @@ __device__ __forceinline__ void NormPanel(bf16* panel, int width, int rows, cons
   __syncthreads();
 }
 
-// A warp's slab weights: w[16 rows][kw0 .. kw0 + 32·CH) into registers, w the slab's first row at
-// the panel's column 0 (row stride ldw); all 2·CH loads are issued before any is used.
-template <int CH>
-__device__ __forceinline__ void SlabLoad(const bf16* w, int64_t ldw, int kw0, uint4 (&wa)[CH], uint4 (&wb)[CH],
-                                         int lane) {
+// A warp's share of a unit's weights, in registers: two 16-row slabs' worth of loads per 32-wide
+// chunk, up to kMaxChunks chunks (a K part of 128·ch columns, ch = 2, 4 or 8). Loaded ahead where
+// the weights do not depend on the phase before (across its grid barrier), consumed by UnitMma.
+constexpr int kMaxChunks = kMaxPanelK / 128;
+struct SlabRegs {
+  uint4 a[kMaxChunks], b[kMaxChunks];
+};
+
+// Warp w's slab (w & 1: rows fb.., else fa..) of w [*, ldw], columns k0 + [(w >> 1)·32·ch, +32·ch):
+// all 2·ch 16-byte loads are issued before any is used.
+__device__ __forceinline__ void LoadUnit(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0, int ch,
+                                         SlabRegs& s) {
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
   const int g = lane >> 2;
   const int t = lane & 3;
+  const bf16* base = w + ((warp & 1) != 0 ? fb : fa) * ldw + k0 + (warp >> 1) * 32 * ch + 8 * t;
 #pragma unroll
-  for (int c = 0; c < CH; ++c) {
-    wa[c] = LoadStreaming(w + g * ldw + kw0 + 32 * c + 8 * t);
-    wb[c] = LoadStreaming(w + (g + 8) * ldw + kw0 + 32 * c + 8 * t);
+  for (int c = 0; c < kMaxChunks; ++c) {
+    if (c < ch) {
+      s.a[c] = LoadStreaming(base + g * ldw + 32 * c);
+      s.b[c] = LoadStreaming(base + (g + 8) * ldw + 32 * c);
+    } else {  // every register written: the old contents end here (UnitMma reads only c < ch)
+      s.a[c] = make_uint4(0u, 0u, 0u, 0u);
+      s.b[c] = s.a[c];
+    }
   }
 }
 
-// acc[n] += the loaded slab · panel[8n .. 8n + 8][kw0 .. kw0 + 32·CH)ᵀ.
-template <int CH>
-__device__ __forceinline__ void SlabMma(const uint4 (&wa)[CH], const uint4 (&wb)[CH], const bf16* panel, int stride,
-                                        int kw0, float (&acc)[kNTiles][4], int lane) {
+// acc[n] += the warp's loaded slab · panel[8n .. 8n + 8][its columns]ᵀ (the panel's columns are
+// the unit's K part, from 0).
+__device__ __forceinline__ void UnitMma(const SlabRegs& s, int ch, const bf16* panel, int stride,
+                                        float (&acc)[kNTiles][4]) {
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
   const int g = lane >> 2;
   const int t = lane & 3;
+  const bf16* row = panel + g * stride + (warp >> 1) * 32 * ch + 8 * t;
 #pragma unroll
-  for (int c = 0; c < CH; ++c) {
-    const uint32_t a0[4] = {wa[c].x, wb[c].x, wa[c].y, wb[c].y};
-    const uint32_t a1[4] = {wa[c].z, wb[c].z, wa[c].w, wb[c].w};
+  for (int n = 0; n < kNTiles; ++n)
 #pragma unroll
-    for (int n = 0; n < kNTiles; ++n) {
-      const uint4 xb = *reinterpret_cast<const uint4*>(panel + (8 * n + g) * stride + kw0 + 32 * c + 8 * t);
-      Mma16816(acc[n], a0, xb.x, xb.y);
-      Mma16816(acc[n], a1, xb.z, xb.w);
+    for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
+#pragma unroll
+  for (int c = 0; c < kMaxChunks; ++c) {
+    if (c < ch) {
+      const uint32_t a0[4] = {s.a[c].x, s.b[c].x, s.a[c].y, s.b[c].y};
+      const uint32_t a1[4] = {s.a[c].z, s.b[c].z, s.a[c].w, s.b[c].w};
+#pragma unroll
+      for (int n = 0; n < kNTiles; ++n) {
+        const uint4 xb = *reinterpret_cast<const uint4*>(row + 8 * n * stride + 32 * c);
+        Mma16816(acc[n], a0, xb.x, xb.y);
+        Mma16816(acc[n], a1, xb.z, xb.w);
+      }
     }
   }
 }
@@ -278,108 +309,96 @@ __device__ __forceinline__ void ReduceUnit(const float (&acc)[kNTiles][4], float
 }
 
 // A and D: x [T, W] staged and RMS-normalized, then units u (unit_rows(u) = {fa, fb}) of w [N, W]
-// with epi(u, r, c, va, vb). Each warp's weights for its CTA's first unit are requested before x is
-// staged, and the next unit's before the current one is reduced.
-template <int CH, typename UnitRows, typename Epi>
-__device__ __forceinline__ void NormGemmPhaseCh(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
-                                                const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
-                                                float* red) {
+// with epi(u, r, c, va, vb). `s` holds this CTA's first unit's weights when `preloaded` (loaded
+// before the grid barrier ahead of the phase), else they are requested before x is staged; each
+// next unit's are requested before the current one is reduced.
+template <typename UnitRows, typename Epi>
+__device__ __forceinline__ void NormGemmPhase(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
+                                              const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
+                                              float* red, SlabRegs& s, int ch, bool preloaded) {
   if (static_cast<int>(blockIdx.x) >= units) return;
-  const int warp = threadIdx.x >> 5;
-  const int lane = threadIdx.x & 31;
-  const int slab = warp & 1;
-  const int kw0 = (warp >> 1) * 32 * CH;
-  uint4 wa[CH], wb[CH];
   auto load = [&](int u) {
     const int2 f = unit_rows(u);
-    SlabLoad<CH>(w + static_cast<int64_t>(slab != 0 ? f.y : f.x) * width, width, kw0, wa, wb, lane);
+    LoadUnit(w, width, f.x, f.y, 0, ch, s);
   };
-  load(blockIdx.x);
+  if (!preloaded) load(blockIdx.x);
   StagePanel(x, width, 0, width, rows, panel);
   NormPanel(panel, width, rows, norm_w, eps);
   for (int u = blockIdx.x; u < units; u += gridDim.x) {
     float acc[kNTiles][4];
-#pragma unroll
-    for (int n = 0; n < kNTiles; ++n)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
-    SlabMma<CH>(wa, wb, panel, PanelStride(width), kw0, acc, lane);
+    UnitMma(s, ch, panel, PanelStride(width), acc);
     if (u + static_cast<int>(gridDim.x) < units) load(u + gridDim.x);
     ReduceUnit(acc, red, rows, [&](int r, int c, float va, float vb) { epi(u, r, c, va, vb); });
   }
 }
 
-// f(std::integral_constant<int, CH>) for a K part of kp = 128·CH columns (1024, 512 or 256): the
-// warp's quarter is CH chunks of 32.
-template <typename F>
-__device__ __forceinline__ void WithChunks(int kp, F f) {
-  if (kp == 1024) {
-    f(std::integral_constant<int, 8>{});
-  } else if (kp == 512) {
-    f(std::integral_constant<int, 4>{});
-  } else {
-    f(std::integral_constant<int, 2>{});
-  }
-}
-
-// One unit of 32 features over the staged panel (K part of kp columns starting at global column k0
-// of w [N, ldw]): slab a = rows fa .. fa + 15, slab b = rows fb .. fb + 15. Warp w takes slab w & 1
-// and panel columns [(w >> 1)·kp/4, +kp/4); ReduceUnit sums the quarters and calls epi.
-template <int CH, typename Epi>
-__device__ __forceinline__ void RunUnitCh(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
-                                          const bf16* panel, int stride, float* red, int rows, Epi epi) {
-  const int warp = threadIdx.x >> 5;
-  const int lane = threadIdx.x & 31;
-  const int kw0 = (warp >> 1) * 32 * CH;
-  float acc[kNTiles][4];
-#pragma unroll
-  for (int n = 0; n < kNTiles; ++n)
-#pragma unroll
-    for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
-  uint4 wa[CH], wb[CH];
-  SlabLoad<CH>(w + ((warp & 1) != 0 ? fb : fa) * ldw + k0, ldw, kw0, wa, wb, lane);
-  SlabMma<CH>(wa, wb, panel, stride, kw0, acc, lane);
-  ReduceUnit(acc, red, rows, epi);
-}
-
-template <typename UnitRows, typename Epi>
-__device__ __forceinline__ void NormGemmPhase(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
-                                              const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
-                                              float* red) {
-  WithChunks(width, [&](auto ch) {
-    NormGemmPhaseCh<decltype(ch)::value>(x, width, rows, norm_w, eps, w, units, unit_rows, epi, panel, red);
-  });
-}
-
-template <typename Epi>
-__device__ __forceinline__ void RunUnit(int kp, const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0,
-                                        const bf16* panel, float* red, int rows, Epi epi) {
-  WithChunks(kp, [&](auto ch) {
-    RunUnitCh<decltype(ch)::value>(w, ldw, fa, fb, k0, panel, PanelStride(kp), red, rows, epi);
-  });
-}
-
-// C / E: y_partial[part][T][N] for y = a [T, K] · w [N, K]ᵀ, units (32 features, K part) spread over
-// the grid, part-major so a CTA restages only when its part changes.
-__device__ __forceinline__ void PartialGemm(const bf16* a, const bf16* w, int n, int k, int parts, int rows,
-                                            bf16* panel, float* red, float* partial) {
+// C / E's item idx of y = a [T, K] · w [N, K]ᵀ in K parts of 128·ch columns: unit u = idx % (N / 32)
+// (32 features) of part idx / (N / 32), part-major so a CTA restages only when its part changes.
+__device__ __forceinline__ void LoadPartialItem(const bf16* w, int n, int k, int ch, int idx, SlabRegs& s) {
   const int units = n / kUnitFeatures;
-  const int kp = k / parts;
+  const int kp = 128 * ch;
+  const int part = idx / units;
+  const int fa = (idx - part * units) * kUnitFeatures;
+  LoadUnit(w, k, fa, fa + 16, static_cast<int64_t>(part) * kp, ch, s);
+}
+
+// The residual of unit columns [fa, fa + 32) once all `parts` partials of the unit are written: each
+// CTA that wrote one arrives on the unit's counter, and the last to arrive sums the parts in part
+// order (ReduceResidual's order: bitwise its result) into x, then resets the counter. The partials
+// and x are read from L2 (other CTAs wrote them in this launch).
+__device__ __forceinline__ void LastPartAddsResidual(bf16* x, const float* partial, int parts, int rows, int n,
+                                                     int fa, unsigned* counter) {
+  __shared__ int last;
+  __threadfence();  // this thread's partial stores, before the CTA's arrival
+  __syncthreads();
+  if (threadIdx.x == 0) {
+    unsigned prev;
+    asm volatile("atom.acq_rel.gpu.global.add.u32 %0, [%1], 1;" : "=r"(prev) : "l"(counter) : "memory");
+    last = prev == static_cast<unsigned>(parts - 1);
+  }
+  __syncthreads();
+  if (last == 0) return;
+  const int64_t total = static_cast<int64_t>(rows) * n;
+  for (int e = threadIdx.x; e < rows * kUnitFeatures; e += kLayerThreads) {
+    const int64_t at = static_cast<int64_t>(e / kUnitFeatures) * n + fa + e % kUnitFeatures;
+    float s = __ldcg(partial + at);
+    for (int part = 1; part < parts; ++part) s += __ldcg(partial + part * total + at);
+    const unsigned short old = __ldcg(reinterpret_cast<const unsigned short*>(x + at));
+    x[at] = __float2bfloat16_rn(__bfloat162float(__ushort_as_bfloat16(old)) + s);
+  }
+  if (threadIdx.x == 0) *counter = 0;
+  __syncthreads();  // `last` is read by every thread before the next unit's arrival writes it
+}
+
+// C / E: y_partial[part][T][N] for y = a [T, K] · w [N, K]ᵀ, items (LoadPartialItem) spread over the
+// grid; `s` holds this CTA's first item's weights (loaded before the barrier ahead of the phase),
+// each next item's are requested before the current one is reduced. With `x` the last part of each
+// unit adds the residual (LastPartAddsResidual, `counters` one per unit), else C' / E' do.
+__device__ __forceinline__ void PartialGemm(const bf16* a, const bf16* w, int n, int k, int ch, int rows,
+                                            bf16* panel, float* red, float* partial, SlabRegs& s, bf16* x,
+                                            unsigned* counters) {
+  const int units = n / kUnitFeatures;
+  const int kp = 128 * ch;
+  const int parts = k / kp;
+  const int items = units * parts;
   int staged = -1;
-  for (int idx = blockIdx.x; idx < units * parts; idx += gridDim.x) {
+  for (int idx = blockIdx.x; idx < items; idx += gridDim.x) {
     const int part = idx / units;
     const int u = idx - part * units;
     if (part != staged) {
       StagePanel(a, k, static_cast<int64_t>(part) * kp, kp, rows, panel);
       staged = part;
     }
+    float acc[kNTiles][4];
+    UnitMma(s, ch, panel, PanelStride(kp), acc);
+    if (idx + static_cast<int>(gridDim.x) < items) LoadPartialItem(w, n, k, ch, idx + gridDim.x, s);
     float* out = partial + static_cast<int64_t>(part) * rows * n;
     const int fa = u * kUnitFeatures;
-    RunUnit(kp, w, k, fa, fa + 16, static_cast<int64_t>(part) * kp, panel, red, rows,
-            [&](int r, int c, float va, float vb) {
-              out[static_cast<int64_t>(r) * n + fa + c] = va;
-              out[static_cast<int64_t>(r) * n + fa + 16 + c] = vb;
-            });
+    ReduceUnit(acc, red, rows, [&](int r, int c, float va, float vb) {
+      out[static_cast<int64_t>(r) * n + fa + c] = va;
+      out[static_cast<int64_t>(r) * n + fa + 16 + c] = vb;
+    });
+    if (x != nullptr) LastPartAddsResidual(x, partial, parts, rows, n, fa, counters + u);
   }
 }
 
@@ -405,7 +424,23 @@ __device__ __forceinline__ void ReduceResidual(bf16* x, const float* partial, in
   }
 }
 
-template <int HD>
+// x for the GEMM phases' last-part residuals, or null when C' and E' add them.
+__device__ __forceinline__ bf16* TileX(const LayerParams& p) { return p.tile_reduce != 0 ? p.x : nullptr; }
+
+// This CTA's first item of a phase of `items` (the last one for a CTA past them: see the callers).
+__device__ __forceinline__ int FirstItem(int items) { return min(static_cast<int>(blockIdx.x), items - 1); }
+
+// Ends phase `phase` (0: A, ..., 6: E): CTA 0's work mark, the grid barrier when `sync`, its mark.
+__device__ __forceinline__ void EndPhase(const LayerParams& p, int phase, bool sync) {
+  Mark(p.profile, 2 * phase + 1);
+  if (sync) GridSync(p.barrier);
+  Mark(p.profile, 2 * phase + 2);
+}
+
+// CA, CC, CE: the chunks per warp of A and D (width / 128), C and E (their K parts / 128) when known
+// at compile time (the action expert's 8, 4, 8), 0 for the general kernel (the same code with the
+// counts at run time, whose guards cost it registers).
+template <int HD, int CA, int CC, int CE>
 __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __grid_constant__ LayerParams p) {
   extern __shared__ __align__(16) unsigned char smem[];
   __shared__ MqaBlockShared mqa_shared[2];
@@ -416,6 +451,10 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   const int nh = p.heads;
   const int f = p.mlp;
   const int q_width = nh * HD;
+  const int ch_a = CA != 0 ? CA : width / 128;
+  const int ch_c = CC != 0 ? CC : q_width / p.c_parts / 128;
+  const int ch_e = CE != 0 ? CE : f / p.e_parts / 128;
+  SlabRegs s;  // the next GEMM phase's first weights, requested ahead of the barrier before it
   Mark(p.profile, 0);
 
   constexpr int kUnitsPerHead = HD / kUnitFeatures;
@@ -426,15 +465,14 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
     const int fa = head * HD + (u - head * kUnitsPerHead) * 16;
     return make_int2(fa, fa + HD / 2);
   };
-  // ---- 0: this CTA's q|k|v slabs, then the later phases' weights, into L2 ------------------------
-  // The slabs are asked for before x is staged and normalized, so their HBM latency overlaps that.
+  // ---- optional: this CTA's q|k|v slabs, then the later phases' weights, into L2 -----------------
   if (p.prefetch != 0) {
     for (int u = blockIdx.x; u < units_a; u += gridDim.x) {
-      const int2 f = qkv_unit_rows(u);
+      const int2 fr = qkv_unit_rows(u);
       const size_t slab_bytes = static_cast<size_t>(16) * width * sizeof(bf16);
       if (threadIdx.x < 32) {
-        PrefetchL2Range(p.qkv_w + static_cast<int64_t>(f.x) * width, 0, slab_bytes, threadIdx.x, 32);
-        PrefetchL2Range(p.qkv_w + static_cast<int64_t>(f.y) * width, 0, slab_bytes, threadIdx.x, 32);
+        PrefetchL2Range(p.qkv_w + static_cast<int64_t>(fr.x) * width, 0, slab_bytes, threadIdx.x, 32);
+        PrefetchL2Range(p.qkv_w + static_cast<int64_t>(fr.y) * width, 0, slab_bytes, threadIdx.x, 32);
       }
     }
     PrefetchL2Share(p.o_w, static_cast<size_t>(width) * q_width * sizeof(bf16));
@@ -462,9 +500,8 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
         dst[i] = __float2bfloat16_rn(static_cast<float>(__dsub_rn(__dmul_rn(x1, cs.x), __dmul_rn(x2, cs.y))));
         dst[HD / 2 + i] = __float2bfloat16_rn(static_cast<float>(__dadd_rn(__dmul_rn(x2, cs.x), __dmul_rn(x1, cs.y))));
       },
-      panel, red);
-  GridSync(p.barrier);
-  Mark(p.profile, 1);
+      panel, red, s, ch_a, /*preloaded=*/false);
+  EndPhase(p, 0, true);
 
   // ---- B: attention, two 4-warp blocks per CTA --------------------------------------------------
   {
@@ -480,8 +517,11 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
       MqaBlockStore<HD>(p.mqa, r0, 0, split, acc, gtid);
     }
   }
-  GridSync(p.barrier);
-  Mark(p.profile, 2);
+  // C's first weights do not depend on the attention: in flight across B's and B''s barriers. (A
+  // CTA without an item loads the last one's, unused: unconditional loads end the registers' earlier
+  // contents, so they are not kept alive through the attention.)
+  LoadPartialItem(p.o_w, width, q_width, ch_c, FirstItem((width / kUnitFeatures) * p.c_parts), s);
+  EndPhase(p, 1, true);
 
   // ---- B': combine the splits into attn [T, NH·HD] ------------------------------------------------
   if (p.mqa.num_splits > 1) {
@@ -495,13 +535,13 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
       const int head = static_cast<int>(ri % nh);
       const int i = static_cast<int>(ri / nh);
       float m = -INFINITY;
-      for (int s = 0; s < splits; ++s) {
-        m = fmaxf(m, p.mqa.partial_ml[((static_cast<int64_t>(s) * nh + head) * rows + i) * 2]);
+      for (int sp = 0; sp < splits; ++sp) {
+        m = fmaxf(m, p.mqa.partial_ml[((static_cast<int64_t>(sp) * nh + head) * rows + i) * 2]);
       }
       float l = 0.0f;
       float4 acc = make_float4(0.0f, 0.0f, 0.0f, 0.0f);
-      for (int s = 0; s < splits; ++s) {
-        const int64_t prow = (static_cast<int64_t>(s) * nh + head) * rows + i;
+      for (int sp = 0; sp < splits; ++sp) {
+        const int64_t prow = (static_cast<int64_t>(sp) * nh + head) * rows + i;
         const float w = m == -INFINITY ? 0.0f : expf(p.mqa.partial_ml[prow * 2] - m);
         l += w * p.mqa.partial_ml[prow * 2 + 1];
         const float4 v = *reinterpret_cast<const float4*>(p.mqa.partial_o + prow * HD + c);
@@ -516,35 +556,36 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
       packed.y = PackBf16(acc.z * inv, acc.w * inv);
       *reinterpret_cast<uint2*>(p.attn + ri * HD + c) = packed;
     }
-    GridSync(p.barrier);
   }
-  Mark(p.profile, 3);
+  EndPhase(p, 2, p.mqa.num_splits > 1);
 
   // ---- C, C': x += attn · o_wᵀ ------------------------------------------------------------------
-  PartialGemm(p.attn, p.o_w, width, q_width, p.c_parts, rows, panel, red, p.partial);
-  GridSync(p.barrier);
-  Mark(p.profile, 4);
-  ReduceResidual(p.x, p.partial, p.c_parts, rows, width);
-  GridSync(p.barrier);
-  Mark(p.profile, 5);
+  PartialGemm(p.attn, p.o_w, width, q_width, ch_c, rows, panel, red, p.partial, s, TileX(p), p.barrier + 2);
+  // D's first weights, in flight across the barrier(s) before it.
+  const int units_d = f / 16;
+  const int first_d = FirstItem(units_d);
+  LoadUnit(p.gate_up_w, width, first_d * 16, f + first_d * 16, 0, ch_a, s);
+  EndPhase(p, 3, true);
+  if (p.tile_reduce == 0) ReduceResidual(p.x, p.partial, p.c_parts, rows, width);
+  EndPhase(p, 4, p.tile_reduce == 0);
 
   // ---- D: norm, gate|up, gelu-tanh gate -----------------------------------------------------------
   NormGemmPhase(
-      p.x, width, rows, p.ffw_norm, p.eps, p.gate_up_w, f / 16, [&](int u) { return make_int2(u * 16, f + u * 16); },
+      p.x, width, rows, p.ffw_norm, p.eps, p.gate_up_w, units_d, [&](int u) { return make_int2(u * 16, f + u * 16); },
       [&](int u, int r, int c, float va, float vb) {
         p.act[static_cast<int64_t>(r) * f + u * 16 + c] = __float2bfloat16_rn(GeluTanh(RoundBf16(va)) * RoundBf16(vb));
       },
-      panel, red);
-  GridSync(p.barrier);
-  Mark(p.profile, 6);
+      panel, red, s, ch_a, /*preloaded=*/true);
+  // E's first weights, then the next layer's q|k|v into L2, in flight across the barrier.
+  LoadPartialItem(p.down_w, width, f, ch_e, FirstItem((width / kUnitFeatures) * p.e_parts), s);
+  PrefetchL2Share(p.prefetch_next, p.prefetch_next_bytes);
+  EndPhase(p, 5, true);
 
   // ---- E, E': x += act · down_wᵀ ------------------------------------------------------------------
-  if (p.prefetch != 0) PrefetchL2Share(p.prefetch_next, p.prefetch_next_bytes);
-  PartialGemm(p.act, p.down_w, width, f, p.e_parts, rows, panel, red, p.partial);
-  GridSync(p.barrier);
-  Mark(p.profile, 7);
-  ReduceResidual(p.x, p.partial, p.e_parts, rows, width);
-  Mark(p.profile, 8);
+  PartialGemm(p.act, p.down_w, width, f, ch_e, rows, panel, red, p.partial, s, TileX(p), p.barrier + 2);
+  EndPhase(p, 6, p.tile_reduce == 0);
+  if (p.tile_reduce == 0) ReduceResidual(p.x, p.partial, p.e_parts, rows, width);
+  Mark(p.profile, 15);
 }
 
 bool ValidPart(int kp) { return kp == 1024 || kp == 512 || kp == 256; }
@@ -566,7 +607,7 @@ int AttentionSplits(const DecoderLayerArgs& a, int grid, int* tiles_per_split) {
   const int tiles = std::max(1, (a.key_rows + kKeys - 1) / kKeys);
   const int row_blocks = (a.rows * a.num_heads + kRows - 1) / kRows;
   const int max_splits = std::max(1, 2 * grid / row_blocks);  // two blocks per CTA
-  const int per = (tiles + max_splits - 1) / max_splits;
+  const int per = std::max((tiles + max_splits - 1) / max_splits, std::max(1, a.min_tiles_per_split));
   *tiles_per_split = per;
   return (tiles + per - 1) / per;
 }
@@ -588,24 +629,34 @@ size_t DecoderLayerScratchFloats(const DecoderLayerArgs& a, int grid) {
          FlashPartialFloats(splits, a.num_heads, a.rows, a.head_dim);
 }
 
+// The action expert's instantiation (width 1024: A and D 8 chunks per warp; o in K parts of 512, down
+// of 1024) and the general one.
+constexpr auto kExpertKernel = DecoderLayerKernel<kLayerHeadDim, 8, 4, 8>;
+constexpr auto kGeneralKernel = DecoderLayerKernel<kLayerHeadDim, 0, 0, 0>;
+
 int DecoderLayerGrid(int device) {
-  int sms = 0, per_sm = 0;
+  int sms = 0, per_sm = 0, general = 0;
   if (cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device) != cudaSuccess ||
-      cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, DecoderLayerKernel<kLayerHeadDim>, kLayerThreads,
-                                                    kLayerSmem) != cudaSuccess) {
+      cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kExpertKernel, kLayerThreads, kLayerSmem) != cudaSuccess ||
+      cudaOccupancyMaxActiveBlocksPerMultiprocessor(&general, kGeneralKernel, kLayerThreads, kLayerSmem) != cudaSuccess) {
     (void)cudaGetLastError();
     return 0;
   }
-  return per_sm >= 1 ? sms : 0;  // one CTA per SM: the GEMM phases are laid out for it
+  return per_sm >= 1 && general >= 1 ? sms : 0;  // one CTA per SM: the GEMM phases are laid out for it
 }
 
 cudaError_t InitDecoderLayer() {
-  return cudaFuncSetAttribute(DecoderLayerKernel<kLayerHeadDim>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                              static_cast<int>(kLayerSmem));
+  for (const auto kernel : {kExpertKernel, kGeneralKernel}) {
+    const cudaError_t e =
+        cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(kLayerSmem));
+    if (e != cudaSuccess) return e;
+  }
+  return cudaSuccess;
 }
 
 cudaError_t DecoderLayer(const DecoderLayerArgs& a, float* scratch, unsigned* barrier, int grid, cudaStream_t stream) {
   if (!DecoderLayerSupported(a.rows, a.width, a.num_heads, 1, a.head_dim, a.mlp) || grid < 1 || scratch == nullptr ||
+      a.width / kUnitFeatures > kDecoderLayerBarrierWords - 2 ||
       barrier == nullptr || a.cache_row0 < 0 || a.cache_row0 + a.rows > a.key_rows) {
     return cudaErrorInvalidValue;
   }
@@ -635,6 +686,7 @@ cudaError_t DecoderLayer(const DecoderLayerArgs& a, float* scratch, unsigned* ba
   p.e_parts = PlanParts(a.width, a.mlp, grid);
   p.row_blocks = (a.rows * a.num_heads + kRows - 1) / kRows;
   p.prefetch = a.prefetch ? 1 : 0;
+  p.tile_reduce = a.tile_reduce ? 1 : 0;
   p.profile = a.profile;
   if (p.c_parts == 0 || p.e_parts == 0) return cudaErrorInvalidValue;
   p.partial = scratch;
@@ -669,7 +721,8 @@ cudaError_t DecoderLayer(const DecoderLayerArgs& a, float* scratch, unsigned* ba
   attribute.val.cooperative = 1;
   config.attrs = &attribute;
   config.numAttrs = 1;
-  return cudaLaunchKernelEx(&config, DecoderLayerKernel<kLayerHeadDim>, p);
+  const bool expert = a.width == 1024 && a.num_heads * a.head_dim / p.c_parts == 512 && a.mlp / p.e_parts == 1024;
+  return cudaLaunchKernelEx(&config, expert ? kExpertKernel : kGeneralKernel, p);
 }
 
 }  // namespace blurr::gpu

@@ -207,8 +207,8 @@ cudaError_t InitFusedAttention();
 //   [0, key_rows), kv_len, key_valid, scale); x += attn·o_wᵀ; x += GeluTanhGate(RmsNorm(x,
 //   ffw_norm)·gate_up_wᵀ)·down_wᵀ.
 // q, attn [rows, NH·HD] and act [rows, mlp] are scratch the caller provides (their final contents
-// are the layer's intermediates); `scratch` holds DecoderLayerScratchFloats floats, `barrier` two
-// zero-initialized unsigned ints the kernel leaves zero-balanced (one pair per stream).
+// are the layer's intermediates); `scratch` holds DecoderLayerScratchFloats floats, `barrier`
+// kDecoderLayerBarrierWords zero-initialized unsigned ints the kernel leaves zero (one set per stream).
 // prefetch_next (optional) is L2-prefetched late in the layer: the next layer's q|k|v weights.
 struct DecoderLayerArgs {
   int rows = 0, width = 0, num_heads = 0, head_dim = 0, mlp = 0;  // one KV head
@@ -231,13 +231,26 @@ struct DecoderLayerArgs {
   bf16* act = nullptr;
   const void* prefetch_next = nullptr;
   size_t prefetch_next_bytes = 0;
-  bool prefetch = true;  // L2 prefetch of the o, gate_up and down weights at the start
-  // Optional, 32 zeroed u64 in device memory: CTA 0 adds each phase's duration (ns, %globaltimer,
-  // barrier waits included) to slots kDecoderLayerProfilePhases + i (i < 8: A, B, B', C, C', D,
-  // E, E') and counts launches in slot 31.
+  // L2 prefetch of the o, gate_up and down weights at the start (measured slower in the Act:
+  // their 30 MB queue ahead of phase A's own loads).
+  bool prefetch = false;
+  // The split-KV depth floor of the attention phase (key tiles per split; at least 1).
+  int min_tiles_per_split = 1;
+  // The o / down projections' K parts are summed into x by the last part of each unit to finish
+  // (counters after the barrier pair), in part order, instead of in a phase of their own behind a
+  // grid barrier: the same sums, bitwise.
+  bool tile_reduce = true;
+  // Optional, 32 zeroed u64 in device memory: CTA 0 adds each interval's duration (ns,
+  // %globaltimer) to slots kDecoderLayerProfilePhases + i and counts launches in slot 31; interval
+  // 2p is phase p's work in CTA 0 and 2p + 1 its grid barrier's wait (p: A, B, B', C, C', D, E; the
+  // last interval is E').
   unsigned long long* profile = nullptr;
 };
 inline constexpr int kDecoderLayerProfilePhases = 16;
+inline constexpr int kDecoderLayerProfileIntervals = 15;
+// Unsigned words of the kernel's `barrier` (zeroed once; every launch leaves them zero): the grid
+// barrier's {count, generation}, then the arrival counters of the o / down units (width / 32).
+inline constexpr int kDecoderLayerBarrierWords = 2 + 32;
 // The shapes the kernel serves: 1..64 rows, width 256 / 512 / 1024, one KV head of 256, mlp a
 // multiple of 256, NH·HD a multiple of 256.
 bool DecoderLayerSupported(int rows, int width, int num_heads, int num_kv_heads, int head_dim, int mlp);
