@@ -274,23 +274,28 @@ TEST_F(CudaDecoderLayerTest, SwitchOffRunsTheCompositionAndBothAgree) {
 }
 
 // The kernel's switches change where work happens, not the sums: the residuals added by the last K
-// part of each unit (default) or in phases of their own, with or without the L2 prefetches, are
-// bitwise the same layer; the split-KV depth changes the attention's splits, each within tolerance.
+// part of each unit (default) or in phases of their own, with or without the L2 prefetches, with or
+// without programmatic dependent launch, are bitwise the same layer; the split-KV depth changes the
+// attention's splits, each within tolerance.
 TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
   Rng rng(2026'12'18);
   for (const LayerCase& c : Cases()) {
     const LayerInputs in = MakeInputs(c, rng);
     const LayerResult ref = CpuReference(c, in);
-    auto run = [&](std::vector<std::pair<const char*, const char*>> env) -> LayerResult {
+    // The layer `times` times in a row on the same tensors (each launch reads the x the one before
+    // wrote: with programmatic dependent launch, the dependency the kernel resolves itself).
+    auto run = [&](std::vector<std::pair<const char*, const char*>> env, int times = 1) -> LayerResult {
       std::vector<std::unique_ptr<ScopedEnv>> set;
       for (const auto& [name, value] : env) set.push_back(std::make_unique<ScopedEnv>(name, value));
       auto cuda = FusedBackend(DType::kBF16);
       EXPECT_TRUE(cuda.ok()) << cuda.status();
       if (!cuda.ok()) return {};
       LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);
-      const absl::Status st = (*cuda)->DecoderLayer(lt.op);
-      EXPECT_TRUE(st.ok()) << c.name << ": " << st;
-      EXPECT_EQ(GetCudaBackendInfo(**cuda)->fused_layer_launches, 1) << c.name << ": the kernel did not run";
+      for (int i = 0; i < times; ++i) {
+        const absl::Status st = (*cuda)->DecoderLayer(lt.op);
+        EXPECT_TRUE(st.ok()) << c.name << ": " << st;
+      }
+      EXPECT_EQ(GetCudaBackendInfo(**cuda)->fused_layer_launches, times) << c.name << ": the kernel did not run";
       return Read(**cuda, lt.op, c.t);
     };
     const LayerResult base = run({});
@@ -300,6 +305,10 @@ TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
     const LayerResult prefetch =
         run({{"BLURR_CUDA_FUSED_LAYER_PREFETCH", "1"}, {"BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", "0"}});
     EXPECT_EQ(prefetch.x, base.x) << c.name << ": the L2 prefetches";
+    const LayerResult twice = run({}, 2);
+    const LayerResult dependent = run({{"BLURR_CUDA_FUSED_LAYER_PDL", "1"}}, 2);
+    EXPECT_EQ(dependent.x, twice.x) << c.name << ": programmatic dependent launch, two layers in a row";
+    EXPECT_EQ(dependent.v_rows, twice.v_rows) << c.name;
     for (const char* tiles : {"1", "4"}) {
       const LayerResult split = run({{"BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", tiles}});
       EXPECT_LE(MaxNonFiniteOrRel(split.x, ref.x), 2e-2) << c.name << ": splits of at least " << tiles << " tiles";

@@ -84,6 +84,8 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT  its L2 prefetch of the next layer's q|k|v weights (on)
 //   BLURR_CUDA_FUSED_LAYER_TILE_REDUCE  the o / down projections' residuals added by the last K part
 //                            of each unit instead of in phases of their own (on; off: C' and E')
+//   BLURR_CUDA_FUSED_LAYER_PDL  its programmatic dependent launch (off; =1: the next layer's CTAs
+//                            fetch their first weights while this layer's last phase ends)
 //   BLURR_CUDA_FUSED_LAYER_PROFILE   its mean phase durations logged at teardown (off)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
@@ -775,7 +777,22 @@ class CudaBackend final : public Backend {
                            Scratch(kOp, gpu::DecoderLayerScratchFloats(a, fused_layer_grid_) * sizeof(float)));
     ++fused_layer_launches_;
     unsigned* barrier = static_cast<unsigned*>(layer_barrier_->data());
-    return Launched(kOp, gpu::DecoderLayer(a, static_cast<float*>(scratch), barrier, fused_layer_grid_, stream()));
+    // Programmatic dependent launch of a cooperative kernel is tried first outside a capture; if
+    // the runtime refuses the pair, the switch turns itself off and the plain launch runs.
+    a.dependent_launch = fused_layer_pdl_ == FusedLayerPdl::kOn ||
+                         (fused_layer_pdl_ == FusedLayerPdl::kUntried && !ctx_->capturing());
+    cudaError_t e = gpu::DecoderLayer(a, static_cast<float*>(scratch), barrier, fused_layer_grid_, stream());
+    if (fused_layer_pdl_ == FusedLayerPdl::kUntried && a.dependent_launch) {
+      fused_layer_pdl_ = e == cudaSuccess ? FusedLayerPdl::kOn : FusedLayerPdl::kOff;
+      if (e != cudaSuccess) {
+        BLURR_LOG(WARNING) << name_ << ": the fused layer with programmatic dependent launch: "
+                           << cudaGetErrorString(e) << "; launching it without";
+        (void)cudaGetLastError();
+        a.dependent_launch = false;
+        e = gpu::DecoderLayer(a, static_cast<float*>(scratch), barrier, fused_layer_grid_, stream());
+      }
+    }
+    return Launched(kOp, e);
   }
 
   absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
@@ -1369,6 +1386,10 @@ class CudaBackend final : public Backend {
   bool fused_layer_prefetch_ = false;      // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
   bool fused_layer_prefetch_next_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT: of the next layer's q|k|v
   bool fused_layer_tile_reduce_ = true;    // BLURR_CUDA_FUSED_LAYER_TILE_REDUCE: residuals by the last part
+  // BLURR_CUDA_FUSED_LAYER_PDL=1: programmatic dependent launch of the fused layer (untried until its
+  // first launch outside a capture tells whether the runtime takes it with a cooperative launch).
+  enum class FusedLayerPdl { kOff, kUntried, kOn };
+  FusedLayerPdl fused_layer_pdl_ = FusedLayerPdl::kOff;
   int fused_layer_grid_ = 0;          // its CTAs (0: it cannot be resident on this device)
   std::shared_ptr<DeviceStorage> layer_barrier_;  // its grid barrier {count, generation}, zeroed
   std::shared_ptr<DeviceStorage> layer_profile_;  // BLURR_CUDA_FUSED_LAYER_PROFILE=1: its phase sums
@@ -1437,6 +1458,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/false);
   backend->fused_layer_prefetch_next_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", /*default_on=*/true);
   backend->fused_layer_tile_reduce_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", /*default_on=*/true);
+  if (EnvSwitch("BLURR_CUDA_FUSED_LAYER_PDL", /*default_on=*/false)) {
+    backend->fused_layer_pdl_ = CudaBackend::FusedLayerPdl::kUntried;
+  }
   if (backend->fused_layer_ && activation_dtype == DType::kBF16) {
     BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(
         gpu::InitDecoderLayer(), absl::StrCat("CreateCudaBackend: ", name, ": setting the fused layer's shared memory")));

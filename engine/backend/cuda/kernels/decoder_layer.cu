@@ -481,6 +481,13 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   }
 
   // ---- A: norm, q|k|v, RoPE -------------------------------------------------------------------------
+  // The first unit's weights, then (with programmatic dependent launch) the wait for the grid before
+  // this one: everything after it may read what that grid wrote and overwrite what it read.
+  {
+    const int2 fr = qkv_unit_rows(FirstItem(units_a));
+    LoadUnit(p.qkv_w, width, fr.x, fr.y, 0, ch_a, s);
+  }
+  asm volatile("griddepcontrol.wait;" ::: "memory");
   NormGemmPhase(
       p.x, width, rows, p.attn_norm, p.eps, p.qkv_w, units_a, qkv_unit_rows,
       [&](int u, int r, int c, float va, float vb) {
@@ -500,7 +507,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
         dst[i] = __float2bfloat16_rn(static_cast<float>(__dsub_rn(__dmul_rn(x1, cs.x), __dmul_rn(x2, cs.y))));
         dst[HD / 2 + i] = __float2bfloat16_rn(static_cast<float>(__dadd_rn(__dmul_rn(x2, cs.x), __dmul_rn(x1, cs.y))));
       },
-      panel, red, s, ch_a, /*preloaded=*/false);
+      panel, red, s, ch_a, /*preloaded=*/true);
   EndPhase(p, 0, true);
 
   // ---- B: attention, two 4-warp blocks per CTA --------------------------------------------------
@@ -582,6 +589,9 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   EndPhase(p, 5, true);
 
   // ---- E, E': x += act · down_wᵀ ------------------------------------------------------------------
+  // A programmatic dependent (the next layer) may launch: its CTAs take the SMs as these exit and
+  // fetch their first weights, then wait for this grid's completion.
+  asm volatile("griddepcontrol.launch_dependents;");
   PartialGemm(p.act, p.down_w, width, f, ch_e, rows, panel, red, p.partial, s, TileX(p), p.barrier + 2);
   EndPhase(p, 6, p.tile_reduce == 0);
   if (p.tile_reduce == 0) ReduceResidual(p.x, p.partial, p.e_parts, rows, width);
@@ -716,11 +726,13 @@ cudaError_t DecoderLayer(const DecoderLayerArgs& a, float* scratch, unsigned* ba
   config.blockDim = dim3(kLayerThreads);
   config.dynamicSmemBytes = kLayerSmem;
   config.stream = stream;
-  cudaLaunchAttribute attribute = {};
-  attribute.id = cudaLaunchAttributeCooperative;
-  attribute.val.cooperative = 1;
-  config.attrs = &attribute;
-  config.numAttrs = 1;
+  cudaLaunchAttribute attributes[2] = {};
+  attributes[0].id = cudaLaunchAttributeCooperative;
+  attributes[0].val.cooperative = 1;
+  attributes[1].id = cudaLaunchAttributeProgrammaticStreamSerialization;
+  attributes[1].val.programmaticStreamSerializationAllowed = 1;
+  config.attrs = attributes;
+  config.numAttrs = a.dependent_launch ? 2 : 1;
   const bool expert = a.width == 1024 && a.num_heads * a.head_dim / p.c_parts == 512 && a.mlp / p.e_parts == 1024;
   return cudaLaunchKernelEx(&config, expert ? kExpertKernel : kGeneralKernel, p);
 }

@@ -240,6 +240,9 @@ struct DecoderLayerArgs {
   // (counters after the barrier pair), in part order, instead of in a phase of their own behind a
   // grid barrier: the same sums, bitwise.
   bool tile_reduce = true;
+  // Launched with programmatic dependent launch: the kernel fetches its first weights before it
+  // waits for the previous grid, and lets its dependent launch at the start of its last phase.
+  bool dependent_launch = false;
   // Optional, 32 zeroed u64 in device memory: CTA 0 adds each interval's duration (ns,
   // %globaltimer) to slots kDecoderLayerProfilePhases + i and counts launches in slot 31; interval
   // 2p is phase p's work in CTA 0 and 2p + 1 its grid barrier's wait (p: A, B, B', C, C', D, E; the
