@@ -305,6 +305,8 @@ TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
     const LayerResult prefetch =
         run({{"BLURR_CUDA_FUSED_LAYER_PREFETCH", "1"}, {"BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", "0"}});
     EXPECT_EQ(prefetch.x, base.x) << c.name << ": the L2 prefetches";
+    const LayerResult streamed = run({{"BLURR_CUDA_FUSED_LAYER_STREAM", "1"}});
+    EXPECT_EQ(streamed.x, base.x) << c.name << ": the streaming L2 prefetches";
     const LayerResult twice = run({}, 2);
     const LayerResult dependent = run({{"BLURR_CUDA_FUSED_LAYER_PDL", "1"}}, 2);
     EXPECT_EQ(dependent.x, twice.x) << c.name << ": programmatic dependent launch, two layers in a row";

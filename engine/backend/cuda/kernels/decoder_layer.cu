@@ -87,6 +87,7 @@ struct LayerParams {
   int row_blocks;        // attention row blocks (64 folded rows each)
   int prefetch;          // L2 prefetch of the o, gate_up and down weights at the start
   int tile_reduce;       // the last K part of an o / down unit adds the residual (no C' / E' phase)
+  int stream;            // each phase L2-prefetches the weights of the phase after the next
   unsigned long long* profile;  // null, or DecoderLayerArgs::profile
 };
 
@@ -332,6 +333,16 @@ __device__ __forceinline__ void NormGemmPhase(const bf16* x, int width, int rows
   }
 }
 
+// Into L2 (LayerParams::stream): the weights a unit's LoadUnit will read, one row segment of 2·kp
+// bytes per thread of warp 0 (32 rows: both slabs).
+__device__ __forceinline__ void PrefetchUnitL2(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0, int kp) {
+  if (threadIdx.x >= 2 * 16) return;
+  const int r = threadIdx.x;
+  const bf16* row = w + ((r < 16 ? fa : fb - 16) + r) * ldw + k0;
+  asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(row), "r"(static_cast<unsigned>(kp * sizeof(bf16)))
+               : "memory");
+}
+
 // C / E's item idx of y = a [T, K] · w [N, K]ᵀ in K parts of 128·ch columns: unit u = idx % (N / 32)
 // (32 features) of part idx / (N / 32), part-major so a CTA restages only when its part changes.
 __device__ __forceinline__ void LoadPartialItem(const bf16* w, int n, int k, int ch, int idx, SlabRegs& s) {
@@ -340,6 +351,16 @@ __device__ __forceinline__ void LoadPartialItem(const bf16* w, int n, int k, int
   const int part = idx / units;
   const int fa = (idx - part * units) * kUnitFeatures;
   LoadUnit(w, k, fa, fa + 16, static_cast<int64_t>(part) * kp, ch, s);
+}
+
+// PrefetchUnitL2 of item idx (as LoadPartialItem), when idx < items.
+__device__ __forceinline__ void PrefetchPartialItemL2(const bf16* w, int n, int k, int ch, int idx, int items) {
+  if (idx >= items) return;
+  const int units = n / kUnitFeatures;
+  const int kp = 128 * ch;
+  const int part = idx / units;
+  const int fa = (idx - part * units) * kUnitFeatures;
+  PrefetchUnitL2(w, k, fa, fa + 16, static_cast<int64_t>(part) * kp, kp);
 }
 
 // The residual of unit columns [fa, fa + 32) once all `parts` partials of the unit are written: each
@@ -487,6 +508,8 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
     const int2 fr = qkv_unit_rows(FirstItem(units_a));
     LoadUnit(p.qkv_w, width, fr.x, fr.y, 0, ch_a, s);
   }
+  // Streaming: each phase's own loads first, then the phase after next into L2 (C's item here).
+  if (p.stream != 0) PrefetchPartialItemL2(p.o_w, width, q_width, ch_c, blockIdx.x, (width / kUnitFeatures) * p.c_parts);
   asm volatile("griddepcontrol.wait;" ::: "memory");
   NormGemmPhase(
       p.x, width, rows, p.attn_norm, p.eps, p.qkv_w, units_a, qkv_unit_rows,
@@ -528,6 +551,9 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   // CTA without an item loads the last one's, unused: unconditional loads end the registers' earlier
   // contents, so they are not kept alive through the attention.)
   LoadPartialItem(p.o_w, width, q_width, ch_c, FirstItem((width / kUnitFeatures) * p.c_parts), s);
+  if (p.stream != 0) {  // D's units (one or two per CTA at the expert's shape)
+    for (int u = blockIdx.x; u < f / 16; u += gridDim.x) PrefetchUnitL2(p.gate_up_w, width, u * 16, f + u * 16, 0, width);
+  }
   EndPhase(p, 1, true);
 
   // ---- B': combine the splits into attn [T, NH·HD] ------------------------------------------------
@@ -572,6 +598,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   const int units_d = f / 16;
   const int first_d = FirstItem(units_d);
   LoadUnit(p.gate_up_w, width, first_d * 16, f + first_d * 16, 0, ch_a, s);
+  if (p.stream != 0) PrefetchPartialItemL2(p.down_w, width, f, ch_e, blockIdx.x, (width / kUnitFeatures) * p.e_parts);
   EndPhase(p, 3, true);
   if (p.tile_reduce == 0) ReduceResidual(p.x, p.partial, p.c_parts, rows, width);
   EndPhase(p, 4, p.tile_reduce == 0);
@@ -697,6 +724,7 @@ cudaError_t DecoderLayer(const DecoderLayerArgs& a, float* scratch, unsigned* ba
   p.row_blocks = (a.rows * a.num_heads + kRows - 1) / kRows;
   p.prefetch = a.prefetch ? 1 : 0;
   p.tile_reduce = a.tile_reduce ? 1 : 0;
+  p.stream = a.stream ? 1 : 0;
   p.profile = a.profile;
   if (p.c_parts == 0 || p.e_parts == 0) return cudaErrorInvalidValue;
   p.partial = scratch;

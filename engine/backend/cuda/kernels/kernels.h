@@ -243,6 +243,10 @@ struct DecoderLayerArgs {
   // Launched with programmatic dependent launch: the kernel fetches its first weights before it
   // waits for the previous grid, and lets its dependent launch at the start of its last phase.
   bool dependent_launch = false;
+  // Weight streaming: after its own first loads each phase asks L2 for the weights of the phase after
+  // the next (C's at the start, D's after the attention, E's after C), so HBM keeps streaming them in
+  // the order they are needed, a phase ahead.
+  bool stream = false;
   // Optional, 32 zeroed u64 in device memory: CTA 0 adds each interval's duration (ns,
   // %globaltimer) to slots kDecoderLayerProfilePhases + i and counts launches in slot 31; interval
   // 2p is phase p's work in CTA 0 and 2p + 1 its grid barrier's wait (p: A, B, B', C, C', D, E; the
