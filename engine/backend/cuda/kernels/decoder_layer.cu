@@ -448,8 +448,19 @@ __device__ __forceinline__ void ReduceResidual(bf16* x, const float* partial, in
 // x for the GEMM phases' last-part residuals, or null when C' and E' add them.
 __device__ __forceinline__ bf16* TileX(const LayerParams& p) { return p.tile_reduce != 0 ? p.x : nullptr; }
 
-// This CTA's first item of a phase of `items` (the last one for a CTA past them: see the callers).
-__device__ __forceinline__ int FirstItem(int items) { return min(static_cast<int>(blockIdx.x), items - 1); }
+// load() when `has`, else every register of `s` zeroed (see the callers).
+template <typename Load>
+__device__ __forceinline__ void LoadOrZero(bool has, SlabRegs& s, Load load) {
+  if (has) {
+    load();
+  } else {
+#pragma unroll
+    for (int c = 0; c < kMaxChunks; ++c) {
+      s.a[c] = make_uint4(0u, 0u, 0u, 0u);
+      s.b[c] = s.a[c];
+    }
+  }
+}
 
 // Ends phase `phase` (0: A, ..., 6: E): CTA 0's work mark, the grid barrier when `sync`, its mark.
 __device__ __forceinline__ void EndPhase(const LayerParams& p, int phase, bool sync) {
@@ -504,8 +515,8 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   // ---- A: norm, q|k|v, RoPE -------------------------------------------------------------------------
   // The first unit's weights, then (with programmatic dependent launch) the wait for the grid before
   // this one: everything after it may read what that grid wrote and overwrite what it read.
-  {
-    const int2 fr = qkv_unit_rows(FirstItem(units_a));
+  if (static_cast<int>(blockIdx.x) < units_a) {
+    const int2 fr = qkv_unit_rows(blockIdx.x);
     LoadUnit(p.qkv_w, width, fr.x, fr.y, 0, ch_a, s);
   }
   // Streaming: each phase's own loads first, then the phase after next into L2 (C's item here).
@@ -548,9 +559,10 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
     }
   }
   // C's first weights do not depend on the attention: in flight across B's and B''s barriers. (A
-  // CTA without an item loads the last one's, unused: unconditional loads end the registers' earlier
-  // contents, so they are not kept alive through the attention.)
-  LoadPartialItem(p.o_w, width, q_width, ch_c, FirstItem((width / kUnitFeatures) * p.c_parts), s);
+  // CTA without an item zeroes the registers instead: written on every path, their earlier contents
+  // end here and are not kept alive through the attention.)
+  LoadOrZero(static_cast<int>(blockIdx.x) < (width / kUnitFeatures) * p.c_parts, s,
+             [&] { LoadPartialItem(p.o_w, width, q_width, ch_c, blockIdx.x, s); });
   if (p.stream != 0) {  // D's units (one or two per CTA at the expert's shape)
     for (int u = blockIdx.x; u < f / 16; u += gridDim.x) PrefetchUnitL2(p.gate_up_w, width, u * 16, f + u * 16, 0, width);
   }
@@ -596,8 +608,8 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   PartialGemm(p.attn, p.o_w, width, q_width, ch_c, rows, panel, red, p.partial, s, TileX(p), p.barrier + 2);
   // D's first weights, in flight across the barrier(s) before it.
   const int units_d = f / 16;
-  const int first_d = FirstItem(units_d);
-  LoadUnit(p.gate_up_w, width, first_d * 16, f + first_d * 16, 0, ch_a, s);
+  LoadOrZero(static_cast<int>(blockIdx.x) < units_d, s,
+             [&] { LoadUnit(p.gate_up_w, width, blockIdx.x * 16, f + blockIdx.x * 16, 0, ch_a, s); });
   if (p.stream != 0) PrefetchPartialItemL2(p.down_w, width, f, ch_e, blockIdx.x, (width / kUnitFeatures) * p.e_parts);
   EndPhase(p, 3, true);
   if (p.tile_reduce == 0) ReduceResidual(p.x, p.partial, p.c_parts, rows, width);
@@ -611,7 +623,8 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
       },
       panel, red, s, ch_a, /*preloaded=*/true);
   // E's first weights, then the next layer's q|k|v into L2, in flight across the barrier.
-  LoadPartialItem(p.down_w, width, f, ch_e, FirstItem((width / kUnitFeatures) * p.e_parts), s);
+  LoadOrZero(static_cast<int>(blockIdx.x) < (width / kUnitFeatures) * p.e_parts, s,
+             [&] { LoadPartialItem(p.down_w, width, f, ch_e, blockIdx.x, s); });
   PrefetchL2Share(p.prefetch_next, p.prefetch_next_bytes);
   EndPhase(p, 5, true);
 
