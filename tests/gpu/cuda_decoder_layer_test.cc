@@ -275,7 +275,8 @@ TEST_F(CudaDecoderLayerTest, SwitchOffRunsTheCompositionAndBothAgree) {
 
 // The kernel's switches change where work happens, not the sums: the residuals added by the last K
 // part of each unit (default) or in phases of their own, with or without the L2 prefetches, with or
-// without programmatic dependent launch, are bitwise the same layer; the split-KV depth changes the
+// without programmatic dependent launch, with the panels staged by cp.async or bulk copies, are
+// bitwise the same layer; the split-KV depth changes the
 // attention's splits, each within tolerance.
 TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
   Rng rng(2026'12'18);
@@ -299,6 +300,7 @@ TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
       return Read(**cuda, lt.op, c.t);
     };
     const LayerResult base = run({});
+    const LayerResult twice = run({}, 2);
     const LayerResult phases = run({{"BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", "0"}});
     EXPECT_EQ(phases.x, base.x) << c.name << ": C' / E' against the last-part residuals";
     EXPECT_EQ(phases.k_rows, base.k_rows) << c.name;
@@ -307,7 +309,9 @@ TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
     EXPECT_EQ(prefetch.x, base.x) << c.name << ": the L2 prefetches";
     const LayerResult streamed = run({{"BLURR_CUDA_FUSED_LAYER_STREAM", "1"}});
     EXPECT_EQ(streamed.x, base.x) << c.name << ": the streaming L2 prefetches";
-    const LayerResult twice = run({}, 2);
+    const LayerResult bulk = run({{"BLURR_CUDA_FUSED_LAYER_BULK_STAGE", "1"}}, 2);
+    EXPECT_EQ(bulk.x, twice.x) << c.name << ": panels staged by bulk copies, two layers in a row";
+    EXPECT_EQ(bulk.k_rows, twice.k_rows) << c.name;
     const LayerResult dependent = run({{"BLURR_CUDA_FUSED_LAYER_PDL", "1"}}, 2);
     EXPECT_EQ(dependent.x, twice.x) << c.name << ": programmatic dependent launch, two layers in a row";
     EXPECT_EQ(dependent.v_rows, twice.v_rows) << c.name;

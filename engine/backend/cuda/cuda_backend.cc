@@ -86,6 +86,7 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //                            of each unit instead of in phases of their own (on; off: C' and E')
 //   BLURR_CUDA_FUSED_LAYER_STREAM  each of its phases L2-prefetches the weights of the phase after
 //                            the next, after its own loads (off)
+//   BLURR_CUDA_FUSED_LAYER_BULK_STAGE  its activation panels staged by one 1-D bulk copy per row (off)
 //   BLURR_CUDA_FUSED_LAYER_PDL  its programmatic dependent launch (off; =1: the next layer's CTAs
 //                            fetch their first weights while this layer's last phase ends)
 //   BLURR_CUDA_FUSED_LAYER_PROFILE   its mean phase durations logged at teardown (off)
@@ -775,6 +776,7 @@ class CudaBackend final : public Backend {
     a.min_tiles_per_split = attention_min_tiles_;
     a.tile_reduce = fused_layer_tile_reduce_;
     a.stream = fused_layer_stream_;
+    a.bulk_stage = fused_layer_bulk_stage_;
     if (layer_profile_ != nullptr) a.profile = static_cast<unsigned long long*>(layer_profile_->data());
     BLURR_ASSIGN_OR_RETURN(void* scratch,
                            Scratch(kOp, gpu::DecoderLayerScratchFloats(a, fused_layer_grid_) * sizeof(float)));
@@ -1390,6 +1392,7 @@ class CudaBackend final : public Backend {
   bool fused_layer_prefetch_next_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT: of the next layer's q|k|v
   bool fused_layer_tile_reduce_ = true;    // BLURR_CUDA_FUSED_LAYER_TILE_REDUCE: residuals by the last part
   bool fused_layer_stream_ = false;        // BLURR_CUDA_FUSED_LAYER_STREAM: L2 prefetch a phase ahead
+  bool fused_layer_bulk_stage_ = false;    // BLURR_CUDA_FUSED_LAYER_BULK_STAGE: panels by bulk copies
   // BLURR_CUDA_FUSED_LAYER_PDL=1: programmatic dependent launch of the fused layer (untried until its
   // first launch outside a capture tells whether the runtime takes it with a cooperative launch).
   enum class FusedLayerPdl { kOff, kUntried, kOn };
@@ -1463,6 +1466,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->fused_layer_prefetch_next_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", /*default_on=*/true);
   backend->fused_layer_tile_reduce_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", /*default_on=*/true);
   backend->fused_layer_stream_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_STREAM", /*default_on=*/false);
+  backend->fused_layer_bulk_stage_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_BULK_STAGE", /*default_on=*/false);
   if (EnvSwitch("BLURR_CUDA_FUSED_LAYER_PDL", /*default_on=*/false)) {
     backend->fused_layer_pdl_ = CudaBackend::FusedLayerPdl::kUntried;
   }

@@ -88,6 +88,7 @@ struct LayerParams {
   int prefetch;          // L2 prefetch of the o, gate_up and down weights at the start
   int tile_reduce;       // the last K part of an o / down unit adds the residual (no C' / E' phase)
   int stream;            // each phase L2-prefetches the weights of the phase after the next
+  int bulk_stage;        // panels staged by 1-D bulk copies (Stager)
   unsigned long long* profile;  // null, or DecoderLayerArgs::profile
 };
 
@@ -170,6 +171,50 @@ __device__ __forceinline__ void StagePanel(const bf16* a, int64_t lda, int64_t k
   CpAsyncWaitAll();
   __syncthreads();
 }
+
+// How a CTA stages its panels: StagePanel's cp.async, or (LayerParams::bulk_stage) one 1-D bulk
+// copy (the TMA unit) per row into the panel, completing on an mbarrier. The bulk form leaves the
+// panel rows past T as they were (each mma output column reads only its own row, and those columns
+// are never stored), so it moves only the T rows' bytes and issues T instructions instead of
+// 64 · kp / 8.
+struct Stager {
+  uint64_t* bar;   // the CTA's mbarrier (count 1), or null: cp.async
+  unsigned phase;  // the parity the next bulk staging completes
+
+  __device__ __forceinline__ void Stage(const bf16* a, int64_t lda, int64_t k0, int kp, int rows, bf16* panel) {
+    if (bar == nullptr) {
+      StagePanel(a, lda, k0, kp, rows, panel);
+      return;
+    }
+    const unsigned b = static_cast<unsigned>(__cvta_generic_to_shared(bar));
+    // The panel's earlier generic-proxy accesses (every thread's) before the async-proxy writes, and
+    // what other CTAs wrote before the last grid barrier before the async-proxy reads.
+    asm volatile("fence.proxy.async.shared::cta;" ::: "memory");
+    asm volatile("fence.proxy.async.global;" ::: "memory");
+    __syncthreads();
+    const unsigned bytes = static_cast<unsigned>(kp * sizeof(bf16));
+    if (threadIdx.x == 0) {
+      asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;" ::"r"(b), "r"(bytes * rows) : "memory");
+    }
+    if (static_cast<int>(threadIdx.x) < rows) {
+      const int r = threadIdx.x;
+      const unsigned dst = static_cast<unsigned>(__cvta_generic_to_shared(panel + r * PanelStride(kp)));
+      asm volatile(
+          "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];" ::"r"(dst),
+          "l"(a + r * lda + k0), "r"(bytes), "r"(b)
+          : "memory");
+    }
+    unsigned done = 0;
+    while (done == 0) {
+      asm volatile(
+          "{\n .reg .pred p;\n mbarrier.try_wait.parity.shared::cta.b64 p, [%1], %2;\n selp.u32 %0, 1, 0, p;\n}"
+          : "=r"(done)
+          : "r"(b), "r"(phase)
+          : "memory");
+    }
+    phase ^= 1u;
+  }
+};
 
 // Gemma's RMSNorm of the staged rows in place: x · rsqrt(mean(x²) + eps) · (1 + w), rounded to
 // bf16 (RmsNormKernel's formula; a warp per row, the row's sum of squares in fp32). A lane's gains
@@ -316,14 +361,14 @@ __device__ __forceinline__ void ReduceUnit(const float (&acc)[kNTiles][4], float
 template <typename UnitRows, typename Epi>
 __device__ __forceinline__ void NormGemmPhase(const bf16* x, int width, int rows, const bf16* norm_w, float eps,
                                               const bf16* w, int units, UnitRows unit_rows, Epi epi, bf16* panel,
-                                              float* red, SlabRegs& s, int ch, bool preloaded) {
+                                              float* red, SlabRegs& s, int ch, bool preloaded, Stager& stager) {
   if (static_cast<int>(blockIdx.x) >= units) return;
   auto load = [&](int u) {
     const int2 f = unit_rows(u);
     LoadUnit(w, width, f.x, f.y, 0, ch, s);
   };
   if (!preloaded) load(blockIdx.x);
-  StagePanel(x, width, 0, width, rows, panel);
+  stager.Stage(x, width, 0, width, rows, panel);
   NormPanel(panel, width, rows, norm_w, eps);
   for (int u = blockIdx.x; u < units; u += gridDim.x) {
     float acc[kNTiles][4];
@@ -397,7 +442,7 @@ __device__ __forceinline__ void LastPartAddsResidual(bf16* x, const float* parti
 // unit adds the residual (LastPartAddsResidual, `counters` one per unit), else C' / E' do.
 __device__ __forceinline__ void PartialGemm(const bf16* a, const bf16* w, int n, int k, int ch, int rows,
                                             bf16* panel, float* red, float* partial, SlabRegs& s, bf16* x,
-                                            unsigned* counters) {
+                                            unsigned* counters, Stager& stager) {
   const int units = n / kUnitFeatures;
   const int kp = 128 * ch;
   const int parts = k / kp;
@@ -407,7 +452,7 @@ __device__ __forceinline__ void PartialGemm(const bf16* a, const bf16* w, int n,
     const int part = idx / units;
     const int u = idx - part * units;
     if (part != staged) {
-      StagePanel(a, k, static_cast<int64_t>(part) * kp, kp, rows, panel);
+      stager.Stage(a, k, static_cast<int64_t>(part) * kp, kp, rows, panel);
       staged = part;
     }
     float acc[kNTiles][4];
@@ -487,6 +532,16 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   const int ch_c = CC != 0 ? CC : q_width / p.c_parts / 128;
   const int ch_e = CE != 0 ? CE : f / p.e_parts / 128;
   SlabRegs s;  // the next GEMM phase's first weights, requested ahead of the barrier before it
+  __shared__ uint64_t stage_bar;
+  Stager stager{p.bulk_stage != 0 ? &stage_bar : nullptr, 0u};
+  if (p.bulk_stage != 0) {
+    if (threadIdx.x == 0) {
+      const unsigned b = static_cast<unsigned>(__cvta_generic_to_shared(&stage_bar));
+      asm volatile("mbarrier.init.shared::cta.b64 [%0], 1;" ::"r"(b) : "memory");
+      asm volatile("fence.mbarrier_init.release.cluster;" ::: "memory");
+    }
+    __syncthreads();
+  }
   Mark(p.profile, 0);
 
   constexpr int kUnitsPerHead = HD / kUnitFeatures;
@@ -541,7 +596,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
         dst[i] = __float2bfloat16_rn(static_cast<float>(__dsub_rn(__dmul_rn(x1, cs.x), __dmul_rn(x2, cs.y))));
         dst[HD / 2 + i] = __float2bfloat16_rn(static_cast<float>(__dadd_rn(__dmul_rn(x2, cs.x), __dmul_rn(x1, cs.y))));
       },
-      panel, red, s, ch_a, /*preloaded=*/true);
+      panel, red, s, ch_a, /*preloaded=*/true, stager);
   EndPhase(p, 0, true);
 
   // ---- B: attention, two 4-warp blocks per CTA --------------------------------------------------
@@ -605,7 +660,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   EndPhase(p, 2, p.mqa.num_splits > 1);
 
   // ---- C, C': x += attn · o_wᵀ ------------------------------------------------------------------
-  PartialGemm(p.attn, p.o_w, width, q_width, ch_c, rows, panel, red, p.partial, s, TileX(p), p.barrier + 2);
+  PartialGemm(p.attn, p.o_w, width, q_width, ch_c, rows, panel, red, p.partial, s, TileX(p), p.barrier + 2, stager);
   // D's first weights, in flight across the barrier(s) before it.
   const int units_d = f / 16;
   LoadOrZero(static_cast<int>(blockIdx.x) < units_d, s,
@@ -621,7 +676,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
       [&](int u, int r, int c, float va, float vb) {
         p.act[static_cast<int64_t>(r) * f + u * 16 + c] = __float2bfloat16_rn(GeluTanh(RoundBf16(va)) * RoundBf16(vb));
       },
-      panel, red, s, ch_a, /*preloaded=*/true);
+      panel, red, s, ch_a, /*preloaded=*/true, stager);
   // E's first weights, then the next layer's q|k|v into L2, in flight across the barrier.
   LoadOrZero(static_cast<int>(blockIdx.x) < (width / kUnitFeatures) * p.e_parts, s,
              [&] { LoadPartialItem(p.down_w, width, f, ch_e, blockIdx.x, s); });
@@ -632,7 +687,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   // A programmatic dependent (the next layer) may launch: its CTAs take the SMs as these exit and
   // fetch their first weights, then wait for this grid's completion.
   asm volatile("griddepcontrol.launch_dependents;");
-  PartialGemm(p.act, p.down_w, width, f, ch_e, rows, panel, red, p.partial, s, TileX(p), p.barrier + 2);
+  PartialGemm(p.act, p.down_w, width, f, ch_e, rows, panel, red, p.partial, s, TileX(p), p.barrier + 2, stager);
   EndPhase(p, 6, p.tile_reduce == 0);
   if (p.tile_reduce == 0) ReduceResidual(p.x, p.partial, p.e_parts, rows, width);
   Mark(p.profile, 15);
@@ -738,6 +793,7 @@ cudaError_t DecoderLayer(const DecoderLayerArgs& a, float* scratch, unsigned* ba
   p.prefetch = a.prefetch ? 1 : 0;
   p.tile_reduce = a.tile_reduce ? 1 : 0;
   p.stream = a.stream ? 1 : 0;
+  p.bulk_stage = a.bulk_stage ? 1 : 0;
   p.profile = a.profile;
   if (p.c_parts == 0 || p.e_parts == 0) return cudaErrorInvalidValue;
   p.partial = scratch;

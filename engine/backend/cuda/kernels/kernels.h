@@ -247,6 +247,8 @@ struct DecoderLayerArgs {
   // the next (C's at the start, D's after the attention, E's after C), so HBM keeps streaming them in
   // the order they are needed, a phase ahead.
   bool stream = false;
+  // The activation panels staged by one 1-D bulk copy (TMA) per row instead of 16-byte cp.async.
+  bool bulk_stage = false;
   // Optional, 32 zeroed u64 in device memory: CTA 0 adds each interval's duration (ns,
   // %globaltimer) to slots kDecoderLayerProfilePhases + i and counts launches in slot 31; interval
   // 2p is phase p's work in CTA 0 and 2p + 1 its grid barrier's wait (p: A, B, B', C, C', D, E; the
