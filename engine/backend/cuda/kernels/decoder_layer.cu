@@ -272,6 +272,12 @@ struct SlabRegs {
   uint4 a[kMaxChunks], b[kMaxChunks];
 };
 
+// Chunk c of `s` zeroed: a register every path writes, so its earlier contents end there.
+__device__ __forceinline__ void ZeroChunk(SlabRegs& s, int c) {
+  s.a[c] = make_uint4(0u, 0u, 0u, 0u);
+  s.b[c] = s.a[c];
+}
+
 // Warp w's slab (w & 1: rows fb.., else fa..) of w [*, ldw], columns k0 + [(w >> 1)·32·ch, +32·ch):
 // all 2·ch 16-byte loads are issued before any is used.
 __device__ __forceinline__ void LoadUnit(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0, int ch,
@@ -286,9 +292,8 @@ __device__ __forceinline__ void LoadUnit(const bf16* w, int64_t ldw, int64_t fa,
     if (c < ch) {
       s.a[c] = LoadStreaming(base + g * ldw + 32 * c);
       s.b[c] = LoadStreaming(base + (g + 8) * ldw + 32 * c);
-    } else {  // every register written: the old contents end here (UnitMma reads only c < ch)
-      s.a[c] = make_uint4(0u, 0u, 0u, 0u);
-      s.b[c] = s.a[c];
+    } else {  // UnitMma reads only c < ch
+      ZeroChunk(s, c);
     }
   }
 }
@@ -390,22 +395,23 @@ __device__ __forceinline__ void PrefetchUnitL2(const bf16* w, int64_t ldw, int64
 
 // C / E's item idx of y = a [T, K] · w [N, K]ᵀ in K parts of 128·ch columns: unit u = idx % (N / 32)
 // (32 features) of part idx / (N / 32), part-major so a CTA restages only when its part changes.
-__device__ __forceinline__ void LoadPartialItem(const bf16* w, int n, int k, int ch, int idx, SlabRegs& s) {
+// {first feature fa of the unit (fb = fa + 16), first column k0 of the part}.
+__device__ __forceinline__ int2 PartialItem(int n, int ch, int idx) {
   const int units = n / kUnitFeatures;
-  const int kp = 128 * ch;
   const int part = idx / units;
-  const int fa = (idx - part * units) * kUnitFeatures;
-  LoadUnit(w, k, fa, fa + 16, static_cast<int64_t>(part) * kp, ch, s);
+  return make_int2((idx - part * units) * kUnitFeatures, part * 128 * ch);
+}
+
+__device__ __forceinline__ void LoadPartialItem(const bf16* w, int n, int k, int ch, int idx, SlabRegs& s) {
+  const int2 it = PartialItem(n, ch, idx);
+  LoadUnit(w, k, it.x, it.x + 16, it.y, ch, s);
 }
 
 // PrefetchUnitL2 of item idx (as LoadPartialItem), when idx < items.
 __device__ __forceinline__ void PrefetchPartialItemL2(const bf16* w, int n, int k, int ch, int idx, int items) {
   if (idx >= items) return;
-  const int units = n / kUnitFeatures;
-  const int kp = 128 * ch;
-  const int part = idx / units;
-  const int fa = (idx - part * units) * kUnitFeatures;
-  PrefetchUnitL2(w, k, fa, fa + 16, static_cast<int64_t>(part) * kp, kp);
+  const int2 it = PartialItem(n, ch, idx);
+  PrefetchUnitL2(w, k, it.x, it.x + 16, it.y, 128 * ch);
 }
 
 // The residual of unit columns [fa, fa + 32) once all `parts` partials of the unit are written: each
@@ -500,10 +506,7 @@ __device__ __forceinline__ void LoadOrZero(bool has, SlabRegs& s, Load load) {
     load();
   } else {
 #pragma unroll
-    for (int c = 0; c < kMaxChunks; ++c) {
-      s.a[c] = make_uint4(0u, 0u, 0u, 0u);
-      s.b[c] = s.a[c];
-    }
+    for (int c = 0; c < kMaxChunks; ++c) ZeroChunk(s, c);
   }
 }
 
@@ -693,6 +696,9 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
   Mark(p.profile, 15);
 }
 
+// DecoderLayerSupported's widths (at most kMaxPanelK) give at most this many o / down units.
+static_assert(kMaxPanelK / kUnitFeatures <= kDecoderLayerBarrierWords - 2, "a unit counter per o / down unit");
+
 bool ValidPart(int kp) { return kp == 1024 || kp == 512 || kp == 256; }
 
 // The K parts of a projection of n outputs and depth k: the most (a power of two) whose units still
@@ -761,7 +767,6 @@ cudaError_t InitDecoderLayer() {
 
 cudaError_t DecoderLayer(const DecoderLayerArgs& a, float* scratch, unsigned* barrier, int grid, cudaStream_t stream) {
   if (!DecoderLayerSupported(a.rows, a.width, a.num_heads, 1, a.head_dim, a.mlp) || grid < 1 || scratch == nullptr ||
-      a.width / kUnitFeatures > kDecoderLayerBarrierWords - 2 ||
       barrier == nullptr || a.cache_row0 < 0 || a.cache_row0 + a.rows > a.key_rows) {
     return cudaErrorInvalidValue;
   }
