@@ -3,6 +3,7 @@
 #include <utility>
 
 #include "absl/strings/str_cat.h"
+#include "engine/backend/op_checks.h"
 #include "engine/core/status.h"
 
 namespace blurr {
@@ -72,16 +73,8 @@ absl::Status Backend::CopyMany(absl::Span<const CopyPair> copies) {
 }
 
 absl::Status Backend::DecoderLayer(const DecoderLayerOp& op) {
-  if (!op.x.defined() || op.x.rank() != 2) return absl::InvalidArgumentError("DecoderLayer: x must be [T, W]");
+  BLURR_RETURN_IF_ERROR(op_checks::CheckDecoderLayerRows(op));
   const int64_t t = op.x.dim(0);
-  if (!op.k_cache.defined() || !op.v_cache.defined() || op.k_cache.rank() != 2) {
-    return absl::InvalidArgumentError("DecoderLayer: k_cache and v_cache must be [Tk, NKV·HD]");
-  }
-  if (op.cache_row0 < 0 || op.key_rows < op.cache_row0 + t || op.key_rows > op.k_cache.dim(0)) {
-    return absl::InvalidArgumentError(absl::StrCat("DecoderLayer: cache rows [", op.cache_row0, ", ",
-                                                   op.cache_row0 + t, ") must lie in the key rows [0, ", op.key_rows,
-                                                   ") of a cache of ", op.k_cache.dim(0), " rows"));
-  }
   const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
   const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
   BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,

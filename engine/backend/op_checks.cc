@@ -223,6 +223,20 @@ absl::Status CheckSplitQkvRope(const Tensor& qkv, const Tensor& positions, int n
   return CheckRope(kOp, t, positions, head_dim, max_wavelength);
 }
 
+absl::Status CheckDecoderLayerRows(const DecoderLayerOp& op) {
+  if (!op.x.defined() || op.x.rank() != 2) return absl::InvalidArgumentError("DecoderLayer: x must be [T, W]");
+  const int64_t t = op.x.dim(0);
+  if (!op.k_cache.defined() || !op.v_cache.defined() || op.k_cache.rank() != 2) {
+    return absl::InvalidArgumentError("DecoderLayer: k_cache and v_cache must be [Tk, NKV·HD]");
+  }
+  if (op.cache_row0 < 0 || op.key_rows < op.cache_row0 + t || op.key_rows > op.k_cache.dim(0)) {
+    return absl::InvalidArgumentError(absl::StrCat("DecoderLayer: cache rows [", op.cache_row0, ", ",
+                                                   op.cache_row0 + t, ") must lie in the key rows [0, ", op.key_rows,
+                                                   ") of a cache of ", op.k_cache.dim(0), " rows"));
+  }
+  return absl::OkStatus();
+}
+
 absl::Status CheckRmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
                                  const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                                  float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) {

@@ -92,6 +92,11 @@ absl::Status CheckAttention(const Tensor& q, const Tensor& k, const Tensor& v, c
                             int num_heads, int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
                             const Tensor& out);
 
+// DecoderLayer's row layout: x [T, W], k_cache and v_cache [Tk, ·] of equal rank 2, and the rows
+// [cache_row0, cache_row0 + T) inside the key rows [0, key_rows) of the cache (the ops it is made
+// of check the rest).
+absl::Status CheckDecoderLayerRows(const DecoderLayerOp& op);
+
 // PatchEmbed: images [N, 3, S, S], w [D, 3, p, p] with p >= 1 dividing S, b [D], pos [T, D] and
 // out [N·T, D] with T = (S/p)². Sets the sizes on success.
 struct PatchEmbedShape {

@@ -5,8 +5,9 @@
 // The K/V cache rows past the prefix hold NaN until the layer writes them, and padding keys
 // (key_valid 0) hold NaN too: neither may leak. Also: the kernel is what ran (launch counter), it
 // is bitwise repeatable eagerly and in graph replays, it agrees with the bf16 composition
-// (the default, BLURR_CUDA_FUSED_LAYER unset; the kernel is opt-in), and problems it does not
-// serve (F32, positions instead of a RoPE table) take the composition with the same results.
+// (the default, BLURR_CUDA_FUSED_LAYER unset; the kernel is opt-in), problems it does not
+// serve (F32, positions instead of a RoPE table) take the composition with the same results, and
+// the composition's L2 weight streaming (BLURR_CUDA_L2_STREAM) changes no bit.
 //
 // Every test skips when no CUDA device is present.
 #include <cmath>
@@ -319,6 +320,47 @@ TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
       const LayerResult split = run({{"BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", tiles}});
       EXPECT_LE(MaxNonFiniteOrRel(split.x, ref.x), 2e-2) << c.name << ": splits of at least " << tiles << " tiles";
       EXPECT_LE(MaxNonFiniteOrRel(split.v_rows, ref.v_rows), 1e-2) << c.name;
+    }
+  }
+}
+
+// The composition (the default path) asks L2 for each GEMM's weights a kernel or two ahead
+// (BLURR_CUDA_L2_STREAM, on): a hint carried by the split, norm and gate kernels, so the layer is
+// bitwise the one without it, eagerly and in a graph replay, in bf16 and F32, at every shape.
+TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise) {
+  Rng rng(2026'12'19);
+  for (const DType dt : {DType::kBF16, DType::kF32}) {
+    for (const LayerCase& c : Cases()) {
+      const LayerInputs in = MakeInputs(c, rng);
+      auto run = [&](const char* stream, bool graph) -> LayerResult {
+        const ScopedEnv env("BLURR_CUDA_L2_STREAM", stream);
+        auto cuda = CreateCudaBackend(0, dt);
+        EXPECT_TRUE(cuda.ok()) << cuda.status();
+        if (!cuda.ok()) return {};
+        LayerTensors lt = MakeOp(**cuda, dt, c, in, /*rope_table=*/true);
+        if (graph) {
+          EXPECT_TRUE((*cuda)->BeginCapture().ok());
+          EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok()) << c.name;
+          auto g = (*cuda)->EndCapture();
+          EXPECT_TRUE(g.ok()) << g.status();
+          if (!g.ok()) return {};
+          EXPECT_TRUE((*cuda)->Replay(**g).ok()) << c.name;
+        } else {
+          const absl::Status st = (*cuda)->DecoderLayer(lt.op);
+          EXPECT_TRUE(st.ok()) << c.name << ": " << st;
+        }
+        EXPECT_EQ(GetCudaBackendInfo(**cuda)->fused_layer_launches, 0) << c.name;
+        return Read(**cuda, lt.op, c.t);
+      };
+      const std::string what = absl::StrCat(c.name, " ", DTypeName(dt));
+      const LayerResult plain = run("0", false);
+      const LayerResult streamed = run("1", false);
+      const LayerResult replayed = run("1", true);
+      EXPECT_EQ(streamed.x, plain.x) << what;
+      EXPECT_EQ(streamed.k_rows, plain.k_rows) << what;
+      EXPECT_EQ(streamed.v_rows, plain.v_rows) << what;
+      EXPECT_EQ(replayed.x, plain.x) << what << " (graph)";
+      EXPECT_EQ(gpu_test::CountNonFinite(plain.x), 0) << what;
     }
   }
 }

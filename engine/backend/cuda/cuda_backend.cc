@@ -79,6 +79,8 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_FUSED_LAYER   DecoderLayer (the action expert's layer in the denoise) as one
 //                            cooperative kernel, decoder_layer.cu (off: measured slower than the
 //                            composition of ops; =1 turns it on)
+//   BLURR_CUDA_L2_STREAM     the composed DecoderLayer asks L2 for each GEMM's weights one or two
+//                            kernels ahead (on; unmeasured as of session 10: A/B it)
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights at
 //                            its start (off: measured slower in the Act)
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT  its L2 prefetch of the next layer's q|k|v weights (on)
@@ -586,6 +588,19 @@ class CudaBackend final : public Backend {
 
   absl::Status RmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
                            GemmEpilogue epilogue, const Tensor& y) override {
+    return NormGemm(x, norm_w, eps, w, bias, epilogue, y, nullptr);
+  }
+
+ private:
+  // L2 prefetches that RunGemm's own kernels carry: the RmsNorm ahead of the library GEMM and the
+  // gate after it (the small-M kernel, which does both itself, carries none).
+  struct GemmPrefetch {
+    gpu::L2Prefetch with_norm, with_gate;
+  };
+
+  // RmsNormGemm, whose norm and gate kernels carry `prefetch` when it is set.
+  absl::Status NormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
+                        GemmEpilogue epilogue, const Tensor& y, const GemmPrefetch* prefetch) {
     constexpr absl::string_view kOp = "RmsNormGemm";
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "norm_w", norm_w));
@@ -600,9 +615,10 @@ class CudaBackend final : public Backend {
     const GemmNorm norm{norm_w.raw(), eps};
     return RunGemm(kOp, x.raw(), x.dtype(), w.raw(), bias.defined() ? bias.raw() : nullptr,
                    bias.defined() ? bias.dtype() : y.dtype(), shape.m, shape.n, shape.k, epilogue,
-                   GemmOutput::kOverwrite, y.raw(), y.dtype(), &norm);
+                   GemmOutput::kOverwrite, y.raw(), y.dtype(), &norm, prefetch);
   }
 
+ public:
   absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) override {
     constexpr absl::string_view kOp = "RmsNorm";
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
@@ -689,6 +705,15 @@ class CudaBackend final : public Backend {
   absl::Status RmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
                               const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                               float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
+    return QkvRope(x, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v, {});
+  }
+
+ private:
+  // RmsNormQkvRope, whose split kernel after the projection carries `after_projection` (weights
+  // the next ops read, L2Prefetch).
+  absl::Status QkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& positions,
+                       int num_heads, int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
+                       const Tensor& k, const Tensor& v, const gpu::L2Prefetch& after_projection) {
     constexpr absl::string_view kOp = "RmsNormQkvRope";
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "norm_w", norm_w));
@@ -730,16 +755,18 @@ class CudaBackend final : public Backend {
       using T = decltype(tag);
       return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions), t,
                                                 num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
-                                                MutPtr<T>(k), MutPtr<T>(v), stream()));
+                                                MutPtr<T>(k), MutPtr<T>(v), stream(), after_projection));
     });
   }
 
+ public:
   // The fused decoder layer kernel (decoder_layer.cu) when it serves the problem: bf16, the fused
   // attention, a RopeTable, the kernel's shapes, contiguous 16-byte aligned operands. Anything
-  // else runs the composition of Backend::DecoderLayer, whose ops validate their arguments.
+  // else runs the composition of Backend::DecoderLayer, whose ops validate their arguments, with
+  // the weights streamed into L2 ahead of their GEMMs unless BLURR_CUDA_L2_STREAM=0.
   absl::Status DecoderLayer(const DecoderLayerOp& op) override {
     constexpr absl::string_view kOp = "DecoderLayer";
-    if (!FusedLayerTakes(op)) return Backend::DecoderLayer(op);
+    if (!FusedLayerTakes(op)) return l2_stream_ ? StreamedDecoderLayer(op) : Backend::DecoderLayer(op);
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     gpu::DecoderLayerArgs a;
@@ -1037,7 +1064,8 @@ class CudaBackend final : public Backend {
   // kernel for what cuBLASLt declines.
   absl::Status RunGemm(absl::string_view op, const void* x, DType x_dtype, const void* w, const void* bias,
                        DType bias_dtype, int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, GemmOutput output,
-                       void* y, DType y_dtype, const GemmNorm* norm = nullptr) {
+                       void* y, DType y_dtype, const GemmNorm* norm = nullptr,
+                       const GemmPrefetch* prefetch = nullptr) {
     if (m == 0 || n == 0) return absl::OkStatus();
     const bool accumulate = output == GemmOutput::kAccumulate;
     const bool gated = epilogue == GemmEpilogue::kGeluTanhGate;
@@ -1097,7 +1125,8 @@ class CudaBackend final : public Backend {
       BLURR_RETURN_IF_ERROR(WithElementType(act_, [&](auto tag) {
         using T = decltype(tag);
         return Launched(op, gpu::RmsNorm<T>(static_cast<const T*>(x_ab), static_cast<const T*>(norm->w), norm->eps, m,
-                                            k, static_cast<T*>(xn), stream()));
+                                            k, static_cast<T*>(xn), stream(),
+                                            prefetch != nullptr ? prefetch->with_norm : gpu::L2Prefetch{}));
       }));
       x_ab = xn;
     }
@@ -1106,7 +1135,8 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(RunLibraryGemm(op, x_ab, w, bias_y, m, n, k, GemmEpilogue::kNone, false, h, y_dtype));
     return WithElementType(y_dtype, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(op, gpu::GeluTanhGate<T>(static_cast<const T*>(h), m, n / 2, static_cast<T*>(y), stream()));
+      return Launched(op, gpu::GeluTanhGate<T>(static_cast<const T*>(h), m, n / 2, static_cast<T*>(y), stream(),
+                                               prefetch != nullptr ? prefetch->with_gate : gpu::L2Prefetch{}));
     });
   }
 
@@ -1139,6 +1169,37 @@ class CudaBackend final : public Backend {
     }
     absl::StrAppend(&line, " total ", absl::StrFormat("%.2f", total));
     BLURR_LOG(INFO) << line;
+  }
+
+  // Backend::DecoderLayer's ops in its order, each GEMM's weights asked of L2 one or two kernels
+  // ahead (a layer-step of the expert streams ~33 MB of weights for 51 rows, and cuBLASLt's picks
+  // for such a GEMM reach 16-49% of HBM bandwidth fetching them on demand, ncu, session 7):
+  //   the q|k|v split (after its projection) asks for o_w and gate_up_w: the attention between
+  //     moves almost no bytes, so HBM is idle there;
+  //   the MLP's RmsNorm asks for down_w, fetched while gate_up reads its weights from L2;
+  //   the gate asks for the next layer's qkv_w (op.next_qkv_w), fetched while down runs.
+  // A prefetch is a hint: the results are bitwise those of the plain composition.
+  absl::Status StreamedDecoderLayer(const DecoderLayerOp& op) {
+    BLURR_RETURN_IF_ERROR(op_checks::CheckDecoderLayerRows(op));
+    auto add = [&](gpu::L2Prefetch& p, const Tensor& t) {
+      if (t.defined() && t.device() == device_) p.Add(t.raw(), t.nbytes());
+    };
+    gpu::L2Prefetch after_qkv;
+    add(after_qkv, op.o_w);
+    add(after_qkv, op.gate_up_w);
+    GemmPrefetch mlp;
+    add(mlp.with_norm, op.down_w);
+    add(mlp.with_gate, op.next_qkv_w);
+    const int64_t t = op.x.dim(0);
+    BLURR_RETURN_IF_ERROR(QkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads, op.num_kv_heads,
+                                  op.head_dim, op.max_wavelength, op.q, op.k_cache.Slice(op.cache_row0, op.cache_row0 + t),
+                                  op.v_cache.Slice(op.cache_row0, op.cache_row0 + t), after_qkv));
+    BLURR_RETURN_IF_ERROR(Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows), op.mask,
+                                    op.num_heads, op.num_kv_heads, op.head_dim, op.scale, op.attention, op.attn));
+    BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
+    BLURR_RETURN_IF_ERROR(
+        NormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, op.act, &mlp));
+    return Gemm(op.act, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x);
   }
 
   bool FusedLayerTakes(const DecoderLayerOp& op) const {
@@ -1388,6 +1449,7 @@ class CudaBackend final : public Backend {
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int64_t small_m_launches_ = 0;
   bool fused_layer_ = false;          // BLURR_CUDA_FUSED_LAYER=1: DecoderLayer as one kernel
+  bool l2_stream_ = true;                  // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   bool fused_layer_prefetch_ = false;      // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
   bool fused_layer_prefetch_next_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT: of the next layer's q|k|v
   bool fused_layer_tile_reduce_ = true;    // BLURR_CUDA_FUSED_LAYER_TILE_REDUCE: residuals by the last part
@@ -1462,6 +1524,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->fused_layer_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER", /*default_on=*/false);
   // Off: in the Act the start-of-layer prefetch of the o, gate_up and down weights cost 1.9 ms per
   // pi0 Act (H100, session 8: 20.83 vs 18.96 ms).
+  backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/true);
   backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/false);
   backend->fused_layer_prefetch_next_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", /*default_on=*/true);
   backend->fused_layer_tile_reduce_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", /*default_on=*/true);

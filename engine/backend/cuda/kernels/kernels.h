@@ -27,6 +27,26 @@ using bf16 = __nv_bfloat16;
 // The elementwise activation applied by Activation and by the GEMM post-pass.
 enum class Act : uint8_t { kNone, kGeluTanh, kSilu };
 
+// Byte ranges of device memory (weights a later kernel reads) that a kernel asks L2 to fetch as it
+// starts: cp.async.bulk.prefetch.L2 in 16 KB pieces spread over the grid's threads. A hint: it
+// neither blocks nor faults, changes no result, and HBM streams the bytes while this kernel and the
+// next ones run. Ranges start 16-byte aligned; a tail of under 16 bytes is not fetched. The launchers
+// that take one (RmsNorm, SplitQkvRope, GeluTanhGate) default to none.
+struct L2Prefetch {
+  static constexpr int kRanges = 3;
+  const void* ptr[kRanges] = {};
+  size_t bytes[kRanges] = {};
+  int count = 0;
+  // Appends [p, p + n) when p is non-null, 16-byte aligned and n >= 16; else leaves it out.
+  void Add(const void* p, size_t n) {
+    if (count < kRanges && p != nullptr && reinterpret_cast<uintptr_t>(p) % 16 == 0 && n >= 16) {
+      ptr[count] = p;
+      bytes[count] = n / 16 * 16;
+      ++count;
+    }
+  }
+};
+
 // ---- elementwise (elementwise.cu) -----------------------------------------------------------
 // out[i] = TOut(in[i]) for i < n (float <-> bf16, round to nearest even).
 template <typename TIn, typename TOut>
@@ -40,7 +60,8 @@ template <typename T>
 cudaError_t Activation(const T* x, int64_t n, Act act, T* out, cudaStream_t stream);
 // out [M, F] = gelu_tanh(gate_up[:, :F]) * gate_up[:, F:]  for gate_up [M, 2F].
 template <typename T>
-cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream);
+cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream,
+                         const L2Prefetch& prefetch = {});
 // x[i] += dt * v[i] (no fused multiply-add, as the CPU reference).
 cudaError_t EulerUpdate(float* x, const float* v, int64_t n, float dt, cudaStream_t stream);
 // Up to kMaxCopyRegions device-to-device copies in one launch (an Act's per-episode caches: ~40
@@ -110,7 +131,8 @@ cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16*
 // ---- norms (norm.cu) -------------------------------------------------------------------------
 // out [M, C] = x * rsqrt(mean(x^2) + eps) * (1 + w). out may alias x.
 template <typename T>
-cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream);
+cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream,
+                    const L2Prefetch& prefetch = {});
 // out [M, C] = (x - mean) * rsqrt(var + eps) * w + b, two-pass variance. out may alias x.
 template <typename T>
 cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, int64_t c, T* out,
@@ -122,7 +144,8 @@ cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, 
 // (RopeTable's, [T][HD/2] (cos, sin)) when it is not null: bit-identical results. NH may be 0.
 template <typename T>
 cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* table, int64_t t, int num_heads,
-                         int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream);
+                         int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream,
+                         const L2Prefetch& prefetch = {});
 // table [T][HD/2] = (cos, sin) of positions[r] / max_wavelength^(2i/HD), computed as SplitQkvRope
 // computes them (one thread per pair).
 cudaError_t RopeTable(const int32_t* positions, int64_t t, int head_dim, float max_wavelength, double2* table,

@@ -40,7 +40,9 @@ __global__ void RopeTableKernel(const int32_t* positions, int64_t pairs, int hal
 template <typename T>
 __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __restrict__ positions,
                                    const double2* __restrict__ table, int num_heads, int num_kv_heads, int head_dim,
-                                   double max_wavelength, T* __restrict__ q, T* __restrict__ k, T* __restrict__ v) {
+                                   double max_wavelength, T* __restrict__ q, T* __restrict__ k, T* __restrict__ v,
+                                   const L2Prefetch prefetch) {
+  IssueL2Prefetch(prefetch);
   const int64_t r = blockIdx.x;
   const int h = static_cast<int>(blockIdx.y);
   const int64_t q_width = int64_t{num_heads} * head_dim;
@@ -69,14 +71,15 @@ __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __r
 
 template <typename T>
 cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* table, int64_t t, int num_heads,
-                         int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream) {
+                         int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream,
+                         const L2Prefetch& prefetch) {
   if (t <= 0) return cudaSuccess;
   const int heads = num_heads + 2 * num_kv_heads;
   if (t > INT32_MAX || heads > 65535) return cudaErrorInvalidValue;
   const int pairs = (positions != nullptr || table != nullptr) ? head_dim / 2 : head_dim;
   const int threads = pairs <= 32 ? 32 : (pairs <= 64 ? 64 : kThreads);
   SplitQkvRopeKernel<<<dim3(static_cast<unsigned>(t), static_cast<unsigned>(heads)), threads, 0, stream>>>(
-      qkv, positions, table, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v);
+      qkv, positions, table, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v, prefetch);
   return cudaGetLastError();
 }
 
@@ -91,8 +94,8 @@ cudaError_t RopeTable(const int32_t* positions, int64_t t, int head_dim, float m
 }
 
 template cudaError_t SplitQkvRope<float>(const float*, const int32_t*, const double2*, int64_t, int, int, int, float,
-                                         float*, float*, float*, cudaStream_t);
+                                         float*, float*, float*, cudaStream_t, const L2Prefetch&);
 template cudaError_t SplitQkvRope<bf16>(const bf16*, const int32_t*, const double2*, int64_t, int, int, int, float,
-                                        bf16*, bf16*, bf16*, cudaStream_t);
+                                        bf16*, bf16*, bf16*, cudaStream_t, const L2Prefetch&);
 
 }  // namespace blurr::gpu
