@@ -15,6 +15,7 @@
 #include <chrono>
 #include <cstddef>
 #include <cstdint>
+#include <initializer_list>
 #include <memory>
 #include <string>
 
@@ -248,6 +249,12 @@ class Backend {
   // The default runs exactly those ops (RmsNormQkvRope, Attention, Gemm accumulate, RmsNormGemm
   // with kGeluTanhGate, Gemm accumulate); a backend may run the layer as one kernel instead.
   virtual absl::Status DecoderLayer(const DecoderLayerOp& op);
+
+  // A hint, no op: `weights` (device tensors) are read by ops after the next one, so a backend may
+  // start fetching them into a cache with the next op it runs (the CUDA backend: its next norm,
+  // q|k|v split or gate kernel asks L2 for them, while the GEMM after it runs). A later hint
+  // replaces one not yet taken. No result changes; the default ignores it.
+  virtual void PrefetchHint(std::initializer_list<Tensor> weights) { (void)weights; }
 
  protected:
   // CopyMany past its overlap check; the default runs Copy on each pair in order.

@@ -495,9 +495,13 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
   const float eps = vc.layer_norm_eps;
   const float scale = 1.0f / std::sqrt(static_cast<float>(vc.head_dim()));
   BLURR_RETURN_IF_ERROR(backend_->PatchEmbed(ar.images.Slice(0, n), w_.patch_w, w_.patch_b, w_.pos_emb, x));
-  for (const VisionLayerWeights& l : w_.vision) {
+  for (size_t layer = 0; layer < w_.vision.size(); ++layer) {
+    const VisionLayerWeights& l = w_.vision[layer];
     BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, l.ln1_w, l.ln1_b, eps, h));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.qkv_w, l.qkv_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv));
+    // The split and the attention after it move few bytes: the layer's other weights can stream in
+    // meanwhile (a hint, Backend::PrefetchHint), and the next layer's q|k|v during the MLP.
+    backend_->PrefetchHint({l.o_w, l.fc1_w, l.fc2_w});
     BLURR_RETURN_IF_ERROR(
         backend_->SplitQkvRope(qkv, Tensor(), vc.num_heads, vc.num_heads, vc.head_dim(), 0.0f, q, k, v));
     for (int64_t i = 0; i < n; ++i) {  // each image attends only to its own tokens
@@ -507,6 +511,7 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
                                                 impl, attn.Slice(i * t, (i + 1) * t)));
     }
     BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, l.o_w, l.o_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
+    if (layer + 1 < w_.vision.size()) backend_->PrefetchHint({w_.vision[layer + 1].qkv_w});
     BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, l.ln2_w, l.ln2_b, eps, h));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.fc1_w, l.fc1_b, GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite, mlp));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(mlp, l.fc2_w, l.fc2_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));

@@ -332,7 +332,9 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
   for (const DType dt : {DType::kBF16, DType::kF32}) {
     for (const LayerCase& c : Cases()) {
       const LayerInputs in = MakeInputs(c, rng);
+      // cuBLASLt's untimed first pick on both sides: two backends' timed picks may differ.
       auto run = [&](const char* stream, bool graph) -> LayerResult {
+        const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");
         const ScopedEnv env("BLURR_CUDA_L2_STREAM", stream);
         auto cuda = CreateCudaBackend(0, dt);
         EXPECT_TRUE(cuda.ok()) << cuda.status();

@@ -80,7 +80,8 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //                            cooperative kernel, decoder_layer.cu (off: measured slower than the
 //                            composition of ops; =1 turns it on)
 //   BLURR_CUDA_L2_STREAM     the composed DecoderLayer asks L2 for each GEMM's weights one or two
-//                            kernels ahead (on; unmeasured as of session 10: A/B it)
+//                            kernels ahead, and PrefetchHint is honoured (on; unmeasured as of
+//                            session 10: A/B it)
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights at
 //                            its start (off: measured slower in the Act)
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT  its L2 prefetch of the next layer's q|k|v weights (on)
@@ -391,6 +392,7 @@ class CudaBackend final : public Backend {
     info.small_m_gemm_launches = small_m_launches_;
     info.fused_layer = fused_layer_ && fused_layer_grid_ > 0;
     info.fused_layer_launches = fused_layer_launches_;
+    info.l2_stream = l2_stream_;
     return info;
   }
 
@@ -630,7 +632,8 @@ class CudaBackend final : public Backend {
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(kOp, gpu::RmsNorm<T>(Ptr<T>(x), Ptr<T>(w), eps, x.dim(0), x.dim(1), MutPtr<T>(out), stream()));
+      return Launched(kOp, gpu::RmsNorm<T>(Ptr<T>(x), Ptr<T>(w), eps, x.dim(0), x.dim(1), MutPtr<T>(out), stream(),
+                                           TakeHint()));
     });
   }
 
@@ -647,7 +650,7 @@ class CudaBackend final : public Backend {
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
       return Launched(kOp, gpu::LayerNorm<T>(Ptr<T>(x), Ptr<T>(w), Ptr<T>(b), eps, x.dim(0), x.dim(1),
-                                             MutPtr<T>(out), stream()));
+                                             MutPtr<T>(out), stream(), TakeHint()));
     });
   }
 
@@ -684,7 +687,7 @@ class CudaBackend final : public Backend {
       using T = decltype(tag);
       return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions), t,
                                                 num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
-                                                MutPtr<T>(k), MutPtr<T>(v), stream()));
+                                                MutPtr<T>(k), MutPtr<T>(v), stream(), TakeHint()));
     });
   }
 
@@ -760,6 +763,16 @@ class CudaBackend final : public Backend {
   }
 
  public:
+  // Backend::PrefetchHint: the next RmsNorm, LayerNorm, SplitQkvRope or GeluTanhGate op's kernel
+  // asks L2 for the weights (BLURR_CUDA_L2_STREAM; the vision tower's layers give them).
+  void PrefetchHint(std::initializer_list<Tensor> weights) override {
+    hint_ = {};
+    if (!l2_stream_) return;
+    for (const Tensor& t : weights) {
+      if (t.defined() && t.device() == device_) hint_.Add(t.raw(), t.nbytes());
+    }
+  }
+
   // The fused decoder layer kernel (decoder_layer.cu) when it serves the problem: bf16, the fused
   // attention, a RopeTable, the kernel's shapes, contiguous 16-byte aligned operands. Anything
   // else runs the composition of Backend::DecoderLayer, whose ops validate their arguments, with
@@ -837,7 +850,7 @@ class CudaBackend final : public Backend {
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(kOp, gpu::GeluTanhGate<T>(Ptr<T>(gate_up), m, f, MutPtr<T>(out), stream()));
+      return Launched(kOp, gpu::GeluTanhGate<T>(Ptr<T>(gate_up), m, f, MutPtr<T>(out), stream(), TakeHint()));
     });
   }
 
@@ -1171,6 +1184,13 @@ class CudaBackend final : public Backend {
     BLURR_LOG(INFO) << line;
   }
 
+  // The pending hint, which the launch that calls this carries; none is left pending.
+  gpu::L2Prefetch TakeHint() {
+    const gpu::L2Prefetch h = hint_;
+    hint_ = {};
+    return h;
+  }
+
   // Backend::DecoderLayer's ops in its order, each GEMM's weights asked of L2 one or two kernels
   // ahead (a layer-step of the expert streams ~33 MB of weights for 51 rows, and cuBLASLt's picks
   // for such a GEMM reach 16-49% of HBM bandwidth fetching them on demand, ncu, session 7):
@@ -1450,6 +1470,7 @@ class CudaBackend final : public Backend {
   int64_t small_m_launches_ = 0;
   bool fused_layer_ = false;          // BLURR_CUDA_FUSED_LAYER=1: DecoderLayer as one kernel
   bool l2_stream_ = true;                  // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
+  gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
   bool fused_layer_prefetch_ = false;      // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
   bool fused_layer_prefetch_next_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT: of the next layer's q|k|v
   bool fused_layer_tile_reduce_ = true;    // BLURR_CUDA_FUSED_LAYER_TILE_REDUCE: residuals by the last part

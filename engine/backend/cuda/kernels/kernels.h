@@ -31,7 +31,7 @@ enum class Act : uint8_t { kNone, kGeluTanh, kSilu };
 // starts: cp.async.bulk.prefetch.L2 in 16 KB pieces spread over the grid's threads. A hint: it
 // neither blocks nor faults, changes no result, and HBM streams the bytes while this kernel and the
 // next ones run. Ranges start 16-byte aligned; a tail of under 16 bytes is not fetched. The launchers
-// that take one (RmsNorm, SplitQkvRope, GeluTanhGate) default to none.
+// that take one (RmsNorm, LayerNorm, SplitQkvRope, GeluTanhGate) default to none.
 struct L2Prefetch {
   static constexpr int kRanges = 3;
   const void* ptr[kRanges] = {};
@@ -136,7 +136,7 @@ cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* 
 // out [M, C] = (x - mean) * rsqrt(var + eps) * w + b, two-pass variance. out may alias x.
 template <typename T>
 cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, int64_t c, T* out,
-                      cudaStream_t stream);
+                      cudaStream_t stream, const L2Prefetch& prefetch = {});
 
 // ---- RoPE (rope.cu) --------------------------------------------------------------------------
 // qkv [T, (NH + 2 NKV) HD] -> q [T, NH HD], k, v [T, NKV HD]; half-split RoPE on q and k at

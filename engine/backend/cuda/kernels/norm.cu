@@ -78,7 +78,9 @@ __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* o
 }
 
 template <typename T>
-__global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, int64_t c, T* out) {
+__global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, int64_t c, T* out,
+                                const L2Prefetch prefetch) {
+  IssueL2Prefetch(prefetch);
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const T* xr = x + row * c;
@@ -224,17 +226,17 @@ cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* 
 
 template <typename T>
 cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, int64_t c, T* out,
-                      cudaStream_t stream) {
+                      cudaStream_t stream, const L2Prefetch& prefetch) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
   if constexpr (std::is_same_v<T, bf16>) {
     if (VecNormTakes(c, {x, w, b, out})) {
       NormVecKernel<true><<<static_cast<unsigned>(m), VecNormThreads(c), 0, stream>>>(x, w, b, eps,
-                                                                                    static_cast<int>(c), out, L2Prefetch{});
+                                                                                    static_cast<int>(c), out, prefetch);
       return cudaGetLastError();
     }
   }
-  LayerNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, b, eps, c, out);
+  LayerNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, b, eps, c, out, prefetch);
   return cudaGetLastError();
 }
 
@@ -243,8 +245,8 @@ template cudaError_t RmsNorm<float>(const float*, const float*, float, int64_t, 
 template cudaError_t RmsNorm<bf16>(const bf16*, const bf16*, float, int64_t, int64_t, bf16*, cudaStream_t,
                                    const L2Prefetch&);
 template cudaError_t LayerNorm<float>(const float*, const float*, const float*, float, int64_t, int64_t, float*,
-                                      cudaStream_t);
+                                      cudaStream_t, const L2Prefetch&);
 template cudaError_t LayerNorm<bf16>(const bf16*, const bf16*, const bf16*, float, int64_t, int64_t, bf16*,
-                                     cudaStream_t);
+                                     cudaStream_t, const L2Prefetch&);
 
 }  // namespace blurr::gpu
