@@ -595,7 +595,7 @@ class CudaBackend final : public Backend {
 
  private:
   // L2 prefetches that RunGemm's own kernels carry: the RmsNorm ahead of the library GEMM and the
-  // gate after it (the small-M kernel, which does both itself, carries none).
+  // gate after it (the small-M kernel, which does both itself, carries both after its main loop).
   struct GemmPrefetch {
     gpu::L2Prefetch with_norm, with_gate;
   };
@@ -741,7 +741,7 @@ class CudaBackend final : public Backend {
                                                       num_kv_heads, head_dim,
                                                       max_wavelength, MutPtr<bf16>(q), MutPtr<bf16>(k),
                                                       MutPtr<bf16>(v), plan, dependent_launch_,
-                                                      stream()));
+                                                      stream(), after_projection));
       }
     }
     // qkv [T, width] in scratch after the normalized x that RunGemm places at its start (so the
@@ -1124,13 +1124,20 @@ class CudaBackend final : public Backend {
     }
     if (in_kernel) {
       ++small_m_launches_;
+      gpu::L2Prefetch after;  // the kernel norms and gates itself: what its norm and gate would carry
+      if (prefetch != nullptr) {
+        for (const gpu::L2Prefetch* part : {&prefetch->with_norm, &prefetch->with_gate}) {
+          for (int i = 0; i < part->count; ++i) after.Add(part->ptr[i], part->bytes[i]);
+        }
+      }
       return WithElementType(y_dtype, [&](auto tag) {
         using TY = decltype(tag);
         return Launched(op, gpu::SmallMGemm<TY>(static_cast<const bf16*>(x_ab),
                                                 norm != nullptr ? static_cast<const bf16*>(norm->w) : nullptr,
                                                 norm != nullptr ? norm->eps : 0.0f, static_cast<const bf16*>(w),
                                                 static_cast<const TY*>(bias_y), m, n, k, accumulate, ToAct(epilogue),
-                                                gated, static_cast<TY*>(y), plan, dependent_launch_, stream()));
+                                                gated, static_cast<TY*>(y), plan, dependent_launch_, stream(),
+                                                after));
       });
     }
     if (norm != nullptr) {  // x is act_ here (validation): normalize it into scratch

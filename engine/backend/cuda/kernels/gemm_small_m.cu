@@ -108,6 +108,7 @@ struct SmallMParams {
   bool accumulate;
   Mode mode;
   Act act;
+  L2Prefetch after;  // asked of L2 once this CTA's own weights are requested
 };
 
 __device__ __forceinline__ void Mma(float (&d)[4], uint32_t a0, uint32_t a1, uint32_t a2, uint32_t a3, uint32_t b0,
@@ -371,6 +372,7 @@ __global__ void __launch_bounds__(kThreads, 2) SmallMGemmKernel(const __grid_con
   // its own while this grid reduces and writes (it still waits for this grid's completion before
   // it reads anything this grid writes).
   asm volatile("griddepcontrol.launch_dependents;");
+  IssueL2Prefetch(p.after);
 
   // The CTA's partial tile over the x stage's memory (every warp is done reading x): the first
   // K-part stores, then the others add theirs in part order (deterministic). Accumulator (j, e) is
@@ -603,7 +605,7 @@ cudaError_t InitSmallMGemm() {
 template <typename TY>
 cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16* w, const TY* bias, int64_t m,
                        int64_t n, int64_t k, bool accumulate, Act act, bool gated, TY* y, const SmallMGemmPlan& plan,
-                       bool dependent_launch, cudaStream_t stream) {
+                       bool dependent_launch, cudaStream_t stream, const L2Prefetch& after) {
   if (!plan.ok || !SmallMGemmSupports(m, n, k, gated) || (gated && (accumulate || act != Act::kNone))) {
     return cudaErrorInvalidValue;
   }
@@ -613,6 +615,7 @@ cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16*
   p.accumulate = accumulate;
   p.mode = gated ? Mode::kGated : Mode::kPlain;
   p.act = act;
+  p.after = after;
   return Dispatch<TY>(p, plan, dependent_launch, stream);
 }
 
@@ -620,7 +623,8 @@ template <typename TY>
 cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t k,
                           const int32_t* positions, const double2* rope_table, int num_heads, int num_kv_heads,
                           int head_dim, float max_wavelength, TY* q, TY* k_out, TY* v_out,
-                          const SmallMGemmPlan& plan, bool dependent_launch, cudaStream_t stream) {
+                          const SmallMGemmPlan& plan, bool dependent_launch, cudaStream_t stream,
+                          const L2Prefetch& after) {
   const int64_t n = int64_t{num_heads + 2 * num_kv_heads} * head_dim;
   if (!plan.ok || !SmallMQkvRopeSupports(m, k, num_heads, num_kv_heads, head_dim) ||
       (positions == nullptr) == (rope_table == nullptr)) {
@@ -637,6 +641,7 @@ cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf
   p.q_out = q;
   p.k_out = k_out;
   p.v_out = v_out;
+  p.after = after;
   return Dispatch<TY>(p, plan, dependent_launch, stream);
 }
 
@@ -648,11 +653,13 @@ bool SmallMQkvRopeSupports(int64_t m, int64_t k, int num_heads, int num_kv_heads
 
 template cudaError_t SmallMQkvRope<bf16>(const bf16*, const bf16*, float, const bf16*, int64_t, int64_t,
                                          const int32_t*, const double2*, int, int, int, float, bf16*, bf16*, bf16*,
-                                         const SmallMGemmPlan&, bool, cudaStream_t);
+                                         const SmallMGemmPlan&, bool, cudaStream_t, const L2Prefetch&);
 
 template cudaError_t SmallMGemm<float>(const bf16*, const bf16*, float, const bf16*, const float*, int64_t, int64_t,
-                                       int64_t, bool, Act, bool, float*, const SmallMGemmPlan&, bool, cudaStream_t);
+                                       int64_t, bool, Act, bool, float*, const SmallMGemmPlan&, bool, cudaStream_t,
+                                       const L2Prefetch&);
 template cudaError_t SmallMGemm<bf16>(const bf16*, const bf16*, float, const bf16*, const bf16*, int64_t, int64_t,
-                                      int64_t, bool, Act, bool, bf16*, const SmallMGemmPlan&, bool, cudaStream_t);
+                                      int64_t, bool, Act, bool, bf16*, const SmallMGemmPlan&, bool, cudaStream_t,
+                                      const L2Prefetch&);
 
 }  // namespace blurr::gpu

@@ -31,7 +31,8 @@ enum class Act : uint8_t { kNone, kGeluTanh, kSilu };
 // starts: cp.async.bulk.prefetch.L2 in 16 KB pieces spread over the grid's threads. A hint: it
 // neither blocks nor faults, changes no result, and HBM streams the bytes while this kernel and the
 // next ones run. Ranges start 16-byte aligned; a tail of under 16 bytes is not fetched. The launchers
-// that take one (RmsNorm, LayerNorm, SplitQkvRope, GeluTanhGate) default to none.
+// that take one (RmsNorm, LayerNorm, SplitQkvRope, GeluTanhGate at their start; SmallMGemm and
+// SmallMQkvRope once their own weights are requested) default to none.
 struct L2Prefetch {
   static constexpr int kRanges = 3;
   const void* ptr[kRanges] = {};
@@ -117,16 +118,17 @@ template <typename TY>
 cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t k,
                           const int32_t* positions, const double2* rope_table, int num_heads, int num_kv_heads,
                           int head_dim, float max_wavelength, TY* q, TY* k_out, TY* v_out,
-                          const SmallMGemmPlan& plan, bool dependent_launch, cudaStream_t stream);
+                          const SmallMGemmPlan& plan, bool dependent_launch, cudaStream_t stream,
+                          const L2Prefetch& after = {});
 // With norm_w [K] (may be null) x is first RMS-normalized: x * rsqrt(mean(x^2) + eps) * (1 + norm_w).
 // With `dependent_launch` the kernel is launched as a programmatic dependent of the previous
 // kernel in the stream (it fetches its first weights while that kernel drains, then waits for it
-// before reading x or y): w must not be written by the kernel before it. Instantiated for
-// TY = float, bf16.
+// before reading x or y): w must not be written by the kernel before it. `after` (both kernels) is
+// issued once the kernel has requested all of its own weights. Instantiated for TY = float, bf16.
 template <typename TY>
 cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16* w, const TY* bias, int64_t m,
                        int64_t n, int64_t k, bool accumulate, Act act, bool gated, TY* y, const SmallMGemmPlan& plan,
-                       bool dependent_launch, cudaStream_t stream);
+                       bool dependent_launch, cudaStream_t stream, const L2Prefetch& after = {});
 
 // ---- norms (norm.cu) -------------------------------------------------------------------------
 // out [M, C] = x * rsqrt(mean(x^2) + eps) * (1 + w). out may alias x.
