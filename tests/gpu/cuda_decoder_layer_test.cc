@@ -325,7 +325,7 @@ TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
 }
 
 // The composition (the default path) asks L2 for each GEMM's weights a kernel or two ahead
-// (BLURR_CUDA_L2_STREAM, on): a hint carried by the split, norm and gate kernels, so the layer is
+// (BLURR_CUDA_L2_STREAM, on): a hint carried by the split, attention, norm and gate kernels, so the layer is
 // bitwise the one without it, eagerly and in a graph replay, in bf16 and F32, at every shape, and on
 // the small-M GEMM path (BLURR_CUDA_SMALL_M_GEMM=1, whose kernels carry the prefetches themselves).
 TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise) {
@@ -335,10 +335,11 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
     for (const LayerCase& c : Cases()) {
       const LayerInputs in = MakeInputs(c, rng);
       // cuBLASLt's untimed first pick on both sides: two backends' timed picks may differ.
-      auto run = [&](const char* stream, bool graph) -> LayerResult {
+      auto run = [&](const char* stream, bool graph, const char* plan = "1") -> LayerResult {
         const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");
         const ScopedEnv gemm("BLURR_CUDA_SMALL_M_GEMM", small_m);
         const ScopedEnv env("BLURR_CUDA_L2_STREAM", stream);
+        const ScopedEnv where("BLURR_CUDA_L2_STREAM_PLAN", plan);
         auto cuda = CreateCudaBackend(0, dt);
         EXPECT_TRUE(cuda.ok()) << cuda.status();
         if (!cuda.ok()) return {};
@@ -361,10 +362,12 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
       const LayerResult plain = run("0", false);
       const LayerResult streamed = run("1", false);
       const LayerResult replayed = run("1", true);
+      const LayerResult at_attention = run("1", false, "2");
       EXPECT_EQ(streamed.x, plain.x) << what;
       EXPECT_EQ(streamed.k_rows, plain.k_rows) << what;
       EXPECT_EQ(streamed.v_rows, plain.v_rows) << what;
       EXPECT_EQ(replayed.x, plain.x) << what << " (graph)";
+      EXPECT_EQ(at_attention.x, plain.x) << what << " (gate_up_w asked for by the attention)";
       EXPECT_EQ(gpu_test::CountNonFinite(plain.x), 0) << what;
     }
   }

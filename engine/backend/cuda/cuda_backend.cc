@@ -82,6 +82,8 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_L2_STREAM     the composed DecoderLayer asks L2 for each GEMM's weights one or two
 //                            kernels ahead, and PrefetchHint is honoured (on; unmeasured as of
 //                            session 10: A/B it)
+//   BLURR_CUDA_L2_STREAM_PLAN  1-2, where the composed layer asks for gate_up_w: 1 with o_w at the
+//                            q|k|v split, 2 at the attention's last kernel (StreamedDecoderLayer)
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights at
 //                            its start (off: measured slower in the Act)
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT  its L2 prefetch of the next layer's q|k|v weights (on)
@@ -763,8 +765,9 @@ class CudaBackend final : public Backend {
   }
 
  public:
-  // Backend::PrefetchHint: the next RmsNorm, LayerNorm, SplitQkvRope or GeluTanhGate op's kernel
-  // asks L2 for the weights (BLURR_CUDA_L2_STREAM; the vision tower's layers give them).
+  // Backend::PrefetchHint: the next RmsNorm, LayerNorm, SplitQkvRope, GeluTanhGate or fused
+  // Attention op's kernel asks L2 for the weights (BLURR_CUDA_L2_STREAM; the vision tower's layers
+  // give them).
   void PrefetchHint(std::initializer_list<Tensor> weights) override {
     hint_ = {};
     if (!l2_stream_) return;
@@ -919,6 +922,7 @@ class CudaBackend final : public Backend {
       args.head_dim = head_dim;
       args.scale = scale;
       args.tensor_cores = tc_attention_;
+      if (impl == AttentionImpl::kFused) args.prefetch = TakeHint();
       switch (impl) {
         case AttentionImpl::kNaive: {
           float* scores = nullptr;
@@ -1202,7 +1206,9 @@ class CudaBackend final : public Backend {
   // ahead (a layer-step of the expert streams ~33 MB of weights for 51 rows, and cuBLASLt's picks
   // for such a GEMM reach 16-49% of HBM bandwidth fetching them on demand, ncu, session 7):
   //   the q|k|v split (after its projection) asks for o_w and gate_up_w: the attention between
-  //     moves almost no bytes, so HBM is idle there;
+  //     moves almost no bytes, so HBM is idle there (BLURR_CUDA_L2_STREAM_PLAN=2: the split asks
+  //     for o_w only and the attention's last kernel for gate_up_w, so the attention's own K/V
+  //     loads do not queue behind 16 MB of it);
   //   the MLP's RmsNorm asks for down_w, fetched while gate_up reads its weights from L2;
   //   the gate asks for the next layer's qkv_w (op.next_qkv_w), fetched while down runs.
   // A prefetch is a hint: the results are bitwise those of the plain composition.
@@ -1213,7 +1219,7 @@ class CudaBackend final : public Backend {
     };
     gpu::L2Prefetch after_qkv;
     add(after_qkv, op.o_w);
-    add(after_qkv, op.gate_up_w);
+    if (l2_stream_plan_ == 1) add(after_qkv, op.gate_up_w);
     GemmPrefetch mlp;
     add(mlp.with_norm, op.down_w);
     add(mlp.with_gate, op.next_qkv_w);
@@ -1221,8 +1227,12 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(QkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads, op.num_kv_heads,
                                   op.head_dim, op.max_wavelength, op.q, op.k_cache.Slice(op.cache_row0, op.cache_row0 + t),
                                   op.v_cache.Slice(op.cache_row0, op.cache_row0 + t), after_qkv));
-    BLURR_RETURN_IF_ERROR(Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows), op.mask,
-                                    op.num_heads, op.num_kv_heads, op.head_dim, op.scale, op.attention, op.attn));
+    if (l2_stream_plan_ == 2) PrefetchHint({op.gate_up_w});  // taken by the attention's last kernel
+    const absl::Status attention =
+        Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows), op.mask, op.num_heads,
+                  op.num_kv_heads, op.head_dim, op.scale, op.attention, op.attn);
+    hint_ = {};  // not left to a later op (the naive attention takes none)
+    BLURR_RETURN_IF_ERROR(attention);
     BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
     BLURR_RETURN_IF_ERROR(
         NormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, op.act, &mlp));
@@ -1477,6 +1487,7 @@ class CudaBackend final : public Backend {
   int64_t small_m_launches_ = 0;
   bool fused_layer_ = false;          // BLURR_CUDA_FUSED_LAYER=1: DecoderLayer as one kernel
   bool l2_stream_ = true;                  // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
+  int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
   gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
   bool fused_layer_prefetch_ = false;      // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
   bool fused_layer_prefetch_next_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT: of the next layer's q|k|v
@@ -1553,6 +1564,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   // Off: in the Act the start-of-layer prefetch of the o, gate_up and down weights cost 1.9 ms per
   // pi0 Act (H100, session 8: 20.83 vs 18.96 ms).
   backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/true);
+  BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
   backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/false);
   backend->fused_layer_prefetch_next_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", /*default_on=*/true);
   backend->fused_layer_tile_reduce_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", /*default_on=*/true);

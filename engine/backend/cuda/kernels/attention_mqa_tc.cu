@@ -33,6 +33,7 @@ cudaError_t BaseMqaParams(const AttentionArgs<bf16>& args, int rows_per_block, M
   p->group = group;
   p->scale = args.scale;
   p->num_splits = 1;
+  p->prefetch = args.prefetch;
   return cudaSuccess;
 }
 
@@ -139,6 +140,7 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   const int kv_head = blockIdx.y;
   MqaAccum<HD> acc;
   MqaBlockAccumulate<HD>(p, r0, kv_head, blockIdx.z, smem_raw, sh, threadIdx.x, MqaCtaSync{}, acc);
+  if (p.num_splits == 1 || p.cluster_combine) IssueL2Prefetch(p.prefetch);  // no combine kernel follows
   if (p.cluster_combine) {
     ClusterCombine<HD, MqaShape<HD>::kOStride>(p, acc.o, acc.m_run, acc.l_run, reinterpret_cast<float*>(smem_raw), r0,
                                                kv_head);

@@ -32,7 +32,8 @@ enum class Act : uint8_t { kNone, kGeluTanh, kSilu };
 // neither blocks nor faults, changes no result, and HBM streams the bytes while this kernel and the
 // next ones run. Ranges start 16-byte aligned; a tail of under 16 bytes is not fetched. The launchers
 // that take one (RmsNorm, LayerNorm, SplitQkvRope, GeluTanhGate at their start; SmallMGemm and
-// SmallMQkvRope once their own weights are requested) default to none.
+// SmallMQkvRope once their own weights are requested; AttentionFused, AttentionArgs::prefetch)
+// default to none.
 struct L2Prefetch {
   static constexpr int kRanges = 3;
   const void* ptr[kRanges] = {};
@@ -179,6 +180,10 @@ struct AttentionArgs {
   // AttentionFused may run the tensor-core MQA kernel (bf16, one KV head, head dim 128 / 256,
   // aligned operands); false keeps the SIMT kernel for every problem.
   bool tensor_cores = true;
+  // Weights for the ops after this one (L2Prefetch), issued by AttentionFused's last kernel: the
+  // combine kernel at its start, or the tensor-core kernel once its keys are consumed when it
+  // writes out itself (the SIMT kernel and the naive path ignore it).
+  L2Prefetch prefetch;
 };
 
 // Scratch the naive attention needs: the F32 scores [NH, Tq, Tk].
