@@ -386,6 +386,8 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
     op.act = suffix->act;
     if (layer + 1 < suffix->cfg->depth && layer + 1 < suffix->kv_only_from_layer) {
       op.next_qkv_w = suffix->layers[layer + 1].qkv_w;
+    } else if (layer + 1 == suffix->cfg->depth && suffix->kv_only_from_layer > 0) {
+      op.next_qkv_w = suffix->layers[0].qkv_w;  // the next denoise step's first layer, if one follows
     }
     return backend_->DecoderLayer(op);
   }
@@ -414,6 +416,9 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
     BLURR_ASSIGN_OR_RETURN(const Tensor qkv, Tensor::FromStorage(qkv_all.storage(), qkv_all.byte_offset(),
                                                                  qkv_all.dtype(), {seg->rows(), qkv_w.dim(0)}));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(seg->h, qkv_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv));
+    // The o projection's weights can stream in during the split and the attention (a hint; the
+    // MLP's are larger than any cache).
+    if (!kv_only) backend_->PrefetchHint({w.o_w});
     BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(qkv, seg->positions, heads, g.num_kv_heads, g.head_dim,
                                                  config_.rope_max_wavelength, q_out, k_out, v_out));
   }
