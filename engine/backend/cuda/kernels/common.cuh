@@ -168,8 +168,8 @@ __device__ __forceinline__ void IssueL2Prefetch(const L2Prefetch& p) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
   constexpr size_t kPiece = size_t{16} << 10;
   const size_t blocks = static_cast<size_t>(gridDim.x) * gridDim.y * gridDim.z;
-  const size_t block = blockIdx.x + static_cast<size_t>(gridDim.x) * (blockIdx.y + static_cast<size_t>(gridDim.y) * blockIdx.z);
-  const size_t thread = threadIdx.x + static_cast<size_t>(blockDim.x) * (threadIdx.y + static_cast<size_t>(blockDim.y) * threadIdx.z);
+  const size_t block = blockIdx.x + size_t{gridDim.x} * (blockIdx.y + size_t{gridDim.y} * blockIdx.z);
+  const size_t thread = threadIdx.x + size_t{blockDim.x} * (threadIdx.y + size_t{blockDim.y} * threadIdx.z);
   const size_t stride = blocks * blockDim.x * blockDim.y * blockDim.z;
   for (int r = 0; r < L2Prefetch::kRanges && r < p.count; ++r) {
     const size_t pieces = (p.bytes[r] + kPiece - 1) / kPiece;
