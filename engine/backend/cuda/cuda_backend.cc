@@ -74,6 +74,8 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_SMALL_M_MAX_SPLITS  1-8, caps the small-M kernel's cluster (a probe of the split cost)
 //   BLURR_CUDA_LT_AUTOTUNE   cuBLASLt plans time the heuristic's candidates (on)
 //   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
+//   BLURR_CUDA_LT_TUNE_WARM  the candidates are timed with their operands in L2, not after a flush
+//                            (off; for weights streamed into L2 ahead of their GEMM)
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
 //   BLURR_CUDA_FUSED_LAYER   DecoderLayer (the action expert's layer in the denoise) as one
@@ -1592,8 +1594,10 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                          EnvInt("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", backend->attention_min_tiles_, 1, 64));
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
   backend->lt_split_k_ = EnvSwitch("BLURR_CUDA_LT_SPLIT_K", /*default_on=*/true);
+  // Off until measured: the timed picks then suit weights already in L2 (BLURR_CUDA_L2_STREAM).
+  const bool lt_tune_warm = EnvSwitch("BLURR_CUDA_LT_TUNE_WARM", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes,
-                                                      backend->lt_autotune_, backend->lt_split_k_));
+                                                      backend->lt_autotune_, backend->lt_split_k_, lt_tune_warm));
   for (cudaEvent_t& event : backend->time_marks_) {
     BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaEventCreate(&event), "CreateCudaBackend: cudaEventCreate"));
   }

@@ -45,10 +45,10 @@ LtGemm::Plan::~Plan() {
 }
 
 absl::StatusOr<std::unique_ptr<LtGemm>> LtGemm::Create(void* workspace, size_t workspace_bytes, bool autotune,
-                                                       bool split_k) {
+                                                       bool split_k, bool tune_warm) {
   cublasLtHandle_t handle = nullptr;
   BLURR_RETURN_IF_ERROR(LtStatus(cublasLtCreate(&handle), "cublasLtCreate"));
-  return std::unique_ptr<LtGemm>(new LtGemm(handle, workspace, workspace_bytes, autotune, split_k));
+  return std::unique_ptr<LtGemm>(new LtGemm(handle, workspace, workspace_bytes, autotune, split_k, tune_warm));
 }
 
 LtGemm::~LtGemm() {
@@ -245,7 +245,7 @@ absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t strea
     if (matmul(algo) != CUBLAS_STATUS_SUCCESS) continue;  // warm-up; a candidate that cannot run is skipped
     bool ran = true;
     for (int r = 0; r < kReps && ran; ++r) {
-      BLURR_RETURN_IF_ERROR(cuda(cudaMemsetAsync(flush, r, flush_bytes, tune_stream_), "L2 flush"));
+      if (!tune_warm_) BLURR_RETURN_IF_ERROR(cuda(cudaMemsetAsync(flush, r, flush_bytes, tune_stream_), "L2 flush"));
       BLURR_RETURN_IF_ERROR(cuda(cudaEventRecord(events[2 * r], tune_stream_), "cudaEventRecord"));
       ran = matmul(algo) == CUBLAS_STATUS_SUCCESS;
       BLURR_RETURN_IF_ERROR(cuda(cudaEventRecord(events[2 * r + 1], tune_stream_), "cudaEventRecord"));

@@ -70,9 +70,11 @@ class LtGemm {
   // The workspace (device memory of `workspace_bytes`) stays owned by the caller and must outlive
   // this object and every graph that captured a Run().
   // `autotune`: time the heuristic's candidates per plan (above) instead of taking its first;
-  // `split_k`: add the split-K variants to the timed candidates of plans of M <= kSplitKMaxM.
+  // `split_k`: add the split-K variants to the timed candidates of plans of M <= kSplitKMaxM;
+  // `tune_warm`: time them with the operands left in L2 from the previous run instead of after a
+  // flush (for weights that arrive in L2 ahead of their GEMM, BLURR_CUDA_L2_STREAM).
   static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes, bool autotune,
-                                                        bool split_k = true);
+                                                        bool split_k = true, bool tune_warm = false);
   ~LtGemm();
   LtGemm(const LtGemm&) = delete;
   LtGemm& operator=(const LtGemm&) = delete;
@@ -131,12 +133,14 @@ class LtGemm {
     ~Plan();
   };
 
-  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes, bool autotune, bool split_k)
+  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes, bool autotune, bool split_k,
+         bool tune_warm)
       : handle_(handle),
         workspace_(workspace),
         workspace_bytes_(workspace_bytes),
         autotune_(autotune),
-        split_k_(split_k) {}
+        split_k_(split_k),
+        tune_warm_(tune_warm) {}
   // Builds a plan; NOT_FOUND when the heuristic offers no algorithm.
   absl::StatusOr<std::unique_ptr<Plan>> MakePlan(const Key& key, const void* bias, bool gelu);
   // Appends the split-K variants of plan's first candidates that cuBLASLt accepts for `k`.
@@ -152,6 +156,7 @@ class LtGemm {
   size_t workspace_bytes_;
   bool autotune_;
   bool split_k_;
+  bool tune_warm_;
   cudaStream_t tune_stream_ = nullptr;  // created at the first Tune
   size_t tuned_plans_ = 0;
   size_t retuned_plans_ = 0;
