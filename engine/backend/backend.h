@@ -251,9 +251,9 @@ class Backend {
   virtual absl::Status DecoderLayer(const DecoderLayerOp& op);
 
   // A hint, no op: `weights` (device tensors) are read by ops after the next one, so a backend may
-  // start fetching them into a cache with the next op it runs (the CUDA backend: its next norm,
-  // q|k|v split or gate kernel asks L2 for them, while the GEMM after it runs). A later hint
-  // replaces one not yet taken. No result changes; the default ignores it.
+  // start fetching them into a cache with the next op it runs (the CUDA backend, with
+  // BLURR_CUDA_L2_STREAM=1: its next norm, q|k|v split, gate or fused attention kernel asks L2 for
+  // them). A later hint replaces one not yet taken. No result changes; the default ignores it.
   virtual void PrefetchHint(std::initializer_list<Tensor> weights) { (void)weights; }
 
  protected:

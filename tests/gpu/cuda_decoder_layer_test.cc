@@ -324,9 +324,9 @@ TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
   }
 }
 
-// The composition (the default path) asks L2 for each GEMM's weights a kernel or two ahead
-// (BLURR_CUDA_L2_STREAM, on): a hint carried by the split, attention, norm and gate kernels, so the layer is
-// bitwise the one without it, eagerly and in a graph replay, in bf16 and F32, at every shape, and on
+// The composition (the default path) can ask L2 for each GEMM's weights a kernel or two ahead
+// (BLURR_CUDA_L2_STREAM=1): a hint carried by the split, attention, norm and gate kernels, so the
+// layer is bitwise the one without it, eagerly and in a graph replay, in bf16 and F32, at every shape, and on
 // the small-M GEMM path (BLURR_CUDA_SMALL_M_GEMM=1, whose kernels carry the prefetches themselves).
 TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise) {
   Rng rng(2026'12'19);

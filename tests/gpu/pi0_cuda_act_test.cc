@@ -236,10 +236,11 @@ TEST_P(Pi0CudaActTest, RepeatedActsAreIdentical) {
   }
 }
 
-// The L2 weight streaming (BLURR_CUDA_L2_STREAM, on by default: the expert's composed layer and
-// the vision tower's prefetch hints) only asks L2 for bytes early: the chunk is bitwise the one
-// without it, and the graph has the same kernels. Both backends take cuBLASLt's untimed first
-// pick (BLURR_CUDA_LT_AUTOTUNE=0): timed picks may differ between two backends.
+// The L2 weight streaming (BLURR_CUDA_L2_STREAM=1, opt-in until measured: the expert's composed
+// layer, the vision tower's and the prefix's prefetch hints) only asks L2 for bytes early: the
+// chunk is bitwise the one without it, and the graph has the same kernels. Both backends take
+// cuBLASLt's untimed first pick (BLURR_CUDA_LT_AUTOTUNE=0): timed picks may differ between two
+// backends.
 TEST_P(Pi0CudaActTest, L2StreamingLeavesTheChunkBitwise) {
   const auto& [config_name, preset] = GetParam();
   Models* m = GetModels(config_name);

@@ -82,8 +82,8 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //                            cooperative kernel, decoder_layer.cu (off: measured slower than the
 //                            composition of ops; =1 turns it on)
 //   BLURR_CUDA_L2_STREAM     the composed DecoderLayer asks L2 for each GEMM's weights one or two
-//                            kernels ahead, and PrefetchHint is honoured (on; unmeasured as of
-//                            session 10: A/B it)
+//                            kernels ahead, and PrefetchHint is honoured (off until measured; =1
+//                            turns it on)
 //   BLURR_CUDA_L2_STREAM_PLAN  1-2, where the composed layer asks for gate_up_w: 1 with o_w at the
 //                            q|k|v split, 2 at the attention's last kernel (StreamedDecoderLayer)
 //   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights at
@@ -781,7 +781,7 @@ class CudaBackend final : public Backend {
   // The fused decoder layer kernel (decoder_layer.cu) when it serves the problem: bf16, the fused
   // attention, a RopeTable, the kernel's shapes, contiguous 16-byte aligned operands. Anything
   // else runs the composition of Backend::DecoderLayer, whose ops validate their arguments, with
-  // the weights streamed into L2 ahead of their GEMMs unless BLURR_CUDA_L2_STREAM=0.
+  // the weights streamed into L2 ahead of their GEMMs with BLURR_CUDA_L2_STREAM=1.
   absl::Status DecoderLayer(const DecoderLayerOp& op) override {
     constexpr absl::string_view kOp = "DecoderLayer";
     if (!FusedLayerTakes(op)) return l2_stream_ ? StreamedDecoderLayer(op) : Backend::DecoderLayer(op);
@@ -1488,7 +1488,7 @@ class CudaBackend final : public Backend {
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int64_t small_m_launches_ = 0;
   bool fused_layer_ = false;          // BLURR_CUDA_FUSED_LAYER=1: DecoderLayer as one kernel
-  bool l2_stream_ = true;                  // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
+  bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
   gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
   bool fused_layer_prefetch_ = false;      // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
@@ -1565,7 +1565,8 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->fused_layer_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER", /*default_on=*/false);
   // Off: in the Act the start-of-layer prefetch of the o, gate_up and down weights cost 1.9 ms per
   // pi0 Act (H100, session 8: 20.83 vs 18.96 ms).
-  backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/true);
+  // Opt-in until a GPU call measures it (session 10 landed it without one).
+  backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
   backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/false);
   backend->fused_layer_prefetch_next_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", /*default_on=*/true);
