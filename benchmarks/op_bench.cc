@@ -9,7 +9,9 @@
 // run the way Pi0Model::RunLayer runs it (fused norm + projection for <= 64 rows, RmsNorm + Gemm
 // above; the gated MLP in one op or as Gemm + GeluTanhGate). The weights of a case are cycled over
 // enough copies to exceed 128 MiB, so no rep finds its weights in L2 (the 50 MB of an H100) as no
-// Act does. Time per op = (backend marks around `--reps` back-to-back launches) / reps: CUDA
+// Act does (--warm_weights: one copy, left in L2 by the launch before where it fits: the most an
+// op can gain from weights streamed into L2 ahead of it). Time per op = (backend marks around
+// `--reps` back-to-back launches) / reps: CUDA
 // events on a GPU, so launch overhead overlaps as it does inside a CUDA graph.
 //
 // Reported per case: µs, bytes moved (weights + activations read and written once), FLOPs,
@@ -50,6 +52,9 @@ ABSL_FLAG(int, text_tokens, 48, "instruction tokens in the prefix");
 ABSL_FLAG(int, steps, 10, "flow steps (for the per-Act column)");
 ABSL_FLAG(int, reps, 50, "timed launches per case");
 ABSL_FLAG(int, warmup, 5, "untimed launches per case first");
+ABSL_FLAG(bool, warm_weights, false,
+          "one copy of each case's weights, so they stay in L2 between launches (what the L2 "
+          "streaming, BLURR_CUDA_L2_STREAM=1, can at best give an op); default: cold copies");
 ABSL_FLAG(std::string, only, "",
           "run only cases whose \"stage op\" contains this (op without its variant in parentheses: "
           "\"expert down\", \"prefix attention\")");
@@ -59,6 +64,9 @@ namespace blurr {
 namespace {
 
 constexpr size_t kColdBytes = size_t{128} << 20;  // weights cycled per case: beyond any L2
+
+// The bytes of weight copies a case cycles through: kColdBytes, or none with --warm_weights.
+size_t CycledBytes() { return absl::GetFlag(FLAGS_warm_weights) ? 0 : kColdBytes; }
 
 struct Case {
   std::string stage, name;
@@ -89,7 +97,7 @@ class Bench {
   // Copies of one random tensor, enough of them to hold kColdBytes together.
   absl::StatusOr<std::vector<Tensor>> Cold(DType dtype, Shape shape) {
     BLURR_ASSIGN_OR_RETURN(Tensor first, Random(dtype, shape));
-    const size_t n = std::max<size_t>(1, (kColdBytes + first.nbytes() - 1) / first.nbytes());
+    const size_t n = std::max<size_t>(1, (CycledBytes() + first.nbytes() - 1) / first.nbytes());
     std::vector<Tensor> out = {first};
     for (size_t i = 1; i < n; ++i) {
       BLURR_ASSIGN_OR_RETURN(Tensor t, b_->Allocate(dtype, shape));
@@ -319,11 +327,12 @@ absl::Status Run() {
     const int64_t w = ge.width, f = ge.mlp_dim, qw = ge.q_dim(), tk = p + s;
     // Enough copies of the layer's weights to exceed L2, cycled like the other cases.
     const int64_t layer_bytes = es * (ge.qkv_dim() * w + w * qw + 2 * f * w + w * f);
-    const int copies = static_cast<int>(std::max<int64_t>(1, (kColdBytes + layer_bytes - 1) / layer_bytes));
+    const int64_t cycled = static_cast<int64_t>(CycledBytes());
+    const int copies = static_cast<int>(std::max<int64_t>(1, (cycled + layer_bytes - 1) / layer_bytes));
     std::vector<DecoderLayerOp> ops;
     BLURR_ASSIGN_OR_RETURN(Tensor x, act({h, w}));
     BLURR_ASSIGN_OR_RETURN(Tensor kc, act({tk, ge.kv_dim()}));
-    BLURR_ASSIGN_OR_RETURN(Tensor vc, act({tk, ge.kv_dim()}));
+    BLURR_ASSIGN_OR_RETURN(Tensor v_cache, act({tk, ge.kv_dim()}));
     BLURR_ASSIGN_OR_RETURN(Tensor q, act({h, qw}));
     BLURR_ASSIGN_OR_RETURN(Tensor attn, act({h, qw}));
     BLURR_ASSIGN_OR_RETURN(Tensor a, act({h, f}));
@@ -355,7 +364,7 @@ absl::Status Run() {
       op.x = x;
       op.positions = table;
       op.k_cache = kc;
-      op.v_cache = vc;
+      op.v_cache = v_cache;
       op.cache_row0 = p + 1;
       op.key_rows = tk;
       op.mask = AttentionMask{kv_len, Tensor()};
