@@ -771,11 +771,7 @@ class CudaBackend final : public Backend {
   // Attention op's kernel asks L2 for the weights (BLURR_CUDA_L2_STREAM; the vision tower's layers
   // give them).
   void PrefetchHint(std::initializer_list<Tensor> weights) override {
-    hint_ = {};
-    if (!l2_stream_) return;
-    for (const Tensor& t : weights) {
-      if (t.defined() && t.device() == device_) hint_.Add(t.raw(), t.nbytes());
-    }
+    hint_ = l2_stream_ ? L2Ranges(weights) : gpu::L2Prefetch{};
   }
 
   // The fused decoder layer kernel (decoder_layer.cu) when it serves the problem: bf16, the fused
@@ -1197,6 +1193,16 @@ class CudaBackend final : public Backend {
     BLURR_LOG(INFO) << line;
   }
 
+  // The byte ranges of `weights` that are on this device (undefined tensors left out), as far as an
+  // L2Prefetch holds them.
+  gpu::L2Prefetch L2Ranges(std::initializer_list<Tensor> weights) const {
+    gpu::L2Prefetch p;
+    for (const Tensor& t : weights) {
+      if (t.defined() && t.device() == device_) p.Add(t.raw(), t.nbytes());
+    }
+    return p;
+  }
+
   // The pending hint, which the launch that calls this carries; none is left pending.
   gpu::L2Prefetch TakeHint() {
     const gpu::L2Prefetch h = hint_;
@@ -1216,15 +1222,8 @@ class CudaBackend final : public Backend {
   // A prefetch is a hint: the results are bitwise those of the plain composition.
   absl::Status StreamedDecoderLayer(const DecoderLayerOp& op) {
     BLURR_RETURN_IF_ERROR(op_checks::CheckDecoderLayerRows(op));
-    auto add = [&](gpu::L2Prefetch& p, const Tensor& t) {
-      if (t.defined() && t.device() == device_) p.Add(t.raw(), t.nbytes());
-    };
-    gpu::L2Prefetch after_qkv;
-    add(after_qkv, op.o_w);
-    if (l2_stream_plan_ == 1) add(after_qkv, op.gate_up_w);
-    GemmPrefetch mlp;
-    add(mlp.with_norm, op.down_w);
-    add(mlp.with_gate, op.next_qkv_w);
+    const gpu::L2Prefetch after_qkv = L2Ranges({op.o_w, l2_stream_plan_ == 1 ? op.gate_up_w : Tensor()});
+    const GemmPrefetch mlp{L2Ranges({op.down_w}), L2Ranges({op.next_qkv_w})};
     const int64_t t = op.x.dim(0);
     BLURR_RETURN_IF_ERROR(QkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads, op.num_kv_heads,
                                   op.head_dim, op.max_wavelength, op.q, op.k_cache.Slice(op.cache_row0, op.cache_row0 + t),
@@ -1563,11 +1562,11 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   // Opt-in: measured slower than the composition of ops (H100, session 8: ~97 us per expert
   // layer-step against ~50 us; pi0 14.52 vs 13.62 ms, blurr 6.09 vs 5.22 ms).
   backend->fused_layer_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER", /*default_on=*/false);
-  // Off: in the Act the start-of-layer prefetch of the o, gate_up and down weights cost 1.9 ms per
-  // pi0 Act (H100, session 8: 20.83 vs 18.96 ms).
   // Opt-in until a GPU call measures it (session 10 landed it without one).
   backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
+  // Off: in the Act the start-of-layer prefetch of the o, gate_up and down weights cost 1.9 ms per
+  // pi0 Act (H100, session 8: 20.83 vs 18.96 ms).
   backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/false);
   backend->fused_layer_prefetch_next_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", /*default_on=*/true);
   backend->fused_layer_tile_reduce_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", /*default_on=*/true);

@@ -50,7 +50,6 @@ constexpr int kMaxPanelK = 1024;            // the deepest staged K part
 constexpr int kUnitFeatures = 32;           // two 16-row slabs per unit
 constexpr int kQuarters = kLayerWarps / 2;  // K parts of a unit (a warp per slab each)
 constexpr int kRedStride = kPanelRows + 4;  // floats per feature row of the quarter partials
-constexpr int kPrefetchPiece = 16 << 10;    // bytes per L2 prefetch instruction
 constexpr int kLayerHeadDim = 256;          // the one instantiated head dim
 
 // Panel row stride in elements for a K part of kp (a multiple of 64): an odd multiple of 64 bytes,
@@ -138,14 +137,11 @@ __device__ __forceinline__ void Mark(unsigned long long* profile, int i) {
   }
 }
 
-// [base + b0, base + b1) into L2 in kPrefetchPiece requests, spread over `threads` threads of which
-// this is `thread` (b0 and b1 multiples of 16, base 16-byte aligned).
+// [base + b0, base + b1) into L2 in kL2PrefetchPiece requests, spread over `threads` threads of
+// which this is `thread` (b0 and b1 multiples of 16, base 16-byte aligned).
 __device__ __forceinline__ void PrefetchL2Range(const void* base, size_t b0, size_t b1, int thread, int threads) {
-  for (size_t off = b0 + static_cast<size_t>(thread) * kPrefetchPiece; off < b1;
-       off += static_cast<size_t>(kPrefetchPiece) * threads) {
-    const unsigned n = static_cast<unsigned>(min(static_cast<size_t>(kPrefetchPiece), b1 - off));
-    asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(static_cast<const char*>(base) + off), "r"(n)
-                 : "memory");
+  for (size_t off = b0 + static_cast<size_t>(thread) * kL2PrefetchPiece; off < b1; off += kL2PrefetchPiece * threads) {
+    PrefetchL2Bytes(static_cast<const char*>(base) + off, static_cast<unsigned>(min(kL2PrefetchPiece, b1 - off)));
   }
 }
 
@@ -388,9 +384,7 @@ __device__ __forceinline__ void NormGemmPhase(const bf16* x, int width, int rows
 __device__ __forceinline__ void PrefetchUnitL2(const bf16* w, int64_t ldw, int64_t fa, int64_t fb, int64_t k0, int kp) {
   if (threadIdx.x >= 2 * 16) return;
   const int r = threadIdx.x;
-  const bf16* row = w + ((r < 16 ? fa : fb - 16) + r) * ldw + k0;
-  asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(row), "r"(static_cast<unsigned>(kp * sizeof(bf16)))
-               : "memory");
+  PrefetchL2Bytes(w + ((r < 16 ? fa : fb - 16) + r) * ldw + k0, static_cast<unsigned>(kp * sizeof(bf16)));
 }
 
 // C / E's item idx of y = a [T, K] · w [N, K]ᵀ in K parts of 128·ch columns: unit u = idx % (N / 32)
