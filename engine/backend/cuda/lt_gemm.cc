@@ -207,11 +207,13 @@ absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t strea
   const size_t out_bytes = static_cast<size_t>(args.m) * static_cast<size_t>(args.n) * element;
   const size_t flush_bytes = std::max<size_t>(size_t{2} * static_cast<size_t>(l2_bytes), size_t{8} << 20);
 
-  // Temporary device memory (uncounted, freed before returning). Without room for it the plan
-  // keeps the heuristic's first choice: timing is an optimization, never a failure.
+  // Temporary device memory (uncounted, freed before returning; no flush buffer when timing warm).
+  // Without room for it the plan keeps the heuristic's first choice: timing is an optimization,
+  // never a failure.
   void* out = nullptr;
   void* flush = nullptr;
-  if (cudaMalloc(&out, out_bytes) != cudaSuccess || cudaMalloc(&flush, flush_bytes) != cudaSuccess) {
+  if (cudaMalloc(&out, out_bytes) != cudaSuccess ||
+      (!tune_warm_ && cudaMalloc(&flush, flush_bytes) != cudaSuccess)) {
     (void)cudaGetLastError();
     if (out != nullptr) (void)cudaFree(out);
     return absl::OkStatus();
