@@ -1,8 +1,10 @@
 #include "engine/model/pi0_model.h"
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
+#include <tuple>
 #include <utility>
 
 #include "absl/container/flat_hash_map.h"
@@ -79,7 +81,10 @@ size_t Pi0Episode::device_bytes() const {
   return n;
 }
 
-// Activation arena: every buffer an Act touches, sized for the largest Act at Create().
+// Activation arena: every buffer an Act touches, sized for the largest batch of the largest Act
+// (Create: one Act; ReserveBatch: more). Row counts below are for one episode; a batch arena has
+// `batch` times as many (the camera upload buffers excepted: the episodes of a batch reuse them in
+// stream order).
 struct Pi0Model::Arena {
   Carver carver;
   // vision (N images × T tokens)
@@ -89,14 +94,15 @@ struct Pi0Model::Arena {
   Tensor vmlp;                   // (N·T, Fv)
   Tensor vision_kv_len;          // i32 (T), every entry T
   Tensor black;                  // u8 (1, 1, 3): the image of an absent camera
+  Tensor vout;                   // (N·T, C) image tokens of a batch (batch arenas only), then spread into prefix_embed
   // Camera uploads: u8 (N, kRawImageBytes), one row per camera slot, so an Act allocates nothing
   // for images up to that size; a larger image gets its slot's own buffer once (raw_large), kept
   // and reused by later Acts.
   Tensor raw_rgb;
   std::vector<std::shared_ptr<Storage>> raw_large;
   // prefix (P rows)
-  Tensor prefix_embed;  // (P, C) image tokens and text embeddings, kept across steps
-  Tensor px, ph;        // (P, C)
+  Tensor prefix_embed;  // (P, C) image tokens and text embeddings in KV-cache row order, kept across steps
+  Tensor px, ph;        // (P, C)  the prefix query rows (rows in the order of the joint q buffer)
   Tensor pqkv;          // (P, qkv)
   Tensor pmlp;          // (P, 2F)
   Tensor pact;          // (P, F)
@@ -123,18 +129,37 @@ struct Pi0Model::Arena {
   Tensor t_emb;   // (H, E) time embedding rows (time projection not precomputed)
   Tensor t_times;    // f32 (50, H): t_k repeated over the H rows, per step (time projection not precomputed)
   Tensor time_proj;  // (50, E): the episode's precomputed time projections, copied in per Act
-  // Stage graphs by shape key (graphs option), captured on first use.
+  // Stage graphs by shape key (graphs option), captured on first use; a batch's on its key's second
+  // use (batches of varied instructions seldom repeat a key), at most kMaxBatchGraphKeys keys.
   absl::flat_hash_map<std::string, std::unique_ptr<CapturedGraph>> graphs;
+  absl::flat_hash_map<std::string, int> batch_key_uses;
+  int batch_graph_keys = 0;
 };
 
 struct Pi0Model::Segment {
   const GemmaLayerWeights* layers = nullptr;  // one per layer
   const GemmaConfig* cfg = nullptr;
-  Tensor x, h, qkv, mlp, act;  // T rows each; x is the residual stream
+  Tensor x, h, qkv, mlp, act;  // T rows each (every episode's, stacked); x is the residual stream
   Tensor positions;            // i32 (T), or their RopeTable (u8)
-  int row0 = 0;                // first row in the KV cache and the joint q / attn buffers
+  int q_row0 = 0;              // first row in the joint q / attn buffers (which hold x's rows in order)
   int kv_only_from_layer = 1 << 30;  // layers >= this only project K/V (outputs unused)
+  // Rows of x whose K/V rows are consecutive in the cache: x rows [row, +rows) → cache rows
+  // [cache_row, +rows). One for a single episode; one or two per episode in a batch.
+  struct Run {
+    int row = 0;
+    int rows = 0;
+    int cache_row = 0;
+  };
+  std::vector<Run> runs;
   int64_t rows() const { return x.dim(0); }
+  void AddRun(int row, int n, int cache_row) {
+    if (!runs.empty() && runs.back().row + runs.back().rows == row &&
+        runs.back().cache_row + runs.back().rows == cache_row) {
+      runs.back().rows += n;
+    } else {
+      runs.push_back({row, n, cache_row});
+    }
+  }
 };
 
 absl::StatusOr<std::unique_ptr<Pi0Model>> Pi0Model::Create(const Pi0Config& config, const HostWeights& weights,
@@ -148,7 +173,7 @@ absl::StatusOr<std::unique_ptr<Pi0Model>> Pi0Model::Create(const Pi0Config& conf
   }
   std::unique_ptr<Pi0Model> model(new Pi0Model(config, backend, embedding));
   BLURR_RETURN_IF_ERROR(model->UploadWeights(weights));
-  BLURR_RETURN_IF_ERROR(model->AllocateArena());
+  BLURR_RETURN_IF_ERROR(model->AllocateArena(1));
   return model;
 }
 
@@ -279,14 +304,15 @@ absl::Status Pi0Model::UploadWeights(const HostWeights& host) {
 // 640×480 to 1280×1024; SimplerEnv renders 640×512).
 constexpr int64_t kRawImageBytes = int64_t{1280} * 1024 * 3;
 
-absl::Status Pi0Model::AllocateArena() {
+absl::Status Pi0Model::AllocateArena(int batch) {
   const Pi0Config& c = config_;
   const VisionConfig& vc = c.vision;
   const DType dt = backend_->activation_dtype();
   auto arena = std::make_shared<Arena>();
   Arena& ar = *arena;
   Carver& cv = ar.carver;
-  const int64_t n = c.max_cameras();
+  const int64_t nb = batch;
+  const int64_t n = nb * c.max_cameras();
   const int64_t nt = n * vc.num_tokens();
   const int64_t d = vc.width;
   cv.Plan(&ar.images, DType::kF32, {n, 3, vc.image_size, vc.image_size});
@@ -295,11 +321,12 @@ absl::Status Pi0Model::AllocateArena() {
   cv.Plan(&ar.vmlp, dt, {nt, vc.mlp_dim});
   cv.Plan(&ar.vision_kv_len, DType::kI32, {vc.num_tokens()});
   cv.Plan(&ar.black, DType::kU8, {1, 1, 3});
-  cv.Plan(&ar.raw_rgb, DType::kU8, {n, kRawImageBytes});
-  ar.raw_large.resize(n);
+  cv.Plan(&ar.raw_rgb, DType::kU8, {c.max_cameras(), kRawImageBytes});
+  ar.raw_large.resize(c.max_cameras());
+  if (nb > 1) cv.Plan(&ar.vout, dt, {nt, c.llm.width});
 
-  const int64_t p = c.max_prefix_len();
-  const int64_t s = c.suffix_len();
+  const int64_t p = nb * c.max_prefix_len();
+  const int64_t s = nb * c.suffix_len();
   const GemmaConfig& g = c.llm;
   const GemmaConfig& ge = c.expert;
   for (Tensor* t : {&ar.prefix_embed, &ar.px, &ar.ph}) cv.Plan(t, dt, {p, g.width});
@@ -308,6 +335,8 @@ absl::Status Pi0Model::AllocateArena() {
   cv.Plan(&ar.pact, dt, {p, g.mlp_dim});
   cv.Plan(&ar.prefix_pos, DType::kI32, {p});
   cv.Plan(&ar.prefix_rope, DType::kU8, {p, Backend::RopeTableBytes(g.head_dim)});
+  // The joint q / attn buffers hold the prefix query rows then the suffix rows: fewer than the
+  // P + S of every episode's cache region.
   cv.Plan(&ar.q, dt, {p + s, g.q_dim()});
   cv.Plan(&ar.attn, dt, {p + s, g.q_dim()});
   ar.k_cache.resize(g.depth);
@@ -324,8 +353,8 @@ absl::Status Pi0Model::AllocateArena() {
   cv.Plan(&ar.sact, dt, {s, ge.mlp_dim});
   cv.Plan(&ar.suffix_pos, DType::kI32, {s});
   cv.Plan(&ar.suffix_rope, DType::kU8, {s, Backend::RopeTableBytes(ge.head_dim)});
-  const int64_t h = c.action_horizon;
-  cv.Plan(&ar.state, DType::kF32, {1, c.action_dim});
+  const int64_t h = nb * c.action_horizon;
+  cv.Plan(&ar.state, DType::kF32, {nb, c.action_dim});
   cv.Plan(&ar.x_t, DType::kF32, {h, c.action_dim});
   cv.Plan(&ar.v_t, DType::kF32, {h, c.action_dim});
   for (Tensor* t : {&ar.a_emb, &ar.h1, &ar.t_emb}) cv.Plan(t, dt, {h, ge.width});
@@ -339,7 +368,23 @@ absl::Status Pi0Model::AllocateArena() {
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(black, ar.black));
   arena_bytes_ = cv.bytes();
   arena_ = std::move(arena);
+  batch_capacity_ = batch;
   return backend_->Synchronize();
+}
+
+absl::Status Pi0Model::ReserveBatch(int max_batch) {
+  if (max_batch < 1) return absl::InvalidArgumentError(absl::StrCat("max_batch must be at least 1, got ", max_batch));
+  if (max_batch <= batch_capacity_) return absl::OkStatus();
+  const int old = batch_capacity_;
+  // The old arena goes first (with its graphs), so both never need to fit at once.
+  resident_caches_.clear();
+  arena_.reset();
+  BLURR_RETURN_IF_ERROR(backend_->Synchronize());
+  const absl::Status grown = AllocateArena(max_batch);
+  if (grown.ok()) return grown;
+  BLURR_RETURN_IF_ERROR(AllocateArena(old));
+  return absl::ResourceExhaustedError(absl::StrCat("no room for an arena of ", max_batch, " Acts (",
+                                                   grown.message(), "); the arena stays at ", old));
 }
 
 // Segments of at most this many rows (the action expert's suffix) run each pre-norm and the
@@ -350,15 +395,22 @@ absl::Status Pi0Model::AllocateArena() {
 // scratch. Both forms compute the same function.
 constexpr int64_t kFusedMaxRows = 64;
 
-absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, const AttentionMask& mask_all,
-                                int query_row0, int query_rows, int key_rows, AttentionImpl impl) {
+absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, absl::Span<const AttentionCall> attention,
+                                AttentionImpl impl) {
   Arena& ar = *arena_;
   const GemmaConfig& g = config_.llm;  // heads and head dim are shared by both experts
-  // One small segment whose rows are exactly the queries (the expert's suffix in the denoise):
-  // the whole layer is one backend op, which a backend may run as one kernel.
-  if (prefix == nullptr && suffix != nullptr && suffix->rows() <= kFusedMaxRows && query_row0 == suffix->row0 &&
-      query_rows == suffix->rows() && layer < suffix->kv_only_from_layer) {
+  const float scale = 1.0f / std::sqrt(static_cast<float>(g.head_dim));
+  auto call_mask = [&ar](const AttentionCall& call) {
+    return AttentionMask{ar.kv_len.Slice(call.q_row0, call.q_row0 + call.q_rows),
+                         ar.key_valid.Slice(call.key_row0, call.key_row0 + call.key_rows)};
+  };
+  // One small segment of one episode whose rows are exactly the queries (the action expert's
+  // suffix in the denoise): the whole layer is one backend op, which a backend may run as one kernel.
+  if (prefix == nullptr && suffix != nullptr && suffix->rows() <= kFusedMaxRows && suffix->runs.size() == 1 &&
+      attention.size() == 1 && attention[0].q_row0 == suffix->q_row0 && attention[0].q_rows == suffix->rows() &&
+      attention[0].key_row0 == 0 && layer < suffix->kv_only_from_layer) {
     const GemmaLayerWeights& w = suffix->layers[layer];
+    const AttentionCall& call = attention[0];
     DecoderLayerOp op;
     op.attn_norm = w.attn_norm;
     op.qkv_w = w.qkv_w;
@@ -371,18 +423,17 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
     op.num_kv_heads = g.num_kv_heads;
     op.head_dim = g.head_dim;
     op.max_wavelength = config_.rope_max_wavelength;
-    op.scale = 1.0f / std::sqrt(static_cast<float>(g.head_dim));
+    op.scale = scale;
     op.attention = impl;
     op.x = suffix->x;
     op.positions = suffix->positions;
     op.k_cache = ar.k_cache[layer];
     op.v_cache = ar.v_cache[layer];
-    op.cache_row0 = suffix->row0;
-    op.key_rows = key_rows;
-    op.mask.kv_len = mask_all.kv_len.Slice(query_row0, query_row0 + query_rows);
-    if (mask_all.key_valid.defined()) op.mask.key_valid = mask_all.key_valid.Slice(0, key_rows);
-    op.q = ar.q.Slice(query_row0, query_row0 + query_rows);
-    op.attn = ar.attn.Slice(query_row0, query_row0 + query_rows);
+    op.cache_row0 = suffix->runs[0].cache_row;
+    op.key_rows = call.key_rows;
+    op.mask = call_mask(call);
+    op.q = ar.q.Slice(call.q_row0, call.q_row0 + call.q_rows);
+    op.attn = ar.attn.Slice(call.q_row0, call.q_row0 + call.q_rows);
     op.act = suffix->act;
     if (layer + 1 < suffix->cfg->depth && layer + 1 < suffix->kv_only_from_layer) {
       op.next_qkv_w = suffix->layers[layer + 1].qkv_w;
@@ -394,21 +445,25 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
   for (Segment* seg : {prefix, suffix}) {
     if (seg == nullptr) continue;
     const GemmaLayerWeights& w = seg->layers[layer];
-    const int64_t r0 = seg->row0;
-    const int64_t r1 = r0 + seg->rows();
-    const bool fused = seg->rows() <= kFusedMaxRows;
+    // One run (one episode) may write its K/V straight from the fused projection; a batch's runs go
+    // to separate cache regions, each split from the stacked projection.
+    const bool fused = seg->rows() <= kFusedMaxRows && seg->runs.size() == 1;
     const float eps = seg->cfg->rms_norm_eps;
     const bool kv_only = layer >= seg->kv_only_from_layer;
     // Only K and V are consumed in a K/V-only layer: project with the k | v rows of the fused weight.
     const Tensor qkv_w = kv_only ? w.qkv_w.Slice(g.q_dim(), g.qkv_dim()) : w.qkv_w;
     const int heads = kv_only ? 0 : g.num_heads;
-    const Tensor q_out = kv_only ? EmptyRows(ar.q, seg->rows()) : ar.q.Slice(r0, r1);
-    const Tensor k_out = ar.k_cache[layer].Slice(r0, r1);
-    const Tensor v_out = ar.v_cache[layer].Slice(r0, r1);
+    auto q_out = [&](const Segment::Run& r) {
+      return kv_only ? EmptyRows(ar.q, r.rows) : ar.q.Slice(seg->q_row0 + r.row, seg->q_row0 + r.row + r.rows);
+    };
+    auto cache_rows = [](const Tensor& cache, const Segment::Run& r) {
+      return cache.Slice(r.cache_row, r.cache_row + r.rows);
+    };
     if (fused) {
+      const Segment::Run& r = seg->runs[0];
       BLURR_RETURN_IF_ERROR(backend_->RmsNormQkvRope(seg->x, w.attn_norm, eps, qkv_w, seg->positions, heads,
-                                                     g.num_kv_heads, g.head_dim, config_.rope_max_wavelength, q_out,
-                                                     k_out, v_out));
+                                                     g.num_kv_heads, g.head_dim, config_.rope_max_wavelength, q_out(r),
+                                                     cache_rows(ar.k_cache[layer], r), cache_rows(ar.v_cache[layer], r)));
       continue;
     }
     BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.attn_norm, eps, seg->h));
@@ -419,24 +474,24 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
     // The o projection's weights can stream in during the split and the attention (a hint; the
     // MLP's are larger than any cache).
     if (!kv_only) backend_->PrefetchHint({w.o_w});
-    BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(qkv, seg->positions, heads, g.num_kv_heads, g.head_dim,
-                                                 config_.rope_max_wavelength, q_out, k_out, v_out));
+    for (const Segment::Run& r : seg->runs) {
+      BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(qkv.Slice(r.row, r.row + r.rows),
+                                                   seg->positions.Slice(r.row, r.row + r.rows), heads, g.num_kv_heads,
+                                                   g.head_dim, config_.rope_max_wavelength, q_out(r),
+                                                   cache_rows(ar.k_cache[layer], r), cache_rows(ar.v_cache[layer], r)));
+    }
   }
-  if (query_rows > 0) {
-    const int q0 = query_row0;
-    const int q1 = query_row0 + query_rows;
-    AttentionMask mask;
-    mask.kv_len = mask_all.kv_len.Slice(q0, q1);
-    if (mask_all.key_valid.defined()) mask.key_valid = mask_all.key_valid.Slice(0, key_rows);
-    BLURR_RETURN_IF_ERROR(backend_->Attention(ar.q.Slice(q0, q1), ar.k_cache[layer].Slice(0, key_rows),
-                                              ar.v_cache[layer].Slice(0, key_rows), mask, g.num_heads,
-                                              g.num_kv_heads, g.head_dim, 1.0f / std::sqrt(static_cast<float>(g.head_dim)),
-                                              impl, ar.attn.Slice(q0, q1)));
+  for (const AttentionCall& call : attention) {
+    if (call.q_rows == 0) continue;
+    BLURR_RETURN_IF_ERROR(backend_->Attention(
+        ar.q.Slice(call.q_row0, call.q_row0 + call.q_rows), ar.k_cache[layer].Slice(call.key_row0, call.key_row0 + call.key_rows),
+        ar.v_cache[layer].Slice(call.key_row0, call.key_row0 + call.key_rows), call_mask(call), g.num_heads,
+        g.num_kv_heads, g.head_dim, scale, impl, ar.attn.Slice(call.q_row0, call.q_row0 + call.q_rows)));
   }
   for (Segment* seg : {prefix, suffix}) {
     if (seg == nullptr || layer >= seg->kv_only_from_layer) continue;
     const GemmaLayerWeights& w = seg->layers[layer];
-    const Tensor attn = ar.attn.Slice(seg->row0, seg->row0 + seg->rows());
+    const Tensor attn = ar.attn.Slice(seg->q_row0, seg->q_row0 + seg->rows());
     BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, w.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
     if (seg->rows() <= kFusedMaxRows) {
       BLURR_RETURN_IF_ERROR(backend_->RmsNormGemm(seg->x, w.ffw_norm, seg->cfg->rms_norm_eps, w.gate_up_w, Tensor(),
@@ -453,13 +508,14 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, con
   return absl::OkStatus();
 }
 
-absl::Status Pi0Model::PreprocessImages(absl::Span<const int> slots, const ActRequest& request) {
+absl::Status Pi0Model::PreprocessImages(absl::Span<const int> slots, const ActRequest& request, int image0) {
   Arena& ar = *arena_;
   for (size_t i = 0; i < slots.size(); ++i) {
     const CameraInput& cam = request.cameras[slots[i]];
+    const Tensor image = ar.images.Row(image0 + static_cast<int64_t>(i));
     if (cam.rgb == nullptr) {
       // An absent camera runs as a black image (openpi): a 1×1 black image resized to S×S.
-      BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(ar.black, ar.images.Row(static_cast<int64_t>(i))));
+      BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(ar.black, image));
       continue;
     }
     const int64_t bytes = int64_t{cam.height} * cam.width * 3;
@@ -479,8 +535,10 @@ absl::Status Pi0Model::PreprocessImages(absl::Span<const int> slots, const ActRe
     }
     BLURR_ASSIGN_OR_RETURN(const Tensor raw,
                            Tensor::FromStorage(std::move(storage), offset, DType::kU8, {cam.height, cam.width, 3}));
+    // The upload buffers are per camera position, not per episode: the next episode's upload into
+    // this one is ordered after this resize on the backend's stream.
     BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(cam.rgb, raw));
-    BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(raw, ar.images.Row(static_cast<int64_t>(i))));
+    BLURR_RETURN_IF_ERROR(backend_->ResizeWithPad(raw, image));
   }
   return absl::OkStatus();
 }
@@ -525,8 +583,8 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
   return backend_->Gemm(h, w_.proj_w, w_.proj_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, out_rows);
 }
 
-absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body,
-                                int64_t* graph_kernels) {
+absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, bool record,
+                                const std::function<absl::Status()>& body, int64_t* graph_kernels) {
   if (!use_graph) return body();
   auto count = [graph_kernels](const CapturedGraph& g) {
     const int64_t n = g.kernel_nodes();
@@ -542,6 +600,10 @@ absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, const st
   // running it. The eager run is where the backend does its one-time work (GEMM plans and their
   // timing, scratch growth), none of which may happen during a capture.
   BLURR_RETURN_IF_ERROR(body());
+  if (!record) {
+    *graph_kernels = -1;
+    return absl::OkStatus();
+  }
   BLURR_RETURN_IF_ERROR(backend_->BeginCapture());
   const absl::Status recorded = body();
   absl::StatusOr<std::unique_ptr<CapturedGraph>> graph = backend_->EndCapture();
@@ -635,11 +697,13 @@ absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> to
     BLURR_RETURN_IF_ERROR(backend_->Copy(ep.text_embed, ar.px.Slice(0, n)));
     Segment seg{w_.llm.data(), &g, ar.px.Slice(0, n), ar.ph.Slice(0, n), ar.pqkv.Slice(0, n), ar.pmlp.Slice(0, n),
                 ar.pact.Slice(0, n), ar.prefix_pos.Slice(0, n), 0,
-                shortcuts.kv_only_last_prefix_layer ? g.depth - 1 : g.depth};
-    const AttentionMask mask{ar.kv_len, ar.key_valid};
+                shortcuts.kv_only_last_prefix_layer ? g.depth - 1 : g.depth, {{0, n, 0}}};
+    const AttentionCall call{0, n, 0, n};
     for (int l = 0; l < g.depth; ++l) {
       const bool kv_only = l >= seg.kv_only_from_layer;
-      BLURR_RETURN_IF_ERROR(RunLayer(l, &seg, nullptr, mask, 0, kv_only ? 0 : n, n, options.attention));
+      BLURR_RETURN_IF_ERROR(
+          RunLayer(l, &seg, nullptr, kv_only ? absl::Span<const AttentionCall>() : absl::MakeConstSpan(&call, 1),
+                   options.attention));
     }
     BLURR_ASSIGN_OR_RETURN(ep.instruction_kv,
                            backend_->Allocate(backend_->activation_dtype(), {g.depth, 2, n, g.kv_dim()}));
@@ -653,149 +717,272 @@ absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> to
   return ep;
 }
 
-absl::Status Pi0Model::DenoiseStepHeads(const Pi0Episode& episode, int step, const Tensor& x_out_rows) {
+absl::Status Pi0Model::DenoiseStepHeads(const Pi0Episode& episode, int step, int batch, const Tensor& x_out_rows) {
   Arena& ar = *arena_;
-  BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.x_t, w_.action_in_w, w_.action_in_b, GemmEpilogue::kNone,
-                                       GemmOutput::kOverwrite, ar.a_emb));
+  const int64_t rows = int64_t{batch} * config_.action_horizon;
+  const Tensor x_t = ar.x_t.Slice(0, rows);
+  const Tensor a_emb = ar.a_emb.Slice(0, rows);
+  const Tensor h1 = ar.h1.Slice(0, rows);
+  BLURR_RETURN_IF_ERROR(
+      backend_->Gemm(x_t, w_.action_in_w, w_.action_in_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, a_emb));
   if (episode.shortcuts.precompute_time_proj) {
-    BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.a_emb, w_.action_time_a_w, ar.time_proj.Row(step),
-                                         GemmEpilogue::kSilu, GemmOutput::kOverwrite, ar.h1));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(a_emb, w_.action_time_a_w, ar.time_proj.Row(step), GemmEpilogue::kSilu,
+                                         GemmOutput::kOverwrite, h1));
   } else {
     // The plain computation: time_emb(t_k) broadcast to all H rows through the time half.
+    const Tensor t_emb = ar.t_emb.Slice(0, rows);
+    BLURR_RETURN_IF_ERROR(backend_->TimeEmbedding(ar.t_times.Row(step).Slice(0, rows), config_.time_min_period,
+                                                  config_.time_max_period, t_emb));
+    BLURR_RETURN_IF_ERROR(backend_->Gemm(t_emb, w_.action_time_t_w, w_.action_time_in_b, GemmEpilogue::kNone,
+                                         GemmOutput::kOverwrite, h1));
     BLURR_RETURN_IF_ERROR(
-        backend_->TimeEmbedding(ar.t_times.Row(step), config_.time_min_period, config_.time_max_period, ar.t_emb));
-    BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.t_emb, w_.action_time_t_w, w_.action_time_in_b, GemmEpilogue::kNone,
-                                         GemmOutput::kOverwrite, ar.h1));
-    BLURR_RETURN_IF_ERROR(backend_->Gemm(ar.a_emb, w_.action_time_a_w, Tensor(), GemmEpilogue::kNone,
-                                         GemmOutput::kAccumulate, ar.h1));
-    BLURR_RETURN_IF_ERROR(backend_->Activation(ar.h1, GemmEpilogue::kSilu, ar.h1));
+        backend_->Gemm(a_emb, w_.action_time_a_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, h1));
+    BLURR_RETURN_IF_ERROR(backend_->Activation(h1, GemmEpilogue::kSilu, h1));
   }
-  return backend_->Gemm(ar.h1, w_.action_time_out_w, w_.action_time_out_b, GemmEpilogue::kNone,
-                        GemmOutput::kOverwrite, x_out_rows);
+  return backend_->Gemm(h1, w_.action_time_out_w, w_.action_time_out_b, GemmEpilogue::kNone, GemmOutput::kOverwrite,
+                        x_out_rows);
 }
 
 absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequest& request) {
+  const Pi0Episode* const episodes[] = {&episode};
+  BLURR_ASSIGN_OR_RETURN(std::vector<ActResult> results, ActBatch(episodes, absl::MakeConstSpan(&request, 1)));
+  return std::move(results.front());
+}
+
+absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Episode* const> episodes,
+                                                          absl::Span<const ActRequest> requests) {
   const auto start = std::chrono::steady_clock::now();
   const Pi0Config& c = config_;
   const VisionConfig& vc = c.vision;
   const GemmaConfig& g = c.llm;
   const GemmaConfig& ge = c.expert;
-  const ExactShortcuts& sc = episode.shortcuts;
-  const InferenceOptions& opt = episode.options;
   const int h = c.action_horizon;
   const int s = c.suffix_len();
   const int t = vc.num_tokens();
   Arena& ar = *arena_;
 
   // ---- validate ----------------------------------------------------------------------------
-  if (static_cast<int>(request.cameras.size()) != c.max_cameras()) {
+  const int nb = static_cast<int>(episodes.size());
+  if (requests.size() != episodes.size()) {
     return absl::InvalidArgumentError(
-        absl::StrCat("expected ", c.max_cameras(), " camera slots, got ", request.cameras.size()));
+        absl::StrCat("ActBatch: ", episodes.size(), " episodes but ", requests.size(), " requests"));
   }
-  for (size_t i = 0; i < request.cameras.size(); ++i) {
-    const CameraInput& cam = request.cameras[i];
-    if (cam.rgb != nullptr && (cam.width <= 0 || cam.height <= 0)) {
-      return absl::InvalidArgumentError(absl::StrCat("camera ", c.camera_names[i], ": image size ", cam.width, "x",
-                                                     cam.height, " is empty"));
+  if (nb == 0) return std::vector<ActResult>();
+  if (nb > batch_capacity_) {
+    return absl::FailedPreconditionError(absl::StrCat("a batch of ", nb, " Acts is more than this model's arena holds (",
+                                                      batch_capacity_, "); ReserveBatch first"));
+  }
+  for (int b = 0; b < nb; ++b) {
+    if (episodes[b] == nullptr) return absl::InvalidArgumentError(absl::StrCat("ActBatch: episode ", b, " is null"));
+  }
+  const Pi0Episode& lead = *episodes[0];
+  const ExactShortcuts& sc = lead.shortcuts;
+  const InferenceOptions& opt = lead.options;
+  for (int b = 1; b < nb; ++b) {
+    if (!(episodes[b]->options == opt) || !(episodes[b]->shortcuts == sc)) {
+      return absl::InvalidArgumentError(absl::StrCat("the Acts of one batch need equal inference options; batch entry ",
+                                                     b, " has ", episodes[b]->options.ToString(), ", entry 0 has ",
+                                                     opt.ToString()));
     }
   }
-  if (static_cast<int>(request.state.size()) != c.action_dim) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("state must have ", c.action_dim, " values (normalized, padded), got ", request.state.size()));
+  if (nb > 1 && opt.prefix_reuse != PrefixReuse::kPerAct) {
+    // The joint baseline attends each episode's prefix and suffix together: one episode at a time.
+    std::vector<ActResult> results;
+    for (int b = 0; b < nb; ++b) {
+      BLURR_ASSIGN_OR_RETURN(std::vector<ActResult> one, ActBatch(episodes.subspan(b, 1), requests.subspan(b, 1)));
+      results.push_back(std::move(one.front()));
+    }
+    return results;
   }
-  if (static_cast<int>(request.noise.size()) != h * c.action_dim) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("noise must have ", h * c.action_dim, " values, got ", request.noise.size()));
-  }
-  if (static_cast<int>(episode.times.size()) != opt.num_steps ||
-      static_cast<int>(episode.token_mask.size()) != c.max_token_len) {
-    return absl::InvalidArgumentError("episode was not prepared by this model");
+  for (int b = 0; b < nb; ++b) {
+    const std::string entry = nb > 1 ? absl::StrCat("batch entry ", b, ": ") : "";
+    const ActRequest& request = requests[b];
+    if (static_cast<int>(request.cameras.size()) != c.max_cameras()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(entry, "expected ", c.max_cameras(), " camera slots, got ", request.cameras.size()));
+    }
+    for (size_t i = 0; i < request.cameras.size(); ++i) {
+      const CameraInput& cam = request.cameras[i];
+      if (cam.rgb != nullptr && (cam.width <= 0 || cam.height <= 0)) {
+        return absl::InvalidArgumentError(absl::StrCat(entry, "camera ", c.camera_names[i], ": image size ", cam.width,
+                                                       "x", cam.height, " is empty"));
+      }
+    }
+    if (static_cast<int>(request.state.size()) != c.action_dim) {
+      return absl::InvalidArgumentError(absl::StrCat(entry, "state must have ", c.action_dim,
+                                                     " values (normalized, padded), got ", request.state.size()));
+    }
+    if (static_cast<int>(request.noise.size()) != h * c.action_dim) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(entry, "noise must have ", h * c.action_dim, " values, got ", request.noise.size()));
+    }
+    if (static_cast<int>(episodes[b]->times.size()) != opt.num_steps ||
+        static_cast<int>(episodes[b]->token_mask.size()) != c.max_token_len) {
+      return absl::InvalidArgumentError(absl::StrCat(entry, "episode was not prepared by this model"));
+    }
   }
 
-  // ---- prefix layout: [images; text], or [text; images] with the instruction cache ------------
-  std::vector<int> slots;
-  std::vector<uint8_t> image_valid;
-  for (int i = 0; i < c.max_cameras(); ++i) {
-    const bool valid = request.cameras[i].rgb != nullptr && request.cameras[i].valid;
-    if (valid || !sc.compact_prefix) {
-      slots.push_back(i);
-      image_valid.push_back(valid ? 1 : 0);
-    }
-  }
-  const int n_img = static_cast<int>(slots.size()) * t;
-  const int n_txt = episode.num_text_tokens;
-  const int p = n_img + n_txt;
+  // ---- each episode's prefix layout: [images; text], or [text; images] with the instruction cache
   const bool text_first = opt.instruction_cache == InstructionCache::kOn;
-  const int img_row0 = text_first ? n_txt : 0;
-  const int txt_row0 = text_first ? 0 : n_img;
-  std::vector<uint8_t> valid(p + s, 1);
-  for (size_t i = 0; i < slots.size(); ++i) {
-    std::fill_n(valid.begin() + img_row0 + i * t, t, image_valid[i]);
-  }
-  {
-    int row = txt_row0;
-    for (int i = 0; i < c.max_token_len; ++i) {
-      if (episode.token_mask[i] != 0 || !sc.compact_prefix) valid[row++] = episode.token_mask[i] != 0 ? 1 : 0;
+  struct Member {
+    int index = 0;  // in `episodes`
+    std::vector<int> slots;
+    std::vector<uint8_t> image_valid;
+    int n_img = 0, n_txt = 0, p = 0;
+    int img_row0 = 0, txt_row0 = 0;
+    int pq0 = 0;         // first prefix row that runs as a query (the images with the instruction cache)
+    int image0 = 0;      // first of its images in the vision batch
+    int embed_row0 = 0;  // first row of its prefix in prefix_embed
+    int kv_row0 = 0;     // first row of its KV-cache region [prefix | state | actions]
+    int x_row0 = 0;      // first row of its prefix queries in px and the joint q buffer
+    std::vector<uint8_t> valid;  // key_valid of its region (P + S)
+    std::vector<int32_t> pos;    // RoPE positions of its rows (P + S)
+  };
+  std::vector<Member> members(nb);
+  for (int b = 0; b < nb; ++b) {
+    Member& m = members[b];
+    const Pi0Episode& episode = *episodes[b];
+    const ActRequest& request = requests[b];
+    m.index = b;
+    for (int i = 0; i < c.max_cameras(); ++i) {
+      const bool valid = request.cameras[i].rgb != nullptr && request.cameras[i].valid;
+      if (valid || !sc.compact_prefix) {
+        m.slots.push_back(i);
+        m.image_valid.push_back(valid ? 1 : 0);
+      }
     }
+    m.n_img = static_cast<int>(m.slots.size()) * t;
+    m.n_txt = episode.num_text_tokens;
+    m.p = m.n_img + m.n_txt;
+    m.img_row0 = text_first ? m.n_txt : 0;
+    m.txt_row0 = text_first ? 0 : m.n_img;
+    m.pq0 = text_first ? m.n_txt : 0;
+    m.valid.assign(m.p + s, 1);
+    for (size_t i = 0; i < m.slots.size(); ++i) {
+      std::fill_n(m.valid.begin() + m.img_row0 + i * t, t, m.image_valid[i]);
+    }
+    int row = m.txt_row0;
+    for (int i = 0; i < c.max_token_len; ++i) {
+      if (episode.token_mask[i] != 0 || !sc.compact_prefix) m.valid[row++] = episode.token_mask[i] != 0 ? 1 : 0;
+    }
+    m.pos.resize(m.p + s);
+    int pv = 0;  // valid prefix tokens: positions are cumsum(valid) − 1
+    for (int i = 0; i < m.p; ++i) {
+      m.pos[i] = std::max(0, m.valid[i] ? pv : pv - 1);
+      pv += m.valid[i];
+    }
+    for (int i = 0; i < s; ++i) m.pos[m.p + i] = pv + i;
   }
-  std::vector<int32_t> pos(p + s);
-  int pv = 0;  // valid prefix tokens: positions are cumsum(valid) − 1
-  for (int i = 0; i < p; ++i) {
-    pos[i] = std::max(0, valid[i] ? pv : pv - 1);
-    pv += valid[i];
+  // A batch runs in a canonical order (by camera count, prefix and text length), so the same mix
+  // of episodes gives the same stage shapes, and graph, whatever order its Acts came in.
+  if (nb > 1) {
+    std::stable_sort(members.begin(), members.end(), [](const Member& x, const Member& y) {
+      return std::make_tuple(x.slots.size(), x.p, x.n_txt) < std::make_tuple(y.slots.size(), y.p, y.n_txt);
+    });
   }
-  for (int i = 0; i < s; ++i) pos[p + i] = pv + i;
-  std::vector<int32_t> kv_len(p + s, p);
-  if (text_first) std::fill_n(kv_len.begin(), n_txt, n_txt);
-  kv_len[p] = p + 1;  // the state token sees the prefix and itself
-  for (int i = 1; i < s; ++i) kv_len[p + i] = p + s;
+  // Rows: the prefix queries of all members from the first member's pq0 (so one episode keeps the
+  // joint q buffer's layout [prefix P | suffix S]), then the stacked suffix [states | actions].
+  const int x_base = members[0].pq0;
+  int images = 0, embed_rows = 0, kv_rows = 0, x_rows = 0;
+  for (Member& m : members) {
+    m.image0 = images;
+    m.embed_row0 = embed_rows;
+    m.kv_row0 = kv_rows;
+    m.x_row0 = x_base + x_rows;
+    images += static_cast<int>(m.slots.size());
+    embed_rows += m.p;
+    kv_rows += m.p + s;
+    x_rows += m.p - m.pq0;
+  }
+  const int q_suffix0 = x_base + x_rows;  // first suffix row of the joint q buffer
+  const int bh = nb * h;
+  // The joint q buffer's mask (kv_len, per query row) and positions; key_valid per cache row.
+  std::vector<int32_t> kv_len(q_suffix0 + nb * s - x_base);
+  std::vector<int32_t> prefix_pos(x_rows), suffix_pos(nb * s);
+  std::vector<uint8_t> key_valid(kv_rows);
+  for (int b = 0; b < nb; ++b) {
+    const Member& m = members[b];
+    for (int i = m.pq0; i < m.p; ++i) {
+      kv_len[m.x_row0 - x_base + i - m.pq0] = m.p;
+      prefix_pos[m.x_row0 - x_base + i - m.pq0] = m.pos[i];
+    }
+    kv_len[x_rows + b] = m.p + 1;  // the state token sees the prefix and itself
+    suffix_pos[b] = m.pos[m.p];
+    for (int i = 0; i < h; ++i) {
+      kv_len[x_rows + nb + b * h + i] = m.p + s;
+      suffix_pos[nb + b * h + i] = m.pos[m.p + 1 + i];
+    }
+    std::copy(m.valid.begin(), m.valid.end(), key_valid.begin() + m.kv_row0);
+  }
   // An Act writes the image, prefix-query and suffix rows, never the rows that hold the episode's
   // caches (instruction K/V, text embeddings, time projections) nor its layout inputs (positions,
   // kv_len, key_valid, flow times), so after an Act of this episode with this layout they still
   // hold exactly these values (a robot's Acts come one after another): skip their copies. The key
-  // is cleared until this Act has succeeded.
-  std::string resident = absl::StrCat(episode.serial, "/", text_first, "/", n_txt, "/", opt.num_steps, "/",
-                                      sc.precompute_time_proj, "/", p);
-  for (size_t i = 0; i < slots.size(); ++i) absl::StrAppend(&resident, "/", slots[i], image_valid[i] ? "v" : "m");
-  const bool caches_resident = resident == resident_caches_;
+  // is cleared until this Act has succeeded. A batch always copies them.
+  std::string resident;
+  if (nb == 1) {
+    const Member& m = members[0];
+    resident = absl::StrCat(lead.serial, "/", text_first, "/", m.n_txt, "/", opt.num_steps, "/",
+                            sc.precompute_time_proj, "/", m.p);
+    for (size_t i = 0; i < m.slots.size(); ++i) absl::StrAppend(&resident, "/", m.slots[i], m.image_valid[i] ? "v" : "m");
+  }
+  const bool caches_resident = nb == 1 && resident == resident_caches_;
   resident_caches_.clear();
   BLURR_RETURN_IF_ERROR(backend_->MarkTime(0));
   if (!caches_resident) {
-    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data(), ar.prefix_pos.Slice(0, p)));
-    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(pos.data() + p, ar.suffix_pos));
-    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.kv_len.Slice(0, p + s)));
-    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(valid.data(), ar.key_valid.Slice(0, p + s)));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(prefix_pos.data(), ar.prefix_pos.Slice(x_base, q_suffix0)));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(suffix_pos.data(), ar.suffix_pos.Slice(0, nb * s)));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.kv_len.Slice(x_base, q_suffix0 + nb * s)));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(key_valid.data(), ar.key_valid.Slice(0, kv_rows)));
     if (!sc.precompute_time_proj) {
-      std::vector<float> times(static_cast<size_t>(opt.num_steps) * h);
-      for (int k = 0; k < opt.num_steps; ++k) std::fill_n(times.begin() + k * h, h, episode.times[k]);
+      const int64_t cols = ar.t_times.dim(1);
+      std::vector<float> times(static_cast<size_t>(opt.num_steps) * cols);
+      for (int k = 0; k < opt.num_steps; ++k) std::fill_n(times.begin() + k * cols, cols, lead.times[k]);
       BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(times.data(), ar.t_times.Slice(0, opt.num_steps)));
     }
   }
-  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(request.state.data(), ar.state));
-  BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(request.noise.data(), ar.x_t));
-  const AttentionMask mask{ar.kv_len, ar.key_valid};
+  {
+    std::vector<float> state, noise;
+    const ActRequest* one = nb == 1 ? &requests[0] : nullptr;
+    if (one == nullptr) {
+      state.reserve(static_cast<size_t>(nb) * c.action_dim);
+      noise.reserve(static_cast<size_t>(bh) * c.action_dim);
+      for (const Member& m : members) {
+        state.insert(state.end(), requests[m.index].state.begin(), requests[m.index].state.end());
+        noise.insert(noise.end(), requests[m.index].noise.begin(), requests[m.index].noise.end());
+      }
+    }
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(one ? one->state.data() : state.data(), ar.state.Slice(0, nb)));
+    BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(one ? one->noise.data() : noise.data(), ar.x_t.Slice(0, bh)));
+  }
 
   // ---- per-episode caches into the arena, images resized ---------------------------------------
   // Everything from here to the chunk's download reads only arena buffers, so with the graphs
   // option each stage is recorded once per shape and replayed for every episode.
-  ActResult result;
-  ActTimings& tm = result.timings;
-  result.episode_caches_resident = caches_resident;
+  std::vector<ActResult> results(nb);
+  ActTimings tm;
   if (!caches_resident) {
     std::vector<Backend::CopyPair> copies;
-    if (n_txt > 0 && !text_first) {
-      copies.push_back({episode.text_embed, ar.prefix_embed.Slice(txt_row0, txt_row0 + n_txt)});
-    }
-    if (text_first && n_txt > 0) {
+    for (const Member& m : members) {
+      const Pi0Episode& episode = *episodes[m.index];
+      if (m.n_txt == 0) continue;
+      if (!text_first) {
+        const int r0 = m.embed_row0 + m.txt_row0;
+        copies.push_back({episode.text_embed, ar.prefix_embed.Slice(r0, r0 + m.n_txt)});
+        continue;
+      }
       for (int l = 0; l < g.depth; ++l) {
-        copies.push_back({episode.instruction_kv.Row(l).Row(0), ar.k_cache[l].Slice(0, n_txt)});
-        copies.push_back({episode.instruction_kv.Row(l).Row(1), ar.v_cache[l].Slice(0, n_txt)});
+        copies.push_back({episode.instruction_kv.Row(l).Row(0), ar.k_cache[l].Slice(m.kv_row0, m.kv_row0 + m.n_txt)});
+        copies.push_back({episode.instruction_kv.Row(l).Row(1), ar.v_cache[l].Slice(m.kv_row0, m.kv_row0 + m.n_txt)});
       }
     }
-    if (sc.precompute_time_proj) copies.push_back({episode.time_proj, ar.time_proj.Slice(0, opt.num_steps)});
+    // Equal options give every episode the same flow times, so the same projections.
+    if (sc.precompute_time_proj) copies.push_back({lead.time_proj, ar.time_proj.Slice(0, opt.num_steps)});
     BLURR_RETURN_IF_ERROR(backend_->CopyMany(copies));
   }
-  BLURR_RETURN_IF_ERROR(PreprocessImages(slots, request));
+  for (const Member& m : members) {
+    BLURR_RETURN_IF_ERROR(PreprocessImages(m.slots, requests[m.index], m.image0));
+  }
   // Stage times are read from the backend's marks at the end (events on a GPU: the stream is
   // never stopped between stages); mark 0 is the start of the Act's device work.
   int next_mark = 1;
@@ -810,111 +997,178 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
     return absl::OkStatus();
   };
   BLURR_RETURN_IF_ERROR(end_stage(&tm.preprocess));
-  last_prefix_rows_ = p;
-  last_image_rows_ = n_img;
-  last_image_row0_ = img_row0;
+  last_prefix_rows_ = members[0].p;
+  last_image_rows_ = members[0].n_img;
+  last_image_row0_ = members[0].img_row0;
 
   const bool use_graphs = opt.graphs == CudaGraphs::kOn;
   if (use_graphs && !backend_->SupportsGraphs()) {
     return absl::FailedPreconditionError(absl::StrCat("graphs=on but backend ", backend_->Name(), " has no graphs"));
   }
-  if (use_graphs) result.graph_kernels = 0;
+  int64_t graph_kernels = use_graphs ? 0 : -1;
   // Everything a stage's recording depends on besides the arena's contents.
-  const std::string shape_key =
-      absl::StrCat(slots.size(), "/", p, "/", n_txt, "/", text_first, "/", opt.num_steps, "/",
-                   static_cast<int>(opt.prefix_reuse), "/", static_cast<int>(opt.attention), "/", sc.compact_prefix,
-                   sc.kv_only_last_prefix_layer, sc.cache_state_kv, sc.precompute_time_proj);
+  std::string shape_key;
+  for (const Member& m : members) {
+    absl::StrAppend(&shape_key, nb > 1 ? "(" : "", m.slots.size(), "/", m.p, "/", m.n_txt, nb > 1 ? ")" : "");
+  }
+  absl::StrAppend(&shape_key, "/", text_first, "/", opt.num_steps, "/", static_cast<int>(opt.prefix_reuse), "/",
+                  static_cast<int>(opt.attention), "/", sc.compact_prefix, sc.kv_only_last_prefix_layer,
+                  sc.cache_state_kv, sc.precompute_time_proj);
+  if (nb > 1) shape_key = absl::StrCat("x", nb, ":", shape_key);
+  bool record = true;
+  if (nb > 1 && use_graphs) {
+    // A batch's graphs are recorded on the second use of its key, for at most kMaxBatchGraphKeys keys.
+    constexpr int kMaxBatchGraphKeys = 32;
+    if (ar.batch_key_uses.size() > 4096) ar.batch_key_uses.clear();
+    const int uses = ++ar.batch_key_uses[shape_key];
+    record = uses == 2 && ar.batch_graph_keys < kMaxBatchGraphKeys;
+    if (record) ++ar.batch_graph_keys;
+  }
   auto timed_stage = [&](const char* name, double* seconds, const std::function<absl::Status()>& body) {
-    BLURR_RETURN_IF_ERROR(RunStage(absl::StrCat(name, ":", shape_key), use_graphs, body, &result.graph_kernels));
+    BLURR_RETURN_IF_ERROR(RunStage(absl::StrCat(name, ":", shape_key), use_graphs, record, body, &graph_kernels));
     return end_stage(seconds);
   };
 
   // ---- vision -----------------------------------------------------------------------------------
-  if (!slots.empty()) {
-    BLURR_RETURN_IF_ERROR(timed_stage("vision", &tm.vision, [&]() {
-      return RunVision(static_cast<int64_t>(slots.size()), opt.attention, ar.prefix_embed.Slice(img_row0, img_row0 + n_img));
+  if (images > 0) {
+    BLURR_RETURN_IF_ERROR(timed_stage("vision", &tm.vision, [&]() -> absl::Status {
+      const Member& m0 = members[0];
+      if (nb == 1) {
+        return RunVision(images, opt.attention, ar.prefix_embed.Slice(m0.img_row0, m0.img_row0 + m0.n_img));
+      }
+      BLURR_RETURN_IF_ERROR(RunVision(images, opt.attention, ar.vout.Slice(0, int64_t{images} * t)));
+      std::vector<Backend::CopyPair> spread;
+      for (const Member& m : members) {
+        if (m.n_img == 0) continue;
+        const int r0 = m.embed_row0 + m.img_row0;
+        spread.push_back({ar.vout.Slice(int64_t{m.image0} * t, int64_t{m.image0} * t + m.n_img),
+                          ar.prefix_embed.Slice(r0, r0 + m.n_img)});
+      }
+      return backend_->CopyMany(spread);
     }));
   }
 
-  // Prefix rows that run as queries: all of them, or only the images with the instruction cache.
-  const int pq0 = text_first ? n_txt : 0;
   const int kv_only_layer = sc.kv_only_last_prefix_layer ? g.depth - 1 : g.depth;
   // RoPE's rotations are computed once per Act (the first op of each stage that rotates) and read
   // by every layer's split: the same positions in all 18 prefix layers and 180 expert layer-steps.
-  Segment prefix{w_.llm.data(), &g, ar.px.Slice(pq0, p), ar.ph.Slice(pq0, p), ar.pqkv.Slice(pq0, p),
-                 ar.pmlp.Slice(pq0, p), ar.pact.Slice(pq0, p), ar.prefix_rope.Slice(pq0, p), pq0, kv_only_layer};
+  Segment prefix{w_.llm.data(), &g, ar.px.Slice(x_base, q_suffix0), ar.ph.Slice(x_base, q_suffix0),
+                 ar.pqkv.Slice(x_base, q_suffix0), ar.pmlp.Slice(x_base, q_suffix0), ar.pact.Slice(x_base, q_suffix0),
+                 ar.prefix_rope.Slice(x_base, q_suffix0), x_base, kv_only_layer, {}};
+  std::vector<AttentionCall> prefix_attention;
+  for (const Member& m : members) {
+    if (nb > 1 && m.p == m.pq0) continue;  // no prefix queries (text only, from the instruction cache)
+    prefix.AddRun(m.x_row0 - x_base, m.p - m.pq0, m.kv_row0 + m.pq0);
+    prefix_attention.push_back({m.x_row0, m.p - m.pq0, m.kv_row0, m.p});
+  }
   auto prefix_rope = [&]() {
-    return backend_->RopeTable(ar.prefix_pos.Slice(pq0, p), g.head_dim, config_.rope_max_wavelength, prefix.positions);
+    return backend_->RopeTable(ar.prefix_pos.Slice(x_base, q_suffix0), g.head_dim, config_.rope_max_wavelength,
+                               prefix.positions);
   };
   auto suffix_rope = [&]() {
-    return backend_->RopeTable(ar.suffix_pos, ge.head_dim, config_.rope_max_wavelength, ar.suffix_rope);
+    return backend_->RopeTable(ar.suffix_pos.Slice(0, nb * s), ge.head_dim, config_.rope_max_wavelength,
+                               ar.suffix_rope.Slice(0, nb * s));
   };
-  auto run_prefix_input = [&]() { return backend_->Copy(ar.prefix_embed.Slice(pq0, p), prefix.x); };
-  // The suffix segment: all S tokens; with the state token cached, all S in the first step (which
-  // writes the state token's K/V into the cache: it never sees the actions, so it is final) and the
-  // H action tokens after it.
-  const bool cache_state = opt.prefix_reuse == PrefixReuse::kPerAct && sc.cache_state_kv;
-  auto suffix_from = [&](int r0) {
-    return Segment{w_.expert.data(), &ge, ar.sx.Slice(r0, s), ar.sh.Slice(r0, s), ar.sqkv.Slice(r0, s),
-                   ar.smlp.Slice(r0, s), ar.sact.Slice(r0, s), ar.suffix_rope.Slice(r0, s), p + r0, 1 << 30};
+  auto run_prefix_input = [&]() -> absl::Status {
+    if (nb == 1) return backend_->Copy(ar.prefix_embed.Slice(members[0].pq0, members[0].p), prefix.x);
+    std::vector<Backend::CopyPair> copies;
+    for (const Member& m : members) {
+      if (m.p == m.pq0) continue;
+      copies.push_back({ar.prefix_embed.Slice(m.embed_row0 + m.pq0, m.embed_row0 + m.p),
+                        ar.px.Slice(m.x_row0, m.x_row0 + m.p - m.pq0)});
+    }
+    return backend_->CopyMany(copies);
   };
-  Segment suffix = suffix_from(0);
-  Segment actions_only = suffix_from(1);
-  const Tensor action_rows = ar.sx.Slice(1, s);
-  const Tensor action_normed = ar.sh.Slice(1, s);
+  // The suffix segment: all S tokens of every episode, stacked [states | actions]; with the state
+  // token cached, all of them in the first step (which writes the state tokens' K/V into the cache:
+  // they never see the actions, so they are final) and the action tokens after it. Each episode's
+  // queries attend to its own region, the state's to its prefix and itself (kv_len).
+  auto suffix_from = [&](bool with_state) {
+    const int r0 = with_state ? 0 : nb;
+    Segment seg{w_.expert.data(), &ge, ar.sx.Slice(r0, nb * s), ar.sh.Slice(r0, nb * s), ar.sqkv.Slice(r0, nb * s),
+                ar.smlp.Slice(r0, nb * s), ar.sact.Slice(r0, nb * s), ar.suffix_rope.Slice(r0, nb * s),
+                q_suffix0 + r0, 1 << 30, {}};
+    std::vector<AttentionCall> calls;
+    auto add_call = [&calls](AttentionCall call) {
+      AttentionCall* last = calls.empty() ? nullptr : &calls.back();
+      if (last != nullptr && last->q_row0 + last->q_rows == call.q_row0 && last->key_row0 == call.key_row0 &&
+          last->key_rows == call.key_rows) {
+        last->q_rows += call.q_rows;
+      } else {
+        calls.push_back(call);
+      }
+    };
+    if (with_state) {
+      for (int b = 0; b < nb; ++b) seg.AddRun(b, 1, members[b].kv_row0 + members[b].p);
+    }
+    for (int b = 0; b < nb; ++b) {
+      const Member& m = members[b];
+      seg.AddRun(nb + b * h - r0, h, m.kv_row0 + m.p + 1);
+      if (with_state) add_call({q_suffix0 + b, 1, m.kv_row0, m.p + s});
+      add_call({q_suffix0 + nb + b * h, h, m.kv_row0, m.p + s});
+    }
+    return std::make_pair(std::move(seg), std::move(calls));
+  };
+  auto [suffix, suffix_attention] = suffix_from(true);
+  auto [actions_only, actions_attention] = suffix_from(false);
+  const Tensor action_rows = ar.sx.Slice(nb, nb * s);
+  const Tensor action_normed = ar.sh.Slice(nb, nb * s);
   const float dt = -1.0f / static_cast<float>(opt.num_steps);
   auto finish_step = [&]() -> absl::Status {
     BLURR_RETURN_IF_ERROR(backend_->RmsNorm(action_rows, w_.expert_final_norm, ge.rms_norm_eps, action_normed));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(action_normed, w_.action_out_w, w_.action_out_b, GemmEpilogue::kNone,
-                                         GemmOutput::kOverwrite, ar.v_t));
-    return backend_->EulerUpdate(ar.x_t, ar.v_t, dt);
+                                         GemmOutput::kOverwrite, ar.v_t.Slice(0, bh)));
+    return backend_->EulerUpdate(ar.x_t.Slice(0, bh), ar.v_t.Slice(0, bh), dt);
   };
   auto state_token = [&]() {
-    return backend_->Gemm(ar.state, w_.state_w, w_.state_b, GemmEpilogue::kNone, GemmOutput::kOverwrite,
-                          ar.sx.Slice(0, 1));
+    return backend_->Gemm(ar.state.Slice(0, nb), w_.state_w, w_.state_b, GemmEpilogue::kNone, GemmOutput::kOverwrite,
+                          ar.sx.Slice(0, nb));
   };
 
+  const bool cache_state = opt.prefix_reuse == PrefixReuse::kPerAct && sc.cache_state_kv;
   if (opt.prefix_reuse == PrefixReuse::kPerAct) {
     // ---- prefix once --------------------------------------------------------------------------
     BLURR_RETURN_IF_ERROR(timed_stage("prefix", &tm.prefix, [&]() -> absl::Status {
+      if (nb > 1 && x_rows == 0) return absl::OkStatus();  // every prefix row's K/V is cached
       BLURR_RETURN_IF_ERROR(prefix_rope());
       BLURR_RETURN_IF_ERROR(run_prefix_input());
       for (int l = 0; l < g.depth; ++l) {
         const bool kv_only = l >= kv_only_layer;
-        BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, nullptr, mask, pq0, kv_only ? 0 : p - pq0, p, opt.attention));
+        BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, nullptr,
+                                       kv_only ? absl::Span<const AttentionCall>() : prefix_attention, opt.attention));
       }
       return absl::OkStatus();
     }));
     BLURR_RETURN_IF_ERROR(timed_stage("denoise", &tm.denoise, [&]() -> absl::Status {
       BLURR_RETURN_IF_ERROR(suffix_rope());
       for (int k = 0; k < opt.num_steps; ++k) {
-        // With the state cached, its token runs only in the first step (exact: its K/V never
-        // depends on the actions); later steps reuse its K/V from the cache rows.
+        // With the state cached, its tokens run only in the first step (exact: their K/V never
+        // depend on the actions); later steps reuse their K/V from the cache rows.
         const bool state_row = !cache_state || k == 0;
         Segment* seg = state_row ? &suffix : &actions_only;
-        const int sr0 = state_row ? 0 : 1;
         if (state_row) BLURR_RETURN_IF_ERROR(state_token());
-        BLURR_RETURN_IF_ERROR(DenoiseStepHeads(episode, k, action_rows));
+        BLURR_RETURN_IF_ERROR(DenoiseStepHeads(lead, k, nb, action_rows));
         for (int l = 0; l < ge.depth; ++l) {
-          BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, seg, mask, p + sr0, s - sr0, p + s, opt.attention));
+          BLURR_RETURN_IF_ERROR(
+              RunLayer(l, nullptr, seg, state_row ? suffix_attention : actions_attention, opt.attention));
         }
         BLURR_RETURN_IF_ERROR(finish_step());
       }
       return absl::OkStatus();
     }));
   } else {
-    // ---- the naive baseline: prefix and suffix in one joint pass at every step -----------------
+    // ---- the naive baseline: prefix and suffix in one joint pass at every step (one episode) -----
+    const Member& m = members[0];
     BLURR_RETURN_IF_ERROR(timed_stage("joint", &tm.denoise, [&]() -> absl::Status {
       BLURR_RETURN_IF_ERROR(prefix_rope());
       BLURR_RETURN_IF_ERROR(suffix_rope());
       for (int k = 0; k < opt.num_steps; ++k) {
         BLURR_RETURN_IF_ERROR(run_prefix_input());
         BLURR_RETURN_IF_ERROR(state_token());
-        BLURR_RETURN_IF_ERROR(DenoiseStepHeads(episode, k, action_rows));
+        BLURR_RETURN_IF_ERROR(DenoiseStepHeads(lead, k, nb, action_rows));
         for (int l = 0; l < g.depth; ++l) {
-          const bool prefix_kv_only = l >= kv_only_layer;
-          const int q0 = prefix_kv_only ? p : pq0;
-          BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, &suffix, mask, q0, p + s - q0, p + s, opt.attention));
+          const int q0 = l >= kv_only_layer ? m.p : m.pq0;
+          const AttentionCall call{q0, m.p + s - q0, 0, m.p + s};
+          BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, &suffix, absl::MakeConstSpan(&call, 1), opt.attention));
         }
         BLURR_RETURN_IF_ERROR(finish_step());
       }
@@ -922,22 +1176,30 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
     }));
   }
 
-  BLURR_ASSIGN_OR_RETURN(Tensor host_x, Tensor::Host(DType::kF32, {h, c.action_dim}));
-  BLURR_RETURN_IF_ERROR(backend_->CopyToHost(ar.x_t, host_x));
+  BLURR_ASSIGN_OR_RETURN(Tensor host_x, Tensor::Host(DType::kF32, {bh, c.action_dim}));
+  BLURR_RETURN_IF_ERROR(backend_->CopyToHost(ar.x_t.Slice(0, bh), host_x));
   BLURR_RETURN_IF_ERROR(end_stage(&tm.postprocess));
-  result.actions.assign(host_x.data<float>(), host_x.data<float>() + host_x.numel());
   int from = 0;
-  for (const StageMark& m : stage_marks) {
-    BLURR_ASSIGN_OR_RETURN(const double seconds, backend_->SecondsBetween(from, m.slot));
-    *m.seconds += seconds;
-    from = m.slot;
+  for (const StageMark& mark : stage_marks) {
+    BLURR_ASSIGN_OR_RETURN(const double seconds, backend_->SecondsBetween(from, mark.slot));
+    *mark.seconds += seconds;
+    from = mark.slot;
   }
   tm.total = Seconds(start, std::chrono::steady_clock::now());
-
-  result.work = ActWork{static_cast<int>(slots.size()), p, p - pq0, opt.num_steps, opt.prefix_reuse, sc};
-  result.flops = CountActFlops(c, result.work);
+  const int64_t chunk = int64_t{h} * c.action_dim;
+  for (int b = 0; b < nb; ++b) {
+    const Member& m = members[b];
+    ActResult& result = results[m.index];
+    const float* x = host_x.data<float>() + b * chunk;
+    result.actions.assign(x, x + chunk);
+    result.timings = tm;
+    result.graph_kernels = graph_kernels;
+    result.episode_caches_resident = caches_resident;
+    result.work = ActWork{static_cast<int>(m.slots.size()), m.p, m.p - m.pq0, opt.num_steps, opt.prefix_reuse, sc};
+    result.flops = CountActFlops(c, result.work);
+  }
   resident_caches_ = resident;
-  return result;
+  return results;
 }
 
 absl::StatusOr<Tensor> Pi0Model::DebugPrefixKv(int layer, int which) const {

@@ -9,8 +9,15 @@
 // Layout of the KV cache of one layer (rows = tokens):  [ prefix P | state 1 | actions H ]
 // With InstructionCache::kOn the prefix is [ text | images ] and the text rows come from the episode.
 //
-// Threading: Create() and PrepareEpisode() / Act() must not run concurrently with each other on the
-// same model (they share one activation arena); episodes are plain values owned by the caller.
+// Batched Acts (ActBatch, design.md section 6): B episodes run as one pass. GEMMs and norms run over
+// the stacked rows of all B; the q|k|v split, RoPE and attention run per episode, each into its own
+// region of the KV cache:  [ prefix P_0 | state | actions ][ prefix P_1 | state | actions ] ...
+// The stacked suffix is [ B state rows | B·H action rows ], so the flow heads run stacked too. With
+// B = 1 this is exactly the single Act's layout and op sequence.
+//
+// Threading: Create(), ReserveBatch() and PrepareEpisode() / Act() / ActBatch() must not run
+// concurrently with each other on the same model (they share one activation arena); episodes are
+// plain values owned by the caller.
 #pragma once
 
 #include <functional>
@@ -148,7 +155,22 @@ class Pi0Model {
   // One Act: returns the H × A chunk (normalized space) for the observation.
   absl::StatusOr<ActResult> Act(const Pi0Episode& episode, const ActRequest& request);
 
-  // Debug hooks, valid after an Act: the prefix K/V of `layer` (rows [0, P) of the cache) and the
+  // Room for ActBatch over up to `max_batch` episodes: when the arena holds fewer, it is allocated
+  // again for that many (its recorded graphs go with it). The arena grows about linearly with it.
+  absl::Status ReserveBatch(int max_batch);
+  int batch_capacity() const { return batch_capacity_; }
+
+  // The Acts of several episodes in one pass (see the top of this file). All of them need equal
+  // options and shortcuts, and at most batch_capacity() of them. Result i is episode i's chunk:
+  // what Act would return, up to the order of sums in a GPU's stacked GEMMs; its timings are the
+  // whole batch's. A bad request fails the whole call (INVALID_ARGUMENT naming its entry): callers
+  // that must isolate robots validate first (Engine::ActBatch does). Under PrefixReuse::kNone the
+  // joint pass runs one episode at a time.
+  absl::StatusOr<std::vector<ActResult>> ActBatch(absl::Span<const Pi0Episode* const> episodes,
+                                                  absl::Span<const ActRequest> requests);
+
+  // Debug hooks, valid after an Act (after a batch: of the episode that ran first, whose cache
+  // region starts at row 0): the prefix K/V of `layer` (rows [0, P) of the cache) and the
   // projected image tokens (N·T, C) of the last Act. Copies to host F32.
   absl::StatusOr<Tensor> DebugPrefixKv(int layer, int which /*0 = K, 1 = V*/) const;
   absl::StatusOr<Tensor> DebugImageTokens() const;
@@ -160,22 +182,36 @@ class Pi0Model {
   Pi0Model(const Pi0Config& config, Backend* backend, const Tensor& embedding)
       : config_(config), backend_(backend), embedding_(embedding) {}
 
-  absl::Status UploadWeights(const HostWeights& weights);
-  absl::Status AllocateArena();
+  // Rows of the joint q / attn buffers [q_row0, +q_rows) attending to the KV-cache rows
+  // [key_row0, +key_rows) of the layer (one episode's region, or its first key_rows).
+  struct AttentionCall {
+    int q_row0 = 0;
+    int q_rows = 0;
+    int key_row0 = 0;
+    int key_rows = 0;
+  };
 
-  // Uploads and resizes the images of `slots` into the arena (outside any graph).
-  absl::Status PreprocessImages(absl::Span<const int> slots, const ActRequest& request);
+  absl::Status UploadWeights(const HostWeights& weights);
+  // Sizes the arena for batches of up to `batch` episodes (1: the single Act).
+  absl::Status AllocateArena(int batch);
+
+  // Uploads and resizes the images of `slots` of `request` into arena images [image0, +slots)
+  // (outside any graph).
+  absl::Status PreprocessImages(absl::Span<const int> slots, const ActRequest& request, int image0);
   // SigLIP + projector over the first n preprocessed images → out_rows (n·T, C).
   absl::Status RunVision(int64_t n, AttentionImpl impl, const Tensor& out_rows);
   // Runs `body` directly, or (use_graph) replays the graph recorded for `key`; a key's first run
-  // runs `body` eagerly and then records it (not replayed: the eager run was this Act's). With a
-  // graph its kernel launches are added to *graph_kernels (which turns -1 if they are unknown).
-  absl::Status RunStage(const std::string& key, bool use_graph, const std::function<absl::Status()>& body,
+  // runs `body` eagerly and then, if `record`, records it (not replayed: the eager run was this
+  // Act's). With a graph its kernel launches are added to *graph_kernels (which turns -1 if they
+  // are unknown, or when the stage ran eagerly).
+  absl::Status RunStage(const std::string& key, bool use_graph, bool record, const std::function<absl::Status()>& body,
                         int64_t* graph_kernels);
-  // One Gemma layer over up to two segments sharing one attention (the joint pass of spec 2.5).
-  absl::Status RunLayer(int layer, Segment* prefix, Segment* suffix, const AttentionMask& mask_all,
-                        int query_row0, int query_rows, int key_rows, AttentionImpl impl);
-  absl::Status DenoiseStepHeads(const Pi0Episode& episode, int step, const Tensor& x_out_rows);
+  // One Gemma layer over up to two segments; `attention` lists the attention calls, whose queries
+  // are rows of the segments (both segments share them in the joint pass of spec 2.5).
+  absl::Status RunLayer(int layer, Segment* prefix, Segment* suffix, absl::Span<const AttentionCall> attention,
+                        AttentionImpl impl);
+  // The flow heads of `batch` episodes' action rows x_out_rows [batch·H, E] at `step`.
+  absl::Status DenoiseStepHeads(const Pi0Episode& episode, int step, int batch, const Tensor& x_out_rows);
 
   Pi0Config config_;
   Backend* backend_;
@@ -183,6 +219,7 @@ class Pi0Model {
   Pi0Weights w_;
   size_t weight_bytes_ = 0;
   size_t arena_bytes_ = 0;
+  int batch_capacity_ = 1;
   std::shared_ptr<Arena> arena_;
   // What of an episode the arena still holds from the last Act (empty: nothing known). An Act of
   // the same episode with the same layout skips the cache and layout copies; any other Act or a

@@ -1,6 +1,8 @@
 #include "engine/runtime/engine.h"
 
+#include <algorithm>
 #include <cmath>
+#include <optional>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
@@ -109,9 +111,11 @@ absl::StatusOr<std::unique_ptr<Episode>> Engine::StartEpisode(absl::string_view 
   return ep;
 }
 
-absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& observation) {
+absl::StatusOr<Engine::PreparedAct> Engine::PrepareAct(Episode& episode, const Observation& observation) const {
   const Pi0Config& c = config();
-  std::vector<CameraInput> cameras(c.max_cameras());
+  PreparedAct prepared;
+  std::vector<CameraInput>& cameras = prepared.cameras;
+  cameras.resize(c.max_cameras());
   for (const NamedImage& image : observation.images) {
     int slot = -1;
     for (int i = 0; i < c.max_cameras(); ++i) {
@@ -139,9 +143,8 @@ absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& obser
       return absl::InvalidArgumentError(absl::StrCat("state[", i, "] is not finite"));
     }
   }
-  BLURR_ASSIGN_OR_RETURN(std::vector<float> state, NormalizeState(norm_stats(), observation.state, c.action_dim));
+  BLURR_ASSIGN_OR_RETURN(prepared.state, NormalizeState(norm_stats(), observation.state, c.action_dim));
   const size_t noise_size = static_cast<size_t>(c.action_horizon) * c.action_dim;
-  std::vector<float> noise;
   if (observation.noise.has_value()) {
     if (observation.noise->size() != noise_size) {
       return absl::InvalidArgumentError(absl::StrCat("noise must have ", noise_size, " values (", c.action_horizon,
@@ -152,18 +155,19 @@ absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& obser
         return absl::InvalidArgumentError(absl::StrCat("noise[", i, "] is not finite"));
       }
     }
-    noise = *observation.noise;
+    prepared.noise = *observation.noise;
   } else {
-    noise.resize(noise_size);
-    episode.rng.FillNormal(noise.data(), noise.size(), 1.0f);
+    prepared.noise.resize(noise_size);
+    episode.rng.FillNormal(prepared.noise.data(), prepared.noise.size(), 1.0f);
   }
-  ActResult result;
-  {
-    Replica* r = ReplicaFor(episode.model.options.precision);
-    if (r == nullptr) return absl::FailedPreconditionError("the episode's precision is not loaded on this engine");
-    absl::MutexLock lock(&r->mu);
-    BLURR_ASSIGN_OR_RETURN(result, r->model->Act(episode.model, ActRequest{cameras, state, noise}));
+  if (ReplicaFor(episode.model.options.precision) == nullptr) {
+    return absl::FailedPreconditionError("the episode's precision is not loaded on this engine");
   }
+  return prepared;
+}
+
+absl::StatusOr<ActOutput> Engine::FinishAct(Episode& episode, const ActResult& result) const {
+  const Pi0Config& c = config();
   ActOutput out;
   BLURR_ASSIGN_OR_RETURN(out.actions,
                          UnnormalizeActions(norm_stats(), result.actions, c.action_dim, robot_action_dim()));
@@ -174,6 +178,89 @@ absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& obser
   out.flops = result.flops;
   out.work = result.work;
   episode.last_chunk = out.actions;
+  return out;
+}
+
+absl::StatusOr<ActOutput> Engine::Act(Episode& episode, const Observation& observation) {
+  BLURR_ASSIGN_OR_RETURN(const PreparedAct prepared, PrepareAct(episode, observation));
+  ActResult result;
+  {
+    Replica* r = ReplicaFor(episode.model.options.precision);
+    absl::MutexLock lock(&r->mu);
+    BLURR_ASSIGN_OR_RETURN(result, r->model->Act(episode.model, prepared.request()));
+  }
+  return FinishAct(episode, result);
+}
+
+absl::Status Engine::ReserveBatch(int max_batch) {
+  for (const auto& r : replicas_) {
+    absl::MutexLock lock(&r->mu);
+    BLURR_RETURN_IF_ERROR(r->model->ReserveBatch(max_batch));
+    BLURR_LOG(INFO) << "engine on " << r->backend->Name() << " (" << PrecisionName(r->precision)
+                    << "): batches of up to " << max_batch << " Acts, arena " << r->model->arena_bytes() / 1e6 << " MB";
+  }
+  return absl::OkStatus();
+}
+
+int Engine::max_batch() const {
+  int n = 1 << 30;
+  for (const auto& r : replicas_) n = std::min(n, r->model->batch_capacity());
+  return n;
+}
+
+std::vector<absl::StatusOr<ActOutput>> Engine::ActBatch(absl::Span<Episode* const> episodes,
+                                                        absl::Span<const Observation* const> observations) {
+  const size_t n = episodes.size();
+  std::vector<absl::StatusOr<ActOutput>> out(n, absl::InternalError("not run"));
+  if (observations.size() != n) {
+    for (auto& o : out) {
+      o = absl::InvalidArgumentError(absl::StrCat("ActBatch: ", n, " episodes but ", observations.size(), " observations"));
+    }
+    return out;
+  }
+  // Each entry checked alone: a bad one fails by itself, before anything runs.
+  std::vector<std::optional<PreparedAct>> prepared(n);
+  for (size_t i = 0; i < n; ++i) {
+    absl::StatusOr<PreparedAct> p = PrepareAct(*episodes[i], *observations[i]);
+    if (p.ok()) {
+      prepared[i] = *std::move(p);
+    } else {
+      out[i] = p.status();
+    }
+  }
+  // Groups of equal options (one replica, one kind of pass), in order of first appearance; each
+  // runs in model passes of at most the arena's capacity.
+  std::vector<bool> taken(n, false);
+  for (size_t first = 0; first < n; ++first) {
+    if (!prepared[first].has_value() || taken[first]) continue;
+    const Pi0Episode& lead = episodes[first]->model;
+    std::vector<size_t> group;
+    for (size_t i = first; i < n; ++i) {
+      if (!prepared[i].has_value() || taken[i]) continue;
+      const Pi0Episode& m = episodes[i]->model;
+      if (m.options == lead.options && m.shortcuts == lead.shortcuts) {
+        group.push_back(i);
+        taken[i] = true;
+      }
+    }
+    Replica* r = ReplicaFor(lead.options.precision);
+    absl::MutexLock lock(&r->mu);
+    const size_t capacity = static_cast<size_t>(r->model->batch_capacity());
+    for (size_t begin = 0; begin < group.size(); begin += capacity) {
+      const size_t end = std::min(group.size(), begin + capacity);
+      std::vector<const Pi0Episode*> models;
+      std::vector<ActRequest> requests;
+      for (size_t j = begin; j < end; ++j) {
+        models.push_back(&episodes[group[j]]->model);
+        requests.push_back(prepared[group[j]]->request());
+      }
+      absl::StatusOr<std::vector<ActResult>> results = r->model->ActBatch(models, requests);
+      for (size_t j = begin; j < end; ++j) {
+        const size_t i = group[j];
+        out[i] = results.ok() ? FinishAct(*episodes[i], (*results)[j - begin]) : absl::StatusOr<ActOutput>(results.status());
+      }
+    }
+  }
   return out;
 }
 

@@ -6,8 +6,9 @@
 //
 // Lifecycle: Create() uploads the weights to the device (and, from EngineOptions, loads the source
 // first: seconds to minutes for a real checkpoint); then StartEpisode() / Act() may be called from
-// any thread. Acts are serialised on the model (one activation arena); batching across episodes is
-// the scheduler's job (design.md section 6). Several devices: one Engine each, over one source.
+// any thread. Acts are serialised on the model (one activation arena). ActBatch runs the Acts of
+// several episodes as one pass of the model; which Acts go together is the scheduler's choice
+// (design.md section 6). Several devices: one Engine each, over one source.
 #pragma once
 
 #include <cstdint>
@@ -18,6 +19,7 @@
 
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
+#include "absl/types/span.h"
 #include "engine/backend/backend.h"
 #include "engine/core/random.h"
 #include "engine/model/pi0_model.h"
@@ -111,8 +113,31 @@ class Engine {
   // One Act: validates the observation, normalizes the state, runs the model, unnormalizes.
   absl::StatusOr<ActOutput> Act(Episode& episode, const Observation& observation);
 
+  // Room for batches of up to `max_batch` Acts on every replica (Pi0Model::ReserveBatch); call it
+  // before serving (it reallocates the activation arenas).
+  absl::Status ReserveBatch(int max_batch);
+  int max_batch() const;
+
+  // The Acts of distinct episodes, run together: entries with equal resolved options share model
+  // passes of up to max_batch() Acts. Result i is episode i's, as Act would give it (up to the
+  // order of sums in a GPU's stacked GEMMs); a bad observation fails only its own entry, and a
+  // failed model pass only the entries it carried. The caller holds every episode exclusively.
+  std::vector<absl::StatusOr<ActOutput>> ActBatch(absl::Span<Episode* const> episodes,
+                                                  absl::Span<const Observation* const> observations);
+
  private:
   Engine() = default;
+
+  // An observation checked and turned into the model's inputs (the noise drawn, if not given).
+  struct PreparedAct {
+    std::vector<CameraInput> cameras;
+    std::vector<float> state;
+    std::vector<float> noise;
+    ActRequest request() const { return ActRequest{cameras, state, noise}; }
+  };
+  absl::StatusOr<PreparedAct> PrepareAct(Episode& episode, const Observation& observation) const;
+  // The model's result in robot units, counted as the episode's next step.
+  absl::StatusOr<ActOutput> FinishAct(Episode& episode, const ActResult& result) const;
 
   EngineDeviceOptions options_;
   // Declared before the replicas, so it outlives them (a backend may view the host weights).

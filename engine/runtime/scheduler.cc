@@ -1,5 +1,8 @@
 #include "engine/runtime/scheduler.h"
 
+#include <algorithm>
+#include <functional>
+
 #include "absl/container/flat_hash_set.h"
 #include "absl/strings/str_cat.h"
 #include "absl/synchronization/notification.h"
@@ -34,6 +37,28 @@ ActBatchFn RunActsOneByOne(Engine* engine) {
       results.push_back(engine->Act(*ep->episode, job->observation));
     }
     return results;
+  };
+}
+
+ActBatchFn RunActsBatched(Engine* engine) {
+  return [engine](absl::Span<ActJob* const> batch) {
+    // The episodes of one batch are distinct (the scheduler's rule). Their mutexes are taken in
+    // address order, one order for every batch, so no two batches can wait on each other (and
+    // absl's deadlock detector sees no cycle).
+    std::vector<absl::Mutex*> mutexes;
+    std::vector<Episode*> episodes;
+    std::vector<const Observation*> observations;
+    for (ActJob* job : batch) {
+      StoredEpisode* ep = job->episode.get();
+      mutexes.push_back(&ep->mu);
+      episodes.push_back(ep->episode.get());
+      observations.push_back(&job->observation);
+    }
+    std::sort(mutexes.begin(), mutexes.end(), std::less<absl::Mutex*>());
+    std::vector<std::unique_ptr<absl::MutexLock>> locks;
+    locks.reserve(mutexes.size());
+    for (absl::Mutex* mu : mutexes) locks.push_back(std::make_unique<absl::MutexLock>(mu));
+    return engine->ActBatch(episodes, observations);
   };
 }
 

@@ -8,8 +8,8 @@
 //   * The worker collects Acts into a batch: the head Act's batch key (its option signature)
 //     picks the batch; queued Acts with the same key and a different episode join it, up to
 //     `max_batch` (two Acts of one episode never share a batch, so an episode's Acts run in
-//     submission order). The batch function runs the batch; on the CPU it is one Act at a time
-//     (max_batch 1) until the engine gains a batched Act, which slots in as another ActBatchFn.
+//     submission order). The batch function runs the batch: RunActsBatched as one model pass
+//     (Engine::ActBatch), RunActsOneByOne as single Acts.
 //   * Completion callbacks are invoked from the worker thread; they must not block.
 //   * load() reads what is waiting and what the worker runs now, together: the work placement
 //     weighs when it picks a device for a new episode (device_set.h).
@@ -72,9 +72,11 @@ struct EngineTask {
 // Runs a batch (Acts with one batch key, distinct episodes); returns one result per Act, in order.
 using ActBatchFn = std::function<std::vector<absl::StatusOr<ActOutput>>(absl::Span<ActJob* const> batch)>;
 
-// The batch function of an engine without batched execution: each Act alone, under its
-// episode's mutex. `engine` must outlive the scheduler.
+// Each Act alone, under its episode's mutex. `engine` must outlive the scheduler.
 ActBatchFn RunActsOneByOne(Engine* engine);
+// The batch as one Engine::ActBatch, under all its episodes' mutexes (the engine's arenas must hold
+// max_batch Acts: Engine::ReserveBatch). `engine` must outlive the scheduler.
+ActBatchFn RunActsBatched(Engine* engine);
 
 struct SchedulerBatchInfo {
   int size = 0;
@@ -90,7 +92,7 @@ struct SchedulerLoad {
 
 struct SchedulerOptions {
   int max_queue = 64;  // waiting items (Acts + tasks) beyond which Submit refuses
-  int max_batch = 1;   // Acts per batch; 1 until the engine runs batches
+  int max_batch = 1;   // Acts per batch
   // The device's name ("cuda:1") in messages, when the server has several; "" names none.
   std::string name;
   // Observers, called from the worker (on_queue_depth also from Submit); they must not block.

@@ -178,6 +178,62 @@ TEST(EngineTest, BadObservationsAreRejectedClearly) {
   EXPECT_EQ(e->StartEpisode("   ", Options(), 1).status().code(), absl::StatusCode::kInvalidArgument);
 }
 
+// ActBatch: each episode gets what its own Act gives (same noise seed, same step count), a bad
+// observation fails only its entry, episodes with other options run in their own pass, and groups
+// larger than the arena run in several passes.
+TEST(EngineTest, ActBatchMatchesSingleActsAndIsolatesBadEntries) {
+  auto e = Engine::Create(Synthetic("pi0-tiny", 4)).value();
+  ASSERT_TRUE(e->ReserveBatch(2).ok());
+  EXPECT_EQ(e->max_batch(), 2);
+  const std::vector<std::string> instructions = {"stack the blocks", "open the drawer", "wipe the table",
+                                                 "put the red cup in the sink"};
+  std::vector<Camera> cams;
+  for (int i = 0; i < 4; ++i) cams.push_back(MakeCamera(30 + 3 * i, 28 + i, static_cast<uint8_t>(9 * i)));
+  InferenceOptions other = Options(2);  // entry 3 runs with other options
+  std::vector<std::unique_ptr<Episode>> batched, single;
+  for (int i = 0; i < 4; ++i) {
+    const InferenceOptions o = i == 3 ? other : Options();
+    batched.push_back(e->StartEpisode(instructions[i], o, 50 + i).value());
+    single.push_back(e->StartEpisode(instructions[i], o, 50 + i).value());
+  }
+  std::vector<Observation> obs;
+  for (int i = 0; i < 4; ++i) obs.push_back(MakeObservation(*e, cams[i]));
+  Observation bad = obs[1];
+  bad.state.pop_back();
+  const std::vector<Episode*> eps = {batched[0].get(), batched[1].get(), batched[2].get(), batched[3].get()};
+  // Two rounds: the first with entry 1 bad; in the second all four are good, and the three with
+  // equal options need two passes of the capacity of 2.
+  const std::vector<const Observation*> round1 = {&obs[0], &bad, &obs[2], &obs[3]};
+  const std::vector<const Observation*> round2 = {&obs[0], &obs[1], &obs[2], &obs[3]};
+  const auto r1 = e->ActBatch(eps, round1);
+  ASSERT_EQ(r1.size(), 4u);
+  EXPECT_EQ(r1[1].status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(r1[1].status().message().find("state must have"), std::string::npos) << r1[1].status();
+  const auto r2 = e->ActBatch(eps, round2);
+  // The single-Act reference: the same Acts in the same order per episode (entry 1 skipped in
+  // round 1, and its noise not drawn there: a rejected observation draws none).
+  std::vector<std::vector<ActOutput>> want(4);
+  for (int i = 0; i < 4; ++i) {
+    if (i != 1) want[i].push_back(e->Act(*single[i], obs[i]).value());
+    want[i].push_back(e->Act(*single[i], obs[i]).value());
+  }
+  for (int i = 0; i < 4; ++i) {
+    if (i != 1) {
+      ASSERT_TRUE(r1[i].ok()) << i << ": " << r1[i].status();
+      EXPECT_LT(RelL2(r1[i]->actions, want[i][0].actions), 2e-6) << i;
+      EXPECT_EQ(r1[i]->step_index, 0);
+    }
+    ASSERT_TRUE(r2[i].ok()) << i << ": " << r2[i].status();
+    EXPECT_LT(RelL2(r2[i]->actions, want[i].back().actions), 2e-6) << i;
+    EXPECT_EQ(r2[i]->step_index, i == 1 ? 0 : 1);
+    EXPECT_EQ(r2[i]->work.num_steps, i == 3 ? 2 : 3);
+    EXPECT_EQ(batched[i]->last_chunk, r2[i]->actions);
+  }
+  // Mismatched spans fail every entry.
+  const auto mismatched = e->ActBatch(eps, absl::MakeConstSpan(round2).subspan(0, 3));
+  for (const auto& r : mismatched) EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
+}
+
 // Engines of several devices over one source: the synthetic weights are generated once, every
 // engine reads them, and the engines compute the same chunks.
 TEST(EngineTest, EnginesShareOneModelSource) {

@@ -1,11 +1,13 @@
 #include "engine/runtime/scheduler.h"
 
+#include <cmath>
 #include <thread>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
 #include "absl/synchronization/notification.h"
+#include "engine/core/status.h"
 #include "runtime_test_util.h"
 
 namespace blurr {
@@ -350,6 +352,78 @@ TEST(SchedulerTest, RunsRealEngineActsLikeTheEngineItself) {
   ASSERT_TRUE((*s)->RunOnWorker([&] {
                     stored.reset();
                     direct_ep.reset();
+                    engine.reset();
+                  })
+                  .ok());
+  (*s)->Shutdown();
+}
+
+// RunActsBatched: Acts of several episodes queued together run as one batch (the batch size is
+// reported to each) and give the chunks of the engine's own Acts.
+TEST(SchedulerTest, RunsQueuedActsOfSeveralEpisodesAsOneEngineBatch) {
+  std::unique_ptr<Engine> engine;
+  SchedulerOptions so;
+  so.max_batch = 3;
+  auto s = Scheduler::Create(so, [&]() -> absl::StatusOr<ActBatchFn> {
+    EngineOptions eo;
+    eo.synthetic_preset = "pi0-tiny";
+    eo.synthetic_seed = 5;
+    auto e = Engine::Create(eo);
+    if (!e.ok()) return e.status();
+    engine = *std::move(e);
+    BLURR_RETURN_IF_ERROR(engine->ReserveBatch(3));
+    return RunActsBatched(engine.get());
+  });
+  ASSERT_TRUE(s.ok()) << s.status();
+  InferenceOptions options = InferenceOptionsFromPreset("pi0").value();
+  options.num_steps = 2;
+  const int size = engine->config().vision.image_size;
+  std::vector<uint8_t> pixels(static_cast<size_t>(size) * size * 3);
+  for (size_t i = 0; i < pixels.size(); ++i) pixels[i] = static_cast<uint8_t>(i * 7 + 1);
+  Observation obs;
+  obs.images.push_back(NamedImage{engine->config().camera_names[0], size, size, pixels.data()});
+  obs.state.assign(engine->robot_state_dim(), -0.25f);
+  const std::vector<std::string> instructions = {"pick up the can", "close the drawer", "move the sponge left"};
+  std::vector<std::unique_ptr<Episode>> direct_eps, sched_eps;
+  ASSERT_TRUE((*s)->RunOnWorker([&] {
+                    for (int i = 0; i < 3; ++i) {
+                      direct_eps.push_back(engine->StartEpisode(instructions[i], options, 70 + i).value());
+                      sched_eps.push_back(engine->StartEpisode(instructions[i], options, 70 + i).value());
+                    }
+                  })
+                  .ok());
+  std::vector<std::vector<float>> direct;
+  ASSERT_TRUE((*s)->RunOnWorker([&] {
+                    for (int i = 0; i < 3; ++i) direct.push_back(engine->Act(*direct_eps[i], obs).value().actions);
+                  })
+                  .ok());
+  std::vector<std::shared_ptr<StoredEpisode>> stored;
+  for (int i = 0; i < 3; ++i) {
+    stored.push_back(std::make_shared<StoredEpisode>("e" + std::to_string(i), std::move(sched_eps[i]), 0, absl::Now()));
+  }
+  Collected out;
+  auto release = BlockWorker(**s);
+  for (int i = 0; i < 3; ++i) {
+    ActJob job = Job(stored[i], stored[i]->signature, std::to_string(i), &out);
+    job.observation = obs;
+    ASSERT_TRUE((*s)->SubmitAct(std::move(job)).ok());
+  }
+  release->Notify();
+  out.WaitFor(3);
+  for (const auto& [tag, result] : out.results) {
+    const int i = std::stoi(tag);
+    ASSERT_TRUE(result.output.ok()) << result.output.status();
+    EXPECT_EQ(result.batch_size, 3);
+    double num = 0, den = 0;
+    for (size_t j = 0; j < direct[i].size(); ++j) {
+      num += (result.output->actions[j] - direct[i][j]) * (result.output->actions[j] - direct[i][j]);
+      den += direct[i][j] * direct[i][j];
+    }
+    EXPECT_LT(std::sqrt(num / den), 2e-6) << "episode " << i;
+  }
+  ASSERT_TRUE((*s)->RunOnWorker([&] {
+                    stored.clear();
+                    direct_eps.clear();
                     engine.reset();
                   })
                   .ok());
