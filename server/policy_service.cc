@@ -604,6 +604,7 @@ void PolicyService::FillServerInfo(v1::GetServerInfoResponse* response) const {
   response->set_episode_cache_limit_bytes(static_cast<int64_t>(so.cache_limit_bytes) * devices_->size());
   response->set_episode_ttl_s(so.idle_ttl == absl::InfiniteDuration() ? 0.0 : absl::ToDoubleSeconds(so.idle_ttl));
   response->set_max_queue(devices_->member(0).scheduler->options().max_queue);
+  response->set_max_batch(devices_->member(0).scheduler->options().max_batch);
   response->set_max_receive_bytes(options_.max_receive_bytes);
   const EpisodeStoreStats stats = store_->stats();
   response->set_episodes_active(stats.episodes);

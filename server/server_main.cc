@@ -77,6 +77,9 @@ ABSL_FLAG(absl::Duration, episode_ttl, absl::Minutes(10), "evict an episode idle
 ABSL_FLAG(int64_t, max_receive_bytes, int64_t{16} << 20, "largest request message accepted, bytes");
 ABSL_FLAG(int, max_queue, 64,
           "requests waiting for a device's engine beyond which RESOURCE_EXHAUSTED is returned (per device)");
+ABSL_FLAG(int, max_batch, 1,
+          "Acts of different episodes (same options) run as one model pass, at most this many (per device); each "
+          "device's activation arena grows about linearly with it. 1: one Act at a time");
 ABSL_FLAG(int, warmup_acts, 3, "Acts run before reporting SERVING");
 ABSL_FLAG(absl::Duration, drain_timeout, absl::Seconds(30), "how long a SIGTERM drain waits for calls in flight");
 ABSL_FLAG(absl::Duration, drain_grace, absl::Milliseconds(500),
@@ -192,12 +195,14 @@ int Run() {
   const int64_t max_receive = absl::GetFlag(FLAGS_max_receive_bytes);
   const int max_queue = absl::GetFlag(FLAGS_max_queue);
   const int warmup_acts = absl::GetFlag(FLAGS_warmup_acts);
+  const int max_batch = absl::GetFlag(FLAGS_max_batch);
   if (max_episodes < 1) return BadFlag("--max_episodes must be at least 1");
   if (cache_limit < 1) return BadFlag("--episode_cache_limit_bytes must be positive");
   if (ttl <= absl::ZeroDuration()) return BadFlag("--episode_ttl must be positive (or inf)");
   if (max_receive < 1024 || max_receive > INT32_MAX) return BadFlag("--max_receive_bytes must be in 1024..2147483647");
   if (max_queue < 1) return BadFlag("--max_queue must be at least 1");
   if (warmup_acts < 0) return BadFlag("--warmup_acts must not be negative");
+  if (max_batch < 1 || max_batch > 256) return BadFlag("--max_batch must be in 1..256");
 
   std::shared_ptr<grpc::ServerCredentials> credentials = grpc::InsecureServerCredentials();
   const std::string tls_cert = absl::GetFlag(FLAGS_tls_cert);
@@ -327,6 +332,7 @@ int Run() {
     const DeviceSpec& spec = (*devices)[d];
     SchedulerOptions sco;
     sco.max_queue = max_queue;
+    sco.max_batch = max_batch;
     if (num_devices > 1) sco.name = spec.name;
     sco.on_queue_depth = [&service, d](int depth) { service.OnQueueDepth(d, depth); };
     sco.on_batch = [&service, d](const SchedulerBatchInfo& batch) { service.OnBatch(d, batch); };
@@ -335,7 +341,9 @@ int Run() {
     absl::StatusOr<std::unique_ptr<Scheduler>> scheduler =
         Scheduler::Create(sco, [&, d, edo]() -> absl::StatusOr<ActBatchFn> {
           BLURR_ASSIGN_OR_RETURN(engines[d], Engine::Create(*source, edo));
-          return RunActsOneByOne(engines[d].get());
+          if (max_batch == 1) return RunActsOneByOne(engines[d].get());
+          BLURR_RETURN_IF_ERROR(engines[d]->ReserveBatch(max_batch));
+          return RunActsBatched(engines[d].get());
         });
     if (scheduler.ok()) {
       schedulers[d] = *std::move(scheduler);
