@@ -73,6 +73,9 @@ ABSL_FLAG(std::string, device, "cuda:0", "cpu, cuda or cuda:N");
 ABSL_FLAG(std::vector<std::string>, preset, {"pi0"},
           "inference presets to measure, comma-separated: baseline, pi0, blurr");
 ABSL_FLAG(std::vector<std::string>, cameras, {"1"}, "camera counts to measure, comma-separated (e.g. 1,2,3)");
+ABSL_FLAG(std::vector<std::string>, batch, {"1"},
+          "robots per model pass, comma-separated (e.g. 1,16): a row of B > 1 times Pi0Model::ActBatch over B "
+          "episodes (latency per batch; acts/s counts every robot's chunk)");
 ABSL_FLAG(bool, ablation, false, "measure the BLURR ablation rows (instead of --preset) at each camera count");
 ABSL_FLAG(int, steps, 0, "Euler steps (0: the preset's)");
 ABSL_FLAG(std::string, prefix_reuse, "", "none or per_act (default: the preset's)");
@@ -101,7 +104,8 @@ using nlohmann::json;
 constexpr char kUsage[] =
     "blurr-bench: Act latency of the pi0 engine per option set, and the BLURR ablation.\n"
     "usage: blurr-bench (--checkpoint DIR | --synthetic PRESET) [--device cuda:0|cpu]\n"
-    "                   [--preset pi0,blurr,... | --ablation] [--cameras 1,2,3] [--acts 200] [--warmup 20]\n"
+    "                   [--preset pi0,blurr,... | --ablation] [--cameras 1,2,3] [--batch 1,16] [--acts 200]\n"
+    "                   [--warmup 20]"
     "                   [--json | --json_out FILE]";
 
 struct Failure {
@@ -119,6 +123,7 @@ struct Row {
   InferenceOptions requested;
   int cameras = 1;
   bool ablation = false;
+  int batch = 1;  // episodes per model pass
 };
 
 struct Stats {
@@ -163,7 +168,7 @@ struct RowResult {
   WeightBytes weight_bytes;
   int prefix_tokens = 0;
   int text_tokens = 0;
-  int64_t graph_kernels = -1;  // kernel launches per Act in its CUDA graphs (-1: no graphs)
+  int64_t graph_kernels = -1;  // kernel launches per Act (per batch) in its CUDA graphs (-1: no graphs)
   // Host time of the row's first Act: what a cold start costs on top of a warm Act (the GEMM plans
   // and their timing, scratch growth and graph capture that earlier rows did not already do).
   double first_act_s = 0;
@@ -283,19 +288,44 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
   const Pi0Config& c = m.config();
   RowResult r;
   r.resolved = Resolve(row.requested, *slot.backend);
-  BLURR_ASSIGN_OR_RETURN(Pi0Episode episode, m.PrepareEpisode(in.prompt.ids, in.prompt.mask, r.resolved));
+  BLURR_RETURN_IF_ERROR(m.ReserveBatch(row.batch));
+  // B robots with the same instruction and cameras, each with its own noise.
+  std::vector<Pi0Episode> episodes;
+  for (int b = 0; b < row.batch; ++b) {
+    BLURR_ASSIGN_OR_RETURN(Pi0Episode episode, m.PrepareEpisode(in.prompt.ids, in.prompt.mask, r.resolved));
+    episodes.push_back(std::move(episode));
+  }
+  std::vector<const Pi0Episode*> episode_ptrs;
+  for (const Pi0Episode& e : episodes) episode_ptrs.push_back(&e);
   std::vector<CameraInput> cameras(c.max_cameras());
   for (int i = 0; i < row.cameras; ++i) {
     const RgbImage& im = in.images[i];
     cameras[i] = CameraInput{im.pixels.data(), im.width, im.height, true};
   }
-  std::vector<float> noise(static_cast<size_t>(c.action_horizon) * c.action_dim);
+  const size_t chunk = static_cast<size_t>(c.action_horizon) * c.action_dim;
+  std::vector<float> noise(chunk * row.batch);
   Rng rng(absl::GetFlag(FLAGS_noise_seed));
-  const ActRequest request{cameras, in.state, noise};
+  std::vector<ActRequest> requests;
+  for (int b = 0; b < row.batch; ++b) {
+    requests.push_back(ActRequest{cameras, in.state, absl::MakeConstSpan(noise).subspan(b * chunk, chunk)});
+  }
+  // One Act, or one batch: the single Act through Act (the path every caller of one robot takes).
+  auto run = [&]() -> absl::StatusOr<ActResult> {
+    if (row.batch == 1) return m.Act(episodes[0], requests[0]);
+    BLURR_ASSIGN_OR_RETURN(std::vector<ActResult> all, m.ActBatch(episode_ptrs, requests));
+    ActResult sum = all[0];
+    for (size_t b = 1; b < all.size(); ++b) {
+      sum.flops.vision += all[b].flops.vision;
+      sum.flops.prefix += all[b].flops.prefix;
+      sum.flops.expert += all[b].flops.expert;
+      sum.flops.heads += all[b].flops.heads;
+    }
+    return sum;
+  };
   for (int i = 0; i < warmup; ++i) {
     rng.FillNormal(noise.data(), noise.size(), 1.0f);
     const auto t0 = std::chrono::steady_clock::now();
-    BLURR_ASSIGN_OR_RETURN(ActResult warm, m.Act(episode, request));
+    BLURR_ASSIGN_OR_RETURN(ActResult warm, run());
     if (i == 0) r.first_act_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     (void)warm;
   }
@@ -305,7 +335,7 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
     rng.FillNormal(noise.data(), noise.size(), 1.0f);
     BLURR_RETURN_IF_ERROR(timer.Start());
     const auto t0 = std::chrono::steady_clock::now();
-    absl::StatusOr<ActResult> out = m.Act(episode, request);
+    absl::StatusOr<ActResult> out = run();
     const auto t1 = std::chrono::steady_clock::now();
     BLURR_ASSIGN_OR_RETURN(double seconds, timer.Stop());
     if (!out.ok()) return out.status();
@@ -319,6 +349,7 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
     post.push_back(t.postprocess);
     r.flops = out->flops.total();
     r.flop_parts = out->flops;
+    // A batch reads each weight once, like one Act.
     r.weight_bytes =
         CountActWeightBytes(m.config(), out->work, r.resolved.precision == Precision::kFp32 ? 4.0 : 2.0);
     r.prefix_tokens = out->work.prefix_tokens;
@@ -338,7 +369,7 @@ absl::StatusOr<RowResult> RunRow(const Row& row, ModelSlot& slot, const Inputs& 
   r.prefix = Summarize(pfx);
   r.denoise = Summarize(den);
   r.postprocess = Summarize(post);
-  r.text_tokens = episode.num_text_tokens;
+  r.text_tokens = episodes[0].num_text_tokens;
   r.peak_alloc_bytes = slot.backend->MemoryStats().peak_bytes;
   r.device_used_bytes = bench::CudaDeviceMemoryUsed(device);
   return r;
@@ -365,10 +396,20 @@ std::optional<Failure> Run() {
     camera_counts.push_back(n);
   }
   if (camera_counts.empty()) return Usage("--cameras needs at least one count");
+  std::vector<int> batch_sizes;
+  for (const std::string& s : absl::GetFlag(FLAGS_batch)) {
+    int n = 0;
+    if (!absl::SimpleAtoi(s, &n) || n < 1 || n > 256) return Usage(absl::StrCat("--batch: bad batch size '", s, "' (1..256)"));
+    batch_sizes.push_back(n);
+  }
+  if (batch_sizes.empty()) return Usage("--batch needs at least one size");
   const bool ablation = absl::GetFlag(FLAGS_ablation);
   const InferenceOptionFlags option_flags = OptionFlags();
   if (ablation && option_flags.AnySet()) {
     return Usage("--ablation fixes every option of its rows; drop --steps/--precision/... overrides");
+  }
+  if (ablation && (batch_sizes.size() != 1 || batch_sizes[0] != 1)) {
+    return Usage("--ablation measures single Acts; drop --batch");
   }
   std::vector<Row> rows;
   for (int n : camera_counts) {
@@ -380,7 +421,7 @@ std::optional<Failure> Run() {
       absl::StatusOr<InferenceOptions> o = InferenceOptionsFromPreset(preset);
       if (!o.ok()) return Usage(o.status());
       if (absl::Status s = ApplyInferenceOptionFlags(option_flags, *o); !s.ok()) return Usage(s);
-      rows.push_back(Row{preset, *o, n, false});
+      for (int b : batch_sizes) rows.push_back(Row{b == 1 ? preset : absl::StrCat(preset, " x", b), *o, n, false, b});
     }
   }
   if (rows.empty()) return Usage("nothing to measure (--preset is empty)");
@@ -499,6 +540,8 @@ std::optional<Failure> Run() {
     json row;
     row["name"] = rows[i].name;
     row["cameras"] = rows[i].cameras;
+    row["batch"] = rows[i].batch;
+    row["acts_per_s"] = r.latency.median > 0 ? rows[i].batch / r.latency.median : 0.0;
     row["requested"] = rows[i].requested.ToString();
     row["options"] = r.resolved.ToString();
     row["acts"] = r.acts;
@@ -576,7 +619,11 @@ std::optional<Failure> Run() {
     const RowResult& r = *results[i];
     const std::string extra =
         absl::StrCat(r.graph_kernels >= 0 ? absl::StrCat(", ", r.graph_kernels, " kernels per Act in graphs") : "",
-                     absl::StrFormat(", first Act %.1f ms", r.first_act_s * 1e3));
+                     absl::StrFormat(", first Act %.1f ms", r.first_act_s * 1e3),
+                     rows[i].batch > 1 && r.latency.median > 0
+                         ? absl::StrFormat(", %d robots per pass: %.1f Acts/s", rows[i].batch,
+                                           rows[i].batch / r.latency.median)
+                         : "");
     std::printf("  %-17s %d cam: %s%s\n", rows[i].name.c_str(), rows[i].cameras, r.resolved.ToString().c_str(),
                 extra.c_str());
   }

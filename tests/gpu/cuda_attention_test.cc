@@ -268,6 +268,9 @@ TEST_P(CudaAttentionTest, OddSizesAndMasks) {
   Check(Odd("gqa_90x300_hd128", *rng_, 90, 300, 4, 2, 128, true));
   Check(Odd("gqa_40x300_hd72", *rng_, 40, 300, 6, 3, 72, true));  // split GQA at head dim 72 (padded to 80)
   Check(Odd("one_query_one_key", *rng_, 1, 1, 1, 1, 16, false));
+  // A batch's suffix per robot: its state query alone, its 50 action queries alone (pi0 MQA, HD 256).
+  Check(Odd("mqa_1x310_hd256", *rng_, 1, 310, 8, 1, 256, true));
+  Check(Odd("mqa_50x357_hd256", *rng_, 50, 357, 8, 1, 256, true));
   AttnCase all_masked = Odd("every_row_masked", *rng_, 9, 40, 2, 1, 16, true);
   for (uint8_t& v : all_masked.key_valid) v = 0;
   Check(all_masked);

@@ -273,6 +273,70 @@ TEST_P(Pi0CudaActTest, L2StreamingLeavesTheChunkBitwise) {
   EXPECT_EQ(kernels_streamed, kernels_plain);
 }
 
+// A batch of robots (different instructions and camera sets) in one ActBatch gives each robot the
+// chunk of its own Act: within the F32 tolerance of the CPU reference on CUDA F32, and within the
+// BF16 tolerance on BF16 (the stacked GEMMs may take other cuBLASLt algorithms than one robot's).
+// The batch runs three times: eager, then recorded into graphs (a batch key's second use), then
+// replayed; all three give the same chunks bit for bit.
+TEST_P(Pi0CudaActTest, BatchedActsMatchSingleActs) {
+  const auto& [config_name, preset] = GetParam();
+  Models* m = GetModels(config_name);
+  ASSERT_NE(m, nullptr);
+  const Pi0Config& c = m->config;
+  constexpr int kRobots = 3;
+  std::vector<std::vector<int32_t>> ids(kRobots);
+  std::vector<std::vector<uint8_t>> masks(kRobots);
+  std::vector<testing_util::Observation> obs;
+  for (int r = 0; r < kRobots; ++r) {
+    RandomPrompt(c, 4 + 3 * r, 60 + r, ids[r], masks[r]);
+    obs.push_back(RandomObservation(c, 300 + r));
+    if (r == 1) obs[r].cameras[c.max_cameras() - 1] = CameraInput{};  // one camera absent
+  }
+  const InferenceOptions options = InferenceOptionsFromPreset(preset).value();
+  InferenceOptions cpu_options = options;
+  cpu_options.precision = Precision::kFp32;
+  cpu_options.graphs = CudaGraphs::kOff;
+  std::vector<std::vector<float>> want;
+  for (int r = 0; r < kRobots; ++r) {
+    const auto a = RunAct(*m->cpu_model, ids[r], masks[r], cpu_options, obs[r]);
+    ASSERT_TRUE(a.ok()) << a.status();
+    want.push_back(*a);
+  }
+  for (auto [model, precision, tol] : {std::tuple{m->f32_model.get(), Precision::kFp32, kF32Tol},
+                                       std::tuple{m->bf16_model.get(), Precision::kBf16, kBf16Tol}}) {
+    SCOPED_TRACE(absl::StrCat(config_name, " ", preset, " on ", model->backend()->Name()));
+    ASSERT_TRUE(model->ReserveBatch(kRobots).ok());
+    InferenceOptions o = options;
+    o.precision = precision;
+    std::vector<Pi0Episode> episodes;
+    for (int r = 0; r < kRobots; ++r) episodes.push_back(model->PrepareEpisode(ids[r], masks[r], o).value());
+    const std::vector<const Pi0Episode*> eps = {&episodes[0], &episodes[1], &episodes[2]};
+    std::vector<ActRequest> requests;
+    for (int r = 0; r < kRobots; ++r) requests.push_back(obs[r].Request());
+    std::vector<std::vector<float>> first;
+    for (int run = 0; run < 3; ++run) {
+      auto results = model->ActBatch(eps, requests);
+      ASSERT_TRUE(results.ok()) << "run " << run << ": " << results.status();
+      for (int r = 0; r < kRobots; ++r) {
+        const std::vector<float>& got = (*results)[r].actions;
+        EXPECT_EQ(gpu_test::CountNonFinite(got), 0u);
+        if (run == 0) {
+          const double err = RelL2(got, want[r]);
+          EXPECT_LE(err, tol) << "robot " << r;
+          std::printf("[ %-10s %-8s batch of %d ] %s robot %d: rel L2 vs cpu %.3g\n", config_name.c_str(),
+                      preset.c_str(), kRobots, model->backend()->Name().c_str(), r, err);
+          first.push_back(got);
+        } else {
+          EXPECT_EQ(got, first[r]) << "run " << run << ", robot " << r;
+        }
+      }
+      if (o.graphs == CudaGraphs::kOn && o.prefix_reuse == PrefixReuse::kPerAct && run == 2) {
+        EXPECT_GT((*results)[0].graph_kernels, 0) << "the third run replays the batch's graphs";
+      }
+    }
+  }
+}
+
 std::string ParamName(const ::testing::TestParamInfo<Param>& info) {
   std::string name = absl::StrCat(std::get<0>(info.param), "_", std::get<1>(info.param));
   for (char& ch : name) {
