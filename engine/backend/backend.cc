@@ -72,6 +72,14 @@ absl::Status Backend::CopyMany(absl::Span<const CopyPair> copies) {
   return CopyManyChecked(copies);
 }
 
+absl::Status Backend::AttentionBatch(absl::Span<const AttentionProblem> problems, int num_heads, int num_kv_heads,
+                                     int head_dim, float scale, AttentionImpl impl) {
+  for (const AttentionProblem& p : problems) {
+    BLURR_RETURN_IF_ERROR(Attention(p.q, p.k, p.v, p.mask, num_heads, num_kv_heads, head_dim, scale, impl, p.out));
+  }
+  return absl::OkStatus();
+}
+
 absl::Status Backend::DecoderLayer(const DecoderLayerOp& op) {
   BLURR_RETURN_IF_ERROR(op_checks::CheckDecoderLayerRows(op));
   const int64_t t = op.x.dim(0);

@@ -191,6 +191,15 @@ class Backend {
                                     int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
                                     const Tensor& k, const Tensor& v) = 0;
 
+  // SplitQkvRope with each row's K and V scattered into cache rows: row r's k and v go to rows
+  // kv_rows[r] of k_cache, v_cache [Tk, NKV·HD] (kv_rows i32 [T], distinct, each in [0, Tk)); q is
+  // written in row order. The stacked projection of a batch of episodes, each with its own region
+  // of the KV cache, split in one op. A row whose kv_rows entry lies outside [0, Tk) has its K/V
+  // dropped (INVALID_ARGUMENT where the backend can read the rows before running).
+  virtual absl::Status SplitQkvRopeScatter(const Tensor& qkv, const Tensor& positions, int num_heads,
+                                           int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
+                                           const Tensor& k_cache, const Tensor& v_cache, const Tensor& kv_rows) = 0;
+
   // The rotations of RoPE at positions i32 [T], for SplitQkvRope and RmsNormQkvRope to reuse:
   // table u8 [T, RopeTableBytes(head_dim)], per row and pair i < HD/2 the (cos, sin) of
   // angle_i as two doubles, computed exactly as those ops compute them from positions, so both
@@ -223,6 +232,18 @@ class Backend {
   virtual absl::Status Attention(const Tensor& q, const Tensor& k, const Tensor& v, const AttentionMask& mask,
                                  int num_heads, int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
                                  const Tensor& out) = 0;
+
+  // Several independent attention problems of one head layout, each exactly Attention over its own
+  // q, k, v, mask and out (lengths may differ): a batch of episodes, each attending to its own region
+  // of the KV cache. A backend may run them as one kernel (the CUDA backend: bf16, kFused); the
+  // default runs Attention on each in order. No problem's out may overlap another's operands.
+  struct AttentionProblem {
+    Tensor q, k, v;
+    AttentionMask mask;
+    Tensor out;
+  };
+  virtual absl::Status AttentionBatch(absl::Span<const AttentionProblem> problems, int num_heads, int num_kv_heads,
+                                      int head_dim, float scale, AttentionImpl impl);
 
   // Patch embedding of images [N, 3, S, S] (F32, values in [−1, 1]) with conv weight w [D, 3, p, p],
   // bias b [D], stride p, then + pos [T, D] with T = (S/p)²: out [N·T, D], patches row-major.

@@ -223,6 +223,29 @@ absl::Status CheckSplitQkvRope(const Tensor& qkv, const Tensor& positions, int n
   return CheckRope(kOp, t, positions, head_dim, max_wavelength);
 }
 
+absl::Status CheckSplitQkvRopeScatter(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads,
+                                      int head_dim, float max_wavelength, const Tensor& q, const Tensor& k_cache,
+                                      const Tensor& v_cache, const Tensor& kv_rows) {
+  constexpr absl::string_view kOp = "SplitQkvRopeScatter";
+  if (!qkv.defined() || qkv.rank() != 2) return ShapeError(kOp, "qkv", "[T, (NH + 2·NKV)·HD]", qkv);
+  const int64_t t = qkv.dim(0);
+  if (!kv_rows.defined() || kv_rows.dtype() != DType::kI32 || !HasShape(kv_rows, {t})) {
+    return ShapeError(kOp, "kv_rows", absl::StrCat("i32 [T=", t, "]"), kv_rows);
+  }
+  const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+  for (const auto& [name, cache] : {std::pair<const char*, const Tensor*>{"k_cache", &k_cache}, {"v_cache", &v_cache}}) {
+    if (!cache->defined() || !HasShape(*cache, {kAnyDim, kv_width}) || cache->dim(0) < t) {
+      return ShapeError(kOp, name, absl::StrCat("[Tk >= T=", t, ", NKV·HD=", kv_width, "]"), *cache);
+    }
+  }
+  if (k_cache.dim(0) != v_cache.dim(0)) {
+    return absl::InvalidArgumentError(absl::StrCat(kOp, ": k_cache and v_cache differ in rows (", k_cache.dim(0),
+                                                   " vs ", v_cache.dim(0), ")"));
+  }
+  return CheckSplitQkvRope(qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k_cache.Slice(0, t),
+                           v_cache.Slice(0, t));
+}
+
 absl::Status CheckDecoderLayerRows(const DecoderLayerOp& op) {
   if (!op.x.defined() || op.x.rank() != 2) return absl::InvalidArgumentError("DecoderLayer: x must be [T, W]");
   const int64_t t = op.x.dim(0);

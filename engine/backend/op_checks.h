@@ -65,6 +65,12 @@ absl::Status CheckAdd(const Tensor& a, const Tensor& b, const Tensor& out, AddSh
 absl::Status CheckSplitQkvRope(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads,
                                int head_dim, float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v);
 
+// SplitQkvRopeScatter: as SplitQkvRope with k_cache, v_cache [Tk >= T, NKV·HD] and kv_rows i32 [T]
+// (its values are the backend's to check where it can read them).
+absl::Status CheckSplitQkvRopeScatter(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads,
+                                      int head_dim, float max_wavelength, const Tensor& q, const Tensor& k_cache,
+                                      const Tensor& v_cache, const Tensor& kv_rows);
+
 // RmsNormQkvRope: positions defined (RoPE always), the heads, q, k, v and RoPE as SplitQkvRope,
 // x [T, K], w [(NH + 2·NKV)·HD, K], norm_w [K] and a finite eps >= 0.
 absl::Status CheckRmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,

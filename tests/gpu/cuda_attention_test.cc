@@ -181,9 +181,15 @@ class CudaAttentionTest : public ::testing::TestWithParam<Param> {
   bool cluster() const { return std::get<2>(GetParam()); }
   double Tol() const { return dt() == DType::kF32 ? 1e-5 : 1e-2; }
 
-  // Runs `c` on both backends and compares; returns the device output.
-  std::vector<float> Check(const AttnCase& c) {
-    SCOPED_TRACE(c.name);
+  // A case's inputs on the device and its CPU reference output.
+  struct Prepared {
+    Tensor ref;  // host F32 [Tq, NH·HD]
+    Tensor q, k, v;
+    AttentionMask mask;
+    Guarded out;
+    float scale = 1.0f;
+  };
+  Prepared Prepare(const AttnCase& c) {
     const int64_t qw = int64_t{c.nh} * c.hd, kvw = int64_t{c.nkv} * c.hd;
     std::vector<float> q = AsStored(RandomValues(*rng_, c.tq * qw), dt());
     std::vector<float> k = AsStored(RandomValues(*rng_, c.tk * kvw), dt());
@@ -195,9 +201,9 @@ class CudaAttentionTest : public ::testing::TestWithParam<Param> {
       if (j < max_len && (c.key_valid.empty() || c.key_valid[j] != 0)) continue;
       for (int64_t d = 0; d < kvw; ++d) k[j * kvw + d] = v[j * kvw + d] = NAN;
     }
-    const float scale = 1.0f / std::sqrt(static_cast<float>(c.hd));
-
-    Tensor ref = HostF32({c.tq, qw}, std::vector<float>(c.tq * qw));
+    Prepared p;
+    p.scale = 1.0f / std::sqrt(static_cast<float>(c.hd));
+    p.ref = HostF32({c.tq, qw}, std::vector<float>(c.tq * qw));
     AttentionMask host_mask;
     host_mask.kv_len = Tensor::Host(DType::kI32, {c.tq}).value();
     std::memcpy(host_mask.kv_len.raw(), c.kv_len.data(), c.kv_len.size() * 4);
@@ -206,21 +212,23 @@ class CudaAttentionTest : public ::testing::TestWithParam<Param> {
       std::memcpy(host_mask.key_valid.raw(), c.key_valid.data(), c.key_valid.size());
     }
     const absl::Status cpu_status = cpu_->Attention(HostF32({c.tq, qw}, q), HostF32({c.tk, kvw}, k),
-                                                    HostF32({c.tk, kvw}, v), host_mask, c.nh, c.nkv, c.hd, scale,
-                                                    AttentionImpl::kNaive, ref);
+                                                    HostF32({c.tk, kvw}, v), host_mask, c.nh, c.nkv, c.hd, p.scale,
+                                                    AttentionImpl::kNaive, p.ref);
     EXPECT_TRUE(cpu_status.ok()) << cpu_status;
+    p.mask.kv_len = UploadRaw(*cuda_, DType::kI32, {c.tq}, c.kv_len);
+    if (!c.key_valid.empty()) p.mask.key_valid = UploadRaw(*cuda_, DType::kU8, {c.tk}, c.key_valid);
+    p.q = Upload(*cuda_, dt(), {c.tq, qw}, q);
+    p.k = Upload(*cuda_, dt(), {c.tk, kvw}, k);
+    p.v = Upload(*cuda_, dt(), {c.tk, kvw}, v);
+    p.out = MakeGuarded(*cuda_, dt(), {c.tq, qw});
+    return p;
+  }
 
-    AttentionMask mask;
-    mask.kv_len = UploadRaw(*cuda_, DType::kI32, {c.tq}, c.kv_len);
-    if (!c.key_valid.empty()) mask.key_valid = UploadRaw(*cuda_, DType::kU8, {c.tk}, c.key_valid);
-    Guarded out = MakeGuarded(*cuda_, dt(), {c.tq, qw});
-    const absl::Status st =
-        cuda_->Attention(Upload(*cuda_, dt(), {c.tq, qw}, q), Upload(*cuda_, dt(), {c.tk, kvw}, k),
-                         Upload(*cuda_, dt(), {c.tk, kvw}, v), mask, c.nh, c.nkv, c.hd, scale, impl(), out.view);
-    EXPECT_TRUE(st.ok()) << st;
-    if (!st.ok()) return {};
-    const std::vector<float> got = ReadChecked(*cuda_, out, c.name);
-    EXPECT_LE(RelL2(got, HostValues(ref)), Tol());
+  // The device output of `c` against its reference (and zeros where a query sees no key).
+  std::vector<float> Verify(const AttnCase& c, const Prepared& p) {
+    const int64_t qw = int64_t{c.nh} * c.hd;
+    const std::vector<float> got = ReadChecked(*cuda_, p.out, c.name);
+    EXPECT_LE(RelL2(got, HostValues(p.ref)), Tol());
     for (int64_t i = 0; i < c.tq; ++i) {
       if (SeesAnyKey(c, i)) continue;
       size_t nonzero = 0;
@@ -228,6 +236,31 @@ class CudaAttentionTest : public ::testing::TestWithParam<Param> {
       EXPECT_EQ(nonzero, 0u) << "query " << i << " sees no key: its output must be zeros";
     }
     return got;
+  }
+
+  // Runs `c` on both backends and compares; returns the device output.
+  std::vector<float> Check(const AttnCase& c) {
+    SCOPED_TRACE(c.name);
+    const Prepared p = Prepare(c);
+    const absl::Status st = cuda_->Attention(p.q, p.k, p.v, p.mask, c.nh, c.nkv, c.hd, p.scale, impl(), p.out.view);
+    EXPECT_TRUE(st.ok()) << st;
+    if (!st.ok()) return {};
+    return Verify(c, p);
+  }
+
+  // Runs the cases (one head layout) as one AttentionBatch and checks each against its reference.
+  void CheckBatch(const std::vector<AttnCase>& cases) {
+    std::vector<Prepared> prepared;
+    std::vector<Backend::AttentionProblem> problems;
+    for (const AttnCase& c : cases) prepared.push_back(Prepare(c));
+    for (const Prepared& p : prepared) problems.push_back({p.q, p.k, p.v, p.mask, p.out.view});
+    const AttnCase& c0 = cases.front();
+    const absl::Status st = cuda_->AttentionBatch(problems, c0.nh, c0.nkv, c0.hd, prepared[0].scale, impl());
+    ASSERT_TRUE(st.ok()) << st;
+    for (size_t i = 0; i < cases.size(); ++i) {
+      SCOPED_TRACE(absl::StrCat("batch of ", cases.size(), ", problem ", i, ": ", cases[i].name));
+      Verify(cases[i], prepared[i]);
+    }
   }
 
   std::unique_ptr<Backend> cuda_;
@@ -253,6 +286,50 @@ TEST_P(CudaAttentionTest, Pi0SuffixShapes) {
   actions_only.tq = 50;  // the state row's K/V cached: only the actions query
   actions_only.kv_len.erase(actions_only.kv_len.begin());
   Check(actions_only);
+}
+
+// A batch of robots' attention in one AttentionBatch (the bf16 fused path: one launch of the
+// tensor-core kernel per 32 problems, split-KV merged in a cluster; otherwise one call each): every
+// problem equals its own reference, whatever its neighbours' lengths.
+TEST_P(CudaAttentionTest, AttentionBatchEqualsEachProblemAlone) {
+  const int64_t launches0 = GetCudaBackendInfo(*cuda_)->attention_batch_launches;
+  // The denoise of three robots at step 0: each one's state query alone and its 50 actions.
+  std::vector<AttnCase> suffix;
+  for (const auto& [name, valid] :
+       std::vector<std::pair<std::string, std::vector<uint8_t>>>{{"robot_a", PrefixValid({true}, 30)},
+                                                                 {"robot_b", PrefixValid({true, false}, 12)},
+                                                                 {"robot_c", PrefixValid({true, true, true}, 48)}}) {
+    AttnCase all = Suffix(name, valid);
+    AttnCase state = all;
+    state.name = name + "_state";
+    state.tq = 1;
+    state.kv_len.resize(1);
+    AttnCase actions = all;
+    actions.name = name + "_actions";
+    actions.tq = 50;
+    actions.kv_len.erase(actions.kv_len.begin());
+    suffix.push_back(state);
+    suffix.push_back(actions);
+  }
+  CheckBatch(suffix);
+  // The prefixes of two robots of different camera counts.
+  CheckBatch({Prefix("prefix_a", PrefixValid({true}, 30)), Prefix("prefix_b", PrefixValid({true, false, true}, 7))});
+  // Two SigLIP images (multi-head, head dim 72).
+  AttnCase second = SigLip();
+  second.name += "_second";
+  CheckBatch({SigLip(), second});
+  // 40 small grouped-query problems: two launches of the batch kernel.
+  std::vector<AttnCase> many;
+  for (int i = 0; i < 40; ++i) {
+    many.push_back(Odd(absl::StrCat("gqa_", i), *rng_, 1 + (i * 7) % 45, 5 + (i * 13) % 150, 4, 2, 64, i % 2 == 0));
+  }
+  CheckBatch(many);
+  const int64_t launches = GetCudaBackendInfo(*cuda_)->attention_batch_launches - launches0;
+  if (dt() == DType::kBF16 && impl() == AttentionImpl::kFused) {
+    EXPECT_EQ(launches, 5) << "one launch per batch, two for the 40 problems";
+  } else {
+    EXPECT_EQ(launches, 0) << "only bf16 fused attention has the batch kernel";
+  }
 }
 
 TEST_P(CudaAttentionTest, Pi0JointPass) { Check(Joint("joint_867", PrefixValid({true, true, false}, 9))); }

@@ -1018,6 +1018,53 @@ TEST(CudaPlannerTest, FusedAttentionSplitsRespectTheMinimumDepth) {
   EXPECT_FALSE(wide.cluster_combine);
 }
 
+// A batch of robots' attention (AttentionFusedBatch): the row blocks of all problems fill the GPU
+// together, so the splits are fewer than one robot's alone, and a large batch takes none.
+TEST(CudaPlannerTest, AttentionBatchSplitsForTheWholeBatch) {
+  auto problems = [](int n, int64_t tq, int64_t tk) {
+    std::vector<gpu::AttentionBatchProblem> v(static_cast<size_t>(n));
+    for (auto& p : v) {
+      p.tq = tq;
+      p.tk = tk;
+    }
+    return v;
+  };
+  // 16 robots' 51 suffix queries over 355 keys: 112 blocks, 3 splits of 4 tiles (one robot: 12 x 1).
+  const auto suffix = problems(16, 51, 355);
+  const gpu::AttentionBatchPlan s = gpu::PlanAttentionBatch(suffix.data(), 16, 8, 1, 256, 132, 2);
+  EXPECT_EQ(s.num_splits, 3);
+  EXPECT_EQ(s.tiles_per_split, 4);
+  // A split depth floor deeper than the keys: one split over all of them.
+  const gpu::AttentionBatchPlan deep = gpu::PlanAttentionBatch(suffix.data(), 16, 8, 1, 256, 132, 64);
+  EXPECT_EQ(deep.num_splits, 1);
+  EXPECT_EQ(deep.tiles_per_split, 12);
+  // The longest problem sets the tiles: a 1-query state problem beside 50-query ones over 867 keys.
+  auto mixed = problems(4, 50, 355);
+  mixed[2].tq = 1;
+  mixed[3].tk = 867;
+  const gpu::AttentionBatchPlan m = gpu::PlanAttentionBatch(mixed.data(), 4, 8, 1, 256, 132, 2);
+  EXPECT_GT(m.num_splits, 1);
+  EXPECT_LE(m.num_splits, gpu::kMaxClusterSplits);
+  EXPECT_GE(int64_t{m.num_splits} * m.tiles_per_split * gpu::kFusedKeyTile, 867);
+  // 16 prefixes of 304 rows: 608 blocks fill the GPU without splitting.
+  const auto prefix = problems(16, 304, 304);
+  const gpu::AttentionBatchPlan p = gpu::PlanAttentionBatch(prefix.data(), 16, 8, 1, 256, 132, 2);
+  EXPECT_EQ(p.num_splits, 1);
+  EXPECT_EQ(p.tiles_per_split, 10);
+  // Support: tensor-core head layouts, 1..32 problems, aligned operands.
+  std::vector<gpu::AttentionBatchProblem> aligned = problems(2, 51, 355);
+  EXPECT_TRUE(gpu::AttentionBatchSupported(aligned.data(), 2, 8, 1, 256));
+  EXPECT_FALSE(gpu::AttentionBatchSupported(aligned.data(), 2, 8, 1, 16)) << "head dim 16 has no tensor-core kernel";
+  EXPECT_FALSE(gpu::AttentionBatchSupported(aligned.data(), 0, 8, 1, 256));
+  const auto too_many = problems(gpu::kMaxAttentionBatch + 1, 51, 355);
+  EXPECT_FALSE(gpu::AttentionBatchSupported(too_many.data(), gpu::kMaxAttentionBatch + 1, 8, 1, 256));
+  aligned[1].k = reinterpret_cast<const gpu::bf16*>(uintptr_t{8});
+  EXPECT_FALSE(gpu::AttentionBatchSupported(aligned.data(), 2, 8, 1, 256)) << "k not 16-byte aligned";
+  aligned[1].k = nullptr;
+  aligned[1].tq = 0;
+  EXPECT_FALSE(gpu::AttentionBatchSupported(aligned.data(), 2, 8, 1, 256)) << "a problem without queries";
+}
+
 TEST(CudaPlannerTest, ClusterCombineSplitsAtMostEightWaysWithoutScratch) {
   const size_t scratch = size_t{64} << 20;
   auto cluster = [&](int64_t tq, int64_t tk, int nh, int nkv, int hd, int min_tiles = 1) {
@@ -1345,6 +1392,62 @@ TEST_P(CudaOpTest, SplitQkvRopeIntoKvCacheRows) {
     ExpectCacheRows(k_cache, rk, c.t, kvw, what + " k");
     ExpectCacheRows(v_cache, rv, c.t, kvw, what + " v");
   }
+}
+
+// SplitQkvRopeScatter: the rows of a batch's stacked projection go to their episodes' cache rows
+// (a permuted map into a cache twice as tall; the rows no entry names stay untouched), q in order;
+// a map entry outside the cache drops that row's K/V.
+TEST_P(CudaOpTest, SplitQkvRopeScatterWritesTheMappedCacheRows) {
+  for (const auto& [t, nh, nkv, hd] : {std::tuple{51, 8, 1, 256}, std::tuple{37, 4, 2, 64}, std::tuple{9, 0, 1, 16}}) {
+    const std::string what = absl::StrCat("T=", t, " NH=", nh, " NKV=", nkv, " HD=", hd);
+    const int64_t qw = int64_t{nh} * hd, kvw = int64_t{nkv} * hd, width = qw + 2 * kvw, cap = 2 * t;
+    const std::vector<float> qkv = Rand(t * width);
+    std::vector<int32_t> pos(t), rows(t);
+    for (int32_t& p : pos) p = static_cast<int32_t>(rng_->NextU64() % 1000);
+    for (int i = 0; i < t; ++i) rows[i] = static_cast<int32_t>((i * 7 + 3) % cap);  // distinct: 7 is odd, cap even
+    Tensor rq = HostF32({t, qw}, std::vector<float>(t * qw)), rk = HostF32({t, kvw}, std::vector<float>(t * kvw)),
+           rv = HostF32({t, kvw}, std::vector<float>(t * kvw));
+    Tensor host_pos = Tensor::Host(DType::kI32, {t}).value();
+    std::memcpy(host_pos.raw(), pos.data(), pos.size() * 4);
+    ASSERT_TRUE(cpu_->SplitQkvRope(HostF32({t, width}, qkv), host_pos, nh, nkv, hd, 10000.0f, rq, rk, rv).ok());
+    Guarded q = Out({t, qw});
+    Guarded k_cache = Out({cap, kvw});
+    Guarded v_cache = Out({cap, kvw});
+    const absl::Status st = cuda_->SplitQkvRopeScatter(Dev({t, width}, qkv), UploadRaw(*cuda_, DType::kI32, {t}, pos),
+                                                       nh, nkv, hd, 10000.0f, q.view, k_cache.view, v_cache.view,
+                                                       UploadRaw(*cuda_, DType::kI32, {t}, rows));
+    ASSERT_TRUE(st.ok()) << what << ": " << st;
+    if (qw > 0) EXPECT_LE(RelL2(ReadChecked(*cuda_, q, what + " q"), HostValues(rq)), Tol()) << what;
+    for (const auto& [cache, ref, name] : {std::tuple{&k_cache, &rk, "k"}, std::tuple{&v_cache, &rv, "v"}}) {
+      const std::vector<float> all = Download(*cuda_, cache->view);
+      const std::vector<float> want = HostValues(*ref);
+      std::vector<float> got(want.size());
+      std::vector<bool> named(cap, false);
+      for (int i = 0; i < t; ++i) {
+        named[rows[i]] = true;
+        std::copy_n(all.begin() + rows[i] * kvw, kvw, got.begin() + i * kvw);
+      }
+      EXPECT_LE(RelL2(got, want), Tol()) << what << " " << name;
+      for (int64_t r = 0; r < cap; ++r) {
+        if (!named[r]) ASSERT_TRUE(std::isnan(all[r * kvw])) << what << " " << name << ": row " << r << " written";
+      }
+      EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, *cache), 0u) << what;
+    }
+  }
+  // An entry past the cache is dropped, not written out of bounds.
+  Guarded k = Out({4, 16}), v = Out({4, 16});
+  ASSERT_TRUE(cuda_->SplitQkvRopeScatter(Dev({2, 48}, Rand(2 * 48)), Tensor(), 1, 1, 16, 10000.0f,
+                                         cuda_->Allocate(dt(), {2, 16}).value(), k.view, v.view,
+                                         UploadRaw(*cuda_, DType::kI32, {2}, std::vector<int32_t>{1, 9}))
+                  .ok());
+  EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, k), 0u);
+  EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, v), 0u);
+  // Shapes: kv_rows must be i32 [T]; the caches at least T rows.
+  EXPECT_EQ(cuda_->SplitQkvRopeScatter(Dev({2, 48}, Rand(2 * 48)), Tensor(), 1, 1, 16, 10000.0f,
+                                       cuda_->Allocate(dt(), {2, 16}).value(), k.view, v.view,
+                                       UploadRaw(*cuda_, DType::kI32, {3}, std::vector<int32_t>{0, 1, 2}))
+                .code(),
+            absl::StatusCode::kInvalidArgument);
 }
 
 // RopeTable's rotations match the CPU's (the device's double pow differs from the host's in the

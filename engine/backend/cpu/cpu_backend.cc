@@ -292,6 +292,37 @@ class CpuBackend final : public Backend {
     return absl::OkStatus();
   }
 
+  absl::Status SplitQkvRopeScatter(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads,
+                                   int head_dim, float max_wavelength, const Tensor& q, const Tensor& k_cache,
+                                   const Tensor& v_cache, const Tensor& kv_rows) override {
+    constexpr absl::string_view kOp = "SplitQkvRopeScatter";
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "qkv", qkv));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "q", q));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "k_cache", k_cache));
+    BLURR_RETURN_IF_ERROR(CheckF32(kOp, "v_cache", v_cache));
+    BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "kv_rows", kv_rows, DType::kI32));
+    if (positions.defined()) BLURR_RETURN_IF_ERROR(CheckRopeInput(kOp, positions));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckSplitQkvRopeScatter(qkv, positions, num_heads, num_kv_heads, head_dim,
+                                                              max_wavelength, q, k_cache, v_cache, kv_rows));
+    const int64_t t = qkv.dim(0);
+    const int64_t tk = k_cache.dim(0);
+    const int32_t* rows = kv_rows.data<int32_t>();
+    std::vector<bool> taken(static_cast<size_t>(tk), false);
+    for (int64_t r = 0; r < t; ++r) {
+      if (rows[r] < 0 || rows[r] >= tk || taken[rows[r]]) {
+        return absl::InvalidArgumentError(absl::StrCat(kOp, ": kv_rows[", r, "] = ", rows[r],
+                                                       rows[r] >= 0 && rows[r] < tk ? " is repeated" : "",
+                                                       "; the rows must be distinct rows of a cache of ", tk));
+      }
+      taken[rows[r]] = true;
+    }
+    const bool table = positions.defined() && positions.dtype() == DType::kU8;
+    cpu::SplitQkvRope(qkv.data<float>(), positions.defined() && !table ? positions.data<int32_t>() : nullptr,
+                      table ? static_cast<const double*>(positions.raw()) : nullptr, t, num_heads, num_kv_heads,
+                      head_dim, max_wavelength, q.data<float>(), k_cache.data<float>(), v_cache.data<float>(), rows);
+    return absl::OkStatus();
+  }
+
   absl::Status RopeTable(const Tensor& positions, int head_dim, float max_wavelength, const Tensor& table) override {
     constexpr absl::string_view kOp = "RopeTable";
     BLURR_RETURN_IF_ERROR(CheckTensor(kOp, "positions", positions, DType::kI32));

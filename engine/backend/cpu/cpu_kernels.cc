@@ -175,7 +175,8 @@ void RopeTable(const int32_t* positions, int64_t t, int head_dim, float max_wave
 }
 
 void SplitQkvRope(const float* qkv, const int32_t* positions, const double* table, int64_t t, int num_heads,
-                  int num_kv_heads, int head_dim, float max_wavelength, float* q, float* k, float* v) {
+                  int num_kv_heads, int head_dim, float max_wavelength, float* q, float* k, float* v,
+                  const int32_t* kv_rows) {
   const int64_t q_width = int64_t{num_heads} * head_dim;
   const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
   const int64_t row_width = q_width + 2 * kv_width;
@@ -188,8 +189,9 @@ void SplitQkvRope(const float* qkv, const int32_t* positions, const double* tabl
     for (int64_t r = begin; r < end; ++r) {
       const float* src = qkv + r * row_width;
       float* q_row = q + r * q_width;
-      float* k_row = k + r * kv_width;
-      std::memcpy(v + r * kv_width, src + q_width + kv_width, static_cast<size_t>(kv_width) * sizeof(float));
+      const int64_t kr = kv_rows != nullptr ? kv_rows[r] : r;
+      float* k_row = k + kr * kv_width;
+      std::memcpy(v + kr * kv_width, src + q_width + kv_width, static_cast<size_t>(kv_width) * sizeof(float));
       if (positions == nullptr && table == nullptr) {
         std::memcpy(q_row, src, static_cast<size_t>(q_width) * sizeof(float));
         std::memcpy(k_row, src + q_width, static_cast<size_t>(kv_width) * sizeof(float));

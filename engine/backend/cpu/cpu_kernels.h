@@ -50,8 +50,10 @@ void Add(const float* a, const float* b, int64_t m, int64_t c, int64_t b_rows, f
 // positions [T] unless positions is null, or with the rotations of `table` ([T][HD/2] pairs of
 // (cos, sin), RopeTable's) when it is not null. NH may be 0 (q is empty). Requires HD even when
 // RoPE is on.
+// kv_rows (may be null: row r) names the row of k and v that row r's K and V go to.
 void SplitQkvRope(const float* qkv, const int32_t* positions, const double* table, int64_t t, int num_heads,
-                  int num_kv_heads, int head_dim, float max_wavelength, float* q, float* k, float* v);
+                  int num_kv_heads, int head_dim, float max_wavelength, float* q, float* k, float* v,
+                  const int32_t* kv_rows = nullptr);
 
 // table [T][HD/2][2] = (cos, sin) of pos_r / max_wavelength^(2i/HD), as SplitQkvRope computes them.
 void RopeTable(const int32_t* positions, int64_t t, int head_dim, float max_wavelength, double* table);

@@ -397,6 +397,8 @@ class CudaBackend final : public Backend {
     info.tc_attention = tc_attention_;
     info.attention_min_tiles_per_split = attention_min_tiles_;
     info.attention_cluster_combine = attention_cluster_combine_;
+    info.attention_batch = attention_batch_;
+    info.attention_batch_launches = attention_batch_launches_;
     info.small_m_gemm_launches = small_m_launches_;
     info.small_m_tma_launches = small_m_tma_launches_;
     info.fused_layer = fused_layer_ && fused_layer_grid_ > 0;
@@ -700,6 +702,29 @@ class CudaBackend final : public Backend {
     });
   }
 
+  absl::Status SplitQkvRopeScatter(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads,
+                                   int head_dim, float max_wavelength, const Tensor& q, const Tensor& k_cache,
+                                   const Tensor& v_cache, const Tensor& kv_rows) override {
+    constexpr absl::string_view kOp = "SplitQkvRopeScatter";
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "qkv", qkv));
+    BLURR_RETURN_IF_ERROR(CheckQkvSplitTensors(kOp, positions, q, k_cache, v_cache));
+    BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "kv_rows", kv_rows, {DType::kI32}));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckSplitQkvRopeScatter(qkv, positions, num_heads, num_kv_heads, head_dim,
+                                                              max_wavelength, q, k_cache, v_cache, kv_rows));
+    BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
+    const int64_t t = qkv.dim(0);
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, qkv.dim(1), k_cache.dim(0)}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    return WithElementType(act_, [&](auto tag) {
+      using T = decltype(tag);
+      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions), t,
+                                                num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
+                                                MutPtr<T>(k_cache), MutPtr<T>(v_cache), stream(), TakeHint(),
+                                                Ptr<int32_t>(kv_rows), k_cache.dim(0)));
+    });
+  }
+
   absl::Status RopeTable(const Tensor& positions, int head_dim, float max_wavelength, const Tensor& table) override {
     constexpr absl::string_view kOp = "RopeTable";
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "positions", positions, {DType::kI32}));
@@ -883,10 +908,10 @@ class CudaBackend final : public Backend {
     return Launched(kOp, gpu::SoftmaxRows(Ptr<float>(x), x.dim(0), x.dim(1), MutPtr<float>(out), stream()));
   }
 
-  absl::Status Attention(const Tensor& q, const Tensor& k, const Tensor& v, const AttentionMask& mask, int num_heads,
-                         int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
-                         const Tensor& out) override {
-    constexpr absl::string_view kOp = "Attention";
+  // Attention's argument checks (also each problem of AttentionBatch's).
+  absl::Status CheckAttentionCall(absl::string_view kOp, const Tensor& q, const Tensor& k, const Tensor& v,
+                                  const AttentionMask& mask, int num_heads, int num_kv_heads, int head_dim, float scale,
+                                  AttentionImpl impl, const Tensor& out) {
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "q", q));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "k", k));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "v", v));
@@ -903,8 +928,15 @@ class CudaBackend final : public Backend {
           kOp, ": the fused kernel supports head_dim 16, 64, 72, 128 and 256, got ", head_dim,
           " (AttentionImpl::kNaive takes any head_dim)"));
     }
+    return CheckIntDims(kOp, {q.dim(0), k.dim(0), q.dim(1), k.dim(1)});
+  }
+
+  absl::Status Attention(const Tensor& q, const Tensor& k, const Tensor& v, const AttentionMask& mask, int num_heads,
+                         int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
+                         const Tensor& out) override {
+    constexpr absl::string_view kOp = "Attention";
+    BLURR_RETURN_IF_ERROR(CheckAttentionCall(kOp, q, k, v, mask, num_heads, num_kv_heads, head_dim, scale, impl, out));
     const int64_t tq = q.dim(0), tk = k.dim(0);
-    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {tq, tk, q.dim(1), k.dim(1)}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (tq == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
@@ -950,6 +982,61 @@ class CudaBackend final : public Backend {
       }
       return absl::InvalidArgumentError("Attention: unknown AttentionImpl");
     });
+  }
+
+  // In bf16 with the fused attention the problems run as launches of the tensor-core kernel of up
+  // to gpu::kMaxAttentionBatch problems each (BLURR_CUDA_ATTN_BATCH, on by default); anything
+  // else, one call each.
+  absl::Status AttentionBatch(absl::Span<const AttentionProblem> problems, int num_heads, int num_kv_heads,
+                              int head_dim, float scale, AttentionImpl impl) override {
+    constexpr absl::string_view kOp = "AttentionBatch";
+    std::vector<gpu::AttentionBatchProblem> batch;
+    batch.reserve(problems.size());
+    for (const AttentionProblem& p : problems) {
+      BLURR_RETURN_IF_ERROR(
+          CheckAttentionCall(kOp, p.q, p.k, p.v, p.mask, num_heads, num_kv_heads, head_dim, scale, impl, p.out));
+      if (p.q.dim(0) == 0) continue;
+      if (act_ != DType::kBF16) continue;  // the batch kernel is bf16 only (the problems then run one by one)
+      gpu::AttentionBatchProblem b;
+      b.q = Ptr<bf16>(p.q);
+      b.k = Ptr<bf16>(p.k);
+      b.v = Ptr<bf16>(p.v);
+      b.out = MutPtr<bf16>(p.out);
+      b.kv_len = Ptr<int32_t>(p.mask.kv_len);
+      b.key_valid = p.mask.key_valid.defined() ? Ptr<uint8_t>(p.mask.key_valid) : nullptr;
+      b.tq = p.q.dim(0);
+      b.tk = p.k.dim(0);
+      batch.push_back(b);
+    }
+    const int count = static_cast<int>(batch.size());
+    bool launches = attention_batch_ && impl == AttentionImpl::kFused && act_ == DType::kBF16 && tc_attention_ &&
+                    count >= 2;
+    for (int i = 0; launches && i < count; i += gpu::kMaxAttentionBatch) {
+      launches = gpu::AttentionBatchSupported(batch.data() + i, std::min(gpu::kMaxAttentionBatch, count - i),
+                                              num_heads, num_kv_heads, head_dim);
+    }
+    if (!launches) return Backend::AttentionBatch(problems, num_heads, num_kv_heads, head_dim, scale, impl);
+    BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    ScopedDevice scoped(device_.index);
+    const gpu::L2Prefetch prefetch = TakeHint();
+    for (int i = 0; i < count; i += gpu::kMaxAttentionBatch) {
+      const int n = std::min(gpu::kMaxAttentionBatch, count - i);
+      gpu::AttentionBatchPlan plan = gpu::PlanAttentionBatch(batch.data() + i, n, num_heads, num_kv_heads, head_dim,
+                                                             num_sms_, attention_min_tiles_);
+      if (!attention_cluster_combine_ && plan.num_splits > 1) {  // its splits merge only in a cluster
+        int64_t tiles = 1;
+        for (int j = i; j < i + n; ++j) {
+          tiles = std::max<int64_t>(tiles, (batch[j].tk + gpu::kFusedKeyTile - 1) / gpu::kFusedKeyTile);
+        }
+        plan = gpu::AttentionBatchPlan{1, static_cast<int>(tiles)};
+      }
+      ++attention_batch_launches_;
+      BLURR_RETURN_IF_ERROR(Launched(kOp, gpu::AttentionFusedBatch(batch.data() + i, n, num_heads, num_kv_heads,
+                                                                   head_dim, scale, plan,
+                                                                   i == 0 ? prefetch : gpu::L2Prefetch{}, stream())));
+    }
+    return absl::OkStatus();
   }
 
   absl::Status PatchEmbed(const Tensor& images, const Tensor& w, const Tensor& b, const Tensor& pos,
@@ -1497,6 +1584,8 @@ class CudaBackend final : public Backend {
   bool dependent_launch_ = true;
   bool tc_attention_ = true;
   bool attention_cluster_combine_ = true;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
+  bool attention_batch_ = true;            // BLURR_CUDA_ATTN_BATCH: AttentionBatch as one launch
+  int64_t attention_batch_launches_ = 0;
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int64_t small_m_launches_ = 0;
   int64_t small_m_tma_launches_ = 0;
@@ -1605,6 +1694,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                                                                           /*counted=*/false, /*zero=*/true));
   }
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
+  backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
                          EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));
   BLURR_ASSIGN_OR_RETURN(backend->attention_min_tiles_,

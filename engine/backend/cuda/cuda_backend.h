@@ -58,6 +58,8 @@ struct CudaBackendInfo {
   bool tc_attention = true;       // the fused attention may use the tensor-core MQA kernel (BLURR_CUDA_TC_ATTENTION)
   int attention_min_tiles_per_split = 2;  // split-KV depth floor (BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT)
   bool attention_cluster_combine = true;  // split-KV merged in a cluster (BLURR_CUDA_ATTN_CLUSTER_COMBINE)
+  bool attention_batch = true;    // AttentionBatch runs as one tensor-core launch in bf16 (BLURR_CUDA_ATTN_BATCH)
+  int64_t attention_batch_launches = 0;  // batches it ran so (graph replays not counted)
   bool fused_layer = false;       // DecoderLayer runs as one kernel where it can (BLURR_CUDA_FUSED_LAYER=1; off by default)
   int64_t fused_layer_launches = 0;  // layers it ran (graph replays not counted)
   bool l2_stream = false;         // weights asked of L2 ahead of their GEMMs, PrefetchHint honoured (BLURR_CUDA_L2_STREAM=1)

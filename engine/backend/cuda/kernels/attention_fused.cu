@@ -165,6 +165,31 @@ FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int
   return plan;
 }
 
+AttentionBatchPlan PlanAttentionBatch(const AttentionBatchProblem* problems, int count, int num_heads,
+                                      int num_kv_heads, int head_dim, int num_sms, int min_tiles_per_split) {
+  AttentionBatchPlan plan;
+  int64_t k_tiles = 1, blocks = 0;
+  for (int i = 0; i < count; ++i) {
+    k_tiles = std::max<int64_t>(k_tiles, (problems[i].tk + kFusedKeyTile - 1) / kFusedKeyTile);
+    blocks += MqaAttentionBlocks(problems[i].tq, num_heads, num_kv_heads);
+  }
+  plan.tiles_per_split = static_cast<int>(k_tiles);
+  const size_t smem = MqaAttentionSmemBytes(head_dim);
+  if (count < 1 || blocks <= 0 || k_tiles <= 1 || num_sms <= 0 || smem == 0) return plan;
+  // Resident blocks as PlanFusedAttention counts them: the splits fill the GPU once, no more.
+  const int64_t per_sm = std::clamp<int64_t>(static_cast<int64_t>(kSharedPerSm / (smem + kSharedReservedPerBlock)),
+                                             1, kMaxBlocksPerSm);
+  const int64_t resident = int64_t{num_sms} * per_sm;
+  if (blocks >= resident) return plan;
+  const int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles, int64_t{kMaxClusterSplits},
+                                            std::max<int64_t>(1, k_tiles / std::max(min_tiles_per_split, 1))});
+  if (splits <= 1) return plan;
+  const int64_t per_split = (k_tiles + splits - 1) / splits;
+  plan.num_splits = static_cast<int>((k_tiles + per_split - 1) / per_split);  // no empty trailing split
+  plan.tiles_per_split = plan.num_splits > 1 ? static_cast<int>(per_split) : static_cast<int>(k_tiles);
+  return plan;
+}
+
 template <typename T>
 cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPlan& plan, float* scratch,
                            cudaStream_t stream) {

@@ -189,10 +189,116 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
   return cudaLaunchKernelEx(&config, MqaFlashKernel<HD>, p);
 }
 
-// The kernel of head dim HD may use its whole shared-memory tile.
+// A batch of problems (AttentionFusedBatch): the fields they share in `base`, and per problem its
+// operands and the first grid x of its row blocks (in increasing order).
+struct MqaBatchEntry {
+  const bf16* q;
+  const bf16* k;
+  const bf16* v;
+  bf16* out;
+  const int32_t* kv_len;
+  const uint8_t* key_valid;
+  int tq, tk;
+  int block0;
+};
+struct MqaBatchParams {
+  MqaParams base;
+  int count;
+  MqaBatchEntry entry[kMaxAttentionBatch];
+};
+static_assert(sizeof(MqaBatchParams) <= 4096, "the batch travels as one kernel parameter");
+
+// MqaFlashKernel over a batch: block x belongs to the last problem whose block0 is <= x, and runs
+// as that problem's row block x − block0. Splits (grid z) merge in their cluster, or there is one.
+template <int HD>
+__global__ void __launch_bounds__(kThreads) MqaFlashBatchKernel(const __grid_constant__ MqaBatchParams bp) {
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  __shared__ MqaBlockShared sh;
+  const int x = static_cast<int>(blockIdx.x);
+  int i = 0;
+  while (i + 1 < bp.count && x >= bp.entry[i + 1].block0) ++i;
+  const MqaBatchEntry& e = bp.entry[i];
+  MqaParams p = bp.base;
+  p.q = e.q;
+  p.k = e.k;
+  p.v = e.v;
+  p.out = e.out;
+  p.kv_len = e.kv_len;
+  p.key_valid = e.key_valid;
+  p.tq = e.tq;
+  p.tk = e.tk;
+  const int r0 = (x - e.block0) * kRows;
+  const int kv_head = blockIdx.y;
+  MqaAccum<HD> acc;
+  MqaBlockAccumulate<HD>(p, r0, kv_head, blockIdx.z, smem_raw, sh, threadIdx.x, MqaCtaSync{}, acc);
+  IssueL2Prefetch(p.prefetch);  // no combine kernel follows
+  if (p.cluster_combine) {
+    ClusterCombine<HD, MqaShape<HD>::kOStride>(p, acc.o, acc.m_run, acc.l_run, reinterpret_cast<float*>(smem_raw), r0,
+                                               kv_head);
+    return;
+  }
+  MqaBlockStore<HD>(p, r0, kv_head, 0, acc, threadIdx.x);
+}
+
+template <int HD>
+cudaError_t LaunchMqaBatch(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
+                           float scale, const AttentionBatchPlan& plan, const L2Prefetch& prefetch,
+                           cudaStream_t stream) {
+  if (count < 1 || count > kMaxAttentionBatch || num_kv_heads < 1 || num_heads % num_kv_heads != 0 ||
+      num_kv_heads > 65535 || plan.num_splits < 1 || plan.num_splits > kMaxClusterSplits || plan.tiles_per_split < 1) {
+    return cudaErrorInvalidValue;
+  }
+  MqaBatchParams bp = {};
+  MqaParams& p = bp.base;
+  p.num_heads = num_heads;
+  p.num_kv_heads = num_kv_heads;
+  p.group = num_heads / num_kv_heads;
+  p.scale = scale;
+  p.num_splits = plan.num_splits;
+  p.tiles_per_split = plan.tiles_per_split;
+  p.cluster_combine = plan.num_splits > 1 ? 1 : 0;
+  p.prefetch = prefetch;
+  int64_t blocks = 0;
+  for (int i = 0; i < count; ++i) {
+    const AttentionBatchProblem& pr = problems[i];
+    const int64_t rows = pr.tq * p.group;
+    if (pr.tq < 1 || rows > INT32_MAX || pr.tk < 0 || pr.tk > INT32_MAX) return cudaErrorInvalidValue;
+    // With one split it must reach every key of every problem.
+    if (plan.num_splits == 1 && int64_t{plan.tiles_per_split} * kKeys < pr.tk) return cudaErrorInvalidValue;
+    bp.entry[i] = MqaBatchEntry{pr.q, pr.k, pr.v, pr.out, pr.kv_len, pr.key_valid, static_cast<int>(pr.tq),
+                                static_cast<int>(pr.tk), static_cast<int>(blocks)};
+    blocks += (rows + kRows - 1) / kRows;
+    if (blocks > INT32_MAX) return cudaErrorInvalidValue;
+  }
+  bp.count = count;
+  const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(num_kv_heads),
+                  static_cast<unsigned>(plan.num_splits));
+  if (plan.num_splits == 1) {
+    MqaFlashBatchKernel<HD><<<grid, kThreads, MqaShape<HD>::kSmemBytes, stream>>>(bp);
+    return cudaGetLastError();
+  }
+  cudaLaunchConfig_t config = {};
+  config.gridDim = grid;
+  config.blockDim = dim3(kThreads);
+  config.dynamicSmemBytes = MqaShape<HD>::kSmemBytes;
+  config.stream = stream;
+  cudaLaunchAttribute attribute = {};
+  attribute.id = cudaLaunchAttributeClusterDimension;
+  attribute.val.clusterDim.x = 1;
+  attribute.val.clusterDim.y = 1;
+  attribute.val.clusterDim.z = static_cast<unsigned>(plan.num_splits);
+  config.attrs = &attribute;
+  config.numAttrs = 1;
+  return cudaLaunchKernelEx(&config, MqaFlashBatchKernel<HD>, bp);
+}
+
+// The kernels of head dim HD may use their whole shared-memory tile.
 template <int HD>
 cudaError_t RaiseSmem() {
-  return cudaFuncSetAttribute(MqaFlashKernel<HD>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+  const cudaError_t single = cudaFuncSetAttribute(MqaFlashKernel<HD>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                                  static_cast<int>(MqaShape<HD>::kSmemBytes));
+  if (single != cudaSuccess) return single;
+  return cudaFuncSetAttribute(MqaFlashBatchKernel<HD>, cudaFuncAttributeMaxDynamicSharedMemorySize,
                               static_cast<int>(MqaShape<HD>::kSmemBytes));
 }
 
@@ -225,6 +331,36 @@ cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAtten
     case 72: return LaunchMqa<72>(args, plan, scratch, stream);
     case 128: return LaunchMqa<128>(args, plan, scratch, stream);
     case 256: return LaunchMqa<256>(args, plan, scratch, stream);
+    default: return cudaErrorInvalidValue;
+  }
+}
+
+bool AttentionBatchSupported(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
+                             int head_dim) {
+  if (count < 1 || count > kMaxAttentionBatch || !MqaTensorCoreAttention(true, num_heads, num_kv_heads, head_dim) ||
+      num_kv_heads > 65535) {
+    return false;
+  }
+  const int64_t group = num_heads / num_kv_heads;
+  int64_t blocks = 0;
+  for (int i = 0; i < count; ++i) {
+    const AttentionBatchProblem& p = problems[i];
+    if (p.tq < 1 || p.tk < 0 || p.tq * group > INT32_MAX || p.tk > INT32_MAX) return false;
+    if (!MqaOperandsAligned(p.q, p.k, p.v, p.out)) return false;
+    blocks += (p.tq * group + kRows - 1) / kRows;
+  }
+  return blocks <= INT32_MAX;
+}
+
+cudaError_t AttentionFusedBatch(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
+                                int head_dim, float scale, const AttentionBatchPlan& plan, const L2Prefetch& prefetch,
+                                cudaStream_t stream) {
+  if (!AttentionBatchSupported(problems, count, num_heads, num_kv_heads, head_dim)) return cudaErrorInvalidValue;
+  switch (head_dim) {
+    case 64: return LaunchMqaBatch<64>(problems, count, num_heads, num_kv_heads, scale, plan, prefetch, stream);
+    case 72: return LaunchMqaBatch<72>(problems, count, num_heads, num_kv_heads, scale, plan, prefetch, stream);
+    case 128: return LaunchMqaBatch<128>(problems, count, num_heads, num_kv_heads, scale, plan, prefetch, stream);
+    case 256: return LaunchMqaBatch<256>(problems, count, num_heads, num_kv_heads, scale, plan, prefetch, stream);
     default: return cudaErrorInvalidValue;
   }
 }

@@ -152,10 +152,12 @@ cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, 
 // qkv [T, (NH + 2 NKV) HD] -> q [T, NH HD], k, v [T, NKV HD]; half-split RoPE on q and k at
 // positions [T] unless positions is null (HD even then), or with the rotations of `table`
 // (RopeTable's, [T][HD/2] (cos, sin)) when it is not null: bit-identical results. NH may be 0.
+// With kv_rows (i32 [T], device) row r's K and V go to rows kv_rows[r] of k and v (kv_cap rows;
+// a row outside [0, kv_cap) is dropped) instead of row r.
 template <typename T>
 cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* table, int64_t t, int num_heads,
                          int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream,
-                         const L2Prefetch& prefetch = {});
+                         const L2Prefetch& prefetch = {}, const int32_t* kv_rows = nullptr, int64_t kv_cap = 0);
 // table [T][HD/2] = (cos, sin) of positions[r] / max_wavelength^(2i/HD), computed as SplitQkvRope
 // computes them (one thread per pair).
 cudaError_t RopeTable(const int32_t* positions, int64_t t, int head_dim, float max_wavelength, double2* table,
@@ -235,6 +237,42 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
 // Raises the dynamic shared-memory limit of every fused-kernel instantiation on the current
 // device; fails (cudaErrorInvalidValue) when the device cannot give one of them enough.
 cudaError_t InitFusedAttention();
+
+// ---- batched attention (attention_mqa_tc.cu) ------------------------------------------------------
+// Several independent problems of one head layout, each as AttentionArgs (its own q, k, v, out,
+// kv_len, key_valid, Tq and Tk), in one launch of the bf16 tensor-core kernel: the row blocks of
+// all problems side by side along the grid's x, one split-KV depth for all (a problem with fewer
+// key tiles leaves its later splits empty), the splits of a row block merged inside its
+// thread-block cluster (no scratch, no combine kernel). The attention of a batch of robots, each
+// over its own region of the KV cache, per layer.
+inline constexpr int kMaxAttentionBatch = 32;
+struct AttentionBatchProblem {
+  const bf16* q = nullptr;
+  const bf16* k = nullptr;
+  const bf16* v = nullptr;
+  bf16* out = nullptr;
+  const int32_t* kv_len = nullptr;     // [tq]
+  const uint8_t* key_valid = nullptr;  // [tk] or null
+  int64_t tq = 0;
+  int64_t tk = 0;
+};
+// Whether the batch kernel takes these problems: a head layout and head dim of the tensor-core
+// kernel, 1..kMaxAttentionBatch problems each of at least one query, operands 16-byte aligned,
+// counts within the kernels' int arithmetic and the grid.
+bool AttentionBatchSupported(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
+                             int head_dim);
+struct AttentionBatchPlan {
+  int num_splits = 1;       // 1..kMaxClusterSplits
+  int tiles_per_split = 0;  // key tiles (kFusedKeyTile keys) per split
+};
+// Splits the longest problem's keys so the batch's row blocks fill `num_sms` multiprocessors, at
+// most kMaxClusterSplits splits of at least `min_tiles_per_split` tiles each.
+AttentionBatchPlan PlanAttentionBatch(const AttentionBatchProblem* problems, int count, int num_heads,
+                                      int num_kv_heads, int head_dim, int num_sms, int min_tiles_per_split);
+// Runs the batch (AttentionBatchSupported must hold) with `plan`; `prefetch` as AttentionArgs'.
+cudaError_t AttentionFusedBatch(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
+                                int head_dim, float scale, const AttentionBatchPlan& plan, const L2Prefetch& prefetch,
+                                cudaStream_t stream);
 
 // ---- the fused decoder layer (decoder_layer.cu) ---------------------------------------------------
 // One whole Gemma decoder layer for the `rows` query rows of one segment (Pi0Model::RunLayer with a

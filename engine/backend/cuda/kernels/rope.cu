@@ -41,16 +41,19 @@ template <typename T>
 __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __restrict__ positions,
                                    const double2* __restrict__ table, int num_heads, int num_kv_heads, int head_dim,
                                    double max_wavelength, T* __restrict__ q, T* __restrict__ k, T* __restrict__ v,
-                                   const L2Prefetch prefetch) {
+                                   const L2Prefetch prefetch, const int32_t* __restrict__ kv_rows, int64_t kv_cap) {
   IssueL2Prefetch(prefetch);
   const int64_t r = blockIdx.x;
   const int h = static_cast<int>(blockIdx.y);
+  // K and V of row r go to row kv_rows[r] (r without a map); a row outside the cache is dropped.
+  const int64_t kr = kv_rows != nullptr ? static_cast<int64_t>(kv_rows[r]) : r;
+  if (h >= num_heads && (kr < 0 || kr >= kv_cap)) return;
   const int64_t q_width = int64_t{num_heads} * head_dim;
   const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
   const T* src = qkv + r * (q_width + 2 * kv_width) + int64_t{h} * head_dim;  // q | k | v heads in order
   T* dst = h < num_heads ? q + r * q_width + int64_t{h} * head_dim
-           : h < num_heads + num_kv_heads ? k + r * kv_width + int64_t{h - num_heads} * head_dim
-                                          : v + r * kv_width + int64_t{h - num_heads - num_kv_heads} * head_dim;
+           : h < num_heads + num_kv_heads ? k + kr * kv_width + int64_t{h - num_heads} * head_dim
+                                          : v + kr * kv_width + int64_t{h - num_heads - num_kv_heads} * head_dim;
   const bool rotate = h < num_heads + num_kv_heads && (positions != nullptr || table != nullptr);
   if (!rotate) {
     for (int j = threadIdx.x; j < head_dim; j += blockDim.x) dst[j] = src[j];
@@ -72,14 +75,16 @@ __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __r
 template <typename T>
 cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* table, int64_t t, int num_heads,
                          int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream,
-                         const L2Prefetch& prefetch) {
+                         const L2Prefetch& prefetch, const int32_t* kv_rows, int64_t kv_cap) {
   if (t <= 0) return cudaSuccess;
+  if (kv_rows == nullptr) kv_cap = t;
   const int heads = num_heads + 2 * num_kv_heads;
   if (t > INT32_MAX || heads > 65535) return cudaErrorInvalidValue;
   const int pairs = (positions != nullptr || table != nullptr) ? head_dim / 2 : head_dim;
   const int threads = pairs <= 32 ? 32 : (pairs <= 64 ? 64 : kThreads);
   SplitQkvRopeKernel<<<dim3(static_cast<unsigned>(t), static_cast<unsigned>(heads)), threads, 0, stream>>>(
-      qkv, positions, table, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v, prefetch);
+      qkv, positions, table, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v, prefetch,
+      kv_rows, kv_cap);
   return cudaGetLastError();
 }
 
@@ -94,8 +99,9 @@ cudaError_t RopeTable(const int32_t* positions, int64_t t, int head_dim, float m
 }
 
 template cudaError_t SplitQkvRope<float>(const float*, const int32_t*, const double2*, int64_t, int, int, int, float,
-                                         float*, float*, float*, cudaStream_t, const L2Prefetch&);
+                                         float*, float*, float*, cudaStream_t, const L2Prefetch&, const int32_t*,
+                                         int64_t);
 template cudaError_t SplitQkvRope<bf16>(const bf16*, const int32_t*, const double2*, int64_t, int, int, int, float,
-                                        bf16*, bf16*, bf16*, cudaStream_t, const L2Prefetch&);
+                                        bf16*, bf16*, bf16*, cudaStream_t, const L2Prefetch&, const int32_t*, int64_t);
 
 }  // namespace blurr::gpu

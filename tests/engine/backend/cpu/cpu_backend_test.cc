@@ -877,6 +877,40 @@ std::vector<uint8_t> TensorBytes(const Tensor& t) {
   return std::vector<uint8_t>(p, p + t.nbytes());
 }
 
+// SplitQkvRopeScatter equals SplitQkvRope with each row's K/V moved to its mapped cache row; a map
+// with a repeated or out-of-range row is refused before anything is written.
+TEST_F(CpuBackendTest, SplitQkvRopeScatterMovesEachRowsKvToItsCacheRow) {
+  const int64_t t = 6, nh = 2, nkv = 1, hd = 8, qw = nh * hd, kvw = nkv * hd, cap = 10;
+  Tensor qkv = Random({t, qw + 2 * kvw});
+  Tensor positions = I32({0, 1, 2, 7, 8, 9});
+  Tensor q1 = Alloc(DType::kF32, {t, qw}), k1 = Alloc(DType::kF32, {t, kvw}), v1 = Alloc(DType::kF32, {t, kvw});
+  ASSERT_TRUE(backend_->SplitQkvRope(qkv, positions, nh, nkv, hd, 10000.0f, q1, k1, v1).ok());
+  const std::vector<int32_t> map = {9, 0, 4, 5, 1, 7};
+  Tensor q2 = Alloc(DType::kF32, {t, qw}), kc = Alloc(DType::kF32, {cap, kvw}), vc = Alloc(DType::kF32, {cap, kvw});
+  for (Tensor* c : {&kc, &vc}) std::fill_n(c->data<float>(), c->numel(), -7.0f);
+  ASSERT_TRUE(backend_->SplitQkvRopeScatter(qkv, positions, nh, nkv, hd, 10000.0f, q2, kc, vc, I32(map)).ok());
+  EXPECT_EQ(TensorBytes(q1), TensorBytes(q2));
+  for (int64_t r = 0; r < t; ++r) {
+    for (int64_t d = 0; d < kvw; ++d) {
+      EXPECT_EQ(kc.data<float>()[map[r] * kvw + d], k1.data<float>()[r * kvw + d]) << r;
+      EXPECT_EQ(vc.data<float>()[map[r] * kvw + d], v1.data<float>()[r * kvw + d]) << r;
+    }
+  }
+  for (int64_t row : {2, 3, 6, 8}) EXPECT_EQ(kc.data<float>()[row * kvw], -7.0f) << "row " << row << " is unmapped";
+  const absl::Status repeated = backend_->SplitQkvRopeScatter(qkv, positions, nh, nkv, hd, 10000.0f, q2, kc, vc,
+                                                              I32({9, 0, 4, 5, 0, 7}));
+  EXPECT_EQ(repeated.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(repeated.message().find("kv_rows[4] = 0 is repeated"), std::string::npos) << repeated;
+  const absl::Status outside = backend_->SplitQkvRopeScatter(qkv, positions, nh, nkv, hd, 10000.0f, q2, kc, vc,
+                                                             I32({9, 0, 4, 5, 10, 7}));
+  EXPECT_EQ(outside.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(backend_->SplitQkvRopeScatter(qkv, positions, nh, nkv, hd, 10000.0f, q2, kc.Slice(0, 5), vc.Slice(0, 5),
+                                          I32(map))
+                .code(),
+            absl::StatusCode::kInvalidArgument)
+      << "a cache shorter than the rows";
+}
+
 // A RopeTable in place of the positions gives bit-identical results, in both ops that rotate.
 TEST_F(CpuBackendTest, RopeTableInPlaceOfPositionsIsBitIdentical) {
   const HeadShape heads[] = {{8, 1, 256}, {2, 2, 72}, {0, 1, 16}};
