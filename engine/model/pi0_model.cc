@@ -108,6 +108,7 @@ struct Pi0Model::Arena {
   Tensor pact;          // (P, F)
   Tensor prefix_pos;    // i32 (P)
   Tensor prefix_rope;   // u8 (P, RopeTableBytes(HD)): RoPE's rotations at prefix_pos, once per Act
+  Tensor prefix_cache_rows;  // i32 (P): a batch's prefix query rows → their KV-cache rows (batch arenas only)
   // joint attention over [prefix | suffix]
   Tensor q, attn;                        // (P + S, NH·HD)
   std::vector<Tensor> k_cache, v_cache;  // per layer (P + S, NKV·HD)
@@ -120,6 +121,7 @@ struct Pi0Model::Arena {
   Tensor sact;      // (S, Fe)
   Tensor suffix_pos;  // i32 (S)
   Tensor suffix_rope;  // u8 (S, RopeTableBytes(HD)): at suffix_pos, once per Act for all steps
+  Tensor suffix_cache_rows;  // i32 (S): a batch's suffix rows → their KV-cache rows (batch arenas only)
   // heads
   Tensor state;   // f32 (1, A)
   Tensor x_t;     // f32 (H, A)
@@ -151,6 +153,8 @@ struct Pi0Model::Segment {
     int cache_row = 0;
   };
   std::vector<Run> runs;
+  // With several runs: i32 (T), each row's cache row (the runs as one map, for SplitQkvRopeScatter).
+  Tensor cache_rows;
   int64_t rows() const { return x.dim(0); }
   void AddRun(int row, int n, int cache_row) {
     if (!runs.empty() && runs.back().row + runs.back().rows == row &&
@@ -353,6 +357,10 @@ absl::Status Pi0Model::AllocateArena(int batch) {
   cv.Plan(&ar.sact, dt, {s, ge.mlp_dim});
   cv.Plan(&ar.suffix_pos, DType::kI32, {s});
   cv.Plan(&ar.suffix_rope, DType::kU8, {s, Backend::RopeTableBytes(ge.head_dim)});
+  if (nb > 1) {
+    cv.Plan(&ar.prefix_cache_rows, DType::kI32, {p});
+    cv.Plan(&ar.suffix_cache_rows, DType::kI32, {s});
+  }
   const int64_t h = nb * c.action_horizon;
   cv.Plan(&ar.state, DType::kF32, {nb, c.action_dim});
   cv.Plan(&ar.x_t, DType::kF32, {h, c.action_dim});
@@ -474,6 +482,13 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
     // The o projection's weights can stream in during the split and the attention (a hint; the
     // MLP's are larger than any cache).
     if (!kv_only) backend_->PrefetchHint({w.o_w});
+    if (seg->runs.size() > 1 && seg->cache_rows.defined()) {  // a batch: one split scatters every run
+      const Tensor q_rows = kv_only ? EmptyRows(ar.q, seg->rows()) : ar.q.Slice(seg->q_row0, seg->q_row0 + seg->rows());
+      BLURR_RETURN_IF_ERROR(backend_->SplitQkvRopeScatter(qkv, seg->positions, heads, g.num_kv_heads, g.head_dim,
+                                                          config_.rope_max_wavelength, q_rows, ar.k_cache[layer],
+                                                          ar.v_cache[layer], seg->cache_rows));
+      continue;
+    }
     for (const Segment::Run& r : seg->runs) {
       BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(qkv.Slice(r.row, r.row + r.rows),
                                                    seg->positions.Slice(r.row, r.row + r.rows), heads, g.num_kv_heads,
@@ -481,12 +496,21 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
                                                    cache_rows(ar.k_cache[layer], r), cache_rows(ar.v_cache[layer], r)));
     }
   }
+  // One call as Attention; a batch's calls (one or two per episode) as one AttentionBatch.
+  std::vector<Backend::AttentionProblem> problems;
   for (const AttentionCall& call : attention) {
     if (call.q_rows == 0) continue;
-    BLURR_RETURN_IF_ERROR(backend_->Attention(
-        ar.q.Slice(call.q_row0, call.q_row0 + call.q_rows), ar.k_cache[layer].Slice(call.key_row0, call.key_row0 + call.key_rows),
-        ar.v_cache[layer].Slice(call.key_row0, call.key_row0 + call.key_rows), call_mask(call), g.num_heads,
-        g.num_kv_heads, g.head_dim, scale, impl, ar.attn.Slice(call.q_row0, call.q_row0 + call.q_rows)));
+    problems.push_back({ar.q.Slice(call.q_row0, call.q_row0 + call.q_rows),
+                        ar.k_cache[layer].Slice(call.key_row0, call.key_row0 + call.key_rows),
+                        ar.v_cache[layer].Slice(call.key_row0, call.key_row0 + call.key_rows), call_mask(call),
+                        ar.attn.Slice(call.q_row0, call.q_row0 + call.q_rows)});
+  }
+  if (problems.size() == 1) {
+    const Backend::AttentionProblem& p = problems[0];
+    BLURR_RETURN_IF_ERROR(
+        backend_->Attention(p.q, p.k, p.v, p.mask, g.num_heads, g.num_kv_heads, g.head_dim, scale, impl, p.out));
+  } else if (!problems.empty()) {
+    BLURR_RETURN_IF_ERROR(backend_->AttentionBatch(problems, g.num_heads, g.num_kv_heads, g.head_dim, scale, impl));
   }
   for (Segment* seg : {prefix, suffix}) {
     if (seg == nullptr || layer >= seg->kv_only_from_layer) continue;
@@ -567,11 +591,19 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
     backend_->PrefetchHint({l.o_w, l.fc1_w, l.fc2_w});
     BLURR_RETURN_IF_ERROR(
         backend_->SplitQkvRope(qkv, Tensor(), vc.num_heads, vc.num_heads, vc.head_dim(), 0.0f, q, k, v));
-    for (int64_t i = 0; i < n; ++i) {  // each image attends only to its own tokens
-      BLURR_RETURN_IF_ERROR(backend_->Attention(q.Slice(i * t, (i + 1) * t), k.Slice(i * t, (i + 1) * t),
-                                                v.Slice(i * t, (i + 1) * t), AttentionMask{ar.vision_kv_len, Tensor()},
-                                                vc.num_heads, vc.num_heads, vc.head_dim(), scale,
-                                                impl, attn.Slice(i * t, (i + 1) * t)));
+    // Each image attends only to its own tokens: one problem per image, several as one batch.
+    std::vector<Backend::AttentionProblem> images;
+    for (int64_t i = 0; i < n; ++i) {
+      images.push_back({q.Slice(i * t, (i + 1) * t), k.Slice(i * t, (i + 1) * t), v.Slice(i * t, (i + 1) * t),
+                        AttentionMask{ar.vision_kv_len, Tensor()}, attn.Slice(i * t, (i + 1) * t)});
+    }
+    if (n == 1) {
+      const Backend::AttentionProblem& p = images[0];
+      BLURR_RETURN_IF_ERROR(backend_->Attention(p.q, p.k, p.v, p.mask, vc.num_heads, vc.num_heads, vc.head_dim(),
+                                                scale, impl, p.out));
+    } else {
+      BLURR_RETURN_IF_ERROR(
+          backend_->AttentionBatch(images, vc.num_heads, vc.num_heads, vc.head_dim(), scale, impl));
     }
     BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, l.o_w, l.o_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
     if (layer + 1 < w_.vision.size()) backend_->PrefetchHint({w_.vision[layer + 1].qkv_w});
@@ -900,17 +932,22 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
   std::vector<int32_t> kv_len(q_suffix0 + nb * s - x_base);
   std::vector<int32_t> prefix_pos(x_rows), suffix_pos(nb * s);
   std::vector<uint8_t> key_valid(kv_rows);
+  // A batch's maps from segment rows to cache rows (SplitQkvRopeScatter).
+  std::vector<int32_t> prefix_map(nb > 1 ? x_rows : 0), suffix_map(nb > 1 ? nb * s : 0);
   for (int b = 0; b < nb; ++b) {
     const Member& m = members[b];
     for (int i = m.pq0; i < m.p; ++i) {
       kv_len[m.x_row0 - x_base + i - m.pq0] = m.p;
       prefix_pos[m.x_row0 - x_base + i - m.pq0] = m.pos[i];
+      if (nb > 1) prefix_map[m.x_row0 - x_base + i - m.pq0] = m.kv_row0 + i;
     }
     kv_len[x_rows + b] = m.p + 1;  // the state token sees the prefix and itself
     suffix_pos[b] = m.pos[m.p];
+    if (nb > 1) suffix_map[b] = m.kv_row0 + m.p;
     for (int i = 0; i < h; ++i) {
       kv_len[x_rows + nb + b * h + i] = m.p + s;
       suffix_pos[nb + b * h + i] = m.pos[m.p + 1 + i];
+      if (nb > 1) suffix_map[nb + b * h + i] = m.kv_row0 + m.p + 1 + i;
     }
     std::copy(m.valid.begin(), m.valid.end(), key_valid.begin() + m.kv_row0);
   }
@@ -934,6 +971,10 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(suffix_pos.data(), ar.suffix_pos.Slice(0, nb * s)));
     BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.kv_len.Slice(x_base, q_suffix0 + nb * s)));
     BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(key_valid.data(), ar.key_valid.Slice(0, kv_rows)));
+    if (nb > 1) {
+      BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(prefix_map.data(), ar.prefix_cache_rows.Slice(0, x_rows)));
+      BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(suffix_map.data(), ar.suffix_cache_rows.Slice(0, nb * s)));
+    }
     if (!sc.precompute_time_proj) {
       const int64_t cols = ar.t_times.dim(1);
       std::vector<float> times(static_cast<size_t>(opt.num_steps) * cols);
@@ -1053,7 +1094,8 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
   // by every layer's split: the same positions in all 18 prefix layers and 180 expert layer-steps.
   Segment prefix{w_.llm.data(), &g, ar.px.Slice(x_base, q_suffix0), ar.ph.Slice(x_base, q_suffix0),
                  ar.pqkv.Slice(x_base, q_suffix0), ar.pmlp.Slice(x_base, q_suffix0), ar.pact.Slice(x_base, q_suffix0),
-                 ar.prefix_rope.Slice(x_base, q_suffix0), x_base, kv_only_layer, {}};
+                 ar.prefix_rope.Slice(x_base, q_suffix0), x_base, kv_only_layer, {},
+                 nb > 1 ? ar.prefix_cache_rows.Slice(0, x_rows) : Tensor()};
   std::vector<AttentionCall> prefix_attention;
   for (const Member& m : members) {
     if (nb > 1 && m.p == m.pq0) continue;  // no prefix queries (text only, from the instruction cache)
@@ -1086,7 +1128,7 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     const int r0 = with_state ? 0 : nb;
     Segment seg{w_.expert.data(), &ge, ar.sx.Slice(r0, nb * s), ar.sh.Slice(r0, nb * s), ar.sqkv.Slice(r0, nb * s),
                 ar.smlp.Slice(r0, nb * s), ar.sact.Slice(r0, nb * s), ar.suffix_rope.Slice(r0, nb * s),
-                q_suffix0 + r0, 1 << 30, {}};
+                q_suffix0 + r0, 1 << 30, {}, nb > 1 ? ar.suffix_cache_rows.Slice(r0, nb * s) : Tensor()};
     std::vector<AttentionCall> calls;
     auto add_call = [&calls](AttentionCall call) {
       AttentionCall* last = calls.empty() ? nullptr : &calls.back();

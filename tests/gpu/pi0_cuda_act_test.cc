@@ -6,9 +6,10 @@
 // (the others absent) and each preset's options (baseline, pi0, blurr). The CPU runs the same
 // options in fp32 with graphs off. BF16 runs on two backends: the default one and one with the
 // other setting of the opt-in paths (the small-M GEMM kernel, BLURR_CUDA_SMALL_M_GEMM, the
-// attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE, and the fused decoder layer,
-// BLURR_CUDA_FUSED_LAYER, which serves the full-width expert), so whichever is the default, the
-// whole Act is checked through both.
+// attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE, the fused decoder layer,
+// BLURR_CUDA_FUSED_LAYER, which serves the full-width expert, and the batch attention kernel,
+// BLURR_CUDA_ATTN_BATCH, which serves several cameras and batches of robots), so whichever is the
+// default, the whole Act is checked through both.
 #include <cmath>
 #include <cstdio>
 #include <map>
@@ -72,6 +73,11 @@ bool FusedLayerOn(const Backend& backend) {
   return info.ok() && info->fused_layer;
 }
 
+bool AttentionBatchOn(const Backend& backend) {
+  const auto info = GetCudaBackendInfo(backend);
+  return info.ok() && info->attention_batch;
+}
+
 bool ClusterCombineOn(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
   return info.ok() && info->attention_cluster_combine;
@@ -108,6 +114,7 @@ Models* GetModels(const std::string& name) {
     const ScopedEnv other("BLURR_CUDA_SMALL_M_GEMM", SmallMOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_layer("BLURR_CUDA_FUSED_LAYER", FusedLayerOn(*m->cuda_bf16) ? "0" : "1");
+    const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;
@@ -116,6 +123,7 @@ Models* GetModels(const std::string& name) {
   EXPECT_NE(SmallMOn(*m->cuda_bf16), SmallMOn(*m->cuda_bf16_alt));
   EXPECT_NE(ClusterCombineOn(*m->cuda_bf16), ClusterCombineOn(*m->cuda_bf16_alt));
   EXPECT_NE(FusedLayerOn(*m->cuda_bf16), FusedLayerOn(*m->cuda_bf16_alt));
+  EXPECT_NE(AttentionBatchOn(*m->cuda_bf16), AttentionBatchOn(*m->cuda_bf16_alt));
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
                                 std::pair{m->cuda_bf16.get(), &m->bf16_model},
                                 std::pair{m->cuda_bf16_alt.get(), &m->bf16_alt_model}}) {
@@ -302,8 +310,10 @@ TEST_P(Pi0CudaActTest, BatchedActsMatchSingleActs) {
     ASSERT_TRUE(a.ok()) << a.status();
     want.push_back(*a);
   }
+  // bf16 on both settings of the switches (the batch attention kernel on one, per-robot calls on the other).
   for (auto [model, precision, tol] : {std::tuple{m->f32_model.get(), Precision::kFp32, kF32Tol},
-                                       std::tuple{m->bf16_model.get(), Precision::kBf16, kBf16Tol}}) {
+                                       std::tuple{m->bf16_model.get(), Precision::kBf16, kBf16Tol},
+                                       std::tuple{m->bf16_alt_model.get(), Precision::kBf16, kBf16Tol}}) {
     SCOPED_TRACE(absl::StrCat(config_name, " ", preset, " on ", model->backend()->Name()));
     ASSERT_TRUE(model->ReserveBatch(kRobots).ok());
     InferenceOptions o = options;
