@@ -9,7 +9,7 @@
 #include <gtest/gtest.h>
 
 #include "absl/strings/str_cat.h"
-#include "tests/server/server_test_util.h"
+#include "tests/server/shared_server_fixture.h"
 
 namespace blurr::testing {
 namespace {
@@ -28,47 +28,29 @@ double RelL2(const std::vector<float>& a, const std::vector<float>& b) {
 
 std::vector<float> Chunk(const v1::ActResponse& r) { return {r.actions().begin(), r.actions().end()}; }
 
-class BatchingServerTest : public ::testing::Test {
- protected:
-  static void SetUpTestSuite() {
-    std::string error;
-    std::optional<ServingServer> s = StartServing({"--seed", "9", "--warmup_acts", "1", "--max_batch", "4"}, &error);
-    ASSERT_TRUE(s.has_value()) << error;
-    server_ = s->process.release();
-    channel_ = new std::shared_ptr<grpc::Channel>(std::move(s->channel));
-    shape_ = new ModelShape(std::move(s->shape));
-  }
-  static void TearDownTestSuite() {
-    delete shape_;
-    delete channel_;
-    delete server_;
-    shape_ = nullptr;
-    channel_ = nullptr;
-    server_ = nullptr;
-  }
-  void SetUp() override {
-    ASSERT_NE(server_, nullptr);
-    stub_ = PolicyStub(*channel_);
-  }
+class BatchingServerTest : public SharedServerTest<BatchingServerTest> {
+ public:
+  static std::vector<std::string> ServerArgs() { return {"--seed", "9", "--warmup_acts", "1", "--max_batch", "4"}; }
 
-  std::string Start(v1::PolicyService::Stub* stub, const std::string& id, int e) {
+ protected:
+
+  static v1::StartEpisodeRequest StartRequest(const std::string& id, int e) {
     v1::StartEpisodeRequest req;
     req.set_episode_id(id);
     req.set_instruction(absl::StrCat("robot ", e, ": put the cube ", e % 2 ? "in the bowl" : "on the plate"));
     req.set_noise_seed(300 + e);
     req.set_has_noise_seed(true);
     req.mutable_options()->set_num_steps(3);
+    return req;
+  }
+
+  std::string Start(const std::string& id, int e) {
     v1::StartEpisodeResponse resp;
     auto ctx = Context();
-    const grpc::Status s = stub->StartEpisode(ctx.get(), req, &resp);
+    const grpc::Status s = stub_->StartEpisode(ctx.get(), StartRequest(id, e), &resp);
     EXPECT_TRUE(s.ok()) << s.error_message();
     return resp.episode_id();
   }
-
-  static inline ServerProcess* server_ = nullptr;
-  static inline std::shared_ptr<grpc::Channel>* channel_ = nullptr;
-  static inline ModelShape* shape_ = nullptr;
-  std::unique_ptr<v1::PolicyService::Stub> stub_;
 };
 
 TEST_F(BatchingServerTest, ServerInfoReportsTheBatchLimit) {
@@ -85,16 +67,7 @@ TEST_F(BatchingServerTest, BatchedRobotsGetTheirSoloChunks) {
   constexpr int kRobots = 6;
   constexpr int kActs = 3;
   auto run = [&](const std::string& prefix, int e, std::vector<std::vector<float>>* out) {
-    auto stub = PolicyStub(*channel_);
-    const std::string id = Start(stub.get(), absl::StrCat(prefix, e), e);
-    for (int i = 0; i < kActs; ++i) {
-      v1::ActResponse resp;
-      auto ctx = Context();
-      const grpc::Status s = stub->Act(ctx.get(), MakeActRequest(id, *shape_, 500 * e + i), &resp);
-      ASSERT_TRUE(s.ok()) << s.error_message();
-      ASSERT_EQ(resp.first_step_index(), i);
-      out->push_back(Chunk(resp));
-    }
+    RunEpisodeActs(*channel_, *shape_, StartRequest(absl::StrCat(prefix, e), e), kActs, 500 * e, out);
   };
   std::vector<std::vector<std::vector<float>>> solo(kRobots), together(kRobots);
   for (int e = 0; e < kRobots; ++e) run("solo-", e, &solo[e]);
@@ -147,7 +120,7 @@ TEST_F(BatchingServerTest, BatchedRobotsGetTheirSoloChunks) {
 // A bad item among good ones of other episodes fails alone; the others still run together.
 TEST_F(BatchingServerTest, ABadItemFailsAloneInABatch) {
   std::vector<std::string> ids;
-  for (int e = 0; e < 3; ++e) ids.push_back(Start(stub_.get(), absl::StrCat("mixed-", e), 10 + e));
+  for (int e = 0; e < 3; ++e) ids.push_back(Start(absl::StrCat("mixed-", e), 10 + e));
   v1::BatchActRequest batch;
   *batch.add_requests() = MakeActRequest(ids[0], *shape_, 1);
   v1::ActRequest bad = MakeActRequest(ids[1], *shape_, 2);

@@ -9,7 +9,7 @@
 #include <gtest/gtest.h>
 
 #include "absl/strings/str_cat.h"
-#include "tests/server/server_test_util.h"
+#include "tests/server/shared_server_fixture.h"
 
 namespace blurr::testing {
 namespace {
@@ -21,32 +21,14 @@ constexpr int kDevices = 3;
 constexpr int kMaxQueue = 32;
 const char* const kDeviceNames[kDevices] = {"cpu:0", "cpu:1", "cpu:2"};
 
-class MultiDeviceTest : public ::testing::Test {
- protected:
-  static void SetUpTestSuite() {
-    std::string error;
-    std::optional<ServingServer> s = StartServing({"--seed", "7", "--device", "cpu:0,cpu:1,cpu:2", "--warmup_acts", "1",
-                                                   "--max_queue", std::to_string(kMaxQueue)},
-                                                  &error);
-    ASSERT_TRUE(s.has_value()) << error;
-    server_ = s->process.release();
-    channel_ = new std::shared_ptr<grpc::Channel>(std::move(s->channel));
-    shape_ = new ModelShape(std::move(s->shape));
-  }
-  static void TearDownTestSuite() {
-    delete shape_;
-    delete channel_;
-    delete server_;
-    shape_ = nullptr;
-    channel_ = nullptr;
-    server_ = nullptr;
+class MultiDeviceTest : public SharedServerTest<MultiDeviceTest> {
+ public:
+  static std::vector<std::string> ServerArgs() {
+    return {"--seed", "7", "--device", "cpu:0,cpu:1,cpu:2", "--warmup_acts", "1", "--max_queue",
+            std::to_string(kMaxQueue)};
   }
 
-  void SetUp() override {
-    ASSERT_NE(server_, nullptr);
-    ASSERT_NE(shape_, nullptr);
-    stub_ = PolicyStub(*channel_);
-  }
+ protected:
   // Every test ends the episodes it started, so the next one starts from empty pools.
   void TearDown() override {
     const std::set<std::string> ids = started_;
@@ -116,16 +98,8 @@ class MultiDeviceTest : public ::testing::Test {
     return out;
   }
 
-  static ServerProcess* server_;
-  static std::shared_ptr<grpc::Channel>* channel_;
-  static ModelShape* shape_;
-  std::unique_ptr<v1::PolicyService::Stub> stub_;
   std::set<std::string> started_;
 };
-
-ServerProcess* MultiDeviceTest::server_ = nullptr;
-std::shared_ptr<grpc::Channel>* MultiDeviceTest::channel_ = nullptr;
-ModelShape* MultiDeviceTest::shape_ = nullptr;
 
 std::vector<float> Chunk(const v1::ActResponse& r) { return {r.actions().begin(), r.actions().end()}; }
 

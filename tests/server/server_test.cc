@@ -17,7 +17,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "grpc/reflection/v1alpha/reflection.grpc.pb.h"
-#include "tests/server/server_test_util.h"
+#include "tests/server/shared_server_fixture.h"
 
 namespace blurr::testing {
 namespace {
@@ -27,32 +27,14 @@ using ::testing::Not;
 
 constexpr int kMaxReceiveBytes = 1 << 20;
 
-class ServerTest : public ::testing::Test {
- protected:
-  static void SetUpTestSuite() {
-    std::string error;
-    const std::vector<std::string> args = {"--seed", "7", "--max_receive_bytes", std::to_string(kMaxReceiveBytes),
-                                           "--warmup_acts", "1", "--max_queue", "256"};
-    std::optional<ServingServer> s = StartServing(args, &error);
-    ASSERT_TRUE(s.has_value()) << error;
-    server_ = s->process.release();
-    channel_ = new std::shared_ptr<grpc::Channel>(std::move(s->channel));
-    shape_ = new ModelShape(std::move(s->shape));
-  }
-  static void TearDownTestSuite() {
-    delete shape_;
-    delete channel_;
-    delete server_;  // kills it
-    shape_ = nullptr;
-    channel_ = nullptr;
-    server_ = nullptr;
+class ServerTest : public SharedServerTest<ServerTest> {
+ public:
+  static std::vector<std::string> ServerArgs() {
+    return {"--seed", "7", "--max_receive_bytes", std::to_string(kMaxReceiveBytes), "--warmup_acts", "1",
+            "--max_queue", "256"};
   }
 
-  void SetUp() override {
-    ASSERT_NE(server_, nullptr);
-    ASSERT_NE(shape_, nullptr);
-    stub_ = PolicyStub(*channel_);
-  }
+ protected:
 
   // Starts an episode (3 steps: fast) and returns its ID.
   std::string Start(const std::string& id, const std::string& instruction = "put the spoon on the towel",
@@ -98,15 +80,7 @@ class ServerTest : public ::testing::Test {
     ExpectStillServing();
   }
 
-  static ServerProcess* server_;
-  static std::shared_ptr<grpc::Channel>* channel_;
-  static ModelShape* shape_;
-  std::unique_ptr<v1::PolicyService::Stub> stub_;
 };
-
-ServerProcess* ServerTest::server_ = nullptr;
-std::shared_ptr<grpc::Channel>* ServerTest::channel_ = nullptr;
-ModelShape* ServerTest::shape_ = nullptr;
 
 bool AllFinite(const google::protobuf::RepeatedField<float>& v) {
   for (float x : v) {
@@ -239,24 +213,13 @@ TEST_F(ServerTest, ConcurrentEpisodesGiveTheirSoloChunks) {
   constexpr int kActs = 4;
   auto instruction = [](int e) { return absl::StrCat("task number ", e, ": move the block to the left"); };
   auto run = [&](const std::string& prefix, int e, std::vector<std::vector<float>>* out) {
-    auto stub = PolicyStub(*channel_);
     v1::StartEpisodeRequest start;
     start.set_episode_id(absl::StrCat(prefix, e));
     start.set_instruction(instruction(e));
     start.set_noise_seed(100 + e);
     start.set_has_noise_seed(true);
     start.mutable_options()->set_num_steps(3);
-    v1::StartEpisodeResponse started;
-    auto ctx = Context();
-    ASSERT_TRUE(stub->StartEpisode(ctx.get(), start, &started).ok());
-    for (int i = 0; i < kActs; ++i) {
-      v1::ActResponse resp;
-      auto actx = Context();
-      const grpc::Status s = stub->Act(actx.get(), MakeActRequest(started.episode_id(), *shape_, 1000 * e + i), &resp);
-      ASSERT_TRUE(s.ok()) << s.error_message();
-      ASSERT_EQ(resp.first_step_index(), i);
-      out->push_back(Chunk(resp));
-    }
+    RunEpisodeActs(*channel_, *shape_, start, kActs, 1000 * e, out);
   };
   std::vector<std::vector<std::vector<float>>> solo(kEpisodes), concurrent(kEpisodes);
   for (int e = 0; e < kEpisodes; ++e) run("solo-", e, &solo[e]);

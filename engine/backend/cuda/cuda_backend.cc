@@ -692,14 +692,7 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
     const int64_t t = qkv.dim(0);
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, qkv.dim(1)}));
-    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
-    ScopedDevice scoped(device_.index);
-    return WithElementType(act_, [&](auto tag) {
-      using T = decltype(tag);
-      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions), t,
-                                                num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
-                                                MutPtr<T>(k), MutPtr<T>(v), stream(), TakeHint()));
-    });
+    return LaunchSplit(kOp, qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v, Tensor());
   }
 
   absl::Status SplitQkvRopeScatter(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads,
@@ -714,14 +707,22 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
     const int64_t t = qkv.dim(0);
     BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, qkv.dim(1), k_cache.dim(0)}));
+    return LaunchSplit(kOp, qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k_cache, v_cache,
+                       kv_rows);
+  }
+
+  // The split kernel of SplitQkvRope (kv_rows undefined) and SplitQkvRopeScatter, past their checks.
+  absl::Status LaunchSplit(absl::string_view kOp, const Tensor& qkv, const Tensor& positions, int num_heads,
+                           int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q, const Tensor& k,
+                           const Tensor& v, const Tensor& kv_rows) {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions), t,
-                                                num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
-                                                MutPtr<T>(k_cache), MutPtr<T>(v_cache), stream(), TakeHint(),
-                                                Ptr<int32_t>(kv_rows), k_cache.dim(0)));
+      return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions),
+                                                qkv.dim(0), num_heads, num_kv_heads, head_dim, max_wavelength,
+                                                MutPtr<T>(q), MutPtr<T>(k), MutPtr<T>(v), stream(), TakeHint(),
+                                                kv_rows.defined() ? Ptr<int32_t>(kv_rows) : nullptr, k.dim(0)));
     });
   }
 

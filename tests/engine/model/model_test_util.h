@@ -15,6 +15,20 @@
 
 namespace blurr::testing_util {
 
+// The options the CPU reference runs: FP32, materialized attention, no graphs.
+inline InferenceOptions CpuOptions(int steps = 4, PrefixReuse reuse = PrefixReuse::kPerAct) {
+  InferenceOptions o;
+  o.precision = Precision::kFp32;
+  o.num_steps = steps;
+  o.prefix_reuse = reuse;
+  o.attention = AttentionImpl::kNaive;
+  o.graphs = CudaGraphs::kOff;
+  return o;
+}
+
+// Every exact shortcut off: the plain computation.
+inline constexpr ExactShortcuts kNoShortcuts{false, false, false, false};
+
 // ‖a − b‖ / ‖b‖; +inf if any value is NaN or the sizes differ.
 inline double RelL2(const std::vector<float>& a, const std::vector<float>& b) {
   if (a.size() != b.size() || a.empty()) return INFINITY;

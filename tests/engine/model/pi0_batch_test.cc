@@ -11,6 +11,8 @@
 namespace blurr {
 namespace {
 
+using testing_util::CpuOptions;
+using testing_util::kNoShortcuts;
 using testing_util::MakeTestModel;
 using testing_util::RandomObservation;
 using testing_util::RandomPrompt;
@@ -18,17 +20,6 @@ using testing_util::RelL2;
 
 // fp32: a stacked GEMM may sum in another order than the same rows alone.
 constexpr double kTol = 2e-6;  // measured: about 2e-7
-
-InferenceOptions CpuOptions(int steps = 3) {
-  InferenceOptions o;
-  o.precision = Precision::kFp32;
-  o.num_steps = steps;
-  o.attention = AttentionImpl::kNaive;
-  o.graphs = CudaGraphs::kOff;
-  return o;
-}
-
-constexpr ExactShortcuts kNoShortcuts{false, false, false, false};
 
 class Pi0BatchTest : public ::testing::Test {
  protected:
@@ -109,13 +100,13 @@ TEST_F(Pi0BatchTest, EachEpisodeGetsTheChunkOfItsOwnAct) {
     InferenceOptions options;
     ExactShortcuts shortcuts;
   };
-  InferenceOptions cached = CpuOptions();
+  InferenceOptions cached = CpuOptions(3);
   cached.instruction_cache = InstructionCache::kOn;
   InferenceOptions joint = CpuOptions(2);
   joint.prefix_reuse = PrefixReuse::kNone;
   const std::vector<Case> cases = {
-      {"default shortcuts", CpuOptions(), {}},
-      {"no shortcuts", CpuOptions(), kNoShortcuts},
+      {"default shortcuts", CpuOptions(3), {}},
+      {"no shortcuts", CpuOptions(3), kNoShortcuts},
       {"one step", CpuOptions(1), {}},
       {"instruction cache", cached, {}},
       {"instruction cache, no shortcuts", cached, kNoShortcuts},
@@ -135,7 +126,7 @@ TEST_F(Pi0BatchTest, EachEpisodeGetsTheChunkOfItsOwnAct) {
 }
 
 TEST_F(Pi0BatchTest, OrderAndSizeOfTheBatchDoNotChangeAChunk) {
-  const auto episodes = Prepare(CpuOptions(), {});
+  const auto episodes = Prepare(CpuOptions(3), {});
   const auto reference = Batch(episodes, {0, 1, 2, 3, 4});
   const auto reversed = Batch(episodes, {4, 3, 2, 1, 0});
   const auto pairs = Batch(episodes, {2, 0});
@@ -149,7 +140,7 @@ TEST_F(Pi0BatchTest, OrderAndSizeOfTheBatchDoNotChangeAChunk) {
 TEST_F(Pi0BatchTest, SingleActsBeforeAndAfterABatchStayExact) {
   // A robot's consecutive Acts skip its cache copies; a batch in between overwrites those rows,
   // so the next single Act must copy them again.
-  const auto episodes = Prepare(CpuOptions(), {});
+  const auto episodes = Prepare(CpuOptions(3), {});
   auto first = m_->model->Act(episodes[0], obs_[0].Request());
   ASSERT_TRUE(first.ok()) << first.status();
   Batch(episodes, {1, 2, 3, 4});
@@ -179,7 +170,7 @@ TEST_F(Pi0BatchTest, ReserveBatchGrowsTheArenaOnlyWhenAsked) {
 }
 
 TEST_F(Pi0BatchTest, BadBatchesAreRejectedWithClearErrors) {
-  auto episodes = Prepare(CpuOptions(), {});
+  auto episodes = Prepare(CpuOptions(3), {});
   std::vector<const Pi0Episode*> eps;
   std::vector<ActRequest> requests;
   for (int r = 0; r < kRobots; ++r) {
@@ -189,7 +180,7 @@ TEST_F(Pi0BatchTest, BadBatchesAreRejectedWithClearErrors) {
   // More than the arena holds.
   auto small = MakeTestModel(m_->config, 21);
   std::vector<Pi0Episode> small_eps;
-  for (int r = 0; r < 2; ++r) small_eps.push_back(small->model->PrepareEpisode(ids_[r], masks_[r], CpuOptions()).value());
+  for (int r = 0; r < 2; ++r) small_eps.push_back(small->model->PrepareEpisode(ids_[r], masks_[r], CpuOptions(3)).value());
   const std::vector<const Pi0Episode*> two = {&small_eps[0], &small_eps[1]};
   auto too_many = small->model->ActBatch(two, absl::MakeConstSpan(requests).subspan(0, 2));
   EXPECT_EQ(too_many.status().code(), absl::StatusCode::kFailedPrecondition);

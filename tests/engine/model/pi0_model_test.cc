@@ -10,6 +10,8 @@
 namespace blurr {
 namespace {
 
+using testing_util::CpuOptions;
+using testing_util::kNoShortcuts;
 using testing_util::MakeTestModel;
 using testing_util::RandomObservation;
 using testing_util::RandomPrompt;
@@ -18,17 +20,6 @@ using testing_util::TensorValues;
 
 constexpr double kTol = 2e-5;  // fp32, different summation orders
 
-InferenceOptions CpuOptions(int steps = 4, PrefixReuse reuse = PrefixReuse::kPerAct) {
-  InferenceOptions o;
-  o.precision = Precision::kFp32;
-  o.num_steps = steps;
-  o.prefix_reuse = reuse;
-  o.attention = AttentionImpl::kNaive;
-  o.graphs = CudaGraphs::kOff;
-  return o;
-}
-
-constexpr ExactShortcuts kNoShortcuts{false, false, false, false};
 
 class Pi0ModelTest : public ::testing::Test {
  protected:

@@ -149,6 +149,30 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   MqaBlockStore<HD>(p, r0, kv_head, blockIdx.z, acc, threadIdx.x);
 }
 
+// Launches an MQA kernel on `grid` with its block and shared memory; with `cluster`, the grid's z
+// extent (the splits of a row block) as one thread-block cluster.
+template <int HD, typename Params>
+cudaError_t LaunchMqaGrid(void (*kernel)(Params), const dim3& grid, bool cluster, const Params& params,
+                          cudaStream_t stream) {
+  if (!cluster) {
+    kernel<<<grid, kThreads, MqaShape<HD>::kSmemBytes, stream>>>(params);
+    return cudaGetLastError();
+  }
+  cudaLaunchConfig_t config = {};
+  config.gridDim = grid;
+  config.blockDim = dim3(kThreads);
+  config.dynamicSmemBytes = MqaShape<HD>::kSmemBytes;
+  config.stream = stream;
+  cudaLaunchAttribute attribute = {};
+  attribute.id = cudaLaunchAttributeClusterDimension;
+  attribute.val.clusterDim.x = 1;
+  attribute.val.clusterDim.y = 1;
+  attribute.val.clusterDim.z = grid.z;
+  config.attrs = &attribute;
+  config.numAttrs = 1;
+  return cudaLaunchKernelEx(&config, kernel, params);
+}
+
 template <int HD>
 cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
                       cudaStream_t stream) {
@@ -170,23 +194,7 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
   p.cluster_combine = cluster ? 1 : 0;
   const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(args.num_kv_heads),
                   static_cast<unsigned>(plan.num_splits));
-  if (!cluster) {
-    MqaFlashKernel<HD><<<grid, kThreads, MqaShape<HD>::kSmemBytes, stream>>>(p);
-    return cudaGetLastError();
-  }
-  cudaLaunchConfig_t config = {};
-  config.gridDim = grid;
-  config.blockDim = dim3(kThreads);
-  config.dynamicSmemBytes = MqaShape<HD>::kSmemBytes;
-  config.stream = stream;
-  cudaLaunchAttribute attribute = {};
-  attribute.id = cudaLaunchAttributeClusterDimension;
-  attribute.val.clusterDim.x = 1;
-  attribute.val.clusterDim.y = 1;
-  attribute.val.clusterDim.z = static_cast<unsigned>(plan.num_splits);
-  config.attrs = &attribute;
-  config.numAttrs = 1;
-  return cudaLaunchKernelEx(&config, MqaFlashKernel<HD>, p);
+  return LaunchMqaGrid<HD>(MqaFlashKernel<HD>, grid, cluster, p, stream);
 }
 
 // A batch of problems (AttentionFusedBatch): the fields they share in `base`, and per problem its
@@ -273,23 +281,7 @@ cudaError_t LaunchMqaBatch(const AttentionBatchProblem* problems, int count, int
   bp.count = count;
   const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(num_kv_heads),
                   static_cast<unsigned>(plan.num_splits));
-  if (plan.num_splits == 1) {
-    MqaFlashBatchKernel<HD><<<grid, kThreads, MqaShape<HD>::kSmemBytes, stream>>>(bp);
-    return cudaGetLastError();
-  }
-  cudaLaunchConfig_t config = {};
-  config.gridDim = grid;
-  config.blockDim = dim3(kThreads);
-  config.dynamicSmemBytes = MqaShape<HD>::kSmemBytes;
-  config.stream = stream;
-  cudaLaunchAttribute attribute = {};
-  attribute.id = cudaLaunchAttributeClusterDimension;
-  attribute.val.clusterDim.x = 1;
-  attribute.val.clusterDim.y = 1;
-  attribute.val.clusterDim.z = static_cast<unsigned>(plan.num_splits);
-  config.attrs = &attribute;
-  config.numAttrs = 1;
-  return cudaLaunchKernelEx(&config, MqaFlashBatchKernel<HD>, bp);
+  return LaunchMqaGrid<HD>(MqaFlashBatchKernel<HD>, grid, plan.num_splits > 1, bp, stream);
 }
 
 // The kernels of head dim HD may use their whole shared-memory tile.
