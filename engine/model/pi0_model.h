@@ -10,10 +10,12 @@
 // With InstructionCache::kOn the prefix is [ text | images ] and the text rows come from the episode.
 //
 // Batched Acts (ActBatch, design.md section 6): B episodes run as one pass. GEMMs and norms run over
-// the stacked rows of all B; the q|k|v split, RoPE and attention run per episode, each into its own
-// region of the KV cache:  [ prefix P_0 | state | actions ][ prefix P_1 | state | actions ] ...
-// The stacked suffix is [ B state rows | B·H action rows ], so the flow heads run stacked too. With
-// B = 1 this is exactly the single Act's layout and op sequence.
+// the stacked rows of all B; each episode's K/V goes to its own region of the KV cache
+//   [ prefix P_0 | state | actions ][ prefix P_1 | state | actions ] ...
+// (one SplitQkvRopeScatter per segment and layer) and its queries attend only to that region (one
+// AttentionBatch per layer, a problem or two per episode). The stacked suffix is
+// [ B state rows | B·H action rows ], so the flow heads run stacked too. With B = 1 this is exactly
+// the single Act's layout and op sequence.
 //
 // Threading: Create(), ReserveBatch() and PrepareEpisode() / Act() / ActBatch() must not run
 // concurrently with each other on the same model (they share one activation arena); episodes are
