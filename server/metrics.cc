@@ -1,5 +1,6 @@
 #include "server/metrics.h"
 
+#include <algorithm>
 #include <exception>
 #include <map>
 
@@ -178,7 +179,7 @@ void Metrics::RecordRequest(Rpc rpc, grpc::StatusCode code) {
 }
 
 void Metrics::RecordAct(int device, absl::string_view preset, double total_s, double queue_s,
-                        const ActTimings& engine, double flops) {
+                        const ActTimings& engine, double flops, double pass_flops) {
   stage_queue_->Observe(queue_s);
   stage_preprocess_->Observe(engine.preprocess);
   stage_vision_->Observe(engine.vision);
@@ -191,7 +192,7 @@ void Metrics::RecordAct(int device, absl::string_view preset, double total_s, do
     if (label == preset) histogram->Observe(total_s);
   }
   d->model_flops->Increment(flops);
-  if (engine.total > 0) d->act_gflops->Set(flops / engine.total / 1e9);
+  if (engine.total > 0) d->act_gflops->Set(std::max(flops, pass_flops) / engine.total / 1e9);
 }
 
 void Metrics::RecordBatch(int device, int size) {

@@ -24,7 +24,8 @@
 //   blurr_gpu_memory_used_bytes{device}            gauge      Engine::MemoryStats().current_bytes
 //   blurr_gpu_memory_peak_bytes{device}            gauge      Engine::MemoryStats().peak_bytes
 //   blurr_model_flops_total{device}                counter    FLOPs executed by Acts (GFLOPS = rate/1e9)
-//   blurr_act_gflops{device}                       gauge      last Act's FLOPs / its engine time / 1e9
+//   blurr_act_gflops{device}                       gauge      last model pass's FLOPs / its engine time / 1e9
+//                                                             (a batched pass counts every robot's FLOPs)
 //   blurr_build_info{version,git}                  gauge      1
 #pragma once
 
@@ -81,8 +82,9 @@ class Metrics {
   void RecordRequest(Rpc rpc, grpc::StatusCode code);
   // `preset` is one of ActPresetLabels(); `device` an index into MetricsOptions::devices (as for
   // every per-device series below; out of range is ignored).
+  // `flops` are this Act's; `pass_flops` those of the model pass it ran in (more when batched).
   void RecordAct(int device, absl::string_view preset, double total_s, double queue_s, const ActTimings& engine,
-                 double flops);
+                 double flops, double pass_flops);
   void RecordBatch(int device, int size);
   void SetQueueDepth(int device, int depth);
   // One entry per device (EpisodeStore::DeviceStats()).

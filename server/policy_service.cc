@@ -405,7 +405,7 @@ void PolicyService::StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResp
       t->set_engine_s(out.timings.total);
       t->set_gflop(out.flops.total() / 1e9);
       t->set_batch_size(result.batch_size);
-      metrics_->RecordAct(device, preset, total_s, result.queue_s, out.timings, out.flops.total());
+      metrics_->RecordAct(device, preset, total_s, result.queue_s, out.timings, out.flops.total(), out.pass_flops);
     }
     metrics_->RecordRequest(rpc, ToGrpcCode(result.output.status().code()));
     (*finish)(result.output.status());

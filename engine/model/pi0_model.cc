@@ -1240,6 +1240,9 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     result.work = ActWork{static_cast<int>(m.slots.size()), m.p, m.p - m.pq0, opt.num_steps, opt.prefix_reuse, sc};
     result.flops = CountActFlops(c, result.work);
   }
+  double pass_flops = 0;
+  for (const ActResult& r : results) pass_flops += r.flops.total();
+  for (ActResult& r : results) r.pass_flops = pass_flops;
   resident_caches_ = resident;
   return results;
 }

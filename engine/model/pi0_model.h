@@ -108,6 +108,8 @@ struct ActResult {
   ActTimings timings;
   FlopCount flops;
   ActWork work;
+  // FLOPs of the whole model pass this Act ran in: every episode's of its batch (its own alone).
+  double pass_flops = 0;
   // Kernel launches of the CUDA graphs this Act replayed (or recorded, on a stage's first run);
   // -1 with graphs off or when the backend cannot count them.
   int64_t graph_kernels = -1;

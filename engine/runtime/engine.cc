@@ -177,6 +177,7 @@ absl::StatusOr<ActOutput> Engine::FinishAct(Episode& episode, const ActResult& r
   out.timings = result.timings;
   out.flops = result.flops;
   out.work = result.work;
+  out.pass_flops = result.pass_flops;
   episode.last_chunk = out.actions;
   return out;
 }

@@ -61,6 +61,7 @@ struct ActOutput {
   ActTimings timings;
   FlopCount flops;
   ActWork work;
+  double pass_flops = 0;  // of the whole model pass (every robot's of a batch)
 };
 
 // Per-episode state (design.md section 5): resolved options, the tokenized instruction and its

@@ -67,8 +67,10 @@ class Pi0BatchTest : public ::testing::Test {
     return out;
   }
 
-  // The chunks of one ActBatch over the robots in `order`, returned in robot order.
-  std::vector<std::vector<float>> Batch(const std::vector<Pi0Episode>& episodes, const std::vector<int>& order) {
+  // The chunks of one ActBatch over the robots in `order`, returned in robot order. `one_pass`: the
+  // batch runs as one model pass (every entry's pass_flops is the batch's), else one per episode.
+  std::vector<std::vector<float>> Batch(const std::vector<Pi0Episode>& episodes, const std::vector<int>& order,
+                                        bool one_pass = true) {
     std::vector<const Pi0Episode*> eps;
     std::vector<ActRequest> requests;
     for (int r : order) {
@@ -80,10 +82,13 @@ class Pi0BatchTest : public ::testing::Test {
     std::vector<std::vector<float>> out(kRobots);
     if (!results.ok()) return out;
     EXPECT_EQ(results->size(), order.size());
+    double pass_flops = 0;
+    for (const ActResult& r : *results) pass_flops += r.flops.total();
     for (size_t i = 0; i < order.size(); ++i) {
       out[order[i]] = (*results)[i].actions;
       EXPECT_EQ((*results)[i].graph_kernels, -1);
       EXPECT_GT((*results)[i].flops.total(), 0);
+      EXPECT_DOUBLE_EQ((*results)[i].pass_flops, one_pass ? pass_flops : (*results)[i].flops.total());
     }
     return out;
   }
@@ -116,7 +121,7 @@ TEST_F(Pi0BatchTest, EachEpisodeGetsTheChunkOfItsOwnAct) {
     SCOPED_TRACE(c.name);
     const auto episodes = Prepare(c.options, c.shortcuts);
     const auto singles = Singles(episodes);
-    const auto batch = Batch(episodes, {0, 1, 2, 3, 4});
+    const auto batch = Batch(episodes, {0, 1, 2, 3, 4}, c.options.prefix_reuse == PrefixReuse::kPerAct);
     for (int r = 0; r < kRobots; ++r) {
       EXPECT_LT(RelL2(batch[r], singles[r]), kTol) << "robot " << r;
     }
