@@ -23,6 +23,8 @@ struct RobotResult {
   std::vector<double> client, engine, server, overhead;
   Clock::time_point last_done{};  // when its last recorded Act returned
   int64_t acts_ok = 0;
+  int64_t batch_size_sum = 0;
+  int max_batch_size = 0;
   std::map<std::string, int64_t> errors;
   void CountError(const absl::Status& s) { ++errors[StatusCodeName(s.code())]; }
 };
@@ -111,6 +113,8 @@ void RunRobot(int index, const PolicyClientOptions& client_options, const LoadOp
     out->engine.push_back(response->timing().engine_s());
     out->server.push_back(response->timing().total_s());
     out->overhead.push_back(client_s - response->timing().engine_s());
+    out->batch_size_sum += response->timing().batch_size();
+    out->max_batch_size = std::max(out->max_batch_size, response->timing().batch_size());
   }
   if (auto r = (*client)->EndEpisode(episode->episode_id(), options.call); !r.ok()) out->CountError(r.status());
 }
@@ -199,8 +203,11 @@ absl::StatusOr<LoadReport> RunLoad(const PolicyClientOptions& client_options, co
   report.action_dim = info->action_dim();
   report.seconds = seconds;
   std::vector<double> client, engine, server, overhead;
+  int64_t batch_size_sum = 0;
   for (RobotResult& r : results) {
     report.acts_ok += r.acts_ok;
+    batch_size_sum += r.batch_size_sum;
+    report.max_batch_size = std::max(report.max_batch_size, r.max_batch_size);
     for (const auto& [code, n] : r.errors) report.errors[code] += n;
     client.insert(client.end(), r.client.begin(), r.client.end());
     engine.insert(engine.end(), r.engine.begin(), r.engine.end());
@@ -208,6 +215,8 @@ absl::StatusOr<LoadReport> RunLoad(const PolicyClientOptions& client_options, co
     overhead.insert(overhead.end(), r.overhead.begin(), r.overhead.end());
   }
   report.acts_per_second = seconds > 0 ? static_cast<double>(report.acts_ok) / seconds : 0.0;
+  report.mean_batch_size =
+      report.acts_ok > 0 ? static_cast<double>(batch_size_sum) / static_cast<double>(report.acts_ok) : 0.0;
   report.client = Summarize(std::move(client));
   report.engine = Summarize(std::move(engine));
   report.server = Summarize(std::move(server));
@@ -231,6 +240,7 @@ nlohmann::json LoadReportToJson(const LoadReport& r) {
           {"seconds", r.seconds},
           {"acts_ok", r.acts_ok},
           {"acts_per_second", r.acts_per_second},
+          {"batch_size", {{"mean", r.mean_batch_size}, {"max", r.max_batch_size}}},
           {"errors", errors},
           {"errors_total", error_total},
           {"latency", SummaryToJson(r.client)},
@@ -244,7 +254,8 @@ std::string FormatLoadReport(const LoadReport& r) {
       "load: %d robot(s) against %s for %.2f s (%s on %s; %d camera(s) of %dx%d; chunk %dx%d)\n", r.robots,
       r.target, r.seconds, r.model, r.server_device, r.cameras, r.image_width, r.image_height, r.horizon,
       r.action_dim);
-  absl::StrAppendFormat(&out, "  acts ok %d, %.1f Act/s\n", r.acts_ok, r.acts_per_second);
+  absl::StrAppendFormat(&out, "  acts ok %d, %.1f Act/s; engine batches of %.2f Acts on average (at most %d)\n",
+                        r.acts_ok, r.acts_per_second, r.mean_batch_size, r.max_batch_size);
   out += SummaryLine("latency (client-observed)", r.client);
   out += SummaryLine("engine (timing.engine_s)", r.engine);
   out += SummaryLine("server total (timing.total_s)", r.server);

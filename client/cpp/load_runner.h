@@ -51,6 +51,10 @@ struct LoadReport {
   double seconds = 0;          // measured wall time of the recorded phase
   int64_t acts_ok = 0;
   double acts_per_second = 0;  // successful Acts over `seconds`, all robots together
+  // Acts per engine pass each successful Act ran in (timing.batch_size; above 1 when the server
+  // batches robots, blurr-server --max_batch): mean and largest.
+  double mean_batch_size = 0;
+  int max_batch_size = 0;
   std::map<std::string, int64_t> errors;  // by canonical code name, all calls of the run
   LatencySummary client;    // client-observed Act latency
   LatencySummary engine;    // timing.engine_s

@@ -478,6 +478,9 @@ TEST_F(EndToEndTest, CliInfoRunAndLoad) {
   EXPECT_GT(j["acts_ok"].get<int64_t>(), 0);
   EXPECT_EQ(j["errors_total"], 0) << j["errors"].dump();
   EXPECT_GT(j["acts_per_second"].get<double>(), 0.0);
+  // The server runs one Act per engine pass (default --max_batch 1).
+  EXPECT_DOUBLE_EQ(j["batch_size"]["mean"].get<double>(), 1.0);
+  EXPECT_EQ(j["batch_size"]["max"], 1);
   for (const char* key : {"latency", "overhead", "engine"}) {
     EXPECT_LE(j[key]["p50_s"].get<double>(), j[key]["p90_s"].get<double>()) << key;
     EXPECT_LE(j[key]["p90_s"].get<double>(), j[key]["p99_s"].get<double>()) << key;

@@ -134,6 +134,7 @@ class FakeService final : public v1::PolicyService::Service {
     r->set_capture_timestamp_ns(q.capture_timestamp_ns());
     r->mutable_timing()->set_engine_s(0.001);
     r->mutable_timing()->set_total_s(0.0012);
+    r->mutable_timing()->set_batch_size(3);  // as if three robots shared each engine pass
     return grpc::Status::OK;
   }
 
@@ -338,6 +339,8 @@ TEST_F(PolicyClientTest, LoadRunsEveryRobotAndCountsErrors) {
   EXPECT_NEAR(report->engine.p50, 0.001, 1e-9);
   EXPECT_GT(report->client.p50, 0.0);
   EXPECT_NEAR(report->overhead.p50 + 0.001, report->client.p50, 2e-3);
+  EXPECT_DOUBLE_EQ(report->mean_batch_size, 3.0);
+  EXPECT_EQ(report->max_batch_size, 3);
   int episodes = 0;
   for (const SeenCall& c : service_.calls()) episodes += c.method == "StartEpisode";
   EXPECT_EQ(episodes, 3);
