@@ -95,6 +95,7 @@ struct Pi0Model::Arena {
   Tensor vision_kv_len;          // i32 (T), every entry T
   Tensor black;                  // u8 (1, 1, 3): the image of an absent camera
   Tensor vout;                   // (N·T, C) image tokens of a batch (batch arenas only), then spread into prefix_embed
+  Tensor zero_text;              // (max_token_len, C) zeros: a batch's text padding rows (batch arenas only)
   // Camera uploads: u8 (N, kRawImageBytes), one row per camera slot, so an Act allocates nothing
   // for images up to that size; a larger image gets its slot's own buffer once (raw_large), kept
   // and reused by later Acts.
@@ -327,7 +328,10 @@ absl::Status Pi0Model::AllocateArena(int batch) {
   cv.Plan(&ar.black, DType::kU8, {1, 1, 3});
   cv.Plan(&ar.raw_rgb, DType::kU8, {c.max_cameras(), kRawImageBytes});
   ar.raw_large.resize(c.max_cameras());
-  if (nb > 1) cv.Plan(&ar.vout, dt, {nt, c.llm.width});
+  if (nb > 1) {
+    cv.Plan(&ar.vout, dt, {nt, c.llm.width});
+    cv.Plan(&ar.zero_text, dt, {c.max_token_len, c.llm.width});
+  }
 
   const int64_t p = nb * c.max_prefix_len();
   const int64_t s = nb * c.suffix_len();
@@ -374,6 +378,11 @@ absl::Status Pi0Model::AllocateArena(int batch) {
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(kv_len.data(), ar.vision_kv_len));
   const uint8_t black[3] = {0, 0, 0};
   BLURR_RETURN_IF_ERROR(backend_->CopyBytesFromHost(black, ar.black));
+  if (ar.zero_text.defined()) {
+    BLURR_ASSIGN_OR_RETURN(Tensor zeros, Tensor::Host(DType::kF32, ar.zero_text.shape()));
+    std::fill_n(zeros.data<float>(), zeros.numel(), 0.0f);
+    BLURR_RETURN_IF_ERROR(backend_->CopyFromHost(zeros, ar.zero_text));
+  }
   arena_bytes_ = cv.bytes();
   arena_ = std::move(arena);
   batch_capacity_ = batch;
@@ -856,11 +865,23 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
 
   // ---- each episode's prefix layout: [images; text], or [text; images] with the instruction cache
   const bool text_first = opt.instruction_cache == InstructionCache::kOn;
+  // In a batch every episode's text block has the same rows: the longest instruction's, rounded up to
+  // kTextRowQuantum (at most max_token_len), the rows past an episode's own text masked (exact: no
+  // query sees a masked key, and a padding row's own outputs are never read). So a batch's stage
+  // shapes depend on its camera counts and one text length, and its graphs are found again when
+  // the robots' instructions differ in length.
+  constexpr int kTextRowQuantum = 8;
+  int text_rows = 0;
+  if (nb > 1) {
+    for (const Pi0Episode* e : episodes) text_rows = std::max(text_rows, e->num_text_tokens);
+    text_rows = std::min(c.max_token_len, (text_rows + kTextRowQuantum - 1) / kTextRowQuantum * kTextRowQuantum);
+  }
   struct Member {
     int index = 0;  // in `episodes`
     std::vector<int> slots;
     std::vector<uint8_t> image_valid;
     int n_img = 0, n_txt = 0, p = 0;
+    int t_rows = 0;      // its text block: n_txt rows of text, then masked padding (batches)
     int img_row0 = 0, txt_row0 = 0;
     int pq0 = 0;         // first prefix row that runs as a query (the images with the instruction cache)
     int image0 = 0;      // first of its images in the vision batch
@@ -885,10 +906,11 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     }
     m.n_img = static_cast<int>(m.slots.size()) * t;
     m.n_txt = episode.num_text_tokens;
-    m.p = m.n_img + m.n_txt;
-    m.img_row0 = text_first ? m.n_txt : 0;
+    m.t_rows = nb > 1 ? std::max(text_rows, m.n_txt) : m.n_txt;
+    m.p = m.n_img + m.t_rows;
+    m.img_row0 = text_first ? m.t_rows : 0;
     m.txt_row0 = text_first ? 0 : m.n_img;
-    m.pq0 = text_first ? m.n_txt : 0;
+    m.pq0 = text_first ? m.t_rows : 0;
     m.valid.assign(m.p + s, 1);
     for (size_t i = 0; i < m.slots.size(); ++i) {
       std::fill_n(m.valid.begin() + m.img_row0 + i * t, t, m.image_valid[i]);
@@ -897,6 +919,7 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     for (int i = 0; i < c.max_token_len; ++i) {
       if (episode.token_mask[i] != 0 || !sc.compact_prefix) m.valid[row++] = episode.token_mask[i] != 0 ? 1 : 0;
     }
+    std::fill_n(m.valid.begin() + m.txt_row0 + m.n_txt, m.t_rows - m.n_txt, 0);  // padding
     m.pos.resize(m.p + s);
     int pv = 0;  // valid prefix tokens: positions are cumsum(valid) − 1
     for (int i = 0; i < m.p; ++i) {
@@ -909,7 +932,7 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
   // of episodes gives the same stage shapes, and graph, whatever order its Acts came in.
   if (nb > 1) {
     std::stable_sort(members.begin(), members.end(), [](const Member& x, const Member& y) {
-      return std::make_tuple(x.slots.size(), x.p, x.n_txt) < std::make_tuple(y.slots.size(), y.p, y.n_txt);
+      return std::make_tuple(x.slots.size(), x.p, x.t_rows) < std::make_tuple(y.slots.size(), y.p, y.t_rows);
     });
   }
   // Rows: the prefix queries of all members from the first member's pq0 (so one episode keeps the
@@ -1006,12 +1029,17 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     std::vector<Backend::CopyPair> copies;
     for (const Member& m : members) {
       const Pi0Episode& episode = *episodes[m.index];
-      if (m.n_txt == 0) continue;
       if (!text_first) {
         const int r0 = m.embed_row0 + m.txt_row0;
-        copies.push_back({episode.text_embed, ar.prefix_embed.Slice(r0, r0 + m.n_txt)});
+        if (m.n_txt > 0) copies.push_back({episode.text_embed, ar.prefix_embed.Slice(r0, r0 + m.n_txt)});
+        // Padding rows run as (unread) queries: zeros, never what an earlier Act left there.
+        if (m.t_rows > m.n_txt) {
+          copies.push_back({ar.zero_text.Slice(0, m.t_rows - m.n_txt),
+                            ar.prefix_embed.Slice(r0 + m.n_txt, r0 + m.t_rows)});
+        }
         continue;
       }
+      if (m.n_txt == 0) continue;
       for (int l = 0; l < g.depth; ++l) {
         copies.push_back({episode.instruction_kv.Row(l).Row(0), ar.k_cache[l].Slice(m.kv_row0, m.kv_row0 + m.n_txt)});
         copies.push_back({episode.instruction_kv.Row(l).Row(1), ar.v_cache[l].Slice(m.kv_row0, m.kv_row0 + m.n_txt)});
@@ -1050,7 +1078,7 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
   // Everything a stage's recording depends on besides the arena's contents.
   std::string shape_key;
   for (const Member& m : members) {
-    absl::StrAppend(&shape_key, nb > 1 ? "(" : "", m.slots.size(), "/", m.p, "/", m.n_txt, nb > 1 ? ")" : "");
+    absl::StrAppend(&shape_key, nb > 1 ? "(" : "", m.slots.size(), "/", m.p, "/", m.t_rows, nb > 1 ? ")" : "");
   }
   absl::StrAppend(&shape_key, "/", text_first, "/", opt.num_steps, "/", static_cast<int>(opt.prefix_reuse), "/",
                   static_cast<int>(opt.attention), "/", sc.compact_prefix, sc.kv_only_last_prefix_layer,

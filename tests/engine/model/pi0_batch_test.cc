@@ -142,6 +142,31 @@ TEST_F(Pi0BatchTest, OrderAndSizeOfTheBatchDoNotChangeAChunk) {
   }
 }
 
+// In a batch every text block has the rows of the longest instruction rounded up to 8 (the padding
+// masked), so batches of other instruction lengths share stage shapes (and graphs); alone, an Act
+// runs only its own text rows. The chunks are the same either way (EachEpisodeGetsTheChunkOfItsOwnAct).
+TEST_F(Pi0BatchTest, ABatchPadsEveryTextBlockToOneLength) {
+  const auto episodes = Prepare(CpuOptions(3), {});
+  const int t = m_->config.vision.num_tokens();
+  std::vector<const Pi0Episode*> eps = {&episodes[0], &episodes[1]};  // 3 and 5 text tokens; 2 and 1 cameras
+  std::vector<ActRequest> requests = {obs_[0].Request(), obs_[1].Request()};
+  auto pair = m_->model->ActBatch(eps, requests);
+  ASSERT_TRUE(pair.ok()) << pair.status();
+  EXPECT_EQ((*pair)[0].work.prefix_tokens, 2 * t + 8);
+  EXPECT_EQ((*pair)[1].work.prefix_tokens, t + 8);
+  eps.push_back(&episodes[4]);  // 11 text tokens: every block becomes 16 rows (pi0-tiny's max_token_len)
+  requests.push_back(obs_[4].Request());
+  auto three = m_->model->ActBatch(eps, requests);
+  ASSERT_TRUE(three.ok()) << three.status();
+  EXPECT_EQ((*three)[0].work.prefix_tokens, 2 * t + 16);
+  EXPECT_EQ((*three)[2].work.prefix_tokens, 16);  // no camera
+  auto alone = m_->model->Act(episodes[0], obs_[0].Request());
+  ASSERT_TRUE(alone.ok());
+  EXPECT_EQ(alone->work.prefix_tokens, 2 * t + 3);
+  EXPECT_LT(RelL2((*pair)[0].actions, alone->actions), kTol);
+  EXPECT_LT(RelL2((*three)[0].actions, alone->actions), kTol);
+}
+
 TEST_F(Pi0BatchTest, SingleActsBeforeAndAfterABatchStayExact) {
   // A robot's consecutive Acts skip its cache copies; a batch in between overwrites those rows,
   // so the next single Act must copy them again.
