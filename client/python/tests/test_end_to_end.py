@@ -32,9 +32,10 @@ def server():
     if not os.access(SERVER, os.X_OK):
         pytest.skip(f"{SERVER} is not built (build target blurr-server, or set BLURR_BUILD_DIR)")
     proc = subprocess.Popen(
-        # Two CPU engines: episodes are placed on either, so every test also runs through routing.
+        # Two CPU engines: episodes are placed on either, so every test also runs through routing;
+        # each engine runs up to 4 queued Acts of different episodes as one model pass.
         [SERVER, "--synthetic", "pi0-tiny", "--seed", "7", "--device", "cpu:0,cpu:1", "--listen", "127.0.0.1:0",
-         "--metrics_listen", "127.0.0.1:0"],
+         "--metrics_listen", "127.0.0.1:0", "--max_batch", "4"],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
@@ -231,6 +232,13 @@ def test_maniskill_batch_policy_end_to_end(client):
     info = policy.infos[0]
     assert chunks.shape == (n, info.horizon, info.action_dim) and chunks.dtype == np.float32
     assert not np.allclose(chunks[0], chunks[1])  # different envs, different seeds and images
+    # Lock-step envs are what batching is for: one BatchAct per chunk, its items queued together.
+    # Each env's chunk is still its own: an env alone (same seed, same image) gives the same one.
+    alone = ManiSkillBatchPolicy(client, 1, replan_every=2, noise_seed=5)
+    alone.reset("put the carrot on the plate")
+    solo = alone.act(images[:1], states[:1])
+    np.testing.assert_allclose(chunks[0], solo[0], rtol=1e-4, atol=1e-5)
+    alone.close()
     for t in range(3):
         assert policy.step(images, states).shape == (n, info.action_dim)
     policy.close()
