@@ -146,25 +146,12 @@ struct Pi0Model::Segment {
   Tensor positions;            // i32 (T), or their RopeTable (u8)
   int q_row0 = 0;              // first row in the joint q / attn buffers (which hold x's rows in order)
   int kv_only_from_layer = 1 << 30;  // layers >= this only project K/V (outputs unused)
-  // Rows of x whose K/V rows are consecutive in the cache: x rows [row, +rows) → cache rows
-  // [cache_row, +rows). One for a single episode; one or two per episode in a batch.
-  struct Run {
-    int row = 0;
-    int rows = 0;
-    int cache_row = 0;
-  };
-  std::vector<Run> runs;
-  // With several runs: i32 (T), each row's cache row (the runs as one map, for SplitQkvRopeScatter).
+  // Where x's K/V rows go in the cache. One episode: rows [cache_row0, +T), consecutive. A batch:
+  // cache_rows, i32 (T), each row's own cache row (its episode's region; SplitQkvRopeScatter).
+  int cache_row0 = 0;
   Tensor cache_rows;
   int64_t rows() const { return x.dim(0); }
-  void AddRun(int row, int n, int cache_row) {
-    if (!runs.empty() && runs.back().row + runs.back().rows == row &&
-        runs.back().cache_row + runs.back().rows == cache_row) {
-      runs.back().rows += n;
-    } else {
-      runs.push_back({row, n, cache_row});
-    }
-  }
+  bool batched() const { return cache_rows.defined(); }
 };
 
 absl::StatusOr<std::unique_ptr<Pi0Model>> Pi0Model::Create(const Pi0Config& config, const HostWeights& weights,
@@ -423,7 +410,7 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
   };
   // One small segment of one episode whose rows are exactly the queries (the action expert's
   // suffix in the denoise): the whole layer is one backend op, which a backend may run as one kernel.
-  if (prefix == nullptr && suffix != nullptr && suffix->rows() <= kFusedMaxRows && suffix->runs.size() == 1 &&
+  if (prefix == nullptr && suffix != nullptr && suffix->rows() <= kFusedMaxRows && !suffix->batched() &&
       attention.size() == 1 && attention[0].q_row0 == suffix->q_row0 && attention[0].q_rows == suffix->rows() &&
       attention[0].key_row0 == 0 && layer < suffix->kv_only_from_layer) {
     const GemmaLayerWeights& w = suffix->layers[layer];
@@ -446,7 +433,7 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
     op.positions = suffix->positions;
     op.k_cache = ar.k_cache[layer];
     op.v_cache = ar.v_cache[layer];
-    op.cache_row0 = suffix->runs[0].cache_row;
+    op.cache_row0 = suffix->cache_row0;
     op.key_rows = call.key_rows;
     op.mask = call_mask(call);
     op.q = ar.q.Slice(call.q_row0, call.q_row0 + call.q_rows);
@@ -462,25 +449,22 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
   for (Segment* seg : {prefix, suffix}) {
     if (seg == nullptr) continue;
     const GemmaLayerWeights& w = seg->layers[layer];
-    // One run (one episode) may write its K/V straight from the fused projection; a batch's runs go
-    // to separate cache regions, each split from the stacked projection.
-    const bool fused = seg->rows() <= kFusedMaxRows && seg->runs.size() == 1;
+    // One episode may write its K/V straight from the fused projection; a batch's rows go to their
+    // episodes' cache regions, scattered by the split of the stacked projection.
+    const bool fused = seg->rows() <= kFusedMaxRows && !seg->batched();
     const float eps = seg->cfg->rms_norm_eps;
     const bool kv_only = layer >= seg->kv_only_from_layer;
     // Only K and V are consumed in a K/V-only layer: project with the k | v rows of the fused weight.
     const Tensor qkv_w = kv_only ? w.qkv_w.Slice(g.q_dim(), g.qkv_dim()) : w.qkv_w;
     const int heads = kv_only ? 0 : g.num_heads;
-    auto q_out = [&](const Segment::Run& r) {
-      return kv_only ? EmptyRows(ar.q, r.rows) : ar.q.Slice(seg->q_row0 + r.row, seg->q_row0 + r.row + r.rows);
-    };
-    auto cache_rows = [](const Tensor& cache, const Segment::Run& r) {
-      return cache.Slice(r.cache_row, r.cache_row + r.rows);
-    };
+    const Tensor q_out = kv_only ? EmptyRows(ar.q, seg->rows()) : ar.q.Slice(seg->q_row0, seg->q_row0 + seg->rows());
+    const int64_t c0 = seg->cache_row0;
+    const Tensor k_out = ar.k_cache[layer].Slice(c0, c0 + seg->rows());  // one episode's
+    const Tensor v_out = ar.v_cache[layer].Slice(c0, c0 + seg->rows());
     if (fused) {
-      const Segment::Run& r = seg->runs[0];
       BLURR_RETURN_IF_ERROR(backend_->RmsNormQkvRope(seg->x, w.attn_norm, eps, qkv_w, seg->positions, heads,
-                                                     g.num_kv_heads, g.head_dim, config_.rope_max_wavelength, q_out(r),
-                                                     cache_rows(ar.k_cache[layer], r), cache_rows(ar.v_cache[layer], r)));
+                                                     g.num_kv_heads, g.head_dim, config_.rope_max_wavelength, q_out,
+                                                     k_out, v_out));
       continue;
     }
     BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.attn_norm, eps, seg->h));
@@ -491,21 +475,17 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
     // The o projection's weights can stream in during the split and the attention (a hint; the
     // MLP's are larger than any cache).
     if (!kv_only) backend_->PrefetchHint({w.o_w});
-    if (seg->runs.size() > 1 && seg->cache_rows.defined()) {  // a batch: one split scatters every run
-      const Tensor q_rows = kv_only ? EmptyRows(ar.q, seg->rows()) : ar.q.Slice(seg->q_row0, seg->q_row0 + seg->rows());
+    if (seg->batched()) {
       BLURR_RETURN_IF_ERROR(backend_->SplitQkvRopeScatter(qkv, seg->positions, heads, g.num_kv_heads, g.head_dim,
-                                                          config_.rope_max_wavelength, q_rows, ar.k_cache[layer],
+                                                          config_.rope_max_wavelength, q_out, ar.k_cache[layer],
                                                           ar.v_cache[layer], seg->cache_rows));
-      continue;
-    }
-    for (const Segment::Run& r : seg->runs) {
-      BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(qkv.Slice(r.row, r.row + r.rows),
-                                                   seg->positions.Slice(r.row, r.row + r.rows), heads, g.num_kv_heads,
-                                                   g.head_dim, config_.rope_max_wavelength, q_out(r),
-                                                   cache_rows(ar.k_cache[layer], r), cache_rows(ar.v_cache[layer], r)));
+    } else {
+      BLURR_RETURN_IF_ERROR(backend_->SplitQkvRope(qkv, seg->positions, heads, g.num_kv_heads, g.head_dim,
+                                                   config_.rope_max_wavelength, q_out, k_out, v_out));
     }
   }
-  // One call as Attention; a batch's calls (one or two per episode) as one AttentionBatch.
+  // The attention calls (one or two per episode of a batch) as one AttentionBatch: one call runs as
+  // Attention, several as the backend can.
   std::vector<Backend::AttentionProblem> problems;
   for (const AttentionCall& call : attention) {
     if (call.q_rows == 0) continue;
@@ -514,13 +494,7 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
                         ar.v_cache[layer].Slice(call.key_row0, call.key_row0 + call.key_rows), call_mask(call),
                         ar.attn.Slice(call.q_row0, call.q_row0 + call.q_rows)});
   }
-  if (problems.size() == 1) {
-    const Backend::AttentionProblem& p = problems[0];
-    BLURR_RETURN_IF_ERROR(
-        backend_->Attention(p.q, p.k, p.v, p.mask, g.num_heads, g.num_kv_heads, g.head_dim, scale, impl, p.out));
-  } else if (!problems.empty()) {
-    BLURR_RETURN_IF_ERROR(backend_->AttentionBatch(problems, g.num_heads, g.num_kv_heads, g.head_dim, scale, impl));
-  }
+  BLURR_RETURN_IF_ERROR(backend_->AttentionBatch(problems, g.num_heads, g.num_kv_heads, g.head_dim, scale, impl));
   for (Segment* seg : {prefix, suffix}) {
     if (seg == nullptr || layer >= seg->kv_only_from_layer) continue;
     const GemmaLayerWeights& w = seg->layers[layer];
@@ -606,14 +580,7 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
       images.push_back({q.Slice(i * t, (i + 1) * t), k.Slice(i * t, (i + 1) * t), v.Slice(i * t, (i + 1) * t),
                         AttentionMask{ar.vision_kv_len, Tensor()}, attn.Slice(i * t, (i + 1) * t)});
     }
-    if (n == 1) {
-      const Backend::AttentionProblem& p = images[0];
-      BLURR_RETURN_IF_ERROR(backend_->Attention(p.q, p.k, p.v, p.mask, vc.num_heads, vc.num_heads, vc.head_dim(),
-                                                scale, impl, p.out));
-    } else {
-      BLURR_RETURN_IF_ERROR(
-          backend_->AttentionBatch(images, vc.num_heads, vc.num_heads, vc.head_dim(), scale, impl));
-    }
+    BLURR_RETURN_IF_ERROR(backend_->AttentionBatch(images, vc.num_heads, vc.num_heads, vc.head_dim(), scale, impl));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, l.o_w, l.o_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
     if (layer + 1 < w_.vision.size()) backend_->PrefetchHint({w_.vision[layer + 1].qkv_w});
     BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, l.ln2_w, l.ln2_b, eps, h));
@@ -738,7 +705,7 @@ absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> to
     BLURR_RETURN_IF_ERROR(backend_->Copy(ep.text_embed, ar.px.Slice(0, n)));
     Segment seg{w_.llm.data(), &g, ar.px.Slice(0, n), ar.ph.Slice(0, n), ar.pqkv.Slice(0, n), ar.pmlp.Slice(0, n),
                 ar.pact.Slice(0, n), ar.prefix_pos.Slice(0, n), 0,
-                shortcuts.kv_only_last_prefix_layer ? g.depth - 1 : g.depth, {{0, n, 0}}};
+                shortcuts.kv_only_last_prefix_layer ? g.depth - 1 : g.depth};
     const AttentionCall call{0, n, 0, n};
     for (int l = 0; l < g.depth; ++l) {
       const bool kv_only = l >= seg.kv_only_from_layer;
@@ -1122,12 +1089,11 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
   // by every layer's split: the same positions in all 18 prefix layers and 180 expert layer-steps.
   Segment prefix{w_.llm.data(), &g, ar.px.Slice(x_base, q_suffix0), ar.ph.Slice(x_base, q_suffix0),
                  ar.pqkv.Slice(x_base, q_suffix0), ar.pmlp.Slice(x_base, q_suffix0), ar.pact.Slice(x_base, q_suffix0),
-                 ar.prefix_rope.Slice(x_base, q_suffix0), x_base, kv_only_layer, {},
+                 ar.prefix_rope.Slice(x_base, q_suffix0), x_base, kv_only_layer, members[0].pq0,
                  nb > 1 ? ar.prefix_cache_rows.Slice(0, x_rows) : Tensor()};
   std::vector<AttentionCall> prefix_attention;
   for (const Member& m : members) {
     if (nb > 1 && m.p == m.pq0) continue;  // no prefix queries (text only, from the instruction cache)
-    prefix.AddRun(m.x_row0 - x_base, m.p - m.pq0, m.kv_row0 + m.pq0);
     prefix_attention.push_back({m.x_row0, m.p - m.pq0, m.kv_row0, m.p});
   }
   auto prefix_rope = [&]() {
@@ -1156,7 +1122,7 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     const int r0 = with_state ? 0 : nb;
     Segment seg{w_.expert.data(), &ge, ar.sx.Slice(r0, nb * s), ar.sh.Slice(r0, nb * s), ar.sqkv.Slice(r0, nb * s),
                 ar.smlp.Slice(r0, nb * s), ar.sact.Slice(r0, nb * s), ar.suffix_rope.Slice(r0, nb * s),
-                q_suffix0 + r0, 1 << 30, {}, nb > 1 ? ar.suffix_cache_rows.Slice(r0, nb * s) : Tensor()};
+                q_suffix0 + r0, 1 << 30, members[0].p + r0, nb > 1 ? ar.suffix_cache_rows.Slice(r0, nb * s) : Tensor()};
     std::vector<AttentionCall> calls;
     auto add_call = [&calls](AttentionCall call) {
       AttentionCall* last = calls.empty() ? nullptr : &calls.back();
@@ -1167,12 +1133,8 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
         calls.push_back(call);
       }
     };
-    if (with_state) {
-      for (int b = 0; b < nb; ++b) seg.AddRun(b, 1, members[b].kv_row0 + members[b].p);
-    }
     for (int b = 0; b < nb; ++b) {
       const Member& m = members[b];
-      seg.AddRun(nb + b * h - r0, h, m.kv_row0 + m.p + 1);
       if (with_state) add_call({q_suffix0 + b, 1, m.kv_row0, m.p + s});
       add_call({q_suffix0 + nb + b * h, h, m.kv_row0, m.p + s});
     }

@@ -1031,24 +1031,33 @@ TEST(CudaPlannerTest, AttentionBatchSplitsForTheWholeBatch) {
   };
   // 16 robots' 51 suffix queries over 355 keys: 112 blocks, 3 splits of 4 tiles (one robot: 12 x 1).
   const auto suffix = problems(16, 51, 355);
-  const gpu::AttentionBatchPlan s = gpu::PlanAttentionBatch(suffix.data(), 16, 8, 1, 256, 132, 2);
+  const gpu::AttentionBatchPlan s = gpu::PlanAttentionBatch(
+      suffix.data(), 16, 8, 1, 256, 132, 2, /*cluster_combine=*/true);
   EXPECT_EQ(s.num_splits, 3);
   EXPECT_EQ(s.tiles_per_split, 4);
   // A split depth floor deeper than the keys: one split over all of them.
-  const gpu::AttentionBatchPlan deep = gpu::PlanAttentionBatch(suffix.data(), 16, 8, 1, 256, 132, 64);
+  const gpu::AttentionBatchPlan deep = gpu::PlanAttentionBatch(
+      suffix.data(), 16, 8, 1, 256, 132, 64, /*cluster_combine=*/true);
   EXPECT_EQ(deep.num_splits, 1);
   EXPECT_EQ(deep.tiles_per_split, 12);
+  // Without the cluster combine the splits could not merge: one split over every key.
+  const gpu::AttentionBatchPlan flat = gpu::PlanAttentionBatch(
+      suffix.data(), 16, 8, 1, 256, 132, 2, /*cluster_combine=*/false);
+  EXPECT_EQ(flat.num_splits, 1);
+  EXPECT_EQ(flat.tiles_per_split, 12);
   // The longest problem sets the tiles: a 1-query state problem beside 50-query ones over 867 keys.
   auto mixed = problems(4, 50, 355);
   mixed[2].tq = 1;
   mixed[3].tk = 867;
-  const gpu::AttentionBatchPlan m = gpu::PlanAttentionBatch(mixed.data(), 4, 8, 1, 256, 132, 2);
+  const gpu::AttentionBatchPlan m = gpu::PlanAttentionBatch(
+      mixed.data(), 4, 8, 1, 256, 132, 2, /*cluster_combine=*/true);
   EXPECT_GT(m.num_splits, 1);
   EXPECT_LE(m.num_splits, gpu::kMaxClusterSplits);
   EXPECT_GE(int64_t{m.num_splits} * m.tiles_per_split * gpu::kFusedKeyTile, 867);
   // 16 prefixes of 304 rows: 608 blocks fill the GPU without splitting.
   const auto prefix = problems(16, 304, 304);
-  const gpu::AttentionBatchPlan p = gpu::PlanAttentionBatch(prefix.data(), 16, 8, 1, 256, 132, 2);
+  const gpu::AttentionBatchPlan p = gpu::PlanAttentionBatch(
+      prefix.data(), 16, 8, 1, 256, 132, 2, /*cluster_combine=*/true);
   EXPECT_EQ(p.num_splits, 1);
   EXPECT_EQ(p.tiles_per_split, 10);
   // Support: tensor-core head layouts, 1..32 problems, aligned operands.

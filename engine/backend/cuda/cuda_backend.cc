@@ -991,13 +991,16 @@ class CudaBackend final : public Backend {
   absl::Status AttentionBatch(absl::Span<const AttentionProblem> problems, int num_heads, int num_kv_heads,
                               int head_dim, float scale, AttentionImpl impl) override {
     constexpr absl::string_view kOp = "AttentionBatch";
+    if (!attention_batch_ || impl != AttentionImpl::kFused || act_ != DType::kBF16 || !tc_attention_ ||
+        problems.size() < 2) {
+      return Backend::AttentionBatch(problems, num_heads, num_kv_heads, head_dim, scale, impl);  // each checks itself
+    }
     std::vector<gpu::AttentionBatchProblem> batch;
     batch.reserve(problems.size());
     for (const AttentionProblem& p : problems) {
       BLURR_RETURN_IF_ERROR(
           CheckAttentionCall(kOp, p.q, p.k, p.v, p.mask, num_heads, num_kv_heads, head_dim, scale, impl, p.out));
       if (p.q.dim(0) == 0) continue;
-      if (act_ != DType::kBF16) continue;  // the batch kernel is bf16 only (the problems then run one by one)
       gpu::AttentionBatchProblem b;
       b.q = Ptr<bf16>(p.q);
       b.k = Ptr<bf16>(p.k);
@@ -1010,8 +1013,7 @@ class CudaBackend final : public Backend {
       batch.push_back(b);
     }
     const int count = static_cast<int>(batch.size());
-    bool launches = attention_batch_ && impl == AttentionImpl::kFused && act_ == DType::kBF16 && tc_attention_ &&
-                    count >= 2;
+    bool launches = count >= 2;
     for (int i = 0; launches && i < count; i += gpu::kMaxAttentionBatch) {
       launches = gpu::AttentionBatchSupported(batch.data() + i, std::min(gpu::kMaxAttentionBatch, count - i),
                                               num_heads, num_kv_heads, head_dim);
@@ -1023,15 +1025,9 @@ class CudaBackend final : public Backend {
     const gpu::L2Prefetch prefetch = TakeHint();
     for (int i = 0; i < count; i += gpu::kMaxAttentionBatch) {
       const int n = std::min(gpu::kMaxAttentionBatch, count - i);
-      gpu::AttentionBatchPlan plan = gpu::PlanAttentionBatch(batch.data() + i, n, num_heads, num_kv_heads, head_dim,
-                                                             num_sms_, attention_min_tiles_);
-      if (!attention_cluster_combine_ && plan.num_splits > 1) {  // its splits merge only in a cluster
-        int64_t tiles = 1;
-        for (int j = i; j < i + n; ++j) {
-          tiles = std::max<int64_t>(tiles, (batch[j].tk + gpu::kFusedKeyTile - 1) / gpu::kFusedKeyTile);
-        }
-        plan = gpu::AttentionBatchPlan{1, static_cast<int>(tiles)};
-      }
+      const gpu::AttentionBatchPlan plan = gpu::PlanAttentionBatch(
+          batch.data() + i, n, num_heads, num_kv_heads, head_dim, num_sms_, attention_min_tiles_,
+          attention_cluster_combine_);
       ++attention_batch_launches_;
       BLURR_RETURN_IF_ERROR(Launched(kOp, gpu::AttentionFusedBatch(batch.data() + i, n, num_heads, num_kv_heads,
                                                                    head_dim, scale, plan,

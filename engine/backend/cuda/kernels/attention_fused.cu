@@ -166,7 +166,8 @@ FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int
 }
 
 AttentionBatchPlan PlanAttentionBatch(const AttentionBatchProblem* problems, int count, int num_heads,
-                                      int num_kv_heads, int head_dim, int num_sms, int min_tiles_per_split) {
+                                      int num_kv_heads, int head_dim, int num_sms, int min_tiles_per_split,
+                                      bool cluster_combine) {
   AttentionBatchPlan plan;
   int64_t k_tiles = 1, blocks = 0;
   for (int i = 0; i < count; ++i) {
@@ -175,7 +176,7 @@ AttentionBatchPlan PlanAttentionBatch(const AttentionBatchProblem* problems, int
   }
   plan.tiles_per_split = static_cast<int>(k_tiles);
   const size_t smem = MqaAttentionSmemBytes(head_dim);
-  if (count < 1 || blocks <= 0 || k_tiles <= 1 || num_sms <= 0 || smem == 0) return plan;
+  if (!cluster_combine || count < 1 || blocks <= 0 || k_tiles <= 1 || num_sms <= 0 || smem == 0) return plan;
   // Resident blocks as PlanFusedAttention counts them: the splits fill the GPU once, no more.
   const int64_t per_sm = std::clamp<int64_t>(static_cast<int64_t>(kSharedPerSm / (smem + kSharedReservedPerBlock)),
                                              1, kMaxBlocksPerSm);

@@ -266,9 +266,11 @@ struct AttentionBatchPlan {
   int tiles_per_split = 0;  // key tiles (kFusedKeyTile keys) per split
 };
 // Splits the longest problem's keys so the batch's row blocks fill `num_sms` multiprocessors, at
-// most kMaxClusterSplits splits of at least `min_tiles_per_split` tiles each.
+// most kMaxClusterSplits splits of at least `min_tiles_per_split` tiles each. The splits merge only
+// in a cluster: without `cluster_combine`, one split over every key.
 AttentionBatchPlan PlanAttentionBatch(const AttentionBatchProblem* problems, int count, int num_heads,
-                                      int num_kv_heads, int head_dim, int num_sms, int min_tiles_per_split);
+                                      int num_kv_heads, int head_dim, int num_sms, int min_tiles_per_split,
+                                      bool cluster_combine);
 // Runs the batch (AttentionBatchSupported must hold) with `plan`; `prefetch` as AttentionArgs'.
 cudaError_t AttentionFusedBatch(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
                                 int head_dim, float scale, const AttentionBatchPlan& plan, const L2Prefetch& prefetch,
