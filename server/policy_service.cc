@@ -363,10 +363,20 @@ void PolicyService::SweepIdleEpisodes() {
 
 void PolicyService::StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResponse* response, absl::Time received,
                              absl::Time deadline, CancelFlag cancelled, std::function<void(const absl::Status&)> done) {
+  std::optional<ActJob> job =
+      PrepareAct(rpc, request, response, received, deadline, std::move(cancelled), std::move(done));
+  if (!job) return;
+  if (absl::Status s = devices_->SubmitAct(std::move(*job)); !s.ok()) job->done(ActJobResult{s, 0, 0});
+}
+
+std::optional<ActJob> PolicyService::PrepareAct(Rpc rpc, const v1::ActRequest& request, v1::ActResponse* response,
+                                                absl::Time received, absl::Time deadline, CancelFlag cancelled,
+                                                std::function<void(const absl::Status&)> done) {
   auto finish = std::make_shared<std::function<void(const absl::Status&)>>(std::move(done));
-  auto refuse = [&](const absl::Status& status) {
+  auto refuse = [&](const absl::Status& status) -> std::optional<ActJob> {
     metrics_->RecordRequest(rpc, ToGrpcCode(status.code()));
     (*finish)(status);
+    return std::nullopt;
   };
   if (const ServingState s = state(); s != ServingState::kServing) return refuse(NotServing(s));
   if (absl::Status s = EpisodeStore::ValidateId(request.episode_id()); !s.ok()) return refuse(s);
@@ -410,7 +420,7 @@ void PolicyService::StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResp
     metrics_->RecordRequest(rpc, ToGrpcCode(result.output.status().code()));
     (*finish)(result.output.status());
   };
-  if (absl::Status s = devices_->SubmitAct(std::move(job)); !s.ok()) return refuse(s);
+  return job;
 }
 
 grpc::ServerUnaryReactor* PolicyService::StartEpisode(grpc::CallbackServerContext* context,
@@ -523,18 +533,29 @@ grpc::ServerUnaryReactor* PolicyService::BatchAct(grpc::CallbackServerContext* c
   auto remaining = std::make_shared<std::atomic<int>>(n + 1);
   const absl::Time received = call->received();
   const absl::Time deadline = CallDeadline(*context);
+  // Every item is checked first (a bad one is answered alone); the valid ones are then queued as
+  // one group per device, so the queue limit admits or refuses the lock-step step whole and its
+  // Acts wait side by side (they batch together) instead of the limit cutting it at max_queue.
+  std::vector<ActJob> jobs;
+  jobs.reserve(n);
   for (int i = 0; i < n; ++i) {
     v1::BatchActItem* item = response->mutable_items(i);
-    StartAct(Rpc::kBatchAct, request->requests(i), item->mutable_response(), received, deadline, call->cancelled(),
-             [call, item, remaining](const absl::Status& status) {
-               if (!status.ok()) {
-                 const grpc::Status g = ToGrpcStatus(status);
-                 item->set_code(g.error_code());
-                 item->set_message(g.error_message());
-                 item->clear_response();
-               }
-               if (remaining->fetch_sub(1) == 1) call->Reply(absl::OkStatus());
-             });
+    auto item_done = [call, item, remaining](const absl::Status& status) {
+      if (!status.ok()) {
+        const grpc::Status g = ToGrpcStatus(status);
+        item->set_code(g.error_code());
+        item->set_message(g.error_message());
+        item->clear_response();
+      }
+      if (remaining->fetch_sub(1) == 1) call->Reply(absl::OkStatus());
+    };
+    std::optional<ActJob> job = PrepareAct(Rpc::kBatchAct, request->requests(i), item->mutable_response(), received,
+                                           deadline, call->cancelled(), std::move(item_done));
+    if (job) jobs.push_back(*std::move(job));
+  }
+  const std::vector<absl::Status> queued = devices_->SubmitActs(jobs);
+  for (size_t i = 0; i < jobs.size(); ++i) {
+    if (!queued[i].ok()) jobs[i].done(ActJobResult{queued[i], 0, 0});
   }
   if (remaining->fetch_sub(1) == 1) call->Reply(absl::OkStatus());
   return call;
@@ -605,6 +626,7 @@ void PolicyService::FillServerInfo(v1::GetServerInfoResponse* response) const {
   response->set_episode_ttl_s(so.idle_ttl == absl::InfiniteDuration() ? 0.0 : absl::ToDoubleSeconds(so.idle_ttl));
   response->set_max_queue(devices_->member(0).scheduler->options().max_queue);
   response->set_max_batch(devices_->member(0).scheduler->options().max_batch);
+  response->set_max_batch_act_items(options_.max_batch_act_items);
   response->set_max_receive_bytes(options_.max_receive_bytes);
   const EpisodeStoreStats stats = store_->stats();
   response->set_episodes_active(stats.episodes);

@@ -23,6 +23,7 @@
 
 #include <atomic>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -106,6 +107,12 @@ class PolicyService final : public v1::PolicyService::CallbackService {
   // inline when the request is refused). Counts the request in blurr_requests_total under `rpc`.
   void StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResponse* response, absl::Time received,
                 absl::Time deadline, CancelFlag cancelled, std::function<void(const absl::Status&)> done);
+  // StartAct up to the queue: the request's job, whose `done` fills `response` and calls `done`
+  // (a refused job is answered by calling its `done` with the refusal); nullopt when the request
+  // was refused here (answered already).
+  std::optional<ActJob> PrepareAct(Rpc rpc, const v1::ActRequest& request, v1::ActResponse* response,
+                                   absl::Time received, absl::Time deadline, CancelFlag cancelled,
+                                   std::function<void(const absl::Status&)> done);
   // Drops episodes on their devices' workers (device memory is freed there).
   void ReleaseEpisodes(std::vector<std::shared_ptr<StoredEpisode>> episodes);
   // Publishes the device's engine memory to the metrics.

@@ -99,6 +99,10 @@ class DeviceSet {
   // Queues an Act on the scheduler of its episode's device (`job.episode` must be set); the
   // scheduler's errors (RESOURCE_EXHAUSTED when that device's queue is full, UNAVAILABLE).
   absl::Status SubmitAct(ActJob job);
+  // Queues the Acts of one call (BatchAct) on their devices: each device's share as one group
+  // (Scheduler::SubmitActs: all of it or none). Returns one status per job, in order; a refused
+  // job is left in `jobs` as it was (its `done` not called), an admitted one is moved from.
+  std::vector<absl::Status> SubmitActs(std::vector<ActJob>& jobs);
   // Removes the episode from the store (NOT_FOUND as EpisodeStore::End) and runs `on_worker` with
   // it on its device's worker, after the Acts already queued there (inline, on this thread, when
   // that scheduler has stopped).

@@ -7,6 +7,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/synchronization/notification.h"
 #include "engine/core/logging.h"
+#include "engine/core/status.h"
 
 namespace blurr {
 namespace {
@@ -132,8 +133,23 @@ absl::Status Scheduler::RunOnWorker(std::function<void()> fn) {
   return result;
 }
 
-absl::Status Scheduler::Enqueue(Item item, QueueLimit limit) {
+absl::Status Scheduler::SubmitActs(std::vector<ActJob>& jobs) {
+  if (jobs.empty()) return absl::OkStatus();
   absl::MutexLock lock(&mu_);
+  BLURR_RETURN_IF_ERROR(RefusalLocked(QueueLimit::kEnforce));
+  const absl::Time now = absl::Now();
+  for (ActJob& job : jobs) {
+    Item item;
+    item.enqueued = now;
+    job.enqueued = now;
+    item.act.emplace(std::move(job));
+    queue_.push_back(std::move(item));
+  }
+  if (options_.on_queue_depth) options_.on_queue_depth(static_cast<int>(queue_.size()));
+  return absl::OkStatus();
+}
+
+absl::Status Scheduler::RefusalLocked(QueueLimit limit) const {
   if (stopping_) return absl::UnavailableError("the server is shutting down; retry on another replica");
   if (limit == QueueLimit::kEnforce && queue_.size() >= static_cast<size_t>(options_.max_queue)) {
     return absl::ResourceExhaustedError(absl::StrCat("the request queue is full",
@@ -142,6 +158,12 @@ absl::Status Scheduler::Enqueue(Item item, QueueLimit limit) {
                                                      " requests waiting); retry with backoff or send fewer "
                                                      "concurrent requests"));
   }
+  return absl::OkStatus();
+}
+
+absl::Status Scheduler::Enqueue(Item item, QueueLimit limit) {
+  absl::MutexLock lock(&mu_);
+  BLURR_RETURN_IF_ERROR(RefusalLocked(limit));
   item.enqueued = absl::Now();
   if (item.act) item.act->enqueued = item.enqueued;
   queue_.push_back(std::move(item));

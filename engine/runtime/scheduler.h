@@ -2,7 +2,10 @@
 //
 //   * Acts and tasks (StartEpisode, releasing episodes, warm-up) share one bounded FIFO queue:
 //     Submit* fails with RESOURCE_EXHAUSTED when `max_queue` items are waiting, and with
-//     UNAVAILABLE after Shutdown().
+//     UNAVAILABLE after Shutdown(). SubmitActs admits a group (one BatchAct's Acts) as one item
+//     would be: all of it, side by side in the queue, or none of it, so a lock-step evaluator's
+//     step is never cut in two by the limit (the queue may then hold up to max_queue − 1 items
+//     plus the group).
 //   * Before launch every item is checked: a passed deadline drops it with DEADLINE_EXCEEDED, a
 //     raised cancellation flag with CANCELLED. Its callback still runs exactly once.
 //   * The worker collects Acts into a batch: the head Act's batch key (its option signature)
@@ -118,6 +121,10 @@ class Scheduler {
 
   // Queues an Act. On error the job is not queued and `done` is never called.
   absl::Status SubmitAct(ActJob job);
+  // Queues the Acts together (admitted as one item: see the header comment). On success they are
+  // moved from; on error none is queued, none of their `done` is called, and they are left as
+  // they were (the caller answers them).
+  absl::Status SubmitActs(std::vector<ActJob>& jobs);
   // Queues a task. On error `run` is never called.
   absl::Status SubmitTask(EngineTask task, QueueLimit limit = QueueLimit::kEnforce);
   // Runs `fn` on the worker and waits for it (startup and tests; never from the worker itself).
@@ -141,6 +148,8 @@ class Scheduler {
 
   explicit Scheduler(SchedulerOptions options) : options_(std::move(options)) {}
   absl::Status Enqueue(Item item, QueueLimit limit);
+  // Why nothing may be queued now (shutting down; full, under kEnforce), or OK.
+  absl::Status RefusalLocked(QueueLimit limit) const ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
   void WorkerLoop(std::function<absl::StatusOr<ActBatchFn>()> init);
   // Takes the next thing to run off the queue: one task, or a batch of Acts.
   void TakeNextLocked(std::optional<EngineTask>* task, std::vector<ActJob>* batch) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);

@@ -3,6 +3,7 @@
 // sums in the stacked GEMMs), the responses say how many ran together, a bad item fails alone, and
 // the batch-size histogram sees the batches.
 #include <cmath>
+#include <map>
 #include <thread>
 
 #include <gmock/gmock.h>
@@ -30,7 +31,8 @@ std::vector<float> Chunk(const v1::ActResponse& r) { return {r.actions().begin()
 
 class BatchingServerTest : public SharedServerTest<BatchingServerTest> {
  public:
-  static std::vector<std::string> ServerArgs() { return {"--seed", "9", "--warmup_acts", "1", "--max_batch", "4"}; }
+  static std::vector<std::string> ServerArgs() { return {"--seed", "9", "--warmup_acts", "1", "--max_batch", "4", "--max_queue", "6"};
+  }
 
  protected:
 
@@ -79,7 +81,9 @@ TEST_F(BatchingServerTest, BatchedRobotsGetTheirSoloChunks) {
     for (int i = 0; i < kActs; ++i) {
       EXPECT_LT(RelL2(together[e][i], solo[e][i]), 1e-5) << "robot " << e << " act " << i;
     }
-    if (e > 0) EXPECT_GT(RelL2(solo[e][0], solo[0][0]), 1e-2) << "robots must differ to prove isolation";
+    if (e > 0) {
+      EXPECT_GT(RelL2(solo[e][0], solo[0][0]), 1e-2) << "robots must differ to prove isolation";
+    }
   }
 
   std::vector<std::vector<float>> solo_next;
@@ -115,6 +119,29 @@ TEST_F(BatchingServerTest, BatchedRobotsGetTheirSoloChunks) {
   const std::optional<double> acts = MetricValue(metrics, R"(blurr_batch_size_sum{device="cpu:0"})");
   ASSERT_TRUE(batches.has_value() && acts.has_value()) << metrics.substr(0, 2000);
   EXPECT_LT(*batches, *acts) << "fewer batches than Acts: some ran together";
+}
+
+// A BatchAct of more items than the queue holds (a lock-step evaluator's step with many envs) is
+// admitted whole: every item runs, in passes of max_batch, none refused by the queue limit.
+TEST_F(BatchingServerTest, ABatchActLargerThanTheQueueRunsWhole) {
+  constexpr int kItems = 14;  // --max_queue 6, --max_batch 4
+  v1::BatchActRequest batch;
+  for (int e = 0; e < kItems; ++e) {
+    const std::string id = Start(absl::StrCat("wide-", e), e);
+    *batch.add_requests() = MakeActRequest(id, *shape_, e);
+  }
+  v1::BatchActResponse resp;
+  auto ctx = Context();
+  ASSERT_TRUE(stub_->BatchAct(ctx.get(), batch, &resp).ok());
+  ASSERT_EQ(resp.items_size(), kItems);
+  std::map<int, int> items_by_batch_size;
+  for (int e = 0; e < kItems; ++e) {
+    ASSERT_EQ(resp.items(e).code(), grpc::StatusCode::OK) << e << ": " << resp.items(e).message();
+    EXPECT_EQ(resp.items(e).response().first_step_index(), 0);
+    ++items_by_batch_size[resp.items(e).response().timing().batch_size()];
+  }
+  // Queued side by side while the worker was idle: passes of 4, 4, 4 and 2.
+  EXPECT_EQ(items_by_batch_size, (std::map<int, int>{{2, 2}, {4, 12}}));
 }
 
 // A bad item among good ones of other episodes fails alone; the others still run together.

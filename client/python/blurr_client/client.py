@@ -422,27 +422,35 @@ class PolicyClient:
         return ActResult.from_proto(self._call(self._stub.Act, request, timeout, episode_id))
 
     def batch_act(self, requests: Sequence[Any], timeout: Optional[float] = None) -> List[Union[ActResult, PolicyError]]:
-        """One BatchAct call. ``requests``: ActRequest messages (see ``act_request``) or
-        (episode_id, images, state) tuples. Returns, in order, an ActResult or a PolicyError per item."""
-        batch = pb2.BatchActRequest()
+        """BatchAct. ``requests``: ActRequest messages (see ``act_request``) or (episode_id, images,
+        state) tuples. Returns, in order, an ActResult or a PolicyError per item. More requests
+        than the server takes in one call (GetServerInfo's max_batch_act_items) go as several
+        calls, one after another, each with ``timeout``."""
+        messages = []
         for r in requests:
             if isinstance(r, pb2.ActRequest):
-                batch.requests.append(r)
+                messages.append(r)
             else:
                 episode_id, images, state = (tuple(r) + (None,))[:3]
-                batch.requests.append(self.act_request(episode_id, images, state))
-        response = self._call(self._stub.BatchAct, batch, timeout)
-        if len(response.items) != len(batch.requests):
-            raise PolicyError(
-                grpc.StatusCode.INTERNAL,
-                f"BatchAct sent {len(batch.requests)} requests but got {len(response.items)} items back",
-            )
+                messages.append(self.act_request(episode_id, images, state))
+        limit = len(messages)
+        if len(messages) > 1:
+            # 0 from a server that predates the field: it is sent whole (the server says if it is too many).
+            limit = self.server_info(timeout).max_batch_act_items or len(messages)
         out: List[Union[ActResult, PolicyError]] = []
-        for item in response.items:
-            if item.code != 0:
-                out.append(PolicyError.from_code_number(item.code, item.message))
-            else:
-                out.append(ActResult.from_proto(item.response))
+        for start in range(0, len(messages), max(limit, 1)):
+            batch = pb2.BatchActRequest(requests=messages[start : start + limit])
+            response = self._call(self._stub.BatchAct, batch, timeout)
+            if len(response.items) != len(batch.requests):
+                raise PolicyError(
+                    grpc.StatusCode.INTERNAL,
+                    f"BatchAct sent {len(batch.requests)} requests but got {len(response.items)} items back",
+                )
+            for item in response.items:
+                if item.code != 0:
+                    out.append(PolicyError.from_code_number(item.code, item.message))
+                else:
+                    out.append(ActResult.from_proto(item.response))
         return out
 
     def end_episode(self, episode_id: str, timeout: Optional[float] = None) -> int:

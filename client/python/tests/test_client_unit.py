@@ -21,6 +21,8 @@ class FakeService(pb2_grpc.PolicyServiceServicer):
         self.metadata = []  # (method, dict) per call
         self.remaining = []  # time_remaining() per call
         self.acts = []
+        self.max_batch_act_items = 0  # GetServerInfo's (0: an older server, no limit said)
+        self.batch_sizes = []  # requests per BatchAct call
 
     def _enter(self, method, context):
         with self.lock:
@@ -34,6 +36,7 @@ class FakeService(pb2_grpc.PolicyServiceServicer):
         self._enter("GetServerInfo", context)
         return pb2.GetServerInfoResponse(
             cameras=["base_0_rgb", "left_wrist_0_rgb"], state_dim=2, horizon=3, action_dim=2, device="cuda:0 (A), cuda:1 (A)",
+            max_batch_act_items=self.max_batch_act_items,
             devices=[
                 pb2.DeviceInfo(name="cuda:0", backend="cuda:0 (A)", episodes_active=3, episode_cache_bytes=3_000_000,
                                episode_cache_limit_bytes=8_000_000, queue_depth=2, running=1,
@@ -75,6 +78,8 @@ class FakeService(pb2_grpc.PolicyServiceServicer):
 
     def BatchAct(self, request, context):
         self._enter("BatchAct", context)
+        with self.lock:
+            self.batch_sizes.append(len(request.requests))
         out = pb2.BatchActResponse()
         for r in request.requests:
             response, error = self._chunk(r)
@@ -216,6 +221,22 @@ def test_batch_act_items_succeed_or_fail_on_their_own(fake):
     assert results[0].actions[0].tolist() == [4.0, 5.0]
     assert isinstance(results[1], PolicyError) and results[1].code == grpc.StatusCode.INVALID_ARGUMENT
     assert results[2].actions[2].tolist() == [29.0, 29.0]
+
+
+def test_batch_act_splits_what_one_call_cannot_carry(fake):
+    service, target = fake
+    service.max_batch_act_items = 2
+    with PolicyClient(target) as client:
+        requests = [(f"ep-{i}", {"base_0_rgb": image(i)}, [0, 0]) for i in range(5)]
+        bad = client.act_request("ep-bad", {"base_0_rgb": image(3)}, [0, 0])
+        bad.observation.images[0].data = b"\x00"
+        results = client.batch_act(requests[:3] + [bad] + requests[3:])
+        single = client.batch_act(requests[:1])
+    assert service.batch_sizes == [2, 2, 2, 1]  # 6 items in calls of at most 2, then one alone
+    assert [r.actions[0, 0] for i, r in enumerate(results) if i != 3] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert isinstance(results[3], PolicyError) and results[3].code == grpc.StatusCode.INVALID_ARGUMENT
+    assert single[0].actions[0, 0] == 0.0
+    assert [m for m, _ in service.metadata].count("GetServerInfo") == 1  # read once, then cached
 
 
 def test_stream_act_in_order_errors_keep_the_stream_open(fake):

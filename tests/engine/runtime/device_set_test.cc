@@ -342,6 +342,41 @@ TEST_F(DeviceSetTest, AFullQueueOnOneDeviceLeavesTheOthersServing) {
   release->Notify();
 }
 
+TEST_F(DeviceSetTest, AGroupOfActsGoesToEachDeviceWholeOrIsRefusedThereWhole) {
+  auto release = devices_[1]->Block();
+  std::vector<std::shared_ptr<StoredEpisode>> eps;
+  for (int i = 0; i < 9; ++i) eps.push_back(Insert("e" + std::to_string(i), 10, i % 3));
+  // Device 1 full (max_queue 2), then a group of 9: three per device, in the order e0..e8.
+  auto filler = Insert("filler", 10, 1);
+  ASSERT_TRUE(set_->SubmitAct(Job(filler)).ok());
+  ASSERT_TRUE(set_->SubmitAct(Job(filler)).ok());
+  std::vector<absl::Notification> done(9);
+  std::vector<ActJob> jobs;
+  for (int i = 0; i < 9; ++i) {
+    ActJob job = Job(eps[i], i % 3 == 1 ? nullptr : &done[i]);
+    if (i % 3 == 1) job.done = [](ActJobResult) { ADD_FAILURE() << "a refused job's done ran"; };
+    jobs.push_back(std::move(job));
+  }
+  // Three Acts each for devices whose queues hold two: admitted whole; device 1 refuses its three.
+  const std::vector<absl::Status> statuses = set_->SubmitActs(jobs);
+  ASSERT_EQ(statuses.size(), 9u);
+  for (int i = 0; i < 9; ++i) {
+    if (i % 3 == 1) {
+      EXPECT_EQ(statuses[i].code(), absl::StatusCode::kResourceExhausted) << i;
+      EXPECT_THAT(statuses[i].message(), HasSubstr("on cpu:1"));
+      // Left to the caller as it was.
+      EXPECT_EQ(jobs[i].episode.get(), eps[i].get()) << i;
+      EXPECT_TRUE(jobs[i].done) << i;
+    } else {
+      EXPECT_TRUE(statuses[i].ok()) << i << ": " << statuses[i];
+    }
+  }
+  for (int i : {0, 2, 3, 5, 6, 8}) ASSERT_TRUE(done[i].WaitForNotificationWithTimeout(absl::Seconds(30))) << i;
+  EXPECT_THAT(devices_[0]->Ran(), ElementsAre("e0", "e3", "e6"));
+  EXPECT_THAT(devices_[2]->Ran(), ElementsAre("e2", "e5", "e8"));
+  release->Notify();
+}
+
 TEST_F(DeviceSetTest, EndRunsOnTheEpisodesDeviceAfterItsQueuedActs) {
   auto ep = Insert("ending", 10, 2);
   auto release = devices_[2]->Block();

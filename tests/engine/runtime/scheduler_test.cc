@@ -130,6 +130,48 @@ TEST(SchedulerTest, FullQueueIsResourceExhausted) {
   for (auto& [tag, r] : out.results) EXPECT_EQ(tag, "ok");
 }
 
+TEST(SchedulerTest, AGroupOfActsIsAdmittedWholeOrRefusedWhole) {
+  Recorder rec;
+  SchedulerOptions o;
+  o.max_queue = 3;
+  o.max_batch = 8;
+  auto s = MakeScheduler(&rec, o);
+  auto release = BlockWorker(*s);
+  Collected out;
+  ASSERT_TRUE(s->SubmitAct(Job(MakeStored("first"), "k", "first", &out)).ok());
+  // Six Acts against a limit of three, one already waiting: all of them go in, side by side.
+  std::vector<ActJob> group;
+  for (int i = 0; i < 6; ++i) group.push_back(Job(MakeStored("g" + std::to_string(i)), "k", "group", &out));
+  ASSERT_TRUE(s->SubmitActs(group).ok());
+  EXPECT_EQ(s->queue_depth(), 7);
+  // Now the queue is full: a single Act and a whole group are refused, the group left untouched.
+  EXPECT_EQ(s->SubmitAct(Job(MakeStored("late"), "k", "late", &out)).code(), absl::StatusCode::kResourceExhausted);
+  std::vector<ActJob> refused;
+  auto kept = MakeStored("kept");
+  for (int i = 0; i < 2; ++i) refused.push_back(Job(i == 0 ? kept : MakeStored("r"), "k", "refused", &out));
+  const absl::Status full = s->SubmitActs(refused);
+  EXPECT_EQ(full.code(), absl::StatusCode::kResourceExhausted);
+  EXPECT_THAT(full.message(), HasSubstr("queue is full"));
+  ASSERT_EQ(refused.size(), 2u);
+  EXPECT_EQ(refused[0].episode.get(), kept.get());
+  ASSERT_TRUE(refused[0].done);
+  EXPECT_EQ(s->queue_depth(), 7);
+  std::vector<ActJob> none;
+  EXPECT_TRUE(s->SubmitActs(none).ok());  // an empty group is admitted even when full
+  release->Notify();
+  out.WaitFor(7);
+  s->Shutdown();
+  // The group ran in one batch with the Act before it (distinct episodes, one key, max_batch 8).
+  ASSERT_EQ(rec.batches.size(), 1u);
+  EXPECT_EQ(rec.batches[0].size(), 7u);
+  for (auto& [tag, r] : out.results) EXPECT_TRUE(tag == "first" || tag == "group") << tag;
+  EXPECT_EQ(out.count(), 7);
+  // After shutdown a group is refused as UNAVAILABLE.
+  std::vector<ActJob> after;
+  after.push_back(Job(MakeStored("after"), "k", "after", &out));
+  EXPECT_EQ(s->SubmitActs(after).code(), absl::StatusCode::kUnavailable);
+}
+
 TEST(SchedulerTest, ExpiredAndCancelledRequestsAreDroppedBeforeLaunch) {
   Recorder rec;
   auto s = MakeScheduler(&rec);
