@@ -222,10 +222,10 @@ int Info(PolicyClient& client) {
               v1::PrefixReuse_Name(d.prefix_reuse()).c_str(), v1::AttentionImpl_Name(d.attention()).c_str(),
               v1::Toggle_Name(d.cuda_graphs()).c_str(), v1::Toggle_Name(d.instruction_cache()).c_str());
   std::printf("limits   %d episodes, cache %.1f MB (%.1f MB used by %d active), TTL %.0f s, queue %d, batch %d, "
-              "receive %.1f MB\n",
+              "BatchAct %d items, receive %.1f MB\n",
               info->max_episodes(), info->episode_cache_limit_bytes() / 1e6, info->episode_cache_bytes() / 1e6,
               info->episodes_active(), info->episode_ttl_s(), info->max_queue(), std::max(1, info->max_batch()),
-              info->max_receive_bytes() / 1e6);
+              info->max_batch_act_items(), info->max_receive_bytes() / 1e6);
   // Placement: new episodes go to the device with the least queued + running work, then the
   // fewest cache bytes, then the first listed.
   for (int i = 0; i < info->devices_size(); ++i) {

@@ -119,6 +119,7 @@ TEST_F(ServerTest, GetServerInfoDescribesModelDeviceAndLimits) {
   EXPECT_GE(info.model_action_dim(), info.action_dim());
   EXPECT_EQ(info.max_receive_bytes(), kMaxReceiveBytes);
   EXPECT_EQ(info.max_queue(), 256);
+  EXPECT_EQ(info.max_batch_act_items(), 256);
   EXPECT_GT(info.max_episodes(), 0);
   EXPECT_GT(info.episode_cache_limit_bytes(), 0);
   EXPECT_EQ(info.episode_ttl_s(), 600.0);
