@@ -366,7 +366,10 @@ void PolicyService::StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResp
   std::optional<ActJob> job =
       PrepareAct(rpc, request, response, received, deadline, std::move(cancelled), std::move(done));
   if (!job) return;
-  if (absl::Status s = devices_->SubmitAct(std::move(*job)); !s.ok()) job->done(ActJobResult{s, 0, 0});
+  // Through SubmitActs, which leaves a refused job (and its `done`) to answer here.
+  std::vector<ActJob> one;
+  one.push_back(*std::move(job));
+  if (const absl::Status s = devices_->SubmitActs(one)[0]; !s.ok()) one[0].done(ActJobResult{s, 0, 0});
 }
 
 std::optional<ActJob> PolicyService::PrepareAct(Rpc rpc, const v1::ActRequest& request, v1::ActResponse* response,
