@@ -33,9 +33,10 @@ def server():
         pytest.skip(f"{SERVER} is not built (build target blurr-server, or set BLURR_BUILD_DIR)")
     proc = subprocess.Popen(
         # Two CPU engines: episodes are placed on either, so every test also runs through routing;
-        # each engine runs up to 4 queued Acts of different episodes as one model pass.
+        # each engine runs up to 4 queued Acts of different episodes as one model pass, and queues
+        # at most 16 requests (a lock-step step of more envs is still admitted whole).
         [SERVER, "--synthetic", "pi0-tiny", "--seed", "7", "--device", "cpu:0,cpu:1", "--listen", "127.0.0.1:0",
-         "--metrics_listen", "127.0.0.1:0", "--max_batch", "4"],
+         "--metrics_listen", "127.0.0.1:0", "--max_batch", "4", "--max_queue", "16"],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
@@ -241,4 +242,19 @@ def test_maniskill_batch_policy_end_to_end(client):
     alone.close()
     for t in range(3):
         assert policy.step(images, states).shape == (n, info.action_dim)
+    policy.close()
+
+
+def test_maniskill_batch_policy_with_more_envs_than_the_queue_holds(client):
+    # 48 lock-step envs over two devices whose queues hold 16 each: every step's BatchAct is
+    # admitted whole on each device, so no env is refused.
+    n = 48
+    policy = ManiSkillBatchPolicy(client, n, replan_every=1, noise_seed=11)
+    policy.reset("stack the blocks")
+    images = np.stack([image(i, 32, 32) for i in range(n)])
+    states = np.tile(state(client), (n, 1))
+    for t in range(2):
+        actions = policy.step(images, states)
+        assert actions.shape == (n, policy.infos[0].action_dim) and np.isfinite(actions).all()
+    assert {info.device for info in policy.infos} == {"cpu:0", "cpu:1"}
     policy.close()
