@@ -413,6 +413,33 @@ std::vector<double> RefGatedGemm(const Tensor& x, const Tensor& w, const Tensor&
   return ref;
 }
 
+// Each element's size before cancellation: |gelu(a)|·|b|_abs + max|gelu'|·|a|_abs·|b| for a, b the
+// gate and up halves of h, with |·|_abs the product over |x|, |w| and |bias| (the sums' terms
+// added without their signs). fp32 rounding of the dot products scales with these, not with
+// |gelu(a)·b|, which can be near 0 (one output element of K = 3 is, sometimes).
+std::vector<double> GatedGemmScale(const Tensor& x, const Tensor& w, const Tensor& bias) {
+  auto abs_of = [](const Tensor& t) {
+    if (!t.defined()) return Tensor();
+    absl::StatusOr<Tensor> a = Tensor::Host(DType::kF32, t.shape());
+    BLURR_CHECK(a.ok()) << a.status();
+    const float* from = t.data<float>();
+    float* to = a->data<float>();
+    for (int64_t i = 0; i < a->numel(); ++i) to[i] = std::fabs(from[i]);
+    return *std::move(a);
+  };
+  const std::vector<double> h = RefGemm(x, w, bias, GemmEpilogue::kNone, nullptr);
+  const std::vector<double> h_abs = RefGemm(abs_of(x), abs_of(w), abs_of(bias), GemmEpilogue::kNone, nullptr);
+  const int64_t m = x.dim(0), f = w.dim(0) / 2;
+  std::vector<double> scale(static_cast<size_t>(m * f));
+  for (int64_t i = 0; i < m; ++i) {
+    for (int64_t j = 0; j < f; ++j) {
+      const int64_t a = i * 2 * f + j, b = a + f;
+      scale[i * f + j] = std::fabs(RefGelu(h[a])) * h_abs[b] + 1.13 * h_abs[a] * std::fabs(h[b]);
+    }
+  }
+  return scale;
+}
+
 TEST_F(CpuBackendTest, GemmGatedEpilogueIsGeluGateOfTheProduct) {
   const GemmShape shapes[] = {{1, 2, 3}, {51, 64, 72}, {67, 130, 17}, {3, 8, 0}};
   for (const GemmShape& s : shapes) {
@@ -423,7 +450,21 @@ TEST_F(CpuBackendTest, GemmGatedEpilogueIsGeluGateOfTheProduct) {
       Tensor bias = with_bias ? Random({s.n}) : Tensor();
       Guarded y = Output({s.m, s.n / 2});
       ASSERT_TRUE(backend_->Gemm(x, w, bias, GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, y.out).ok());
-      ExpectClose(y.out, RefGatedGemm(x, w, bias));
+      {
+        // Relative L2 against the reference, with room for fp32 rounding of the uncancelled sizes.
+        const std::vector<double> ref = RefGatedGemm(x, w, bias);
+        const std::vector<double> scale = GatedGemmScale(x, w, bias);
+        const float* o = y.out.data<float>();
+        double err = 0, norm = 0, size = 0;
+        for (size_t i = 0; i < ref.size(); ++i) {
+          ASSERT_TRUE(std::isfinite(o[i])) << "element " << i;
+          err += (o[i] - ref[i]) * (o[i] - ref[i]);
+          norm += ref[i] * ref[i];
+          size += scale[i] * scale[i];
+        }
+        EXPECT_LE(std::sqrt(err), kTol * std::sqrt(norm) + 1e-6 * std::sqrt(size))
+            << "L2 error " << std::sqrt(err) << " against a reference of L2 " << std::sqrt(norm);
+      }
       ExpectGuardsIntact(y);
       // The same as the two-op form.
       Tensor h = Alloc(DType::kF32, {s.m, s.n});
