@@ -3,7 +3,7 @@
 //   blurr-cli info [--server HOST:PORT] [--json]
 //   blurr-cli run  [--acts N] [--instruction TEXT] [--image CAM=FILE,...] [--generate CAM,...]
 //                  [--state v,v,...] [--stream] [--json]
-//   blurr-cli load --robots N --seconds T [--image_size 224x224] [--cameras 1] [--json]
+//   blurr-cli load --robots N --seconds T [--lockstep] [--image_size 224x224] [--cameras 1] [--json]
 //
 // info prints the server's model, geometry, devices (each with its episodes, cache bytes, queue and
 // memory: where episodes are placed) and limits. run plays one episode of N Acts on
@@ -72,6 +72,9 @@ ABSL_FLAG(std::string, image_size, "224x224", "WxH of generated images");
 ABSL_FLAG(int, robots, 1, "load: concurrent robots (threads, each with its own connection and episode)");
 ABSL_FLAG(double, seconds, 10.0, "load: recorded duration in seconds");
 ABSL_FLAG(int, warmup, 3, "load: Acts per robot before recording");
+ABSL_FLAG(bool, lockstep, false,
+          "load: step all robots together, one BatchAct of all of them per step from one thread (a lock-step "
+          "evaluator's N envs), instead of one thread and connection per robot");
 ABSL_FLAG(int, cameras, 1, "load: how many of the model's cameras get an image");
 ABSL_FLAG(int64_t, max_acts, 1000000, "load: at most this many Acts per robot");
 
@@ -82,7 +85,7 @@ constexpr char kUsage[] =
     "blurr-cli: a client of the BLURR policy server.\n"
     "usage: blurr-cli info [--server HOST:PORT] [--json]\n"
     "       blurr-cli run  [--acts N] [--instruction TEXT] [--image CAM=FILE,...] [--state v,...] [--stream] [--json]\n"
-    "       blurr-cli load --robots N --seconds T [--image_size WxH] [--cameras N] [--json]";
+    "       blurr-cli load --robots N --seconds T [--lockstep] [--image_size WxH] [--cameras N] [--json]";
 
 int BadArgument(const absl::Status& status) {
   std::fprintf(stderr, "blurr-cli: %s\n", std::string(status.message()).c_str());
@@ -361,6 +364,7 @@ int Run(PolicyClient& client) {
 int Load(const PolicyClientOptions& client_options) {
   LoadOptions o;
   o.robots = absl::GetFlag(FLAGS_robots);
+  o.lockstep = absl::GetFlag(FLAGS_lockstep);
   if (o.robots < 1 || o.robots > 1024) return BadArgument(absl::InvalidArgumentError("--robots must be in 1..1024"));
   const double seconds = absl::GetFlag(FLAGS_seconds);
   if (!(seconds > 0 && seconds <= 86400)) {

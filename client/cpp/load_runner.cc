@@ -55,6 +55,32 @@ class StartLine {
   Clock::time_point end_ ABSL_GUARDED_BY(mu_);
 };
 
+// The observation of robot (or env) `index`, built once: the load measures serving, not image
+// generation.
+v1::ActRequest MakeRobotRequest(const std::string& episode_id, int index, const LoadOptions& options,
+                                const std::vector<std::string>& cameras, int state_dim) {
+  v1::ActRequest request;
+  request.set_episode_id(episode_id);
+  for (int c = 0; c < options.cameras && c < static_cast<int>(cameras.size()); ++c) {
+    RgbImage image = MakeSyntheticImage(options.image_width, options.image_height, 100 * index + c);
+    AddRgbImage(cameras[c], image.width, image.height, image.pixels, request.mutable_observation());
+  }
+  for (int i = 0; i < state_dim; ++i) {
+    request.mutable_observation()->add_state(std::sin(0.7f * static_cast<float>(i + index)));
+  }
+  return request;
+}
+
+v1::StartEpisodeRequest MakeStartRequest(const std::string& episode_id, int index, const LoadOptions& options) {
+  v1::StartEpisodeRequest start;
+  start.set_episode_id(episode_id);
+  start.set_instruction(options.instruction);
+  *start.mutable_options() = options.inference;
+  start.set_noise_seed(1000 + index);
+  start.set_has_noise_seed(true);
+  return start;
+}
+
 void RunRobot(int index, const PolicyClientOptions& client_options, const LoadOptions& options,
               const std::vector<std::string>& cameras, int state_dim, StartLine* start_line, RobotResult* out) {
   // Every path through here arrives exactly once, or the other robots would wait for ever.
@@ -65,12 +91,7 @@ void RunRobot(int index, const PolicyClientOptions& client_options, const LoadOp
     arrive();
     return;
   }
-  v1::StartEpisodeRequest start;
-  start.set_episode_id(absl::StrCat(NewEpisodeId(), "-robot", index));
-  start.set_instruction(options.instruction);
-  *start.mutable_options() = options.inference;
-  start.set_noise_seed(1000 + index);
-  start.set_has_noise_seed(true);
+  const v1::StartEpisodeRequest start = MakeStartRequest(absl::StrCat(NewEpisodeId(), "-robot", index), index, options);
   auto episode = (*client)->StartEpisode(start, options.call);
   if (!episode.ok()) {
     out->CountError(episode.status());
@@ -78,16 +99,7 @@ void RunRobot(int index, const PolicyClientOptions& client_options, const LoadOp
     return;
   }
 
-  // One observation per robot, built once: the load measures serving, not image generation.
-  v1::ActRequest request;
-  request.set_episode_id(episode->episode_id());
-  for (int c = 0; c < options.cameras && c < static_cast<int>(cameras.size()); ++c) {
-    RgbImage image = MakeSyntheticImage(options.image_width, options.image_height, 100 * index + c);
-    AddRgbImage(cameras[c], image.width, image.height, image.pixels, request.mutable_observation());
-  }
-  for (int i = 0; i < state_dim; ++i) {
-    request.mutable_observation()->add_state(std::sin(0.7f * static_cast<float>(i + index)));
-  }
+  v1::ActRequest request = MakeRobotRequest(episode->episode_id(), index, options, cameras, state_dim);
 
   for (int i = 0; i < options.warmup_acts; ++i) {
     if (auto r = (*client)->Act(request, options.call); !r.ok()) out->CountError(r.status());
@@ -117,6 +129,73 @@ void RunRobot(int index, const PolicyClientOptions& client_options, const LoadOp
     out->max_batch_size = std::max(out->max_batch_size, response->timing().batch_size());
   }
   if (auto r = (*client)->EndEpisode(episode->episode_id(), options.call); !r.ok()) out->CountError(r.status());
+}
+
+// Lock-step: one client, options.robots episodes, one BatchAct of all of them per step. Items are
+// recorded as RunRobot records Acts; `steps` gets each call's latency.
+void RunLockstep(const PolicyClientOptions& client_options, const LoadOptions& options,
+                 const std::vector<std::string>& cameras, int state_dim, RobotResult* out, std::vector<double>* steps,
+                 Clock::time_point* start_time) {
+  *start_time = Clock::now();
+  auto client = PolicyClient::Create(client_options);
+  if (!client.ok()) {
+    out->CountError(client.status());
+    return;
+  }
+  const std::string prefix = NewEpisodeId();
+  std::vector<v1::StartEpisodeRequest> starts;
+  v1::BatchActRequest batch;
+  for (int i = 0; i < options.robots; ++i) {
+    starts.push_back(MakeStartRequest(absl::StrCat(prefix, "-env", i), i, options));
+    auto episode = (*client)->StartEpisode(starts.back(), options.call);
+    if (!episode.ok()) {
+      out->CountError(episode.status());
+      continue;  // its items fail NOT_FOUND and it is started again then
+    }
+    *batch.add_requests() = MakeRobotRequest(episode->episode_id(), i, options, cameras, state_dim);
+  }
+  auto step = [&](bool record) {
+    for (v1::ActRequest& r : *batch.mutable_requests()) r.set_capture_timestamp_ns(absl::GetCurrentTimeNanos());
+    const Clock::time_point t0 = Clock::now();
+    auto items = (*client)->BatchAct(batch, options.call);
+    const double call_s = SecondsSince(t0);
+    if (!items.ok()) {
+      out->CountError(items.status());
+      return;
+    }
+    if (record) {
+      steps->push_back(call_s);
+      out->last_done = Clock::now();
+    }
+    for (size_t i = 0; i < items->size(); ++i) {
+      const absl::StatusOr<v1::ActResponse>& item = (*items)[i];
+      if (!item.ok()) {
+        out->CountError(item.status());
+        if (item.status().code() == absl::StatusCode::kNotFound) {
+          const int env = static_cast<int>(i);
+          if (auto again = (*client)->StartEpisode(starts[env], options.call); !again.ok()) {
+            out->CountError(again.status());
+          }
+        }
+        continue;
+      }
+      if (!record) continue;
+      ++out->acts_ok;
+      out->client.push_back(call_s);
+      out->engine.push_back(item->timing().engine_s());
+      out->server.push_back(item->timing().total_s());
+      out->overhead.push_back(call_s - item->timing().engine_s());
+      out->batch_size_sum += item->timing().batch_size();
+      out->max_batch_size = std::max(out->max_batch_size, item->timing().batch_size());
+    }
+  };
+  for (int i = 0; i < options.warmup_acts; ++i) step(false);
+  *start_time = Clock::now();
+  const Clock::time_point end = *start_time + absl::ToChronoNanoseconds(options.duration);
+  for (int64_t n = 0; n < options.max_acts_per_robot && Clock::now() < end; ++n) step(true);
+  for (const v1::ActRequest& r : batch.requests()) {
+    if (auto e = (*client)->EndEpisode(r.episode_id(), options.call); !e.ok()) out->CountError(e.status());
+  }
 }
 
 nlohmann::json SummaryToJson(const LatencySummary& s) {
@@ -174,9 +253,21 @@ absl::StatusOr<LoadReport> RunLoad(const PolicyClientOptions& client_options, co
         absl::StrCat("the server's model has ", cameras.size(), " cameras, not ", options.cameras));
   }
 
-  std::vector<RobotResult> results(options.robots);
-  StartLine start_line(options.robots);
-  {
+  LoadReport report;
+  if (options.lockstep && info->max_batch_act_items() > 0 && options.robots > info->max_batch_act_items()) {
+    return absl::InvalidArgumentError(absl::StrCat("lock-step sends one BatchAct of all ", options.robots,
+                                                   " robots per step; the server takes at most ",
+                                                   info->max_batch_act_items(), " per call"));
+  }
+  std::vector<RobotResult> results(options.lockstep ? 1 : options.robots);
+  Clock::time_point start_time;
+  if (options.lockstep) {
+    std::vector<double> steps;
+    RunLockstep(client_options, options, cameras, info->state_dim(), &results[0], &steps, &start_time);
+    report.steps_ok = static_cast<int64_t>(steps.size());
+    report.step = Summarize(std::move(steps));
+  } else {
+    StartLine start_line(options.robots);
     std::vector<std::thread> threads;
     threads.reserve(options.robots);
     for (int i = 0; i < options.robots; ++i) {
@@ -184,18 +275,19 @@ absl::StatusOr<LoadReport> RunLoad(const PolicyClientOptions& client_options, co
                            info->state_dim(), &start_line, &results[i]);
     }
     for (std::thread& t : threads) t.join();
+    start_time = start_line.start();
   }
   // The recorded phase: from the common start to the last recorded Act (an Act in flight at the
   // end of `duration` still counts; EndEpisode does not).
-  Clock::time_point last_done = start_line.start();
+  Clock::time_point last_done = start_time;
   for (const RobotResult& r : results) last_done = std::max(last_done, r.last_done);
-  const double seconds = std::chrono::duration<double>(last_done - start_line.start()).count();
+  const double seconds = std::chrono::duration<double>(last_done - start_time).count();
 
-  LoadReport report;
   report.target = client_options.target;
   report.server_device = info->device();
   report.model = absl::StrCat(info->model().name(), " — ", info->model().identity());
   report.robots = options.robots;
+  report.lockstep = options.lockstep;
   report.image_width = options.image_width;
   report.image_height = options.image_height;
   report.cameras = options.cameras;
@@ -235,6 +327,9 @@ nlohmann::json LoadReportToJson(const LoadReport& r) {
           {"server_device", r.server_device},
           {"model", r.model},
           {"robots", r.robots},
+          {"lockstep", r.lockstep},
+          {"steps_ok", r.steps_ok},
+          {"step", SummaryToJson(r.step)},
           {"image", {{"width", r.image_width}, {"height", r.image_height}, {"cameras", r.cameras}}},
           {"chunk", {{"horizon", r.horizon}, {"action_dim", r.action_dim}}},
           {"seconds", r.seconds},
@@ -251,11 +346,16 @@ nlohmann::json LoadReportToJson(const LoadReport& r) {
 
 std::string FormatLoadReport(const LoadReport& r) {
   std::string out = absl::StrFormat(
-      "load: %d robot(s) against %s for %.2f s (%s on %s; %d camera(s) of %dx%d; chunk %dx%d)\n", r.robots,
-      r.target, r.seconds, r.model, r.server_device, r.cameras, r.image_width, r.image_height, r.horizon,
-      r.action_dim);
+      "load: %d robot(s)%s against %s for %.2f s (%s on %s; %d camera(s) of %dx%d; chunk %dx%d)\n", r.robots,
+      r.lockstep ? " in lock-step (one BatchAct of all per step)" : "", r.target, r.seconds, r.model, r.server_device,
+      r.cameras, r.image_width, r.image_height, r.horizon, r.action_dim);
   absl::StrAppendFormat(&out, "  acts ok %d, %.1f Act/s; engine batches of %.2f Acts on average (at most %d)\n",
                         r.acts_ok, r.acts_per_second, r.mean_batch_size, r.max_batch_size);
+  if (r.lockstep) {
+    absl::StrAppendFormat(&out, "  steps %d, %.1f steps/s\n", r.steps_ok,
+                          r.seconds > 0 ? static_cast<double>(r.steps_ok) / r.seconds : 0.0);
+    out += SummaryLine("step (one BatchAct call)", r.step);
+  }
   out += SummaryLine("latency (client-observed)", r.client);
   out += SummaryLine("engine (timing.engine_s)", r.engine);
   out += SummaryLine("server total (timing.total_s)", r.server);

@@ -1,6 +1,6 @@
 // The closed-loop load generator behind `blurr-cli load`: N robot threads, each with its own client
 // (its own connection) and its own episode, send Act after Act for a fixed time and record every
-// latency. It reports client-observed latency, the engine time the server reports
+// latency; or, lock-step, one thread steps N episodes with one BatchAct per step (an evaluator). It reports client-observed latency, the engine time the server reports
 // (ActResponse.timing.engine_s), their difference (the serving overhead: gRPC, serialization,
 // server queueing and copies) and the server's receipt-to-reply time (timing.total_s).
 //
@@ -32,6 +32,10 @@ struct LoadOptions {
   int image_height = 224;
   int cameras = 1;                      // how many of the server's cameras get an image (first N)
   CallOptions call;                     // deadline of each call
+  // Lock-step: the robots are the envs of one evaluator (ManiSkill3's N GPU envs), stepped
+  // together by one thread with one BatchAct of all of them per step, instead of N threads each
+  // sending its own Acts. Each item's client latency is its step's call latency.
+  bool lockstep = false;
 };
 
 // Percentiles by nearest rank over the samples, in seconds.
@@ -46,6 +50,9 @@ struct LoadReport {
   std::string server_device;
   std::string model;
   int robots = 0;
+  bool lockstep = false;
+  int64_t steps_ok = 0;  // lock-step: BatchAct calls that returned (their items may still have failed)
+  LatencySummary step;   // lock-step: latency of each BatchAct call
   int image_width = 0, image_height = 0, cameras = 0;
   int horizon = 0, action_dim = 0;
   double seconds = 0;          // measured wall time of the recorded phase

@@ -33,6 +33,7 @@ struct SeenCall {
 class FakeService final : public v1::PolicyService::Service {
  public:
   std::atomic<int> unavailable_left{0};
+  std::atomic<int> max_batch_act_items{256};  // GetServerInfo's
   std::atomic<bool> stall_acts{false};  // Act answers only once the client has given up on it
 
   std::vector<SeenCall> calls() {
@@ -48,6 +49,7 @@ class FakeService final : public v1::PolicyService::Service {
     r->set_horizon(3);
     r->set_action_dim(2);
     r->set_device("fake");
+    r->set_max_batch_act_items(max_batch_act_items.load());
     v1::DeviceInfo* d = r->add_devices();
     d->set_name("cuda:1");
     d->set_episodes_active(2);
@@ -355,6 +357,52 @@ TEST_F(PolicyClientTest, LoadRunsEveryRobotAndCountsErrors) {
   ASSERT_TRUE(report.ok()) << report.status();
   EXPECT_EQ(report->acts_ok, 0);
   EXPECT_GT(report->errors["INVALID_ARGUMENT"], 0);
+}
+
+TEST_F(PolicyClientTest, LockstepLoadStepsEveryRobotWithOneBatchAct) {
+  PolicyClientOptions o;
+  o.target = target_;
+  o.retry = {.max_attempts = 12, .initial_backoff = absl::Milliseconds(100), .max_backoff = absl::Milliseconds(500)};
+  LoadOptions load;
+  load.robots = 4;
+  load.lockstep = true;
+  load.duration = absl::Milliseconds(300);
+  load.warmup_acts = 1;
+  load.max_acts_per_robot = 10;  // steps
+  load.image_width = 6;
+  load.image_height = 4;
+  auto report = RunLoad(o, load);
+  ASSERT_TRUE(report.ok()) << report.status();
+  for (const auto& [code, n] : report->errors) ADD_FAILURE() << n << " call(s) failed with " << code;
+  EXPECT_TRUE(report->lockstep);
+  EXPECT_GT(report->steps_ok, 0);
+  EXPECT_LE(report->steps_ok, 10);
+  EXPECT_EQ(report->acts_ok, 4 * report->steps_ok);
+  EXPECT_EQ(report->step.count, report->steps_ok);
+  EXPECT_EQ(report->client.count, report->acts_ok);
+  EXPECT_DOUBLE_EQ(report->client.p50, report->step.p50);  // an item's latency is its step's
+  EXPECT_NEAR(report->engine.p50, 0.001, 1e-9);
+  int starts = 0, batch_acts = 0, acts = 0, ends = 0;
+  for (const SeenCall& c : service_.calls()) {
+    starts += c.method == "StartEpisode";
+    batch_acts += c.method == "BatchAct";
+    acts += c.method == "Act";
+    ends += c.method == "EndEpisode";
+  }
+  EXPECT_EQ(starts, 4);
+  EXPECT_EQ(batch_acts, report->steps_ok + 1);  // one warm-up step
+  EXPECT_EQ(acts, 0);
+  EXPECT_EQ(ends, 4);
+  const nlohmann::json j = LoadReportToJson(*report);
+  EXPECT_EQ(j["lockstep"], true);
+  EXPECT_EQ(j["steps_ok"], report->steps_ok);
+  EXPECT_NE(FormatLoadReport(*report).find("lock-step"), std::string::npos);
+
+  // More robots than one BatchAct may carry: refused before anything is sent.
+  service_.max_batch_act_items = 3;
+  const absl::StatusOr<LoadReport> refused = RunLoad(o, load);
+  EXPECT_EQ(refused.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(refused.status().message(), ::testing::HasSubstr("at most 3 per call"));
 }
 
 TEST(LoadStatsTest, NearestRankPercentiles) {
