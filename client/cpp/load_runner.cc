@@ -27,6 +27,16 @@ struct RobotResult {
   int max_batch_size = 0;
   std::map<std::string, int64_t> errors;
   void CountError(const absl::Status& s) { ++errors[StatusCodeName(s.code())]; }
+  // A recorded Act that returned `response` after `client_s` seconds at the client.
+  void Record(double client_s, const v1::ActResponse& response) {
+    ++acts_ok;
+    client.push_back(client_s);
+    engine.push_back(response.timing().engine_s());
+    server.push_back(response.timing().total_s());
+    overhead.push_back(client_s - response.timing().engine_s());
+    batch_size_sum += response.timing().batch_size();
+    max_batch_size = std::max(max_batch_size, response.timing().batch_size());
+  }
 };
 
 // Shared start line: every robot starts its episode and warms up, then all record together.
@@ -119,14 +129,8 @@ void RunRobot(int index, const PolicyClientOptions& client_options, const LoadOp
       }
       continue;
     }
-    ++out->acts_ok;
     out->last_done = Clock::now();
-    out->client.push_back(client_s);
-    out->engine.push_back(response->timing().engine_s());
-    out->server.push_back(response->timing().total_s());
-    out->overhead.push_back(client_s - response->timing().engine_s());
-    out->batch_size_sum += response->timing().batch_size();
-    out->max_batch_size = std::max(out->max_batch_size, response->timing().batch_size());
+    out->Record(client_s, *response);
   }
   if (auto r = (*client)->EndEpisode(episode->episode_id(), options.call); !r.ok()) out->CountError(r.status());
 }
@@ -179,14 +183,7 @@ void RunLockstep(const PolicyClientOptions& client_options, const LoadOptions& o
         }
         continue;
       }
-      if (!record) continue;
-      ++out->acts_ok;
-      out->client.push_back(call_s);
-      out->engine.push_back(item->timing().engine_s());
-      out->server.push_back(item->timing().total_s());
-      out->overhead.push_back(call_s - item->timing().engine_s());
-      out->batch_size_sum += item->timing().batch_size();
-      out->max_batch_size = std::max(out->max_batch_size, item->timing().batch_size());
+      if (record) out->Record(call_s, *item);
     }
   };
   for (int i = 0; i < options.warmup_acts; ++i) step(false);
