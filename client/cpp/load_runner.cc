@@ -149,14 +149,14 @@ void RunLockstep(const PolicyClientOptions& client_options, const LoadOptions& o
   const std::string prefix = NewEpisodeId();
   std::vector<v1::StartEpisodeRequest> starts;
   v1::BatchActRequest batch;
+  // Item i of every step is env i's Act, under the ID chosen here: an env whose start failed keeps
+  // its item, which fails NOT_FOUND, and is started again then.
   for (int i = 0; i < options.robots; ++i) {
     starts.push_back(MakeStartRequest(absl::StrCat(prefix, "-env", i), i, options));
-    auto episode = (*client)->StartEpisode(starts.back(), options.call);
-    if (!episode.ok()) {
+    if (auto episode = (*client)->StartEpisode(starts.back(), options.call); !episode.ok()) {
       out->CountError(episode.status());
-      continue;  // its items fail NOT_FOUND and it is started again then
     }
-    *batch.add_requests() = MakeRobotRequest(episode->episode_id(), i, options, cameras, state_dim);
+    *batch.add_requests() = MakeRobotRequest(starts.back().episode_id(), i, options, cameras, state_dim);
   }
   auto step = [&](bool record) {
     for (v1::ActRequest& r : *batch.mutable_requests()) r.set_capture_timestamp_ns(absl::GetCurrentTimeNanos());
@@ -176,8 +176,7 @@ void RunLockstep(const PolicyClientOptions& client_options, const LoadOptions& o
       if (!item.ok()) {
         out->CountError(item.status());
         if (item.status().code() == absl::StatusCode::kNotFound) {
-          const int env = static_cast<int>(i);
-          if (auto again = (*client)->StartEpisode(starts[env], options.call); !again.ok()) {
+          if (auto again = (*client)->StartEpisode(starts[i], options.call); !again.ok()) {
             out->CountError(again.status());
           }
         }

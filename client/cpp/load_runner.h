@@ -1,6 +1,7 @@
 // The closed-loop load generator behind `blurr-cli load`: N robot threads, each with its own client
 // (its own connection) and its own episode, send Act after Act for a fixed time and record every
-// latency; or, lock-step, one thread steps N episodes with one BatchAct per step (an evaluator). It reports client-observed latency, the engine time the server reports
+// latency; or, lock-step, one thread steps N episodes with one BatchAct per step (an evaluator).
+// It reports client-observed latency, the engine time the server reports
 // (ActResponse.timing.engine_s), their difference (the serving overhead: gRPC, serialization,
 // server queueing and copies) and the server's receipt-to-reply time (timing.total_s).
 //
