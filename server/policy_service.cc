@@ -366,10 +366,17 @@ void PolicyService::StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResp
   std::optional<ActJob> job =
       PrepareAct(rpc, request, response, received, deadline, std::move(cancelled), std::move(done));
   if (!job) return;
-  // Through SubmitActs, which leaves a refused job (and its `done`) to answer here.
   std::vector<ActJob> one;
   one.push_back(*std::move(job));
-  if (const absl::Status s = devices_->SubmitActs(one)[0]; !s.ok()) one[0].done(ActJobResult{s, 0, 0});
+  QueueActs(std::move(one));
+}
+
+void PolicyService::QueueActs(std::vector<ActJob> jobs) {
+  // SubmitActs hands a refused job (and its `done`) back, to be answered here.
+  const std::vector<absl::Status> queued = devices_->SubmitActs(jobs);
+  for (size_t i = 0; i < jobs.size(); ++i) {
+    if (!queued[i].ok()) jobs[i].done(ActJobResult{queued[i], 0, 0});
+  }
 }
 
 std::optional<ActJob> PolicyService::PrepareAct(Rpc rpc, const v1::ActRequest& request, v1::ActResponse* response,
@@ -556,10 +563,7 @@ grpc::ServerUnaryReactor* PolicyService::BatchAct(grpc::CallbackServerContext* c
                                            deadline, call->cancelled(), std::move(item_done));
     if (job) jobs.push_back(*std::move(job));
   }
-  const std::vector<absl::Status> queued = devices_->SubmitActs(jobs);
-  for (size_t i = 0; i < jobs.size(); ++i) {
-    if (!queued[i].ok()) jobs[i].done(ActJobResult{queued[i], 0, 0});
-  }
+  QueueActs(std::move(jobs));
   if (remaining->fetch_sub(1) == 1) call->Reply(absl::OkStatus());
   return call;
 }
