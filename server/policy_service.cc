@@ -372,10 +372,10 @@ void PolicyService::StartAct(Rpc rpc, const v1::ActRequest& request, v1::ActResp
 }
 
 void PolicyService::QueueActs(std::vector<ActJob> jobs) {
-  // SubmitActs hands a refused job (and its `done`) back, to be answered here.
-  const std::vector<absl::Status> queued = devices_->SubmitActs(jobs);
-  for (size_t i = 0; i < jobs.size(); ++i) {
-    if (!queued[i].ok()) jobs[i].done(ActJobResult{queued[i], 0, 0});
+  // A refusal hands every job (and its `done`) back, to be answered here.
+  if (jobs.empty()) return;
+  if (const absl::Status s = devices_->SubmitActs(jobs); !s.ok()) {
+    for (ActJob& job : jobs) job.done(ActJobResult{s, 0, 0});
   }
 }
 
@@ -543,9 +543,9 @@ grpc::ServerUnaryReactor* PolicyService::BatchAct(grpc::CallbackServerContext* c
   auto remaining = std::make_shared<std::atomic<int>>(n + 1);
   const absl::Time received = call->received();
   const absl::Time deadline = CallDeadline(*context);
-  // Every item is checked first (a bad one is answered alone); the valid ones are then queued as
-  // one group per device, so the queue limit admits or refuses the lock-step step whole and its
-  // Acts wait side by side (they batch together) instead of the limit cutting it at max_queue.
+  // Every item is checked first (a bad one is answered alone); the valid ones are then queued
+  // together, side by side on each device (they batch together), and the queue limits admit or
+  // refuse the lock-step step whole, on every device at once, instead of cutting it at max_queue.
   std::vector<ActJob> jobs;
   jobs.reserve(n);
   for (int i = 0; i < n; ++i) {

@@ -113,8 +113,8 @@ class PolicyService final : public v1::PolicyService::CallbackService {
   std::optional<ActJob> PrepareAct(Rpc rpc, const v1::ActRequest& request, v1::ActResponse* response,
                                    absl::Time received, absl::Time deadline, CancelFlag cancelled,
                                    std::function<void(const absl::Status&)> done);
-  // Queues prepared jobs (one group per device: Scheduler::SubmitActs) and answers each refused
-  // one through its `done` with the refusal.
+  // Queues prepared jobs, all of them or none (DeviceSet::SubmitActs); on a refusal answers each
+  // through its `done` with it.
   void QueueActs(std::vector<ActJob> jobs);
   // Drops episodes on their devices' workers (device memory is freed there).
   void ReleaseEpisodes(std::vector<std::shared_ptr<StoredEpisode>> episodes);

@@ -171,22 +171,28 @@ absl::Status DeviceSet::SubmitAct(ActJob job) {
   return members_[device].scheduler->SubmitAct(std::move(job));
 }
 
-std::vector<absl::Status> DeviceSet::SubmitActs(std::vector<ActJob>& jobs) {
-  std::vector<absl::Status> statuses(jobs.size());
+absl::Status DeviceSet::SubmitActs(std::vector<ActJob>& jobs) {
   std::vector<std::vector<size_t>> by_device(members_.size());
   for (size_t i = 0; i < jobs.size(); ++i) by_device[jobs[i].episode->device].push_back(i);
+  // Every device's place first (in device order), then the groups: a refusal anywhere gives the
+  // places already held back and leaves every job with the caller.
+  for (int d = 0; d < size(); ++d) {
+    if (by_device[d].empty()) continue;
+    if (absl::Status s = members_[d].scheduler->Reserve(); !s.ok()) {
+      for (int r = 0; r < d; ++r) {
+        if (!by_device[r].empty()) members_[r].scheduler->Unreserve();
+      }
+      return s;
+    }
+  }
   for (int d = 0; d < size(); ++d) {
     if (by_device[d].empty()) continue;
     std::vector<ActJob> group;
     group.reserve(by_device[d].size());
     for (size_t i : by_device[d]) group.push_back(std::move(jobs[i]));
-    const absl::Status s = members_[d].scheduler->SubmitActs(group);
-    for (size_t k = 0; k < by_device[d].size(); ++k) {
-      statuses[by_device[d][k]] = s;
-      if (!s.ok()) jobs[by_device[d][k]] = std::move(group[k]);  // refused: back to the caller, untouched
-    }
+    members_[d].scheduler->SubmitReserved(group);
   }
-  return statuses;
+  return absl::OkStatus();
 }
 
 absl::Status DeviceSet::End(absl::string_view id, std::function<void(std::shared_ptr<StoredEpisode>)> on_worker) {

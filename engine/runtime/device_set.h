@@ -99,10 +99,12 @@ class DeviceSet {
   // Queues an Act on the scheduler of its episode's device (`job.episode` must be set); the
   // scheduler's errors (RESOURCE_EXHAUSTED when that device's queue is full, UNAVAILABLE).
   absl::Status SubmitAct(ActJob job);
-  // Queues the Acts of one call (BatchAct) on their devices: each device's share as one group
-  // (Scheduler::SubmitActs: all of it or none). Returns one status per job, in order; a refused
-  // job is left in `jobs` as it was (its `done` not called), an admitted one is moved from.
-  std::vector<absl::Status> SubmitActs(std::vector<ActJob>& jobs);
+  // Queues the Acts of one call (BatchAct) on their devices, each device's share side by side, all
+  // of them or none: the call is admitted when every device it touches would admit one more item
+  // (Scheduler::Reserve), so a lock-step step never runs in part. On success the jobs are moved
+  // from; on error (the first refusing device's: RESOURCE_EXHAUSTED naming it, UNAVAILABLE) none
+  // is queued and all are left in `jobs` as they were (their `done` not called).
+  absl::Status SubmitActs(std::vector<ActJob>& jobs);
   // Removes the episode from the store (NOT_FOUND as EpisodeStore::End) and runs `on_worker` with
   // it on its device's worker, after the Acts already queued there (inline, on this thread, when
   // that scheduler has stopped).

@@ -135,8 +135,22 @@ absl::Status Scheduler::RunOnWorker(std::function<void()> fn) {
 
 absl::Status Scheduler::SubmitActs(std::vector<ActJob>& jobs) {
   if (jobs.empty()) return absl::OkStatus();
+  BLURR_RETURN_IF_ERROR(Reserve());
+  SubmitReserved(jobs);
+  return absl::OkStatus();
+}
+
+absl::Status Scheduler::Reserve() {
   absl::MutexLock lock(&mu_);
   BLURR_RETURN_IF_ERROR(RefusalLocked(QueueLimit::kEnforce));
+  ++reserved_;
+  return absl::OkStatus();
+}
+
+void Scheduler::SubmitReserved(std::vector<ActJob>& jobs) {
+  absl::MutexLock lock(&mu_);
+  BLURR_CHECK(reserved_ > 0) << "SubmitReserved without a reservation";
+  --reserved_;
   const absl::Time now = absl::Now();
   for (ActJob& job : jobs) {
     Item item;
@@ -146,12 +160,17 @@ absl::Status Scheduler::SubmitActs(std::vector<ActJob>& jobs) {
     queue_.push_back(std::move(item));
   }
   if (options_.on_queue_depth) options_.on_queue_depth(static_cast<int>(queue_.size()));
-  return absl::OkStatus();
+}
+
+void Scheduler::Unreserve() {
+  absl::MutexLock lock(&mu_);
+  BLURR_CHECK(reserved_ > 0) << "Unreserve without a reservation";
+  --reserved_;
 }
 
 absl::Status Scheduler::RefusalLocked(QueueLimit limit) const {
   if (stopping_) return absl::UnavailableError("the server is shutting down; retry on another replica");
-  if (limit == QueueLimit::kEnforce && queue_.size() >= static_cast<size_t>(options_.max_queue)) {
+  if (limit == QueueLimit::kEnforce && queue_.size() + static_cast<size_t>(reserved_) >= static_cast<size_t>(options_.max_queue)) {
     return absl::ResourceExhaustedError(absl::StrCat("the request queue is full",
                                                      options_.name.empty() ? "" : absl::StrCat(" on ", options_.name),
                                                      " (", options_.max_queue,
@@ -180,7 +199,10 @@ void Scheduler::WorkerLoop(std::function<absl::StatusOr<ActBatchFn>()> init) {
     init_done_ = true;
     if (!init_status_.ok()) return;
   }
-  auto ready = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) { return !queue_.empty() || stopping_; };
+  // A stopping worker still waits for the groups it granted a place (they are queued next).
+  auto ready = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
+    return !queue_.empty() || (stopping_ && reserved_ == 0);
+  };
   while (true) {
     std::optional<EngineTask> task;
     std::vector<ActJob> batch;
@@ -188,7 +210,7 @@ void Scheduler::WorkerLoop(std::function<absl::StatusOr<ActBatchFn>()> init) {
     {
       absl::MutexLock lock(&mu_);
       mu_.Await(absl::Condition(&ready));
-      if (queue_.empty()) return;  // stopping, and everything queued has run
+      if (queue_.empty()) return;  // stopping, everything queued has run and nothing is reserved
       const absl::Time now = absl::Now();
       // Drop what may not launch at the head, then take one task or one batch.
       while (!queue_.empty()) {

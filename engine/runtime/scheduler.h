@@ -5,7 +5,8 @@
 //     UNAVAILABLE after Shutdown(). SubmitActs admits a group (one BatchAct's Acts) as one item
 //     would be: all of it, side by side in the queue, or none of it, so a lock-step evaluator's
 //     step is never cut in two by the limit (the queue may then hold up to max_queue − 1 items
-//     plus the group).
+//     plus the group). Reserve / SubmitReserved split that admission in two, so that a group
+//     spread over several devices is admitted on all of them or none (DeviceSet::SubmitActs).
 //   * Before launch every item is checked: a passed deadline drops it with DEADLINE_EXCEEDED, a
 //     raised cancellation flag with CANCELLED. Its callback still runs exactly once.
 //   * The worker collects Acts into a batch: the head Act's batch key (its option signature)
@@ -125,6 +126,15 @@ class Scheduler {
   // moved from; on error none is queued, none of their `done` is called, and they are left as
   // they were (the caller answers them).
   absl::Status SubmitActs(std::vector<ActJob>& jobs);
+  // SubmitActs in two steps, for a caller that admits one group across several schedulers all or
+  // none (DeviceSet): Reserve checks the queue limit as SubmitActs does and, when the group may
+  // come in, holds its place (it counts as one waiting item until SubmitReserved or Unreserve);
+  // SubmitReserved then queues the group, always (a stopping worker waits for the reservations
+  // it has granted), and Unreserve gives the place back. Each granted Reserve is followed by
+  // exactly one of the two, without waiting on anything in between.
+  absl::Status Reserve();
+  void SubmitReserved(std::vector<ActJob>& jobs);
+  void Unreserve();
   // Queues a task. On error `run` is never called.
   absl::Status SubmitTask(EngineTask task, QueueLimit limit = QueueLimit::kEnforce);
   // Runs `fn` on the worker and waits for it (startup and tests; never from the worker itself).
@@ -159,6 +169,7 @@ class Scheduler {
   mutable absl::Mutex mu_;
   std::deque<Item> queue_ ABSL_GUARDED_BY(mu_);
   int running_ ABSL_GUARDED_BY(mu_) = 0;  // items taken off the queue and not yet finished
+  int reserved_ ABSL_GUARDED_BY(mu_) = 0;  // places held by Reserve for groups not yet queued
   bool stopping_ ABSL_GUARDED_BY(mu_) = false;
   bool init_done_ ABSL_GUARDED_BY(mu_) = false;
   absl::Status init_status_ ABSL_GUARDED_BY(mu_);

@@ -247,7 +247,7 @@ def test_maniskill_batch_policy_end_to_end(client):
 
 def test_maniskill_batch_policy_with_more_envs_than_the_queue_holds(client):
     # 48 lock-step envs over two devices whose queues hold 16 each: every step's BatchAct is
-    # admitted whole on each device, so no env is refused.
+    # admitted whole (on both devices at once), so no env is refused.
     n = 48
     policy = ManiSkillBatchPolicy(client, n, replan_every=1, noise_seed=11)
     policy.reset("stack the blocks")

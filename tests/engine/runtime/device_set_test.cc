@@ -342,8 +342,9 @@ TEST_F(DeviceSetTest, AFullQueueOnOneDeviceLeavesTheOthersServing) {
   release->Notify();
 }
 
-TEST_F(DeviceSetTest, AGroupOfActsGoesToEachDeviceWholeOrIsRefusedThereWhole) {
-  auto release = devices_[1]->Block();
+TEST_F(DeviceSetTest, AGroupOfActsIsAdmittedOnEveryDeviceItTouchesOrRefusedWhole) {
+  auto release_0 = devices_[0]->Block();  // device 0: its worker parked, so its queue only fills
+  auto release_1 = devices_[1]->Block();
   std::vector<std::shared_ptr<StoredEpisode>> eps;
   for (int i = 0; i < 9; ++i) eps.push_back(Insert("e" + std::to_string(i), 10, i % 3));
   // Device 1 full (max_queue 2), then a group of 9: three per device, in the order e0..e8.
@@ -351,30 +352,43 @@ TEST_F(DeviceSetTest, AGroupOfActsGoesToEachDeviceWholeOrIsRefusedThereWhole) {
   ASSERT_TRUE(set_->SubmitAct(Job(filler)).ok());
   ASSERT_TRUE(set_->SubmitAct(Job(filler)).ok());
   std::vector<absl::Notification> done(9);
-  std::vector<ActJob> jobs;
-  for (int i = 0; i < 9; ++i) {
-    ActJob job = Job(eps[i], i % 3 == 1 ? nullptr : &done[i]);
-    if (i % 3 == 1) job.done = [](ActJobResult) { ADD_FAILURE() << "a refused job's done ran"; };
-    jobs.push_back(std::move(job));
-  }
-  // Three Acts each for devices whose queues hold two: admitted whole; device 1 refuses its three.
-  const std::vector<absl::Status> statuses = set_->SubmitActs(jobs);
-  ASSERT_EQ(statuses.size(), 9u);
-  for (int i = 0; i < 9; ++i) {
-    if (i % 3 == 1) {
-      EXPECT_EQ(statuses[i].code(), absl::StatusCode::kResourceExhausted) << i;
-      EXPECT_THAT(statuses[i].message(), HasSubstr("on cpu:1"));
-      // Left to the caller as it was.
-      EXPECT_EQ(jobs[i].episode.get(), eps[i].get()) << i;
-      EXPECT_TRUE(jobs[i].done) << i;
-    } else {
-      EXPECT_TRUE(statuses[i].ok()) << i << ": " << statuses[i];
+  auto make_jobs = [&](bool may_run) {
+    std::vector<ActJob> jobs;
+    for (int i = 0; i < 9; ++i) {
+      ActJob job = Job(eps[i], &done[i]);
+      if (!may_run) job.done = [](ActJobResult) { ADD_FAILURE() << "a refused job's done ran"; };
+      jobs.push_back(std::move(job));
     }
+    return jobs;
+  };
+  std::vector<ActJob> jobs = make_jobs(/*may_run=*/false);
+  // Devices 0 and 2 have room for it; device 1 does not, so none of the step is queued.
+  const absl::Status refused = set_->SubmitActs(jobs);
+  EXPECT_EQ(refused.code(), absl::StatusCode::kResourceExhausted);
+  EXPECT_THAT(refused.message(), HasSubstr("the request queue is full on cpu:1"));
+  for (int i = 0; i < 9; ++i) {
+    EXPECT_EQ(jobs[i].episode.get(), eps[i].get()) << i;  // left to the caller as it was
+    EXPECT_TRUE(jobs[i].done) << i;
   }
-  for (int i : {0, 2, 3, 5, 6, 8}) ASSERT_TRUE(done[i].WaitForNotificationWithTimeout(absl::Seconds(30))) << i;
-  EXPECT_THAT(devices_[0]->Ran(), ElementsAre("e0", "e3", "e6"));
+  EXPECT_EQ(set_->Loads()[0].queued_work, 1);  // the parked worker's task, nothing queued
+  EXPECT_EQ(set_->Loads()[2].queued_work, 0);
+  // The places held on device 0 and 2 were given back: device 0 still takes max_queue (2) Acts.
+  auto lone = Insert("lone", 10, 0);
+  ASSERT_TRUE(set_->SubmitAct(Job(lone)).ok());
+  ASSERT_TRUE(set_->SubmitAct(Job(lone)).ok());
+  EXPECT_EQ(set_->SubmitAct(Job(lone)).code(), absl::StatusCode::kResourceExhausted);
+  release_0->Notify();
+  release_1->Notify();
+  // Once the queues drain, the same step is admitted whole and runs on its three devices.
+  for (int d = 0; d < kDevices; ++d) {
+    for (int tries = 0; set_->Loads()[d].queued_work > 0 && tries < 3000; ++tries) absl::SleepFor(absl::Milliseconds(10));
+  }
+  jobs = make_jobs(/*may_run=*/true);
+  ASSERT_TRUE(set_->SubmitActs(jobs).ok());
+  for (int i = 0; i < 9; ++i) ASSERT_TRUE(done[i].WaitForNotificationWithTimeout(absl::Seconds(30))) << i;
+  EXPECT_THAT(devices_[0]->Ran(), ElementsAre("lone", "lone", "e0", "e3", "e6"));
+  EXPECT_THAT(devices_[1]->Ran(), ElementsAre("filler", "filler", "e1", "e4", "e7"));
   EXPECT_THAT(devices_[2]->Ran(), ElementsAre("e2", "e5", "e8"));
-  release->Notify();
 }
 
 TEST_F(DeviceSetTest, EndRunsOnTheEpisodesDeviceAfterItsQueuedActs) {

@@ -172,6 +172,42 @@ TEST(SchedulerTest, AGroupOfActsIsAdmittedWholeOrRefusedWhole) {
   EXPECT_EQ(s->SubmitActs(after).code(), absl::StatusCode::kUnavailable);
 }
 
+TEST(SchedulerTest, AReservationHoldsOnePlaceAndAStoppingWorkerWaitsForIt) {
+  Recorder rec;
+  SchedulerOptions o;
+  o.max_queue = 2;
+  o.max_batch = 8;
+  auto s = MakeScheduler(&rec, o);
+  auto release = BlockWorker(*s);
+  Collected out;
+  ASSERT_TRUE(s->SubmitAct(Job(MakeStored("first"), "k", "first", &out)).ok());
+  // One item waiting and one place reserved: the queue counts as full.
+  ASSERT_TRUE(s->Reserve().ok());
+  EXPECT_EQ(s->Reserve().code(), absl::StatusCode::kResourceExhausted);
+  EXPECT_EQ(s->SubmitAct(Job(MakeStored("late"), "k", "late", &out)).code(), absl::StatusCode::kResourceExhausted);
+  s->Unreserve();  // given back: room for one more again
+  ASSERT_TRUE(s->Reserve().ok());
+  // Shutdown while the reservation is held: the worker runs what is queued, then waits for the
+  // reserved group instead of exiting past it.
+  release->Notify();
+  std::thread stopper([&] { s->Shutdown(); });
+  out.WaitFor(1);
+  // Once the stopper is in, no new place is granted (until then one may be: it is given back).
+  absl::Status late = s->Reserve();
+  for (int tries = 0; late.ok() && tries < 3000; ++tries) {
+    s->Unreserve();
+    absl::SleepFor(absl::Milliseconds(10));
+    late = s->Reserve();
+  }
+  EXPECT_EQ(late.code(), absl::StatusCode::kUnavailable);
+  std::vector<ActJob> group;
+  for (int i = 0; i < 3; ++i) group.push_back(Job(MakeStored("g" + std::to_string(i)), "k", "group", &out));
+  s->SubmitReserved(group);
+  stopper.join();
+  EXPECT_EQ(out.count(), 4);
+  for (auto& [tag, r] : out.results) EXPECT_TRUE(tag == "first" || tag == "group") << tag;
+}
+
 TEST(SchedulerTest, ExpiredAndCancelledRequestsAreDroppedBeforeLaunch) {
   Recorder rec;
   auto s = MakeScheduler(&rec);
