@@ -1,6 +1,8 @@
 #include "engine/backend/backend.h"
 
+#include <algorithm>
 #include <utility>
+#include <vector>
 
 #include "absl/strings/str_cat.h"
 #include "engine/backend/op_checks.h"
@@ -46,27 +48,51 @@ absl::StatusOr<double> Backend::SecondsBetween(int from_slot, int to_slot) {
 }
 
 absl::Status Backend::CopyMany(absl::Span<const CopyPair> copies) {
-  auto bytes_of = [](const Tensor& t) {
-    const char* p = static_cast<const char*>(t.raw());
-    return std::pair<const char*, const char*>(p, p + t.nbytes());
-  };
-  auto overlap = [](std::pair<const char*, const char*> a, std::pair<const char*, const char*> b) {
-    return a.first < b.second && b.first < a.second;
-  };
   for (size_t i = 0; i < copies.size(); ++i) {
     if (!copies[i].src.defined() || !copies[i].dst.defined()) {
       return absl::InvalidArgumentError(absl::StrCat("CopyMany: copy ", i, " has an undefined tensor"));
     }
   }
+  // Every dst must be disjoint from every other copy's dst and src (they run together). Checked on
+  // sorted ranges, O(n log n): a batch of 16 copies ~600 cache blocks (18 layers x K, V x 16), and
+  // a check of all pairs took milliseconds of host time while the device waited for the copies.
+  struct Range {
+    const char* begin;
+    const char* end;
+    size_t copy;
+  };
+  auto range_of = [](const Tensor& t, size_t copy) {
+    const char* p = static_cast<const char*>(t.raw());
+    return Range{p, p + t.nbytes(), copy};
+  };
+  std::vector<Range> dsts;
+  dsts.reserve(copies.size());
   for (size_t i = 0; i < copies.size(); ++i) {
-    const auto dst = bytes_of(copies[i].dst);
-    if (dst.first == dst.second) continue;
-    for (size_t j = 0; j < copies.size(); ++j) {
-      if (j == i) continue;
-      if (overlap(dst, bytes_of(copies[j].dst)) || overlap(dst, bytes_of(copies[j].src))) {
-        return absl::InvalidArgumentError(absl::StrCat("CopyMany: the dst of copy ", i, " overlaps copy ", j,
-                                                       " (copies run together: give each its own bytes)"));
-      }
+    const Range d = range_of(copies[i].dst, i);
+    if (d.begin != d.end) dsts.push_back(d);
+  }
+  std::sort(dsts.begin(), dsts.end(), [](const Range& x, const Range& y) { return x.begin < y.begin; });
+  auto overlapping = [](size_t dst_copy, size_t other) {
+    return absl::InvalidArgumentError(absl::StrCat("CopyMany: the dst of copy ", dst_copy, " overlaps copy ", other,
+                                                   " (copies run together: give each its own bytes)"));
+  };
+  // Sorted by start, two dsts overlap iff one starts before the farthest end seen so far.
+  size_t reach = 0;
+  for (size_t k = 1; k < dsts.size(); ++k) {
+    if (dsts[k].begin < dsts[reach].end) {
+      return overlapping(std::min(dsts[k].copy, dsts[reach].copy), std::max(dsts[k].copy, dsts[reach].copy));
+    }
+    if (dsts[k].end > dsts[reach].end) reach = k;
+  }
+  // Disjoint and sorted by start, the dsts are sorted by end too: those a src overlaps are a run
+  // from the first that ends after the src begins.
+  for (size_t j = 0; j < copies.size(); ++j) {
+    const Range src = range_of(copies[j].src, j);
+    if (src.begin == src.end) continue;
+    auto it = std::upper_bound(dsts.begin(), dsts.end(), src.begin,
+                               [](const char* p, const Range& d) { return p < d.end; });
+    for (; it != dsts.end() && it->begin < src.end; ++it) {
+      if (it->copy != j) return overlapping(it->copy, j);
     }
   }
   return CopyManyChecked(copies);

@@ -348,6 +348,47 @@ TEST_F(CpuBackendTest, CopyManyCopiesEachPairAndRejectsOverlaps) {
   ExpectInvalid(backend_->CopyMany({{a, Alloc(DType::kF32, {3, 4})}}), {"Copy", "[3, 5]", "[3, 4]"});
 }
 
+// The overlap rule (no dst shares a byte with another copy's dst or src) on random row ranges of
+// one block, against the check of every pair: same verdict, and a refused set copies nothing.
+TEST_F(CpuBackendTest, CopyManyOverlapCheckAgreesWithEveryPairOnRandomRanges) {
+  Rng rng(17);
+  auto pick = [&rng](int n) { return static_cast<int64_t>(rng.NextU64() % static_cast<uint64_t>(n)); };
+  constexpr int64_t kRows = 64;
+  int refused = 0;
+  for (int trial = 0; trial < 400; ++trial) {
+    Tensor block = Random({kRows, 4});
+    const std::vector<float> before(block.data<float>(), block.data<float>() + block.numel());
+    std::vector<Backend::CopyPair> copies;
+    std::vector<std::pair<int64_t, int64_t>> dst_rows, src_rows;
+    const int n = 1 + static_cast<int>(pick(10));
+    for (int i = 0; i < n; ++i) {
+      const int64_t rows = pick(4);  // 0 rows: an empty copy, never in conflict
+      const int64_t d0 = pick(static_cast<int>(kRows - rows) + 1);
+      const int64_t s0 = pick(static_cast<int>(kRows - rows) + 1);
+      copies.push_back({block.Slice(s0, s0 + rows), block.Slice(d0, d0 + rows)});
+      dst_rows.push_back({d0, d0 + rows});
+      src_rows.push_back({s0, s0 + rows});
+    }
+    auto meet = [](std::pair<int64_t, int64_t> x, std::pair<int64_t, int64_t> y) {
+      return x.first < x.second && y.first < y.second && x.first < y.second && y.first < x.second;
+    };
+    bool conflict = false;
+    for (int i = 0; i < n; ++i) {
+      for (int j = 0; j < n; ++j) {
+        if (i != j && (meet(dst_rows[i], dst_rows[j]) || meet(dst_rows[i], src_rows[j]))) conflict = true;
+      }
+    }
+    const absl::Status s = backend_->CopyMany(copies);
+    ASSERT_EQ(s.ok(), !conflict) << "trial " << trial << ": " << s;
+    if (!conflict) continue;
+    ++refused;
+    EXPECT_THAT(std::string(s.message()), HasSubstr("overlaps copy"));
+    ASSERT_EQ(std::memcmp(before.data(), block.raw(), block.nbytes()), 0) << "trial " << trial;
+  }
+  EXPECT_GT(refused, 40);  // both verdicts were exercised
+  EXPECT_LT(refused, 360);
+}
+
 // ---- GEMM --------------------------------------------------------------------------------------
 
 struct GemmShape {
