@@ -77,9 +77,10 @@ ABSL_FLAG(absl::Duration, episode_ttl, absl::Minutes(10), "evict an episode idle
 ABSL_FLAG(int64_t, max_receive_bytes, int64_t{16} << 20, "largest request message accepted, bytes");
 ABSL_FLAG(int, max_queue, 64,
           "requests waiting for a device's engine beyond which RESOURCE_EXHAUSTED is returned (per device)");
-ABSL_FLAG(int, max_batch, 1,
+ABSL_FLAG(int, max_batch, 0,
           "Acts of different episodes (same options) run as one model pass, at most this many (per device); each "
-          "device's activation arena grows about linearly with it. 1: one Act at a time");
+          "device's activation arena grows about linearly with it (pi0 bf16: +2.2 GB at 16). 1: one Act at a time; "
+          "0: 16 on CUDA devices, 1 on CPU engines");
 ABSL_FLAG(int, warmup_acts, 3, "Acts run before reporting SERVING");
 ABSL_FLAG(absl::Duration, drain_timeout, absl::Seconds(30), "how long a SIGTERM drain waits for calls in flight");
 ABSL_FLAG(absl::Duration, drain_grace, absl::Milliseconds(500),
@@ -195,14 +196,17 @@ int Run() {
   const int64_t max_receive = absl::GetFlag(FLAGS_max_receive_bytes);
   const int max_queue = absl::GetFlag(FLAGS_max_queue);
   const int warmup_acts = absl::GetFlag(FLAGS_warmup_acts);
-  const int max_batch = absl::GetFlag(FLAGS_max_batch);
+  // 0: batching on GPUs, where 16 robots in closed loop get 2.6x the Acts/s of one-at-a-time at a
+  // third of the latency (H100, benchmarks/RESULTS.md session 15); the CPU reference runs one Act.
+  const int max_batch_flag = absl::GetFlag(FLAGS_max_batch);
+  const int max_batch = max_batch_flag != 0 ? max_batch_flag : ((*devices)[0].device.is_cpu() ? 1 : 16);
   if (max_episodes < 1) return BadFlag("--max_episodes must be at least 1");
   if (cache_limit < 1) return BadFlag("--episode_cache_limit_bytes must be positive");
   if (ttl <= absl::ZeroDuration()) return BadFlag("--episode_ttl must be positive (or inf)");
   if (max_receive < 1024 || max_receive > INT32_MAX) return BadFlag("--max_receive_bytes must be in 1024..2147483647");
   if (max_queue < 1) return BadFlag("--max_queue must be at least 1");
   if (warmup_acts < 0) return BadFlag("--warmup_acts must not be negative");
-  if (max_batch < 1 || max_batch > 256) return BadFlag("--max_batch must be in 1..256");
+  if (max_batch < 1 || max_batch > 256) return BadFlag("--max_batch must be in 1..256 (or 0: the device's default)");
 
   std::shared_ptr<grpc::ServerCredentials> credentials = grpc::InsecureServerCredentials();
   const std::string tls_cert = absl::GetFlag(FLAGS_tls_cert);

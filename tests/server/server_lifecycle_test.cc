@@ -442,7 +442,8 @@ TEST(ServerLifecycleTest, BadFlagsExitWithCodeTwoAndStartupFailuresWithOne) {
   EXPECT_EQ(ServerProcess::RunToExit(with({"--synthetic", "pi0-tiny", "--preset", "turbo"})), 2);
   EXPECT_EQ(ServerProcess::RunToExit(with({"--synthetic", "pi0-tiny", "--device", "tpu"})), 2);
   EXPECT_EQ(ServerProcess::RunToExit(with({"--synthetic", "pi0-tiny", "--max_queue", "0"})), 2);
-  EXPECT_EQ(ServerProcess::RunToExit(with({"--synthetic", "pi0-tiny", "--max_batch", "0"})), 2);
+  EXPECT_EQ(ServerProcess::RunToExit(with({"--synthetic", "pi0-tiny", "--max_batch", "-1"})), 2);
+  EXPECT_EQ(ServerProcess::RunToExit(with({"--synthetic", "pi0-tiny", "--max_batch", "257"})), 2);
   EXPECT_EQ(ServerProcess::RunToExit(with({"--synthetic", "pi0-tiny", "--tls_cert", "/nonexistent.pem"})), 2);
   EXPECT_EQ(ServerProcess::RunToExit(with({"--synthetic", "pi0-tiny", "--auth_token_file", "/nonexistent"})), 2);
   EXPECT_EQ(ServerProcess::RunToExit(with({"--synthetic", "no-such-model"})), 1);

@@ -120,6 +120,7 @@ TEST_F(ServerTest, GetServerInfoDescribesModelDeviceAndLimits) {
   EXPECT_EQ(info.max_receive_bytes(), kMaxReceiveBytes);
   EXPECT_EQ(info.max_queue(), 256);
   EXPECT_EQ(info.max_batch_act_items(), 256);
+  EXPECT_EQ(info.max_batch(), 1);  // --max_batch's default on a CPU engine (16 on CUDA devices)
   EXPECT_GT(info.max_episodes(), 0);
   EXPECT_GT(info.episode_cache_limit_bytes(), 0);
   EXPECT_EQ(info.episode_ttl_s(), 600.0);
