@@ -159,6 +159,50 @@ WarmupInput MakeWarmupInput(const Engine& engine) {
   return w;
 }
 
+// Warms one device up on its worker: `acts` single Acts, then (max_batch > 1) one pass of each
+// batch size 2..max_batch, so that the cuBLASLt plans for each batch's row counts are picked (and
+// timed) before SERVING, not in the first passes under load: on an H100 each new batch size's first
+// pass took ~0.5 s, a p99 of 450-560 ms over the first 10-25 s of 16 robots (RESULTS.md session 15).
+// One pass per size: a batch's graph is recorded on its key's second use, so a real batch of the
+// same shapes records it at once, and warm-up keys that traffic never matches take no graph slot.
+absl::Status WarmUpDevice(Engine& engine, Scheduler& scheduler, const InferenceOptions& options, int acts,
+                          int max_batch, const absl::Notification& shutdown) {
+  const WarmupInput input = MakeWarmupInput(engine);
+  const int n = max_batch > 1 ? max_batch : 1;
+  std::vector<std::unique_ptr<Episode>> episodes;
+  absl::Status started;
+  BLURR_RETURN_IF_ERROR(scheduler.RunOnWorker([&] {
+    for (int i = 0; started.ok() && i < n; ++i) {
+      absl::StatusOr<std::unique_ptr<Episode>> e = engine.StartEpisode("warm up", options, static_cast<uint64_t>(i));
+      if (e.ok()) episodes.push_back(*std::move(e));
+      started = e.status();
+    }
+  }));
+  absl::Status warm = started;
+  for (int i = 0; warm.ok() && i < acts && !shutdown.HasBeenNotified(); ++i) {
+    absl::Status act;
+    warm = scheduler.RunOnWorker([&] { act = engine.Act(*episodes[0], input.observation).status(); });
+    if (warm.ok()) warm = act;
+  }
+  for (int b = 2; warm.ok() && acts > 0 && b <= max_batch && !shutdown.HasBeenNotified(); ++b) {
+    std::vector<Episode*> batch;
+    std::vector<const Observation*> observations;
+    for (int i = 0; i < b; ++i) {
+      batch.push_back(episodes[i].get());
+      observations.push_back(&input.observation);
+    }
+    absl::Status pass;
+    warm = scheduler.RunOnWorker([&] {
+      for (absl::StatusOr<ActOutput>& r : engine.ActBatch(batch, observations)) {
+        if (pass.ok() && !r.ok()) pass = absl::Status(r.status().code(), absl::StrCat("a batch of ", b, ": ", r.status().message()));
+      }
+    });
+    if (warm.ok()) warm = pass;
+  }
+  (void)scheduler.RunOnWorker([&] { episodes.clear(); });  // device memory is freed on the worker
+  return warm;
+}
+
 int Run() {
   // ---- flags ----
   EngineOptions eo;
@@ -379,21 +423,8 @@ int Run() {
     const absl::Time warm_start = absl::Now();
     std::vector<absl::Status> warm_status(num_devices);
     OnEveryDevice(num_devices, [&](int d) {
-      Engine& engine = *engines[d];
-      Scheduler& scheduler = *schedulers[d];
-      WarmupInput input = MakeWarmupInput(engine);
-      absl::StatusOr<std::unique_ptr<Episode>> episode = absl::UnknownError("unset");
-      absl::Status warm = scheduler.RunOnWorker([&] {
-        episode = engine.StartEpisode("warm up", InferenceOptionsFromPreset(preset).value(), 0);
-      });
-      if (warm.ok()) warm = episode.status();
-      for (int i = 0; warm.ok() && i < warmup_acts && !shutdown.HasBeenNotified(); ++i) {
-        absl::Status act;
-        warm = scheduler.RunOnWorker([&] { act = engine.Act(**episode, input.observation).status(); });
-        if (warm.ok()) warm = act;
-      }
-      (void)scheduler.RunOnWorker([&] { episode = absl::UnknownError("released"); });
-      warm_status[d] = warm;
+      warm_status[d] = WarmUpDevice(*engines[d], *schedulers[d], InferenceOptionsFromPreset(preset).value(),
+                                    warmup_acts, max_batch, shutdown);
     });
     for (int d = 0; d < num_devices; ++d) {
       if (warm_status[d].ok()) continue;
@@ -403,8 +434,9 @@ int Run() {
       server->Shutdown(std::chrono::system_clock::now());
       return 1;
     }
-    BLURR_LOG(INFO) << "warm-up: " << warmup_acts << " Acts per device in "
-                    << absl::FormatDuration(absl::Now() - warm_start);
+    BLURR_LOG(INFO) << "warm-up: " << warmup_acts << " Acts"
+                    << (max_batch > 1 ? absl::StrCat(" and a pass of each batch size 2..", max_batch) : "")
+                    << " per device in " << absl::FormatDuration(absl::Now() - warm_start);
   }
 
   // ---- serve ----
