@@ -186,9 +186,40 @@ absl::StatusOr<v1::ActResponse> PolicyClient::Act(const v1::ActRequest& request,
 
 absl::StatusOr<std::vector<absl::StatusOr<v1::ActResponse>>> PolicyClient::BatchAct(
     const v1::BatchActRequest& request, const CallOptions& call) {
+  const absl::Time deadline = Deadline(call, options_.timeout);
+  const int n = request.requests_size();
+  int limit = n;
+  if (n > 1) {
+    if (max_batch_act_items_.load() < 0) {
+      absl::StatusOr<v1::GetServerInfoResponse> info = GetServerInfo({.timeout = std::max(deadline - absl::Now(), absl::Nanoseconds(1))});
+      if (!info.ok()) return info.status();
+      max_batch_act_items_.store(info->max_batch_act_items());
+    }
+    if (const int server = max_batch_act_items_.load(); server > 0) limit = server;
+  }
+  if (n <= limit) return BatchActCall(request, deadline);
+  std::vector<absl::StatusOr<v1::ActResponse>> items;
+  items.reserve(n);
+  for (int start = 0; start < n; start += limit) {
+    v1::BatchActRequest part;
+    for (int i = start; i < std::min(n, start + limit); ++i) *part.add_requests() = request.requests(i);
+    auto part_items = BatchActCall(part, deadline);
+    if (!part_items.ok()) return part_items.status();
+    for (auto& item : *part_items) items.push_back(std::move(item));
+  }
+  return items;
+}
+
+absl::StatusOr<std::vector<absl::StatusOr<v1::ActResponse>>> PolicyClient::BatchActCall(
+    const v1::BatchActRequest& request, absl::Time deadline) {
+  const absl::Duration left = deadline - absl::Now();
+  if (left <= absl::ZeroDuration()) {
+    return absl::DeadlineExceededError("the BatchAct's deadline passed before all its requests were sent; give it "
+                                       "a longer timeout");
+  }
   // A batch spans episodes, so it names none for routing.
   auto response = CallWithRetry<v1::BatchActResponse>(
-      call, "", [&](grpc::ClientContext* c, v1::BatchActResponse* r) { return stub_->BatchAct(c, request, r); });
+      {.timeout = left}, "", [&](grpc::ClientContext* c, v1::BatchActResponse* r) { return stub_->BatchAct(c, request, r); });
   if (!response.ok()) return response.status();
   if (response->items_size() != request.requests_size()) {
     return absl::InternalError(absl::StrCat("BatchAct sent ", request.requests_size(), " requests but got ",

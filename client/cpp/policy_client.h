@@ -29,6 +29,7 @@
 //     own connection (a local subchannel pool), so two clients in one process model two robots.
 #pragma once
 
+#include <atomic>
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -125,7 +126,10 @@ class PolicyClient {
   absl::StatusOr<v1::StartEpisodeResponse> StartEpisode(const v1::StartEpisodeRequest& request,
                                                         const CallOptions& call = {});
   absl::StatusOr<v1::ActResponse> Act(const v1::ActRequest& request, const CallOptions& call = {});
-  // The call's status, then one status-or-response per request, in order.
+  // The call's status, then one status-or-response per request, in order. More requests than the
+  // server takes in one call (GetServerInfo's max_batch_act_items, read once and kept; 0 from an
+  // older server: no limit) go as several calls, one after another, under the one deadline; an
+  // error of any of them is the whole call's.
   absl::StatusOr<std::vector<absl::StatusOr<v1::ActResponse>>> BatchAct(const v1::BatchActRequest& request,
                                                                          const CallOptions& call = {});
   absl::StatusOr<v1::EndEpisodeResponse> EndEpisode(absl::string_view episode_id, const CallOptions& call = {});
@@ -143,7 +147,12 @@ class PolicyClient {
   template <class Response, class Attempt>
   absl::StatusOr<Response> CallWithRetry(const CallOptions& call, absl::string_view episode_id, Attempt attempt);
 
+  // One BatchAct call (no split) under `deadline`.
+  absl::StatusOr<std::vector<absl::StatusOr<v1::ActResponse>>> BatchActCall(const v1::BatchActRequest& request,
+                                                                             absl::Time deadline);
+
   PolicyClientOptions options_;
+  std::atomic<int> max_batch_act_items_{-1};  // the server's, once read (-1: not yet)
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::PolicyService::Stub> stub_;
 };

@@ -73,8 +73,17 @@ class FakeService final : public v1::PolicyService::Service {
     }
     return Chunk(*q, r);
   }
+  std::vector<int> batch_sizes() {
+    absl::MutexLock lock(&mu_);
+    return batch_sizes_;
+  }
+
   grpc::Status BatchAct(grpc::ServerContext* c, const v1::BatchActRequest* q, v1::BatchActResponse* r) override {
     if (auto s = Enter("BatchAct", c); !s.ok()) return s;
+    {
+      absl::MutexLock lock(&mu_);
+      batch_sizes_.push_back(q->requests_size());
+    }
     for (const v1::ActRequest& one : q->requests()) {
       v1::BatchActItem* item = r->add_items();
       grpc::Status s = Chunk(one, item->mutable_response());
@@ -142,6 +151,7 @@ class FakeService final : public v1::PolicyService::Service {
 
   absl::Mutex mu_;
   std::vector<SeenCall> calls_ ABSL_GUARDED_BY(mu_);
+  std::vector<int> batch_sizes_ ABSL_GUARDED_BY(mu_);  // requests per BatchAct call
 };
 
 class PolicyClientTest : public ::testing::Test {
@@ -298,6 +308,39 @@ TEST_F(PolicyClientTest, BatchActItemsSucceedOrFailOnTheirOwn) {
   ASSERT_TRUE((*items)[2].ok());
   EXPECT_EQ((*items)[2]->episode_id(), "ep-c");
   EXPECT_EQ((*items)[2]->actions(5), 25.0f);
+}
+
+// More requests than the server takes in one call go as several calls, in order, under the one
+// deadline; a bad item still fails alone, and the limit is read once per client.
+TEST_F(PolicyClientTest, BatchActSplitsWhatOneCallCannotCarry) {
+  service_.max_batch_act_items = 2;
+  auto client = Client();
+  v1::BatchActRequest batch;
+  for (int i = 0; i < 5; ++i) *batch.add_requests() = Request(absl::StrCat("ep-", i), i, {0, 0});
+  *batch.mutable_requests(3) = Request("ep-bad", 3, {0});  // the wrong state size
+  for (int round = 0; round < 2; ++round) {
+    auto items = client->BatchAct(batch);
+    ASSERT_TRUE(items.ok()) << items.status();
+    ASSERT_EQ(items->size(), 5u);
+    for (int i : {0, 1, 2, 4}) {
+      ASSERT_TRUE((*items)[i].ok()) << i << ": " << (*items)[i].status();
+      EXPECT_EQ((*items)[i]->episode_id(), absl::StrCat("ep-", i));
+      EXPECT_EQ((*items)[i]->actions(0), static_cast<float>(i));
+    }
+    EXPECT_EQ((*items)[3].status().code(), absl::StatusCode::kInvalidArgument);
+  }
+  EXPECT_THAT(service_.batch_sizes(), ElementsAre(2, 2, 1, 2, 2, 1));
+  int infos = 0;
+  for (const SeenCall& c : service_.calls()) infos += c.method == "GetServerInfo";
+  EXPECT_EQ(infos, 1);
+  // A single request needs no limit, so a fresh client sends it without asking for one.
+  auto fresh = Client();
+  v1::BatchActRequest one;
+  *one.add_requests() = Request("ep-one", 7, {0, 0});
+  ASSERT_TRUE(fresh->BatchAct(one).ok());
+  infos = 0;
+  for (const SeenCall& c : service_.calls()) infos += c.method == "GetServerInfo";
+  EXPECT_EQ(infos, 1);
 }
 
 TEST_F(PolicyClientTest, StreamActAnswersInOrderAndSurvivesAnError) {
