@@ -163,8 +163,9 @@ WarmupInput MakeWarmupInput(const Engine& engine) {
 // batch size 2..max_batch, so that the cuBLASLt plans for each batch's row counts are picked (and
 // timed) before SERVING, not in the first passes under load: on an H100 each new batch size's first
 // pass took ~0.5 s, a p99 of 450-560 ms over the first 10-25 s of 16 robots (RESULTS.md session 15).
-// One pass per size, for at most 30 s in all. A batch's graph is recorded on its key's second use, so a real batch of the
-// same shapes records it at once, and warm-up keys that traffic never matches take no graph slot.
+// One pass per size, for at most 30 s in all. A batch's graph is recorded on its key's second
+// use, so a real batch of the same shapes records it at once, and warm-up keys that traffic never
+// matches take no graph slot.
 absl::Status WarmUpDevice(Engine& engine, Scheduler& scheduler, const InferenceOptions& options, int acts,
                           int max_batch, const absl::Notification& shutdown) {
   const WarmupInput input = MakeWarmupInput(engine);
@@ -189,8 +190,8 @@ absl::Status WarmUpDevice(Engine& engine, Scheduler& scheduler, const InferenceO
   constexpr absl::Duration kBatchWarmup = absl::Seconds(30);
   const absl::Time batch_deadline = absl::Now() + kBatchWarmup;
   int warmed = 1;
-  for (int b = 2; warm.ok() && acts > 0 && b <= max_batch && !shutdown.HasBeenNotified() && absl::Now() < batch_deadline;
-       ++b) {
+  for (int b = 2; warm.ok() && acts > 0 && b <= max_batch && absl::Now() < batch_deadline; ++b) {
+    if (shutdown.HasBeenNotified()) break;
     std::vector<Episode*> batch;
     std::vector<const Observation*> observations;
     for (int i = 0; i < b; ++i) {
@@ -200,13 +201,15 @@ absl::Status WarmUpDevice(Engine& engine, Scheduler& scheduler, const InferenceO
     absl::Status pass;
     warm = scheduler.RunOnWorker([&] {
       for (absl::StatusOr<ActOutput>& r : engine.ActBatch(batch, observations)) {
-        if (pass.ok() && !r.ok()) pass = absl::Status(r.status().code(), absl::StrCat("a batch of ", b, ": ", r.status().message()));
+        if (pass.ok() && !r.ok()) {
+          pass = absl::Status(r.status().code(), absl::StrCat("a batch of ", b, ": ", r.status().message()));
+        }
       }
     });
     if (warm.ok()) warm = pass;
     if (warm.ok()) warmed = b;
   }
-  if (warm.ok() && warmed < max_batch && acts > 0) {
+  if (warm.ok() && warmed < max_batch && acts > 0 && !shutdown.HasBeenNotified()) {
     BLURR_LOG(WARNING) << engine.backend().Name() << ": warm-up covered batch sizes up to " << warmed << " of "
                        << max_batch << " in " << absl::FormatDuration(kBatchWarmup)
                        << "; the larger sizes' first passes run slow under load";

@@ -191,7 +191,8 @@ absl::StatusOr<std::vector<absl::StatusOr<v1::ActResponse>>> PolicyClient::Batch
   int limit = n;
   if (n > 1) {
     if (max_batch_act_items_.load() < 0) {
-      absl::StatusOr<v1::GetServerInfoResponse> info = GetServerInfo({.timeout = std::max(deadline - absl::Now(), absl::Nanoseconds(1))});
+      const absl::Duration left = std::max(deadline - absl::Now(), absl::Nanoseconds(1));
+      absl::StatusOr<v1::GetServerInfoResponse> info = GetServerInfo({.timeout = left});
       if (!info.ok()) return info.status();
       max_batch_act_items_.store(info->max_batch_act_items());
     }
@@ -218,8 +219,10 @@ absl::StatusOr<std::vector<absl::StatusOr<v1::ActResponse>>> PolicyClient::Batch
                                        "a longer timeout");
   }
   // A batch spans episodes, so it names none for routing.
-  auto response = CallWithRetry<v1::BatchActResponse>(
-      {.timeout = left}, "", [&](grpc::ClientContext* c, v1::BatchActResponse* r) { return stub_->BatchAct(c, request, r); });
+  auto response = CallWithRetry<v1::BatchActResponse>({.timeout = left}, "",
+                                                      [&](grpc::ClientContext* c, v1::BatchActResponse* r) {
+                                                        return stub_->BatchAct(c, request, r);
+                                                      });
   if (!response.ok()) return response.status();
   if (response->items_size() != request.requests_size()) {
     return absl::InternalError(absl::StrCat("BatchAct sent ", request.requests_size(), " requests but got ",

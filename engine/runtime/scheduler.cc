@@ -170,7 +170,8 @@ void Scheduler::Unreserve() {
 
 absl::Status Scheduler::RefusalLocked(QueueLimit limit) const {
   if (stopping_) return absl::UnavailableError("the server is shutting down; retry on another replica");
-  if (limit == QueueLimit::kEnforce && queue_.size() + static_cast<size_t>(reserved_) >= static_cast<size_t>(options_.max_queue)) {
+  const size_t waiting = queue_.size() + static_cast<size_t>(reserved_);  // a reserved place counts as waiting
+  if (limit == QueueLimit::kEnforce && waiting >= static_cast<size_t>(options_.max_queue)) {
     return absl::ResourceExhaustedError(absl::StrCat("the request queue is full",
                                                      options_.name.empty() ? "" : absl::StrCat(" on ", options_.name),
                                                      " (", options_.max_queue,
