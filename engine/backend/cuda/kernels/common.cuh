@@ -166,6 +166,8 @@ __device__ __forceinline__ uint4 LoadStreaming(const void* p) {
 __device__ __forceinline__ void MbarInit(uint32_t bar, unsigned count) {
   asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;" ::"r"(bar), "r"(count) : "memory");
 }
+// Makes this thread's mbarrier inits visible to the cluster (and the async proxy) before use.
+__device__ __forceinline__ void MbarInitFence() { asm volatile("fence.mbarrier_init.release.cluster;" ::: "memory"); }
 __device__ __forceinline__ void MbarArriveExpectTx(uint32_t bar, unsigned bytes) {
   asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;" ::"r"(bar), "r"(bytes) : "memory");
 }

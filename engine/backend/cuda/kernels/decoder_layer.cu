@@ -128,9 +128,7 @@ constexpr int kProfileMarks = kDecoderLayerProfileIntervals + 1;
 static_assert(kDecoderLayerProfilePhases + kDecoderLayerProfileIntervals <= 31, "the profile's 32 slots");
 __device__ __forceinline__ void Mark(unsigned long long* profile, int i) {
   if (profile == nullptr || blockIdx.x != 0 || threadIdx.x != 0) return;
-  unsigned long long now;
-  asm volatile("mov.u64 %0, %%globaltimer;" : "=l"(now));
-  profile[i] = now;
+  profile[i] = GlobalTimerNs();
   if (i == kProfileMarks - 1) {
     for (int k = 1; k < kProfileMarks; ++k) profile[kDecoderLayerProfilePhases + k - 1] += profile[k] - profile[k - 1];
     profile[31] += 1;
@@ -526,7 +524,7 @@ __global__ void __launch_bounds__(kLayerThreads, 1) DecoderLayerKernel(const __g
     if (threadIdx.x == 0) {
       const unsigned b = static_cast<unsigned>(__cvta_generic_to_shared(&stage_bar));
       MbarInit(b, 1);
-      asm volatile("fence.mbarrier_init.release.cluster;" ::: "memory");
+      MbarInitFence();
     }
     __syncthreads();
   }

@@ -178,7 +178,7 @@ __global__ void MbarWaitProbeKernel(bool arrive) {
   __shared__ alignas(8) uint64_t bar;
   const uint32_t addr = SmemAddr(&bar);
   MbarInit(addr, 1);
-  asm volatile("fence.mbarrier_init.release.cluster;" ::: "memory");
+  MbarInitFence();
   if (arrive) MbarArrive(addr);
   MbarWait(addr, 0);
 }

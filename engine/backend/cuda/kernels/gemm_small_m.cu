@@ -359,7 +359,7 @@ __global__ void __launch_bounds__(kThreads, 2) SmallMGemmKernel(const __grid_con
         MbarInit(SmemAddr(&full_bar[r]), 1);
         MbarInit(SmemAddr(&empty_bar[r]), kAllWarps);
       }
-      asm volatile("fence.mbarrier_init.release.cluster;" ::: "memory");
+      MbarInitFence();
     }
     __syncthreads();
     if (warp == 0) {
