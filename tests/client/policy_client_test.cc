@@ -177,6 +177,17 @@ class PolicyClientTest : public ::testing::Test {
     return c.ok() ? *std::move(c) : nullptr;
   }
 
+  // Client options of the load runner's tests. Each robot opens its own channel; on a loaded CI
+  // machine a first connection attempt can fail and gRPC then waits ~1 s before reconnecting:
+  // retries that span it keep these tests about the load runner. (Seen once in CI: a robot's
+  // StartEpisode never reached the server.)
+  PolicyClientOptions LoadClientOptions() const {
+    PolicyClientOptions o;
+    o.target = target_;
+    o.retry = {.max_attempts = 12, .initial_backoff = absl::Milliseconds(100), .max_backoff = absl::Milliseconds(500)};
+    return o;
+  }
+
   static v1::ActRequest Request(const std::string& episode, uint8_t pixel, std::vector<float> state) {
     v1::ActRequest q;
     q.set_episode_id(episode);
@@ -362,12 +373,7 @@ TEST_F(PolicyClientTest, StreamActAnswersInOrderAndSurvivesAnError) {
 }
 
 TEST_F(PolicyClientTest, LoadRunsEveryRobotAndCountsErrors) {
-  PolicyClientOptions o;
-  o.target = target_;
-  // Each robot opens its own channel; on a loaded CI machine a first connection attempt can fail
-  // and gRPC then waits ~1 s before reconnecting: retries that span it keep this test about the
-  // load runner. (Seen once in CI: a robot's StartEpisode never reached the server.)
-  o.retry = {.max_attempts = 12, .initial_backoff = absl::Milliseconds(100), .max_backoff = absl::Milliseconds(500)};
+  const PolicyClientOptions o = LoadClientOptions();
   LoadOptions load;
   load.robots = 3;
   load.duration = absl::Milliseconds(300);
@@ -403,9 +409,7 @@ TEST_F(PolicyClientTest, LoadRunsEveryRobotAndCountsErrors) {
 }
 
 TEST_F(PolicyClientTest, LockstepLoadStepsEveryRobotWithOneBatchAct) {
-  PolicyClientOptions o;
-  o.target = target_;
-  o.retry = {.max_attempts = 12, .initial_backoff = absl::Milliseconds(100), .max_backoff = absl::Milliseconds(500)};
+  const PolicyClientOptions o = LoadClientOptions();
   LoadOptions load;
   load.robots = 4;
   load.lockstep = true;
