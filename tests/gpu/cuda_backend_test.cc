@@ -1251,6 +1251,79 @@ TEST(CudaLtSplitKTest, SmallMPlansTimeSplitKVariantsAndResultsMatch) {
   }
 }
 
+// The search (BLURR_CUDA_LT_SEARCH=1): plans of M <= 320 time every configuration cuBLASLt accepts
+// (more than the heuristic proposes), a plan made during a capture is searched at its first use
+// outside one, the graph recorded before still replays, a plan of M > 320 is tuned the default way,
+// and every result matches the reference: the expert's projections (M = 51: q|k|v, o accumulating
+// into the residual), SigLIP's fc1 with its bias and fused gelu (M = 256), the prefix's o (M = 400).
+TEST(CudaLtSearchTest, SearchedPlansChooseAmongEveryConfigurationAndMatch) {
+  BLURR_SKIP_WITHOUT_CUDA();
+  absl::StatusOr<std::unique_ptr<Backend>> searched;
+  {
+    const ScopedEnv search("BLURR_CUDA_LT_SEARCH", "1");
+    searched = CreateCudaBackend(0, DType::kBF16);
+  }
+  ASSERT_TRUE(searched.ok()) << searched.status();
+  Backend& b = **searched;
+  ASSERT_TRUE(GetCudaBackendInfo(b)->gemm_search);
+  EXPECT_FALSE(GetCudaBackendInfo(*CreateCudaBackend(0, DType::kBF16).value())->gemm_search) << "off by default";
+  struct Shape {
+    int64_t m, n, k;
+    bool bias;
+    GemmEpilogue epilogue;
+    GemmOutput output;
+  };
+  const Shape shapes[] = {{51, 2560, 1024, false, GemmEpilogue::kNone, GemmOutput::kOverwrite},
+                          {51, 1024, 2048, false, GemmEpilogue::kNone, GemmOutput::kAccumulate},
+                          {256, 4304, 1152, true, GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite},
+                          {400, 2048, 2048, false, GemmEpilogue::kNone, GemmOutput::kAccumulate}};
+  auto cpu = CreateCpuBackend().value();
+  Rng rng(29);
+  size_t searched_shapes = 0;
+  for (const Shape& sh : shapes) {
+    SCOPED_TRACE(absl::StrCat("M=", sh.m, " N=", sh.n, " K=", sh.k));
+    if (sh.m <= 320) ++searched_shapes;
+    const std::vector<float> x = AsStored(RandomValues(rng, sh.m * sh.k), DType::kBF16);
+    const std::vector<float> w = AsStored(RandomValues(rng, sh.n * sh.k, 1.0f / 32.0f), DType::kBF16);
+    const std::vector<float> bias = AsStored(RandomValues(rng, sh.n), DType::kBF16);
+    const std::vector<float> y0 = AsStored(RandomValues(rng, sh.m * sh.n), DType::kBF16);
+    Tensor ref = HostF32({sh.m, sh.n}, y0);
+    ASSERT_TRUE(cpu->Gemm(HostF32({sh.m, sh.k}, x), HostF32({sh.n, sh.k}, w),
+                          sh.bias ? HostF32({sh.n}, bias) : Tensor(), sh.epilogue, sh.output, ref)
+                    .ok());
+    Tensor xd = Upload(b, DType::kBF16, {sh.m, sh.k}, x);
+    Tensor wd = Upload(b, DType::kBF16, {sh.n, sh.k}, w);
+    Tensor bd = sh.bias ? Upload(b, DType::kBF16, {sh.n}, bias) : Tensor();
+    // Captured first (the plan takes the heuristic's first), then eager (searched), then replayed.
+    Tensor y_graph = Upload(b, DType::kBF16, {sh.m, sh.n}, y0);
+    ASSERT_TRUE(b.BeginCapture().ok());
+    ASSERT_TRUE(b.Gemm(xd, wd, bd, sh.epilogue, sh.output, y_graph).ok());
+    auto graph = b.EndCapture();
+    ASSERT_TRUE(graph.ok()) << graph.status();
+    const size_t searched_before = GetCudaBackendInfo(b)->gemm_searched_plans;
+    for (int run = 0; run < 2; ++run) {  // the first run searches, the second runs the choice
+      Tensor y = Upload(b, DType::kBF16, {sh.m, sh.n}, y0);
+      ASSERT_TRUE(b.Gemm(xd, wd, bd, sh.epilogue, sh.output, y).ok());
+      EXPECT_LE(RelL2(Download(b, y), HostValues(ref)), 1e-2) << "run " << run;
+    }
+    EXPECT_EQ(GetCudaBackendInfo(b)->gemm_searched_plans, searched_before + (sh.m <= 320 ? 1 : 0));
+    ASSERT_TRUE(b.Replay(**graph).ok());
+    EXPECT_LE(RelL2(Download(b, y_graph), HostValues(ref)), 1e-2) << "the graph recorded before the search";
+  }
+  const CudaBackendInfo info = *GetCudaBackendInfo(b);
+  EXPECT_EQ(info.gemm_plans, 4u);
+  EXPECT_EQ(info.gemm_tuned_plans, 4u);
+  EXPECT_EQ(info.gemm_searched_plans, searched_shapes);
+  EXPECT_GT(info.gemm_search_checks, 0u);
+  // More than the heuristic's kCandidates (16) per searched plan: the search found something to time.
+  EXPECT_GT(info.gemm_search_candidates, 16u * searched_shapes);
+  EXPECT_LE(info.gemm_search_found_plans, info.gemm_searched_plans);
+  std::fprintf(stderr, "search: %zu plans searched, %zu configurations checked, %zu timed, %zu chose a configuration "
+               "the heuristic had not proposed, %zu on split-K\n",
+               info.gemm_searched_plans, info.gemm_search_checks, info.gemm_search_candidates,
+               info.gemm_search_found_plans, info.gemm_split_k_plans);
+}
+
 // BLURR_CUDA_TC_ATTENTION=0 keeps the fused attention on the SIMT kernel; both kernels match the
 // reference at the pi0 suffix shape (51 queries, 8 heads over one KV head, head dim 256).
 TEST(CudaTcAttentionSwitchTest, EnvironmentSelectsTheKernelAndBothMatch) {
