@@ -57,7 +57,6 @@ using cuda_internal::DeviceContext;
 using cuda_internal::DeviceStorage;
 using cuda_internal::LtGemm;
 using cuda_internal::LtGemmArgs;
-using cuda_internal::LtGemmOptions;
 using cuda_internal::ScopedDevice;
 using bf16 = __nv_bfloat16;
 
@@ -80,9 +79,6 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
 //   BLURR_CUDA_LT_TUNE_WARM  the candidates are timed with their operands in L2, not after a flush
 //                            (off; for weights streamed into L2 ahead of their GEMM)
-//   BLURR_CUDA_LT_SEARCH     plans of M <= 320 time every algorithm, tile, stage, split and cluster
-//                            configuration cuBLASLt accepts, not only the heuristic's (off until
-//                            measured; needs autotuning; lt_gemm.h)
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
 //   BLURR_CUDA_FUSED_LAYER   DecoderLayer (the action expert's layer in the denoise) as one
@@ -393,11 +389,6 @@ class CudaBackend final : public Backend {
     info.gemm_split_k = lt_split_k_;
     info.gemm_split_k_candidates = lt_->num_split_k_candidates();
     info.gemm_split_k_plans = lt_->num_split_k_plans();
-    info.gemm_search = lt_search_;
-    info.gemm_searched_plans = lt_->num_searched_plans();
-    info.gemm_search_checks = lt_->num_search_checks();
-    info.gemm_search_candidates = lt_->num_search_candidates();
-    info.gemm_search_found_plans = lt_->num_search_found_plans();
     info.scratch_bytes = scratch_bytes_;
     info.workspace_bytes = kWorkspaceBytes;
     info.small_m_gemm = small_m_gemm_;
@@ -1585,7 +1576,6 @@ class CudaBackend final : public Backend {
   int small_m_tma_ring_ = gpu::kSmallMTmaMaxRing;  // BLURR_CUDA_SMALL_M_TMA_RING: its slots at most
   bool lt_autotune_ = true;
   bool lt_split_k_ = true;
-  bool lt_search_ = false;
   int attention_min_tiles_ = 2;  // BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT: key tiles per split at least
   int small_m_max_splits_ = 8;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: caps the cluster (a probe of the split cost)
   bool dependent_launch_ = true;
@@ -1706,17 +1696,12 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                          EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));
   BLURR_ASSIGN_OR_RETURN(backend->attention_min_tiles_,
                          EnvInt("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", backend->attention_min_tiles_, 1, 64));
-  LtGemmOptions lt_options;
-  lt_options.autotune = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
-  lt_options.split_k = EnvSwitch("BLURR_CUDA_LT_SPLIT_K", /*default_on=*/true);
+  backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
+  backend->lt_split_k_ = EnvSwitch("BLURR_CUDA_LT_SPLIT_K", /*default_on=*/true);
   // Off until measured: the timed picks then suit weights already in L2 (BLURR_CUDA_L2_STREAM).
-  lt_options.tune_warm = EnvSwitch("BLURR_CUDA_LT_TUNE_WARM", /*default_on=*/false);
-  // Off until measured (issue 5): the first Act's tuning takes longer.
-  lt_options.search = lt_options.autotune && EnvSwitch("BLURR_CUDA_LT_SEARCH", /*default_on=*/false);
-  backend->lt_autotune_ = lt_options.autotune;
-  backend->lt_split_k_ = lt_options.split_k;
-  backend->lt_search_ = lt_options.search;
-  BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes, lt_options));
+  const bool lt_tune_warm = EnvSwitch("BLURR_CUDA_LT_TUNE_WARM", /*default_on=*/false);
+  BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes,
+                                                      backend->lt_autotune_, backend->lt_split_k_, lt_tune_warm));
   for (cudaEvent_t& event : backend->time_marks_) {
     BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaEventCreate(&event), "CreateCudaBackend: cudaEventCreate"));
   }
@@ -1739,13 +1724,6 @@ CudaBackend::~CudaBackend() {
                      << cudaGetErrorString(e);
   }
   if (layer_profile_ != nullptr) LogFusedLayerProfile();
-  if (lt_search_ && lt_ != nullptr) {
-    BLURR_LOG(INFO) << name_ << ": cuBLASLt search: " << lt_->num_searched_plans() << " of " << lt_->num_plans()
-                    << " plans searched, " << lt_->num_search_checks() << " configurations checked, "
-                    << lt_->num_search_candidates() << " timed; " << lt_->num_search_found_plans()
-                    << " chose one the heuristic had not proposed, " << lt_->num_split_k_plans()
-                    << " of all tuned plans are split";
-  }
   for (cudaEvent_t event : time_marks_) {
     if (event != nullptr) (void)cudaEventDestroy(event);
   }

@@ -47,12 +47,7 @@ struct CudaBackendInfo {
   size_t gemm_retuned_plans = 0;  // of those, plans not on the heuristic's first choice
   bool gemm_split_k = true;       // plans of M <= 1024 also time split-K variants (BLURR_CUDA_LT_SPLIT_K)
   size_t gemm_split_k_candidates = 0;  // split-K variants cuBLASLt accepted, over all plans
-  size_t gemm_split_k_plans = 0;       // tuned plans that chose a split algorithm
-  bool gemm_search = false;            // plans of M <= 320 search every configuration (BLURR_CUDA_LT_SEARCH)
-  size_t gemm_searched_plans = 0;      // plans timed by the search
-  size_t gemm_search_checks = 0;       // configurations checked by cublasLtMatmulAlgoCheck, over all plans
-  size_t gemm_search_candidates = 0;   // configurations timed, over all searched plans
-  size_t gemm_search_found_plans = 0;  // searched plans whose choice the heuristic had not proposed
+  size_t gemm_split_k_plans = 0;       // tuned plans that chose one
   size_t scratch_bytes = 0;       // op scratch reserved now (grows outside capture only)
   size_t workspace_bytes = 0;     // cuBLASLt workspace
   bool small_m_gemm = false;      // the small-M GEMM kernel is enabled (BLURR_CUDA_SMALL_M_GEMM=1; off by default)

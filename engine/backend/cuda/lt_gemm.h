@@ -23,15 +23,7 @@
 // both deterministic), each validated by cublasLtMatmulAlgoCheck and within the workspace: at these
 // M the output has too few tiles for 132 SMs (M = 51: 10-35% of HBM bandwidth measured; the
 // prefix's o projection at M = 304 is ~48 tiles of 128 x 128), and splitting K is how the library
-// fills them. With the search (LtGemmOptions::search, for plans of M up to kSearchMaxM) the timed
-// set is not limited to what the heuristic proposes: every algorithm cuBLASLt has for the types
-// (cublasLtMatmulAlgoGetIds), at each of its tile and stage configurations that cublasLtMatmulAlgoCheck
-// accepts, is timed once; the fastest kSearchSplitBases of those are then tried split 2-16 ways and
-// with fixed cluster shapes, and the kSearchFinalists fastest of everything (the heuristic's first
-// always among them) are timed again as the default tuning times its candidates. Why: the heuristic
-// ranks by a model of large problems; at M = 51 and 256 its picks leave most SMs idle (19-52% of HBM
-// bandwidth, ncu), and what fills them (small tiles, deep splits) is rarely among its first 16.
-// Without autotuning, or while the caller's stream is capturing (a capture enqueues
+// fills them. Without autotuning, or while the caller's stream is capturing (a capture enqueues
 // nothing that runs), it is the heuristic's first, and a plan made during a
 // capture is timed at its first use outside one. Timing synchronizes the caller's stream first
 // (once per plan: at a model's first Act), so the timed runs have the GPU to themselves. The
@@ -73,26 +65,16 @@ struct LtGemmArgs {
   bool gelu = false;                         // ask for the fused gelu-tanh epilogue
 };
 
-// How LtGemm chooses each plan's algorithm.
-struct LtGemmOptions {
-  // Time the heuristic's candidates per plan (above) instead of taking its first.
-  bool autotune = true;
-  // Add the split-K variants to the timed candidates of plans of M <= kSplitKMaxM.
-  bool split_k = true;
-  // Time them with the operands left in L2 from the previous run instead of after a flush (for
-  // weights that arrive in L2 ahead of their GEMM, BLURR_CUDA_L2_STREAM).
-  bool tune_warm = false;
-  // Plans of M <= kSearchMaxM time every configuration cuBLASLt accepts, not only the heuristic's
-  // (above; needs autotune).
-  bool search = false;
-};
-
 class LtGemm {
  public:
   // The workspace (device memory of `workspace_bytes`) stays owned by the caller and must outlive
   // this object and every graph that captured a Run().
-  static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes,
-                                                        const LtGemmOptions& options);
+  // `autotune`: time the heuristic's candidates per plan (above) instead of taking its first;
+  // `split_k`: add the split-K variants to the timed candidates of plans of M <= kSplitKMaxM;
+  // `tune_warm`: time them with the operands left in L2 from the previous run instead of after a
+  // flush (for weights that arrive in L2 ahead of their GEMM, BLURR_CUDA_L2_STREAM).
+  static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes, bool autotune,
+                                                        bool split_k = true, bool tune_warm = false);
   ~LtGemm();
   LtGemm(const LtGemm&) = delete;
   LtGemm& operator=(const LtGemm&) = delete;
@@ -109,32 +91,14 @@ class LtGemm {
   // Plans whose algorithm was chosen by timing, and of those, how many are not the heuristic's first.
   size_t num_tuned_plans() const { return tuned_plans_; }
   size_t num_retuned_plans() const { return retuned_plans_; }
-  // Split-K variants added to plans' candidates (without the search), and tuned plans that chose a
-  // split algorithm (the heuristic's own split picks included).
+  // Split-K variants added to plans' candidates, and tuned plans that chose one.
   size_t num_split_k_candidates() const { return split_k_candidates_; }
   size_t num_split_k_plans() const { return split_k_plans_; }
-  // The search: plans searched, configurations checked with cublasLtMatmulAlgoCheck and accepted
-  // ones timed, over all plans, and searched plans whose choice the heuristic had not proposed.
-  size_t num_searched_plans() const { return searched_plans_; }
-  size_t num_search_checks() const { return search_checks_; }
-  size_t num_search_candidates() const { return search_candidates_; }
-  size_t num_search_found_plans() const { return search_found_plans_; }
 
   static constexpr int kCandidates = 16;  // heuristic results timed per plan
   static constexpr int64_t kSplitKMaxM = 1024;
   static constexpr int kSplitKBases = 4;
   static constexpr int64_t kSplitKMinSlice = 256;
-  // The search: problems up to kSearchMaxM rows (every GEMM of a batch-1 Act and the expert's of up
-  // to 6 robots; larger M is compute-bound, where the heuristic's picks are near the library's
-  // best), at most kSearchMaxChecks configurations checked per plan in its first round, then the
-  // kSearchSplitBases fastest split and clustered, and kSearchFinalists timed kTimedReps times.
-  static constexpr int64_t kSearchMaxM = 320;
-  static constexpr int kSearchMaxIds = 256;
-  static constexpr int kSearchMaxChecks = 4096;
-  static constexpr int kSearchSplitBases = 24;
-  static constexpr int kSearchFinalists = 8;
-  static constexpr int64_t kSearchMinSlice = 128;
-  static constexpr int kTimedReps = 5;
 
  private:
   struct Key {
@@ -158,8 +122,7 @@ class LtGemm {
     cublasLtMatmulAlgo_t algo = {};
     // The heuristic's candidates (algo = candidates[0] until timed) and whether they were timed.
     std::vector<cublasLtMatmulHeuristicResult_t> candidates;
-    size_t first_searched = SIZE_MAX;  // candidates from here on come from the search
-    bool search = false;               // the plan is searched when tuned (M <= kSearchMaxM)
+    size_t first_split_k = SIZE_MAX;  // candidates from here on are our split-K variants
     bool tuned = false;
     bool has_bias = false;
     bool gelu_fused = false;
@@ -170,55 +133,35 @@ class LtGemm {
     ~Plan();
   };
 
-  // Timing buffers of one Tune: the output of the timed runs and the L2 flush (null when warm).
-  struct TuneBuffers {
-    void* out = nullptr;
-    void* flush = nullptr;
-    size_t flush_bytes = 0;
-  };
-
-  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes, const LtGemmOptions& options)
-      : handle_(handle), workspace_(workspace), workspace_bytes_(workspace_bytes), options_(options) {}
+  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes, bool autotune, bool split_k,
+         bool tune_warm)
+      : handle_(handle),
+        workspace_(workspace),
+        workspace_bytes_(workspace_bytes),
+        autotune_(autotune),
+        split_k_(split_k),
+        tune_warm_(tune_warm) {}
   // Builds a plan; NOT_FOUND when the heuristic offers no algorithm.
   absl::StatusOr<std::unique_ptr<Plan>> MakePlan(const Key& key, const void* bias, bool gelu);
-  // Appends to plan's candidates the variants of candidates `bases` split `splits` ways (slices of
-  // at least min_slice of `k`; bases that are split already are skipped) and, where `clusters` is
-  // not empty, at each of those cluster shapes, that cuBLASLt accepts. Returns how many it added.
-  size_t AddSplitKVariants(Plan& plan, int64_t k, const std::vector<size_t>& bases, const std::vector<int32_t>& splits,
-                           int64_t min_slice, const std::vector<uint16_t>& clusters);
-  // The search's first round: appends every algorithm's tile and stage configurations (unsplit) that
-  // cuBLASLt accepts for the plan and that are not already candidates (at plan creation: host work).
-  void AddSearchCandidates(Plan& plan, const Key& key);
-  // Whether `algo` is already among plan's candidates.
-  static bool HasCandidate(const Plan& plan, const cublasLtMatmulAlgo_t& algo);
+  // Appends the split-K variants of plan's first candidates that cuBLASLt accepts for `k`.
+  void AddSplitKCandidates(Plan& plan, int64_t k);
   // One cublasLtMatmul of `plan` with `algo` on args' operands into y (C = D = y), on `stream`.
   cublasStatus_t Enqueue(const Plan& plan, const cublasLtMatmulAlgo_t& algo, const LtGemmArgs& args, void* y,
                          cudaStream_t stream);
-  // Times candidates `which` of plan: a warm-up run each, then `reps` runs each (after an L2 flush
-  // unless warm). Returns the median ms per entry of `which`, negative for one that could not run.
-  absl::StatusOr<std::vector<float>> TimeCandidates(const Plan& plan, const LtGemmArgs& args,
-                                                    const TuneBuffers& buffers, const std::vector<size_t>& which,
-                                                    int reps);
-  // Times plan's candidates on args' operands (outputs to a temporary buffer) and keeps the fastest;
-  // with the search, in the three rounds above.
+  // Times plan's candidates on args' operands (outputs to a temporary buffer) and keeps the fastest.
   absl::Status Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t stream);
-  // The search's rounds, given the timing buffers: returns the index of the chosen candidate, or
-  // SIZE_MAX when none ran.
-  absl::StatusOr<size_t> Search(Plan& plan, const LtGemmArgs& args, const TuneBuffers& buffers);
 
   cublasLtHandle_t handle_;
   void* workspace_;
   size_t workspace_bytes_;
-  LtGemmOptions options_;
+  bool autotune_;
+  bool split_k_;
+  bool tune_warm_;
   cudaStream_t tune_stream_ = nullptr;  // created at the first Tune
   size_t tuned_plans_ = 0;
   size_t retuned_plans_ = 0;
   size_t split_k_candidates_ = 0;
   size_t split_k_plans_ = 0;
-  size_t searched_plans_ = 0;
-  size_t search_checks_ = 0;
-  size_t search_candidates_ = 0;
-  size_t search_found_plans_ = 0;
   absl::flat_hash_map<Key, std::unique_ptr<Plan>> plans_;
 };
 
