@@ -37,6 +37,16 @@ if(BLURR_BUILD_TESTS)
   set_tests_properties(blurr_opbench_smoke_test PROPERTIES TIMEOUT 300)
 endif()
 
+# ncu_kernel_table.py (gpu-check's ncu-act step: an Act's kernel time by kernel): its parser and table
+# checked on a built-in sample (standard library only, any python3).
+if(BLURR_BUILD_TESTS)
+  find_package(Python3 COMPONENTS Interpreter)
+  if(Python3_Interpreter_FOUND)
+    add_test(NAME ncu_kernel_table_self_test
+             COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/ncu_kernel_table.py --self-test)
+  endif()
+endif()
+
 # blurr-launch-bench: the cost of one kernel launch inside a CUDA graph (CUDA builds only; run by
 # scripts/gpu-check on the GPU machine).
 if(BLURR_HAVE_CUDA)
