@@ -1032,12 +1032,19 @@ TEST(CudaPlannerTest, AttentionBatchSplitsForTheWholeBatch) {
     }
     return v;
   };
-  // 16 robots' 51 suffix queries over 355 keys: 112 blocks, 3 splits of 4 tiles (one robot: 12 x 1).
+  // 16 robots' 51 suffix queries over 355 keys: 112 blocks, 2 splits of 6 tiles (224 blocks: one
+  // wave of the 264 resident; 3 splits would be 336, a second wave).
   const auto suffix = problems(16, 51, 355);
   const gpu::AttentionBatchPlan s = gpu::PlanAttentionBatch(
       suffix.data(), 16, 8, 1, 256, 132, 2, /*cluster_combine=*/true);
-  EXPECT_EQ(s.num_splits, 3);
-  EXPECT_EQ(s.tiles_per_split, 4);
+  EXPECT_EQ(s.num_splits, 2);
+  EXPECT_EQ(s.tiles_per_split, 6);
+  // 8 robots: 56 blocks, 4 splits of 3 tiles (224 blocks; 5 would be 280).
+  const auto eight = problems(8, 51, 355);
+  const gpu::AttentionBatchPlan e = gpu::PlanAttentionBatch(
+      eight.data(), 8, 8, 1, 256, 132, 2, /*cluster_combine=*/true);
+  EXPECT_EQ(e.num_splits, 4);
+  EXPECT_EQ(e.tiles_per_split, 3);
   // A split depth floor deeper than the keys: one split over all of them.
   const gpu::AttentionBatchPlan deep = gpu::PlanAttentionBatch(
       suffix.data(), 16, 8, 1, 256, 132, 64, /*cluster_combine=*/true);
@@ -1373,8 +1380,11 @@ TEST_P(CudaOpTest, SplitQkvRopeIntoKvCacheRows) {
     int nh, nkv, hd;
     bool rope;
   };
-  const Case cases[] = {{7, 4, 1, 16, true}, {51, 8, 1, 256, true}, {5, 0, 1, 256, true},
-                        {33, 16, 16, 72, false}, {9, 2, 2, 6, true}, {300, 8, 1, 256, true}};
+  // 16-byte units where heads (and rotated halves) are whole units: every case but HD 6 in f32 and
+  // HD 6, 12 (copied) and 24 (rotated) in bf16, which take the block per (row, head).
+  const Case cases[] = {{7, 4, 1, 16, true},     {51, 8, 1, 256, true}, {5, 0, 1, 256, true},
+                        {33, 16, 16, 72, false}, {9, 2, 2, 6, true},    {300, 8, 1, 256, true},
+                        {11, 3, 1, 24, true},    {5, 2, 1, 12, false},  {256, 16, 16, 72, false}};
   for (const Case& c : cases) {
     const std::string what = absl::StrCat("T=", c.t, " NH=", c.nh, " NKV=", c.nkv, " HD=", c.hd, c.rope ? " rope" : "");
     const int64_t qw = int64_t{c.nh} * c.hd, kvw = int64_t{c.nkv} * c.hd, width = qw + 2 * kvw;
@@ -1429,7 +1439,9 @@ TEST_P(CudaOpTest, SplitQkvRopeScatterWritesTheMappedCacheRows) {
                                                        nh, nkv, hd, 10000.0f, q.view, k_cache.view, v_cache.view,
                                                        UploadRaw(*cuda_, DType::kI32, {t}, rows));
     ASSERT_TRUE(st.ok()) << what << ": " << st;
-    if (qw > 0) EXPECT_LE(RelL2(ReadChecked(*cuda_, q, what + " q"), HostValues(rq)), Tol()) << what;
+    if (qw > 0) {
+      EXPECT_LE(RelL2(ReadChecked(*cuda_, q, what + " q"), HostValues(rq)), Tol()) << what;
+    }
     for (const auto& [cache, ref, name] : {std::tuple{&k_cache, &rk, "k"}, std::tuple{&v_cache, &rv, "v"}}) {
       const std::vector<float> all = Download(*cuda_, cache->view);
       const std::vector<float> want = HostValues(*ref);
@@ -1441,7 +1453,9 @@ TEST_P(CudaOpTest, SplitQkvRopeScatterWritesTheMappedCacheRows) {
       }
       EXPECT_LE(RelL2(got, want), Tol()) << what << " " << name;
       for (int64_t r = 0; r < cap; ++r) {
-        if (!named[r]) ASSERT_TRUE(std::isnan(all[r * kvw])) << what << " " << name << ": row " << r << " written";
+        if (!named[r]) {
+          ASSERT_TRUE(std::isnan(all[r * kvw])) << what << " " << name << ": row " << r << " written";
+        }
       }
       EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, *cache), 0u) << what;
     }

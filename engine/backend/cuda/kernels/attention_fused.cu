@@ -177,12 +177,15 @@ AttentionBatchPlan PlanAttentionBatch(const AttentionBatchProblem* problems, int
   plan.tiles_per_split = static_cast<int>(k_tiles);
   const size_t smem = MqaAttentionSmemBytes(head_dim);
   if (!cluster_combine || count < 1 || blocks <= 0 || k_tiles <= 1 || num_sms <= 0 || smem == 0) return plan;
-  // Resident blocks as PlanFusedAttention counts them: the splits fill the GPU once, no more.
+  // Resident blocks as PlanFusedAttention counts them: the splits fill the GPU once, no more. So the
+  // split count rounds down: 16 robots' suffixes are 112 row blocks, and 3 splits (336 blocks of 4
+  // tiles) ran as a full wave and a second of 72 blocks, 44 us per launch (ncu, H100, session 16);
+  // 2 splits are 224 blocks of 6 tiles in one wave of the 264.
   const int64_t per_sm = std::clamp<int64_t>(static_cast<int64_t>(kSharedPerSm / (smem + kSharedReservedPerBlock)),
                                              1, kMaxBlocksPerSm);
   const int64_t resident = int64_t{num_sms} * per_sm;
   if (blocks >= resident) return plan;
-  const int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles, int64_t{kMaxClusterSplits},
+  const int64_t splits = std::min<int64_t>({resident / blocks, k_tiles, int64_t{kMaxClusterSplits},
                                             std::max<int64_t>(1, k_tiles / std::max(min_tiles_per_split, 1))});
   if (splits <= 1) return plan;
   const int64_t per_split = (k_tiles + splits - 1) / splits;
