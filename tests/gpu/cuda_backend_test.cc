@@ -56,6 +56,7 @@ using gpu_test::RandomValues;
 using gpu_test::ReadChecked;
 using gpu_test::ScopedEnv;
 using gpu_test::RelL2;
+using gpu_test::RelL2Scaled;
 using gpu_test::Upload;
 using gpu_test::UploadRaw;
 
@@ -389,10 +390,15 @@ TEST_P(CudaOpTest, GemmMatchesTheReferenceForEveryEpilogueAndOutputMode) {
           ASSERT_TRUE(cpu_->Gemm(HostF32({s.m, s.k}, x), HostF32({s.n, s.k}, w),
                                  with_bias ? HostF32({s.n}, b) : Tensor(), epilogue, output, ref)
                           .ok());
+          // The pre-activation, the scale of an activation's error (RelL2Scaled).
+          Tensor pre = HostF32({s.m, s.n}, acc ? y0 : std::vector<float>(s.m * s.n, 0.0f));
+          ASSERT_TRUE(cpu_->Gemm(HostF32({s.m, s.k}, x), HostF32({s.n, s.k}, w),
+                                 with_bias ? HostF32({s.n}, b) : Tensor(), GemmEpilogue::kNone, output, pre)
+                          .ok());
           Guarded y = acc ? MakeGuardedWith(*cuda_, dt(), {s.m, s.n}, y0) : Out({s.m, s.n});
           const absl::Status st = cuda_->Gemm(dx, dw, with_bias ? db : Tensor(), epilogue, output, y.view);
           ASSERT_TRUE(st.ok()) << what << ": " << st;
-          EXPECT_LE(RelL2(ReadChecked(*cuda_, y, what), HostValues(ref)), Tol()) << what;
+          EXPECT_LE(RelL2Scaled(ReadChecked(*cuda_, y, what), HostValues(ref), HostValues(pre)), Tol()) << what;
         }
       }
     }
@@ -1380,8 +1386,8 @@ TEST_P(CudaOpTest, SplitQkvRopeIntoKvCacheRows) {
     int nh, nkv, hd;
     bool rope;
   };
-  // 16-byte units where heads (and rotated halves) are whole units: every case but HD 6 in f32 and
-  // HD 6, 12 (copied) and 24 (rotated) in bf16, which take the block per (row, head).
+  // The copy-only splits of whole 16-byte units per head take the grid-stride kernel (HD 72 in both
+  // dtypes, HD 12 in f32); the others, and every rotated split, the block per (row, head).
   const Case cases[] = {{7, 4, 1, 16, true},     {51, 8, 1, 256, true}, {5, 0, 1, 256, true},
                         {33, 16, 16, 72, false}, {9, 2, 2, 6, true},    {300, 8, 1, 256, true},
                         {11, 3, 1, 24, true},    {5, 2, 1, 12, false},  {256, 16, 16, 72, false}};

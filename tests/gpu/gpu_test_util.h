@@ -8,6 +8,7 @@
 
 #include <cuda_runtime.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstdlib>
@@ -55,6 +56,25 @@ inline bool HaveCudaDevice(std::string* why) {
 inline constexpr size_t kGuardBytes = 512;  // keeps the view 256-byte aligned
 
 // ‖a − b‖ / ‖b‖ in double; +inf if any value is NaN or the sizes differ.
+// ‖a − b‖ / ‖scale‖: the error of `a` against the reference `b` relative to another reference
+// norm. For an activation epilogue pass the pre-activation: a bf16 kernel may round it before the
+// activation (gelu, silu: Lipschitz ~1.1), an error relative to it and not to the output, which is
+// tiny where the activation is (one element of gelu(−2) = −0.045 came out 1.2% off, session 16).
+inline double RelL2Scaled(const std::vector<float>& a, const std::vector<float>& b, const std::vector<float>& scale) {
+  if (a.size() != b.size()) return INFINITY;
+  double num = 0, den = 0, alt = 0;
+  for (size_t i = 0; i < a.size(); ++i) {
+    if (std::isnan(a[i]) || std::isnan(b[i])) return INFINITY;
+    const double d = static_cast<double>(a[i]) - b[i];
+    num += d * d;
+    den += static_cast<double>(b[i]) * b[i];
+  }
+  for (float v : scale) alt += static_cast<double>(v) * v;
+  den = std::max(den, alt);
+  if (den == 0) return num == 0 ? 0.0 : INFINITY;
+  return std::sqrt(num / den);
+}
+
 inline double RelL2(const std::vector<float>& a, const std::vector<float>& b) {
   if (a.size() != b.size()) return INFINITY;
   double num = 0, den = 0;

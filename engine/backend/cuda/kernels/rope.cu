@@ -10,13 +10,15 @@
 // the split then reads them, for bit-identical results. k and v may be row views of a KV cache
 // (contiguous rows of NKV*HD), q may be empty (NH = 0).
 //
-// Where every row and head starts on 16 bytes (the head dims of π0 and SigLIP: 256 and 72 in bf16),
-// the split runs as a grid-stride loop over 16-byte units instead: a unit of a rotated head is 16
-// bytes of its first half and their 16-byte partners in the second half, a unit of a copied head
-// 16 bytes. The block per (row, head) moved 2-byte elements with one thread each and a block of
-// 128 threads per 72-element SigLIP head: ncu (H100, one whole Act, session 16) put that split at
-// 10.7 us per layer for one camera and 122 us for a 16-robot pass (28 MB moved at ~230 GB/s), 3.3
-// ms of the pass. The arithmetic per element is the same, so the results are too.
+// A split that rotates nothing (SigLIP's) where every row and head starts on 16 bytes runs as a
+// grid-stride loop over 16-byte units instead. The block per (row, head) moved 2-byte elements
+// with one thread each and a block of 128 threads per 72-element SigLIP head: ncu (H100, one whole
+// Act, session 16) put it at 10.7 us per layer for one camera and 122 us for a 16-robot pass (28 MB
+// at ~230 GB/s, 3.3 ms of the pass); in 16-byte units, 4.8 and 22 us. The same units for the
+// rotated splits (16 bytes of a first half and their partners, 8 pairs a thread) measured slower
+// for the expert (3.97 -> 5.08 us for 51 rows, 9.8 -> 10.2 us for 800) and the one-robot prefix
+// (5.9 -> 6.2 us) and faster only for the 16-robot prefix (41 -> 33 us): the rotated splits keep
+// the block per (row, head), whose 64 threads of one pair each spread a few rows over every SM.
 #include "engine/backend/cuda/kernels/common.cuh"
 
 namespace blurr::gpu {
@@ -78,68 +80,30 @@ __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __r
   }
 }
 
-// The grid-stride form (header comment): 16-byte units of kVec elements. Per row the units are the
-// rotated heads' (q, then k; HD / (2·kVec) each) and then the copied ones' (v, and q and k when
-// nothing rotates; HD / kVec each).
+// The copy-only split in 16-byte units (header comment): a row's NH + 2·NKV heads of HD / kVec
+// units each, in order.
 template <typename T>
-__global__ void SplitQkvRopeVecKernel(const T* __restrict__ qkv, const int32_t* __restrict__ positions,
-                                      const double2* __restrict__ table, int64_t t, int num_heads, int num_kv_heads,
-                                      int head_dim, double max_wavelength, T* __restrict__ q, T* __restrict__ k,
-                                      T* __restrict__ v, const L2Prefetch prefetch, const int32_t* __restrict__ kv_rows,
-                                      int64_t kv_cap) {
+__global__ void SplitQkvCopyVecKernel(const T* __restrict__ qkv, int64_t t, int num_heads, int num_kv_heads,
+                                      int head_dim, T* __restrict__ q, T* __restrict__ k, T* __restrict__ v,
+                                      const L2Prefetch prefetch, const int32_t* __restrict__ kv_rows, int64_t kv_cap) {
   IssueL2Prefetch(prefetch);
   constexpr int kVec = 16 / sizeof(T);
-  const bool rotate = positions != nullptr || table != nullptr;
-  const int half = head_dim / 2;
-  const int rot_heads = rotate ? num_heads + num_kv_heads : 0;
-  const int rot_units = half / kVec;     // per rotated head
-  const int copy_units = head_dim / kVec;  // per copied head
-  const int64_t row_units = int64_t{rot_heads} * rot_units + int64_t{num_heads + 2 * num_kv_heads - rot_heads} * copy_units;
+  const int head_units = head_dim / kVec;
+  const int64_t row_units = int64_t{num_heads + 2 * num_kv_heads} * head_units;
   const int64_t q_width = int64_t{num_heads} * head_dim;
   const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
   const int64_t width = q_width + 2 * kv_width;
   for (int64_t e = GlobalThread(); e < t * row_units; e += GridStride()) {
     const int64_t r = e / row_units;
     const int64_t u = e - r * row_units;
-    // The head and the element offset of this unit within it.
-    int h, off;
-    if (u < int64_t{rot_heads} * rot_units) {
-      h = static_cast<int>(u / rot_units);
-      off = static_cast<int>(u - int64_t{h} * rot_units) * kVec;
-    } else {
-      const int64_t c = u - int64_t{rot_heads} * rot_units;
-      h = rot_heads + static_cast<int>(c / copy_units);
-      off = static_cast<int>(c - int64_t{h - rot_heads} * copy_units) * kVec;
-    }
+    const int h = static_cast<int>(u / head_units);
+    const int off = static_cast<int>(u - int64_t{h} * head_units) * kVec;
     const int64_t kr = kv_rows != nullptr ? static_cast<int64_t>(kv_rows[r]) : r;
     if (h >= num_heads && (kr < 0 || kr >= kv_cap)) continue;  // a K / V row outside the cache is dropped
-    const T* src = qkv + r * width + int64_t{h} * head_dim;
     T* dst = h < num_heads ? q + r * q_width + int64_t{h} * head_dim
              : h < num_heads + num_kv_heads ? k + kr * kv_width + int64_t{h - num_heads} * head_dim
                                             : v + kr * kv_width + int64_t{h - num_heads - num_kv_heads} * head_dim;
-    if (h >= rot_heads) {
-      *reinterpret_cast<uint4*>(dst + off) = *reinterpret_cast<const uint4*>(src + off);
-      continue;
-    }
-    const uint4 lo_raw = *reinterpret_cast<const uint4*>(src + off);
-    const uint4 hi_raw = *reinterpret_cast<const uint4*>(src + off + half);
-    const T* lo = reinterpret_cast<const T*>(&lo_raw);
-    const T* hi = reinterpret_cast<const T*>(&hi_raw);
-    uint4 lo_out, hi_out;
-    T* lo_o = reinterpret_cast<T*>(&lo_out);
-    T* hi_o = reinterpret_cast<T*>(&hi_out);
-#pragma unroll
-    for (int j = 0; j < kVec; ++j) {
-      const int i = off + j;
-      const double x1 = ToFloat(lo[j]);
-      const double x2 = ToFloat(hi[j]);
-      const double2 cs = table != nullptr ? table[r * half + i]
-                                          : RopeAngle(static_cast<double>(positions[r]), i, head_dim, max_wavelength);
-      lo_o[j] = FromFloat<T>(static_cast<float>(__dsub_rn(__dmul_rn(x1, cs.x), __dmul_rn(x2, cs.y))));
-      hi_o[j] = FromFloat<T>(static_cast<float>(__dadd_rn(__dmul_rn(x2, cs.x), __dmul_rn(x1, cs.y))));
-    }
-    *reinterpret_cast<uint4*>(dst + off) = lo_out;
-    *reinterpret_cast<uint4*>(dst + off + half) = hi_out;
+    *reinterpret_cast<uint4*>(dst + off) = *reinterpret_cast<const uint4*>(qkv + r * width + int64_t{h} * head_dim + off);
   }
 }
 
@@ -157,18 +121,14 @@ cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* 
   if (t > INT32_MAX || heads > 65535) return cudaErrorInvalidValue;
   const bool rotate = positions != nullptr || table != nullptr;
   constexpr int kVec = 16 / sizeof(T);
-  // 16-byte units fit when every head (and, rotated, each half) is whole units and the bases are
-  // 16-byte aligned (rows are whole heads, so every row then is too).
-  const bool vector = head_dim % (rotate ? 2 * kVec : kVec) == 0 && Aligned16(qkv) && Aligned16(k) && Aligned16(v) &&
-                      (num_heads == 0 || Aligned16(q));
-  if (vector) {
-    const int64_t row_units = rotate ? int64_t{num_heads + num_kv_heads} * (head_dim / 2 / kVec) +
-                                           int64_t{num_kv_heads} * (head_dim / kVec)
-                                     : int64_t{heads} * (head_dim / kVec);
+  // 16-byte units fit when every head is whole units and the bases are 16-byte aligned (rows are
+  // whole heads, so every row then is too).
+  if (!rotate && head_dim % kVec == 0 && Aligned16(qkv) && Aligned16(k) && Aligned16(v) &&
+      (num_heads == 0 || Aligned16(q))) {
     constexpr int kVecThreads = 128;
-    SplitQkvRopeVecKernel<<<GridFor(t * row_units, kVecThreads), kVecThreads, 0, stream>>>(
-        qkv, positions, table, t, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v,
-        prefetch, kv_rows, kv_cap);
+    const int64_t units = t * heads * (head_dim / kVec);
+    SplitQkvCopyVecKernel<<<GridFor(units, kVecThreads), kVecThreads, 0, stream>>>(
+        qkv, t, num_heads, num_kv_heads, head_dim, q, k, v, prefetch, kv_rows, kv_cap);
     return cudaGetLastError();
   }
   const int pairs = (positions != nullptr || table != nullptr) ? head_dim / 2 : head_dim;
