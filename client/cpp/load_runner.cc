@@ -250,10 +250,11 @@ absl::StatusOr<LoadReport> RunLoad(const PolicyClientOptions& client_options, co
   }
 
   LoadReport report;
-  if (options.lockstep && info->max_batch_act_items() > 0 && options.robots > info->max_batch_act_items()) {
-    return absl::InvalidArgumentError(absl::StrCat("lock-step sends one BatchAct of all ", options.robots,
-                                                   " robots per step; the server takes at most ",
-                                                   info->max_batch_act_items(), " per call"));
+  if (options.lockstep) {
+    // A step of more robots than the server takes in one call goes as several calls, one after
+    // another (PolicyClient::BatchAct splits it); the step's latency is theirs together.
+    const int limit = info->max_batch_act_items();
+    report.batch_act_calls_per_step = limit > 0 ? (options.robots + limit - 1) / limit : 1;
   }
   std::vector<RobotResult> results(options.lockstep ? 1 : options.robots);
   Clock::time_point start_time;
@@ -324,6 +325,7 @@ nlohmann::json LoadReportToJson(const LoadReport& r) {
           {"model", r.model},
           {"robots", r.robots},
           {"lockstep", r.lockstep},
+          {"batch_act_calls_per_step", r.batch_act_calls_per_step},
           {"steps_ok", r.steps_ok},
           {"step", SummaryToJson(r.step)},
           {"image", {{"width", r.image_width}, {"height", r.image_height}, {"cameras", r.cameras}}},
@@ -341,16 +343,26 @@ nlohmann::json LoadReportToJson(const LoadReport& r) {
 }
 
 std::string FormatLoadReport(const LoadReport& r) {
+  std::string mode;
+  if (r.lockstep) {
+    mode = r.batch_act_calls_per_step > 1
+               ? absl::StrFormat(" in lock-step (%d BatchAct calls per step: the server takes at most %d per call)",
+                                 r.batch_act_calls_per_step,
+                                 (r.robots + r.batch_act_calls_per_step - 1) / r.batch_act_calls_per_step)
+               : " in lock-step (one BatchAct of all per step)";
+  }
   std::string out = absl::StrFormat(
-      "load: %d robot(s)%s against %s for %.2f s (%s on %s; %d camera(s) of %dx%d; chunk %dx%d)\n", r.robots,
-      r.lockstep ? " in lock-step (one BatchAct of all per step)" : "", r.target, r.seconds, r.model, r.server_device,
-      r.cameras, r.image_width, r.image_height, r.horizon, r.action_dim);
+      "load: %d robot(s)%s against %s for %.2f s (%s on %s; %d camera(s) of %dx%d; chunk %dx%d)\n", r.robots, mode,
+      r.target, r.seconds, r.model, r.server_device, r.cameras, r.image_width, r.image_height, r.horizon, r.action_dim);
   absl::StrAppendFormat(&out, "  acts ok %d, %.1f Act/s; engine batches of %.2f Acts on average (at most %d)\n",
                         r.acts_ok, r.acts_per_second, r.mean_batch_size, r.max_batch_size);
   if (r.lockstep) {
     absl::StrAppendFormat(&out, "  steps %d, %.1f steps/s\n", r.steps_ok,
                           r.seconds > 0 ? static_cast<double>(r.steps_ok) / r.seconds : 0.0);
-    out += SummaryLine("step (one BatchAct call)", r.step);
+    out += SummaryLine(r.batch_act_calls_per_step > 1
+                           ? absl::StrFormat("step (%d BatchAct calls)", r.batch_act_calls_per_step)
+                           : std::string("step (one BatchAct call)"),
+                       r.step);
   }
   out += SummaryLine("latency (client-observed)", r.client);
   out += SummaryLine("engine (timing.engine_s)", r.engine);

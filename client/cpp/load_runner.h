@@ -35,7 +35,8 @@ struct LoadOptions {
   CallOptions call;                     // deadline of each call
   // Lock-step: the robots are the envs of one evaluator (ManiSkill3's N GPU envs), stepped
   // together by one thread with one BatchAct of all of them per step, instead of N threads each
-  // sending its own Acts. Each item's client latency is its step's call latency.
+  // sending its own Acts. Each item's client latency is its step's call latency. More robots than
+  // the server takes in one BatchAct go as several calls per step.
   bool lockstep = false;
 };
 
@@ -52,8 +53,11 @@ struct LoadReport {
   std::string model;
   int robots = 0;
   bool lockstep = false;
-  int64_t steps_ok = 0;  // lock-step: BatchAct calls that returned (their items may still have failed)
-  LatencySummary step;   // lock-step: latency of each BatchAct call
+  int64_t steps_ok = 0;  // lock-step: steps whose BatchAct returned (their items may still have failed)
+  LatencySummary step;   // lock-step: latency of each step's BatchAct
+  // Lock-step: the calls one step takes, 1 unless the robots are more than the server's
+  // max_batch_act_items (the client then sends them in parts, one call after another).
+  int batch_act_calls_per_step = 0;
   int image_width = 0, image_height = 0, cameras = 0;
   int horizon = 0, action_dim = 0;
   double seconds = 0;          // measured wall time of the recorded phase

@@ -408,7 +408,7 @@ TEST_F(PolicyClientTest, LoadRunsEveryRobotAndCountsErrors) {
   EXPECT_GT(report->errors["INVALID_ARGUMENT"], 0);
 }
 
-TEST_F(PolicyClientTest, LockstepLoadStepsEveryRobotWithOneBatchAct) {
+TEST_F(PolicyClientTest, LockstepLoadStepsEveryRobotWithOneBatchActOrItsParts) {
   const PolicyClientOptions o = LoadClientOptions();
   LoadOptions load;
   load.robots = 4;
@@ -445,11 +445,31 @@ TEST_F(PolicyClientTest, LockstepLoadStepsEveryRobotWithOneBatchAct) {
   EXPECT_EQ(j["steps_ok"], report->steps_ok);
   EXPECT_NE(FormatLoadReport(*report).find("lock-step"), std::string::npos);
 
-  // More robots than one BatchAct may carry: refused before anything is sent.
+  EXPECT_EQ(report->batch_act_calls_per_step, 1);
+
+  // More robots than one BatchAct may carry: each step goes as two calls (3 + 1 items), every
+  // robot still stepped once per step.
   service_.max_batch_act_items = 3;
-  const absl::StatusOr<LoadReport> refused = RunLoad(o, load);
-  EXPECT_EQ(refused.status().code(), absl::StatusCode::kInvalidArgument);
-  EXPECT_THAT(refused.status().message(), ::testing::HasSubstr("at most 3 per call"));
+  const size_t seen = service_.calls().size();
+  const size_t sizes_seen = service_.batch_sizes().size();
+  auto parts = RunLoad(o, load);
+  ASSERT_TRUE(parts.ok()) << parts.status();
+  for (const auto& [code, n] : parts->errors) ADD_FAILURE() << n << " call(s) failed with " << code;
+  EXPECT_EQ(parts->batch_act_calls_per_step, 2);
+  EXPECT_GT(parts->steps_ok, 0);
+  EXPECT_EQ(parts->acts_ok, 4 * parts->steps_ok);
+  const std::vector<int> sizes = service_.batch_sizes();
+  ASSERT_EQ(sizes.size() - sizes_seen, static_cast<size_t>(2 * (parts->steps_ok + 1)));  // and the warm-up step
+  for (size_t i = sizes_seen; i < sizes.size(); i += 2) {
+    EXPECT_EQ(sizes[i], 3) << i;
+    EXPECT_EQ(sizes[i + 1], 1) << i;
+  }
+  int starts_after = 0;
+  const std::vector<SeenCall> calls = service_.calls();
+  for (size_t i = seen; i < calls.size(); ++i) starts_after += calls[i].method == "StartEpisode";
+  EXPECT_EQ(starts_after, 4);
+  EXPECT_EQ(LoadReportToJson(*parts)["batch_act_calls_per_step"], 2);
+  EXPECT_NE(FormatLoadReport(*parts).find("2 BatchAct calls per step"), std::string::npos);
 }
 
 TEST(LoadStatsTest, NearestRankPercentiles) {
