@@ -7,6 +7,7 @@
 //
 // Every test skips when no CUDA device is present.
 #include "engine/backend/cuda/cuda_backend.h"
+#include "engine/backend/cuda/lt_gemm.h"
 #include "engine/backend/cuda/kernels/kernels.h"
 #include "engine/backend/cuda/kernels/small_m_tma_layout.h"
 
@@ -45,6 +46,7 @@ namespace blurr {
 namespace {
 
 using ::testing::HasSubstr;
+using cuda_internal::LtGemm;
 using gpu_test::AsStored;
 using gpu_test::Download;
 using gpu_test::Guarded;
@@ -1204,6 +1206,64 @@ TEST(CudaLtAutotuneTest, PlansAreTimedOutsideCapturesAndResultsMatch) {
     EXPECT_LE(RelL2(Download(*b, y_eager), HostValues(ref)), 1e-2);
     EXPECT_LE(RelL2(Download(*b, y_graph), HostValues(ref)), 1e-2);
   }
+}
+
+// The M buckets of the timing (LtGemm::TuneBucket): a prefix of a new instruction length (M 300
+// after 304, both in the bucket of 320) and a batch of a new mix of robots take the algorithm timed
+// for the bucket, untimed, also when their plan is made during a capture; a new bucket (M 400) is
+// timed; every result matches the reference.
+TEST(CudaLtAutotuneTest, EachMBucketIsTimedOnceAndItsChoiceServesItsOtherMs) {
+  BLURR_SKIP_WITHOUT_CUDA();
+  EXPECT_EQ(LtGemm::TuneBucket(1), 1);
+  EXPECT_EQ(LtGemm::TuneBucket(8), 8);
+  EXPECT_EQ(LtGemm::TuneBucket(9), 16);
+  EXPECT_EQ(LtGemm::TuneBucket(51), 56);
+  EXPECT_EQ(LtGemm::TuneBucket(256), 256);
+  EXPECT_EQ(LtGemm::TuneBucket(300), 320);
+  EXPECT_EQ(LtGemm::TuneBucket(304), 320);
+  EXPECT_EQ(LtGemm::TuneBucket(321), 352);
+  EXPECT_EQ(LtGemm::TuneBucket(816), 832);
+  EXPECT_EQ(LtGemm::TuneBucket(4864), 5120);
+  auto backend = CreateCudaBackend(0, DType::kBF16);
+  ASSERT_TRUE(backend.ok()) << backend.status();
+  Backend& b = **backend;
+  auto cpu = CreateCpuBackend().value();
+  Rng rng(31);
+  const int64_t n = 2048, k = 2048;
+  const std::vector<float> w = AsStored(RandomValues(rng, n * k, 1.0f / 45.0f), DType::kBF16);
+  const Tensor wd = Upload(b, DType::kBF16, {n, k}, w);
+  struct Step {
+    int64_t m;
+    bool capture;        // the plan is made during a capture (then replayed)
+    size_t tuned_after;  // gemm_tuned_plans after the step
+    size_t bucket_after;  // gemm_bucket_plans after the step
+  };
+  const Step steps[] = {{304, false, 1, 0}, {300, false, 1, 1}, {290, true, 1, 2}, {400, false, 2, 2}};
+  for (const Step& st : steps) {
+    SCOPED_TRACE(absl::StrCat("M=", st.m, st.capture ? " (captured)" : ""));
+    const std::vector<float> x = AsStored(RandomValues(rng, st.m * k), DType::kBF16);
+    const std::vector<float> y0 = AsStored(RandomValues(rng, st.m * n), DType::kBF16);
+    Tensor ref = HostF32({st.m, n}, y0);
+    ASSERT_TRUE(cpu->Gemm(HostF32({st.m, k}, x), HostF32({n, k}, w), Tensor(), GemmEpilogue::kNone,
+                          GemmOutput::kAccumulate, ref)
+                    .ok());
+    const Tensor xd = Upload(b, DType::kBF16, {st.m, k}, x);
+    Tensor y = Upload(b, DType::kBF16, {st.m, n}, y0);
+    if (st.capture) {
+      ASSERT_TRUE(b.BeginCapture().ok());
+      ASSERT_TRUE(b.Gemm(xd, wd, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, y).ok());
+      auto graph = b.EndCapture();
+      ASSERT_TRUE(graph.ok()) << graph.status();
+      ASSERT_TRUE(b.Replay(**graph).ok());
+    } else {
+      ASSERT_TRUE(b.Gemm(xd, wd, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, y).ok());
+    }
+    EXPECT_LE(RelL2(Download(b, y), HostValues(ref)), 1e-2);
+    const CudaBackendInfo info = *GetCudaBackendInfo(b);
+    EXPECT_EQ(info.gemm_tuned_plans, st.tuned_after);
+    EXPECT_EQ(info.gemm_bucket_plans, st.bucket_after);
+  }
+  EXPECT_EQ(GetCudaBackendInfo(b)->gemm_plans, 4u);
 }
 
 // Split-K candidates (on unless BLURR_CUDA_LT_SPLIT_K=0): at the action expert's shapes (M = 51)

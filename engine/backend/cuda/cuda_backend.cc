@@ -386,6 +386,7 @@ class CudaBackend final : public Backend {
     info.gemm_autotune = lt_autotune_;
     info.gemm_tuned_plans = lt_->num_tuned_plans();
     info.gemm_retuned_plans = lt_->num_retuned_plans();
+    info.gemm_bucket_plans = lt_->num_bucket_plans();
     info.gemm_split_k = lt_split_k_;
     info.gemm_split_k_candidates = lt_->num_split_k_candidates();
     info.gemm_split_k_plans = lt_->num_split_k_plans();

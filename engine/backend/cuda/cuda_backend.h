@@ -45,6 +45,7 @@ struct CudaBackendInfo {
   bool gemm_autotune = true;      // plans time the heuristic's candidates (BLURR_CUDA_LT_AUTOTUNE)
   size_t gemm_tuned_plans = 0;    // plans whose algorithm was chosen by timing
   size_t gemm_retuned_plans = 0;  // of those, plans not on the heuristic's first choice
+  size_t gemm_bucket_plans = 0;   // plans that took the choice timed for another M of their bucket
   bool gemm_split_k = true;       // plans of M <= 1024 also time split-K variants (BLURR_CUDA_LT_SPLIT_K)
   size_t gemm_split_k_candidates = 0;  // split-K variants cuBLASLt accepted, over all plans
   size_t gemm_split_k_plans = 0;       // tuned plans that chose one

@@ -274,6 +274,14 @@ absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t strea
   return absl::OkStatus();
 }
 
+int64_t LtGemm::TuneBucket(int64_t m) {
+  if (m <= 8) return m;
+  int64_t power = 1;
+  while (power * 2 <= m) power *= 2;
+  const int64_t step = std::max<int64_t>(8, power / 8);
+  return (m + step - 1) / step * step;
+}
+
 absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t stream) {
   const Key key{args.m,
                 args.n,
@@ -307,9 +315,27 @@ absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t
         LtStatus(SetDesc(plan.desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, args.bias), "cuBLASLt: BIAS_POINTER"));
   }
   if (!plan.tuned) {
-    cudaStreamCaptureStatus capture = cudaStreamCaptureStatusNone;
-    if (cudaStreamIsCapturing(stream, &capture) != cudaSuccess) (void)cudaGetLastError();
-    if (capture == cudaStreamCaptureStatusNone) BLURR_RETURN_IF_ERROR(Tune(plan, args, stream));
+    Key bucket = key;
+    bucket.m = TuneBucket(key.m);
+    if (auto timed = bucket_algos_.find(bucket); timed != bucket_algos_.end()) {
+      // Another M of the bucket was timed: its choice, if cuBLASLt takes it for this M (host work
+      // only, so also during a capture).
+      cublasLtMatmulHeuristicResult_t checked = {};
+      if (cublasLtMatmulAlgoCheck(handle_, plan.desc, plan.w_layout, plan.x_layout, plan.y_layout, plan.y_layout,
+                                  &timed->second, &checked) == CUBLAS_STATUS_SUCCESS &&
+          checked.workspaceSize <= workspace_bytes_) {
+        plan.algo = timed->second;
+        ++bucket_plans_;
+      }
+      plan.tuned = true;  // else the heuristic's first, untimed: the bucket was timed once already
+    } else {
+      cudaStreamCaptureStatus capture = cudaStreamCaptureStatusNone;
+      if (cudaStreamIsCapturing(stream, &capture) != cudaSuccess) (void)cudaGetLastError();
+      if (capture == cudaStreamCaptureStatusNone) {
+        BLURR_RETURN_IF_ERROR(Tune(plan, args, stream));
+        bucket_algos_.emplace(bucket, plan.algo);
+      }
+    }
   }
   BLURR_RETURN_IF_ERROR(LtStatus(Enqueue(plan, plan.algo, args, args.y, stream),
                                  absl::StrCat("cublasLtMatmul M=", args.m, " N=", args.n, " K=", args.k)));

@@ -26,7 +26,13 @@
 // fills them. Without autotuning, or while the caller's stream is capturing (a capture enqueues
 // nothing that runs), it is the heuristic's first, and a plan made during a
 // capture is timed at its first use outside one. Timing synchronizes the caller's stream first
-// (once per plan: at a model's first Act), so the timed runs have the GPU to themselves. The
+// (once per plan: at a model's first Act), so the timed runs have the GPU to themselves. Timing
+// happens once per M bucket (TuneBucket: M rounded up to 1/8 of its power of two, at least 8), not
+// once per M: a plan whose bucket was timed before takes the algorithm chosen there, once
+// cublasLtMatmulAlgoCheck accepts it for the new M, untimed. Why: the M of a prefix is the number
+// of image and instruction tokens, and of a batched pass the sum over its robots, so a server meets
+// new Ms as long as it runs (a new instruction length, a new mix of robots); each would stop the
+// stream for the timing (~0.5 s per pass shape) in the middle of serving. The
 // alignments are part of the key because the heuristic only offers algorithms valid for the
 // alignment it was told (cuBLASLt assumes 256-byte pointers otherwise; row views of a tensor are
 // less aligned). Per call only the bias pointer is written into the cached descriptor. A fused
@@ -90,6 +96,11 @@ class LtGemm {
   size_t num_plans() const { return plans_.size(); }
   // Plans whose algorithm was chosen by timing, and of those, how many are not the heuristic's first.
   size_t num_tuned_plans() const { return tuned_plans_; }
+  // Plans that took the algorithm timed for another M of their bucket instead of timing their own.
+  size_t num_bucket_plans() const { return bucket_plans_; }
+  // The M bucket whose timing a plan of `m` rows shares: m rounded up to a multiple of
+  // max(8, 2^floor(log2 m) / 8) (51 -> 56, 304 -> 320, 816 -> 832, 4864 -> 5120).
+  static int64_t TuneBucket(int64_t m);
   size_t num_retuned_plans() const { return retuned_plans_; }
   // Split-K variants added to plans' candidates, and tuned plans that chose one.
   size_t num_split_k_candidates() const { return split_k_candidates_; }
@@ -163,6 +174,9 @@ class LtGemm {
   size_t split_k_candidates_ = 0;
   size_t split_k_plans_ = 0;
   absl::flat_hash_map<Key, std::unique_ptr<Plan>> plans_;
+  // The timed choice per M bucket: keys with m = TuneBucket(m).
+  absl::flat_hash_map<Key, cublasLtMatmulAlgo_t> bucket_algos_;
+  size_t bucket_plans_ = 0;
 };
 
 }  // namespace blurr::cuda_internal
