@@ -322,7 +322,7 @@ absl::Status Run() {
                                    GemmOutput::kAccumulate, L));
   }
 
-  // ---- the expert's whole layer as one backend op (DecoderLayer: one kernel on CUDA in bf16) ----
+  // ---- the expert's whole layer as one backend op (DecoderLayer: the composition of its ops) ----
   if (wanted("layer", "expert (DecoderLayer)")) {
     const int64_t w = ge.width, f = ge.mlp_dim, qw = ge.q_dim(), tk = p + s;
     // Enough copies of the layer's weights to exceed L2, cycled like the other cases.

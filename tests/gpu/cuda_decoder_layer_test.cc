@@ -1,13 +1,13 @@
-// Backend::DecoderLayer on the CUDA backend: the fused decoder layer kernel (decoder_layer.cu, one
-// cooperative launch per layer) against the CPU reference's composition of ops in F32, at the
-// action expert's shape (50 and 51 rows, width 1024, 8 heads of 256, MLP 4096, behind a prefix of
-// 304 keys) and at small awkward ones (1 row, 64 rows, two or four heads, widths 256 and 512).
-// The K/V cache rows past the prefix hold NaN until the layer writes them, and padding keys
-// (key_valid 0) hold NaN too: neither may leak. Also: the kernel is what ran (launch counter), it
-// is bitwise repeatable eagerly and in graph replays, it agrees with the bf16 composition
-// (the default, BLURR_CUDA_FUSED_LAYER unset; the kernel is opt-in), problems it does not
-// serve (F32, positions instead of a RoPE table) take the composition with the same results, and
-// the composition's L2 weight streaming (BLURR_CUDA_L2_STREAM) changes no bit.
+// Backend::DecoderLayer on the CUDA backend (the composition of its ops: the action expert's
+// layer in the denoise) against the CPU reference's composition in F32, at the action expert's
+// shape (50 and 51 rows, width 1024, 8 heads of 256, MLP 4096, behind a prefix of 304 keys) and at
+// small awkward ones (1 row, 64 rows, two or four heads, widths 256 and 512), through a RoPE table
+// and through positions, in bf16 and F32. The K/V cache rows past the prefix hold NaN until the
+// layer writes them, and padding keys (key_valid 0) hold NaN too: neither may leak. Also: the layer
+// is bitwise repeatable eagerly and in graph replays, the L2 weight streaming
+// (BLURR_CUDA_L2_STREAM) changes no bit, and a bad cache range is INVALID_ARGUMENT.
+// (The opt-in fused decoder layer kernel that these tests also covered, decoder_layer.cu, measured
+// slower than the composition in every session and was removed in session 16.)
 //
 // Every test skips when no CUDA device is present.
 #include <cmath>
@@ -16,6 +16,7 @@
 #include <limits>
 #include <memory>
 #include <string>
+#include <tuple>
 #include <utility>
 #include <vector>
 
@@ -183,45 +184,41 @@ class CudaDecoderLayerTest : public ::testing::Test {
   void SetUp() override { BLURR_SKIP_WITHOUT_CUDA(); }
 };
 
-// A backend with the fused layer on (it is opt-in).
-absl::StatusOr<std::unique_ptr<Backend>> FusedBackend(DType dtype) {
-  const ScopedEnv on("BLURR_CUDA_FUSED_LAYER", "1");
-  return CreateCudaBackend(0, dtype);
-}
-
-TEST_F(CudaDecoderLayerTest, FusedKernelMatchesTheReferenceComposition) {
-  auto cuda = FusedBackend(DType::kBF16);
-  ASSERT_TRUE(cuda.ok()) << cuda.status();
-  const CudaBackendInfo info = GetCudaBackendInfo(**cuda).value();
-  ASSERT_TRUE(info.fused_layer) << "the fused layer kernel is not available on this device";
+TEST_F(CudaDecoderLayerTest, TheLayerMatchesTheReference) {
   Rng rng(2026'12'14);
-  for (const LayerCase& c : Cases()) {
-    const LayerInputs in = MakeInputs(c, rng);
-    const LayerResult ref = CpuReference(c, in);
-    LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);
-    const int64_t before = GetCudaBackendInfo(**cuda)->fused_layer_launches;
-    const absl::Status st = (*cuda)->DecoderLayer(lt.op);
-    ASSERT_TRUE(st.ok()) << c.name << ": " << st;
-    EXPECT_EQ(GetCudaBackendInfo(**cuda)->fused_layer_launches, before + 1) << c.name << ": the kernel did not run";
-    const LayerResult got = Read(**cuda, lt.op, c.t);
-    EXPECT_LE(MaxNonFiniteOrRel(got.x, ref.x), 2e-2) << c.name << " x";
-    EXPECT_LE(MaxNonFiniteOrRel(got.k_rows, ref.k_rows), 1e-2) << c.name << " k";
-    EXPECT_LE(MaxNonFiniteOrRel(got.v_rows, ref.v_rows), 1e-2) << c.name << " v";
-    // The prefix rows of the cache are untouched.
-    const std::vector<float> k_all = Download(**cuda, lt.op.k_cache);
-    for (int64_t i = 0; i < c.prefix * c.hd; ++i) {
-      const float want = in.k_cache[static_cast<size_t>(i)];
-      if (std::isnan(want)) {
-        ASSERT_TRUE(std::isnan(k_all[static_cast<size_t>(i)])) << c.name << " prefix element " << i;
-      } else {
-        ASSERT_EQ(k_all[static_cast<size_t>(i)], want) << c.name << " prefix element " << i;
+  for (const auto& [dt, rope_table, tol] : {std::tuple{DType::kBF16, true, 2e-2}, std::tuple{DType::kBF16, false, 2e-2},
+                                           std::tuple{DType::kF32, true, 1e-4}}) {
+    auto cuda = CreateCudaBackend(0, dt);
+    ASSERT_TRUE(cuda.ok()) << cuda.status();
+    for (const LayerCase& c : Cases()) {
+      const std::string what = absl::StrCat(c.name, " ", DTypeName(dt), rope_table ? " (RoPE table)" : " (positions)");
+      const LayerInputs in = MakeInputs(c, rng);
+      const LayerResult ref = CpuReference(c, in);
+      LayerTensors lt = MakeOp(**cuda, dt, c, in, rope_table);
+      const absl::Status st = (*cuda)->DecoderLayer(lt.op);
+      ASSERT_TRUE(st.ok()) << what << ": " << st;
+      const LayerResult got = Read(**cuda, lt.op, c.t);
+      EXPECT_LE(MaxNonFiniteOrRel(got.x, ref.x), tol) << what << " x";
+      EXPECT_LE(MaxNonFiniteOrRel(got.k_rows, ref.k_rows), tol / 2) << what << " k";
+      EXPECT_LE(MaxNonFiniteOrRel(got.v_rows, ref.v_rows), tol / 2) << what << " v";
+      // The prefix rows of the cache are untouched.
+      const std::vector<float> k_all = Download(**cuda, lt.op.k_cache);
+      for (int64_t i = 0; i < c.prefix * c.hd; ++i) {
+        const float want = in.k_cache[static_cast<size_t>(i)];
+        if (std::isnan(want)) {
+          ASSERT_TRUE(std::isnan(k_all[static_cast<size_t>(i)])) << what << " prefix element " << i;
+        } else {
+          ASSERT_EQ(k_all[static_cast<size_t>(i)], want) << what << " prefix element " << i;
+        }
       }
     }
   }
 }
 
+// After its first run (which times the cuBLASLt plans), the layer gives the same bits every time,
+// eagerly and in replays of a graph.
 TEST_F(CudaDecoderLayerTest, BitwiseRepeatableEagerAndInGraphReplays) {
-  auto cuda = FusedBackend(DType::kBF16);
+  auto cuda = CreateCudaBackend(0, DType::kBF16);
   ASSERT_TRUE(cuda.ok()) << cuda.status();
   Rng rng(7);
   const LayerCase c = Cases()[0];
@@ -233,6 +230,7 @@ TEST_F(CudaDecoderLayerTest, BitwiseRepeatableEagerAndInGraphReplays) {
     EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok());
     return Read(**cuda, lt.op, c.t);
   };
+  (void)run();  // the plans' timing
   const LayerResult first = run();
   for (int i = 0; i < 3; ++i) {
     const LayerResult again = run();
@@ -252,76 +250,15 @@ TEST_F(CudaDecoderLayerTest, BitwiseRepeatableEagerAndInGraphReplays) {
   }
 }
 
-// Off by default (measured slower than the composition); =1 turns it on.
-TEST_F(CudaDecoderLayerTest, SwitchOffRunsTheCompositionAndBothAgree) {
-  auto off = CreateCudaBackend(0, DType::kBF16);
-  auto on = FusedBackend(DType::kBF16);
-  ASSERT_TRUE(off.ok()) << off.status();
-  ASSERT_TRUE(on.ok()) << on.status();
-  EXPECT_FALSE(GetCudaBackendInfo(**off)->fused_layer);
-  EXPECT_TRUE(GetCudaBackendInfo(**on)->fused_layer);
-  Rng rng(3);
-  const LayerCase c = Cases()[0];
+TEST_F(CudaDecoderLayerTest, ABadCacheRangeIsInvalidArgument) {
+  auto bf16 = CreateCudaBackend(0, DType::kBF16);
+  ASSERT_TRUE(bf16.ok()) << bf16.status();
+  Rng rng(5);
+  const LayerCase c = Cases()[2];
   const LayerInputs in = MakeInputs(c, rng);
-  LayerTensors a = MakeOp(**off, DType::kBF16, c, in, true);
-  LayerTensors b = MakeOp(**on, DType::kBF16, c, in, true);
-  ASSERT_TRUE((*off)->DecoderLayer(a.op).ok());
-  ASSERT_TRUE((*on)->DecoderLayer(b.op).ok());
-  EXPECT_EQ(GetCudaBackendInfo(**off)->fused_layer_launches, 0);
-  EXPECT_EQ(GetCudaBackendInfo(**on)->fused_layer_launches, 1);
-  const LayerResult ra = Read(**off, a.op, c.t), rb = Read(**on, b.op, c.t);
-  EXPECT_LE(MaxNonFiniteOrRel(rb.x, ra.x), 1e-2);
-  EXPECT_LE(MaxNonFiniteOrRel(rb.k_rows, ra.k_rows), 1e-2);
-}
-
-// The kernel's switches change where work happens, not the sums: the residuals added by the last K
-// part of each unit (default) or in phases of their own, with or without the L2 prefetches, with or
-// without programmatic dependent launch, with the panels staged by cp.async or bulk copies, are
-// bitwise the same layer; the split-KV depth changes the
-// attention's splits, each within tolerance.
-TEST_F(CudaDecoderLayerTest, SwitchesKeepTheLayerBitwiseOrWithinTolerance) {
-  Rng rng(2026'12'18);
-  for (const LayerCase& c : Cases()) {
-    const LayerInputs in = MakeInputs(c, rng);
-    const LayerResult ref = CpuReference(c, in);
-    // The layer `times` times in a row on the same tensors (each launch reads the x the one before
-    // wrote: with programmatic dependent launch, the dependency the kernel resolves itself).
-    auto run = [&](std::vector<std::pair<const char*, const char*>> env, int times = 1) -> LayerResult {
-      std::vector<std::unique_ptr<ScopedEnv>> set;
-      for (const auto& [name, value] : env) set.push_back(std::make_unique<ScopedEnv>(name, value));
-      auto cuda = FusedBackend(DType::kBF16);
-      EXPECT_TRUE(cuda.ok()) << cuda.status();
-      if (!cuda.ok()) return {};
-      LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);
-      for (int i = 0; i < times; ++i) {
-        const absl::Status st = (*cuda)->DecoderLayer(lt.op);
-        EXPECT_TRUE(st.ok()) << c.name << ": " << st;
-      }
-      EXPECT_EQ(GetCudaBackendInfo(**cuda)->fused_layer_launches, times) << c.name << ": the kernel did not run";
-      return Read(**cuda, lt.op, c.t);
-    };
-    const LayerResult base = run({});
-    const LayerResult twice = run({}, 2);
-    const LayerResult phases = run({{"BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", "0"}});
-    EXPECT_EQ(phases.x, base.x) << c.name << ": C' / E' against the last-part residuals";
-    EXPECT_EQ(phases.k_rows, base.k_rows) << c.name;
-    const LayerResult prefetch =
-        run({{"BLURR_CUDA_FUSED_LAYER_PREFETCH", "1"}, {"BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", "0"}});
-    EXPECT_EQ(prefetch.x, base.x) << c.name << ": the L2 prefetches";
-    const LayerResult streamed = run({{"BLURR_CUDA_FUSED_LAYER_STREAM", "1"}});
-    EXPECT_EQ(streamed.x, base.x) << c.name << ": the streaming L2 prefetches";
-    const LayerResult bulk = run({{"BLURR_CUDA_FUSED_LAYER_BULK_STAGE", "1"}}, 2);
-    EXPECT_EQ(bulk.x, twice.x) << c.name << ": panels staged by bulk copies, two layers in a row";
-    EXPECT_EQ(bulk.k_rows, twice.k_rows) << c.name;
-    const LayerResult dependent = run({{"BLURR_CUDA_FUSED_LAYER_PDL", "1"}}, 2);
-    EXPECT_EQ(dependent.x, twice.x) << c.name << ": programmatic dependent launch, two layers in a row";
-    EXPECT_EQ(dependent.v_rows, twice.v_rows) << c.name;
-    for (const char* tiles : {"1", "4"}) {
-      const LayerResult split = run({{"BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", tiles}});
-      EXPECT_LE(MaxNonFiniteOrRel(split.x, ref.x), 2e-2) << c.name << ": splits of at least " << tiles << " tiles";
-      EXPECT_LE(MaxNonFiniteOrRel(split.v_rows, ref.v_rows), 1e-2) << c.name;
-    }
-  }
+  LayerTensors lt = MakeOp(**bf16, DType::kBF16, c, in, true);
+  lt.op.cache_row0 = lt.op.key_rows;  // the rows would lie past the keys
+  EXPECT_EQ((*bf16)->DecoderLayer(lt.op).code(), absl::StatusCode::kInvalidArgument);
 }
 
 // The composition (the default path) can ask L2 for each GEMM's weights a kernel or two ahead
@@ -356,7 +293,6 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
           const absl::Status st = (*cuda)->DecoderLayer(lt.op);
           EXPECT_TRUE(st.ok()) << c.name << ": " << st;
         }
-        EXPECT_EQ(GetCudaBackendInfo(**cuda)->fused_layer_launches, 0) << c.name;
         return Read(**cuda, lt.op, c.t);
       };
       const std::string what = absl::StrCat(c.name, " ", DTypeName(dt), ", small-M GEMM ", small_m);
@@ -371,36 +307,6 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
       EXPECT_EQ(at_attention.x, plain.x) << what << " (gate_up_w asked for by the attention)";
       EXPECT_EQ(gpu_test::CountNonFinite(plain.x), 0) << what;
     }
-  }
-}
-
-TEST_F(CudaDecoderLayerTest, ProblemsTheKernelDoesNotServeTakeTheComposition) {
-  Rng rng(5);
-  const LayerCase c = Cases()[2];
-  const LayerInputs in = MakeInputs(c, rng);
-  const LayerResult ref = CpuReference(c, in);
-  {  // F32 activations
-    auto f32 = FusedBackend(DType::kF32);
-    ASSERT_TRUE(f32.ok()) << f32.status();
-    LayerTensors lt = MakeOp(**f32, DType::kF32, c, in, true);
-    ASSERT_TRUE((*f32)->DecoderLayer(lt.op).ok());
-    EXPECT_EQ(GetCudaBackendInfo(**f32)->fused_layer_launches, 0);
-    EXPECT_LE(MaxNonFiniteOrRel(Read(**f32, lt.op, c.t).x, ref.x), 1e-4);
-  }
-  {  // positions instead of a RoPE table
-    auto bf16 = FusedBackend(DType::kBF16);
-    ASSERT_TRUE(bf16.ok()) << bf16.status();
-    LayerTensors lt = MakeOp(**bf16, DType::kBF16, c, in, false);
-    ASSERT_TRUE((*bf16)->DecoderLayer(lt.op).ok());
-    EXPECT_EQ(GetCudaBackendInfo(**bf16)->fused_layer_launches, 0);
-    EXPECT_LE(MaxNonFiniteOrRel(Read(**bf16, lt.op, c.t).x, ref.x), 2e-2);
-  }
-  {  // a bad cache range is INVALID_ARGUMENT from the composition's checks
-    auto bf16 = FusedBackend(DType::kBF16);
-    ASSERT_TRUE(bf16.ok()) << bf16.status();
-    LayerTensors lt = MakeOp(**bf16, DType::kBF16, c, in, true);
-    lt.op.cache_row0 = lt.op.key_rows;  // the rows would lie past the keys
-    EXPECT_EQ((*bf16)->DecoderLayer(lt.op).code(), absl::StatusCode::kInvalidArgument);
   }
 }
 

@@ -6,8 +6,7 @@
 // (the others absent) and each preset's options (baseline, pi0, blurr). The CPU runs the same
 // options in fp32 with graphs off. BF16 runs on two backends: the default one and one with the
 // other setting of the opt-in paths (the small-M GEMM kernel, BLURR_CUDA_SMALL_M_GEMM, the
-// attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE, the fused decoder layer,
-// BLURR_CUDA_FUSED_LAYER, which serves the full-width expert, and the batch attention kernel,
+// attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE, and the batch attention kernel,
 // BLURR_CUDA_ATTN_BATCH, which serves several cameras and batches of robots), so whichever is the
 // default, the whole Act is checked through both.
 #include <cmath>
@@ -59,18 +58,13 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 with the other small-M, cluster-combine and fused-layer settings
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 with the other small-M, cluster-combine and batch settings
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
 
 bool SmallMOn(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
   return info.ok() && info->small_m_gemm;
-}
-
-bool FusedLayerOn(const Backend& backend) {
-  const auto info = GetCudaBackendInfo(backend);
-  return info.ok() && info->fused_layer;
 }
 
 bool AttentionBatchOn(const Backend& backend) {
@@ -113,7 +107,6 @@ Models* GetModels(const std::string& name) {
   {
     const ScopedEnv other("BLURR_CUDA_SMALL_M_GEMM", SmallMOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
-    const ScopedEnv other_layer("BLURR_CUDA_FUSED_LAYER", FusedLayerOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
@@ -122,7 +115,6 @@ Models* GetModels(const std::string& name) {
   }
   EXPECT_NE(SmallMOn(*m->cuda_bf16), SmallMOn(*m->cuda_bf16_alt));
   EXPECT_NE(ClusterCombineOn(*m->cuda_bf16), ClusterCombineOn(*m->cuda_bf16_alt));
-  EXPECT_NE(FusedLayerOn(*m->cuda_bf16), FusedLayerOn(*m->cuda_bf16_alt));
   EXPECT_NE(AttentionBatchOn(*m->cuda_bf16), AttentionBatchOn(*m->cuda_bf16_alt));
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
                                 std::pair{m->cuda_bf16.get(), &m->bf16_model},

@@ -13,7 +13,6 @@ add_library(blurr_backend_cuda
   kernels/attention_fused_hd128.cu
   kernels/attention_fused_hd256.cu
   kernels/attention_mqa_tc.cu
-  kernels/decoder_layer.cu
   kernels/attention_naive.cu
   kernels/elementwise.cu
   kernels/gemm_fallback.cu

@@ -81,25 +81,11 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //                            (off; for weights streamed into L2 ahead of their GEMM)
 //   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
-//   BLURR_CUDA_FUSED_LAYER   DecoderLayer (the action expert's layer in the denoise) as one
-//                            cooperative kernel, decoder_layer.cu (off: measured slower than the
-//                            composition of ops; =1 turns it on)
 //   BLURR_CUDA_L2_STREAM     the composed DecoderLayer asks L2 for each GEMM's weights one or two
 //                            kernels ahead, and PrefetchHint is honoured (off until measured; =1
 //                            turns it on)
 //   BLURR_CUDA_L2_STREAM_PLAN  1-2, where the composed layer asks for gate_up_w: 1 with o_w at the
 //                            q|k|v split, 2 at the attention's last kernel (StreamedDecoderLayer)
-//   BLURR_CUDA_FUSED_LAYER_PREFETCH  that kernel's L2 prefetch of its later phases' weights at
-//                            its start (off: measured slower in the Act)
-//   BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT  its L2 prefetch of the next layer's q|k|v weights (on)
-//   BLURR_CUDA_FUSED_LAYER_TILE_REDUCE  the o / down projections' residuals added by the last K part
-//                            of each unit instead of in phases of their own (on; off: C' and E')
-//   BLURR_CUDA_FUSED_LAYER_STREAM  each of its phases L2-prefetches the weights of the phase after
-//                            the next, after its own loads (off)
-//   BLURR_CUDA_FUSED_LAYER_BULK_STAGE  its activation panels staged by one 1-D bulk copy per row (off)
-//   BLURR_CUDA_FUSED_LAYER_PDL  its programmatic dependent launch (off; =1: the next layer's CTAs
-//                            fetch their first weights while this layer's last phase ends)
-//   BLURR_CUDA_FUSED_LAYER_PROFILE   its mean phase durations logged at teardown (off)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
 //                            cluster per row block, instead of global partials and a combine
@@ -402,8 +388,6 @@ class CudaBackend final : public Backend {
     info.attention_batch_launches = attention_batch_launches_;
     info.small_m_gemm_launches = small_m_launches_;
     info.small_m_tma_launches = small_m_tma_launches_;
-    info.fused_layer = fused_layer_ && fused_layer_grid_ > 0;
-    info.fused_layer_launches = fused_layer_launches_;
     info.l2_stream = l2_stream_;
     return info;
   }
@@ -567,7 +551,7 @@ class CudaBackend final : public Backend {
     const cudaError_t instantiate = cudaGraphInstantiate(&exec, graph, 0);
     (void)cudaGraphDestroy(graph);
     BLURR_RETURN_IF_ERROR(ctx_->Check(instantiate, "EndCapture: cudaGraphInstantiate"));
-    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_, layer_barrier_, layer_profile_};
+    std::vector<std::shared_ptr<Storage>> keep = {workspace_, scratch_};
     return std::unique_ptr<CapturedGraph>(std::make_unique<CudaGraph>(ctx_, exec, std::move(keep), kernels));
   }
 
@@ -805,71 +789,10 @@ class CudaBackend final : public Backend {
     hint_ = l2_stream_ ? L2Ranges(weights) : gpu::L2Prefetch{};
   }
 
-  // The fused decoder layer kernel (decoder_layer.cu) when it serves the problem: bf16, the fused
-  // attention, a RopeTable, the kernel's shapes, contiguous 16-byte aligned operands. Anything
-  // else runs the composition of Backend::DecoderLayer, whose ops validate their arguments, with
-  // the weights streamed into L2 ahead of their GEMMs with BLURR_CUDA_L2_STREAM=1.
+  // Backend::DecoderLayer's composition of ops (each validating its arguments), with the weights
+  // streamed into L2 ahead of their GEMMs with BLURR_CUDA_L2_STREAM=1.
   absl::Status DecoderLayer(const DecoderLayerOp& op) override {
-    constexpr absl::string_view kOp = "DecoderLayer";
-    if (!FusedLayerTakes(op)) return l2_stream_ ? StreamedDecoderLayer(op) : Backend::DecoderLayer(op);
-    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
-    ScopedDevice scoped(device_.index);
-    gpu::DecoderLayerArgs a;
-    a.rows = static_cast<int>(op.x.dim(0));
-    a.width = static_cast<int>(op.x.dim(1));
-    a.num_heads = op.num_heads;
-    a.head_dim = op.head_dim;
-    a.mlp = static_cast<int>(op.down_w.dim(1));
-    a.eps = op.eps;
-    a.scale = op.scale;
-    a.x = MutPtr<bf16>(op.x);
-    a.attn_norm = Ptr<bf16>(op.attn_norm);
-    a.qkv_w = Ptr<bf16>(op.qkv_w);
-    a.o_w = Ptr<bf16>(op.o_w);
-    a.ffw_norm = Ptr<bf16>(op.ffw_norm);
-    a.gate_up_w = Ptr<bf16>(op.gate_up_w);
-    a.down_w = Ptr<bf16>(op.down_w);
-    a.rope = RopeRotations(op.positions);
-    a.k_cache = MutPtr<bf16>(op.k_cache);
-    a.v_cache = MutPtr<bf16>(op.v_cache);
-    a.cache_row0 = static_cast<int>(op.cache_row0);
-    a.key_rows = static_cast<int>(op.key_rows);
-    a.kv_len = Ptr<int32_t>(op.mask.kv_len);
-    a.key_valid = op.mask.key_valid.defined() ? Ptr<uint8_t>(op.mask.key_valid) : nullptr;
-    a.q = MutPtr<bf16>(op.q);
-    a.attn = MutPtr<bf16>(op.attn);
-    a.act = MutPtr<bf16>(op.act);
-    if (fused_layer_prefetch_next_ && op.next_qkv_w.defined() && op.next_qkv_w.device() == device_ &&
-        op.next_qkv_w.dtype() == act_) {
-      a.prefetch_next = op.next_qkv_w.raw();
-      a.prefetch_next_bytes = op.next_qkv_w.nbytes();
-    }
-    a.prefetch = fused_layer_prefetch_;
-    a.min_tiles_per_split = attention_min_tiles_;
-    a.tile_reduce = fused_layer_tile_reduce_;
-    a.stream = fused_layer_stream_;
-    a.bulk_stage = fused_layer_bulk_stage_;
-    if (layer_profile_ != nullptr) a.profile = static_cast<unsigned long long*>(layer_profile_->data());
-    BLURR_ASSIGN_OR_RETURN(void* scratch,
-                           Scratch(kOp, gpu::DecoderLayerScratchFloats(a, fused_layer_grid_) * sizeof(float)));
-    ++fused_layer_launches_;
-    unsigned* barrier = static_cast<unsigned*>(layer_barrier_->data());
-    // Programmatic dependent launch of a cooperative kernel is tried first outside a capture; if
-    // the runtime refuses the pair, the switch turns itself off and the plain launch runs.
-    a.dependent_launch = fused_layer_pdl_ == FusedLayerPdl::kOn ||
-                         (fused_layer_pdl_ == FusedLayerPdl::kUntried && !ctx_->capturing());
-    cudaError_t e = gpu::DecoderLayer(a, static_cast<float*>(scratch), barrier, fused_layer_grid_, stream());
-    if (fused_layer_pdl_ == FusedLayerPdl::kUntried && a.dependent_launch) {
-      fused_layer_pdl_ = e == cudaSuccess ? FusedLayerPdl::kOn : FusedLayerPdl::kOff;
-      if (e != cudaSuccess) {
-        BLURR_LOG(WARNING) << name_ << ": the fused layer with programmatic dependent launch: "
-                           << cudaGetErrorString(e) << "; launching it without";
-        (void)cudaGetLastError();
-        a.dependent_launch = false;
-        e = gpu::DecoderLayer(a, static_cast<float*>(scratch), barrier, fused_layer_grid_, stream());
-      }
-    }
-    return Launched(kOp, e);
+    return l2_stream_ ? StreamedDecoderLayer(op) : Backend::DecoderLayer(op);
   }
 
   absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
@@ -1252,34 +1175,6 @@ class CudaBackend final : public Backend {
   static bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
 
   // Does the fused decoder layer kernel serve `op` as it is (else the composition runs)?
-  // BLURR_CUDA_FUSED_LAYER_PROFILE=1: the fused layer's mean phase durations (CTA 0's view, barrier
-  // waits included) over every launch this backend ran, logged at teardown.
-  void LogFusedLayerProfile() {
-    unsigned long long slots[32] = {};
-    if (cudaMemcpy(slots, layer_profile_->data(), sizeof(slots), cudaMemcpyDeviceToHost) != cudaSuccess) {
-      (void)cudaGetLastError();
-      return;
-    }
-    const unsigned long long n = slots[31];
-    if (n == 0) return;
-    // Interval 2p: phase p's work in CTA 0; 2p + 1: its grid barrier (p < 7); 14: E'.
-    static constexpr const char* kNames[8] = {"A norm+qkv+rope", "B attention", "B' combine", "C o-proj",
-                                              "C' residual",     "D norm+gate_up", "E down", "E' residual"};
-    std::string line = absl::StrCat(name_, ": fused layer phases, mean of ", n, " launches (us, work + barrier):");
-    double total = 0;
-    for (int i = 0; i < gpu::kDecoderLayerProfileIntervals; i += 2) {
-      const auto us = [&](int k) {
-        return static_cast<double>(slots[gpu::kDecoderLayerProfilePhases + k]) / static_cast<double>(n) * 1e-3;
-      };
-      const double work = us(i);
-      const double wait = i + 1 < gpu::kDecoderLayerProfileIntervals ? us(i + 1) : 0.0;
-      total += work + wait;
-      absl::StrAppend(&line, " ", kNames[i / 2], " ", absl::StrFormat("%.2f + %.2f", work, wait), ";");
-    }
-    absl::StrAppend(&line, " total ", absl::StrFormat("%.2f", total));
-    BLURR_LOG(INFO) << line;
-  }
-
   // The small-M kernel's plan for [m, k] x [n, k]ᵀ on this device, under the backend's switches.
   gpu::SmallMGemmPlan PlanSmallM(int64_t m, int64_t n, int64_t k, bool gated) const {
     return gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, small_m_max_splits_, small_m_tma_, small_m_tma_ring_);
@@ -1334,42 +1229,6 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(
         NormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, op.act, &mlp));
     return Gemm(op.act, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x);
-  }
-
-  bool FusedLayerTakes(const DecoderLayerOp& op) const {
-    if (!fused_layer_ || fused_layer_grid_ == 0 || act_ != DType::kBF16 || op.attention != AttentionImpl::kFused) {
-      return false;
-    }
-    // The kernel reads kv_len and key_valid as scalars (the suffix's kv_len slice starts at row
-    // P + 1 after the first step: 4-byte aligned only); everything else with 16-byte accesses.
-    auto on_device = [&](const Tensor& t, DType dtype, std::initializer_list<int64_t> shape) {
-      const size_t align = dtype == DType::kI32 ? 4 : (dtype == DType::kU8 && shape.size() == 1 ? 1 : 16);
-      return t.defined() && t.device() == device_ && t.dtype() == dtype && t.shape() == Shape(shape) &&
-             reinterpret_cast<uintptr_t>(t.raw()) % align == 0;
-    };
-    if (!op.x.defined() || op.x.rank() != 2 || !op.down_w.defined() || op.down_w.rank() != 2) return false;
-    const int64_t t = op.x.dim(0), w = op.x.dim(1), f = op.down_w.dim(1);
-    const int64_t nh = op.num_heads, hd = op.head_dim, qw = nh * hd;
-    if (t < 1 || op.num_kv_heads != 1 || t > INT32_MAX || f > INT32_MAX || qw > INT32_MAX ||
-        !gpu::DecoderLayerSupported(static_cast<int>(t), static_cast<int>(w), op.num_heads, op.num_kv_heads,
-                                    op.head_dim, static_cast<int>(f))) {
-      return false;
-    }
-    if (!op.k_cache.defined() || op.k_cache.rank() != 2 || op.key_rows > op.k_cache.dim(0) || op.cache_row0 < 0 ||
-        op.cache_row0 + t > op.key_rows || op.key_rows > INT32_MAX) {
-      return false;
-    }
-    const int64_t tk = op.k_cache.dim(0);
-    const DType b = DType::kBF16;
-    return on_device(op.x, b, {t, w}) && on_device(op.attn_norm, b, {w}) && on_device(op.ffw_norm, b, {w}) &&
-           on_device(op.qkv_w, b, {qw + 2 * hd, w}) && on_device(op.o_w, b, {w, qw}) &&
-           on_device(op.gate_up_w, b, {2 * f, w}) && on_device(op.down_w, b, {w, f}) &&
-           on_device(op.positions, DType::kU8, {t, Backend::RopeTableBytes(op.head_dim)}) &&
-           on_device(op.k_cache, b, {tk, hd}) && on_device(op.v_cache, b, {tk, hd}) &&
-           on_device(op.mask.kv_len, DType::kI32, {t}) &&
-           (!op.mask.key_valid.defined() || on_device(op.mask.key_valid, DType::kU8, {op.key_rows})) &&
-           on_device(op.q, b, {t, qw}) && on_device(op.attn, b, {t, qw}) && on_device(op.act, b, {t, f}) &&
-           std::isfinite(op.scale) && std::isfinite(op.eps) && op.eps >= 0.0f;
   }
 
   // cuBLASLt (or the fallback kernel) with an elementwise epilogue; x_ab in act_, bias in y's dtype.
@@ -1587,23 +1446,9 @@ class CudaBackend final : public Backend {
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int64_t small_m_launches_ = 0;
   int64_t small_m_tma_launches_ = 0;
-  bool fused_layer_ = false;          // BLURR_CUDA_FUSED_LAYER=1: DecoderLayer as one kernel
   bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
   gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
-  bool fused_layer_prefetch_ = false;      // BLURR_CUDA_FUSED_LAYER_PREFETCH: its L2 prefetch of later weights
-  bool fused_layer_prefetch_next_ = true;  // BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT: of the next layer's q|k|v
-  bool fused_layer_tile_reduce_ = true;    // BLURR_CUDA_FUSED_LAYER_TILE_REDUCE: residuals by the last part
-  bool fused_layer_stream_ = false;        // BLURR_CUDA_FUSED_LAYER_STREAM: L2 prefetch a phase ahead
-  bool fused_layer_bulk_stage_ = false;    // BLURR_CUDA_FUSED_LAYER_BULK_STAGE: panels by bulk copies
-  // BLURR_CUDA_FUSED_LAYER_PDL=1: programmatic dependent launch of the fused layer (untried until its
-  // first launch outside a capture tells whether the runtime takes it with a cooperative launch).
-  enum class FusedLayerPdl { kOff, kUntried, kOn };
-  FusedLayerPdl fused_layer_pdl_ = FusedLayerPdl::kOff;
-  int fused_layer_grid_ = 0;          // its CTAs (0: it cannot be resident on this device)
-  std::shared_ptr<DeviceStorage> layer_barrier_;  // its grid barrier {count, generation}, zeroed
-  std::shared_ptr<DeviceStorage> layer_profile_;  // BLURR_CUDA_FUSED_LAYER_PROFILE=1: its phase sums
-  int64_t fused_layer_launches_ = 0;
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
 };
@@ -1663,34 +1508,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                                                             1, gpu::kSmallMTmaMaxRing));
   backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
-  // Opt-in: measured slower than the composition of ops (H100, session 8: ~97 us per expert
-  // layer-step against ~50 us; pi0 14.52 vs 13.62 ms, blurr 6.09 vs 5.22 ms).
-  backend->fused_layer_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER", /*default_on=*/false);
   // Opt-in until a GPU call measures it (session 10 landed it without one).
   backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
-  // Off: in the Act the start-of-layer prefetch of the o, gate_up and down weights cost 1.9 ms per
-  // pi0 Act (H100, session 8: 20.83 vs 18.96 ms).
-  backend->fused_layer_prefetch_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH", /*default_on=*/false);
-  backend->fused_layer_prefetch_next_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_PREFETCH_NEXT", /*default_on=*/true);
-  backend->fused_layer_tile_reduce_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_TILE_REDUCE", /*default_on=*/true);
-  backend->fused_layer_stream_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_STREAM", /*default_on=*/false);
-  backend->fused_layer_bulk_stage_ = EnvSwitch("BLURR_CUDA_FUSED_LAYER_BULK_STAGE", /*default_on=*/false);
-  if (EnvSwitch("BLURR_CUDA_FUSED_LAYER_PDL", /*default_on=*/false)) {
-    backend->fused_layer_pdl_ = CudaBackend::FusedLayerPdl::kUntried;
-  }
-  if (backend->fused_layer_ && activation_dtype == DType::kBF16) {
-    BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(
-        gpu::InitDecoderLayer(), absl::StrCat("CreateCudaBackend: ", name, ": setting the fused layer's shared memory")));
-    backend->fused_layer_grid_ = gpu::DecoderLayerGrid(device_index);
-  }
-  BLURR_ASSIGN_OR_RETURN(backend->layer_barrier_,
-                         AllocateDeviceStorage(backend->ctx_, gpu::kDecoderLayerBarrierWords * sizeof(unsigned),
-                                               /*counted=*/false, /*zero=*/true));
-  if (EnvSwitch("BLURR_CUDA_FUSED_LAYER_PROFILE", /*default_on=*/false)) {
-    BLURR_ASSIGN_OR_RETURN(backend->layer_profile_, AllocateDeviceStorage(backend->ctx_, 32 * sizeof(unsigned long long),
-                                                                          /*counted=*/false, /*zero=*/true));
-  }
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
@@ -1724,7 +1544,6 @@ CudaBackend::~CudaBackend() {
     BLURR_LOG(ERROR) << name_ << ": synchronizing at teardown: " << cudaGetErrorName(e) << ": "
                      << cudaGetErrorString(e);
   }
-  if (layer_profile_ != nullptr) LogFusedLayerProfile();
   for (cudaEvent_t event : time_marks_) {
     if (event != nullptr) (void)cudaEventDestroy(event);
   }

@@ -61,8 +61,6 @@ struct CudaBackendInfo {
   bool attention_cluster_combine = true;  // split-KV merged in a cluster (BLURR_CUDA_ATTN_CLUSTER_COMBINE)
   bool attention_batch = true;    // AttentionBatch runs as one tensor-core launch in bf16 (BLURR_CUDA_ATTN_BATCH)
   int64_t attention_batch_launches = 0;  // batches it ran so (graph replays not counted)
-  bool fused_layer = false;       // DecoderLayer runs as one kernel where it can (BLURR_CUDA_FUSED_LAYER=1; off by default)
-  int64_t fused_layer_launches = 0;  // layers it ran (graph replays not counted)
   bool l2_stream = false;         // weights asked of L2 ahead of their GEMMs, PrefetchHint honoured (BLURR_CUDA_L2_STREAM=1)
 };
 // INVALID_ARGUMENT when `backend` is not a CUDA backend.

@@ -1,5 +1,5 @@
-// The fused attention on tensor cores in bf16 (the kernel is in attention_mqa_tc.cu; its block body is
-// here so the fused decoder layer, decoder_layer.cu, runs the same code as one phase): flash-style, online softmax, mma.sync m16n8k16.
+// The fused attention on tensor cores in bf16 (the kernels are in attention_mqa_tc.cu, the block body
+// here): flash-style, online softmax, mma.sync m16n8k16.
 // Serves multi-query (one KV head: π0's Gemma and action expert, head dims 128 and 256),
 // grouped-query and multi-head attention (SigLIP: 16 heads of head dim 72).
 //
@@ -257,24 +257,10 @@ __device__ __forceinline__ void OnlineSoftmaxTile(float (&s)[NT][4], float scale
   }
 }
 
-// The barrier of the threads that run one attention block: the whole CTA (MqaFlashKernel) ...
+// The barrier of the threads that run one attention block: the whole CTA.
 struct MqaCtaSync {
   __device__ __forceinline__ void Sync() const { __syncthreads(); }
   __device__ __forceinline__ bool Or(bool v) const { return __syncthreads_or(v ? 1 : 0) != 0; }
-};
-// ... or kThreads threads of a larger CTA, by the named barrier `id` (1..15; 0 is __syncthreads).
-struct MqaGroupSync {
-  int id;
-  __device__ __forceinline__ void Sync() const { asm volatile("bar.sync %0, %1;" ::"r"(id), "n"(kThreads) : "memory"); }
-  __device__ __forceinline__ bool Or(bool v) const {
-    int r;
-    asm volatile(
-        "{\n\t.reg .pred p, q;\n\tsetp.ne.s32 p, %1, 0;\n\tbar.red.or.pred q, %2, %3, p;\n\tselp.s32 %0, 1, 0, q;\n\t}"
-        : "=r"(r)
-        : "r"(v ? 1 : 0), "r"(id), "n"(kThreads)
-        : "memory");
-    return r != 0;
-  }
 };
 
 // A block's small shared state (besides the staging tile of MqaShape::kSmemBytes).
