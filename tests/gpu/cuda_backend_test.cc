@@ -9,7 +9,6 @@
 #include "engine/backend/cuda/cuda_backend.h"
 #include "engine/backend/cuda/lt_gemm.h"
 #include "engine/backend/cuda/kernels/kernels.h"
-#include "engine/backend/cuda/kernels/small_m_tma_layout.h"
 
 #include <cuda_runtime.h>
 
@@ -69,19 +68,10 @@ uint64_t TestSeed() {
   return DeriveSeed(static_cast<uint64_t>(unit->random_seed()) + 17, name.data(), name.size());
 }
 
-// The op tests run on a backend with the small-M GEMM kernel on (it is opt-in), so every op that
-// can take it checks it against the reference; BLURR_CUDA_SMALL_M_GEMM=0 in the environment
-// still wins (the A/B runs of gpu-check).
-const char* SmallMForOpTests() {
-  const char* env = std::getenv("BLURR_CUDA_SMALL_M_GEMM");
-  return env != nullptr && *env != '\0' ? env : "1";
-}
-
 class CudaOpTest : public ::testing::TestWithParam<DType> {
  protected:
   void SetUp() override {
     BLURR_SKIP_WITHOUT_CUDA();
-    const ScopedEnv small_m("BLURR_CUDA_SMALL_M_GEMM", SmallMForOpTests());
     auto cuda = CreateCudaBackend(0, GetParam());
     ASSERT_TRUE(cuda.ok()) << cuda.status();
     cuda_ = *std::move(cuda);
@@ -472,16 +462,12 @@ TEST_P(CudaOpTest, GemmOnUnalignedRowViews) {
   EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, y), 0u);
 }
 
-// The small-M kernel (bf16, M <= 64, K % 32 == 0, N % 16 == 0) against the reference at the
-// boundaries of its tiling: M in n8 tiles (1, 7, 8, 9, 51, 64), N not a multiple of the 64-row
-// tile, K from one chunk to the deepest split (8 CTAs of 1024), every epilogue and output mode. In f32 the same calls go
-// to cuBLASLt (the kernel is bf16 only).
-TEST_P(CudaOpTest, SmallMGemmAtTilingBoundaries) {
+// GEMMs of at most 64 rows (the action expert's M = 51 and the time MLP's) at awkward tilings, for
+// each epilogue and output mode.
+TEST_P(CudaOpTest, GemmAtSmallMShapes) {
   const GemmShape shapes[] = {{1, 32, 32},      {7, 96, 64},      {8, 160, 1024},  {9, 2560, 1024},
                               {51, 1024, 4096}, {51, 8192, 1024}, {64, 224, 2048}, {33, 32, 4096},
                               {51, 48, 8192},   {3, 16, 96}};
-  const int64_t launches0 = GetCudaBackendInfo(*cuda_)->small_m_gemm_launches;
-  int64_t expected_launches = 0;
   for (const GemmShape& s : shapes) {
     const std::vector<float> x = Rand(s.m * s.k);
     const std::vector<float> w = Rand(s.n * s.k, 1.0f / std::sqrt(static_cast<float>(s.k)));
@@ -504,19 +490,17 @@ TEST_P(CudaOpTest, SmallMGemmAtTilingBoundaries) {
                                             c.bias ? " +bias" : "", acc ? " accumulate" : "");
       Tensor ref = HostF32({s.m, s.n}, acc ? y0 : std::vector<float>(s.m * s.n, 0.0f));
       ASSERT_TRUE(cpu_->Gemm(hx, hw, c.bias ? hb : Tensor(), c.epilogue, c.output, ref).ok());
+      Tensor pre = HostF32({s.m, s.n}, acc ? y0 : std::vector<float>(s.m * s.n, 0.0f));  // RelL2Scaled's scale
+      ASSERT_TRUE(cpu_->Gemm(hx, hw, c.bias ? hb : Tensor(), GemmEpilogue::kNone, c.output, pre).ok());
       Guarded y = acc ? MakeGuardedWith(*cuda_, dt(), {s.m, s.n}, y0) : Out({s.m, s.n});
       const absl::Status st = cuda_->Gemm(dx, dw, c.bias ? db : Tensor(), c.epilogue, c.output, y.view);
       ASSERT_TRUE(st.ok()) << what << ": " << st;
-      EXPECT_LE(RelL2(ReadChecked(*cuda_, y, what), HostValues(ref)), Tol()) << what;
-      ++expected_launches;
+      EXPECT_LE(RelL2Scaled(ReadChecked(*cuda_, y, what), HostValues(ref), HostValues(pre)), Tol()) << what;
     }
   }
-  const int64_t launched = GetCudaBackendInfo(*cuda_)->small_m_gemm_launches - launches0;
-  EXPECT_EQ(launched, dt() == DType::kBF16 && GetCudaBackendInfo(*cuda_)->small_m_gemm ? expected_launches : 0);
 }
 
-// The gated epilogue, in the small-M kernel (M <= 64, N % 64 == 0) and in the cuBLASLt + gate
-// kernel path (more rows, or N/2 not a multiple of 32), with and without bias.
+// The gated epilogue (cuBLASLt, then the gate kernel) at small and larger M, with and without bias.
 TEST_P(CudaOpTest, GemmGatedEpilogue) {
   const GemmShape shapes[] = {{1, 64, 32},  {51, 8192, 1024}, {64, 192, 96},
                               {65, 256, 64}, {200, 512, 128},  {5, 96, 40}};
@@ -550,9 +534,8 @@ TEST_P(CudaOpTest, GemmGatedEpilogue) {
             absl::StatusCode::kInvalidArgument);
 }
 
-// RmsNormGemm against the reference RmsNorm then Gemm: fused into the small-M kernel (bf16,
-// M <= 64; each CTA's row sums of squares are summed over its cluster) and through scratch otherwise
-// (f32, more rows, shapes the kernel does not take), for each epilogue the model uses.
+// RmsNormGemm against the reference RmsNorm then Gemm (the normalized x through scratch), at small
+// and larger M, for each epilogue the model uses.
 TEST_P(CudaOpTest, RmsNormGemmMatchesNormThenGemm) {
   const GemmShape shapes[] = {{1, 64, 32},     {51, 2560, 1024}, {51, 8192, 1024}, {64, 128, 4096},
                               {65, 256, 96},   {7, 48, 40}};
@@ -581,10 +564,8 @@ TEST_P(CudaOpTest, RmsNormGemmMatchesNormThenGemm) {
             absl::StatusCode::kInvalidArgument);
 }
 
-// RmsNormQkvRope against the reference RmsNorm → Gemm → SplitQkvRope: the small-M kernel's RoPE
-// mode (bf16, head_dim a multiple of 64, with and without query heads, one split or several)
-// writes q and KV-cache rows straight from its epilogue; other shapes go through scratch. Rows
-// around the cache view stay untouched.
+// RmsNormQkvRope against the reference RmsNorm → Gemm → SplitQkvRope (with and without query heads),
+// q and KV-cache rows written; rows around the cache view stay untouched.
 TEST_P(CudaOpTest, RmsNormQkvRopeMatchesTheThreeOps) {
   struct Case {
     int64_t t, k;
@@ -635,9 +616,9 @@ TEST_P(CudaOpTest, RmsNormQkvRopeMatchesTheThreeOps) {
             absl::StatusCode::kInvalidArgument);
 }
 
-// The cluster's partial tiles are summed in rank order through distributed shared memory: results
-// are bitwise repeatable, eagerly and in graph replays.
-TEST_P(CudaOpTest, SmallMGemmClusterSumIsDeterministicAndReplays) {
+// A GEMM of the expert's down projection (M = 51, K = 4096: a split-K candidate) is bitwise
+// repeatable, eagerly and in graph replays (the split-K reductions are in a fixed order).
+TEST_P(CudaOpTest, GemmIsBitwiseRepeatableAndReplays) {
   const int64_t m = 51, n = 1024, k = 4096;
   const Tensor x = Dev({m, k}, Rand(m * k)), w = Dev({n, k}, Rand(n * k, 1.0f / 64.0f));
   Tensor y1 = cuda_->Allocate(dt(), {m, n}).value();
@@ -656,360 +637,6 @@ TEST_P(CudaOpTest, SmallMGemmClusterSumIsDeterministicAndReplays) {
     ASSERT_TRUE(cuda_->Replay(**graph).ok());
     ASSERT_EQ(Download(*cuda_, y2), first) << "replay " << i;
   }
-}
-
-// The small-M kernel's two weight paths (the TMA ring, the default, and the register ring,
-// BLURR_CUDA_SMALL_M_TMA=0) against the reference and each other, in every mode: plain with each
-// epilogue and accumulate, gated, the fused norm, and RoPE into KV-cache rows. The shapes are
-// ones the TMA path takes (one box; a last tile of 32 rows; the expert's four projections; M up to
-// 64), and the TMA backend is seen to take them.
-TEST(CudaSmallMTmaTest, BothWeightPathsMatchTheReferenceInEveryMode) {
-  BLURR_SKIP_WITHOUT_CUDA();
-  const ScopedEnv small_m("BLURR_CUDA_SMALL_M_GEMM", "1");
-  std::unique_ptr<Backend> paths[2];
-  for (int tma = 0; tma < 2; ++tma) {
-    const ScopedEnv env("BLURR_CUDA_SMALL_M_TMA", tma ? "1" : "0");
-    auto b = CreateCudaBackend(0, DType::kBF16);
-    ASSERT_TRUE(b.ok()) << b.status();
-    paths[tma] = *std::move(b);
-    EXPECT_EQ(GetCudaBackendInfo(*paths[tma])->small_m_tma, tma == 1);
-  }
-  auto cpu = CreateCpuBackend().value();
-  Rng rng(TestSeed());
-  auto rand = [&](int64_t n, float stddev, float mean = 0.0f) {
-    return AsStored(RandomValues(rng, static_cast<size_t>(n), stddev, mean), DType::kBF16);
-  };
-  auto dev = [&](Backend& b, const Shape& shape, const std::vector<float>& v) {
-    return Upload(b, DType::kBF16, shape, v);
-  };
-  // Both paths' outputs for one op, each checked against the reference within bf16 tolerance.
-  auto check = [&](const std::string& what, const std::vector<float>& ref,
-                   const std::function<std::vector<float>(Backend&)>& run) {
-    std::vector<float> out[2];
-    for (int tma = 0; tma < 2; ++tma) {
-      out[tma] = run(*paths[tma]);
-      EXPECT_LE(RelL2(out[tma], ref), 1e-2) << what << (tma ? " (TMA)" : " (registers)");
-    }
-    EXPECT_LE(RelL2(out[1], out[0]), 1e-2) << what << ": the two paths";
-  };
-
-  const GemmShape shapes[] = {{7, 96, 64},      {64, 224, 2048}, {51, 2560, 1024}, {51, 1024, 2048},
-                              {51, 1024, 4096}, {33, 160, 512},  {1, 64, 1024}};
-  for (const GemmShape& s : shapes) {
-    const std::vector<float> x = rand(s.m * s.k, 1.0f), b = rand(s.n, 0.5f), y0 = rand(s.m * s.n, 1.0f);
-    const std::vector<float> w = rand(s.n * s.k, 1.0f / std::sqrt(static_cast<float>(s.k)));
-    for (int mode = 0; mode < 3; ++mode) {
-      const GemmEpilogue epi = mode == 1 ? GemmEpilogue::kGeluTanh : GemmEpilogue::kNone;
-      const GemmOutput out = mode == 2 ? GemmOutput::kAccumulate : GemmOutput::kOverwrite;
-      const bool bias = mode != 0;
-      const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, " mode ", mode);
-      Tensor ref = HostF32({s.m, s.n}, out == GemmOutput::kAccumulate ? y0 : std::vector<float>(s.m * s.n, 0.0f));
-      ASSERT_TRUE(cpu->Gemm(HostF32({s.m, s.k}, x), HostF32({s.n, s.k}, w), bias ? HostF32({s.n}, b) : Tensor(), epi,
-                            out, ref)
-                      .ok());
-      check(what, HostValues(ref), [&](Backend& be) {
-        Tensor y = dev(be, {s.m, s.n}, out == GemmOutput::kAccumulate ? y0 : std::vector<float>(s.m * s.n, 0.0f));
-        const absl::Status st =
-            be.Gemm(dev(be, {s.m, s.k}, x), dev(be, {s.n, s.k}, w), bias ? dev(be, {s.n}, b) : Tensor(), epi, out, y);
-        EXPECT_TRUE(st.ok()) << what << ": " << st;
-        return Download(be, y);
-      });
-    }
-  }
-  // Gated, with the fused norm (the expert's gate|up) and without.
-  for (const GemmShape& s : {GemmShape{51, 8192, 1024}, GemmShape{9, 128, 256}}) {
-    const std::vector<float> x = rand(s.m * s.k, 2.0f, 0.1f), nw = rand(s.k, 0.2f);
-    const std::vector<float> w = rand(s.n * s.k, 1.0f / std::sqrt(static_cast<float>(s.k)));
-    for (bool norm : {false, true}) {
-      const std::string what = absl::StrCat("gated M=", s.m, " N=", s.n, " K=", s.k, norm ? " +norm" : "");
-      Tensor ref = HostF32({s.m, s.n / 2}, std::vector<float>(s.m * s.n / 2, 0.0f));
-      const absl::Status rs =
-          norm ? cpu->RmsNormGemm(HostF32({s.m, s.k}, x), HostF32({s.k}, nw), 1e-6f, HostF32({s.n, s.k}, w), Tensor(),
-                                  GemmEpilogue::kGeluTanhGate, ref)
-               : cpu->Gemm(HostF32({s.m, s.k}, x), HostF32({s.n, s.k}, w), Tensor(), GemmEpilogue::kGeluTanhGate,
-                           GemmOutput::kOverwrite, ref);
-      ASSERT_TRUE(rs.ok()) << rs;
-      check(what, HostValues(ref), [&](Backend& be) {
-        Tensor y = be.Allocate(DType::kBF16, {s.m, s.n / 2}).value();
-        const absl::Status st =
-            norm ? be.RmsNormGemm(dev(be, {s.m, s.k}, x), dev(be, {s.k}, nw), 1e-6f, dev(be, {s.n, s.k}, w), Tensor(),
-                                  GemmEpilogue::kGeluTanhGate, y)
-                 : be.Gemm(dev(be, {s.m, s.k}, x), dev(be, {s.n, s.k}, w), Tensor(), GemmEpilogue::kGeluTanhGate,
-                           GemmOutput::kOverwrite, y);
-        EXPECT_TRUE(st.ok()) << what << ": " << st;
-        return Download(be, y);
-      });
-    }
-  }
-  // RoPE: the expert's q|k|v (8 query heads, one KV head of 256) into rows of a cache.
-  {
-    const int64_t t = 51, k = 1024;
-    const int nh = 8, nkv = 1, hd = 256;
-    const int64_t qw = int64_t{nh} * hd, kvw = int64_t{nkv} * hd, width = qw + 2 * kvw;
-    const std::vector<float> x = rand(t * k, 1.5f, 0.1f), nw = rand(k, 0.2f);
-    const std::vector<float> w = rand(width * k, 1.0f / 32.0f);
-    std::vector<int32_t> pos(t);
-    for (int64_t i = 0; i < t; ++i) pos[i] = static_cast<int32_t>(300 + i);
-    Tensor host_pos = Tensor::Host(DType::kI32, {t}).value();
-    std::memcpy(host_pos.raw(), pos.data(), pos.size() * 4);
-    Tensor rq = HostF32({t, qw}, std::vector<float>(t * qw)), rk = HostF32({t, kvw}, std::vector<float>(t * kvw)),
-           rv = HostF32({t, kvw}, std::vector<float>(t * kvw));
-    ASSERT_TRUE(cpu->RmsNormQkvRope(HostF32({t, k}, x), HostF32({k}, nw), 1e-6f, HostF32({width, k}, w), host_pos, nh,
-                                    nkv, hd, 10000.0f, rq, rk, rv)
-                    .ok());
-    std::vector<float> ref = HostValues(rq);
-    for (const Tensor* part : {&rk, &rv}) {
-      const std::vector<float> v = HostValues(*part);
-      ref.insert(ref.end(), v.begin(), v.end());
-    }
-    check("q|k|v + RoPE", ref, [&](Backend& be) {
-      Tensor q = be.Allocate(DType::kBF16, {t, qw}).value();
-      Tensor kc = be.Allocate(DType::kBF16, {t + 3, kvw}).value();
-      Tensor vc = be.Allocate(DType::kBF16, {t + 3, kvw}).value();
-      const absl::Status st =
-          be.RmsNormQkvRope(dev(be, {t, k}, x), dev(be, {k}, nw), 1e-6f, dev(be, {width, k}, w),
-                            UploadRaw(be, DType::kI32, {t}, pos), nh, nkv, hd, 10000.0f, q, kc.Slice(2, 2 + t),
-                            vc.Slice(2, 2 + t));
-      EXPECT_TRUE(st.ok()) << st;
-      std::vector<float> all = Download(be, q);
-      for (Tensor* cache : {&kc, &vc}) {
-        const std::vector<float> rows = Download(be, cache->Slice(2, 2 + t));
-        all.insert(all.end(), rows.begin(), rows.end());
-      }
-      return all;
-    });
-  }
-  const CudaBackendInfo reg = *GetCudaBackendInfo(*paths[0]);
-  const CudaBackendInfo tma = *GetCudaBackendInfo(*paths[1]);
-  EXPECT_EQ(reg.small_m_tma_launches, 0);
-  EXPECT_GT(reg.small_m_gemm_launches, 0);
-  EXPECT_EQ(tma.small_m_tma_launches, tma.small_m_gemm_launches);  // every shape above is one it takes
-  EXPECT_EQ(tma.small_m_gemm_launches, reg.small_m_gemm_launches);
-}
-
-// Host emulation of the TMA path's fragment loads (no GPU): a slot filled as the tensor copy's
-// 128-byte swizzle places it (an address-bit XOR, bits 4-6 with bits 7-9, from a 1 KiB aligned
-// base), ldmatrix.x4 and mma.sync m16n8k16 as PTX defines their fragments, fed by the kernel's lane
-// addresses (small_m_tma_layout.h). Every warp's accumulators must equal the direct products of
-// its weight rows and x rows over each k16 step of a slot, and each ldmatrix phase (8 row
-// addresses) must hit 8 distinct bank groups.
-TEST(CudaSmallMTmaLayoutTest, LaneAddressesGiveTheMmaFragmentsOfTheSwizzledSlot) {
-  namespace L = gpu::small_m_tma;
-  constexpr int kMt = 7;           // n8 tiles of x rows (M = 51 pads to 56)
-  constexpr int kSlice = 256;      // K-slice: two slots
-  constexpr int kLd = kSlice + 8;  // the TMA path's x stage stride
-  Rng rng(TestSeed());
-  auto small_int = [&] { return static_cast<float>(static_cast<int>(rng.NextU64() % 9) - 4); };
-  // w rows 0..63 of a tile over the slice, x rows 0..8·kMt-1 (exact small integers: sums are exact).
-  std::vector<float> w(L::kTileRows * kSlice), x(8 * kMt * kLd, 0.0f);
-  for (float& v : w) v = small_int();
-  for (int r = 0; r < 8 * kMt; ++r)
-    for (int k = 0; k < kSlice; ++k) x[r * kLd + k] = small_int();
-  // A slot as the kernel's copies leave it: box (kb, half) at BoxOffset, [32 rows][128 bytes] with
-  // the swizzle applied to the address bits of its 1 KiB aligned base plus the linear offset.
-  auto fill_slot = [&](int slot, std::vector<float>& smem) {
-    smem.assign(L::kSlotBytes / 2, NAN);
-    for (int kb = 0; kb < L::kSlotKBoxes; ++kb) {
-      for (int half = 0; half < 2; ++half) {
-        const uint32_t base = L::BoxOffset(kb, half);
-        ASSERT_EQ(base % 1024, 0u);
-        for (int r = 0; r < L::kBoxRows; ++r) {
-          for (int kk = 0; kk < L::kBoxK; ++kk) {
-            const uint32_t linear = base + static_cast<uint32_t>(r * 128 + kk * 2);
-            const uint32_t swizzled = linear ^ (((linear >> 7) & 7u) << 4);
-            const int row = half * L::kBoxRows + r;
-            smem[swizzled / 2] = w[row * kSlice + slot * L::kSlotK + kb * L::kBoxK + kk];
-          }
-        }
-      }
-    }
-    for (float v : smem) ASSERT_FALSE(std::isnan(v)) << "a slot byte no box writes";
-  };
-  // ldmatrix.x4: lane t gets, of matrix i, row t / 4's elements 2 (t % 4) and 2 (t % 4) + 1.
-  struct Frag {
-    float lo[32][4], hi[32][4];  // [lane][register]: the two bf16 halves of each 32-bit register
-  };
-  auto ldmatrix = [](const std::vector<float>& mem, const uint32_t (&addr)[32], Frag& f, std::vector<int>* groups) {
-    for (int i = 0; i < 4; ++i) {
-      if (groups != nullptr) {
-        std::vector<int> seen;
-        for (int r = 0; r < 8; ++r) seen.push_back(static_cast<int>((addr[8 * i + r] / 16) % 8));
-        std::sort(seen.begin(), seen.end());
-        groups->push_back(static_cast<int>(std::unique(seen.begin(), seen.end()) - seen.begin()));
-      }
-      for (int t = 0; t < 32; ++t) {
-        const uint32_t a = addr[8 * i + t / 4] + 4 * (t % 4);
-        f.lo[t][i] = mem[a / 2];
-        f.hi[t][i] = mem[a / 2 + 1];
-      }
-    }
-  };
-  std::vector<int> groups;
-  std::vector<float> slot_mem;
-  for (int slot = 0; slot < kSlice / L::kSlotK; ++slot) {
-    fill_slot(slot, slot_mem);
-    for (int slab = 0; slab < 4; ++slab) {
-      for (int step = 0; step < L::kSlotSteps; ++step) {
-        uint32_t wa[32];
-        for (int lane = 0; lane < 32; ++lane) wa[lane] = L::WeightLaneOffset(slab, step, lane);
-        Frag a;
-        ldmatrix(slot_mem, wa, a, &groups);
-        // A [16][16] of the mma from the fragments: a0 (g, 2t..), a1 (g + 8, 2t..), a2 (g, 2t + 8..), a3.
-        float am[16][16];
-        for (int t = 0; t < 32; ++t) {
-          const int g = t / 4, q = t % 4;
-          const int rows[4] = {g, g + 8, g, g + 8}, cols[4] = {2 * q, 2 * q, 2 * q + 8, 2 * q + 8};
-          for (int i = 0; i < 4; ++i) {
-            am[rows[i]][cols[i]] = a.lo[t][i];
-            am[rows[i]][cols[i] + 1] = a.hi[t][i];
-          }
-        }
-        for (int j = 0; j < kMt; ++j) {
-          const int chunk = step / 2, h = step % 2;
-          uint32_t xa[32];
-          for (int lane = 0; lane < 32; ++lane) {
-            xa[lane] = L::XLaneOffset(j, slot * L::kSlotK + 32 * chunk, kLd, lane);
-          }
-          Frag b;
-          ldmatrix(x, xa, b, &groups);
-          // B [16 k][8 n]: b0 (k 2t.., n g), b1 (k 2t + 8.., n g), of registers 2h and 2h + 1.
-          float bm[16][8];
-          for (int t = 0; t < 32; ++t) {
-            const int g = t / 4, q = t % 4;
-            bm[2 * q][g] = b.lo[t][2 * h];
-            bm[2 * q + 1][g] = b.hi[t][2 * h];
-            bm[2 * q + 8][g] = b.lo[t][2 * h + 1];
-            bm[2 * q + 9][g] = b.hi[t][2 * h + 1];
-          }
-          for (int r = 0; r < 16; ++r) {
-            for (int n = 0; n < 8; ++n) {
-              float mma = 0.0f, direct = 0.0f;
-              for (int kk = 0; kk < 16; ++kk) {
-                mma += am[r][kk] * bm[kk][n];
-                const int k = slot * L::kSlotK + 16 * step + kk;
-                direct += w[(16 * slab + r) * kSlice + k] * x[(8 * j + n) * kLd + k];
-              }
-              ASSERT_EQ(mma, direct) << "slot " << slot << " slab " << slab << " step " << step << " j " << j
-                                     << " row " << r << " col " << n;
-            }
-          }
-        }
-      }
-    }
-  }
-  ASSERT_FALSE(groups.empty());
-  for (int distinct : groups) EXPECT_EQ(distinct, 8) << "an ldmatrix phase with a bank conflict";
-}
-
-// The small-M kernel is opt-in: unset or BLURR_CUDA_SMALL_M_GEMM=0 sends every GEMM to cuBLASLt,
-// =1 turns the kernel on.
-TEST(CudaSmallMGemmSwitchTest, KernelIsOffUnlessTheEnvironmentTurnsItOn) {
-  BLURR_SKIP_WITHOUT_CUDA();
-  {
-    const ScopedEnv on("BLURR_CUDA_SMALL_M_GEMM", "1");
-    auto b = CreateCudaBackend(0, DType::kBF16);
-    ASSERT_TRUE(b.ok()) << b.status();
-    EXPECT_TRUE(GetCudaBackendInfo(**b)->small_m_gemm);
-  }
-  {
-    const ScopedEnv unset("BLURR_CUDA_SMALL_M_GEMM", "");
-    auto b = CreateCudaBackend(0, DType::kBF16);
-    ASSERT_TRUE(b.ok()) << b.status();
-    EXPECT_FALSE(GetCudaBackendInfo(**b)->small_m_gemm);
-  }
-  const ScopedEnv zero("BLURR_CUDA_SMALL_M_GEMM", "0");
-  auto off = CreateCudaBackend(0, DType::kBF16);
-  ASSERT_TRUE(off.ok()) << off.status();
-  EXPECT_FALSE(GetCudaBackendInfo(**off)->small_m_gemm);
-  Rng rng(5);
-  const std::vector<float> x = AsStored(RandomValues(rng, 51 * 1024), DType::kBF16);
-  const std::vector<float> w = AsStored(RandomValues(rng, 256 * 1024, 1.0f / 32.0f), DType::kBF16);
-  Tensor y = (*off)->Allocate(DType::kBF16, {51, 256}).value();
-  ASSERT_TRUE((*off)->Gemm(Upload(**off, DType::kBF16, {51, 1024}, x), Upload(**off, DType::kBF16, {256, 1024}, w),
-                           Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y)
-                  .ok());
-  EXPECT_EQ(GetCudaBackendInfo(**off)->small_m_gemm_launches, 0);
-  auto cpu = CreateCpuBackend().value();
-  Tensor ref = HostF32({51, 256}, std::vector<float>(51 * 256, 0.0f));
-  ASSERT_TRUE(cpu->Gemm(HostF32({51, 1024}, x), HostF32({256, 1024}, w), Tensor(), GemmEpilogue::kNone,
-                        GemmOutput::kOverwrite, ref)
-                  .ok());
-  EXPECT_LE(RelL2(Download(**off, y), HostValues(ref)), 1e-2);
-}
-
-// The planners are host code: these run everywhere, GPU or not (CI included). H100: 132 SMs.
-TEST(CudaPlannerTest, SmallMClustersGiveAboutOneCtaPerSmAtThePi0ExpertShapes) {
-  struct Expect {
-    int64_t m, n, k;
-    bool gated;
-    int tiles, splits, split_k;
-  };
-  const Expect cases[] = {{51, 2560, 1024, false, 40, 4, 256},  // q|k|v
-                          {51, 1024, 2048, false, 16, 8, 256},  // o
-                          {51, 8192, 1024, true, 128, 2, 512},  // gate|up
-                          {51, 1024, 4096, false, 16, 8, 512},  // down
-                          {1, 16, 32, false, 1, 1, 32},         // one chunk: no split
-                          {9, 48, 8192, false, 1, 8, 1024}};    // the deepest K
-  for (const Expect& c : cases) {
-    const gpu::SmallMGemmPlan plan = gpu::PlanSmallMGemm(c.m, c.n, c.k, c.gated, 132);
-    const std::string what = absl::StrCat("M=", c.m, " N=", c.n, " K=", c.k);
-    EXPECT_TRUE(plan.ok) << what;
-    EXPECT_EQ(plan.tiles, c.tiles) << what;
-    EXPECT_EQ(plan.splits, c.splits) << what;
-    EXPECT_EQ(plan.split_k, c.split_k) << what;
-    EXPECT_GE(static_cast<int64_t>(plan.splits) * plan.split_k, c.k) << what;
-    // Slices up to 512 deep leave room for two CTAs per SM (228 KiB of shared memory on an H100,
-    // 1 KiB reserved per CTA, ~3 KiB of static arrays): 16 warps to hide latency.
-    if (plan.split_k <= 512) {
-      EXPECT_LE(2 * (plan.smem_bytes + 4096), size_t{228} << 10) << what;
-    }
-  }
-  // The TMA weight path: same clusters and tiles, the slice in whole 64-k boxes, a ring as deep as
-  // the slice (up to 6 slots of 128 k) within the shared memory that keeps every CTA resident (two
-  // per SM where the grid has more CTAs than SMs).
-  struct TmaExpect {
-    int64_t m, n, k;
-    bool gated;
-    int split_k, ring;
-  };
-  const TmaExpect tma_cases[] = {{51, 2560, 1024, false, 256, 2},  // q|k|v: 160 CTAs, two per SM
-                                 {51, 1024, 2048, false, 256, 2},  // o: the whole slice in flight
-                                 {51, 8192, 1024, true, 512, 3},   // gate|up: 256 CTAs, two per SM
-                                 {51, 1024, 4096, false, 512, 4},  // down: 128 CTAs, one per SM
-                                 {64, 224, 2048, false, 256, 2},   // a last tile of 32 rows
-                                 {7, 96, 64, false, 64, 1}};       // one box
-  for (const TmaExpect& c : tma_cases) {
-    const std::string what = absl::StrCat("TMA M=", c.m, " N=", c.n, " K=", c.k);
-    const gpu::SmallMGemmPlan reg = gpu::PlanSmallMGemm(c.m, c.n, c.k, c.gated, 132);
-    const gpu::SmallMGemmPlan plan = gpu::PlanSmallMGemm(c.m, c.n, c.k, c.gated, 132, 8, /*tma=*/true);
-    EXPECT_FALSE(reg.tma) << what;
-    ASSERT_TRUE(plan.ok) << what;
-    EXPECT_TRUE(plan.tma) << what;
-    EXPECT_EQ(plan.tiles, reg.tiles) << what;
-    EXPECT_EQ(plan.splits, reg.splits) << what;
-    EXPECT_EQ(plan.split_k, c.split_k) << what;
-    EXPECT_EQ(plan.ring, c.ring) << what;
-    EXPECT_GE(static_cast<int64_t>(plan.splits) * plan.split_k, c.k) << what;
-    EXPECT_LE(plan.smem_bytes, size_t{220} << 10) << what;
-    if (int64_t{plan.tiles} * plan.splits > 132) {
-      EXPECT_LE(2 * (plan.smem_bytes + 4096), size_t{228} << 10) << what;
-    }
-  }
-  // A cap on the ring (BLURR_CUDA_SMALL_M_TMA_RING) holds.
-  EXPECT_EQ(gpu::PlanSmallMGemm(51, 1024, 4096, false, 132, 8, true, /*tma_max_ring=*/1).ring, 1);
-  EXPECT_EQ(gpu::PlanSmallMGemm(51, 1024, 4096, false, 132, 8, true, /*tma_max_ring=*/2).ring, 2);
-  // Shapes the boxes do not tile keep the register path.
-  EXPECT_FALSE(gpu::PlanSmallMGemm(51, 48, 8192, false, 132, 8, true).tma);  // N % 32 != 0
-  EXPECT_FALSE(gpu::PlanSmallMGemm(3, 16, 96, false, 132, 8, true).tma);     // K % 64 != 0
-  EXPECT_FALSE(gpu::PlanSmallMGemm(1, 32, 32, false, 132, 8, true).tma);
-  EXPECT_TRUE(gpu::PlanSmallMGemm(1, 32, 32, false, 132, 8, true).ok);
-  // A cap on the cluster never makes a slice deeper than 1024.
-  const gpu::SmallMGemmPlan capped = gpu::PlanSmallMGemm(51, 1024, 4096, false, 132, /*max_splits=*/1);
-  EXPECT_EQ(capped.splits, 4);
-  EXPECT_EQ(capped.split_k, 1024);
-  EXPECT_FALSE(gpu::SmallMGemmSupports(51, 1024, 8192 + 32, false));
-  EXPECT_FALSE(gpu::SmallMGemmSupports(51, 1000, 1024, false));
-  EXPECT_FALSE(gpu::SmallMGemmSupports(51, 96, 1024, /*gated=*/true));
 }
 
 TEST(CudaPlannerTest, FusedAttentionSplitsRespectTheMinimumDepth) {

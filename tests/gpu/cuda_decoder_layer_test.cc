@@ -264,18 +264,15 @@ TEST_F(CudaDecoderLayerTest, ABadCacheRangeIsInvalidArgument) {
 // The composition (the default path) can ask L2 for each GEMM's weights a kernel or two ahead
 // (BLURR_CUDA_L2_STREAM=1): a hint carried by the split, attention, norm and gate kernels, so the
 // layer is bitwise the one without it, eagerly and in a graph replay, in bf16 and F32, at every
-// shape, and on the small-M GEMM path (BLURR_CUDA_SMALL_M_GEMM=1, whose kernels carry the
-// prefetches themselves).
+// shape.
 TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise) {
   Rng rng(2026'12'19);
-  for (const auto& [dt, small_m] : {std::pair{DType::kBF16, "0"}, std::pair{DType::kF32, "0"},
-                                    std::pair{DType::kBF16, "1"}}) {
+  for (const DType dt : {DType::kBF16, DType::kF32}) {
     for (const LayerCase& c : Cases()) {
       const LayerInputs in = MakeInputs(c, rng);
       // cuBLASLt's untimed first pick on both sides: two backends' timed picks may differ.
       auto run = [&](const char* stream, bool graph, const char* plan = "1") -> LayerResult {
         const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");
-        const ScopedEnv gemm("BLURR_CUDA_SMALL_M_GEMM", small_m);
         const ScopedEnv env("BLURR_CUDA_L2_STREAM", stream);
         const ScopedEnv where("BLURR_CUDA_L2_STREAM_PLAN", plan);
         auto cuda = CreateCudaBackend(0, dt);
@@ -295,7 +292,7 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
         }
         return Read(**cuda, lt.op, c.t);
       };
-      const std::string what = absl::StrCat(c.name, " ", DTypeName(dt), ", small-M GEMM ", small_m);
+      const std::string what = absl::StrCat(c.name, " ", DTypeName(dt));
       const LayerResult plain = run("0", false);
       const LayerResult streamed = run("1", false);
       const LayerResult replayed = run("1", true);

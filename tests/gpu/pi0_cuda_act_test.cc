@@ -5,8 +5,8 @@
 // stack and a 1024-token vocabulary to keep the CPU side affordable), with 1, 2 and 3 cameras
 // (the others absent) and each preset's options (baseline, pi0, blurr). The CPU runs the same
 // options in fp32 with graphs off. BF16 runs on two backends: the default one and one with the
-// other setting of the opt-in paths (the small-M GEMM kernel, BLURR_CUDA_SMALL_M_GEMM, the
-// attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE, and the batch attention kernel,
+// other setting of the attention's switches (the cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE,
+// and the batch attention kernel,
 // BLURR_CUDA_ATTN_BATCH, which serves several cameras and batches of robots), so whichever is the
 // default, the whole Act is checked through both.
 #include <cmath>
@@ -58,14 +58,9 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 with the other small-M, cluster-combine and batch settings
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 with the other cluster-combine and batch settings
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
-
-bool SmallMOn(const Backend& backend) {
-  const auto info = GetCudaBackendInfo(backend);
-  return info.ok() && info->small_m_gemm;
-}
 
 bool AttentionBatchOn(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
@@ -75,11 +70,6 @@ bool AttentionBatchOn(const Backend& backend) {
 bool ClusterCombineOn(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
   return info.ok() && info->attention_cluster_combine;
-}
-
-int64_t SmallMLaunches(const Backend& backend) {
-  const auto info = GetCudaBackendInfo(backend);
-  return info.ok() ? info->small_m_gemm_launches : -1;
 }
 
 std::map<std::string, std::unique_ptr<Models>>& Cache() {
@@ -105,7 +95,6 @@ Models* GetModels(const std::string& name) {
   m->cuda_f32 = *std::move(f32);
   m->cuda_bf16 = *std::move(bf16);
   {
-    const ScopedEnv other("BLURR_CUDA_SMALL_M_GEMM", SmallMOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
     auto alt = CreateCudaBackend(0, DType::kBF16);
@@ -113,7 +102,6 @@ Models* GetModels(const std::string& name) {
     if (!alt.ok()) return nullptr;
     m->cuda_bf16_alt = *std::move(alt);
   }
-  EXPECT_NE(SmallMOn(*m->cuda_bf16), SmallMOn(*m->cuda_bf16_alt));
   EXPECT_NE(ClusterCombineOn(*m->cuda_bf16), ClusterCombineOn(*m->cuda_bf16_alt));
   EXPECT_NE(AttentionBatchOn(*m->cuda_bf16), AttentionBatchOn(*m->cuda_bf16_alt));
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
@@ -162,8 +150,6 @@ TEST_P(Pi0CudaActTest, ChunkMatchesTheCpuReference) {
   std::vector<int32_t> ids;
   std::vector<uint8_t> mask;
   RandomPrompt(c, 9, 31, ids, mask);
-  const int64_t small_m_launches0 =
-      SmallMLaunches(SmallMOn(*m->cuda_bf16) ? *m->cuda_bf16 : *m->cuda_bf16_alt);
   for (int cameras = 1; cameras <= c.max_cameras(); ++cameras) {
     SCOPED_TRACE(absl::StrCat(config_name, " preset ", preset, ", ", cameras, " camera(s)"));
     testing_util::Observation obs = RandomObservation(c, 100 + cameras);
@@ -179,30 +165,24 @@ TEST_P(Pi0CudaActTest, ChunkMatchesTheCpuReference) {
     const double f32_err = RelL2(*f32, *want);
     EXPECT_LE(f32_err, kF32Tol) << "CUDA f32";
 
-    // bf16 on both paths: [0] the default backend, [1] the other small-M and cluster-combine settings.
+    // bf16 on both paths: [0] the default backend, [1] the other cluster-combine and batch settings.
     double bf16_err[2] = {0.0, 0.0};
-    bool small_m[2] = {false, false};
+    bool combine[2] = {false, false};
     Pi0Model* bf16_models[2] = {m->bf16_model.get(), m->bf16_alt_model.get()};
     for (int path = 0; path < 2; ++path) {
       Backend& backend = *bf16_models[path]->backend();
-      small_m[path] = SmallMOn(backend);
-      SCOPED_TRACE(absl::StrCat("bf16, small-M GEMM ", small_m[path] ? "on" : "off", ", cluster combine ",
-                                ClusterCombineOn(backend) ? "on" : "off"));
+      combine[path] = ClusterCombineOn(backend);
+      SCOPED_TRACE(absl::StrCat("bf16, cluster combine ", combine[path] ? "on" : "off"));
       const auto bf16 = RunAct(*bf16_models[path], ids, mask, bf16_options, obs);
       ASSERT_TRUE(bf16.ok()) << bf16.status();
       EXPECT_EQ(gpu_test::CountNonFinite(*bf16), 0u);
       bf16_err[path] = RelL2(*bf16, *want);
       EXPECT_LE(bf16_err[path], kBf16Tol) << "CUDA bf16";
     }
-    std::printf("[ %-10s %-8s %d cam ] rel L2 vs cpu: f32 %.3g, bf16 %.3g (small-M %s), bf16 %.3g (small-M %s)\n",
-                config_name.c_str(), preset.c_str(), cameras, f32_err, bf16_err[0], small_m[0] ? "on" : "off",
-                bf16_err[1], small_m[1] ? "on" : "off");
-  }
-  // At the full widths every expert projection fits the small-M kernel: where it is on, these
-  // Acts used it (with graphs a launch is counted when captured: each camera count is a new shape).
-  if (config_name == "pi0-depth2") {
-    EXPECT_GT(SmallMLaunches(SmallMOn(*m->cuda_bf16) ? *m->cuda_bf16 : *m->cuda_bf16_alt), small_m_launches0)
-        << "the small-M kernel is on but no Act launched it";
+    std::printf("[ %-10s %-8s %d cam ] rel L2 vs cpu: f32 %.3g, bf16 %.3g (cluster combine %s), bf16 %.3g "
+                "(cluster combine %s)\n",
+                config_name.c_str(), preset.c_str(), cameras, f32_err, bf16_err[0], combine[0] ? "on" : "off",
+                bf16_err[1], combine[1] ? "on" : "off");
   }
 }
 

@@ -69,17 +69,10 @@ constexpr size_t kScratchAlign = 256;
 size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 
 // Switches read once at backend creation:
-//   BLURR_CUDA_SMALL_M_GEMM  the small-M GEMM kernel (off by default: every GEMM goes to cuBLASLt),
-//                            the A/B switch for measuring it against the library
-//   BLURR_CUDA_SMALL_M_MAX_SPLITS  1-8, caps the small-M kernel's cluster (a probe of the split cost)
-//   BLURR_CUDA_SMALL_M_TMA   the small-M kernel streams its weights through the TMA unit into a
-//                            shared-memory ring where the shape allows (on; 0: the register ring)
-//   BLURR_CUDA_SMALL_M_TMA_RING  1-6, caps that ring's slots of 16 KiB (a probe of its depth)
 //   BLURR_CUDA_LT_AUTOTUNE   cuBLASLt plans time the heuristic's candidates (on)
 //   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
 //   BLURR_CUDA_LT_TUNE_WARM  the candidates are timed with their operands in L2, not after a flush
 //                            (off; for weights streamed into L2 ahead of their GEMM)
-//   BLURR_CUDA_PDL           programmatic dependent launch of the small-M GEMM (on)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
 //   BLURR_CUDA_L2_STREAM     the composed DecoderLayer asks L2 for each GEMM's weights one or two
 //                            kernels ahead, and PrefetchHint is honoured (off until measured; =1
@@ -378,16 +371,11 @@ class CudaBackend final : public Backend {
     info.gemm_split_k_plans = lt_->num_split_k_plans();
     info.scratch_bytes = scratch_bytes_;
     info.workspace_bytes = kWorkspaceBytes;
-    info.small_m_gemm = small_m_gemm_;
-    info.small_m_tma = small_m_tma_;
-    info.dependent_launch = dependent_launch_;
     info.tc_attention = tc_attention_;
     info.attention_min_tiles_per_split = attention_min_tiles_;
     info.attention_cluster_combine = attention_cluster_combine_;
     info.attention_batch = attention_batch_;
     info.attention_batch_launches = attention_batch_launches_;
-    info.small_m_gemm_launches = small_m_launches_;
-    info.small_m_tma_launches = small_m_tma_launches_;
     info.l2_stream = l2_stream_;
     return info;
   }
@@ -750,19 +738,6 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    if (small_m_gemm_ && act_ == DType::kBF16 && gpu::SmallMQkvRopeSupports(t, kdim, num_heads, num_kv_heads, head_dim)) {
-      const gpu::SmallMGemmPlan plan = PlanSmallM(t, width, kdim, /*gated=*/false);
-      if (plan.ok && Aligned16(x.raw()) && Aligned16(w.raw()) && Aligned16(norm_w.raw()) && Aligned16(q.raw()) &&
-          Aligned16(k.raw()) && Aligned16(v.raw())) {
-        CountSmallMLaunch(plan);
-        return Launched(kOp, gpu::SmallMQkvRope<bf16>(Ptr<bf16>(x), Ptr<bf16>(norm_w), eps, Ptr<bf16>(w), t, kdim,
-                                                      RopePositions(positions), RopeRotations(positions), num_heads,
-                                                      num_kv_heads, head_dim,
-                                                      max_wavelength, MutPtr<bf16>(q), MutPtr<bf16>(k),
-                                                      MutPtr<bf16>(v), plan, dependent_launch_,
-                                                      stream(), after_projection));
-      }
-    }
     // qkv [T, width] in scratch after the normalized x that RunGemm places at its start (so the
     // scratch, sized for both here, does not grow in RunGemm).
     const size_t xn_bytes = AlignUp(static_cast<size_t>(t * kdim) * DTypeSize(act_), kScratchAlign);
@@ -1082,13 +1057,13 @@ class CudaBackend final : public Backend {
 
   // y = epilogue(x·wᵀ + bias) or y += x·wᵀ + bias (y [M, N/2] for the gated epilogue), of
   // RmsNorm(x) when `norm` is set. x in act_ or F32, w in act_, bias (may be null) in act_ or F32,
-  // y in act_ or F32. The device is current. Takes scratch only to convert an F32 x (to act_) or a
-  // bias of another dtype than y, and, when the small-M kernel does not take the problem, for the
-  // normalized x and the gated epilogue's [M, N] product.
+  // y in act_ or F32. The device is current. Takes scratch to convert an F32 x (to act_) or a bias
+  // of another dtype than y, for the normalized x and for the gated epilogue's [M, N] product.
   //
-  // Which GEMM runs: the small-M kernel (gemm_small_m.cu) for bf16 problems of at most 64 rows that
-  // it supports (unless disabled, BLURR_CUDA_SMALL_M_GEMM=0), else cuBLASLt, else the fallback
-  // kernel for what cuBLASLt declines.
+  // Which GEMM runs: cuBLASLt, else the fallback kernel for what cuBLASLt declines. (An opt-in
+  // small-M kernel of our own, gemm_small_m.cu, measured slower in the Act in every session from 7
+  // to 16 and was removed in session 16; it is in git history before `Remove the opt-in small-M
+  // GEMM`.)
   absl::Status RunGemm(absl::string_view op, const void* x, DType x_dtype, const void* w, const void* bias,
                        DType bias_dtype, int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, GemmOutput output,
                        void* y, DType y_dtype, const GemmNorm* norm = nullptr,
@@ -1100,17 +1075,10 @@ class CudaBackend final : public Backend {
     const bool convert_bias = bias != nullptr && bias_dtype != y_dtype;
     const size_t x_bytes = convert_x ? AlignUp(static_cast<size_t>(m * k) * DTypeSize(act_), kScratchAlign) : 0;
     const size_t bias_bytes = convert_bias ? AlignUp(static_cast<size_t>(n) * DTypeSize(y_dtype), kScratchAlign) : 0;
-    const bool small_m = small_m_gemm_ && act_ == DType::kBF16 && k > 0 && gpu::SmallMGemmSupports(m, n, k, gated);
-    gpu::SmallMGemmPlan plan;
-    if (small_m) plan = PlanSmallM(m, n, k, gated);
-    // Whether the small-M kernel runs (it gates and normalizes in the kernel); else the gated
-    // product h [M, N] and the normalized x go through scratch.
-    const bool in_kernel = small_m && plan.ok && Aligned16(w) && Aligned16(y) && (convert_x || Aligned16(x)) &&
-                           (norm == nullptr || Aligned16(norm->w));
-    const size_t h_bytes =
-        gated && !in_kernel ? AlignUp(static_cast<size_t>(m * n) * DTypeSize(y_dtype), kScratchAlign) : 0;
+    // The gated product h [M, N] and the normalized x go through scratch.
+    const size_t h_bytes = gated ? AlignUp(static_cast<size_t>(m * n) * DTypeSize(y_dtype), kScratchAlign) : 0;
     const size_t norm_bytes =
-        norm != nullptr && !in_kernel ? AlignUp(static_cast<size_t>(m * k) * DTypeSize(act_), kScratchAlign) : 0;
+        norm != nullptr ? AlignUp(static_cast<size_t>(m * k) * DTypeSize(act_), kScratchAlign) : 0;
     char* scratch = nullptr;
     if (x_bytes + bias_bytes + h_bytes + norm_bytes > 0) {
       BLURR_ASSIGN_OR_RETURN(void* sp, Scratch(op, x_bytes + bias_bytes + h_bytes + norm_bytes));
@@ -1134,24 +1102,6 @@ class CudaBackend final : public Backend {
       }
       bias_y = dst;
     }
-    if (in_kernel) {
-      CountSmallMLaunch(plan);
-      gpu::L2Prefetch after;  // the kernel norms and gates itself: what its norm and gate would carry
-      if (prefetch != nullptr) {
-        for (const gpu::L2Prefetch* part : {&prefetch->with_norm, &prefetch->with_gate}) {
-          for (int i = 0; i < part->count; ++i) after.Add(part->ptr[i], part->bytes[i]);
-        }
-      }
-      return WithElementType(y_dtype, [&](auto tag) {
-        using TY = decltype(tag);
-        return Launched(op, gpu::SmallMGemm<TY>(static_cast<const bf16*>(x_ab),
-                                                norm != nullptr ? static_cast<const bf16*>(norm->w) : nullptr,
-                                                norm != nullptr ? norm->eps : 0.0f, static_cast<const bf16*>(w),
-                                                static_cast<const TY*>(bias_y), m, n, k, accumulate, ToAct(epilogue),
-                                                gated, static_cast<TY*>(y), plan, dependent_launch_, stream(),
-                                                after));
-      });
-    }
     if (norm != nullptr) {  // x is act_ here (validation): normalize it into scratch
       void* xn = scratch + x_bytes + bias_bytes + h_bytes;
       BLURR_RETURN_IF_ERROR(WithElementType(act_, [&](auto tag) {
@@ -1173,16 +1123,6 @@ class CudaBackend final : public Backend {
   }
 
   static bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
-
-  // Does the fused decoder layer kernel serve `op` as it is (else the composition runs)?
-  // The small-M kernel's plan for [m, k] x [n, k]ᵀ on this device, under the backend's switches.
-  gpu::SmallMGemmPlan PlanSmallM(int64_t m, int64_t n, int64_t k, bool gated) const {
-    return gpu::PlanSmallMGemm(m, n, k, gated, num_sms_, small_m_max_splits_, small_m_tma_, small_m_tma_ring_);
-  }
-  void CountSmallMLaunch(const gpu::SmallMGemmPlan& plan) {
-    ++small_m_launches_;
-    if (plan.tma) ++small_m_tma_launches_;
-  }
 
   // The byte ranges of `weights` that are on this device (undefined tensors left out), as far as an
   // L2Prefetch holds them.
@@ -1431,21 +1371,14 @@ class CudaBackend final : public Backend {
   size_t scratch_bytes_ = 0;
   std::unique_ptr<LtGemm> lt_;
   std::unique_ptr<PinnedStaging> staging_;
-  bool small_m_gemm_ = false;
-  bool small_m_tma_ = true;  // BLURR_CUDA_SMALL_M_TMA: the TMA weight ring of the small-M kernel
-  int small_m_tma_ring_ = gpu::kSmallMTmaMaxRing;  // BLURR_CUDA_SMALL_M_TMA_RING: its slots at most
   bool lt_autotune_ = true;
   bool lt_split_k_ = true;
   int attention_min_tiles_ = 2;  // BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT: key tiles per split at least
-  int small_m_max_splits_ = 8;  // BLURR_CUDA_SMALL_M_MAX_SPLITS: caps the cluster (a probe of the split cost)
-  bool dependent_launch_ = true;
   bool tc_attention_ = true;
   bool attention_cluster_combine_ = true;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
   bool attention_batch_ = true;            // BLURR_CUDA_ATTN_BATCH: AttentionBatch as one launch
   int64_t attention_batch_launches_ = 0;
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
-  int64_t small_m_launches_ = 0;
-  int64_t small_m_tma_launches_ = 0;
   bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
   gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
@@ -1485,9 +1418,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(gpu::InitFusedAttention(),
                                                   absl::StrCat("CreateCudaBackend: ", name,
                                                                ": setting the fused attention's shared memory")));
-  BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(gpu::InitSmallMGemm(),
-                                                  absl::StrCat("CreateCudaBackend: ", name,
-                                                               ": setting the small-M GEMM's shared memory")));
   std::unique_ptr<CudaBackend> backend(new CudaBackend(device_index, activation_dtype, name, prop.multiProcessorCount));
   BLURR_ASSIGN_OR_RETURN(backend->ctx_, DeviceContext::Create(device_index));
   BLURR_ASSIGN_OR_RETURN(backend->workspace_, AllocateDeviceStorage(backend->ctx_, kWorkspaceBytes, false, false));
@@ -1496,17 +1426,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->staging_ = std::make_unique<PinnedStaging>();
   BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(backend->staging_->Init(),
                                                   absl::StrCat("CreateCudaBackend: ", name, ": pinned staging")));
-  // The small-M kernel is opt-in (BLURR_CUDA_SMALL_M_GEMM=1): its split-K predecessor measured
-  // ~100-400 us per expert projection on an H100 (RESULTS.md, 2026-12-13) against ~1.5-3 us floors;
-  // the cluster-reduced kernel that replaced it stays opt-in until it is measured faster than
-  // cuBLASLt.
-  backend->small_m_gemm_ = EnvSwitch("BLURR_CUDA_SMALL_M_GEMM", /*default_on=*/false);
-  BLURR_ASSIGN_OR_RETURN(backend->small_m_max_splits_,
-                         EnvInt("BLURR_CUDA_SMALL_M_MAX_SPLITS", backend->small_m_max_splits_, 1, 8));
-  backend->small_m_tma_ = EnvSwitch("BLURR_CUDA_SMALL_M_TMA", /*default_on=*/true);
-  BLURR_ASSIGN_OR_RETURN(backend->small_m_tma_ring_, EnvInt("BLURR_CUDA_SMALL_M_TMA_RING", backend->small_m_tma_ring_,
-                                                            1, gpu::kSmallMTmaMaxRing));
-  backend->dependent_launch_ = EnvSwitch("BLURR_CUDA_PDL", /*default_on=*/true);
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
   // Opt-in until a GPU call measures it (session 10 landed it without one).
   backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/false);

@@ -51,11 +51,6 @@ struct CudaBackendInfo {
   size_t gemm_split_k_plans = 0;       // tuned plans that chose one
   size_t scratch_bytes = 0;       // op scratch reserved now (grows outside capture only)
   size_t workspace_bytes = 0;     // cuBLASLt workspace
-  bool small_m_gemm = false;      // the small-M GEMM kernel is enabled (BLURR_CUDA_SMALL_M_GEMM=1; off by default)
-  int64_t small_m_gemm_launches = 0;  // GEMMs it ran (graph replays not counted)
-  bool small_m_tma = true;        // its weights stream through the TMA unit where the shape allows (BLURR_CUDA_SMALL_M_TMA)
-  int64_t small_m_tma_launches = 0;  // of its launches, those on the TMA weight path
-  bool dependent_launch = true;   // it is launched with programmatic dependent launch (BLURR_CUDA_PDL)
   bool tc_attention = true;       // the fused attention may use the tensor-core MQA kernel (BLURR_CUDA_TC_ATTENTION)
   int attention_min_tiles_per_split = 2;  // split-KV depth floor (BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT)
   bool attention_cluster_combine = true;  // split-KV merged in a cluster (BLURR_CUDA_ATTN_CLUSTER_COMBINE)

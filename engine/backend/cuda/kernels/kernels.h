@@ -31,9 +31,8 @@ enum class Act : uint8_t { kNone, kGeluTanh, kSilu };
 // starts: cp.async.bulk.prefetch.L2 in 16 KB pieces spread over the grid's threads. A hint: it
 // neither blocks nor faults, changes no result, and HBM streams the bytes while this kernel and the
 // next ones run. Ranges start 16-byte aligned; a tail of under 16 bytes is not fetched. The launchers
-// that take one (RmsNorm, LayerNorm, SplitQkvRope, GeluTanhGate at their start; SmallMGemm and
-// SmallMQkvRope once their own weights are requested; AttentionFused, AttentionArgs::prefetch)
-// default to none.
+// that take one (RmsNorm, LayerNorm, SplitQkvRope, GeluTanhGate at their start; AttentionFused,
+// AttentionArgs::prefetch) default to none.
 struct L2Prefetch {
   static constexpr int kRanges = 3;
   const void* ptr[kRanges] = {};
@@ -84,59 +83,6 @@ cudaError_t CopyRegions(const CopyRegion* regions, int count, cudaStream_t strea
 template <typename TAB, typename TY>
 cudaError_t GemmFallback(const TAB* x, const TAB* w, const TY* bias, int64_t m, int64_t n, int64_t k,
                          bool accumulate, Act act, TY* y, cudaStream_t stream);
-
-// ---- small-M GEMM (gemm_small_m.cu) ---------------------------------------------------------
-// y [M, N] = x [M, K] . w [N, K]^T in bf16 with fp32 accumulation for M <= 64 (tensor cores, w
-// streamed once, through the TMA unit into a shared-memory ring or by 16-byte register loads, K
-// split over a thread-block cluster and reduced in distributed shared memory in a fixed order):
-// + bias [N] (TY, may be null), then act, or y += when accumulate (act kNone).
-// Gated: w is [gate; up] (N = 2F) and y [M, F] = gelu_tanh(gate + bias[:F]) * (up + bias[F:]) (no
-// act, no accumulate). x, w, y 16-byte aligned.
-inline constexpr int64_t kSmallMGemmMaxM = 64;
-// Whether the kernel takes this problem: 1 <= M <= 64, K a multiple of 32 up to 8192, N a
-// multiple of 16 (gated: of 64).
-bool SmallMGemmSupports(int64_t m, int64_t n, int64_t k, bool gated);
-struct SmallMGemmPlan {
-  int tiles = 0;            // tiles of 64 weight rows (gated: 32 gate + 32 up rows)
-  int splits = 1;           // CTAs per cluster along K (1, 2, 4 or 8)
-  int split_k = 0;          // K per CTA (a multiple of 32)
-  size_t smem_bytes = 0;    // dynamic shared memory per CTA
-  bool ok = false;          // false: the problem does not fit the limits (use another GEMM)
-  bool tma = false;         // the weights stream through the TMA unit into a shared-memory ring
-  int ring = 0;             // TMA: ring slots of 64 rows x 128 k (1-6)
-};
-// The smallest cluster (a power of two up to 8) that gives the grid about one CTA per SM of
-// `num_sms`; `max_splits` caps it (a probe of the split cost) but never below K / 1024, the
-// deepest slice a CTA stages. With `tma`, the TMA weight path where the problem allows it (K a
-// multiple of 64, N of 32; the slice is rounded up to whole 64-k boxes; at most `tma_max_ring`
-// slots, a probe of the ring depth), else the register path.
-inline constexpr int kSmallMTmaMaxRing = 6;
-SmallMGemmPlan PlanSmallMGemm(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, int max_splits = 8,
-                              bool tma = false, int tma_max_ring = kSmallMTmaMaxRing);
-// Raises the dynamic shared-memory limit of every instantiation on the current device.
-cudaError_t InitSmallMGemm();
-// The fused q|k|v projection of RmsNorm(x) (norm_w may be null: no norm) split into q [M, NH HD],
-// k, v [M, NKV HD] with half-split RoPE on q and k at positions [M] (SplitQkvRope's contract), or
-// with a RopeTable's rotations (exactly one of positions and rope_table non-null), in the kernel's
-// epilogue; k and v may be row views of a KV cache. Takes what
-// SmallMQkvRopeSupports admits (the small-M GEMM's limits and head_dim % 64 == 0), with a plan of
-// PlanSmallMGemm(m, (NH + 2 NKV) HD, k, false, ...). Instantiated for bf16.
-bool SmallMQkvRopeSupports(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim);
-template <typename TY>
-cudaError_t SmallMQkvRope(const bf16* x, const bf16* norm_w, float eps, const bf16* w, int64_t m, int64_t k,
-                          const int32_t* positions, const double2* rope_table, int num_heads, int num_kv_heads,
-                          int head_dim, float max_wavelength, TY* q, TY* k_out, TY* v_out,
-                          const SmallMGemmPlan& plan, bool dependent_launch, cudaStream_t stream,
-                          const L2Prefetch& after = {});
-// With norm_w [K] (may be null) x is first RMS-normalized: x * rsqrt(mean(x^2) + eps) * (1 + norm_w).
-// With `dependent_launch` the kernel is launched as a programmatic dependent of the previous
-// kernel in the stream (it fetches its first weights while that kernel drains, then waits for it
-// before reading x or y): w must not be written by the kernel before it. `after` (both kernels) is
-// issued once the kernel has requested all of its own weights. Instantiated for TY = float, bf16.
-template <typename TY>
-cudaError_t SmallMGemm(const bf16* x, const bf16* norm_w, float eps, const bf16* w, const TY* bias, int64_t m,
-                       int64_t n, int64_t k, bool accumulate, Act act, bool gated, TY* y, const SmallMGemmPlan& plan,
-                       bool dependent_launch, cudaStream_t stream, const L2Prefetch& after = {});
 
 // ---- norms (norm.cu) -------------------------------------------------------------------------
 // out [M, C] = x * rsqrt(mean(x^2) + eps) * (1 + w). out may alias x.
