@@ -9,6 +9,12 @@
 //                entry and waits for its predecessor (griddepcontrol) before its write
 //   grid+2us     one block per SM spinning ~2 us (globaltimer) before its write: with real work,
 //                how much of the gap stays
+// Then the weight-stream rows: graphs of kernels that only read S bytes each (4 blocks of 256
+// threads per SM, 16-byte streaming loads, four in flight per thread), each kernel a different copy
+// of a 256 MiB pool so every read comes from HBM, at the sizes of the action expert's weight
+// matrices and of its whole layer: the floor that a kernel streaming those weights meets in a graph
+// at that size (launch, ramp and drain included), against which the expert's GEMMs are compared
+// (RESULTS.md). With +pdl each read is a programmatic dependent launch that reads before it waits.
 // A benchmark measures: nothing here passes or fails but a CUDA error.
 #include <cuda_runtime.h>
 
@@ -42,6 +48,7 @@ using cuda_internal::CudaStatus;
 
 struct Row {
   std::string name;
+  double bytes = 0;  // read rows: the bytes each kernel reads
   double us_per_kernel_median = 0;
   double us_per_kernel_p10 = 0;
   double us_per_kernel_p90 = 0;
@@ -122,7 +129,37 @@ absl::Status Run() {
     if (!row.ok()) return row.status();
     rows.push_back(*std::move(row));
   }
+  // The weight-stream rows.
+  constexpr size_t kPoolBytes = size_t{256} << 20;
+  void* pool = nullptr;
+  BLURR_CUDA_OR_RETURN(cudaMalloc(&pool, kPoolBytes));
+  BLURR_CUDA_OR_RETURN(cudaMemset(pool, 0x5a, kPoolBytes));
+  const struct {
+    const char* what;
+    size_t bytes;
+  } reads[] = {{"expert o", size_t{1024} * 2048 * 2},
+               {"expert q|k|v", size_t{2560} * 1024 * 2},
+               {"expert down", size_t{1024} * 4096 * 2},
+               {"expert gate_up", size_t{8192} * 1024 * 2},
+               {"expert layer", size_t{17301504} * 2}};
+  std::vector<Row> read_rows;
+  for (const auto& r : reads) {
+    const size_t copies = std::max<size_t>(2, kPoolBytes / r.bytes);
+    const int n = static_cast<int>((std::max<size_t>(60, copies) + copies - 1) / copies * copies);
+    for (bool dependent : {false, true}) {
+      int next = 0;
+      absl::StatusOr<Row> row = TimeGraph(
+          absl::StrCat("read ", r.what, dependent ? " +pdl" : ""), n, reps, stream, [&](cudaStream_t st) {
+            const char* src = static_cast<const char*>(pool) + (static_cast<size_t>(next++) % copies) * r.bytes;
+            return launch_bench::LaunchRead(src, r.bytes, 4 * sms, out, dependent, st);
+          });
+      if (!row.ok()) return row.status();
+      row->bytes = static_cast<double>(r.bytes);
+      read_rows.push_back(*std::move(row));
+    }
+  }
   BLURR_CUDA_OR_RETURN(cudaStreamSynchronize(stream));
+  (void)cudaFree(pool);
   (void)cudaFree(out);
   (void)cudaStreamDestroy(stream);
 
@@ -134,6 +171,12 @@ absl::Status Run() {
                 r.us_per_kernel_p90, r.graph_ms_median);
   }
   std::printf("(grid+2us: each kernel spins 2 us, so its us/kernel minus 2 is the gap that remains with work)\n");
+  std::printf("weight-stream kernels in a graph, each reading its own copy from HBM:\n");
+  std::printf("%-26s %8s %14s %10s %10s %8s\n", "row", "MB", "us/kernel", "p10", "p90", "GB/s");
+  for (const Row& r : read_rows) {
+    std::printf("%-26s %8.2f %14.3f %10.3f %10.3f %8.0f\n", r.name.c_str(), r.bytes / 1e6, r.us_per_kernel_median,
+                r.us_per_kernel_p10, r.us_per_kernel_p90, r.bytes / (r.us_per_kernel_median * 1e-6) / 1e9);
+  }
   const std::string json_out = absl::GetFlag(FLAGS_json_out);
   if (!json_out.empty()) {
     nlohmann::json j;
@@ -147,6 +190,14 @@ absl::Status Run() {
                                               {"p10", r.us_per_kernel_p10},
                                               {"p90", r.us_per_kernel_p90}}},
                            {"graph_ms_median", r.graph_ms_median}});
+    }
+    for (const Row& r : read_rows) {
+      j["read_rows"].push_back({{"name", r.name},
+                                {"bytes", r.bytes},
+                                {"us_per_kernel", {{"median", r.us_per_kernel_median},
+                                                   {"p10", r.us_per_kernel_p10},
+                                                   {"p90", r.us_per_kernel_p90}}},
+                                {"gb_per_s", r.bytes / (r.us_per_kernel_median * 1e-6) / 1e9}});
     }
     std::ofstream f(json_out);
     f << j.dump(2) << "\n";

@@ -17,4 +17,12 @@ enum class Kind {
 // Enqueues one launch of `kind` on `stream` (capturable); returns the launch's error.
 cudaError_t Launch(Kind kind, int blocks, unsigned* out, unsigned long long spin_ns, cudaStream_t stream);
 
+// Enqueues a kernel of `blocks` blocks of 256 threads that reads `bytes` (a multiple of 16) from
+// `src` in 16-byte streaming loads, four in flight per thread, and keeps nothing but a word per block
+// in `out` (written only on an impossible checksum, so the loads stay live): how fast a kernel
+// that only streams weights can read that many bytes. With `dependent`, it is a programmatic
+// dependent launch that issues its loads before waiting for its predecessor (weights do not depend
+// on it), the most that overlapping a GEMM's weight stream with the kernel before it could give.
+cudaError_t LaunchRead(const void* src, size_t bytes, int blocks, unsigned* out, bool dependent, cudaStream_t stream);
+
 }  // namespace blurr::launch_bench
