@@ -8,7 +8,8 @@
 // Startup: listen first (grpc.health.v1 answers NOT_SERVING, RPCs UNAVAILABLE), print
 // "listening on HOST:PORT" (and "metrics on HOST:PORT") on stdout, load the model source once (the
 // mapped checkpoint or the synthetic weights), build one engine per --device on its device's
-// worker thread (all devices at once), run --warmup_acts Acts on each, then SERVING.
+// worker thread (all devices at once), warm each up (WarmUpDevice, engine/runtime/warmup.h: the
+// --warmup_acts Acts, every camera count, a long instruction, each batch size), then SERVING.
 // SIGTERM / SIGINT: NOT_SERVING, new calls UNAVAILABLE, calls in flight finish (up to
 // --drain_timeout), new calls are still refused for --drain_grace, then the listener closes and
 // the process exits 0. A second signal exits at once with code 1.
@@ -45,6 +46,7 @@
 #include "engine/runtime/engine.h"
 #include "engine/runtime/episode_store.h"
 #include "engine/runtime/scheduler.h"
+#include "engine/runtime/warmup.h"
 #include "server/metrics.h"
 #include "server/policy_service.h"
 #include "tools/cli_flags.h"
@@ -142,80 +144,6 @@ void OnEveryDevice(int n, const std::function<void(int device)>& fn) {
   threads.reserve(n);
   for (int d = 0; d < n; ++d) threads.emplace_back(fn, d);
   for (std::thread& t : threads) t.join();
-}
-
-// The warm-up observation: a gradient image on the first camera, a zero state.
-struct WarmupInput {
-  std::vector<uint8_t> pixels;
-  Observation observation;
-};
-WarmupInput MakeWarmupInput(const Engine& engine) {
-  WarmupInput w;
-  const int size = engine.config().vision.image_size;
-  w.pixels.resize(static_cast<size_t>(size) * size * 3);
-  for (size_t i = 0; i < w.pixels.size(); ++i) w.pixels[i] = static_cast<uint8_t>((i * 7) % 251);
-  w.observation.images.push_back(NamedImage{engine.config().camera_names[0], size, size, w.pixels.data()});
-  w.observation.state.assign(engine.robot_state_dim(), 0.0f);
-  return w;
-}
-
-// Warms one device up on its worker: `acts` single Acts, then (max_batch > 1) one pass of each
-// batch size 2..max_batch, so that the cuBLASLt plans for each batch's row counts are picked (and
-// timed) before SERVING, not in the first passes under load: on an H100 each new batch size's first
-// pass took ~0.5 s, a p99 of 450-560 ms over the first 10-25 s of 16 robots (RESULTS.md session 15).
-// One pass per size, for at most 30 s in all. A batch's graph is recorded on its key's second
-// use, so a real batch of the same shapes records it at once, and warm-up keys that traffic never
-// matches take no graph slot.
-absl::Status WarmUpDevice(Engine& engine, Scheduler& scheduler, const InferenceOptions& options, int acts,
-                          int max_batch, const absl::Notification& shutdown) {
-  const WarmupInput input = MakeWarmupInput(engine);
-  const int n = max_batch > 1 ? max_batch : 1;
-  std::vector<std::unique_ptr<Episode>> episodes;
-  absl::Status started;
-  BLURR_RETURN_IF_ERROR(scheduler.RunOnWorker([&] {
-    for (int i = 0; started.ok() && i < n; ++i) {
-      absl::StatusOr<std::unique_ptr<Episode>> e = engine.StartEpisode("warm up", options, static_cast<uint64_t>(i));
-      if (e.ok()) episodes.push_back(*std::move(e));
-      started = e.status();
-    }
-  }));
-  absl::Status warm = started;
-  for (int i = 0; warm.ok() && i < acts && !shutdown.HasBeenNotified(); ++i) {
-    absl::Status act;
-    warm = scheduler.RunOnWorker([&] { act = engine.Act(*episodes[0], input.observation).status(); });
-    if (warm.ok()) warm = act;
-  }
-  // Sizes in order, for at most kBatchWarmup (a large --max_batch would otherwise add minutes; the
-  // sizes past it warm up under load as before).
-  constexpr absl::Duration kBatchWarmup = absl::Seconds(30);
-  const absl::Time batch_deadline = absl::Now() + kBatchWarmup;
-  int warmed = 1;
-  for (int b = 2; warm.ok() && acts > 0 && b <= max_batch && absl::Now() < batch_deadline; ++b) {
-    if (shutdown.HasBeenNotified()) break;
-    std::vector<Episode*> batch;
-    std::vector<const Observation*> observations;
-    for (int i = 0; i < b; ++i) {
-      batch.push_back(episodes[i].get());
-      observations.push_back(&input.observation);
-    }
-    absl::Status pass;
-    warm = scheduler.RunOnWorker([&] {
-      for (absl::StatusOr<ActOutput>& r : engine.ActBatch(batch, observations)) {
-        if (pass.ok() && !r.ok()) {
-          pass = absl::Status(r.status().code(), absl::StrCat("a batch of ", b, ": ", r.status().message()));
-        }
-      }
-    });
-    if (warm.ok()) warm = pass;
-    if (warm.ok()) warmed = b;
-  }
-  if (warm.ok() && warmed < max_batch && acts > 0 && !shutdown.HasBeenNotified()) {
-    BLURR_LOG(WARNING) << engine.backend().Name() << ": warm-up covered batch sizes up to " << warmed << " of "
-                       << max_batch << " in " << absl::FormatDuration(kBatchWarmup)
-                       << "; the larger sizes' first passes run slow under load";
-  }
-  (void)scheduler.RunOnWorker([&] { episodes.clear(); });  // device memory is freed on the worker
-  return warm;
 }
 
 int Run() {
@@ -436,22 +364,34 @@ int Run() {
   // ---- warm up every device at once ----
   if (warmup_acts > 0 && !shutdown.HasBeenNotified()) {
     const absl::Time warm_start = absl::Now();
-    std::vector<absl::Status> warm_status(num_devices);
+    std::vector<absl::StatusOr<WarmUpReport>> warm_report(num_devices, WarmUpReport{});
+    WarmUpOptions warm;
+    warm.acts = warmup_acts;
+    warm.max_batch = max_batch;
     OnEveryDevice(num_devices, [&](int d) {
-      warm_status[d] = WarmUpDevice(*engines[d], *schedulers[d], InferenceOptionsFromPreset(preset).value(),
-                                    warmup_acts, max_batch, shutdown);
+      warm_report[d] = WarmUpDevice(*engines[d], *schedulers[d], InferenceOptionsFromPreset(preset).value(), warm,
+                                    shutdown);
     });
     for (int d = 0; d < num_devices; ++d) {
-      if (warm_status[d].ok()) continue;
+      if (warm_report[d].ok()) continue;
       std::fprintf(stderr, "blurr-server: warm-up failed%s: %s\n",
                    num_devices > 1 ? absl::StrCat(" on ", device_names[d]).c_str() : "",
-                   std::string(warm_status[d].message()).c_str());
+                   std::string(warm_report[d].status().message()).c_str());
       server->Shutdown(std::chrono::system_clock::now());
       return 1;
     }
-    BLURR_LOG(INFO) << "warm-up: " << warmup_acts << " Acts"
-                    << (max_batch > 1 ? absl::StrCat(" and a pass of each batch size 2..", max_batch) : "")
-                    << " per device in " << absl::FormatDuration(absl::Now() - warm_start);
+    const WarmUpReport& r = *warm_report[0];
+    if (r.batch_cut) {
+      BLURR_LOG(WARNING) << "warm-up covered batch sizes up to " << r.batch_sizes << " of " << max_batch << " in "
+                         << absl::FormatDuration(warm.batch_budget)
+                         << "; the larger sizes' first passes run slow under load";
+    }
+    BLURR_LOG(INFO) << "warm-up: " << r.acts << " Acts (1.." << r.cameras << " cameras"
+                    << (r.long_prompt_tokens > 0 ? absl::StrCat(", a ", r.long_prompt_tokens, "-token prompt") : "")
+                    << ")"
+                    << (r.batch_sizes > 1 ? absl::StrCat(" and a pass of each batch size 2..", r.batch_sizes) : "")
+                    << (num_devices > 1 ? " per device" : "") << " in "
+                    << absl::FormatDuration(absl::Now() - warm_start);
   }
 
   // ---- serve ----

@@ -1,4 +1,4 @@
-add_library(blurr_runtime device_set.cc engine.cc episode_store.cc model_source.cc scheduler.cc)
+add_library(blurr_runtime device_set.cc engine.cc episode_store.cc model_source.cc scheduler.cc warmup.cc)
 target_link_libraries(blurr_runtime PUBLIC blurr_model blurr_loader blurr_tokenizer blurr_backend_factory
                       absl::synchronization)
 blurr_target_warnings(blurr_runtime)
