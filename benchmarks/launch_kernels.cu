@@ -51,6 +51,22 @@ __global__ void __launch_bounds__(256) ReadKernel(const uint4* __restrict__ src,
   if (acc == 0x9e3779b9u) out[blockIdx.x] = acc;
 }
 
+// `kernel` on `blocks` x `threads` as a programmatic dependent launch (it may start before the
+// kernel ahead of it in the stream ends; griddepcontrol.wait in it waits for that kernel).
+template <typename... Params, typename... Args>
+cudaError_t LaunchDependent(void (*kernel)(Params...), int blocks, int threads, cudaStream_t stream, Args... args) {
+  cudaLaunchConfig_t config = {};
+  config.gridDim = dim3(static_cast<unsigned>(blocks));
+  config.blockDim = dim3(static_cast<unsigned>(threads));
+  config.stream = stream;
+  cudaLaunchAttribute attribute = {};
+  attribute.id = cudaLaunchAttributeProgrammaticStreamSerialization;
+  attribute.val.programmaticStreamSerializationAllowed = 1;
+  config.attrs = &attribute;
+  config.numAttrs = 1;
+  return cudaLaunchKernelEx(&config, kernel, args...);
+}
+
 }  // namespace
 
 cudaError_t LaunchRead(const void* src, size_t bytes, int blocks, unsigned* out, bool dependent, cudaStream_t stream) {
@@ -60,16 +76,7 @@ cudaError_t LaunchRead(const void* src, size_t bytes, int blocks, unsigned* out,
     ReadKernel<<<blocks, 256, 0, stream>>>(words, bytes / 16, out, false);
     return cudaGetLastError();
   }
-  cudaLaunchConfig_t config = {};
-  config.gridDim = dim3(static_cast<unsigned>(blocks));
-  config.blockDim = dim3(256);
-  config.stream = stream;
-  cudaLaunchAttribute attribute = {};
-  attribute.id = cudaLaunchAttributeProgrammaticStreamSerialization;
-  attribute.val.programmaticStreamSerializationAllowed = 1;
-  config.attrs = &attribute;
-  config.numAttrs = 1;
-  return cudaLaunchKernelEx(&config, ReadKernel, words, bytes / 16, out, true);
+  return LaunchDependent(ReadKernel, blocks, 256, stream, words, bytes / 16, out, true);
 }
 
 cudaError_t Launch(Kind kind, int blocks, unsigned* out, unsigned long long spin_ns, cudaStream_t stream) {
@@ -81,18 +88,8 @@ cudaError_t Launch(Kind kind, int blocks, unsigned* out, unsigned long long spin
     case Kind::kGrid:
       GridKernel<<<grid, 128, 0, stream>>>(out);
       break;
-    case Kind::kGridPdl: {
-      cudaLaunchConfig_t config = {};
-      config.gridDim = grid;
-      config.blockDim = dim3(128);
-      config.stream = stream;
-      cudaLaunchAttribute attribute = {};
-      attribute.id = cudaLaunchAttributeProgrammaticStreamSerialization;
-      attribute.val.programmaticStreamSerializationAllowed = 1;
-      config.attrs = &attribute;
-      config.numAttrs = 1;
-      return cudaLaunchKernelEx(&config, GridPdlKernel, out);
-    }
+    case Kind::kGridPdl:
+      return LaunchDependent(GridPdlKernel, blocks, 128, stream, out);
     case Kind::kGridSpin:
       GridSpinKernel<<<grid, 128, 0, stream>>>(out, spin_ns);
       break;

@@ -388,8 +388,9 @@ absl::Status Run() {
   }
 
   const Roofline roof;
-  absl::PrintF("blurr-opbench: %s on %s, %s, %d camera(s): vision %d tokens, prefix %d, expert %d action rows, %d steps\n",
-               cfg.name, b->Name(), DTypeName(dt), cams, tv, p, h, steps);
+  absl::PrintF(
+      "blurr-opbench: %s on %s, %s, %d camera(s): vision %d tokens, prefix %d, expert %d action rows, %d steps\n",
+      cfg.name, b->Name(), DTypeName(dt), cams, tv, p, h, steps);
   absl::PrintF("%-7s %-30s %9s %9s %9s %9s %7s %10s\n", "stage", "op", "us", "floor us", "GB/s", "TFLOP/s",
                "%floor", "per Act ms");
   nlohmann::json rows = nlohmann::json::array();

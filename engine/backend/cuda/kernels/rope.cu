@@ -103,7 +103,8 @@ __global__ void SplitQkvCopyVecKernel(const T* __restrict__ qkv, int64_t t, int 
     T* dst = h < num_heads ? q + r * q_width + int64_t{h} * head_dim
              : h < num_heads + num_kv_heads ? k + kr * kv_width + int64_t{h - num_heads} * head_dim
                                             : v + kr * kv_width + int64_t{h - num_heads - num_kv_heads} * head_dim;
-    *reinterpret_cast<uint4*>(dst + off) = *reinterpret_cast<const uint4*>(qkv + r * width + int64_t{h} * head_dim + off);
+    const T* src = qkv + r * width + int64_t{h} * head_dim;
+    *reinterpret_cast<uint4*>(dst + off) = *reinterpret_cast<const uint4*>(src + off);
   }
 }
 
