@@ -704,7 +704,7 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "positions", positions, {DType::kI32}));
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(kOp, "table", table, {DType::kU8}));
     BLURR_RETURN_IF_ERROR(op_checks::CheckRopeTable(positions, head_dim, max_wavelength, table));
-    if (!Aligned16(table.raw())) return absl::InvalidArgumentError("RopeTable: table must be 16-byte aligned");
+    if (!gpu::Aligned16(table.raw())) return absl::InvalidArgumentError("RopeTable: table must be 16-byte aligned");
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
     return Launched(kOp, gpu::RopeTable(Ptr<int32_t>(positions), positions.dim(0), head_dim, max_wavelength,
@@ -1122,8 +1122,6 @@ class CudaBackend final : public Backend {
     });
   }
 
-  static bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
-
   // The byte ranges of `weights` that are on this device (undefined tensors left out), as far as an
   // L2Prefetch holds them.
   gpu::L2Prefetch L2Ranges(std::initializer_list<Tensor> weights) const {
@@ -1300,7 +1298,7 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckAct(op, "v", v));
     if (!positions.defined()) return absl::OkStatus();
     BLURR_RETURN_IF_ERROR(CheckDeviceTensorOf(op, "positions", positions, {DType::kI32, DType::kU8}));
-    if (positions.dtype() == DType::kU8 && !Aligned16(positions.raw())) {
+    if (positions.dtype() == DType::kU8 && !gpu::Aligned16(positions.raw())) {
       return absl::InvalidArgumentError(absl::StrCat(op, ": a RopeTable must be 16-byte aligned"));
     }
     return absl::OkStatus();

@@ -27,6 +27,9 @@ using bf16 = __nv_bfloat16;
 // The elementwise activation applied by Activation and by the GEMM post-pass.
 enum class Act : uint8_t { kNone, kGeluTanh, kSilu };
 
+// Whether `p` may be read and written in 16-byte vectors.
+inline bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
+
 // Byte ranges of device memory (weights a later kernel reads) that a kernel asks L2 to fetch as it
 // starts: cp.async.bulk.prefetch.L2 in 16 KB pieces spread over the grid's threads. A hint: it
 // neither blocks nor faults, changes no result, and HBM streams the bytes while this kernel and the
@@ -40,7 +43,7 @@ struct L2Prefetch {
   int count = 0;
   // Appends [p, p + n) when p is non-null, 16-byte aligned and n >= 16; else leaves it out.
   void Add(const void* p, size_t n) {
-    if (count < kRanges && p != nullptr && reinterpret_cast<uintptr_t>(p) % 16 == 0 && n >= 16) {
+    if (count < kRanges && p != nullptr && Aligned16(p) && n >= 16) {
       ptr[count] = p;
       bytes[count] = n / 16 * 16;
       ++count;

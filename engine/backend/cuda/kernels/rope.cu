@@ -108,8 +108,6 @@ __global__ void SplitQkvCopyVecKernel(const T* __restrict__ qkv, int64_t t, int 
   }
 }
 
-bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
-
 }  // namespace
 
 template <typename T>
