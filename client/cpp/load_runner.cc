@@ -254,6 +254,7 @@ absl::StatusOr<LoadReport> RunLoad(const PolicyClientOptions& client_options, co
     // A step of more robots than the server takes in one call goes as several calls, one after
     // another (PolicyClient::BatchAct splits it); the step's latency is theirs together.
     const int limit = info->max_batch_act_items();
+    report.max_batch_act_items = limit;
     report.batch_act_calls_per_step = limit > 0 ? (options.robots + limit - 1) / limit : 1;
   }
   std::vector<RobotResult> results(options.lockstep ? 1 : options.robots);
@@ -347,8 +348,7 @@ std::string FormatLoadReport(const LoadReport& r) {
   if (r.lockstep) {
     mode = r.batch_act_calls_per_step > 1
                ? absl::StrFormat(" in lock-step (%d BatchAct calls per step: the server takes at most %d per call)",
-                                 r.batch_act_calls_per_step,
-                                 (r.robots + r.batch_act_calls_per_step - 1) / r.batch_act_calls_per_step)
+                                 r.batch_act_calls_per_step, r.max_batch_act_items)
                : " in lock-step (one BatchAct of all per step)";
   }
   std::string out = absl::StrFormat(

@@ -58,6 +58,7 @@ struct LoadReport {
   // Lock-step: the calls one step takes, 1 unless the robots are more than the server's
   // max_batch_act_items (the client then sends them in parts, one call after another).
   int batch_act_calls_per_step = 0;
+  int max_batch_act_items = 0;  // the server's GetServerInfo limit (0: none)
   int image_width = 0, image_height = 0, cameras = 0;
   int horizon = 0, action_dim = 0;
   double seconds = 0;          // measured wall time of the recorded phase

@@ -469,7 +469,8 @@ TEST_F(PolicyClientTest, LockstepLoadStepsEveryRobotWithOneBatchActOrItsParts) {
   for (size_t i = seen; i < calls.size(); ++i) starts_after += calls[i].method == "StartEpisode";
   EXPECT_EQ(starts_after, 4);
   EXPECT_EQ(LoadReportToJson(*parts)["batch_act_calls_per_step"], 2);
-  EXPECT_NE(FormatLoadReport(*parts).find("2 BatchAct calls per step"), std::string::npos);
+  EXPECT_NE(FormatLoadReport(*parts).find("2 BatchAct calls per step: the server takes at most 3 per call"),
+            std::string::npos);
 }
 
 TEST(LoadStatsTest, NearestRankPercentiles) {
