@@ -41,17 +41,15 @@ WarmUpInput MakeInput(const Engine& engine) {
 
 absl::StatusOr<std::string> WarmUpInstruction(const Tokenizer& tokenizer, int max_len) {
   constexpr const char* kWords[] = {"pick", "up", "the", "red", "block", "and", "put", "it", "on", "the", "towel"};
-  std::string best = "warm up";
   std::string text;
   for (int i = 0; i < 4 * max_len; ++i) {
     const std::string next = text.empty() ? kWords[0] : absl::StrCat(text, " ", kWords[i % std::size(kWords)]);
     BLURR_ASSIGN_OR_RETURN(TokenizedPrompt p, TokenizePi0Prompt(tokenizer, next, max_len));
     if (p.truncated) break;
     text = next;
-    best = text;
     if (p.num_valid >= max_len) break;
   }
-  return best;
+  return text.empty() ? std::string("warm up") : text;
 }
 
 absl::StatusOr<WarmUpReport> WarmUpDevice(Engine& engine, Scheduler& scheduler, const InferenceOptions& options,
