@@ -415,12 +415,13 @@ TEST_P(CudaOpTest, GemmWithEmptyInnerDimension) {
 // x and y of a GEMM may be f32 whatever the activation dtype (state / x_t in, v_t out), and so may
 // a bias; the result must match the reference either way.
 TEST_P(CudaOpTest, GemmMixedDtypes) {
-  const int64_t m = 50, n = 64, k = 32;
+  const int64_t m = 50, n = 64;
+  for (int64_t k : {32, 128}) {  // 128: the weight-streaming kernel in bf16
   for (bool x_f32 : {false, true}) {
     for (bool y_f32 : {false, true}) {
       for (bool bias_f32 : {false, true}) {
-        const std::string what = absl::StrCat("x ", x_f32 ? "f32" : "act", ", y ", y_f32 ? "f32" : "act", ", bias ",
-                                              bias_f32 ? "f32" : "act");
+        const std::string what = absl::StrCat("K=", k, " x ", x_f32 ? "f32" : "act", ", y ", y_f32 ? "f32" : "act",
+                                              ", bias ", bias_f32 ? "f32" : "act");
         const std::vector<float> x = x_f32 ? RandF32(m * k) : Rand(m * k);
         const std::vector<float> w = Rand(n * k, 0.2f);
         const std::vector<float> b = bias_f32 ? RandF32(n) : Rand(n);
@@ -436,6 +437,7 @@ TEST_P(CudaOpTest, GemmMixedDtypes) {
         EXPECT_LE(RelL2(ReadChecked(*cuda_, y, what), HostValues(ref)), Tol()) << what;
       }
     }
+  }
   }
 }
 
@@ -502,8 +504,9 @@ TEST_P(CudaOpTest, GemmAtSmallMShapes) {
 
 // The gated epilogue (cuBLASLt, then the gate kernel) at small and larger M, with and without bias.
 TEST_P(CudaOpTest, GemmGatedEpilogue) {
-  const GemmShape shapes[] = {{1, 64, 32},  {51, 8192, 1024}, {64, 192, 96},
-                              {65, 256, 64}, {200, 512, 128},  {5, 96, 40}};
+  const GemmShape shapes[] = {{1, 64, 32},   {51, 8192, 1024}, {64, 192, 96},  {65, 256, 64},
+                              {200, 512, 128}, {5, 96, 40},     {5, 96, 128},   {64, 512, 256},
+                              {33, 64, 64}};
   for (const GemmShape& s : shapes) {
     for (bool with_bias : {false, true}) {
       const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, with_bias ? " +bias" : "");
@@ -616,26 +619,177 @@ TEST_P(CudaOpTest, RmsNormQkvRopeMatchesTheThreeOps) {
             absl::StatusCode::kInvalidArgument);
 }
 
-// A GEMM of the expert's down projection (M = 51, K = 4096: a split-K candidate) is bitwise
-// repeatable, eagerly and in graph replays (the split-K reductions are in a fixed order).
+// GEMMs of the expert's down projection (M = 51, K = 4096: split-K / a cluster over K) and of its
+// gated MLP are bitwise repeatable, eagerly and in graph replays (every reduction is in a fixed
+// order).
 TEST_P(CudaOpTest, GemmIsBitwiseRepeatableAndReplays) {
-  const int64_t m = 51, n = 1024, k = 4096;
-  const Tensor x = Dev({m, k}, Rand(m * k)), w = Dev({n, k}, Rand(n * k, 1.0f / 64.0f));
-  Tensor y1 = cuda_->Allocate(dt(), {m, n}).value();
-  Tensor y2 = cuda_->Allocate(dt(), {m, n}).value();
-  ASSERT_TRUE(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y1).ok());
-  const std::vector<float> first = Download(*cuda_, y1);
-  for (int i = 0; i < 5; ++i) {
-    ASSERT_TRUE(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y1).ok());
-    ASSERT_EQ(Download(*cuda_, y1), first) << "eager run " << i;
+  struct Case {
+    GemmShape shape;
+    GemmEpilogue epilogue;
+  };
+  std::unique_ptr<Backend> streaming;  // the weight-streaming kernel, clusters of up to 8 CTAs
+  {
+    const ScopedEnv env("BLURR_CUDA_STREAM_GEMM", "1");
+    const ScopedEnv max_splits("BLURR_CUDA_STREAM_GEMM_MAX_SPLITS", "8");
+    streaming = CreateCudaBackend(0, dt()).value();
   }
-  ASSERT_TRUE(cuda_->BeginCapture().ok());
-  ASSERT_TRUE(cuda_->Gemm(x, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, y2).ok());
-  auto graph = cuda_->EndCapture();
-  ASSERT_TRUE(graph.ok()) << graph.status();
-  for (int i = 0; i < 5; ++i) {
-    ASSERT_TRUE(cuda_->Replay(**graph).ok());
-    ASSERT_EQ(Download(*cuda_, y2), first) << "replay " << i;
+  for (Backend* cuda : {cuda_.get(), streaming.get()}) {
+    for (const Case& c :
+         {Case{{51, 1024, 4096}, GemmEpilogue::kNone}, Case{{51, 8192, 1024}, GemmEpilogue::kGeluTanhGate}}) {
+      const int64_t m = c.shape.m, n = c.shape.n, k = c.shape.k;
+      const int64_t out_n = c.epilogue == GemmEpilogue::kGeluTanhGate ? n / 2 : n;
+      const std::string what = absl::StrCat(cuda == cuda_.get() ? "default " : "streaming ", "M=", m, " N=", n,
+                                            " K=", k, " ", EpilogueName(c.epilogue));
+      const Tensor x = Upload(*cuda, dt(), {m, k}, Rand(m * k));
+      const Tensor w = Upload(*cuda, dt(), {n, k}, Rand(n * k, 1.0f / 64.0f));
+      Tensor y1 = cuda->Allocate(dt(), {m, out_n}).value();
+      Tensor y2 = cuda->Allocate(dt(), {m, out_n}).value();
+      ASSERT_TRUE(cuda->Gemm(x, w, Tensor(), c.epilogue, GemmOutput::kOverwrite, y1).ok()) << what;
+      const std::vector<float> first = Download(*cuda, y1);
+      for (int i = 0; i < 5; ++i) {
+        ASSERT_TRUE(cuda->Gemm(x, w, Tensor(), c.epilogue, GemmOutput::kOverwrite, y1).ok());
+        ASSERT_EQ(Download(*cuda, y1), first) << what << ": eager run " << i;
+      }
+      ASSERT_TRUE(cuda->BeginCapture().ok());
+      ASSERT_TRUE(cuda->Gemm(x, w, Tensor(), c.epilogue, GemmOutput::kOverwrite, y2).ok());
+      auto graph = cuda->EndCapture();
+      ASSERT_TRUE(graph.ok()) << graph.status();
+      for (int i = 0; i < 5; ++i) {
+        ASSERT_TRUE(cuda->Replay(**graph).ok());
+        ASSERT_EQ(Download(*cuda, y2), first) << what << ": replay " << i;
+      }
+    }
+  }
+}
+
+// With BLURR_CUDA_STREAM_GEMM=1 the weight-streaming kernel takes the action expert's projections in
+// bf16 (and no f32 GEMM), in every mode the expert and the time MLP use, with clusters of up to 8
+// or 2 CTAs along K; without it cuBLASLt does; either way the results match the reference.
+TEST_P(CudaOpTest, StreamGemmRunsTheExpertProjections) {
+  struct Case {
+    GemmShape shape;
+    GemmEpilogue epilogue;
+    GemmOutput output;
+    bool bias;
+    bool y_f32;
+  };
+  const Case cases[] = {
+      {{51, 2560, 1024}, GemmEpilogue::kNone, GemmOutput::kOverwrite, false, false},     // q|k|v
+      {{51, 1024, 2048}, GemmEpilogue::kNone, GemmOutput::kAccumulate, false, false},    // o, + residual
+      {{51, 8192, 1024}, GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, false, false},  // gate|up
+      {{51, 1024, 4096}, GemmEpilogue::kNone, GemmOutput::kAccumulate, false, false},    // down, + residual
+      {{50, 1024, 2048}, GemmEpilogue::kSilu, GemmOutput::kOverwrite, true, false},      // the time MLP
+      {{50, 32, 1024}, GemmEpilogue::kNone, GemmOutput::kOverwrite, true, true},         // action out, f32
+      {{51, 1024, 1024}, GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite, true, false},
+      {{64, 128, 256}, GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, true, true},
+  };
+  int sms = 0;
+  ASSERT_EQ(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, 0), cudaSuccess);
+  for (const char* splits : {"8", "2", ""}) {  // "": the kernel off
+    const bool on = *splits != '\0';
+    const ScopedEnv env("BLURR_CUDA_STREAM_GEMM", on ? "1" : "0");
+    const ScopedEnv max_splits("BLURR_CUDA_STREAM_GEMM_MAX_SPLITS", splits);
+    auto created = CreateCudaBackend(0, dt());
+    ASSERT_TRUE(created.ok()) << created.status();
+    Backend& cuda = **created;
+    for (const Case& c : cases) {
+      const GemmShape& s = c.shape;
+      const bool acc = c.output == GemmOutput::kAccumulate;
+      const bool gated = c.epilogue == GemmEpilogue::kGeluTanhGate;
+      const int64_t out_n = gated ? s.n / 2 : s.n;
+      const std::string what = absl::StrCat(on ? absl::StrCat("stream (splits <= ", splits, ") ") : "library ",
+                                            "M=", s.m, " N=", s.n, " K=", s.k, " ",
+                                            EpilogueName(c.epilogue), c.bias ? " +bias" : "", acc ? " accumulate" : "",
+                                            c.y_f32 ? " y f32" : "");
+      const DType ydt = c.y_f32 ? DType::kF32 : dt();
+      const std::vector<float> x = Rand(s.m * s.k);
+      const std::vector<float> w = Rand(s.n * s.k, 1.0f / std::sqrt(static_cast<float>(s.k)));
+      const std::vector<float> b = AsStored(RandomValues(*rng_, s.n, 0.5f, 0.0f), ydt);
+      const std::vector<float> y0 = AsStored(RandomValues(*rng_, s.m * out_n, 1.0f, 0.0f), ydt);
+      Tensor ref = HostF32({s.m, out_n}, acc ? y0 : std::vector<float>(s.m * out_n, 0.0f));
+      ASSERT_TRUE(cpu_->Gemm(HostF32({s.m, s.k}, x), HostF32({s.n, s.k}, w), c.bias ? HostF32({s.n}, b) : Tensor(),
+                             c.epilogue, c.output, ref)
+                      .ok());
+      Tensor pre = HostF32({s.m, s.n}, acc ? y0 : std::vector<float>(s.m * s.n, 0.0f));
+      ASSERT_TRUE(cpu_->Gemm(HostF32({s.m, s.k}, x), HostF32({s.n, s.k}, w), c.bias ? HostF32({s.n}, b) : Tensor(),
+                             GemmEpilogue::kNone, c.output, pre)
+                      .ok());
+      Guarded y = acc ? MakeGuardedWith(cuda, ydt, {s.m, out_n}, y0) : MakeGuarded(cuda, ydt, {s.m, out_n});
+      const int64_t launches0 = GetCudaBackendInfo(cuda)->stream_gemm_launches;
+      const absl::Status st = cuda.Gemm(Upload(cuda, dt(), {s.m, s.k}, x), Upload(cuda, dt(), {s.n, s.k}, w),
+                                        c.bias ? Upload(cuda, ydt, {s.n}, b) : Tensor(), c.epilogue, c.output, y.view);
+      ASSERT_TRUE(st.ok()) << what << ": " << st;
+      const int64_t launches = GetCudaBackendInfo(cuda)->stream_gemm_launches - launches0;
+      // Splits of at most 8 tile every case; at most 2, a K = 4096 slice's x stage no longer fits in
+      // shared memory, so the down projection goes to cuBLASLt.
+      const bool tiled = gpu::PlanStreamGemmOneWave(s.m, s.n, s.k, gated, sms, on ? std::atoi(splits) : 8).ok;
+      if (on && std::string(splits) == "8") {
+        EXPECT_TRUE(tiled) << what;
+      }
+      EXPECT_EQ(launches, on && tiled && dt() == DType::kBF16 ? 1 : 0) << what;
+      const std::vector<float> got = ReadChecked(cuda, y, what);
+      if (gated) {
+        EXPECT_LE(RelL2(got, HostValues(ref)), Tol()) << what;
+      } else {
+        EXPECT_LE(RelL2Scaled(got, HostValues(ref), HostValues(pre)), Tol()) << what;
+      }
+    }
+    EXPECT_EQ(GetCudaBackendInfo(cuda)->stream_gemm, on);
+  }
+}
+
+// The weight-streaming GEMM's tilings: every action-expert projection has one that puts about one
+// CTA on each of an H100's SMs (or fewer, fatter ones), within the shared memory an SM has; shapes
+// it cannot tile are refused, and go to cuBLASLt.
+TEST(CudaPlannerTest, StreamGemmTilesTheExpertShapes) {
+  struct Shape3 {
+    int64_t m, n, k;
+    bool gated;
+  };
+  for (const Shape3& s : {Shape3{51, 2560, 1024, false}, Shape3{51, 1024, 2048, false}, Shape3{51, 8192, 1024, true},
+                          Shape3{51, 1024, 4096, false}, Shape3{50, 1024, 2048, false}, Shape3{1, 1024, 1024, false},
+                          Shape3{64, 32, 1024, false}}) {
+    const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, s.gated ? " gated" : "");
+    const gpu::StreamGemmPlan p = gpu::PlanStreamGemm(s.m, s.n, s.k, s.gated, 132);
+    ASSERT_TRUE(p.ok) << what;
+    const int64_t rows = 16 * p.row_groups * p.rows_per_warp_tiles;
+    EXPECT_EQ(s.n % rows, 0) << what;
+    EXPECT_EQ(p.ctas, s.n / rows * p.splits) << what;
+    EXPECT_LE(p.ctas, 2 * 132) << what;
+    EXPECT_LE(p.splits, 8) << what;
+    EXPECT_EQ(s.k % (p.splits * 64 * (8 / p.row_groups)), 0) << what;
+    EXPECT_LE(p.smem_bytes, size_t{227} << 10) << what;
+    if (s.n * s.k >= 2 * 1024 * 1024) {
+      EXPECT_GE(p.ctas, 64) << what << ": most SMs stream";
+    }
+  }
+  EXPECT_FALSE(gpu::PlanStreamGemm(65, 1024, 1024, false, 132).ok);  // M > 64
+  EXPECT_FALSE(gpu::PlanStreamGemm(0, 1024, 1024, false, 132).ok);
+  EXPECT_FALSE(gpu::PlanStreamGemm(51, 1024, 96, false, 132).ok);    // K % 64
+  EXPECT_FALSE(gpu::PlanStreamGemm(51, 1000, 1024, false, 132).ok);  // N % 16
+  EXPECT_FALSE(gpu::PlanStreamGemm(51, 16, 1024, true, 132).ok);     // a gated tile needs 16 gate rows
+}
+
+// On this GPU, the plans the backend takes for the expert's projections fit in one wave: every
+// cluster resident at once (the log shows each tiling, for the record).
+TEST(CudaStreamGemmTest, ExpertPlansFitTheDeviceInOneWave) {
+  BLURR_SKIP_WITHOUT_CUDA();
+  int sms = 0;
+  ASSERT_EQ(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, 0), cudaSuccess);
+  struct Shape3 {
+    int64_t m, n, k;
+    bool gated;
+  };
+  for (const Shape3& s : {Shape3{51, 2560, 1024, false}, Shape3{51, 1024, 2048, false}, Shape3{51, 8192, 1024, true},
+                          Shape3{51, 1024, 4096, false}}) {
+    const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, s.gated ? " gated" : "");
+    const gpu::StreamGemmPlan p = gpu::PlanStreamGemmOneWave(s.m, s.n, s.k, s.gated, sms, 8);
+    ASSERT_TRUE(p.ok) << what;
+    const int resident = gpu::StreamGemmResidentCtas(p, s.m, s.n);
+    std::printf("[ stream gemm ] %s: %d CTAs (%d rows x K/%d, %d warps along K), %zu B shared, %d resident\n",
+                what.c_str(), p.ctas, 16 * p.row_groups * p.rows_per_warp_tiles, p.splits, 8 / p.row_groups,
+                p.smem_bytes, resident);
+    EXPECT_GE(resident, p.ctas) << what;
   }
 }
 
@@ -896,9 +1050,10 @@ TEST(CudaLtAutotuneTest, EachMBucketIsTimedOnceAndItsChoiceServesItsOtherMs) {
 // Split-K candidates (on unless BLURR_CUDA_LT_SPLIT_K=0): at the action expert's shapes (M = 51)
 // cuBLASLt accepts split-K variants of its heuristic's picks, the timing may choose one, and every
 // result matches the reference: the o and down projections accumulating into the residual, the
-// gate/up projection with a bias.
+// gate/up projection with a bias (with the weight-streaming GEMM off, which takes them otherwise).
 TEST(CudaLtSplitKTest, SmallMPlansTimeSplitKVariantsAndResultsMatch) {
   BLURR_SKIP_WITHOUT_CUDA();
+  const ScopedEnv library("BLURR_CUDA_STREAM_GEMM", "0");  // these shapes are cuBLASLt's only without it
   SwitchPair backends = OffAndDefault("BLURR_CUDA_LT_SPLIT_K");
   ASSERT_TRUE(backends.off.ok()) << backends.off.status();
   ASSERT_TRUE(backends.on.ok()) << backends.on.status();

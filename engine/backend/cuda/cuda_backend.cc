@@ -28,10 +28,12 @@
 #include <deque>
 #include <initializer_list>
 #include <string>
+#include <tuple>
 #include <type_traits>
 #include <utility>
 #include <vector>
 
+#include "absl/container/flat_hash_map.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/numbers.h"
@@ -79,6 +81,15 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //                            turns it on)
 //   BLURR_CUDA_L2_STREAM_PLAN  1-2, where the composed layer asks for gate_up_w: 1 with o_w at the
 //                            q|k|v split, 2 at the attention's last kernel (StreamedDecoderLayer)
+//   BLURR_CUDA_STREAM_GEMM   GEMMs of M <= 64 in bf16 (the action expert's) take the weight-streaming
+//                            kernel of gemm_stream.cu where it has a tiling (off until it wins in
+//                            the Act: session 17 measured pi0 13.1-15.1 ms with it against 11.7-11.9
+//                            with cuBLASLt, H200; =1 turns it on)
+//   BLURR_CUDA_STREAM_GEMM_PREFETCH  that kernel asks L2 for its weights before waiting on the
+//                            kernel ahead (on)
+//   BLURR_CUDA_STREAM_GEMM_PDL  that kernel is a programmatic dependent launch (on)
+//   BLURR_CUDA_STREAM_GEMM_MAX_SPLITS  1-8, the most CTAs of a cluster it splits K over (2: the
+//                            best of 8 / 4 / 2 in the Act, session 17)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
 //                            cluster per row block, instead of global partials and a combine
@@ -376,6 +387,8 @@ class CudaBackend final : public Backend {
     info.attention_cluster_combine = attention_cluster_combine_;
     info.attention_batch = attention_batch_;
     info.attention_batch_launches = attention_batch_launches_;
+    info.stream_gemm = stream_gemm_;
+    info.stream_gemm_launches = stream_gemm_launches_;
     info.l2_stream = l2_stream_;
     return info;
   }
@@ -1049,6 +1062,24 @@ class CudaBackend final : public Backend {
     return scratch_->data();
   }
 
+  // The weight-streaming kernel's tiling for a GEMM, or !ok where it does not take it: only in bf16,
+  // M <= 64, w 16-byte aligned, y bf16 or f32, and an epilogue of its own (accumulate: none).
+  gpu::StreamGemmPlan StreamPlan(int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, bool accumulate,
+                                 const void* w, DType y_dtype) {
+    if (!stream_gemm_ || act_ != DType::kBF16 || m > gpu::kStreamGemmMaxM || !gpu::Aligned16(w)) return {};
+    if (y_dtype != DType::kBF16 && y_dtype != DType::kF32) return {};
+    if (accumulate && epilogue != GemmEpilogue::kNone) return {};
+    const bool gated = epilogue == GemmEpilogue::kGeluTanhGate;
+    const auto key = std::make_tuple(m, n, k, gated);
+    auto it = stream_plans_.find(key);
+    if (it == stream_plans_.end()) {
+      ScopedDevice scoped(device_.index);
+      it = stream_plans_.emplace(key, gpu::PlanStreamGemmOneWave(m, n, k, gated, num_sms_, stream_gemm_max_splits_))
+               .first;
+    }
+    return it->second;
+  }
+
   // The RMSNorm RunGemm applies to x first (RmsNormGemm): weight [K] in act_, x in act_.
   struct GemmNorm {
     const void* w = nullptr;
@@ -1060,10 +1091,10 @@ class CudaBackend final : public Backend {
   // y in act_ or F32. The device is current. Takes scratch to convert an F32 x (to act_) or a bias
   // of another dtype than y, for the normalized x and for the gated epilogue's [M, N] product.
   //
-  // Which GEMM runs: cuBLASLt, else the fallback kernel for what cuBLASLt declines. (An opt-in
-  // small-M kernel of our own, gemm_small_m.cu, measured slower in the Act in every session from 7
-  // to 16 and was removed in session 16; it is in git history before `Remove the opt-in small-M
-  // GEMM`.)
+  // Which GEMM runs: with BLURR_CUDA_STREAM_GEMM=1, the weight-streaming kernel (gemm_stream.cu) for
+  // bf16 GEMMs of M <= 64 that it tiles (StreamPlan); else cuBLASLt, else the fallback kernel for
+  // what cuBLASLt declines. (An earlier small-M kernel, gemm_small_m.cu, lost to cuBLASLt in sessions
+  // 7-16; it is in git history before `Remove the opt-in small-M GEMM`.)
   absl::Status RunGemm(absl::string_view op, const void* x, DType x_dtype, const void* w, const void* bias,
                        DType bias_dtype, int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, GemmOutput output,
                        void* y, DType y_dtype, const GemmNorm* norm = nullptr,
@@ -1073,10 +1104,16 @@ class CudaBackend final : public Backend {
     const bool gated = epilogue == GemmEpilogue::kGeluTanhGate;
     const bool convert_x = x_dtype != act_ && k > 0;
     const bool convert_bias = bias != nullptr && bias_dtype != y_dtype;
+    // The weight-streaming kernel does every epilogue itself, the gate included.
+    // The weight-streaming kernel does every epilogue itself, the gate included; x reaches it from
+    // scratch (256-byte aligned) when converted or normalized, else as given (16 bytes needed).
+    gpu::StreamGemmPlan stream_plan = StreamPlan(m, n, k, epilogue, accumulate, w, y_dtype);
+    if (!convert_x && norm == nullptr && !gpu::Aligned16(x)) stream_plan.ok = false;
     const size_t x_bytes = convert_x ? AlignUp(static_cast<size_t>(m * k) * DTypeSize(act_), kScratchAlign) : 0;
     const size_t bias_bytes = convert_bias ? AlignUp(static_cast<size_t>(n) * DTypeSize(y_dtype), kScratchAlign) : 0;
     // The gated product h [M, N] and the normalized x go through scratch.
-    const size_t h_bytes = gated ? AlignUp(static_cast<size_t>(m * n) * DTypeSize(y_dtype), kScratchAlign) : 0;
+    const size_t h_bytes =
+        gated && !stream_plan.ok ? AlignUp(static_cast<size_t>(m * n) * DTypeSize(y_dtype), kScratchAlign) : 0;
     const size_t norm_bytes =
         norm != nullptr ? AlignUp(static_cast<size_t>(m * k) * DTypeSize(act_), kScratchAlign) : 0;
     char* scratch = nullptr;
@@ -1111,6 +1148,24 @@ class CudaBackend final : public Backend {
                                             prefetch != nullptr ? prefetch->with_norm : gpu::L2Prefetch{}));
       }));
       x_ab = xn;
+    }
+    if (stream_plan.ok) {
+      gpu::StreamGemmArgs args;
+      args.x = static_cast<const bf16*>(x_ab);
+      args.w = static_cast<const bf16*>(w);
+      args.bias = bias_y;
+      args.y = y;
+      args.m = m;
+      args.n = n;
+      args.k = k;
+      args.y_f32 = y_dtype == DType::kF32;
+      args.accumulate = accumulate;
+      args.gated = gated;
+      args.act = gated ? gpu::Act::kNone : ToAct(epilogue);
+      args.prefetch = stream_gemm_prefetch_;
+      args.dependent = stream_gemm_pdl_;
+      ++stream_gemm_launches_;
+      return Launched(op, gpu::StreamGemm(args, stream_plan, stream()));
     }
     if (!gated) return RunLibraryGemm(op, x_ab, w, bias_y, m, n, k, epilogue, accumulate, y, y_dtype);
     void* h = scratch + x_bytes + bias_bytes;
@@ -1376,6 +1431,13 @@ class CudaBackend final : public Backend {
   bool attention_cluster_combine_ = true;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
   bool attention_batch_ = true;            // BLURR_CUDA_ATTN_BATCH: AttentionBatch as one launch
   int64_t attention_batch_launches_ = 0;
+  bool stream_gemm_ = false;              // BLURR_CUDA_STREAM_GEMM: small-M GEMMs of our own
+  int64_t stream_gemm_launches_ = 0;
+  bool stream_gemm_prefetch_ = true;  // BLURR_CUDA_STREAM_GEMM_PREFETCH
+  bool stream_gemm_pdl_ = true;       // BLURR_CUDA_STREAM_GEMM_PDL
+  int stream_gemm_max_splits_ = 2;    // BLURR_CUDA_STREAM_GEMM_MAX_SPLITS
+  // Its plans by (M, N, K, gated), each checked to fit the device in one wave.
+  absl::flat_hash_map<std::tuple<int64_t, int64_t, int64_t, bool>, gpu::StreamGemmPlan> stream_plans_;
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
@@ -1430,6 +1492,10 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
+  backend->stream_gemm_ = EnvSwitch("BLURR_CUDA_STREAM_GEMM", /*default_on=*/false);
+  backend->stream_gemm_prefetch_ = EnvSwitch("BLURR_CUDA_STREAM_GEMM_PREFETCH", /*default_on=*/true);
+  backend->stream_gemm_pdl_ = EnvSwitch("BLURR_CUDA_STREAM_GEMM_PDL", /*default_on=*/true);
+  BLURR_ASSIGN_OR_RETURN(backend->stream_gemm_max_splits_, EnvInt("BLURR_CUDA_STREAM_GEMM_MAX_SPLITS", 2, 1, 8));
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
                          EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));
   BLURR_ASSIGN_OR_RETURN(backend->attention_min_tiles_,

@@ -121,6 +121,12 @@ __device__ __forceinline__ KeyTileRange BlockKeyTiles(const int* row_len, int* k
   return range;
 }
 
+// Lets the next kernel of the stream launch now if it was launched as a programmatic dependent
+// launch (StreamGemm): it starts its weight prefetch while this kernel runs and waits for this
+// kernel's completion (griddepcontrol.wait) before reading anything this kernel writes. A no-op
+// for a successor launched the ordinary way.
+__device__ __forceinline__ void AllowDependentLaunch() { asm volatile("griddepcontrol.launch_dependents;"); }
+
 __device__ __forceinline__ uint32_t SmemAddr(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
 }

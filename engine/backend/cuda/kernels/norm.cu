@@ -44,6 +44,7 @@ __device__ __forceinline__ void LoadRow(const T* row, int64_t c, float (&v)[kCac
 
 template <typename T>
 __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* out, const L2Prefetch prefetch) {
+  AllowDependentLaunch();
   IssueL2Prefetch(prefetch);
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
@@ -148,6 +149,7 @@ __device__ __forceinline__ Bf16x8 Unpack(uint4 u) {
 template <bool kLayerNorm>
 __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const bf16* __restrict__ b, float eps, int c,
                               bf16* out, const L2Prefetch prefetch) {
+  AllowDependentLaunch();
   IssueL2Prefetch(prefetch);
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
