@@ -261,6 +261,50 @@ TEST_F(CudaDecoderLayerTest, ABadCacheRangeIsInvalidArgument) {
   EXPECT_EQ((*bf16)->DecoderLayer(lt.op).code(), absl::StatusCode::kInvalidArgument);
 }
 
+// The weight-streaming GEMM (BLURR_CUDA_STREAM_GEMM=1) in the layer, with clusters of up to 2 or 8
+// CTAs: within bf16 tolerance of the reference, and bitwise the same when its weights are read
+// before the kernel ahead ends (BLURR_CUDA_STREAM_GEMM_EARLY_W=1), eagerly and in a graph replay
+// (the early read changes when bytes land, not which bytes or the order of any sum).
+TEST_F(CudaDecoderLayerTest, TheStreamingGemmLayerMatchesAndReadsItsWeightsEarlyBitwise) {
+  Rng rng(2026'12'21);
+  for (const char* splits : {"2", "8"}) {
+    for (const LayerCase& c : Cases()) {
+      const LayerInputs in = MakeInputs(c, rng);
+      const LayerResult ref = CpuReference(c, in);
+      auto run = [&](const char* early, bool graph) -> LayerResult {
+        const ScopedEnv on("BLURR_CUDA_STREAM_GEMM", "1");
+        const ScopedEnv max_splits("BLURR_CUDA_STREAM_GEMM_MAX_SPLITS", splits);
+        const ScopedEnv env("BLURR_CUDA_STREAM_GEMM_EARLY_W", early);
+        auto cuda = CreateCudaBackend(0, DType::kBF16);
+        EXPECT_TRUE(cuda.ok()) << cuda.status();
+        if (!cuda.ok()) return {};
+        LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);
+        if (graph) {
+          EXPECT_TRUE((*cuda)->BeginCapture().ok());
+          EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok()) << c.name;
+          auto g = (*cuda)->EndCapture();
+          EXPECT_TRUE(g.ok()) << g.status();
+          if (!g.ok()) return {};
+          EXPECT_TRUE((*cuda)->Replay(**g).ok()) << c.name;
+        } else {
+          const absl::Status st = (*cuda)->DecoderLayer(lt.op);
+          EXPECT_TRUE(st.ok()) << c.name << ": " << st;
+        }
+        return Read(**cuda, lt.op, c.t);
+      };
+      const std::string what = absl::StrCat(c.name, ", splits <= ", splits);
+      const LayerResult late = run("0", false);
+      const LayerResult early = run("1", false);
+      const LayerResult replayed = run("1", true);
+      EXPECT_LE(MaxNonFiniteOrRel(late.x, ref.x), 2e-2) << what << " x";
+      EXPECT_LE(MaxNonFiniteOrRel(late.k_rows, ref.k_rows), 1e-2) << what << " k";
+      EXPECT_EQ(early.x, late.x) << what;
+      EXPECT_EQ(early.v_rows, late.v_rows) << what;
+      EXPECT_EQ(replayed.x, late.x) << what;
+    }
+  }
+}
+
 // The composition (the default path) can ask L2 for each GEMM's weights a kernel or two ahead
 // (BLURR_CUDA_L2_STREAM=1): a hint carried by the split, attention, norm and gate kernels, so the
 // layer is bitwise the one without it, eagerly and in a graph replay, in bf16 and F32, at every

@@ -103,6 +103,7 @@ Models* GetModels(const std::string& name) {
     const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_gemm("BLURR_CUDA_STREAM_GEMM", StreamGemmOn(*m->cuda_bf16) ? "0" : "1");
+    const ScopedEnv early_weights("BLURR_CUDA_STREAM_GEMM_EARLY_W", "1");  // where the streaming GEMM is on
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;

@@ -88,6 +88,9 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //   BLURR_CUDA_STREAM_GEMM_PREFETCH  that kernel asks L2 for its weights before waiting on the
 //                            kernel ahead (on)
 //   BLURR_CUDA_STREAM_GEMM_PDL  that kernel is a programmatic dependent launch (on)
+//   BLURR_CUDA_STREAM_GEMM_EARLY_W  inside DecoderLayer (whose weights no kernel writes), that kernel
+//                            reads its first weights into shared memory before waiting on the
+//                            kernel ahead (off until measured; =1 turns it on)
 //   BLURR_CUDA_STREAM_GEMM_MAX_SPLITS  1-8, the most CTAs of a cluster it splits K over (2: the
 //                            best of 8 / 4 / 2 in the Act, session 17)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
@@ -778,9 +781,31 @@ class CudaBackend final : public Backend {
   }
 
   // Backend::DecoderLayer's composition of ops (each validating its arguments), with the weights
-  // streamed into L2 ahead of their GEMMs with BLURR_CUDA_L2_STREAM=1.
+  // streamed into L2 ahead of their GEMMs with BLURR_CUDA_L2_STREAM=1. Its GEMMs' weights are
+  // written by none of its kernels unless they share bytes with its buffers: where they share none,
+  // the streaming GEMM may read them before the kernel ahead ends (BLURR_CUDA_STREAM_GEMM_EARLY_W).
   absl::Status DecoderLayer(const DecoderLayerOp& op) override {
-    return l2_stream_ ? StreamedDecoderLayer(op) : Backend::DecoderLayer(op);
+    constant_weights_ = WeightsApartFromBuffers(op);
+    const absl::Status status = l2_stream_ ? StreamedDecoderLayer(op) : Backend::DecoderLayer(op);
+    constant_weights_ = false;
+    return status;
+  }
+
+  // Whether no weight of `op` shares a byte with a tensor its kernels write (the residual, the
+  // working buffers, the caches).
+  static bool WeightsApartFromBuffers(const DecoderLayerOp& op) {
+    auto overlap = [](const Tensor& a, const Tensor& b) {
+      if (!a.defined() || !b.defined() || a.nbytes() == 0 || b.nbytes() == 0) return false;
+      const auto* a0 = static_cast<const char*>(a.raw());
+      const auto* b0 = static_cast<const char*>(b.raw());
+      return a0 < b0 + b.nbytes() && b0 < a0 + a.nbytes();
+    };
+    for (const Tensor* w : {&op.qkv_w, &op.o_w, &op.gate_up_w, &op.down_w}) {
+      for (const Tensor* b : {&op.x, &op.q, &op.attn, &op.act, &op.k_cache, &op.v_cache}) {
+        if (overlap(*w, *b)) return false;
+      }
+    }
+    return true;
   }
 
   absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
@@ -1164,6 +1189,7 @@ class CudaBackend final : public Backend {
       args.act = gated ? gpu::Act::kNone : ToAct(epilogue);
       args.prefetch = stream_gemm_prefetch_;
       args.dependent = stream_gemm_pdl_;
+      args.early_w = stream_gemm_pdl_ && stream_gemm_early_w_ && constant_weights_;
       ++stream_gemm_launches_;
       return Launched(op, gpu::StreamGemm(args, stream_plan, stream()));
     }
@@ -1435,6 +1461,8 @@ class CudaBackend final : public Backend {
   int64_t stream_gemm_launches_ = 0;
   bool stream_gemm_prefetch_ = true;  // BLURR_CUDA_STREAM_GEMM_PREFETCH
   bool stream_gemm_pdl_ = true;       // BLURR_CUDA_STREAM_GEMM_PDL
+  bool stream_gemm_early_w_ = false;  // BLURR_CUDA_STREAM_GEMM_EARLY_W
+  bool constant_weights_ = false;     // inside DecoderLayer, its weights checked apart from its buffers
   int stream_gemm_max_splits_ = 2;    // BLURR_CUDA_STREAM_GEMM_MAX_SPLITS
   // Its plans by (M, N, K, gated), each checked to fit the device in one wave.
   absl::flat_hash_map<std::tuple<int64_t, int64_t, int64_t, bool>, gpu::StreamGemmPlan> stream_plans_;
@@ -1495,6 +1523,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->stream_gemm_ = EnvSwitch("BLURR_CUDA_STREAM_GEMM", /*default_on=*/false);
   backend->stream_gemm_prefetch_ = EnvSwitch("BLURR_CUDA_STREAM_GEMM_PREFETCH", /*default_on=*/true);
   backend->stream_gemm_pdl_ = EnvSwitch("BLURR_CUDA_STREAM_GEMM_PDL", /*default_on=*/true);
+  backend->stream_gemm_early_w_ = EnvSwitch("BLURR_CUDA_STREAM_GEMM_EARLY_W", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->stream_gemm_max_splits_, EnvInt("BLURR_CUDA_STREAM_GEMM_MAX_SPLITS", 2, 1, 8));
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
                          EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));

@@ -22,7 +22,9 @@
 //     (griddepcontrol.launch_dependents) and, before griddepcontrol.wait, asks L2 for all of its
 //     tile's weights (cp.async.bulk.prefetch.L2, one row slice per thread), so HBM streams them
 //     while the kernel ahead finishes. A prefetch is a hint and L2 is coherent, so this holds even
-//     where the kernel ahead wrote w; nothing is read into the SM, nor written, before the wait.
+//     where the kernel ahead wrote w; nothing is read into the SM, nor written, before the wait,
+//     unless the caller says no kernel ahead writes w (early_w: DecoderLayer's weights), when the
+//     ring's first chunks are requested before the wait too.
 //   * x's K-slice ([8·MT rows, K / S], rows ≥ M zero) is staged in shared memory after the wait,
 //     with cp.async (every word in flight at once: a loop of plain loads and stores waits one L2
 //     round trip per iteration); its row stride is an odd multiple of 64 bytes, so a quarter warp's
@@ -72,6 +74,7 @@ struct Params {
   bool accumulate;
   bool gated;
   bool prefetch;  // ask L2 for the tile's weights before the wait
+  bool early_w;   // w is written by no kernel ahead: its first ring is requested before the wait
   Act act;
 };
 
@@ -178,10 +181,17 @@ __global__ void __launch_bounds__(kThreads, 1) StreamGemmKernel(const __grid_con
       PrefetchL2Bytes(slice + off, static_cast<unsigned>(piece));
     }
   }
+  // With early_w the ring's first chunks are requested now, as its first kRing groups: the
+  // caller guarantees no kernel ahead writes w (DecoderLayer's weights), so they may land before
+  // the kernel ahead has finished.
+  if (p.early_w) {
+#pragma unroll
+    for (int i = 0; i < kRing; ++i) issue(i);
+  }
   asm volatile("griddepcontrol.wait;" ::: "memory");  // x, y and w are final from here
 
   // Stage x's K-slice (8·MT rows, zero past M, of ks columns) with cp.async, all 16-byte words in
-  // flight together, as the first group; then the ring's first chunks as the next kRing groups.
+  // flight together, as one group; without early_w the ring's first chunks follow as kRing more.
   bf16* xs = reinterpret_cast<bf16*>(smem);
   const int words_per_row = ks / 8;
   for (int idx = threadIdx.x; idx < 8 * MT * words_per_row; idx += kThreads) {
@@ -190,10 +200,14 @@ __global__ void __launch_bounds__(kThreads, 1) StreamGemmKernel(const __grid_con
     CpAsync16(xs + row * stride + 8 * word, p.x + static_cast<int64_t>(live ? row : 0) * p.k + k0 + 8 * word, live);
   }
   CpAsyncCommit();
+  if (p.early_w) {
+    CpAsyncWait<0>();  // the ring's groups are older than x's: all of them, x included
+  } else {
 #pragma unroll
-  for (int i = 0; i < kRing; ++i) issue(i);
-  CpAsyncWait<kRing>();  // this thread's x words have landed (the ring may still be in flight)
-  __syncthreads();       // ... and every thread's
+    for (int i = 0; i < kRing; ++i) issue(i);
+    CpAsyncWait<kRing>();  // this thread's x words have landed (the ring may still be in flight)
+  }
+  __syncthreads();  // ... and every thread's
 
   float acc[RTW][MT][4];
 #pragma unroll
@@ -489,6 +503,7 @@ cudaError_t StreamGemm(const StreamGemmArgs& a, const StreamGemmPlan& plan, cuda
   p.gated = a.gated;
   p.act = a.act;
   p.prefetch = a.prefetch;
+  p.early_w = a.early_w;
   LaunchShape shape;
   Configure(plan, a.n, a.dependent, stream, shape);
   return cudaLaunchKernelEx(&shape.config, fn, p);

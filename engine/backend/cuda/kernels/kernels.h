@@ -117,6 +117,9 @@ struct StreamGemmArgs {
   bool gated = false;
   bool prefetch = true;   // ask L2 for the weights before waiting on the kernel ahead
   bool dependent = true;  // a programmatic dependent launch (else an ordinary one)
+  // w is written by no kernel ahead of this one in the stream (model weights): the first chunks of
+  // w are read into shared memory before waiting on the kernel ahead (with `dependent`).
+  bool early_w = false;
   Act act = Act::kNone;
 };
 cudaError_t StreamGemm(const StreamGemmArgs& args, const StreamGemmPlan& plan, cudaStream_t stream);
