@@ -12,10 +12,7 @@
 
 #include <cuda_runtime.h>
 
-#include <unistd.h>
-
 #include <algorithm>
-#include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
@@ -1827,31 +1824,6 @@ TEST(CudaStickyErrorTest, AFaultIsReportedAndPoisonsTheBackend) {
         std::_Exit(ok ? 0 : 1);
       },
       ::testing::ExitedWithCode(0), "synced: INTERNAL");
-}
-
-// An mbarrier wait that nothing completes (a tensor copy whose bytes never land) traps after ~2 s
-// instead of hanging the device; a completed one returns. In a child process (the trap loses the
-// context), under an alarm, so a wait that does hang fails the test instead of stalling the run.
-TEST(CudaMbarWaitTest, AWaitNothingCompletesTrapsInsteadOfHanging) {
-  BLURR_SKIP_WITHOUT_CUDA();
-  GTEST_FLAG_SET(death_test_style, "threadsafe");
-  EXPECT_EXIT(
-      {
-        alarm(60);
-        const cudaError_t arrived = gpu::MbarWaitProbe(/*arrive=*/true, nullptr);
-        const cudaError_t arrived_sync = cudaDeviceSynchronize();
-        const auto t0 = std::chrono::steady_clock::now();
-        const cudaError_t launched = gpu::MbarWaitProbe(/*arrive=*/false, nullptr);
-        const cudaError_t trapped = cudaDeviceSynchronize();
-        const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-        std::fprintf(stderr, "arrived: %s %s\nnever completed: %s %s after %.2f s\n", cudaGetErrorName(arrived),
-                     cudaGetErrorName(arrived_sync), cudaGetErrorName(launched), cudaGetErrorName(trapped), seconds);
-        std::fflush(stderr);
-        const bool ok = arrived == cudaSuccess && arrived_sync == cudaSuccess && launched == cudaSuccess &&
-                        trapped != cudaSuccess;
-        std::_Exit(ok ? 0 : 1);
-      },
-      ::testing::ExitedWithCode(0), "never completed");
 }
 
 }  // namespace

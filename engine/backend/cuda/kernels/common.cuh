@@ -166,46 +166,6 @@ __device__ __forceinline__ uint4 LoadStreaming(const void* p) {
   return v;
 }
 
-// mbarrier primitives (shared::cta addresses, SmemAddr): init with an arrival count, arrive (with
-// an expected transaction byte count for the bulk / tensor copies that complete on it), and wait
-// until the phase of the given parity has completed.
-__device__ __forceinline__ void MbarInit(uint32_t bar, unsigned count) {
-  asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;" ::"r"(bar), "r"(count) : "memory");
-}
-// Makes this thread's mbarrier inits visible to the cluster (and the async proxy) before use.
-__device__ __forceinline__ void MbarInitFence() { asm volatile("fence.mbarrier_init.release.cluster;" ::: "memory"); }
-__device__ __forceinline__ void MbarArriveExpectTx(uint32_t bar, unsigned bytes) {
-  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;" ::"r"(bar), "r"(bytes) : "memory");
-}
-__device__ __forceinline__ void MbarArrive(uint32_t bar) {
-  asm volatile("mbarrier.arrive.shared::cta.b64 _, [%0];" ::"r"(bar) : "memory");
-}
-// A wait that has not completed after kMbarWaitTrapNs (a copy that never lands: a bug, e.g. a
-// transaction count that disagrees with the boxes) traps, so the launch fails with an error the
-// host reads instead of hanging the device and every process waiting on it.
-constexpr uint64_t kMbarWaitTrapNs = uint64_t{2} * 1000 * 1000 * 1000;
-__device__ __forceinline__ uint64_t GlobalTimerNs() {
-  uint64_t now;
-  asm volatile("mov.u64 %0, %%globaltimer;" : "=l"(now));
-  return now;
-}
-__device__ __forceinline__ bool MbarTryWait(uint32_t bar, unsigned parity) {
-  uint32_t done;
-  asm volatile(
-      "{\n .reg .pred p;\n mbarrier.try_wait.parity.shared::cta.b64 p, [%1], %2;\n selp.u32 %0, 1, 0, p;\n}"
-      : "=r"(done)
-      : "r"(bar), "r"(parity)
-      : "memory");
-  return done != 0;
-}
-__device__ __forceinline__ void MbarWait(uint32_t bar, unsigned parity) {
-  if (MbarTryWait(bar, parity)) return;  // the common case: no clock read
-  const uint64_t start = GlobalTimerNs();
-  while (!MbarTryWait(bar, parity)) {
-    if (GlobalTimerNs() - start > kMbarWaitTrapNs) __trap();
-  }
-}
-
 constexpr size_t kL2PrefetchPiece = size_t{16} << 10;  // bytes per L2 prefetch request
 
 // One L2 prefetch request: L2 fetches [p, p + n) (p 16-byte aligned, n a multiple of 16, at most

@@ -173,21 +173,7 @@ cudaError_t CopyRegions(const CopyRegion* regions, int count, cudaStream_t strea
 
 namespace {
 __global__ void NoopKernel() {}
-
-__global__ void MbarWaitProbeKernel(bool arrive) {
-  __shared__ alignas(8) uint64_t bar;
-  const uint32_t addr = SmemAddr(&bar);
-  MbarInit(addr, 1);
-  MbarInitFence();
-  if (arrive) MbarArrive(addr);
-  MbarWait(addr, 0);
-}
 }  // namespace
-
-cudaError_t MbarWaitProbe(bool arrive, cudaStream_t stream) {
-  MbarWaitProbeKernel<<<1, 1, 0, stream>>>(arrive);
-  return cudaGetLastError();
-}
 
 cudaError_t CheckKernelImage() {
   cudaFuncAttributes attributes;

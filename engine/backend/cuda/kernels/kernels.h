@@ -299,10 +299,4 @@ cudaError_t TimeEmbedding(const float* times, int64_t count, int64_t dim, float 
 // attributes can be read), else the error (cudaErrorNoKernelImageForDevice, ...).
 cudaError_t CheckKernelImage();
 
-// The bound on mbarrier waits (common.cuh's MbarWait, kMbarWaitTrapNs), probed by a test: one
-// thread initializes an mbarrier for one arrival and waits on its first phase; with `arrive` it
-// arrives first (the wait returns at once), without it nothing completes the phase and the wait
-// traps after ~2 s (the launch fails; the CUDA context is lost to the calling process).
-cudaError_t MbarWaitProbe(bool arrive, cudaStream_t stream);
-
 }  // namespace blurr::gpu
