@@ -179,6 +179,27 @@ double MaxNonFiniteOrRel(const std::vector<float>& got, const std::vector<float>
   return RelL2(got, want);
 }
 
+// The layer on a backend created now (with the environment's switches as they are), run eagerly
+// or recorded and replayed once; {} (and a test failure) where a step fails.
+LayerResult RunOnNewBackend(DType dt, const LayerCase& c, const LayerInputs& in, bool graph) {
+  auto cuda = CreateCudaBackend(0, dt);
+  EXPECT_TRUE(cuda.ok()) << cuda.status();
+  if (!cuda.ok()) return {};
+  LayerTensors lt = MakeOp(**cuda, dt, c, in, /*rope_table=*/true);
+  if (graph) {
+    EXPECT_TRUE((*cuda)->BeginCapture().ok());
+    EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok()) << c.name;
+    auto g = (*cuda)->EndCapture();
+    EXPECT_TRUE(g.ok()) << g.status();
+    if (!g.ok()) return {};
+    EXPECT_TRUE((*cuda)->Replay(**g).ok()) << c.name;
+  } else {
+    const absl::Status st = (*cuda)->DecoderLayer(lt.op);
+    EXPECT_TRUE(st.ok()) << c.name << ": " << st;
+  }
+  return Read(**cuda, lt.op, c.t);
+}
+
 class CudaDecoderLayerTest : public ::testing::Test {
  protected:
   void SetUp() override { BLURR_SKIP_WITHOUT_CUDA(); }
@@ -275,22 +296,7 @@ TEST_F(CudaDecoderLayerTest, TheStreamingGemmLayerMatchesAndReadsItsWeightsEarly
         const ScopedEnv on("BLURR_CUDA_STREAM_GEMM", "1");
         const ScopedEnv max_splits("BLURR_CUDA_STREAM_GEMM_MAX_SPLITS", splits);
         const ScopedEnv env("BLURR_CUDA_STREAM_GEMM_EARLY_W", early);
-        auto cuda = CreateCudaBackend(0, DType::kBF16);
-        EXPECT_TRUE(cuda.ok()) << cuda.status();
-        if (!cuda.ok()) return {};
-        LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);
-        if (graph) {
-          EXPECT_TRUE((*cuda)->BeginCapture().ok());
-          EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok()) << c.name;
-          auto g = (*cuda)->EndCapture();
-          EXPECT_TRUE(g.ok()) << g.status();
-          if (!g.ok()) return {};
-          EXPECT_TRUE((*cuda)->Replay(**g).ok()) << c.name;
-        } else {
-          const absl::Status st = (*cuda)->DecoderLayer(lt.op);
-          EXPECT_TRUE(st.ok()) << c.name << ": " << st;
-        }
-        return Read(**cuda, lt.op, c.t);
+        return RunOnNewBackend(DType::kBF16, c, in, graph);
       };
       const std::string what = absl::StrCat(c.name, ", splits <= ", splits);
       const LayerResult late = run("0", false);
@@ -319,22 +325,7 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
         const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");
         const ScopedEnv env("BLURR_CUDA_L2_STREAM", stream);
         const ScopedEnv where("BLURR_CUDA_L2_STREAM_PLAN", plan);
-        auto cuda = CreateCudaBackend(0, dt);
-        EXPECT_TRUE(cuda.ok()) << cuda.status();
-        if (!cuda.ok()) return {};
-        LayerTensors lt = MakeOp(**cuda, dt, c, in, /*rope_table=*/true);
-        if (graph) {
-          EXPECT_TRUE((*cuda)->BeginCapture().ok());
-          EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok()) << c.name;
-          auto g = (*cuda)->EndCapture();
-          EXPECT_TRUE(g.ok()) << g.status();
-          if (!g.ok()) return {};
-          EXPECT_TRUE((*cuda)->Replay(**g).ok()) << c.name;
-        } else {
-          const absl::Status st = (*cuda)->DecoderLayer(lt.op);
-          EXPECT_TRUE(st.ok()) << c.name << ": " << st;
-        }
-        return Read(**cuda, lt.op, c.t);
+        return RunOnNewBackend(dt, c, in, graph);
       };
       const std::string what = absl::StrCat(c.name, " ", DTypeName(dt));
       const LayerResult plain = run("0", false);
