@@ -773,6 +773,7 @@ TEST(CudaStreamGemmTest, ExpertPlansFitTheDeviceInOneWave) {
   BLURR_SKIP_WITHOUT_CUDA();
   int sms = 0;
   ASSERT_EQ(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, 0), cudaSuccess);
+  ASSERT_EQ(gpu::InitStreamGemm(), cudaSuccess);  // as CreateCudaBackend does: the occupancy query needs it
   struct Shape3 {
     int64_t m, n, k;
     bool gated;

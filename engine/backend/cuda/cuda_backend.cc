@@ -1506,6 +1506,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(gpu::InitFusedAttention(),
                                                   absl::StrCat("CreateCudaBackend: ", name,
                                                                ": setting the fused attention's shared memory")));
+  BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(gpu::InitStreamGemm(),
+                                                  absl::StrCat("CreateCudaBackend: ", name,
+                                                               ": setting the streaming GEMM's shared memory")));
   std::unique_ptr<CudaBackend> backend(new CudaBackend(device_index, activation_dtype, name, prop.multiProcessorCount));
   BLURR_ASSIGN_OR_RETURN(backend->ctx_, DeviceContext::Create(device_index));
   BLURR_ASSIGN_OR_RETURN(backend->workspace_, AllocateDeviceStorage(backend->ctx_, kWorkspaceBytes, false, false));

@@ -343,27 +343,25 @@ __global__ void __launch_bounds__(kThreads, 1) StreamGemmKernel(const __grid_con
 
 using KernelFn = void (*)(Params);
 
-template <int MT, int RTW>
-KernelFn Ready(size_t smem) {
-  static const cudaError_t set = cudaFuncSetAttribute(StreamGemmKernel<MT, RTW>,
-                                                      cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                                      static_cast<int>(kSmemCap));
-  (void)smem;
-  return set == cudaSuccess ? StreamGemmKernel<MT, RTW> : nullptr;
+// The kernel for MT n8 tiles of M and RTW row tiles a warp (InitStreamGemm raised its shared
+// memory limit on each device a backend was created for).
+template <int RTW>
+KernelFn Pick(int mt) {
+  switch (mt) {
+    case 1: return StreamGemmKernel<1, RTW>;
+    case 2: return StreamGemmKernel<2, RTW>;
+    case 3: return StreamGemmKernel<3, RTW>;
+    case 4: return StreamGemmKernel<4, RTW>;
+    case 5: return StreamGemmKernel<5, RTW>;
+    case 6: return StreamGemmKernel<6, RTW>;
+    case 7: return StreamGemmKernel<7, RTW>;
+    default: return StreamGemmKernel<8, RTW>;
+  }
 }
 
-template <int RTW>
-KernelFn Pick(int mt, size_t smem) {
-  switch (mt) {
-    case 1: return Ready<1, RTW>(smem);
-    case 2: return Ready<2, RTW>(smem);
-    case 3: return Ready<3, RTW>(smem);
-    case 4: return Ready<4, RTW>(smem);
-    case 5: return Ready<5, RTW>(smem);
-    case 6: return Ready<6, RTW>(smem);
-    case 7: return Ready<7, RTW>(smem);
-    default: return Ready<8, RTW>(smem);
-  }
+KernelFn PickFor(const StreamGemmPlan& plan, int64_t m) {
+  const int mt = static_cast<int>((m + 7) / 8);
+  return plan.rows_per_warp_tiles == 2 ? Pick<2>(mt) : Pick<1>(mt);
 }
 
 size_t SmemBytes(int mt, int rows, int wk, int ks) {
@@ -456,9 +454,7 @@ void Configure(const StreamGemmPlan& plan, int64_t n, bool dependent, cudaStream
 
 int StreamGemmResidentCtas(const StreamGemmPlan& plan, int64_t m, int64_t n) {
   if (!plan.ok || m < 1 || m > kStreamGemmMaxM) return -1;
-  const int mt = static_cast<int>((m + 7) / 8);
-  const KernelFn fn = plan.rows_per_warp_tiles == 2 ? Pick<2>(mt, plan.smem_bytes) : Pick<1>(mt, plan.smem_bytes);
-  if (fn == nullptr) return -1;
+  const KernelFn fn = PickFor(plan, m);
   LaunchShape shape;
   Configure(plan, n, /*dependent=*/false, nullptr, shape);
   shape.config.attrs = &shape.attrs[1];  // the cluster attribute, also for one CTA per cluster
@@ -469,6 +465,17 @@ int StreamGemmResidentCtas(const StreamGemmPlan& plan, int64_t m, int64_t n) {
     return -1;
   }
   return clusters * plan.splits;
+}
+
+cudaError_t InitStreamGemm() {
+  for (int mt = 1; mt <= 8; ++mt) {
+    for (const KernelFn fn : {Pick<1>(mt), Pick<2>(mt)}) {
+      const cudaError_t e =
+          cudaFuncSetAttribute(fn, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(kSmemCap));
+      if (e != cudaSuccess) return e;
+    }
+  }
+  return cudaSuccess;
 }
 
 StreamGemmPlan PlanStreamGemmOneWave(int64_t m, int64_t n, int64_t k, bool gated, int sms, int max_splits) {
@@ -485,9 +492,7 @@ cudaError_t StreamGemm(const StreamGemmArgs& a, const StreamGemmPlan& plan, cuda
       (a.accumulate && a.act != Act::kNone)) {
     return cudaErrorInvalidValue;
   }
-  const int mt = static_cast<int>((a.m + 7) / 8);
-  const KernelFn fn = plan.rows_per_warp_tiles == 2 ? Pick<2>(mt, plan.smem_bytes) : Pick<1>(mt, plan.smem_bytes);
-  if (fn == nullptr) return cudaErrorInvalidDeviceFunction;
+  const KernelFn fn = PickFor(plan, a.m);
   Params p;
   p.x = a.x;
   p.w = a.w;

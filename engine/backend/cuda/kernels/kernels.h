@@ -122,6 +122,9 @@ struct StreamGemmArgs {
   bool early_w = false;
   Act act = Act::kNone;
 };
+// Raises the kernels' dynamic shared-memory limit on the current device (once per device, before
+// StreamGemm or StreamGemmResidentCtas there).
+cudaError_t InitStreamGemm();
 cudaError_t StreamGemm(const StreamGemmArgs& args, const StreamGemmPlan& plan, cudaStream_t stream);
 // How many of a plan's CTAs the current device holds at once (its clusters all resident with
 // nothing else running), for M rows and N outputs; -1 where the query fails. Fewer than plan.ctas
