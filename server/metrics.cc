@@ -113,6 +113,11 @@ absl::StatusOr<std::unique_ptr<Metrics>> Metrics::Create(const MetricsOptions& o
                          .Name("blurr_act_gflops")
                          .Help("The device's last Act's FLOPs over its engine time, in GFLOP/s")
                          .Register(r);
+  auto& act_graphs = prometheus::BuildCounter()
+                         .Name("blurr_act_graphs_total")
+                         .Help("Acts by how their model pass used CUDA graphs (eager, recorded: a new shape's slow "
+                               "first passes)")
+                         .Register(r);
   const std::vector<std::string> names = options.devices.empty() ? std::vector<std::string>{"cpu:0"} : options.devices;
   for (const std::string& name : names) {
     const std::map<std::string, std::string> label = {{"device", name}};
@@ -126,6 +131,10 @@ absl::StatusOr<std::unique_ptr<Metrics>> Metrics::Create(const MetricsOptions& o
     d.gpu_memory_peak = &gpu_memory_peak.Add(label);
     d.model_flops = &model_flops.Add(label);
     d.act_gflops = &act_gflops.Add(label);
+    for (int use = 0; use < kNumGraphUses; ++use) {
+      d.act_graphs[use] =
+          &act_graphs.Add({{"device", name}, {"use", std::string(GraphUseName(static_cast<GraphUse>(use)))}});
+    }
     m->devices_.push_back(std::move(d));
   }
   prometheus::BuildGauge()
@@ -178,8 +187,10 @@ void Metrics::RecordRequest(Rpc rpc, grpc::StatusCode code) {
       ->Increment();
 }
 
+static_assert(kNumGraphUses == static_cast<int>(GraphUse::kRecorded) + 1, "one act_graphs child per GraphUse");
+
 void Metrics::RecordAct(int device, absl::string_view preset, double total_s, double queue_s,
-                        const ActTimings& engine, double flops, double pass_flops) {
+                        const ActTimings& engine, double flops, double pass_flops, GraphUse graph_use) {
   stage_queue_->Observe(queue_s);
   stage_preprocess_->Observe(engine.preprocess);
   stage_vision_->Observe(engine.vision);
@@ -192,6 +203,8 @@ void Metrics::RecordAct(int device, absl::string_view preset, double total_s, do
     if (label == preset) histogram->Observe(total_s);
   }
   d->model_flops->Increment(flops);
+  const int use = static_cast<int>(graph_use);
+  if (use >= 0 && use < kNumGraphUses) d->act_graphs[use]->Increment();
   if (engine.total > 0) d->act_gflops->Set(std::max(flops, pass_flops) / engine.total / 1e9);
 }
 

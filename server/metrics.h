@@ -26,6 +26,9 @@
 //   blurr_model_flops_total{device}                counter    FLOPs executed by Acts (GFLOPS = rate/1e9)
 //   blurr_act_gflops{device}                       gauge      last model pass's FLOPs / its engine time / 1e9
 //                                                             (a batched pass counts every robot's FLOPs)
+//   blurr_act_graphs_total{device,use}             counter    Acts by how their pass used CUDA graphs:
+//                                                             use=replayed|eager|recorded|off (eager and
+//                                                             recorded passes are a new shape's slow ones)
 //   blurr_build_info{version,git}                  gauge      1
 #pragma once
 
@@ -49,6 +52,8 @@
 #include "server/status_mapping.h"
 
 namespace blurr {
+
+constexpr int kNumGraphUses = 4;  // GraphUse's values
 
 enum class Rpc : uint8_t { kStartEpisode, kAct, kBatchAct, kStreamAct, kEndEpisode, kGetServerInfo };
 constexpr int kNumRpcs = 6;
@@ -84,7 +89,7 @@ class Metrics {
   // every per-device series below; out of range is ignored).
   // `flops` are this Act's; `pass_flops` those of the model pass it ran in (more when batched).
   void RecordAct(int device, absl::string_view preset, double total_s, double queue_s, const ActTimings& engine,
-                 double flops, double pass_flops);
+                 double flops, double pass_flops, GraphUse graph_use = GraphUse::kOff);
   void RecordBatch(int device, int size);
   void SetQueueDepth(int device, int depth);
   // One entry per device (EpisodeStore::DeviceStats()).
@@ -106,6 +111,7 @@ class Metrics {
     prometheus::Gauge* gpu_memory_peak = nullptr;
     prometheus::Counter* model_flops = nullptr;
     prometheus::Gauge* act_gflops = nullptr;
+    std::array<prometheus::Counter*, kNumGraphUses> act_graphs{};  // by GraphUse
   };
 
   Metrics() = default;

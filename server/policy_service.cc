@@ -425,7 +425,8 @@ std::optional<ActJob> PolicyService::PrepareAct(Rpc rpc, const v1::ActRequest& r
       t->set_engine_s(out.timings.total);
       t->set_gflop(out.flops.total() / 1e9);
       t->set_batch_size(result.batch_size);
-      metrics_->RecordAct(device, preset, total_s, result.queue_s, out.timings, out.flops.total(), out.pass_flops);
+      metrics_->RecordAct(device, preset, total_s, result.queue_s, out.timings, out.flops.total(), out.pass_flops,
+                          out.graph_use);
     }
     metrics_->RecordRequest(rpc, ToGrpcCode(result.output.status().code()));
     (*finish)(result.output.status());

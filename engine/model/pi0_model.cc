@@ -591,9 +591,22 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
   return backend_->Gemm(h, w_.proj_w, w_.proj_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, out_rows);
 }
 
+absl::string_view GraphUseName(GraphUse use) {
+  switch (use) {
+    case GraphUse::kOff: return "off";
+    case GraphUse::kReplayed: return "replayed";
+    case GraphUse::kEager: return "eager";
+    case GraphUse::kRecorded: return "recorded";
+  }
+  return "off";
+}
+
 absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, bool record,
-                                const std::function<absl::Status()>& body, int64_t* graph_kernels) {
+                                const std::function<absl::Status()>& body, int64_t* graph_kernels, GraphUse* use) {
   if (!use_graph) return body();
+  auto raise = [use](GraphUse to) {
+    if (static_cast<int>(to) > static_cast<int>(*use)) *use = to;
+  };
   auto count = [graph_kernels](const CapturedGraph& g) {
     const int64_t n = g.kernel_nodes();
     *graph_kernels = n < 0 || *graph_kernels < 0 ? -1 : *graph_kernels + n;
@@ -602,6 +615,7 @@ absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, bool rec
   auto it = graphs.find(key);
   if (it != graphs.end()) {
     count(*it->second);
+    raise(GraphUse::kReplayed);
     return backend_->Replay(*it->second);
   }
   // First run of this stage shape: run it eagerly (this Act's result), then record it without
@@ -610,8 +624,10 @@ absl::Status Pi0Model::RunStage(const std::string& key, bool use_graph, bool rec
   BLURR_RETURN_IF_ERROR(body());
   if (!record) {
     *graph_kernels = -1;
+    raise(GraphUse::kEager);
     return absl::OkStatus();
   }
+  raise(GraphUse::kRecorded);
   BLURR_RETURN_IF_ERROR(backend_->BeginCapture());
   const absl::Status recorded = body();
   absl::StatusOr<std::unique_ptr<CapturedGraph>> graph = backend_->EndCapture();
@@ -1042,6 +1058,7 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     return absl::FailedPreconditionError(absl::StrCat("graphs=on but backend ", backend_->Name(), " has no graphs"));
   }
   int64_t graph_kernels = use_graphs ? 0 : -1;
+  GraphUse graph_use = use_graphs ? GraphUse::kReplayed : GraphUse::kOff;
   // Everything a stage's recording depends on besides the arena's contents.
   std::string shape_key;
   for (const Member& m : members) {
@@ -1061,7 +1078,8 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     if (record) ++ar.batch_graph_keys;
   }
   auto timed_stage = [&](const char* name, double* seconds, const std::function<absl::Status()>& body) {
-    BLURR_RETURN_IF_ERROR(RunStage(absl::StrCat(name, ":", shape_key), use_graphs, record, body, &graph_kernels));
+    BLURR_RETURN_IF_ERROR(
+        RunStage(absl::StrCat(name, ":", shape_key), use_graphs, record, body, &graph_kernels, &graph_use));
     return end_stage(seconds);
   };
 
@@ -1226,6 +1244,7 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
     result.actions.assign(x, x + chunk);
     result.timings = tm;
     result.graph_kernels = graph_kernels;
+    result.graph_use = graph_use;
     result.episode_caches_resident = caches_resident;
     result.work = ActWork{static_cast<int>(m.slots.size()), m.p, m.p - m.pq0, opt.num_steps, opt.prefix_reuse, sc};
     result.flops = CountActFlops(c, result.work);

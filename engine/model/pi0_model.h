@@ -28,6 +28,7 @@
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 #include "absl/types/span.h"
 #include "engine/backend/backend.h"
 #include "engine/model/flops.h"
@@ -103,6 +104,13 @@ struct ActTimings {
   double total = 0;
 };
 
+// How the model pass of an Act used CUDA graphs (graphs option on): every stage replayed a recorded
+// graph, or some stage ran eagerly the first time its shape key was seen (kEager: not recorded, as a
+// batch key on its first use; kRecorded: run eagerly, then recorded). The slow passes of a serving
+// run are the kEager and kRecorded ones.
+enum class GraphUse : uint8_t { kOff, kReplayed, kEager, kRecorded };
+absl::string_view GraphUseName(GraphUse use);  // "off", "replayed", "eager", "recorded"
+
 struct ActResult {
   std::vector<float> actions;  // H × A, normalized space
   ActTimings timings;
@@ -113,6 +121,7 @@ struct ActResult {
   // Kernel launches of the CUDA graphs this Act replayed (or recorded, on a stage's first run);
   // -1 with graphs off or when the backend cannot count them.
   int64_t graph_kernels = -1;
+  GraphUse graph_use = GraphUse::kOff;
   // The episode's caches (instruction K/V, text embeddings, time projections) and its layout
   // inputs (positions, kv_len, key_valid, flow times) were still in the arena from this episode's
   // previous Act with the same camera layout, so none was copied.
@@ -207,9 +216,10 @@ class Pi0Model {
   // Runs `body` directly, or (use_graph) replays the graph recorded for `key`; a key's first run
   // runs `body` eagerly and then, if `record`, records it (not replayed: the eager run was this
   // Act's). With a graph its kernel launches are added to *graph_kernels (which turns -1 if they
-  // are unknown, or when the stage ran eagerly).
+  // are unknown, or when the stage ran eagerly), and *use is raised to what the stage did
+  // (replayed < eager < recorded).
   absl::Status RunStage(const std::string& key, bool use_graph, bool record, const std::function<absl::Status()>& body,
-                        int64_t* graph_kernels);
+                        int64_t* graph_kernels, GraphUse* use);
   // One Gemma layer over up to two segments; `attention` lists the attention calls, whose queries
   // are rows of the segments (both segments share them in the joint pass of spec 2.5).
   absl::Status RunLayer(int layer, Segment* prefix, Segment* suffix, absl::Span<const AttentionCall> attention,

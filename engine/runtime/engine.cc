@@ -178,6 +178,7 @@ absl::StatusOr<ActOutput> Engine::FinishAct(Episode& episode, const ActResult& r
   out.flops = result.flops;
   out.work = result.work;
   out.pass_flops = result.pass_flops;
+  out.graph_use = result.graph_use;
   episode.last_chunk = out.actions;
   return out;
 }

@@ -62,6 +62,7 @@ struct ActOutput {
   FlopCount flops;
   ActWork work;
   double pass_flops = 0;  // of the whole model pass (every robot's of a batch)
+  GraphUse graph_use = GraphUse::kOff;  // how that pass used CUDA graphs (ActResult::graph_use)
 };
 
 // Per-episode state (design.md section 5): resolved options, the tokenized instruction and its

@@ -322,6 +322,7 @@ TEST_P(Pi0CudaActTest, BatchedActsMatchSingleActs) {
       }
       if (o.graphs == CudaGraphs::kOn && o.prefix_reuse == PrefixReuse::kPerAct && run == 2) {
         EXPECT_GT((*results)[0].graph_kernels, 0) << "the third run replays the batch's graphs";
+        EXPECT_EQ((*results)[0].graph_use, GraphUse::kReplayed) << GraphUseName((*results)[0].graph_use);
       }
     }
   }

@@ -659,12 +659,12 @@ TEST_F(ServerTest, MetricsUseTheDesignNamesAndNoEpisodeLabels) {
        {"blurr_act_duration_seconds_bucket", "blurr_act_stage_duration_seconds_bucket", "blurr_requests_total",
         "blurr_batch_size_bucket", "blurr_queue_depth", "blurr_episodes_active", "blurr_episode_evictions_total",
         "blurr_episode_cache_bytes", "blurr_gpu_memory_used_bytes", "blurr_gpu_memory_peak_bytes",
-        "blurr_model_flops_total", "blurr_act_gflops", "blurr_build_info"}) {
+        "blurr_model_flops_total", "blurr_act_gflops", "blurr_act_graphs_total", "blurr_build_info"}) {
     EXPECT_THAT(metrics, HasSubstr(std::string("\n") + name)) << name;
   }
   // Low-cardinality labels only: every label of every blurr_ series is one of the design's.
-  const std::set<std::string> allowed = {"rpc",    "code", "preset",  "model", "stage",
-                                         "reason", "le",   "version", "git",   "device"};
+  const std::set<std::string> allowed = {"rpc", "code",    "preset", "model",  "stage", "reason",
+                                         "le",  "version", "git",    "device", "use"};
   for (absl::string_view line : absl::StrSplit(metrics, '\n')) {
     if (!absl::StartsWith(line, "blurr_")) continue;
     const size_t open = line.find('{');
@@ -692,6 +692,9 @@ TEST_F(ServerTest, MetricsUseTheDesignNamesAndNoEpisodeLabels) {
   EXPECT_GE(MetricValue(metrics, R"(blurr_batch_size_count{device="cpu:0"})").value_or(0), 1);
   EXPECT_GT(MetricValue(metrics, R"(blurr_model_flops_total{device="cpu:0"})").value_or(0), 0);
   EXPECT_GT(MetricValue(metrics, R"(blurr_act_gflops{device="cpu:0"})").value_or(0), 0);
+  // The CPU engine has no graphs: every Act counts as use="off", and the other uses stay at 0.
+  EXPECT_GE(MetricValue(metrics, R"(blurr_act_graphs_total{device="cpu:0",use="off"})").value_or(0), 1);
+  EXPECT_EQ(MetricValue(metrics, R"(blurr_act_graphs_total{device="cpu:0",use="recorded"})").value_or(-1), 0);
   EXPECT_GT(MetricValue(metrics, R"(blurr_gpu_memory_peak_bytes{device="cpu:0"})").value_or(0), 0);
   EXPECT_GT(MetricValue(metrics, R"(blurr_gpu_memory_used_bytes{device="cpu:0"})").value_or(0), 0);
   EXPECT_GE(MetricValue(metrics, R"(blurr_episodes_active{device="cpu:0"})").value_or(0), 1);
