@@ -721,7 +721,7 @@ absl::StatusOr<Pi0Episode> Pi0Model::PrepareEpisode(absl::Span<const int32_t> to
     BLURR_RETURN_IF_ERROR(backend_->Copy(ep.text_embed, ar.px.Slice(0, n)));
     Segment seg{w_.llm.data(), &g, ar.px.Slice(0, n), ar.ph.Slice(0, n), ar.pqkv.Slice(0, n), ar.pmlp.Slice(0, n),
                 ar.pact.Slice(0, n), ar.prefix_pos.Slice(0, n), 0,
-                shortcuts.kv_only_last_prefix_layer ? g.depth - 1 : g.depth};
+                shortcuts.kv_only_last_prefix_layer ? g.depth - 1 : g.depth, /*cache_row0=*/0, /*cache_rows=*/Tensor()};
     const AttentionCall call{0, n, 0, n};
     for (int l = 0; l < g.depth; ++l) {
       const bool kv_only = l >= seg.kv_only_from_layer;

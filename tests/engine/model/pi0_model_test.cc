@@ -317,7 +317,9 @@ TEST_F(Pi0ModelTest, EpisodeCachesAreCopiedOnlyWhenTheArenaMayHaveLostThem) {
       ASSERT_TRUE(r.ok()) << r.status();
       EXPECT_FALSE(r->episode_caches_resident) << "round " << round << ", camera layout " << which;
       if (round == 0) chunk[which] = r->actions;
-      if (round == 1) EXPECT_EQ(r->actions, chunk[which]) << "camera layout " << which;
+      if (round == 1) {
+        EXPECT_EQ(r->actions, chunk[which]) << "camera layout " << which;
+      }
     }
   }
   EXPECT_NE(chunk[0], chunk[1]);
