@@ -115,6 +115,10 @@ std::string ParamName(const ::testing::TestParamInfo<DType>& info) { return std:
 
 INSTANTIATE_TEST_SUITE_P(Dtypes, CudaOpTest, ::testing::Values(DType::kF32, DType::kBF16), ParamName);
 
+constexpr gpu::StreamGemmRows kPlain = gpu::StreamGemmRows::kPlain;
+constexpr gpu::StreamGemmRows kGated = gpu::StreamGemmRows::kGated;
+gpu::StreamGemmRows RowsOf(bool gated) { return gated ? kGated : kPlain; }
+
 const char* EpilogueName(GemmEpilogue e) {
   switch (e) {
     case GemmEpilogue::kNone: return "none";
@@ -719,7 +723,8 @@ TEST_P(CudaOpTest, StreamGemmRunsTheExpertProjections) {
       const int64_t launches = GetCudaBackendInfo(cuda)->stream_gemm_launches - launches0;
       // Splits of at most 8 tile every case; at most 2, a K = 4096 slice's x stage no longer fits in
       // shared memory, so the down projection goes to cuBLASLt.
-      const bool tiled = gpu::PlanStreamGemmOneWave(s.m, s.n, s.k, gated, sms, on ? std::atoi(splits) : 8).ok;
+      const int most_splits = on ? std::atoi(splits) : 8;
+      const bool tiled = gpu::PlanStreamGemmOneWave(s.m, s.n, s.k, RowsOf(gated), sms, most_splits).ok;
       if (on && std::string(splits) == "8") {
         EXPECT_TRUE(tiled) << what;
       }
@@ -747,7 +752,7 @@ TEST(CudaPlannerTest, StreamGemmTilesTheExpertShapes) {
                           Shape3{51, 1024, 4096, false}, Shape3{50, 1024, 2048, false}, Shape3{1, 1024, 1024, false},
                           Shape3{64, 32, 1024, false}}) {
     const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, s.gated ? " gated" : "");
-    const gpu::StreamGemmPlan p = gpu::PlanStreamGemm(s.m, s.n, s.k, s.gated, 132);
+    const gpu::StreamGemmPlan p = gpu::PlanStreamGemm(s.m, s.n, s.k, RowsOf(s.gated), 132);
     ASSERT_TRUE(p.ok) << what;
     const int64_t rows = 16 * p.row_groups * p.rows_per_warp_tiles;
     EXPECT_EQ(s.n % rows, 0) << what;
@@ -760,11 +765,11 @@ TEST(CudaPlannerTest, StreamGemmTilesTheExpertShapes) {
       EXPECT_GE(p.ctas, 64) << what << ": most SMs stream";
     }
   }
-  EXPECT_FALSE(gpu::PlanStreamGemm(65, 1024, 1024, false, 132).ok);  // M > 64
-  EXPECT_FALSE(gpu::PlanStreamGemm(0, 1024, 1024, false, 132).ok);
-  EXPECT_FALSE(gpu::PlanStreamGemm(51, 1024, 96, false, 132).ok);    // K % 64
-  EXPECT_FALSE(gpu::PlanStreamGemm(51, 1000, 1024, false, 132).ok);  // N % 16
-  EXPECT_FALSE(gpu::PlanStreamGemm(51, 16, 1024, true, 132).ok);     // a gated tile needs 16 gate rows
+  EXPECT_FALSE(gpu::PlanStreamGemm(65, 1024, 1024, kPlain, 132).ok);  // M > 64
+  EXPECT_FALSE(gpu::PlanStreamGemm(0, 1024, 1024, kPlain, 132).ok);
+  EXPECT_FALSE(gpu::PlanStreamGemm(51, 1024, 96, kPlain, 132).ok);    // K % 64
+  EXPECT_FALSE(gpu::PlanStreamGemm(51, 1000, 1024, kPlain, 132).ok);  // N % 16
+  EXPECT_FALSE(gpu::PlanStreamGemm(51, 16, 1024, kGated, 132).ok);     // a gated tile needs 16 gate rows
 }
 
 // On this GPU, the plans the backend takes for the expert's projections fit in one wave: every
@@ -781,7 +786,7 @@ TEST(CudaStreamGemmTest, ExpertPlansFitTheDeviceInOneWave) {
   for (const Shape3& s : {Shape3{51, 2560, 1024, false}, Shape3{51, 1024, 2048, false}, Shape3{51, 8192, 1024, true},
                           Shape3{51, 1024, 4096, false}}) {
     const std::string what = absl::StrCat("M=", s.m, " N=", s.n, " K=", s.k, s.gated ? " gated" : "");
-    const gpu::StreamGemmPlan p = gpu::PlanStreamGemmOneWave(s.m, s.n, s.k, s.gated, sms, 8);
+    const gpu::StreamGemmPlan p = gpu::PlanStreamGemmOneWave(s.m, s.n, s.k, RowsOf(s.gated), sms, 8);
     ASSERT_TRUE(p.ok) << what;
     const int resident = gpu::StreamGemmResidentCtas(p, s.m, s.n);
     std::printf("[ stream gemm ] %s: %d CTAs (%d rows x K/%d, %d warps along K), %zu B shared, %d resident\n",

@@ -1089,6 +1089,10 @@ class CudaBackend final : public Backend {
 
   // The weight-streaming kernel's tiling for a GEMM, or !ok where it does not take it: only in bf16,
   // M <= 64, w 16-byte aligned, y bf16 or f32, and an epilogue of its own (accumulate: none).
+  static gpu::StreamGemmRows RowsOf(bool gated) {
+    return gated ? gpu::StreamGemmRows::kGated : gpu::StreamGemmRows::kPlain;
+  }
+
   gpu::StreamGemmPlan StreamPlan(int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, bool accumulate,
                                  const void* w, DType y_dtype) {
     if (!stream_gemm_ || act_ != DType::kBF16 || m > gpu::kStreamGemmMaxM || !gpu::Aligned16(w)) return {};
@@ -1099,8 +1103,9 @@ class CudaBackend final : public Backend {
     auto it = stream_plans_.find(key);
     if (it == stream_plans_.end()) {
       ScopedDevice scoped(device_.index);
-      it = stream_plans_.emplace(key, gpu::PlanStreamGemmOneWave(m, n, k, gated, num_sms_, stream_gemm_max_splits_))
-               .first;
+      const gpu::StreamGemmPlan plan =
+          gpu::PlanStreamGemmOneWave(m, n, k, RowsOf(gated), num_sms_, stream_gemm_max_splits_);
+      it = stream_plans_.emplace(key, plan).first;
     }
     return it->second;
   }

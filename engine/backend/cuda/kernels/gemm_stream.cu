@@ -423,8 +423,8 @@ std::vector<StreamGemmPlan> Candidates(int64_t m, int64_t n, int64_t k, bool gat
 }
 }  // namespace
 
-StreamGemmPlan PlanStreamGemm(int64_t m, int64_t n, int64_t k, bool gated, int sms, int max_splits) {
-  const std::vector<StreamGemmPlan> plans = Candidates(m, n, k, gated, sms, max_splits);
+StreamGemmPlan PlanStreamGemm(int64_t m, int64_t n, int64_t k, StreamGemmRows rows, int sms, int max_splits) {
+  const std::vector<StreamGemmPlan> plans = Candidates(m, n, k, rows == StreamGemmRows::kGated, sms, max_splits);
   return plans.empty() ? StreamGemmPlan{} : plans.front();
 }
 
@@ -478,8 +478,9 @@ cudaError_t InitStreamGemm() {
   return cudaSuccess;
 }
 
-StreamGemmPlan PlanStreamGemmOneWave(int64_t m, int64_t n, int64_t k, bool gated, int sms, int max_splits) {
-  for (const StreamGemmPlan& plan : Candidates(m, n, k, gated, sms, max_splits)) {
+StreamGemmPlan PlanStreamGemmOneWave(int64_t m, int64_t n, int64_t k, StreamGemmRows rows, int sms,
+                                     int max_splits) {
+  for (const StreamGemmPlan& plan : Candidates(m, n, k, rows == StreamGemmRows::kGated, sms, max_splits)) {
     if (StreamGemmResidentCtas(plan, m, n) >= plan.ctas) return plan;
   }
   return {};

@@ -96,6 +96,8 @@ cudaError_t GemmFallback(const TAB* x, const TAB* w, const TY* bias, int64_t m, 
 // has a tiling). Launched as a programmatic dependent launch (it may start while the kernel ahead
 // of it runs, and waits for it before reading x or y). Bitwise repeatable.
 constexpr int64_t kStreamGemmMaxM = 64;
+// What a tile's rows are: consecutive outputs, or gate rows and their up rows (the gated MLP).
+enum class StreamGemmRows : uint8_t { kPlain, kGated };
 struct StreamGemmPlan {
   bool ok = false;              // false: no tiling fits this shape
   int rows_per_warp_tiles = 1;  // m16 row tiles per warp (1 or 2)
@@ -105,7 +107,7 @@ struct StreamGemmPlan {
   size_t smem_bytes = 0;
 };
 // The tiling for a shape on a device of `sms` SMs, with at most `max_splits` CTAs along K (1-8).
-StreamGemmPlan PlanStreamGemm(int64_t m, int64_t n, int64_t k, bool gated, int sms, int max_splits = 8);
+StreamGemmPlan PlanStreamGemm(int64_t m, int64_t n, int64_t k, StreamGemmRows rows, int sms, int max_splits = 8);
 struct StreamGemmArgs {
   const bf16* x = nullptr;
   const bf16* w = nullptr;
@@ -133,7 +135,8 @@ int StreamGemmResidentCtas(const StreamGemmPlan& plan, int64_t m, int64_t n);
 // The cheapest of PlanStreamGemm's tilings whose CTAs are all resident at once on the current
 // device (a cluster's CTAs must share one GPC: an H200 held 30 clusters of 4 one-CTA-per-SM
 // blocks, 120 CTAs, not 132: ncu, session 17); !ok where none is, or the query fails.
-StreamGemmPlan PlanStreamGemmOneWave(int64_t m, int64_t n, int64_t k, bool gated, int sms, int max_splits);
+StreamGemmPlan PlanStreamGemmOneWave(int64_t m, int64_t n, int64_t k, StreamGemmRows rows, int sms,
+                                     int max_splits);
 
 // ---- norms (norm.cu) -------------------------------------------------------------------------
 // out [M, C] = x * rsqrt(mean(x^2) + eps) * (1 + w). out may alias x.
