@@ -1089,22 +1089,18 @@ class CudaBackend final : public Backend {
 
   // The weight-streaming kernel's tiling for a GEMM, or !ok where it does not take it: only in bf16,
   // M <= 64, w 16-byte aligned, y bf16 or f32, and an epilogue of its own (accumulate: none).
-  static gpu::StreamGemmRows RowsOf(bool gated) {
-    return gated ? gpu::StreamGemmRows::kGated : gpu::StreamGemmRows::kPlain;
-  }
-
   gpu::StreamGemmPlan StreamPlan(int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, bool accumulate,
                                  const void* w, DType y_dtype) {
     if (!stream_gemm_ || act_ != DType::kBF16 || m > gpu::kStreamGemmMaxM || !gpu::Aligned16(w)) return {};
     if (y_dtype != DType::kBF16 && y_dtype != DType::kF32) return {};
     if (accumulate && epilogue != GemmEpilogue::kNone) return {};
-    const bool gated = epilogue == GemmEpilogue::kGeluTanhGate;
-    const auto key = std::make_tuple(m, n, k, gated);
+    const gpu::StreamGemmRows rows =
+        epilogue == GemmEpilogue::kGeluTanhGate ? gpu::StreamGemmRows::kGated : gpu::StreamGemmRows::kPlain;
+    const auto key = std::make_tuple(m, n, k, rows);
     auto it = stream_plans_.find(key);
     if (it == stream_plans_.end()) {
       ScopedDevice scoped(device_.index);
-      const gpu::StreamGemmPlan plan =
-          gpu::PlanStreamGemmOneWave(m, n, k, RowsOf(gated), num_sms_, stream_gemm_max_splits_);
+      const gpu::StreamGemmPlan plan = gpu::PlanStreamGemmOneWave(m, n, k, rows, num_sms_, stream_gemm_max_splits_);
       it = stream_plans_.emplace(key, plan).first;
     }
     return it->second;
@@ -1134,7 +1130,6 @@ class CudaBackend final : public Backend {
     const bool gated = epilogue == GemmEpilogue::kGeluTanhGate;
     const bool convert_x = x_dtype != act_ && k > 0;
     const bool convert_bias = bias != nullptr && bias_dtype != y_dtype;
-    // The weight-streaming kernel does every epilogue itself, the gate included.
     // The weight-streaming kernel does every epilogue itself, the gate included; x reaches it from
     // scratch (256-byte aligned) when converted or normalized, else as given (16 bytes needed).
     gpu::StreamGemmPlan stream_plan = StreamPlan(m, n, k, epilogue, accumulate, w, y_dtype);
@@ -1469,8 +1464,8 @@ class CudaBackend final : public Backend {
   bool stream_gemm_early_w_ = false;  // BLURR_CUDA_STREAM_GEMM_EARLY_W
   bool constant_weights_ = false;     // inside DecoderLayer, its weights checked apart from its buffers
   int stream_gemm_max_splits_ = 2;    // BLURR_CUDA_STREAM_GEMM_MAX_SPLITS
-  // Its plans by (M, N, K, gated), each checked to fit the device in one wave.
-  absl::flat_hash_map<std::tuple<int64_t, int64_t, int64_t, bool>, gpu::StreamGemmPlan> stream_plans_;
+  // Its plans by (M, N, K, rows), each checked to fit the device in one wave.
+  absl::flat_hash_map<std::tuple<int64_t, int64_t, int64_t, gpu::StreamGemmRows>, gpu::StreamGemmPlan> stream_plans_;
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for

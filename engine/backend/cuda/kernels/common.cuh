@@ -37,6 +37,19 @@ __device__ __forceinline__ float GeluTanh(float x) {
 }
 __device__ __forceinline__ float Silu(float x) { return x / (1.0f + expf(-x)); }
 
+// act(v) for the elementwise activations (Activation, the GEMM epilogues).
+__device__ __forceinline__ float ApplyAct(float v, Act act) {
+  switch (act) {
+    case Act::kNone:
+      return v;
+    case Act::kGeluTanh:
+      return GeluTanh(v);
+    case Act::kSilu:
+      return Silu(v);
+  }
+  return v;
+}
+
 __device__ __forceinline__ float WarpSum(float v) {
 #pragma unroll
   for (int offset = 16; offset > 0; offset >>= 1) v += __shfl_xor_sync(0xffffffffu, v, offset);
@@ -138,6 +151,21 @@ __device__ __forceinline__ uint32_t SmemAddr(const void* p) {
 __device__ __forceinline__ void CpAsync16(void* smem, const void* gmem, bool fill) {
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;" ::"r"(SmemAddr(smem)), "l"(gmem), "r"(fill ? 16 : 0)
                : "memory");
+}
+
+// The same for a shared-memory address already in the shared window (SmemAddr), always copying.
+__device__ __forceinline__ void CpAsync16(uint32_t smem_addr, const void* gmem) {
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16;" ::"r"(smem_addr), "l"(gmem) : "memory");
+}
+
+// D [16 x 8] += A [16 x 16] · B [16 x 8], bf16 operands in mma.sync m16n8k16's fragment layout
+// (A row-major, B column-major), fp32 accumulators.
+__device__ __forceinline__ void Mma16816(float (&d)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, {%8, %9}, "
+      "{%0, %1, %2, %3};"
+      : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
 }
 
 // Closes this thread's current group of cp.async copies (a group with no copies is legal: it keeps

@@ -29,19 +29,7 @@ __global__ void AddKernel(const T* a, const T* b, int64_t n, int64_t c, bool bro
 template <typename T>
 __global__ void ActivationKernel(const T* x, int64_t n, Act act, T* out) {
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) {
-    const float v = ToFloat(x[i]);
-    float r = v;
-    switch (act) {
-      case Act::kNone:
-        break;
-      case Act::kGeluTanh:
-        r = GeluTanh(v);
-        break;
-      case Act::kSilu:
-        r = Silu(v);
-        break;
-    }
-    out[i] = FromFloat<T>(r);
+    out[i] = FromFloat<T>(ApplyAct(ToFloat(x[i]), act));
   }
 }
 

@@ -51,20 +51,7 @@ __global__ void __launch_bounds__(kThreads)
     if (row >= m) continue;
     TY* out = y + row * n + col;
     float v = acc[r] + b;
-    if (accumulate) {
-      v = ToFloat(*out) + v;
-    } else {
-      switch (act) {
-        case Act::kNone:
-          break;
-        case Act::kGeluTanh:
-          v = GeluTanh(v);
-          break;
-        case Act::kSilu:
-          v = Silu(v);
-          break;
-      }
-    }
+    v = accumulate ? ToFloat(*out) + v : ApplyAct(v, act);
     *out = FromFloat<TY>(v);
   }
 }

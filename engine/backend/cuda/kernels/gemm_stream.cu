@@ -78,24 +78,9 @@ struct Params {
   Act act;
 };
 
-__device__ __forceinline__ void Mma(float (&d)[4], uint32_t a0, uint32_t a1, uint32_t a2, uint32_t a3, uint32_t b0,
-                                    uint32_t b1) {
-  asm volatile(
-      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, {%8, %9}, "
-      "{%0, %1, %2, %3};"
-      : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
-      : "r"(a0), "r"(a1), "r"(a2), "r"(a3), "r"(b0), "r"(b1));
-}
-
 __device__ __forceinline__ uint4 LoadShared16(uint32_t addr) {
   uint4 v;
   asm volatile("ld.shared.v4.u32 {%0, %1, %2, %3}, [%4];" : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w) : "r"(addr));
-  return v;
-}
-
-__device__ __forceinline__ float ApplyAct(float v, Act act) {
-  if (act == Act::kGeluTanh) return GeluTanh(v);
-  if (act == Act::kSilu) return Silu(v);
   return v;
 }
 
@@ -161,9 +146,7 @@ __global__ void __launch_bounds__(kThreads, 1) StreamGemmKernel(const __grid_con
         for (int h = 0; h < 2; ++h) {
 #pragma unroll
           for (int s = 0; s < 2; ++s) {
-            const uint32_t dst = slot + static_cast<uint32_t>(((r * 4 + h * 2 + s) * 32) * 16);
-            asm volatile("cp.async.cg.shared.global [%0], [%1], 16;" ::"r"(dst), "l"(wrow[r][s] + kc + h * 32)
-                         : "memory");
+            CpAsync16(slot + static_cast<uint32_t>(((r * 4 + h * 2 + s) * 32) * 16), wrow[r][s] + kc + h * 32);
           }
         }
       }
@@ -235,8 +218,8 @@ __global__ void __launch_bounds__(kThreads, 1) StreamGemmKernel(const __grid_con
         const uint4 a = wv[r * 4 + h * 2], b = wv[r * 4 + h * 2 + 1];  // rows g and g + 8
 #pragma unroll
         for (int j = 0; j < MT; ++j) {
-          Mma(acc[r][j], a.x, b.x, a.y, b.y, xv[j].x, xv[j].y);
-          Mma(acc[r][j], a.z, b.z, a.w, b.w, xv[j].z, xv[j].w);
+          Mma16816(acc[r][j], {a.x, b.x, a.y, b.y}, xv[j].x, xv[j].y);
+          Mma16816(acc[r][j], {a.z, b.z, a.w, b.w}, xv[j].z, xv[j].w);
         }
       }
     }
@@ -371,9 +354,6 @@ size_t SmemBytes(int mt, int rows, int wk, int ks) {
   return std::max(stage + ring, red);
 }
 
-}  // namespace
-
-namespace {
 // Every tiling of a shape, cheapest first (by the cost model below; ties in enumeration order).
 std::vector<StreamGemmPlan> Candidates(int64_t m, int64_t n, int64_t k, bool gated, int sms, int max_splits) {
   std::vector<std::pair<double, StreamGemmPlan>> found;
