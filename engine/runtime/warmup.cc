@@ -4,8 +4,11 @@
 #include <cstdint>
 #include <iterator>
 #include <memory>
+#include <string>
 #include <vector>
 
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
 #include "absl/strings/str_cat.h"
 #include "engine/core/status.h"
 
@@ -58,15 +61,19 @@ absl::StatusOr<WarmUpReport> WarmUpDevice(Engine& engine, Scheduler& scheduler, 
   if (warm.acts <= 0) return report;
   const WarmUpInput input = MakeInput(engine);
   const int episodes_needed = std::max(1, warm.max_batch);
+  // An episode started on the worker (its device caches are built there).
+  auto start = [&](const std::string& text, uint64_t seed) -> absl::StatusOr<std::unique_ptr<Episode>> {
+    absl::StatusOr<std::unique_ptr<Episode>> e = absl::UnknownError("the worker did not run");
+    BLURR_RETURN_IF_ERROR(scheduler.RunOnWorker([&] { e = engine.StartEpisode(text, options, seed); }));
+    return e;
+  };
   std::vector<std::unique_ptr<Episode>> episodes;
   absl::Status status;
-  BLURR_RETURN_IF_ERROR(scheduler.RunOnWorker([&] {
-    for (int i = 0; status.ok() && i < episodes_needed; ++i) {
-      absl::StatusOr<std::unique_ptr<Episode>> e = engine.StartEpisode("warm up", options, static_cast<uint64_t>(i));
-      if (e.ok()) episodes.push_back(*std::move(e));
-      status = e.status();
-    }
-  }));
+  for (int i = 0; status.ok() && i < episodes_needed; ++i) {
+    absl::StatusOr<std::unique_ptr<Episode>> e = start("warm up", static_cast<uint64_t>(i));
+    if (e.ok()) episodes.push_back(*std::move(e));
+    status = e.status();
+  }
   if (!status.ok()) {
     (void)scheduler.RunOnWorker([&] { episodes.clear(); });
     return status;
@@ -95,13 +102,9 @@ absl::StatusOr<WarmUpReport> WarmUpDevice(Engine& engine, Scheduler& scheduler, 
     if (!text.ok()) status = text.status();
     std::unique_ptr<Episode> long_episode;
     if (status.ok()) {
-      absl::Status started;
-      status = scheduler.RunOnWorker([&] {
-        absl::StatusOr<std::unique_ptr<Episode>> e = engine.StartEpisode(*text, options, 0);
-        if (e.ok()) long_episode = *std::move(e);
-        started = e.status();
-      });
-      if (status.ok()) status = started;
+      absl::StatusOr<std::unique_ptr<Episode>> e = start(*text, 0);
+      if (e.ok()) long_episode = *std::move(e);
+      status = e.status();
     }
     if (status.ok()) {
       act(*long_episode, one);
