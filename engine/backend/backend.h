@@ -84,6 +84,13 @@ struct DecoderLayerOp {
   Tensor q, attn, act;
   // Optional: the next layer's qkv_w, which a backend may start fetching early.
   Tensor next_qkv_w;
+  // Optional, the attention norm's output carried from one layer to the next, h [T, W]:
+  // - with `next_attn_norm` [W] defined, the layer leaves RmsNorm(x after the layer, next_attn_norm,
+  //   eps) in h (a backend that fuses the norm into the residual add saves a kernel per layer);
+  // - with `h_ready`, h holds RmsNorm(x, attn_norm, eps) on entry (the previous layer's
+  //   next_attn_norm), and a backend may project it instead of normalizing x again.
+  Tensor h, next_attn_norm;
+  bool h_ready = false;
 };
 
 // A recorded sequence of ops (a CUDA graph) that Replay() runs again with the same buffers.

@@ -257,6 +257,15 @@ absl::Status CheckDecoderLayerRows(const DecoderLayerOp& op) {
                                                    op.cache_row0 + t, ") must lie in the key rows [0, ", op.key_rows,
                                                    ") of a cache of ", op.k_cache.dim(0), " rows"));
   }
+  if (op.h_ready || op.next_attn_norm.defined()) {
+    if (!HasShape(op.h, {t, op.x.dim(1)}) || op.h.dtype() != op.x.dtype()) {
+      return ShapeError("DecoderLayer", "h (h_ready or next_attn_norm)",
+                        absl::StrCat("[T=", t, ", W=", op.x.dim(1), "] of x's dtype"), op.h);
+    }
+    if (op.next_attn_norm.defined() && !HasShape(op.next_attn_norm, {op.x.dim(1)})) {
+      return ShapeError("DecoderLayer", "next_attn_norm", absl::StrCat("[W=", op.x.dim(1), "]"), op.next_attn_norm);
+    }
+  }
   return absl::OkStatus();
 }
 

@@ -408,6 +408,9 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
     return AttentionMask{ar.kv_len.Slice(call.q_row0, call.q_row0 + call.q_rows),
                          ar.key_valid.Slice(call.key_row0, call.key_row0 + call.key_rows)};
   };
+  const bool h_ready = normed_segment_ == suffix && normed_layer_ == layer;
+  normed_segment_ = nullptr;
+  normed_layer_ = -1;
   // One small segment of one episode whose rows are exactly the queries (the action expert's
   // suffix in the denoise): the whole layer is one backend op, which a backend may run as one kernel.
   if (prefix == nullptr && suffix != nullptr && suffix->rows() <= kFusedMaxRows && !suffix->batched() &&
@@ -444,7 +447,17 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
     } else if (layer + 1 == suffix->cfg->depth && suffix->kv_only_from_layer > 0) {
       op.next_qkv_w = suffix->layers[0].qkv_w;  // the next denoise step's first layer, if one follows
     }
-    return backend_->DecoderLayer(op);
+    // The next layer's attention norm fused into this one's last residual add (h carries it).
+    op.h = suffix->h;
+    op.h_ready = h_ready;
+    const bool next_fused = layer + 1 < suffix->cfg->depth && layer + 1 < suffix->kv_only_from_layer;
+    if (next_fused) op.next_attn_norm = suffix->layers[layer + 1].attn_norm;
+    BLURR_RETURN_IF_ERROR(backend_->DecoderLayer(op));
+    if (next_fused) {
+      normed_segment_ = suffix;
+      normed_layer_ = layer + 1;
+    }
+    return absl::OkStatus();
   }
   for (Segment* seg : {prefix, suffix}) {
     if (seg == nullptr) continue;
@@ -776,6 +789,8 @@ absl::StatusOr<ActResult> Pi0Model::Act(const Pi0Episode& episode, const ActRequ
 absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Episode* const> episodes,
                                                           absl::Span<const ActRequest> requests) {
   const auto start = std::chrono::steady_clock::now();
+  normed_segment_ = nullptr;  // nothing carries over from an earlier pass (its segments are gone)
+  normed_layer_ = -1;
   const Pi0Config& c = config_;
   const VisionConfig& vc = c.vision;
   const GemmaConfig& g = c.llm;

@@ -224,6 +224,10 @@ class Pi0Model {
   // are rows of the segments (both segments share them in the joint pass of spec 2.5).
   absl::Status RunLayer(int layer, Segment* prefix, Segment* suffix, absl::Span<const AttentionCall> attention,
                         AttentionImpl impl);
+  // The segment and layer whose attention norm the last RunLayer left in the segment's h
+  // (DecoderLayerOp::next_attn_norm), which that layer then reads (h_ready); null / -1 when none.
+  const Segment* normed_segment_ = nullptr;
+  int normed_layer_ = -1;
   // The flow heads of `batch` episodes' action rows x_out_rows [batch·H, E] at `step`.
   absl::Status DenoiseStepHeads(const Pi0Episode& episode, int step, int batch, const Tensor& x_out_rows);
 

@@ -640,12 +640,37 @@ TEST_F(CpuBackendTest, DecoderLayerIsItsCompositionOfOps) {
   EXPECT_EQ(Values(op.k_cache), Values(kc));
   EXPECT_EQ(Values(op.v_cache), Values(vc));
 
+  // With next_attn_norm the layer also leaves RmsNorm(x after it) in h; h_ready changes nothing
+  // here (the default composition normalizes x itself).
+  Tensor x3 = Alloc(DType::kF32, {t, w}), want_h = Alloc(DType::kF32, {t, w});
+  ASSERT_TRUE(backend_->Copy(op.x, x3).ok());
+  const Tensor next_norm = Random({w}, 0.1f);
+  ASSERT_TRUE(backend_->Copy(x3, x2).ok());
+  DecoderLayerOp carried = op;
+  carried.x = x3;
+  carried.h = Alloc(DType::kF32, {t, w});
+  carried.next_attn_norm = next_norm;
+  carried.h_ready = true;
+  ASSERT_TRUE(backend_->DecoderLayer(carried).ok());
+  DecoderLayerOp plain = op;
+  plain.x = x2;
+  ASSERT_TRUE(backend_->DecoderLayer(plain).ok());
+  EXPECT_EQ(Values(x3), Values(x2));
+  ASSERT_TRUE(backend_->RmsNorm(x2, next_norm, op.eps, want_h).ok());
+  EXPECT_EQ(Values(carried.h), Values(want_h));
+
   DecoderLayerOp bad = op;
   bad.cache_row0 = tk - 2;  // the rows would run past the keys
   ExpectInvalid(backend_->DecoderLayer(bad), {"DecoderLayer", "cache rows"});
   bad = op;
   bad.k_cache = Tensor();
   ExpectInvalid(backend_->DecoderLayer(bad), {"DecoderLayer", "k_cache"});
+  bad = op;
+  bad.next_attn_norm = next_norm;  // h undefined
+  ExpectInvalid(backend_->DecoderLayer(bad), {"DecoderLayer", "h (h_ready or next_attn_norm)"});
+  bad.h = Alloc(DType::kF32, {t, w});
+  bad.next_attn_norm = Random({w + 1}, 0.1f);
+  ExpectInvalid(backend_->DecoderLayer(bad), {"DecoderLayer", "next_attn_norm"});
 }
 
 TEST_F(CpuBackendTest, GemmAccumulateAddsToOutput) {
