@@ -5,7 +5,9 @@
 // and through positions, in bf16 and F32. The K/V cache rows past the prefix hold NaN until the
 // layer writes them, and padding keys (key_valid 0) hold NaN too: neither may leak. Also: the layer
 // is bitwise repeatable eagerly and in graph replays, the L2 weight streaming
-// (BLURR_CUDA_L2_STREAM) changes no bit, and a bad cache range is INVALID_ARGUMENT.
+// (BLURR_CUDA_L2_STREAM) changes no bit, a bad cache range is INVALID_ARGUMENT, and the o and down
+// projections as K-slices reduced with the norm after them (BLURR_CUDA_SPLIT_RESIDUAL), with the
+// norm carried to the next layer (DecoderLayerOp::h), match the reference.
 // (The opt-in fused decoder layer kernel that these tests also covered, decoder_layer.cu, measured
 // slower than the composition in every session and was removed in session 16.)
 //
@@ -309,6 +311,68 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
       EXPECT_EQ(replayed.x, plain.x) << what << " (graph)";
       EXPECT_EQ(at_attention.x, plain.x) << what << " (gate_up_w asked for by the attention)";
       EXPECT_EQ(gpu_test::CountNonFinite(plain.x), 0) << what;
+    }
+  }
+}
+
+// BLURR_CUDA_SPLIT_RESIDUAL=S (bf16): o and down run as S K-slices into fp32 partials, each
+// reduced into the residual by ResidualRmsNorm together with the norm after it (the MLP's; the next
+// layer's into h). At every shape and slice count (S = 16 runs fewer where the slices would not be
+// multiples of 128), with h on entry (h_ready) and without, the layer matches the CPU reference's
+// x and h, and its graph replay is bitwise its eager run. S = 0 is the plain composition with the
+// carried norm.
+TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheReference) {
+  Rng rng(2026'12'23);
+  for (const LayerCase& c : Cases()) {
+    const LayerInputs in = MakeInputs(c, rng);
+    const std::vector<float> next_norm = AsStored(RandomValues(rng, static_cast<size_t>(c.w), 0.2f), DType::kBF16);
+    auto cpu = CreateCpuBackend().value();
+    LayerTensors ref_lt = MakeOp(*cpu, DType::kF32, c, in, /*rope_table=*/false);
+    // h on entry: RmsNorm(x, attn_norm), stored as a bf16 layer would hold it.
+    const Tensor h_cpu = cpu->Allocate(DType::kF32, {c.t, c.w}).value();
+    ASSERT_TRUE(cpu->RmsNorm(ref_lt.op.x, ref_lt.op.attn_norm, ref_lt.op.eps, h_cpu).ok());
+    const std::vector<float> h_entry = AsStored(Download(*cpu, h_cpu), DType::kBF16);
+    ref_lt.op.h = cpu->Allocate(DType::kF32, {c.t, c.w}).value();
+    ref_lt.op.next_attn_norm = Upload(*cpu, DType::kF32, {c.w}, next_norm);
+    ASSERT_TRUE(cpu->DecoderLayer(ref_lt.op).ok());
+    const LayerResult ref = Read(*cpu, ref_lt.op, c.t);
+    const std::vector<float> ref_h = Download(*cpu, ref_lt.op.h);
+    for (const char* splits : {"0", "1", "4", "16"}) {
+      LayerResult eager_ready;
+      std::vector<float> eager_ready_h;
+      for (const auto& [ready, graph] : {std::pair{false, false}, std::pair{true, false}, std::pair{true, true}}) {
+        const std::string what = absl::StrCat(c.name, " S=", splits, ready ? " h_ready" : "", graph ? " (graph)" : "");
+        const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");  // the same cuBLASLt picks in every backend
+        const ScopedEnv env("BLURR_CUDA_SPLIT_RESIDUAL", splits);
+        auto cuda = CreateCudaBackend(0, DType::kBF16);
+        ASSERT_TRUE(cuda.ok()) << cuda.status();
+        LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);
+        lt.op.h = Upload(**cuda, DType::kBF16, {c.t, c.w}, h_entry);
+        lt.op.h_ready = ready;
+        lt.op.next_attn_norm = Upload(**cuda, DType::kBF16, {c.w}, next_norm);
+        if (graph) {
+          ASSERT_TRUE((*cuda)->BeginCapture().ok());
+          ASSERT_TRUE((*cuda)->DecoderLayer(lt.op).ok()) << what;
+          auto g = (*cuda)->EndCapture();
+          ASSERT_TRUE(g.ok()) << what << ": " << g.status();
+          ASSERT_TRUE((*cuda)->Replay(**g).ok()) << what;
+        } else {
+          const absl::Status st = (*cuda)->DecoderLayer(lt.op);
+          ASSERT_TRUE(st.ok()) << what << ": " << st;
+        }
+        const LayerResult got = Read(**cuda, lt.op, c.t);
+        const std::vector<float> got_h = Download(**cuda, lt.op.h);
+        EXPECT_LE(MaxNonFiniteOrRel(got.x, ref.x), 2e-2) << what << " x";
+        EXPECT_LE(MaxNonFiniteOrRel(got_h, ref_h), 2e-2) << what << " h";
+        EXPECT_LE(MaxNonFiniteOrRel(got.k_rows, ref.k_rows), 1e-2) << what << " k";
+        if (ready && !graph) {
+          eager_ready = got;
+          eager_ready_h = got_h;
+        } else if (graph) {
+          EXPECT_EQ(got.x, eager_ready.x) << what;
+          EXPECT_EQ(got_h, eager_ready_h) << what;
+        }
+      }
     }
   }
 }

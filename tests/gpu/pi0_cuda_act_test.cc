@@ -58,7 +58,7 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16 with the other cluster-combine, batch and key-group settings
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16, the other cluster-combine, batch, key-group, split-residual
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
 
@@ -70,6 +70,11 @@ bool AttentionBatchOn(const Backend& backend) {
 bool KeyGroupsOn(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
   return info.ok() && info->attention_key_groups;
+}
+
+int SplitResidual(const Backend& backend) {
+  const auto info = GetCudaBackendInfo(backend);
+  return info.ok() ? info->split_residual : -1;
 }
 
 bool ClusterCombineOn(const Backend& backend) {
@@ -103,6 +108,7 @@ Models* GetModels(const std::string& name) {
     const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_groups("BLURR_CUDA_ATTN_KEY_GROUPS", KeyGroupsOn(*m->cuda_bf16) ? "0" : "1");
+    const ScopedEnv other_split("BLURR_CUDA_SPLIT_RESIDUAL", SplitResidual(*m->cuda_bf16) > 0 ? "0" : "4");
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;
@@ -111,6 +117,7 @@ Models* GetModels(const std::string& name) {
   EXPECT_NE(ClusterCombineOn(*m->cuda_bf16), ClusterCombineOn(*m->cuda_bf16_alt));
   EXPECT_NE(AttentionBatchOn(*m->cuda_bf16), AttentionBatchOn(*m->cuda_bf16_alt));
   EXPECT_NE(KeyGroupsOn(*m->cuda_bf16), KeyGroupsOn(*m->cuda_bf16_alt));
+  EXPECT_NE(SplitResidual(*m->cuda_bf16) > 0, SplitResidual(*m->cuda_bf16_alt) > 0);
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
                                 std::pair{m->cuda_bf16.get(), &m->bf16_model},
                                 std::pair{m->cuda_bf16_alt.get(), &m->bf16_alt_model}}) {

@@ -68,6 +68,8 @@ constexpr size_t kScratchAlign = 256;
 
 size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 
+const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr; }
+
 // Switches read once at backend creation:
 //   BLURR_CUDA_LT_AUTOTUNE   cuBLASLt plans time the heuristic's candidates (on)
 //   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
@@ -85,6 +87,11 @@ size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 //                            kernel (on: with depth 2, -0.25 ms on pi0, -0.21 ms on blurr, H100)
 //   BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS  1-65535, the fewest row blocks that take the cluster combine
 //                            (default 16: the expert's 7 keep the combine kernel)
+//   BLURR_CUDA_SPLIT_RESIDUAL  0-16: bf16 DecoderLayer runs its o and down projections as that many
+//                            K slices into fp32 partials, each summed into the residual by
+//                            ResidualRmsNorm with the norm after it (the MLP's, and the next layer's
+//                            through DecoderLayerOp::h): no cuBLASLt split-K reduce, no separate
+//                            RmsNorm (0, off, until measured)
 //   BLURR_CUDA_ATTN_KEY_GROUPS  a tensor-core attention without the cluster combine, whose blocks
 //                            all fit at once (the expert's 7 x 6), runs 8-warp blocks: two groups
 //                            over the halves of each split, merged in shared memory (off until
@@ -382,6 +389,7 @@ class CudaBackend final : public Backend {
     info.attention_key_groups = attention_key_groups_;
     info.attention_batch_launches = attention_batch_launches_;
     info.l2_stream = l2_stream_;
+    info.split_residual = split_residual_;
     return info;
   }
 
@@ -772,7 +780,7 @@ class CudaBackend final : public Backend {
   // Backend::DecoderLayer's composition of ops (each validating its arguments), with the weights
   // streamed into L2 ahead of their GEMMs with BLURR_CUDA_L2_STREAM=1.
   absl::Status DecoderLayer(const DecoderLayerOp& op) override {
-    return l2_stream_ ? StreamedDecoderLayer(op) : Backend::DecoderLayer(op);
+    return l2_stream_ ? StreamedDecoderLayer(op) : ComposedDecoderLayer(op);
   }
 
   absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
@@ -1150,6 +1158,116 @@ class CudaBackend final : public Backend {
     return h;
   }
 
+  // Backend::DecoderLayer's composition, which also takes op.h (h_ready: the q|k|v projection reads
+  // it, no norm), and with BLURR_CUDA_SPLIT_RESIDUAL=S (bf16) runs o and down as S K-slices into
+  // fp32 partials, each reduced into the residual by one ResidualRmsNorm that also writes the norm
+  // after it: the MLP's into op.q's storage (free after the attention; NH·HD >= W), the next
+  // layer's into op.h. Per layer-step that is cuBLASLt's split-K reduce and one RmsNorm fewer.
+  absl::Status ComposedDecoderLayer(const DecoderLayerOp& op) {
+    BLURR_RETURN_IF_ERROR(op_checks::CheckDecoderLayerRows(op));
+    const int64_t t = op.x.dim(0), width = op.x.dim(1);
+    const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
+    const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
+    if (op.h_ready) {
+      BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
+                                          op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
+    } else {
+      BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
+                                           op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
+    }
+    BLURR_RETURN_IF_ERROR(Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows),
+                                    op.mask, op.num_heads, op.num_kv_heads, op.head_dim, op.scale, op.attention,
+                                    op.attn));
+    const bool split = split_residual_ > 0 && act_ == DType::kBF16 && op.q.numel() >= t * width &&
+                       op.o_w.rank() == 2 && op.o_w.dim(0) == width && op.down_w.rank() == 2 &&
+                       op.down_w.dim(0) == width &&
+                       gpu::ResidualRmsNormTakes(width, nullptr, op.x.raw(), op.ffw_norm.raw(), op.q.raw()) &&
+                       gpu::ResidualRmsNormTakes(width, nullptr, op.x.raw(), RawOrNull(op.next_attn_norm),
+                                                 RawOrNull(op.h));
+    if (!split) {
+      BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
+      BLURR_RETURN_IF_ERROR(RmsNormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(),
+                                        GemmEpilogue::kGeluTanhGate, op.act));
+      BLURR_RETURN_IF_ERROR(Gemm(op.act, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
+      if (!op.next_attn_norm.defined()) return absl::OkStatus();
+      return RmsNorm(op.x, op.next_attn_norm, op.eps, op.h);
+    }
+    // The MLP's normalized input in op.q's storage, as a [T, W] tensor of its own.
+    BLURR_ASSIGN_OR_RETURN(const Tensor mlp_in, Tensor::FromStorage(op.q.storage(), op.q.byte_offset(), act_,
+                                                                    {t, width}));
+    BLURR_RETURN_IF_ERROR(SplitResidual("DecoderLayer o", op.attn, op.o_w, op.x, op.ffw_norm, op.eps, mlp_in));
+    BLURR_RETURN_IF_ERROR(
+        Gemm(mlp_in, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, op.act));
+    return SplitResidual("DecoderLayer down", op.act, op.down_w, op.x, op.next_attn_norm, op.eps, op.h);
+  }
+
+  // x [T, W] += in [T, K] · wᵀ as split_residual_ K slices (fewer where K does not divide into
+  // slices of a multiple of 128) into fp32 partials in scratch, then ResidualRmsNorm: x rounded once,
+  // and out = RmsNorm(x, norm_w, eps) when norm_w is defined.
+  absl::Status SplitResidual(absl::string_view op, const Tensor& in, const Tensor& w, const Tensor& x,
+                             const Tensor& norm_w, float eps, const Tensor& out) {
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "in", in));
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
+    op_checks::GemmShape shape;
+    BLURR_RETURN_IF_ERROR(
+        op_checks::CheckGemm(op, in, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, x, &shape));
+    const int64_t m = shape.m, n = shape.n, k = shape.k;
+    BLURR_RETURN_IF_ERROR(CheckIntDims(op, {m, n, k}));
+    if (norm_w.defined()) BLURR_RETURN_IF_ERROR(CheckAct(op, "norm_w", norm_w));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (m == 0) return absl::OkStatus();
+    ScopedDevice scoped(device_.index);
+    int splits = split_residual_;
+    while (splits > 1 && (k % splits != 0 || (k / splits) % 128 != 0)) --splits;
+    const size_t part_bytes = static_cast<size_t>(m * n) * sizeof(float);
+    BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, part_bytes * static_cast<size_t>(splits)));
+    LtGemmArgs args;
+    args.m = m;
+    args.n = n;
+    args.k = k;
+    args.ab_type = LtType(act_);
+    args.cd_type = CUDA_R_32F;
+    args.w = w.raw();
+    args.x = in.raw();
+    args.y = partials;
+    args.k_splits = splits;
+    absl::StatusOr<LtGemm::Outcome> outcome = k > 0 ? lt_->Run(args, stream()) : LtGemm::Outcome::kUnsupported;
+    BLURR_RETURN_IF_ERROR(outcome.status());
+    if (*outcome == LtGemm::Outcome::kUnsupported) {  // one slice through RunLibraryGemm (its fallback kernel)
+      splits = 1;
+      BLURR_RETURN_IF_ERROR(RunLibraryGemm(op, in.raw(), w.raw(), nullptr, m, n, k, GemmEpilogue::kNone, false,
+                                           partials, DType::kF32));
+    }
+    return Launched(op, gpu::ResidualRmsNorm(static_cast<const float*>(partials), splits, MutPtr<bf16>(x),
+                                             norm_w.defined() ? Ptr<bf16>(norm_w) : nullptr, eps, m, n,
+                                             norm_w.defined() ? MutPtr<bf16>(out) : nullptr, stream()));
+  }
+
+  // RmsNormQkvRope's outputs from `normed` = RmsNorm(x, norm_w, eps) computed before: the
+  // projection into scratch, then the split.
+  absl::Status QkvFromNormed(const Tensor& normed, const Tensor& norm_w, float eps, const Tensor& w,
+                             const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
+                             float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) {
+    constexpr absl::string_view kOp = "DecoderLayer q|k|v";
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "h", normed));
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckQkvSplitTensors(kOp, positions, q, k, v));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormQkvRope(normed, norm_w, eps, w, positions, num_heads, num_kv_heads,
+                                                         head_dim, max_wavelength, q, k, v));
+    BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
+    const int64_t t = normed.dim(0), kdim = normed.dim(1), width = w.dim(0);
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width, kdim}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (t == 0) return absl::OkStatus();
+    ScopedDevice scoped(device_.index);
+    BLURR_ASSIGN_OR_RETURN(void* base, Scratch(kOp, static_cast<size_t>(t * width) * DTypeSize(act_)));
+    BLURR_ASSIGN_OR_RETURN(Tensor qkv, Tensor::FromStorage(scratch_, 0, act_, {t, width}));
+    BLURR_RETURN_IF_ERROR(RunGemm(kOp, normed.raw(), act_, w.raw(), nullptr, act_, t, width, kdim,
+                                  GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv.raw(), act_));
+    if (scratch_->data() != base) return absl::InternalError("DecoderLayer: the scratch moved under the op");
+    return LaunchSplit(kOp, qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v, Tensor());
+  }
+
   // Backend::DecoderLayer's ops in its order, each GEMM's weights asked of L2 one or two kernels
   // ahead (a layer-step of the expert streams ~33 MB of weights for 51 rows, and cuBLASLt's picks
   // for such a GEMM reach 16-49% of HBM bandwidth fetching them on demand, ncu, session 7):
@@ -1177,7 +1295,9 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
     BLURR_RETURN_IF_ERROR(
         NormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, op.act, &mlp));
-    return Gemm(op.act, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x);
+    BLURR_RETURN_IF_ERROR(Gemm(op.act, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
+    if (!op.next_attn_norm.defined()) return absl::OkStatus();
+    return RmsNorm(op.x, op.next_attn_norm, op.eps, op.h);
   }
 
   // cuBLASLt (or the fallback kernel) with an elementwise epilogue; x_ab in act_, bias in y's dtype.
@@ -1390,6 +1510,7 @@ class CudaBackend final : public Backend {
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   bool attention_key_groups_ = false;      // BLURR_CUDA_ATTN_KEY_GROUPS: two key groups a block where they fit
   bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
+  int split_residual_ = 0;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
   int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
   gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
   bool warned_gemm_fallback_ = false;
@@ -1440,6 +1561,8 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   // Opt-in until a GPU call measures it (session 10 landed it without one).
   backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
+  // Off until a GPU call measures it (session 19 landed it without one).
+  BLURR_ASSIGN_OR_RETURN(backend->split_residual_, EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", 0, 0, 16));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   // Opt-in until a GPU call measures it (session 18 landed it without one).

@@ -82,10 +82,26 @@ absl::StatusOr<std::unique_ptr<LtGemm::Plan>> LtGemm::MakePlan(const Key& key, c
   }
   const auto ab = static_cast<cudaDataType_t>(key.ab_type);
   const auto cd = static_cast<cudaDataType_t>(key.cd_type);
-  const auto m = static_cast<uint64_t>(key.m), n = static_cast<uint64_t>(key.n), k = static_cast<uint64_t>(key.k);
-  BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatrixLayoutCreate(&plan->w_layout, ab, k, n, key.k), where + ": layout w"));
-  BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatrixLayoutCreate(&plan->x_layout, ab, k, m, key.k), where + ": layout x"));
+  const auto m = static_cast<uint64_t>(key.m), n = static_cast<uint64_t>(key.n);
+  const auto slice = static_cast<uint64_t>(key.k / key.k_splits);
+  BLURR_RETURN_IF_ERROR(
+      LtStatus(cublasLtMatrixLayoutCreate(&plan->w_layout, ab, slice, n, key.k), where + ": layout w"));
+  BLURR_RETURN_IF_ERROR(
+      LtStatus(cublasLtMatrixLayoutCreate(&plan->x_layout, ab, slice, m, key.k), where + ": layout x"));
   BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatrixLayoutCreate(&plan->y_layout, cd, n, m, key.n), where + ": layout y"));
+  if (key.k_splits > 1) {
+    const int32_t count = key.k_splits;
+    const int64_t ab_stride = key.k / key.k_splits, y_stride = key.m * key.n;
+    for (auto [layout, stride] : {std::pair{plan->w_layout, ab_stride}, std::pair{plan->x_layout, ab_stride},
+                                  std::pair{plan->y_layout, y_stride}}) {
+      BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatrixLayoutSetAttribute(layout, CUBLASLT_MATRIX_LAYOUT_BATCH_COUNT,
+                                                                      &count, sizeof(count)),
+                                     where + ": BATCH_COUNT"));
+      BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatrixLayoutSetAttribute(
+                                         layout, CUBLASLT_MATRIX_LAYOUT_STRIDED_BATCH_OFFSET, &stride, sizeof(stride)),
+                                     where + ": STRIDED_BATCH_OFFSET"));
+    }
+  }
 
   cublasLtMatmulPreference_t pref = nullptr;
   BLURR_RETURN_IF_ERROR(LtStatus(cublasLtMatmulPreferenceCreate(&pref), where + ": PreferenceCreate"));
@@ -117,7 +133,7 @@ absl::StatusOr<std::unique_ptr<LtGemm::Plan>> LtGemm::MakePlan(const Key& key, c
     const cublasLtMatmulHeuristicResult_t& result = results[static_cast<size_t>(i)];
     if (result.state == CUBLAS_STATUS_SUCCESS) plan->candidates.push_back(result);
   }
-  if (autotune_ && split_k_ && key.m <= kSplitKMaxM) AddSplitKCandidates(*plan, key.k);
+  if (autotune_ && split_k_ && key.m <= kSplitKMaxM && key.k_splits == 1) AddSplitKCandidates(*plan, key.k);
   plan->algo = plan->candidates.front().algo;
   plan->tuned = plan->candidates.size() < 2;  // nothing to choose between
   return plan;
@@ -204,7 +220,8 @@ absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t strea
   BLURR_RETURN_IF_ERROR(cuda(cudaGetDevice(&device), "cudaGetDevice"));
   BLURR_RETURN_IF_ERROR(cuda(cudaDeviceGetAttribute(&l2_bytes, cudaDevAttrL2CacheSize, device), "L2 size"));
   const size_t element = args.cd_type == CUDA_R_32F ? 4 : 2;
-  const size_t out_bytes = static_cast<size_t>(args.m) * static_cast<size_t>(args.n) * element;
+  const size_t out_bytes =
+      static_cast<size_t>(args.m) * static_cast<size_t>(args.n) * static_cast<size_t>(args.k_splits) * element;
   const size_t flush_bytes = std::max<size_t>(size_t{2} * static_cast<size_t>(l2_bytes), size_t{8} << 20);
 
   // Temporary device memory (uncounted, freed before returning; no flush buffer when timing warm).
@@ -283,6 +300,11 @@ int64_t LtGemm::TuneBucket(int64_t m) {
 }
 
 absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t stream) {
+  if (args.k_splits < 1 || args.k % args.k_splits != 0 ||
+      (args.k_splits > 1 && (args.bias != nullptr || args.gelu || args.accumulate))) {
+    return absl::InvalidArgumentError(absl::StrCat("cuBLASLt: k_splits=", args.k_splits, " must divide K=", args.k,
+                                                   " and, above 1, comes without bias, gelu or accumulate"));
+  }
   const Key key{args.m,
                 args.n,
                 args.k,
@@ -294,7 +316,8 @@ absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t
                 Alignment(args.w),
                 Alignment(args.x),
                 Alignment(args.y),
-                Alignment(args.bias)};
+                Alignment(args.bias),
+                args.k_splits};
   auto it = plans_.find(key);
   if (it == plans_.end()) {
     absl::StatusOr<std::unique_ptr<Plan>> plan = MakePlan(key, args.bias, args.gelu);

@@ -69,6 +69,10 @@ struct LtGemmArgs {
   const void* bias = nullptr;                // [N] in cd_type, or null
   bool accumulate = false;                   // y += ... (beta = 1)
   bool gelu = false;                         // ask for the fused gelu-tanh epilogue
+  // K split into this many equal slices, each product into its own [M, N] of y (y is then
+  // [k_splits, M, N], slice s at y + s·M·N; no bias, gelu or accumulate): one strided-batched
+  // matmul whose reduction the caller fuses into its next kernel (CudaBackend's ResidualRmsNorm).
+  int k_splits = 1;
 };
 
 class LtGemm {
@@ -117,16 +121,19 @@ class LtGemm {
     int ab_type, cd_type;
     bool has_bias, gelu, accumulate;
     uint16_t align_w, align_x, align_y, align_bias;
+    int k_splits;
     friend bool operator==(const Key&, const Key&) = default;
     template <typename H>
     friend H AbslHashValue(H h, const Key& key) {
       return H::combine(std::move(h), key.m, key.n, key.k, key.ab_type, key.cd_type, key.has_bias, key.gelu,
-                        key.accumulate, key.align_w, key.align_x, key.align_y, key.align_bias);
+                        key.accumulate, key.align_w, key.align_x, key.align_y, key.align_bias, key.k_splits);
     }
   };
   // A cached problem: the matmul descriptor, the three layouts and the chosen algorithm.
   struct Plan {
     cublasLtMatmulDesc_t desc = nullptr;
+    // With k_splits S > 1 each layout is a batch of S: A and B of K/S rows (ld K, batch stride
+    // K/S elements), C = D of batch stride M·N.
     cublasLtMatrixLayout_t w_layout = nullptr;  // A: K x N, ld K
     cublasLtMatrixLayout_t x_layout = nullptr;  // B: K x M, ld K
     cublasLtMatrixLayout_t y_layout = nullptr;  // C = D: N x M, ld N
