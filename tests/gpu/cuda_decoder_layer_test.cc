@@ -317,7 +317,7 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
 
 // BLURR_CUDA_SPLIT_RESIDUAL=S (bf16): o and down run as S K-slices into fp32 partials, each
 // reduced into the residual by ResidualRmsNorm together with the norm after it (the MLP's; the next
-// layer's into h). At every shape and slice count (S = 16 runs fewer where the slices would not be
+// layer's into h); BLURR_CUDA_SPLIT_QKV=S: q|k|v as K-slices that the split kernel sums. At every shape and slice count (S = 16 runs fewer where the slices would not be
 // multiples of 128), with h on entry (h_ready) and without, the layer matches the CPU reference's
 // x and h, and its graph replay is bitwise its eager run. S = 0 is the plain composition with the
 // carried norm.
@@ -337,13 +337,16 @@ TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheRefer
     ASSERT_TRUE(cpu->DecoderLayer(ref_lt.op).ok());
     const LayerResult ref = Read(*cpu, ref_lt.op, c.t);
     const std::vector<float> ref_h = Download(*cpu, ref_lt.op.h);
-    for (const char* splits : {"0", "1", "4", "16"}) {
+    for (const auto& [splits, qkv_splits] : {std::pair{"0", "0"}, std::pair{"1", "1"}, std::pair{"4", "0"},
+                                             std::pair{"4", "4"}, std::pair{"16", "16"}}) {
       LayerResult eager_ready;
       std::vector<float> eager_ready_h;
       for (const auto& [ready, graph] : {std::pair{false, false}, std::pair{true, false}, std::pair{true, true}}) {
-        const std::string what = absl::StrCat(c.name, " S=", splits, ready ? " h_ready" : "", graph ? " (graph)" : "");
+        const std::string what = absl::StrCat(c.name, " S=", splits, " q|k|v S=", qkv_splits, ready ? " h_ready" : "",
+                                              graph ? " (graph)" : "");
         const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");  // the same cuBLASLt picks in every backend
         const ScopedEnv env("BLURR_CUDA_SPLIT_RESIDUAL", splits);
+        const ScopedEnv qkv_env("BLURR_CUDA_SPLIT_QKV", qkv_splits);
         auto cuda = CreateCudaBackend(0, DType::kBF16);
         ASSERT_TRUE(cuda.ok()) << cuda.status();
         LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);

@@ -109,6 +109,7 @@ Models* GetModels(const std::string& name) {
     const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_groups("BLURR_CUDA_ATTN_KEY_GROUPS", KeyGroupsOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_split("BLURR_CUDA_SPLIT_RESIDUAL", SplitResidual(*m->cuda_bf16) > 0 ? "0" : "4");
+    const ScopedEnv other_qkv("BLURR_CUDA_SPLIT_QKV", SplitResidual(*m->cuda_bf16) > 0 ? "0" : "4");
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;

@@ -92,6 +92,8 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            ResidualRmsNorm with the norm after it (the MLP's, and the next layer's
 //                            through DecoderLayerOp::h): no cuBLASLt split-K reduce, no separate
 //                            RmsNorm (0, off, until measured)
+//   BLURR_CUDA_SPLIT_QKV     0-16: bf16 DecoderLayer with h runs its q|k|v projection as that many K
+//                            slices, summed by the q|k|v split kernel (0, off, until measured)
 //   BLURR_CUDA_ATTN_KEY_GROUPS  a tensor-core attention without the cluster combine, whose blocks
 //                            all fit at once (the expert's 7 x 6), runs 8-warp blocks: two groups
 //                            over the halves of each split, merged in shared memory (off until
@@ -390,6 +392,7 @@ class CudaBackend final : public Backend {
     info.attention_batch_launches = attention_batch_launches_;
     info.l2_stream = l2_stream_;
     info.split_residual = split_residual_;
+    info.split_qkv = split_qkv_;
     return info;
   }
 
@@ -1168,7 +1171,12 @@ class CudaBackend final : public Backend {
     const int64_t t = op.x.dim(0), width = op.x.dim(1);
     const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
     const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
-    if (op.h_ready) {
+    if (split_qkv_ > 0 && act_ == DType::kBF16 && op.h.defined()) {
+      if (!op.h_ready) BLURR_RETURN_IF_ERROR(RmsNorm(op.x, op.attn_norm, op.eps, op.h));
+      BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
+                                          op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows,
+                                          split_qkv_));
+    } else if (op.h_ready) {
       BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                           op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
     } else {
@@ -1217,7 +1225,21 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (m == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    int splits = split_residual_;
+    BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(op, in.raw(), w.raw(), m, n, k, split_residual_));
+    return Launched(op, gpu::ResidualRmsNorm(parts.partials, parts.splits, MutPtr<bf16>(x),
+                                             norm_w.defined() ? Ptr<bf16>(norm_w) : nullptr, eps, m, n,
+                                             norm_w.defined() ? MutPtr<bf16>(out) : nullptr, stream()));
+  }
+
+  struct SplitPartials {
+    const float* partials;  // [splits, M, N] in scratch
+    int splits;
+  };
+  // y = x [M, K] · w [N, K]ᵀ as `splits` K-slices (fewer where K does not divide into slices of a
+  // multiple of 128) into fp32 partials at the scratch's start: one strided-batched cuBLASLt
+  // matmul, or one slice through RunLibraryGemm (its fallback kernel) where cuBLASLt has none.
+  absl::StatusOr<SplitPartials> KSplitGemm(absl::string_view op, const void* x, const void* w, int64_t m, int64_t n,
+                                           int64_t k, int splits) {
     while (splits > 1 && (k % splits != 0 || (k / splits) % 128 != 0)) --splits;
     const size_t part_bytes = static_cast<size_t>(m * n) * sizeof(float);
     BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, part_bytes * static_cast<size_t>(splits)));
@@ -1227,27 +1249,28 @@ class CudaBackend final : public Backend {
     args.k = k;
     args.ab_type = LtType(act_);
     args.cd_type = CUDA_R_32F;
-    args.w = w.raw();
-    args.x = in.raw();
+    args.w = w;
+    args.x = x;
     args.y = partials;
     args.k_splits = splits;
     absl::StatusOr<LtGemm::Outcome> outcome = k > 0 ? lt_->Run(args, stream()) : LtGemm::Outcome::kUnsupported;
     BLURR_RETURN_IF_ERROR(outcome.status());
-    if (*outcome == LtGemm::Outcome::kUnsupported) {  // one slice through RunLibraryGemm (its fallback kernel)
+    if (*outcome == LtGemm::Outcome::kUnsupported) {
       splits = 1;
-      BLURR_RETURN_IF_ERROR(RunLibraryGemm(op, in.raw(), w.raw(), nullptr, m, n, k, GemmEpilogue::kNone, false,
-                                           partials, DType::kF32));
+      BLURR_RETURN_IF_ERROR(
+          RunLibraryGemm(op, x, w, nullptr, m, n, k, GemmEpilogue::kNone, false, partials, DType::kF32));
     }
-    return Launched(op, gpu::ResidualRmsNorm(static_cast<const float*>(partials), splits, MutPtr<bf16>(x),
-                                             norm_w.defined() ? Ptr<bf16>(norm_w) : nullptr, eps, m, n,
-                                             norm_w.defined() ? MutPtr<bf16>(out) : nullptr, stream()));
+    return SplitPartials{static_cast<const float*>(partials), splits};
   }
 
   // RmsNormQkvRope's outputs from `normed` = RmsNorm(x, norm_w, eps) computed before: the
   // projection into scratch, then the split.
+  // With `splits` > 0 (bf16) the projection runs as K-slices into fp32 partials (KSplitGemm), which
+  // the split kernel sums (SplitQkvRopeOfPartials): cuBLASLt's split-K reduce kernel is not needed.
   absl::Status QkvFromNormed(const Tensor& normed, const Tensor& norm_w, float eps, const Tensor& w,
                              const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
-                             float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) {
+                             float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v,
+                             int splits = 0) {
     constexpr absl::string_view kOp = "DecoderLayer q|k|v";
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "h", normed));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
@@ -1260,6 +1283,13 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
+    if (splits > 0 && act_ == DType::kBF16) {
+      BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(kOp, normed.raw(), w.raw(), t, width, kdim, splits));
+      return Launched(kOp, gpu::SplitQkvRopeOfPartials<bf16>(parts.partials, parts.splits, RopePositions(positions),
+                                                             RopeRotations(positions), t, num_heads, num_kv_heads,
+                                                             head_dim, max_wavelength, MutPtr<bf16>(q),
+                                                             MutPtr<bf16>(k), MutPtr<bf16>(v), stream()));
+    }
     BLURR_ASSIGN_OR_RETURN(void* base, Scratch(kOp, static_cast<size_t>(t * width) * DTypeSize(act_)));
     BLURR_ASSIGN_OR_RETURN(Tensor qkv, Tensor::FromStorage(scratch_, 0, act_, {t, width}));
     BLURR_RETURN_IF_ERROR(RunGemm(kOp, normed.raw(), act_, w.raw(), nullptr, act_, t, width, kdim,
@@ -1511,6 +1541,7 @@ class CudaBackend final : public Backend {
   bool attention_key_groups_ = false;      // BLURR_CUDA_ATTN_KEY_GROUPS: two key groups a block where they fit
   bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   int split_residual_ = 0;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
+  int split_qkv_ = 0;                      // BLURR_CUDA_SPLIT_QKV: K slices of the layer's q|k|v (0: off)
   int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
   gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
   bool warned_gemm_fallback_ = false;
@@ -1563,6 +1594,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
   // Off until a GPU call measures it (session 19 landed it without one).
   BLURR_ASSIGN_OR_RETURN(backend->split_residual_, EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", 0, 0, 16));
+  BLURR_ASSIGN_OR_RETURN(backend->split_qkv_, EnvInt("BLURR_CUDA_SPLIT_QKV", 0, 0, 16));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   // Opt-in until a GPU call measures it (session 18 landed it without one).

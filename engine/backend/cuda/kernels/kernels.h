@@ -116,6 +116,13 @@ template <typename T>
 cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* table, int64_t t, int num_heads,
                          int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream,
                          const L2Prefetch& prefetch = {}, const int32_t* kv_rows = nullptr, int64_t kv_cap = 0);
+// SplitQkvRope of a K-split projection: qkv is the sum of partials (fp32 [splits, T, width], summed
+// in split order), rounded to T as a GEMM would store it, then split and rotated as above. The
+// block per (row, head) kernel always (the 16-byte copy units read T).
+template <typename T>
+cudaError_t SplitQkvRopeOfPartials(const float* partials, int splits, const int32_t* positions, const double2* table,
+                                   int64_t t, int num_heads, int num_kv_heads, int head_dim, float max_wavelength, T* q,
+                                   T* k, T* v, cudaStream_t stream);
 // table [T][HD/2] = (cos, sin) of positions[r] / max_wavelength^(2i/HD), computed as SplitQkvRope
 // computes them (one thread per pair).
 cudaError_t RopeTable(const int32_t* positions, int64_t t, int head_dim, float max_wavelength, double2* table,
