@@ -296,6 +296,7 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
       // cuBLASLt's untimed first pick on both sides: two backends' timed picks may differ.
       auto run = [&](const char* stream, bool graph, const char* plan = "1") -> LayerResult {
         const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");
+        const ScopedEnv unsplit("BLURR_CUDA_SPLIT_RESIDUAL", "0");  // the streamed layer's plain twin
         const ScopedEnv env("BLURR_CUDA_L2_STREAM", stream);
         const ScopedEnv where("BLURR_CUDA_L2_STREAM_PLAN", plan);
         return RunOnNewBackend(dt, c, in, graph);

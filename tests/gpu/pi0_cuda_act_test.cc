@@ -77,6 +77,11 @@ int SplitResidual(const Backend& backend) {
   return info.ok() ? info->split_residual : -1;
 }
 
+int SplitQkv(const Backend& backend) {
+  const auto info = GetCudaBackendInfo(backend);
+  return info.ok() ? info->split_qkv : -1;
+}
+
 bool ClusterCombineOn(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
   return info.ok() && info->attention_cluster_combine;
@@ -109,7 +114,7 @@ Models* GetModels(const std::string& name) {
     const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_groups("BLURR_CUDA_ATTN_KEY_GROUPS", KeyGroupsOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_split("BLURR_CUDA_SPLIT_RESIDUAL", SplitResidual(*m->cuda_bf16) > 0 ? "0" : "4");
-    const ScopedEnv other_qkv("BLURR_CUDA_SPLIT_QKV", SplitResidual(*m->cuda_bf16) > 0 ? "0" : "4");
+    const ScopedEnv other_qkv("BLURR_CUDA_SPLIT_QKV", SplitQkv(*m->cuda_bf16) > 0 ? "0" : "4");
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;
@@ -119,6 +124,7 @@ Models* GetModels(const std::string& name) {
   EXPECT_NE(AttentionBatchOn(*m->cuda_bf16), AttentionBatchOn(*m->cuda_bf16_alt));
   EXPECT_NE(KeyGroupsOn(*m->cuda_bf16), KeyGroupsOn(*m->cuda_bf16_alt));
   EXPECT_NE(SplitResidual(*m->cuda_bf16) > 0, SplitResidual(*m->cuda_bf16_alt) > 0);
+  EXPECT_NE(SplitQkv(*m->cuda_bf16) > 0, SplitQkv(*m->cuda_bf16_alt) > 0);
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
                                 std::pair{m->cuda_bf16.get(), &m->bf16_model},
                                 std::pair{m->cuda_bf16_alt.get(), &m->bf16_alt_model}}) {
@@ -235,12 +241,14 @@ TEST_P(Pi0CudaActTest, RepeatedActsAreIdentical) {
 // layer, the vision tower's and the prefix's prefetch hints) only asks L2 for bytes early: the
 // chunk is bitwise the one without it, and the graph has the same kernels. Both backends take
 // cuBLASLt's untimed first pick (BLURR_CUDA_LT_AUTOTUNE=0): timed picks may differ between two
-// backends.
+// backends. The streamed layer is the plain composition's prefetching twin, so both run without the
+// K-split residual (BLURR_CUDA_SPLIT_RESIDUAL=0), which sums in another order.
 TEST_P(Pi0CudaActTest, L2StreamingLeavesTheChunkBitwise) {
   const auto& [config_name, preset] = GetParam();
   Models* m = GetModels(config_name);
   ASSERT_NE(m, nullptr);
   const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");
+  const ScopedEnv unsplit("BLURR_CUDA_SPLIT_RESIDUAL", "0");
   std::unique_ptr<Backend> backends[2];
   std::unique_ptr<Pi0Model> models[2];
   for (int on = 0; on < 2; ++on) {

@@ -91,9 +91,11 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            K slices into fp32 partials, each summed into the residual by
 //                            ResidualRmsNorm with the norm after it (the MLP's, and the next layer's
 //                            through DecoderLayerOp::h): no cuBLASLt split-K reduce, no separate
-//                            RmsNorm (0, off, until measured)
+//                            RmsNorm (default 4; 0 turns it off. H200, session 19: pi0 11.25-11.34
+//                            ms against 11.93 off; S = 2, 8, 16: 11.58, 11.42, 11.63)
 //   BLURR_CUDA_SPLIT_QKV     0-16: bf16 DecoderLayer with h runs its q|k|v projection as that many K
-//                            slices, summed by the q|k|v split kernel (0, off, until measured)
+//                            slices, summed by the q|k|v split kernel (0, off: with S = 4 on top of
+//                            the residual split, pi0 11.35 against 11.25 ms, blurr 4.37 against 4.46)
 //   BLURR_CUDA_ATTN_KEY_GROUPS  a tensor-core attention without the cluster combine, whose blocks
 //                            all fit at once (the expert's 7 x 6), runs 8-warp blocks: two groups
 //                            over the halves of each split, merged in shared memory (off until
@@ -1540,7 +1542,7 @@ class CudaBackend final : public Backend {
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   bool attention_key_groups_ = false;      // BLURR_CUDA_ATTN_KEY_GROUPS: two key groups a block where they fit
   bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
-  int split_residual_ = 0;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
+  int split_residual_ = 4;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
   int split_qkv_ = 0;                      // BLURR_CUDA_SPLIT_QKV: K slices of the layer's q|k|v (0: off)
   int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
   gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
@@ -1592,8 +1594,8 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   // Opt-in until a GPU call measures it (session 10 landed it without one).
   backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
-  // Off until a GPU call measures it (session 19 landed it without one).
-  BLURR_ASSIGN_OR_RETURN(backend->split_residual_, EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", 0, 0, 16));
+  BLURR_ASSIGN_OR_RETURN(backend->split_residual_,
+                         EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", backend->split_residual_, 0, 16));
   BLURR_ASSIGN_OR_RETURN(backend->split_qkv_, EnvInt("BLURR_CUDA_SPLIT_QKV", 0, 0, 16));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);

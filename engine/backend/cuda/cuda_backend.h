@@ -58,7 +58,7 @@ struct CudaBackendInfo {
   bool attention_key_groups = false;  // two key groups a tensor-core attention block (BLURR_CUDA_ATTN_KEY_GROUPS=1)
   int64_t attention_batch_launches = 0;  // batches it ran so (graph replays not counted)
   bool l2_stream = false;         // weights asked of L2 ahead of their GEMMs, PrefetchHint honoured (BLURR_CUDA_L2_STREAM=1)
-  int split_residual = 0;         // DecoderLayer's o / down as K slices into ResidualRmsNorm (BLURR_CUDA_SPLIT_RESIDUAL)
+  int split_residual = 4;         // DecoderLayer's o / down as K slices into ResidualRmsNorm (BLURR_CUDA_SPLIT_RESIDUAL)
   int split_qkv = 0;              // DecoderLayer's q|k|v as K slices into the split kernel (BLURR_CUDA_SPLIT_QKV)
 };
 // INVALID_ARGUMENT when `backend` is not a CUDA backend.
