@@ -148,32 +148,29 @@ bool SeesAnyKey(const AttnCase& c, int64_t i) {
 }
 
 // How the fused bf16 tensor-core kernel's splits merge: the defaults of the test (the cluster
-// combine off, so a combine kernel), in a cluster for every split problem
-// (BLURR_CUDA_ATTN_CLUSTER_COMBINE with no minimum of row blocks), or two key groups a block
-// where the plan allows them (BLURR_CUDA_ATTN_KEY_GROUPS, the combine kernel otherwise).
-enum class Merge { kCombineKernel, kCluster, kKeyGroups };
+// combine off, so a combine kernel), or in a cluster for every split problem
+// (BLURR_CUDA_ATTN_CLUSTER_COMBINE with no minimum of row blocks).
+enum class Merge { kCombineKernel, kCluster };
 
 // dtype, implementation, and for the fused bf16 kernels how the splits merge.
 using Param = std::tuple<DType, AttentionImpl, Merge>;
 
 std::string ParamName(const ::testing::TestParamInfo<Param>& info) {
-  const Merge merge = std::get<2>(info.param);
   return absl::StrCat(DTypeName(std::get<0>(info.param)),
                       std::get<1>(info.param) == AttentionImpl::kNaive ? "_naive" : "_fused",
-                      merge == Merge::kCluster ? "_cluster" : merge == Merge::kKeyGroups ? "_key_groups" : "");
+                      std::get<2>(info.param) == Merge::kCluster ? "_cluster" : "");
 }
 
 class CudaAttentionTest : public ::testing::TestWithParam<Param> {
  protected:
   void SetUp() override {
     BLURR_SKIP_WITHOUT_CUDA();
-    if (merge() != Merge::kCombineKernel && (dt() != DType::kBF16 || impl() != AttentionImpl::kFused)) {
-      GTEST_SKIP() << "the cluster combine and the key groups are the fused bf16 tensor-core kernel's";
+    if (cluster() && (dt() != DType::kBF16 || impl() != AttentionImpl::kFused)) {
+      GTEST_SKIP() << "the cluster combine is the fused bf16 tensor-core kernel's";
     }
     const ScopedEnv cluster_env("BLURR_CUDA_ATTN_CLUSTER_COMBINE", cluster() ? "1" : "0");
     // Every split problem takes the cluster (by default only those of 16+ row blocks do).
     const ScopedEnv cluster_blocks("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", cluster() ? "1" : "");
-    const ScopedEnv key_groups("BLURR_CUDA_ATTN_KEY_GROUPS", merge() == Merge::kKeyGroups ? "1" : "0");
     auto cuda = CreateCudaBackend(0, dt());
     ASSERT_TRUE(cuda.ok()) << cuda.status();
     cuda_ = *std::move(cuda);
@@ -279,8 +276,7 @@ class CudaAttentionTest : public ::testing::TestWithParam<Param> {
 INSTANTIATE_TEST_SUITE_P(Impls, CudaAttentionTest,
                          ::testing::Combine(::testing::Values(DType::kF32, DType::kBF16),
                                             ::testing::Values(AttentionImpl::kNaive, AttentionImpl::kFused),
-                                            ::testing::Values(Merge::kCombineKernel, Merge::kCluster,
-                                                              Merge::kKeyGroups)),
+                                            ::testing::Values(Merge::kCombineKernel, Merge::kCluster)),
                          ParamName);
 
 TEST_P(CudaAttentionTest, Pi0PrefixShapes) {

@@ -706,16 +706,14 @@ TEST_P(CudaOpTest, GemmRunsTheExpertProjections) {
   }
 }
 
-// PlanFusedAttention's options: a minimum split depth, the cluster combine (from a number of row
-// blocks), the key groups.
+// PlanFusedAttention's options: a minimum split depth and the cluster combine (from a number of
+// row blocks).
 gpu::FusedAttentionPlanOptions PlanOptions(int min_tiles, bool cluster = false,
-                                           int cluster_min_blocks = gpu::kClusterCombineMinBlocks,
-                                           bool key_groups = false) {
+                                           int cluster_min_blocks = gpu::kClusterCombineMinBlocks) {
   gpu::FusedAttentionPlanOptions o;
   o.min_tiles_per_split = min_tiles;
   o.cluster_combine = cluster;
   o.cluster_min_blocks = cluster_min_blocks;
-  o.key_groups = key_groups;
   return o;
 }
 
@@ -734,31 +732,6 @@ TEST(CudaPlannerTest, FusedAttentionSplitsRespectTheMinimumDepth) {
   EXPECT_EQ(one.num_splits, 1);
   EXPECT_EQ(one.scratch_bytes, 0u);
   EXPECT_FALSE(wide.cluster_combine);
-}
-
-// Two key groups a block (BLURR_CUDA_ATTN_KEY_GROUPS): the expert's suffix takes them at an even
-// split depth where all its blocks fit at once; the cluster combine, an odd depth, too many
-// blocks, the SIMT kernel or the switch off keep one group.
-TEST(CudaPlannerTest, KeyGroupsOnlyWhereTheyFit) {
-  const size_t scratch = size_t{64} << 20;
-  auto plan = [&](int64_t tq, int64_t tk, int min_tiles, bool cluster, bool groups, bool bf16 = true) {
-    return gpu::PlanFusedAttention(tq, tk, 8, 1, 256, bf16, 132, scratch, PlanOptions(min_tiles, cluster, 16, groups));
-  };
-  const gpu::FusedAttentionPlan suffix = plan(51, 355, 2, true, true);  // 7 blocks: below the cluster's 16
-  EXPECT_EQ(suffix.num_splits, 6);
-  EXPECT_EQ(suffix.tiles_per_split, 2);
-  EXPECT_FALSE(suffix.cluster_combine);
-  EXPECT_EQ(suffix.key_groups, 2);
-  EXPECT_EQ(plan(51, 355, 4, true, true).key_groups, 2);   // 3 splits of 4 tiles
-  EXPECT_EQ(plan(51, 355, 1, true, true).key_groups, 1);   // 1 tile a split: nothing to halve
-  EXPECT_EQ(plan(51, 355, 2, true, false).key_groups, 1);  // the switch off
-  EXPECT_EQ(plan(51, 355, 2, true, true, false).key_groups, 1);  // the SIMT kernel
-  const gpu::FusedAttentionPlan prefix = plan(304, 304, 2, true, true);  // 38 blocks: the cluster
-  EXPECT_TRUE(prefix.cluster_combine);
-  EXPECT_EQ(prefix.key_groups, 1);
-  const gpu::FusedAttentionPlan prefix_combine = plan(304, 304, 2, false, true);  // 38 x 5 blocks > 132
-  EXPECT_GT(prefix_combine.num_splits * 38, 132);
-  EXPECT_EQ(prefix_combine.key_groups, 1);
 }
 
 // A batch of robots' attention (AttentionFusedBatch): the row blocks of all problems fill the GPU

@@ -58,18 +58,13 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16, the other cluster-combine, batch, key-group, split-residual
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16, the other cluster-combine, batch, split-residual
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
 
 bool AttentionBatchOn(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
   return info.ok() && info->attention_batch;
-}
-
-bool KeyGroupsOn(const Backend& backend) {
-  const auto info = GetCudaBackendInfo(backend);
-  return info.ok() && info->attention_key_groups;
 }
 
 int SplitResidual(const Backend& backend) {
@@ -112,7 +107,6 @@ Models* GetModels(const std::string& name) {
   {
     const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
-    const ScopedEnv other_groups("BLURR_CUDA_ATTN_KEY_GROUPS", KeyGroupsOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_split("BLURR_CUDA_SPLIT_RESIDUAL", SplitResidual(*m->cuda_bf16) > 0 ? "0" : "4");
     const ScopedEnv other_qkv("BLURR_CUDA_SPLIT_QKV", SplitQkv(*m->cuda_bf16) > 0 ? "0" : "4");
     auto alt = CreateCudaBackend(0, DType::kBF16);
@@ -122,7 +116,6 @@ Models* GetModels(const std::string& name) {
   }
   EXPECT_NE(ClusterCombineOn(*m->cuda_bf16), ClusterCombineOn(*m->cuda_bf16_alt));
   EXPECT_NE(AttentionBatchOn(*m->cuda_bf16), AttentionBatchOn(*m->cuda_bf16_alt));
-  EXPECT_NE(KeyGroupsOn(*m->cuda_bf16), KeyGroupsOn(*m->cuda_bf16_alt));
   EXPECT_NE(SplitResidual(*m->cuda_bf16) > 0, SplitResidual(*m->cuda_bf16_alt) > 0);
   EXPECT_NE(SplitQkv(*m->cuda_bf16) > 0, SplitQkv(*m->cuda_bf16_alt) > 0);
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},

@@ -96,10 +96,6 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //   BLURR_CUDA_SPLIT_QKV     0-16: bf16 DecoderLayer with h runs its q|k|v projection as that many K
 //                            slices, summed by the q|k|v split kernel (0, off: with S = 4 on top of
 //                            the residual split, pi0 11.35 against 11.25 ms, blurr 4.37 against 4.46)
-//   BLURR_CUDA_ATTN_KEY_GROUPS  a tensor-core attention without the cluster combine, whose blocks
-//                            all fit at once (the expert's 7 x 6), runs 8-warp blocks: two groups
-//                            over the halves of each split, merged in shared memory (off until
-//                            measured; =1 turns it on)
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
 bool EnvSwitch(const char* name, bool default_on) {
@@ -390,7 +386,6 @@ class CudaBackend final : public Backend {
     info.attention_min_tiles_per_split = attention_min_tiles_;
     info.attention_cluster_combine = attention_cluster_combine_;
     info.attention_batch = attention_batch_;
-    info.attention_key_groups = attention_key_groups_;
     info.attention_batch_launches = attention_batch_launches_;
     info.l2_stream = l2_stream_;
     info.split_residual = split_residual_;
@@ -890,7 +885,6 @@ class CudaBackend final : public Backend {
           options.min_tiles_per_split = attention_min_tiles_;
           options.cluster_combine = attention_cluster_combine_;
           options.cluster_min_blocks = attention_cluster_min_blocks_;
-          options.key_groups = attention_key_groups_;
           const gpu::FusedAttentionPlan plan = gpu::PlanFusedAttention(
               tq, tk, num_heads, num_kv_heads, head_dim,
               tc_attention_ && act_ == DType::kBF16 && gpu::MqaOperandsAligned(q.raw(), k.raw(), v.raw(), out.raw()),
@@ -1540,7 +1534,6 @@ class CudaBackend final : public Backend {
   bool attention_batch_ = true;            // BLURR_CUDA_ATTN_BATCH: AttentionBatch as one launch
   int64_t attention_batch_launches_ = 0;
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
-  bool attention_key_groups_ = false;      // BLURR_CUDA_ATTN_KEY_GROUPS: two key groups a block where they fit
   bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   int split_residual_ = 4;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
   int split_qkv_ = 0;                      // BLURR_CUDA_SPLIT_QKV: K slices of the layer's q|k|v (0: off)
@@ -1599,8 +1592,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->split_qkv_, EnvInt("BLURR_CUDA_SPLIT_QKV", 0, 0, 16));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
-  // Opt-in until a GPU call measures it (session 18 landed it without one).
-  backend->attention_key_groups_ = EnvSwitch("BLURR_CUDA_ATTN_KEY_GROUPS", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
                          EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));
   BLURR_ASSIGN_OR_RETURN(backend->attention_min_tiles_,

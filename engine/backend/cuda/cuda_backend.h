@@ -55,7 +55,6 @@ struct CudaBackendInfo {
   int attention_min_tiles_per_split = 2;  // split-KV depth floor (BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT)
   bool attention_cluster_combine = true;  // split-KV merged in a cluster (BLURR_CUDA_ATTN_CLUSTER_COMBINE)
   bool attention_batch = true;    // AttentionBatch runs as one tensor-core launch in bf16 (BLURR_CUDA_ATTN_BATCH)
-  bool attention_key_groups = false;  // two key groups a tensor-core attention block (BLURR_CUDA_ATTN_KEY_GROUPS=1)
   int64_t attention_batch_launches = 0;  // batches it ran so (graph replays not counted)
   bool l2_stream = false;         // weights asked of L2 ahead of their GEMMs, PrefetchHint honoured (BLURR_CUDA_L2_STREAM=1)
   int split_residual = 4;         // DecoderLayer's o / down as K slices into ResidualRmsNorm (BLURR_CUDA_SPLIT_RESIDUAL)

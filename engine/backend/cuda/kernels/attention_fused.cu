@@ -120,11 +120,9 @@ cudaError_t Dispatch(const AttentionArgs<T>& args, const FusedAttentionPlan& pla
 
 bool FusedAttentionSupportsHeadDim(int head_dim) { return FlashSmemBytes(head_dim) != 0; }
 
-namespace {
-
-FusedAttentionPlan PlanSplits(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
-                              bool bf16_operands, int num_sms, size_t max_scratch_bytes, int min_tiles_per_split,
-                              bool cluster_combine, int cluster_min_blocks) {
+FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
+                                      bool bf16_operands, int num_sms, size_t max_scratch_bytes,
+                                      const FusedAttentionPlanOptions& options) {
   FusedAttentionPlan plan;
   const int64_t k_tiles = (tk + kFusedKeyTile - 1) / kFusedKeyTile;
   plan.tiles_per_split = static_cast<int>(k_tiles);
@@ -141,10 +139,10 @@ FusedAttentionPlan PlanSplits(int64_t tq, int64_t tk, int num_heads, int num_kv_
   // where each of a block's ~10 rows is summed over the splits by one block (H100, session 7: the
   // expert's 7 blocks, pi0 denoise 9.03 ms with the combine kernel, 9.24 ms with the cluster; the
   // prefix's 38 and SigLIP's 64 blocks ran faster with the cluster).
-  const bool cluster = mqa && cluster_combine && blocks >= cluster_min_blocks;
+  const bool cluster = mqa && options.cluster_combine && blocks >= options.cluster_min_blocks;
   int64_t splits = std::min<int64_t>({(resident + blocks - 1) / blocks, k_tiles,
                                       cluster ? int64_t{kMaxClusterSplits} : int64_t{kMaxSplits},
-                                      std::max<int64_t>(1, k_tiles / std::max(min_tiles_per_split, 1))});
+                                      std::max<int64_t>(1, k_tiles / std::max(options.min_tiles_per_split, 1))});
   while (splits > 1) {
     const int64_t per_split = (k_tiles + splits - 1) / splits;
     const int64_t used = (k_tiles + per_split - 1) / per_split;  // no empty trailing split
@@ -163,24 +161,6 @@ FusedAttentionPlan PlanSplits(int64_t tq, int64_t tk, int num_heads, int num_kv_
       return plan;
     }
     splits /= 2;
-  }
-  return plan;
-}
-
-}  // namespace
-
-FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
-                                      bool bf16_operands, int num_sms, size_t max_scratch_bytes,
-                                      const FusedAttentionPlanOptions& options) {
-  FusedAttentionPlan plan =
-      PlanSplits(tq, tk, num_heads, num_kv_heads, head_dim, bf16_operands, num_sms, max_scratch_bytes,
-                 options.min_tiles_per_split, options.cluster_combine, options.cluster_min_blocks);
-  // Two key groups a block: its 8 warps and doubled shared memory take an SM each, so only where
-  // all blocks fit at once (the expert's suffix: 7 row blocks x 6 splits).
-  if (options.key_groups && MqaTensorCoreAttention(bf16_operands, num_heads, num_kv_heads, head_dim) &&
-      !plan.cluster_combine && plan.tiles_per_split >= 2 && plan.tiles_per_split % 2 == 0 &&
-      MqaAttentionBlocks(tq, num_heads, num_kv_heads) * plan.num_splits <= num_sms) {
-    plan.key_groups = 2;
   }
   return plan;
 }

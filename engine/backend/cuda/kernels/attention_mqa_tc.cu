@@ -167,67 +167,6 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   MqaBlockStore<HD>(p, r0, kv_head, blockIdx.z, acc, threadIdx.x);
 }
 
-// MqaFlashKernel with two key groups (FusedAttentionPlan::key_groups == 2): 8 warps, group g of
-// 4 warps running the block body over the half g of split blockIdx.z's key tiles (tiles_per_split
-// even: half-splits 2z and 2z + 1 of tiles_per_split / 2 tiles) in its own staging tile with its
-// own barrier. Group 1 then leaves its unnormalized O and (max, sum) over its staging tile, and
-// group 0 merges them into its own, with the weights of the split-KV combine (exp(m_g − max)),
-// and stores the block's result as split z: O / l with one split, else the partials the combine
-// kernel reads. Twice the warps of MqaFlashKernel on half the serial tiles each; the merge is in
-// a fixed order, so bitwise repeatable.
-template <int HD>
-__global__ void __launch_bounds__(2 * kThreads) MqaFlashGroupsKernel(const __grid_constant__ MqaParams p) {
-  using S = MqaShape<HD>;
-  extern __shared__ __align__(16) unsigned char smem_raw[];
-  __shared__ MqaBlockShared sh[2];
-  const int group = static_cast<int>(threadIdx.x) / kThreads;
-  const int tid = static_cast<int>(threadIdx.x) % kThreads;
-  const int r0 = blockIdx.x * kRows;
-  const int kv_head = blockIdx.y;
-  MqaParams half = p;
-  half.tiles_per_split = p.tiles_per_split / 2;
-  MqaAccum<HD> acc;
-  const MqaGroupSync sync{1 + group};
-  MqaBlockAccumulate<HD>(half, r0, kv_head, 2 * static_cast<int>(blockIdx.z) + group,
-                         smem_raw + group * S::kSmemBytes, sh[group], tid, sync, acc);
-  if (p.num_splits == 1) IssueL2Prefetch(p.prefetch);  // no combine kernel follows
-  // Group 1's partial over its own staging tile, once every copy into it has landed (a group with
-  // no tiles leaves the block body without a barrier after its last wait).
-  float* po = reinterpret_cast<float*>(smem_raw + S::kSmemBytes);
-  float* pm = po + kRows * S::kOStride;
-  float* pl = pm + kRows;
-  const int warp = tid >> 5;
-  const int lane = tid & 31;
-  const int g = lane >> 2;
-  const int t = lane & 3;
-  if (group == 1) {
-    sync.Sync();
-    StoreSharedPartial<HD, S::kOStride>(acc.o, acc.m_run, acc.l_run, po, tid);
-  }
-  __syncthreads();
-  if (group == 1) return;
-#pragma unroll
-  for (int h = 0; h < 2; ++h) {
-    const int lr = warp * 16 + g + 8 * h;
-    const float m0 = acc.m_run[h];
-    const float m1 = pm[lr];
-    const float m = fmaxf(m0, m1);
-    const float w0 = m0 == -INFINITY ? 0.0f : expf(m0 - m);  // m = −inf: both empty, both 0
-    const float w1 = m1 == -INFINITY ? 0.0f : expf(m1 - m);
-#pragma unroll
-    for (int n = 0; n < S::kDimTiles; ++n) {
-      if (8 * n < HD) {
-        const float2 o1 = *reinterpret_cast<const float2*>(po + lr * S::kOStride + 8 * n + 2 * t);
-        acc.o[n][2 * h] = acc.o[n][2 * h] * w0 + o1.x * w1;
-        acc.o[n][2 * h + 1] = acc.o[n][2 * h + 1] * w0 + o1.y * w1;
-      }
-    }
-    acc.l_run[h] = acc.l_run[h] * w0 + pl[lr] * w1;
-    acc.m_run[h] = m;
-  }
-  MqaBlockStore<HD>(p, r0, kv_head, blockIdx.z, acc, tid);
-}
-
 // Launches an MQA kernel on `grid` with its block and shared memory; with `cluster`, the grid's z
 // extent (the splits of a row block) as one thread-block cluster.
 template <int HD, typename Params>
@@ -273,12 +212,6 @@ cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan&
   p.cluster_combine = cluster ? 1 : 0;
   const dim3 grid(static_cast<unsigned>(blocks), static_cast<unsigned>(args.num_kv_heads),
                   static_cast<unsigned>(plan.num_splits));
-  if (plan.key_groups == 2) {
-    if (cluster || p.tiles_per_split < 2 || p.tiles_per_split % 2 != 0) return cudaErrorInvalidValue;
-    MqaFlashGroupsKernel<HD><<<grid, 2 * kThreads, 2 * MqaShape<HD>::kSmemBytes, stream>>>(p);
-    return cudaGetLastError();
-  }
-  if (plan.key_groups != 1) return cudaErrorInvalidValue;
   return LaunchMqaGrid<HD>(MqaFlashKernel<HD>, grid, cluster, p, stream);
 }
 
@@ -375,9 +308,6 @@ cudaError_t RaiseSmem() {
   const cudaError_t single = cudaFuncSetAttribute(MqaFlashKernel<HD>, cudaFuncAttributeMaxDynamicSharedMemorySize,
                                                   static_cast<int>(MqaShape<HD>::kSmemBytes));
   if (single != cudaSuccess) return single;
-  const cudaError_t groups = cudaFuncSetAttribute(MqaFlashGroupsKernel<HD>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                                  static_cast<int>(2 * MqaShape<HD>::kSmemBytes));
-  if (groups != cudaSuccess) return groups;
   return cudaFuncSetAttribute(MqaFlashBatchKernel<HD>, cudaFuncAttributeMaxDynamicSharedMemorySize,
                               static_cast<int>(MqaShape<HD>::kSmemBytes));
 }

@@ -289,23 +289,6 @@ struct MqaCtaSync {
   __device__ __forceinline__ bool Or(bool v) const { return __syncthreads_or(v ? 1 : 0) != 0; }
 };
 
-// The barrier of one of a block's two key groups (MqaFlashGroupsKernel): warps 4g..4g+3 on named
-// barrier 1 + g (barrier 0 is __syncthreads').
-struct MqaGroupSync {
-  int id;
-  __device__ __forceinline__ void Sync() const { asm volatile("bar.sync %0, %1;" ::"r"(id), "n"(kThreads) : "memory"); }
-  __device__ __forceinline__ bool Or(bool v) const {
-    int any;
-    asm volatile(
-        "{\n\t.reg .pred p, q;\n\tsetp.ne.u32 p, %1, 0;\n\tbar.red.or.pred q, %2, %3, p;\n\t"
-        "selp.s32 %0, 1, 0, q;\n\t}"
-        : "=r"(any)
-        : "r"(static_cast<unsigned>(v)), "r"(id), "n"(kThreads)
-        : "memory");
-    return any != 0;
-  }
-};
-
 // A block's small shared state (besides the staging tile of MqaShape::kSmemBytes).
 struct MqaBlockShared {
   int row_len[kRows];

@@ -178,11 +178,6 @@ struct FusedAttentionPlan {
   // The tensor-core kernel's splits of a row block run as one thread-block cluster and merge in
   // distributed shared memory: one kernel, no scratch, at most kMaxClusterSplits splits.
   bool cluster_combine = false;
-  // 2: each block of the tensor-core kernel runs two groups of 4 warps over the two halves of its
-  // split's key tiles and merges them in shared memory (twice the warps and half the serial tiles
-  // a warp; twice the shared memory, so one block an SM): only without the cluster combine, with
-  // an even number of tiles per split, and where every block is resident at once.
-  int key_groups = 1;
 };
 inline constexpr int kMaxClusterSplits = 8;  // the portable cluster size
 // Problems of fewer row blocks (before splitting) keep the combine kernel.
@@ -197,8 +192,6 @@ struct FusedAttentionPlanOptions {
   // no scratch.
   bool cluster_combine = false;
   int cluster_min_blocks = kClusterCombineMinBlocks;
-  // A tensor-core plan that qualifies takes FusedAttentionPlan::key_groups = 2.
-  bool key_groups = false;
 };
 // Chooses the split for a device of `num_sms` multiprocessors, never needing more scratch than
 // `max_scratch_bytes` (falls back to fewer splits, down to 1 which needs none). bf16 problems of
