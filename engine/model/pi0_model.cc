@@ -400,7 +400,7 @@ absl::Status Pi0Model::ReserveBatch(int max_batch) {
 constexpr int64_t kFusedMaxRows = 64;
 
 absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, absl::Span<const AttentionCall> attention,
-                                AttentionImpl impl) {
+                                AttentionImpl impl, const Tensor& final_norm) {
   Arena& ar = *arena_;
   const GemmaConfig& g = config_.llm;  // heads and head dim are shared by both experts
   const float scale = 1.0f / std::sqrt(static_cast<float>(g.head_dim));
@@ -451,9 +451,11 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
     op.h = suffix->h;
     op.h_ready = h_ready;
     const bool next_fused = layer + 1 < suffix->cfg->depth && layer + 1 < suffix->kv_only_from_layer;
+    const bool last = layer + 1 == suffix->cfg->depth && final_norm.defined();
     if (next_fused) op.next_attn_norm = suffix->layers[layer + 1].attn_norm;
+    if (last) op.next_attn_norm = final_norm;
     BLURR_RETURN_IF_ERROR(backend_->DecoderLayer(op));
-    if (next_fused) {
+    if (next_fused || last) {
       normed_segment_ = suffix;
       normed_layer_ = layer + 1;
     }
@@ -1178,8 +1180,15 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
   const Tensor action_rows = ar.sx.Slice(nb, nb * s);
   const Tensor action_normed = ar.sh.Slice(nb, nb * s);
   const float dt = -1.0f / static_cast<float>(opt.num_steps);
-  auto finish_step = [&]() -> absl::Status {
-    BLURR_RETURN_IF_ERROR(backend_->RmsNorm(action_rows, w_.expert_final_norm, ge.rms_norm_eps, action_normed));
+  // `seg`: the segment of the step's layers, whose last layer may have left the final norm of all
+  // its rows in its h (RunLayer's final_norm), action_normed's rows among them.
+  auto finish_step = [&](const Segment* seg) -> absl::Status {
+    const bool normed = seg != nullptr && normed_segment_ == seg && normed_layer_ == ge.depth;
+    normed_segment_ = nullptr;
+    normed_layer_ = -1;
+    if (!normed) {
+      BLURR_RETURN_IF_ERROR(backend_->RmsNorm(action_rows, w_.expert_final_norm, ge.rms_norm_eps, action_normed));
+    }
     BLURR_RETURN_IF_ERROR(backend_->Gemm(action_normed, w_.action_out_w, w_.action_out_b, GemmEpilogue::kNone,
                                          GemmOutput::kOverwrite, ar.v_t.Slice(0, bh)));
     return backend_->EulerUpdate(ar.x_t.Slice(0, bh), ar.v_t.Slice(0, bh), dt);
@@ -1213,10 +1222,10 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
         if (state_row) BLURR_RETURN_IF_ERROR(state_token());
         BLURR_RETURN_IF_ERROR(DenoiseStepHeads(lead, k, nb, action_rows));
         for (int l = 0; l < ge.depth; ++l) {
-          BLURR_RETURN_IF_ERROR(
-              RunLayer(l, nullptr, seg, state_row ? suffix_attention : actions_attention, opt.attention));
+          BLURR_RETURN_IF_ERROR(RunLayer(l, nullptr, seg, state_row ? suffix_attention : actions_attention,
+                                         opt.attention, w_.expert_final_norm));
         }
-        BLURR_RETURN_IF_ERROR(finish_step());
+        BLURR_RETURN_IF_ERROR(finish_step(seg));
       }
       return absl::OkStatus();
     }));
@@ -1235,7 +1244,7 @@ absl::StatusOr<std::vector<ActResult>> Pi0Model::ActBatch(absl::Span<const Pi0Ep
           const AttentionCall call{q0, m.p + s - q0, 0, m.p + s};
           BLURR_RETURN_IF_ERROR(RunLayer(l, &prefix, &suffix, absl::MakeConstSpan(&call, 1), opt.attention));
         }
-        BLURR_RETURN_IF_ERROR(finish_step());
+        BLURR_RETURN_IF_ERROR(finish_step(nullptr));
       }
       return absl::OkStatus();
     }));

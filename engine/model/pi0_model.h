@@ -222,8 +222,10 @@ class Pi0Model {
                         int64_t* graph_kernels, GraphUse* use);
   // One Gemma layer over up to two segments; `attention` lists the attention calls, whose queries
   // are rows of the segments (both segments share them in the joint pass of spec 2.5).
+  // `final_norm`: the norm after the suffix's last layer (the expert's final norm), which a fused
+  // last layer leaves in the suffix's h (normed_layer_ then reads the depth).
   absl::Status RunLayer(int layer, Segment* prefix, Segment* suffix, absl::Span<const AttentionCall> attention,
-                        AttentionImpl impl);
+                        AttentionImpl impl, const Tensor& final_norm = Tensor());
   // The segment and layer whose attention norm the last RunLayer left in the segment's h
   // (DecoderLayerOp::next_attn_norm), which that layer then reads (h_ready); null / -1 when none.
   const Segment* normed_segment_ = nullptr;

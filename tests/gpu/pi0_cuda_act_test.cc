@@ -58,7 +58,7 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16, the other cluster-combine, batch, split-residual
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16, the other cluster-combine, batch, both K-splits
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
 

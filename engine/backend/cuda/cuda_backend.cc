@@ -1589,7 +1589,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
   BLURR_ASSIGN_OR_RETURN(backend->split_residual_,
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", backend->split_residual_, 0, 16));
-  BLURR_ASSIGN_OR_RETURN(backend->split_qkv_, EnvInt("BLURR_CUDA_SPLIT_QKV", 0, 0, 16));
+  BLURR_ASSIGN_OR_RETURN(backend->split_qkv_, EnvInt("BLURR_CUDA_SPLIT_QKV", backend->split_qkv_, 0, 16));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
