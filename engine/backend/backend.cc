@@ -106,6 +106,15 @@ absl::Status Backend::AttentionBatch(absl::Span<const AttentionProblem> problems
   return absl::OkStatus();
 }
 
+absl::Status Backend::GemmResidualNorm(const Tensor& in, const Tensor& w, const Tensor& bias, const Tensor& x,
+                                       const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out) {
+  // Every argument is checked before x changes.
+  BLURR_RETURN_IF_ERROR(op_checks::CheckGemmResidualNorm(in, w, bias, x, norm_w, norm_b, eps, out));
+  BLURR_RETURN_IF_ERROR(Gemm(in, w, bias, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
+  if (!norm_w.defined()) return absl::OkStatus();
+  return norm_b.defined() ? LayerNorm(x, norm_w, norm_b, eps, out) : RmsNorm(x, norm_w, eps, out);
+}
+
 absl::Status Backend::DecoderLayer(const DecoderLayerOp& op) {
   BLURR_RETURN_IF_ERROR(op_checks::CheckDecoderLayerRows(op));
   const int64_t t = op.x.dim(0);

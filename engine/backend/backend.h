@@ -179,6 +179,14 @@ class Backend {
   virtual absl::Status RmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
                                    const Tensor& bias, GemmEpilogue epilogue, const Tensor& y) = 0;
 
+  // A residual projection and the norm after it: x [M, N] += in [M, K] · w [N, K]ᵀ + bias [N] (bias
+  // may be undefined); then, with norm_w [N] defined, out [M, N] = RmsNorm(x, norm_w, eps), or with
+  // norm_b [N] also defined, LayerNorm(x, norm_w, norm_b, eps) (out may not alias x). The same
+  // contract as Gemm with GemmOutput::kAccumulate followed by that norm, which the default runs; a
+  // backend may reduce the projection and normalize in one kernel.
+  virtual absl::Status GemmResidualNorm(const Tensor& in, const Tensor& w, const Tensor& bias, const Tensor& x,
+                                        const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out);
+
   // out [M, C] = x · rsqrt(mean(x²) + eps) · (1 + w [C])    (Gemma's offset-form RMSNorm)
   virtual absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) = 0;
   // out [M, C] = (x − mean) · rsqrt(var + eps) · w [C] + b [C]

@@ -194,6 +194,21 @@ absl::Status CheckLayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, f
   return CheckRowNorm(kOp, x, w, b, eps, out);
 }
 
+absl::Status CheckGemmResidualNorm(const Tensor& in, const Tensor& w, const Tensor& bias, const Tensor& x,
+                                   const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out) {
+  constexpr absl::string_view kOp = "GemmResidualNorm";
+  GemmShape shape;
+  BLURR_RETURN_IF_ERROR(CheckGemm(kOp, in, w, bias, GemmEpilogue::kNone, GemmOutput::kAccumulate, x, &shape));
+  if (!norm_w.defined()) {
+    if (norm_b.defined()) return absl::InvalidArgumentError(absl::StrCat(kOp, ": norm_b is defined but norm_w is not"));
+    return absl::OkStatus();
+  }
+  if (!out.defined()) return absl::InvalidArgumentError(absl::StrCat(kOp, ": out is undefined (norm_w is defined)"));
+  if (out.raw() == x.raw()) return absl::InvalidArgumentError(absl::StrCat(kOp, ": out may not alias x"));
+  if (norm_b.defined()) return CheckLayerNorm(x, norm_w, norm_b, eps, out);
+  return CheckRmsNorm(x, norm_w, eps, out);
+}
+
 absl::Status CheckAdd(const Tensor& a, const Tensor& b, const Tensor& out, AddShape* shape) {
   constexpr absl::string_view kOp = "Add";
   if (out.shape() != a.shape()) return ShapeError(kOp, "out", ShapeToString(a.shape()), out);

@@ -49,6 +49,10 @@ absl::Status CheckRmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, 
 absl::Status CheckRmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out);
 // LayerNorm: RmsNorm's contract plus b [C].
 absl::Status CheckLayerNorm(const Tensor& x, const Tensor& w, const Tensor& b, float eps, const Tensor& out);
+// GemmResidualNorm's shapes: the accumulating Gemm's, then RmsNorm's (norm_b undefined) or
+// LayerNorm's of x into out when norm_w is defined; norm_b needs norm_w; out may not alias x.
+absl::Status CheckGemmResidualNorm(const Tensor& in, const Tensor& w, const Tensor& bias, const Tensor& x,
+                                   const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out);
 
 // Add: out the shape of a; b the shape of a, or b [C] broadcast over the rows of a [M, C].
 // Sets a as the matrix the kernels walk on success.

@@ -408,9 +408,11 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
     return AttentionMask{ar.kv_len.Slice(call.q_row0, call.q_row0 + call.q_rows),
                          ar.key_valid.Slice(call.key_row0, call.key_row0 + call.key_rows)};
   };
-  const bool h_ready = normed_segment_ == suffix && normed_layer_ == layer;
+  // The segment whose h already holds this layer's attention norm (the layer before left it).
+  const Segment* carried = normed_layer_ == layer ? normed_segment_ : nullptr;
   normed_segment_ = nullptr;
   normed_layer_ = -1;
+  const bool h_ready = carried != nullptr && carried == suffix;
   // One small segment of one episode whose rows are exactly the queries (the action expert's
   // suffix in the denoise): the whole layer is one backend op, which a backend may run as one kernel.
   if (prefix == nullptr && suffix != nullptr && suffix->rows() <= kFusedMaxRows && !suffix->batched() &&
@@ -482,7 +484,7 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
                                                      k_out, v_out));
       continue;
     }
-    BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.attn_norm, eps, seg->h));
+    if (carried != seg) BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.attn_norm, eps, seg->h));
     const Tensor qkv_all = seg->qkv.ReshapeOrDie({seg->rows(), g.qkv_dim()});
     BLURR_ASSIGN_OR_RETURN(const Tensor qkv, Tensor::FromStorage(qkv_all.storage(), qkv_all.byte_offset(),
                                                                  qkv_all.dtype(), {seg->rows(), qkv_w.dim(0)}));
@@ -513,19 +515,32 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
   for (Segment* seg : {prefix, suffix}) {
     if (seg == nullptr || layer >= seg->kv_only_from_layer) continue;
     const GemmaLayerWeights& w = seg->layers[layer];
+    const float eps = seg->cfg->rms_norm_eps;
     const Tensor attn = ar.attn.Slice(seg->q_row0, seg->q_row0 + seg->rows());
-    BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, w.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
     if (seg->rows() <= kFusedMaxRows) {
-      BLURR_RETURN_IF_ERROR(backend_->RmsNormGemm(seg->x, w.ffw_norm, seg->cfg->rms_norm_eps, w.gate_up_w, Tensor(),
-                                                  GemmEpilogue::kGeluTanhGate, seg->act));
-    } else {
-      BLURR_RETURN_IF_ERROR(backend_->RmsNorm(seg->x, w.ffw_norm, seg->cfg->rms_norm_eps, seg->h));
       BLURR_RETURN_IF_ERROR(
-          backend_->Gemm(seg->h, w.gate_up_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, seg->mlp));
-      BLURR_RETURN_IF_ERROR(backend_->GeluTanhGate(seg->mlp, seg->act));
+          backend_->Gemm(attn, w.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
+      BLURR_RETURN_IF_ERROR(
+          backend_->RmsNormGemm(seg->x, w.ffw_norm, eps, w.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, seg->act));
+      BLURR_RETURN_IF_ERROR(
+          backend_->Gemm(seg->act, w.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
+      continue;
     }
+    // Longer segments (the prefix, a batch of robots): each residual projection with the norm after
+    // it as one GemmResidualNorm. The down projection also leaves the next layer's attention norm
+    // in h when this call runs one segment (the next layer then skips its RmsNorm).
+    BLURR_RETURN_IF_ERROR(backend_->GemmResidualNorm(attn, w.o_w, Tensor(), seg->x, w.ffw_norm, Tensor(), eps, seg->h));
     BLURR_RETURN_IF_ERROR(
-        backend_->Gemm(seg->act, w.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, seg->x));
+        backend_->Gemm(seg->h, w.gate_up_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, seg->mlp));
+    BLURR_RETURN_IF_ERROR(backend_->GeluTanhGate(seg->mlp, seg->act));
+    const bool carry = (prefix == nullptr || suffix == nullptr) && layer + 1 < seg->cfg->depth;
+    const Tensor next_norm = carry ? seg->layers[layer + 1].attn_norm : Tensor();
+    BLURR_RETURN_IF_ERROR(backend_->GemmResidualNorm(seg->act, w.down_w, Tensor(), seg->x, next_norm, Tensor(), eps,
+                                                     carry ? seg->h : Tensor()));
+    if (carry) {
+      normed_segment_ = seg;
+      normed_layer_ = layer + 1;
+    }
   }
   return absl::OkStatus();
 }
@@ -580,9 +595,16 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
   const float eps = vc.layer_norm_eps;
   const float scale = 1.0f / std::sqrt(static_cast<float>(vc.head_dim()));
   BLURR_RETURN_IF_ERROR(backend_->PatchEmbed(ar.images.Slice(0, n), w_.patch_w, w_.patch_b, w_.pos_emb, x));
+  // h holds the first LayerNorm of each layer on entry: the layer before computed it with its fc2's
+  // residual add (GemmResidualNorm), the first layer's comes here; the last layer's fc2 leaves the
+  // post-LayerNorm.
+  if (w_.vision.empty()) {
+    BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, w_.post_ln_w, w_.post_ln_b, eps, h));
+  } else {
+    BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, w_.vision[0].ln1_w, w_.vision[0].ln1_b, eps, h));
+  }
   for (size_t layer = 0; layer < w_.vision.size(); ++layer) {
     const VisionLayerWeights& l = w_.vision[layer];
-    BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, l.ln1_w, l.ln1_b, eps, h));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.qkv_w, l.qkv_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv));
     // The split and the attention after it move few bytes: the layer's other weights can stream in
     // meanwhile (a hint, Backend::PrefetchHint), and the next layer's q|k|v during the MLP.
@@ -596,13 +618,14 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
                         AttentionMask{ar.vision_kv_len, Tensor()}, attn.Slice(i * t, (i + 1) * t)});
     }
     BLURR_RETURN_IF_ERROR(backend_->AttentionBatch(images, vc.num_heads, vc.num_heads, vc.head_dim(), scale, impl));
-    BLURR_RETURN_IF_ERROR(backend_->Gemm(attn, l.o_w, l.o_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
-    if (layer + 1 < w_.vision.size()) backend_->PrefetchHint({w_.vision[layer + 1].qkv_w});
-    BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, l.ln2_w, l.ln2_b, eps, h));
+    const bool last = layer + 1 == w_.vision.size();
+    if (!last) backend_->PrefetchHint({w_.vision[layer + 1].qkv_w});
+    BLURR_RETURN_IF_ERROR(backend_->GemmResidualNorm(attn, l.o_w, l.o_b, x, l.ln2_w, l.ln2_b, eps, h));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.fc1_w, l.fc1_b, GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite, mlp));
-    BLURR_RETURN_IF_ERROR(backend_->Gemm(mlp, l.fc2_w, l.fc2_b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x));
+    const Tensor& next_w = last ? w_.post_ln_w : w_.vision[layer + 1].ln1_w;
+    const Tensor& next_b = last ? w_.post_ln_b : w_.vision[layer + 1].ln1_b;
+    BLURR_RETURN_IF_ERROR(backend_->GemmResidualNorm(mlp, l.fc2_w, l.fc2_b, x, next_w, next_b, eps, h));
   }
-  BLURR_RETURN_IF_ERROR(backend_->LayerNorm(x, w_.post_ln_w, w_.post_ln_b, eps, h));
   return backend_->Gemm(h, w_.proj_w, w_.proj_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, out_rows);
 }
 

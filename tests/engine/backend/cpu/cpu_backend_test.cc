@@ -673,6 +673,44 @@ TEST_F(CpuBackendTest, DecoderLayerIsItsCompositionOfOps) {
   ExpectInvalid(backend_->DecoderLayer(bad), {"DecoderLayer", "next_attn_norm"});
 }
 
+// GemmResidualNorm's default is Gemm (accumulating into x) then RmsNorm or LayerNorm, bitwise, and
+// every argument is checked before x changes.
+TEST_F(CpuBackendTest, GemmResidualNormIsGemmThenNorm) {
+  const int64_t m = 5, n = 16, k = 12;
+  const Tensor in = Random({m, k}), w = Random({n, k}, 0.3f), bias = Random({n}), nw = Random({n}, 0.1f);
+  const Tensor nb = Random({n}, 0.1f);
+  for (int norm = 0; norm < 3; ++norm) {
+    for (bool with_bias : {false, true}) {
+      SCOPED_TRACE(absl::StrCat("norm ", norm, " bias ", with_bias));
+      const Tensor b = with_bias ? bias : Tensor();
+      const Tensor gain = norm > 0 ? nw : Tensor(), shift = norm == 2 ? nb : Tensor();
+      Tensor x = Random({m, n}), x2 = Alloc(DType::kF32, {m, n});
+      ASSERT_TRUE(backend_->Copy(x, x2).ok());
+      Tensor out = Alloc(DType::kF32, {m, n}), out2 = Alloc(DType::kF32, {m, n});
+      ASSERT_TRUE(backend_->GemmResidualNorm(in, w, b, x, gain, shift, 1e-6f, out).ok());
+      ASSERT_TRUE(backend_->Gemm(in, w, b, GemmEpilogue::kNone, GemmOutput::kAccumulate, x2).ok());
+      if (norm == 1) {
+        ASSERT_TRUE(backend_->RmsNorm(x2, nw, 1e-6f, out2).ok());
+      } else if (norm == 2) {
+        ASSERT_TRUE(backend_->LayerNorm(x2, nw, nb, 1e-6f, out2).ok());
+      }
+      EXPECT_EQ(Values(x), Values(x2));
+      EXPECT_EQ(Values(out), Values(out2));
+    }
+  }
+  Tensor x = Random({m, n});
+  const std::vector<double> x0 = Values(x);
+  Tensor out = Alloc(DType::kF32, {m, n});
+  ExpectInvalid(backend_->GemmResidualNorm(in, w, Tensor(), x, Tensor(), nb, 1e-6f, out),
+                {"GemmResidualNorm", "norm_b"});
+  ExpectInvalid(backend_->GemmResidualNorm(in, w, Tensor(), x, nw, Tensor(), 1e-6f, x), {"GemmResidualNorm", "alias"});
+  ExpectInvalid(backend_->GemmResidualNorm(in, w, Tensor(), x, nw, Tensor(), 1e-6f, Tensor()),
+                {"GemmResidualNorm", "out"});
+  ExpectInvalid(backend_->GemmResidualNorm(in, w, Tensor(), x, Random({n + 1}), Tensor(), 1e-6f, out), {"RmsNorm"});
+  ExpectInvalid(backend_->GemmResidualNorm(x, w, Tensor(), x, nw, Tensor(), 1e-6f, out), {"GemmResidualNorm"});
+  EXPECT_EQ(Values(x), x0);  // no failed call changed x
+}
+
 TEST_F(CpuBackendTest, GemmAccumulateAddsToOutput) {
   const GemmShape shapes[] = {{1, 5, 17}, {51, 33, 72}, {67, 128, 17}};
   for (const GemmShape& s : shapes) {
