@@ -317,11 +317,11 @@ TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise
 }
 
 // BLURR_CUDA_SPLIT_RESIDUAL=S (bf16): o and down run as S K-slices into fp32 partials, each
-// reduced into the residual by ResidualRmsNorm together with the norm after it (the MLP's; the next
-// layer's into h); BLURR_CUDA_SPLIT_QKV=S: q|k|v as K-slices that the split kernel sums. At every shape and slice count (S = 16 runs fewer where the slices would not be
-// multiples of 128), with h on entry (h_ready) and without, the layer matches the CPU reference's
-// x and h, and its graph replay is bitwise its eager run. S = 0 is the plain composition with the
-// carried norm.
+// reduced into the residual by ResidualNorm together with the norm after it (the MLP's; the next
+// layer's into h); BLURR_CUDA_SPLIT_QKV=S: q|k|v as K-slices that the split kernel sums. At every
+// shape and slice count (fewer run where the slices would not be multiples of 8 elements), with h
+// on entry (h_ready) and without, the layer matches the CPU reference's x and h, and its graph
+// replay is bitwise its eager run. S = 0 is the plain composition with the carried norm.
 TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheReference) {
   Rng rng(2026'12'23);
   for (const LayerCase& c : Cases()) {

@@ -58,7 +58,7 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16, the other cluster-combine, batch, both K-splits
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16, the other cluster-combine, batch, K-split settings
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
 
@@ -75,6 +75,11 @@ int SplitResidual(const Backend& backend) {
 int SplitQkv(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
   return info.ok() ? info->split_qkv : -1;
+}
+
+int SplitResidualNorm(const Backend& backend) {
+  const auto info = GetCudaBackendInfo(backend);
+  return info.ok() ? info->split_residual_norm : -1;
 }
 
 bool ClusterCombineOn(const Backend& backend) {
@@ -109,6 +114,7 @@ Models* GetModels(const std::string& name) {
     const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_split("BLURR_CUDA_SPLIT_RESIDUAL", SplitResidual(*m->cuda_bf16) > 0 ? "0" : "4");
     const ScopedEnv other_qkv("BLURR_CUDA_SPLIT_QKV", SplitQkv(*m->cuda_bf16) > 0 ? "0" : "4");
+    const ScopedEnv other_norm("BLURR_CUDA_SPLIT_RESIDUAL_NORM", SplitResidualNorm(*m->cuda_bf16) > 0 ? "0" : "4");
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;
@@ -118,6 +124,7 @@ Models* GetModels(const std::string& name) {
   EXPECT_NE(AttentionBatchOn(*m->cuda_bf16), AttentionBatchOn(*m->cuda_bf16_alt));
   EXPECT_NE(SplitResidual(*m->cuda_bf16) > 0, SplitResidual(*m->cuda_bf16_alt) > 0);
   EXPECT_NE(SplitQkv(*m->cuda_bf16) > 0, SplitQkv(*m->cuda_bf16_alt) > 0);
+  EXPECT_NE(SplitResidualNorm(*m->cuda_bf16) > 0, SplitResidualNorm(*m->cuda_bf16_alt) > 0);
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
                                 std::pair{m->cuda_bf16.get(), &m->bf16_model},
                                 std::pair{m->cuda_bf16_alt.get(), &m->bf16_alt_model}}) {

@@ -89,10 +89,14 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            (default 16: the expert's 7 keep the combine kernel)
 //   BLURR_CUDA_SPLIT_RESIDUAL  0-16: bf16 DecoderLayer runs its o and down projections as that many
 //                            K slices into fp32 partials, each summed into the residual by
-//                            ResidualRmsNorm with the norm after it (the MLP's, and the next layer's
+//                            ResidualNorm with the norm after it (the MLP's, and the next layer's
 //                            through DecoderLayerOp::h): no cuBLASLt split-K reduce, no separate
 //                            RmsNorm (default 4; 0 turns it off. H200, session 19: pi0 11.25-11.34
 //                            ms against 11.93 off; S = 2, 8, 16: 11.58, 11.42, 11.63)
+//   BLURR_CUDA_SPLIT_RESIDUAL_NORM  0-16: bf16 GemmResidualNorm (the vision tower's o and fc2 with
+//                            the LayerNorm after them, the prefix's and a batch's o and down with
+//                            the RMSNorm after them) as that many K slices into one ResidualNorm
+//                            (0, off, until measured)
 //   BLURR_CUDA_SPLIT_QKV     0-16: bf16 DecoderLayer with h runs its q|k|v projection as that many K
 //                            slices, summed by the q|k|v split kernel (0, off: with S = 4 on top of
 //                            the residual split, pi0 11.35 against 11.25 ms, blurr 4.37 against 4.46)
@@ -390,6 +394,7 @@ class CudaBackend final : public Backend {
     info.l2_stream = l2_stream_;
     info.split_residual = split_residual_;
     info.split_qkv = split_qkv_;
+    info.split_residual_norm = split_residual_norm_;
     return info;
   }
 
@@ -1159,7 +1164,7 @@ class CudaBackend final : public Backend {
 
   // Backend::DecoderLayer's composition, which also takes op.h (h_ready: the q|k|v projection reads
   // it, no norm), and with BLURR_CUDA_SPLIT_RESIDUAL=S (bf16) runs o and down as S K-slices into
-  // fp32 partials, each reduced into the residual by one ResidualRmsNorm that also writes the norm
+  // fp32 partials, each reduced into the residual by one ResidualNorm that also writes the norm
   // after it: the MLP's into op.q's storage (free after the attention; NH·HD >= W), the next
   // layer's into op.h. Per layer-step that is cuBLASLt's split-K reduce and one RmsNorm fewer.
   absl::Status ComposedDecoderLayer(const DecoderLayerOp& op) {
@@ -1185,9 +1190,8 @@ class CudaBackend final : public Backend {
     const bool split = split_residual_ > 0 && act_ == DType::kBF16 && op.q.numel() >= t * width &&
                        op.o_w.rank() == 2 && op.o_w.dim(0) == width && op.down_w.rank() == 2 &&
                        op.down_w.dim(0) == width &&
-                       gpu::ResidualRmsNormTakes(width, nullptr, op.x.raw(), op.ffw_norm.raw(), op.q.raw()) &&
-                       gpu::ResidualRmsNormTakes(width, nullptr, op.x.raw(), RawOrNull(op.next_attn_norm),
-                                                 RawOrNull(op.h));
+                       gpu::ResidualNormTakes(width, {op.x.raw(), op.ffw_norm.raw(), op.q.raw()}) &&
+                       gpu::ResidualNormTakes(width, {op.x.raw(), RawOrNull(op.next_attn_norm), RawOrNull(op.h)});
     if (!split) {
       BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
       BLURR_RETURN_IF_ERROR(RmsNormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(),
@@ -1199,32 +1203,64 @@ class CudaBackend final : public Backend {
     // The MLP's normalized input in op.q's storage, as a [T, W] tensor of its own.
     BLURR_ASSIGN_OR_RETURN(const Tensor mlp_in, Tensor::FromStorage(op.q.storage(), op.q.byte_offset(), act_,
                                                                     {t, width}));
-    BLURR_RETURN_IF_ERROR(SplitResidual("DecoderLayer o", op.attn, op.o_w, op.x, op.ffw_norm, op.eps, mlp_in));
+    BLURR_RETURN_IF_ERROR(SplitResidual("DecoderLayer o", op.attn, op.o_w, Tensor(), op.x, op.ffw_norm, Tensor(),
+                                        op.eps, mlp_in, split_residual_));
     BLURR_RETURN_IF_ERROR(
         Gemm(mlp_in, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, op.act));
-    return SplitResidual("DecoderLayer down", op.act, op.down_w, op.x, op.next_attn_norm, op.eps, op.h);
+    return SplitResidual("DecoderLayer down", op.act, op.down_w, Tensor(), op.x, op.next_attn_norm, Tensor(), op.eps,
+                         op.h, split_residual_);
   }
 
-  // x [T, W] += in [T, K] · wᵀ as split_residual_ K slices (fewer where K does not divide into
-  // slices of a multiple of 128) into fp32 partials in scratch, then ResidualRmsNorm: x rounded once,
-  // and out = RmsNorm(x, norm_w, eps) when norm_w is defined.
-  absl::Status SplitResidual(absl::string_view op, const Tensor& in, const Tensor& w, const Tensor& x,
-                             const Tensor& norm_w, float eps, const Tensor& out) {
+  // Backend::GemmResidualNorm: with BLURR_CUDA_SPLIT_RESIDUAL_NORM=S (bf16, where the kernel takes
+  // the row width and pointers) the K-split projection and one ResidualNorm (SplitResidual); else
+  // the default composition (Gemm accumulating into x, then the norm kernel).
+  absl::Status GemmResidualNorm(const Tensor& in, const Tensor& w, const Tensor& bias, const Tensor& x,
+                                const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out) override {
+    const int64_t width = x.rank() == 2 ? x.dim(1) : 0;
+    const bool split = split_residual_norm_ > 0 && act_ == DType::kBF16 && in.dtype() == act_ &&
+                       x.dtype() == act_ && x.rank() == 2 && (!bias.defined() || bias.dtype() == act_) &&
+                       gpu::ResidualNormTakes(width, {x.raw(), RawOrNull(bias), RawOrNull(norm_w), RawOrNull(norm_b),
+                                                      norm_w.defined() ? RawOrNull(out) : nullptr});
+    if (!split) return Backend::GemmResidualNorm(in, w, bias, x, norm_w, norm_b, eps, out);
+    hint_ = {};  // a pending PrefetchHint is not left to a later op (the kernels here take none)
+    return SplitResidual("GemmResidualNorm", in, w, bias, x, norm_w, norm_b, eps, out, split_residual_norm_);
+  }
+
+  // x [T, W] += in [T, K] · wᵀ (+ bias) as `splits` K slices (KSplitGemm) into fp32 partials in
+  // scratch, then ResidualNorm: x rounded once,
+  // and, when norm_w is defined, out = RmsNorm(x, norm_w, eps) or, with norm_b,
+  // LayerNorm(x, norm_w, norm_b, eps).
+  absl::Status SplitResidual(absl::string_view op, const Tensor& in, const Tensor& w, const Tensor& bias,
+                             const Tensor& x, const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out,
+                             int splits) {
     BLURR_RETURN_IF_ERROR(CheckAct(op, "in", in));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
-    op_checks::GemmShape shape;
-    BLURR_RETURN_IF_ERROR(
-        op_checks::CheckGemm(op, in, w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, x, &shape));
-    const int64_t m = shape.m, n = shape.n, k = shape.k;
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "x", x));
+    if (bias.defined()) BLURR_RETURN_IF_ERROR(CheckAct(op, "bias", bias));
+    if (norm_w.defined()) {
+      BLURR_RETURN_IF_ERROR(CheckAct(op, "norm_w", norm_w));
+      BLURR_RETURN_IF_ERROR(CheckAct(op, "out", out));
+    }
+    if (norm_b.defined()) BLURR_RETURN_IF_ERROR(CheckAct(op, "norm_b", norm_b));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckGemmResidualNorm(in, w, bias, x, norm_w, norm_b, eps, out));
+    const int64_t m = x.dim(0), n = x.dim(1), k = in.dim(1);
     BLURR_RETURN_IF_ERROR(CheckIntDims(op, {m, n, k}));
-    if (norm_w.defined()) BLURR_RETURN_IF_ERROR(CheckAct(op, "norm_w", norm_w));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (m == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(op, in.raw(), w.raw(), m, n, k, split_residual_));
-    return Launched(op, gpu::ResidualRmsNorm(parts.partials, parts.splits, MutPtr<bf16>(x),
-                                             norm_w.defined() ? Ptr<bf16>(norm_w) : nullptr, eps, m, n,
-                                             norm_w.defined() ? MutPtr<bf16>(out) : nullptr, stream()));
+    BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(op, in.raw(), w.raw(), m, n, k, splits));
+    gpu::ResidualNormArgs args;
+    args.partials = parts.partials;
+    args.splits = parts.splits;
+    args.bias = bias.defined() ? Ptr<bf16>(bias) : nullptr;
+    args.x = MutPtr<bf16>(x);
+    args.w = norm_w.defined() ? Ptr<bf16>(norm_w) : nullptr;
+    args.b = norm_w.defined() && norm_b.defined() ? Ptr<bf16>(norm_b) : nullptr;
+    args.eps = eps;
+    args.m = m;
+    args.c = n;
+    args.out = norm_w.defined() ? MutPtr<bf16>(out) : nullptr;
+    return Launched(op, gpu::ResidualNorm(args, stream()));
   }
 
   struct SplitPartials {
@@ -1232,11 +1268,11 @@ class CudaBackend final : public Backend {
     int splits;
   };
   // y = x [M, K] · w [N, K]ᵀ as `splits` K-slices (fewer where K does not divide into slices of a
-  // multiple of 128) into fp32 partials at the scratch's start: one strided-batched cuBLASLt
+  // multiple of 8 elements, 16 bytes: SigLIP's fc2, K = 4304, takes 2) into fp32 partials at the scratch's start: one strided-batched cuBLASLt
   // matmul, or one slice through RunLibraryGemm (its fallback kernel) where cuBLASLt has none.
   absl::StatusOr<SplitPartials> KSplitGemm(absl::string_view op, const void* x, const void* w, int64_t m, int64_t n,
                                            int64_t k, int splits) {
-    while (splits > 1 && (k % splits != 0 || (k / splits) % 128 != 0)) --splits;
+    while (splits > 1 && (k % splits != 0 || (k / splits) % 8 != 0)) --splits;
     const size_t part_bytes = static_cast<size_t>(m * n) * sizeof(float);
     BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, part_bytes * static_cast<size_t>(splits)));
     LtGemmArgs args;
@@ -1537,6 +1573,7 @@ class CudaBackend final : public Backend {
   bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   int split_residual_ = 4;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
   int split_qkv_ = 0;                      // BLURR_CUDA_SPLIT_QKV: K slices of the layer's q|k|v (0: off)
+  int split_residual_norm_ = 0;            // BLURR_CUDA_SPLIT_RESIDUAL_NORM: GemmResidualNorm's K slices (0: off)
   int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
   gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
   bool warned_gemm_fallback_ = false;
@@ -1590,6 +1627,9 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->split_residual_,
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", backend->split_residual_, 0, 16));
   BLURR_ASSIGN_OR_RETURN(backend->split_qkv_, EnvInt("BLURR_CUDA_SPLIT_QKV", backend->split_qkv_, 0, 16));
+  // Off until a GPU call measures it (session 19 landed it without one).
+  BLURR_ASSIGN_OR_RETURN(backend->split_residual_norm_,
+                         EnvInt("BLURR_CUDA_SPLIT_RESIDUAL_NORM", backend->split_residual_norm_, 0, 16));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,

@@ -305,6 +305,16 @@ absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t
     return absl::InvalidArgumentError(absl::StrCat("cuBLASLt: k_splits=", args.k_splits, " must divide K=", args.k,
                                                    " and, above 1, comes without bias, gelu or accumulate"));
   }
+  // A batch of K-slices starts each slice at a stride from the pointer: the alignment the heuristic
+  // is told is the lesser of the pointer's and the stride's.
+  auto aligned = [](const void* ptr, int64_t stride_bytes) {
+    const uint16_t a = Alignment(ptr);
+    if (stride_bytes <= 0) return a;
+    return std::min(a, Alignment(reinterpret_cast<const void*>(static_cast<uintptr_t>(stride_bytes))));
+  };
+  const int64_t ab_size = args.ab_type == CUDA_R_32F ? 4 : 2, cd_size = args.cd_type == CUDA_R_32F ? 4 : 2;
+  const int64_t ab_stride = args.k_splits > 1 ? args.k / args.k_splits * ab_size : 0;
+  const int64_t y_stride = args.k_splits > 1 ? args.m * args.n * cd_size : 0;
   const Key key{args.m,
                 args.n,
                 args.k,
@@ -313,9 +323,9 @@ absl::StatusOr<LtGemm::Outcome> LtGemm::Run(const LtGemmArgs& args, cudaStream_t
                 args.bias != nullptr,
                 args.gelu,
                 args.accumulate,
-                Alignment(args.w),
-                Alignment(args.x),
-                Alignment(args.y),
+                aligned(args.w, ab_stride),
+                aligned(args.x, ab_stride),
+                aligned(args.y, y_stride),
                 Alignment(args.bias),
                 args.k_splits};
   auto it = plans_.find(key);

@@ -71,7 +71,7 @@ struct LtGemmArgs {
   bool gelu = false;                         // ask for the fused gelu-tanh epilogue
   // K split into this many equal slices, each product into its own [M, N] of y (y is then
   // [k_splits, M, N], slice s at y + s·M·N; no bias, gelu or accumulate): one strided-batched
-  // matmul whose reduction the caller fuses into its next kernel (CudaBackend's ResidualRmsNorm).
+  // matmul whose reduction the caller fuses into its next kernel (CudaBackend's ResidualNorm).
   int k_splits = 1;
 };
 

@@ -19,6 +19,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <initializer_list>
 
 namespace blurr::gpu {
 
@@ -92,15 +93,25 @@ cudaError_t GemmFallback(const TAB* x, const TAB* w, const TY* bias, int64_t m, 
 template <typename T>
 cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream,
                     const L2Prefetch& prefetch = {});
-// The residual add of a K-split projection and the RMSNorm after it, one block per row (bf16):
-// x [M, C] += partials[0] + ... + partials[splits - 1] (fp32 [splits, M, C], summed in split order
-// and rounded to bf16 once, as a GEMM's beta = 1 epilogue rounds), then, when w is set,
-// out [M, C] = RmsNorm(the new x, w, eps) as RmsNorm above computes it from the stored bf16 x.
-// Takes C % 8 == 0, C <= 8192 and 16-byte aligned pointers (ResidualRmsNormTakes); out may not
-// alias x.
-bool ResidualRmsNormTakes(int64_t c, const void* partials, const void* x, const void* w, const void* out);
-cudaError_t ResidualRmsNorm(const float* partials, int splits, bf16* x, const bf16* w, float eps, int64_t m, int64_t c,
-                            bf16* out, cudaStream_t stream);
+// The residual add of a K-split projection and the norm after it, one block per row (bf16):
+// x [M, C] += partials[0] + ... + partials[splits - 1] + bias (fp32 partials [splits, M, C] summed
+// in split order, the bias [C] last when set, rounded to bf16 once, as a GEMM's beta = 1 epilogue
+// rounds); then, when w is set, out [M, C] = the norm of the new x as RmsNorm (b null: gain 1 + w)
+// or LayerNorm (b set: gain w, shift b) below compute it from the stored bf16 x. Takes C % 8 == 0,
+// C <= 8192 and 16-byte aligned pointers (ResidualNormTakes); out may not alias x.
+struct ResidualNormArgs {
+  const float* partials = nullptr;
+  int splits = 1;
+  const bf16* bias = nullptr;
+  bf16* x = nullptr;
+  const bf16* w = nullptr;
+  const bf16* b = nullptr;
+  float eps = 0.0f;
+  int64_t m = 0, c = 0;
+  bf16* out = nullptr;
+};
+bool ResidualNormTakes(int64_t c, std::initializer_list<const void*> ptrs);
+cudaError_t ResidualNorm(const ResidualNormArgs& args, cudaStream_t stream);
 // out [M, C] = (x - mean) * rsqrt(var + eps) * w + b, two-pass variance. out may alias x.
 template <typename T>
 cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, int64_t c, T* out,

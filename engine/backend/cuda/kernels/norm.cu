@@ -195,28 +195,30 @@ __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const b
   *reinterpret_cast<uint4*>(out + row * c + col) = packed;
 }
 
-// The residual of a K-split projection, then the RMSNorm (ResidualRmsNorm in kernels.h). Thread t
-// owns columns [8t, 8t + 8): two float4 loads per split (all issued before the first add), the
-// bf16 x load, the sum in split order, x stored rounded, and NormVecKernel's formulas over the
-// rounded values, so out equals RmsNorm of the stored x (bitwise, up to the order of the tree sum,
-// which is NormVecKernel's).
-__global__ void ResidualRmsNormKernel(const float* __restrict__ partials, int splits, bf16* x,
-                                      const bf16* __restrict__ w, float eps, int c, bf16* __restrict__ out) {
+// The residual of a K-split projection, then the norm after it (ResidualNorm in kernels.h). Thread
+// t owns columns [8t, 8t + 8): two float4 loads per split (up to four splits' loads in flight
+// together), the bf16 x load, the sum in split order plus the bias, x stored rounded, and
+// NormVecKernel's formulas over the rounded values, so out is what RmsNorm / LayerNorm computes
+// from the stored x (the same per-thread partial sums and tree).
+template <bool kLayerNorm>
+__global__ void ResidualNormKernel(const ResidualNormArgs a) {
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
+  const int c = static_cast<int>(a.c);
   const int col = threadIdx.x * kVec;
   const bool in = col < c;
   float acc[kVec] = {};
   if (in) {
-    const uint4 xu = *reinterpret_cast<const uint4*>(x + row * c + col);
-    const size_t split_stride = static_cast<size_t>(gridDim.x) * static_cast<size_t>(c);
-    const float* p = partials + row * c + col;
-    constexpr int kBatch = 4;  // splits whose loads are in flight together
-    for (int s0 = 0; s0 < splits; s0 += kBatch) {
+    const uint4 xu = *reinterpret_cast<const uint4*>(a.x + row * c + col);
+    const uint4 bu = a.bias != nullptr ? __ldg(reinterpret_cast<const uint4*>(a.bias + col)) : make_uint4(0, 0, 0, 0);
+    const size_t split_stride = static_cast<size_t>(a.m) * static_cast<size_t>(c);
+    const float* p = a.partials + row * c + col;
+    constexpr int kBatch = 4;
+    for (int s0 = 0; s0 < a.splits; s0 += kBatch) {
       float4 lo[kBatch], hi[kBatch];
 #pragma unroll
       for (int i = 0; i < kBatch; ++i) {
-        if (s0 + i < splits) {
+        if (s0 + i < a.splits) {
           const float4* q = reinterpret_cast<const float4*>(p + static_cast<size_t>(s0 + i) * split_stride);
           lo[i] = __ldcs(q);
           hi[i] = __ldcs(q + 1);
@@ -224,11 +226,16 @@ __global__ void ResidualRmsNormKernel(const float* __restrict__ partials, int sp
       }
 #pragma unroll
       for (int i = 0; i < kBatch; ++i) {
-        if (s0 + i < splits) {
+        if (s0 + i < a.splits) {
           acc[0] += lo[i].x, acc[1] += lo[i].y, acc[2] += lo[i].z, acc[3] += lo[i].w;
           acc[4] += hi[i].x, acc[5] += hi[i].y, acc[6] += hi[i].z, acc[7] += hi[i].w;
         }
       }
+    }
+    if (a.bias != nullptr) {
+      const Bf16x8 bias = Unpack(bu);
+#pragma unroll
+      for (int i = 0; i < kVec; ++i) acc[i] += bias.v[i];
     }
     const Bf16x8 v = Unpack(xu);
     uint4 packed;
@@ -240,26 +247,46 @@ __global__ void ResidualRmsNormKernel(const float* __restrict__ partials, int sp
       acc[2 * i] = __low2float(pair);  // the stored values, from here on
       acc[2 * i + 1] = __high2float(pair);
     }
-    *reinterpret_cast<uint4*>(x + row * c + col) = packed;
+    *reinterpret_cast<uint4*>(a.x + row * c + col) = packed;
   }
-  if (w == nullptr) return;  // uniform over the grid: no barrier is skipped by part of a block
-  const uint4 wu = in ? __ldg(reinterpret_cast<const uint4*>(w + col)) : make_uint4(0, 0, 0, 0);
-  const Bf16x8 g = Unpack(wu);
-  float sum_sq = 0.0f;
+  if (a.w == nullptr) return;  // uniform over the grid: no barrier is skipped by part of a block
+  const uint4 zero = make_uint4(0, 0, 0, 0);
+  const Bf16x8 g = Unpack(in ? __ldg(reinterpret_cast<const uint4*>(a.w + col)) : zero);
+  float o[kVec];
+  if constexpr (kLayerNorm) {
+    const Bf16x8 shift = Unpack(in ? __ldg(reinterpret_cast<const uint4*>(a.b + col)) : zero);
+    float sum = 0.0f;
 #pragma unroll
-  for (int i = 0; i < kVec; ++i) sum_sq += acc[i] * acc[i];
-  sum_sq = BlockSum(sum_sq, shared);
-  const float inv_rms = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
+    for (int i = 0; i < kVec; ++i) sum += acc[i];
+    const float mean = BlockSum(sum, shared) / static_cast<float>(c);
+    float sum_sq = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) {
+      const float d = acc[i] - mean;
+      sum_sq += in ? d * d : 0.0f;
+    }
+    sum_sq = BlockSum(sum_sq, shared);
+    const float inv_std = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + a.eps);
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) o[i] = (acc[i] - mean) * inv_std * g.v[i] + shift.v[i];
+  } else {
+    float sum_sq = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) sum_sq += acc[i] * acc[i];
+    sum_sq = BlockSum(sum_sq, shared);
+    const float inv_rms = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + a.eps);
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) o[i] = acc[i] * inv_rms * (1.0f + g.v[i]);
+  }
   if (!in) return;
   uint4 packed;
   uint32_t* pk = reinterpret_cast<uint32_t*>(&packed);
 #pragma unroll
   for (int i = 0; i < kVec / 2; ++i) {
-    const __nv_bfloat162 pair = __floats2bfloat162_rn(acc[2 * i] * inv_rms * (1.0f + g.v[2 * i]),
-                                                      acc[2 * i + 1] * inv_rms * (1.0f + g.v[2 * i + 1]));
+    const __nv_bfloat162 pair = __floats2bfloat162_rn(o[2 * i], o[2 * i + 1]);
     pk[i] = *reinterpret_cast<const uint32_t*>(&pair);
   }
-  *reinterpret_cast<uint4*>(out + row * c + col) = packed;
+  *reinterpret_cast<uint4*>(a.out + row * c + col) = packed;
 }
 
 // Does the vector kernel take bf16 rows of c columns at these pointers (16-byte aligned)?
@@ -307,16 +334,21 @@ cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, 
   return cudaGetLastError();
 }
 
-bool ResidualRmsNormTakes(int64_t c, const void* partials, const void* x, const void* w, const void* out) {
-  return VecNormTakes(c, {partials, x, w, out});
-}
+bool ResidualNormTakes(int64_t c, std::initializer_list<const void*> ptrs) { return VecNormTakes(c, ptrs); }
 
-cudaError_t ResidualRmsNorm(const float* partials, int splits, bf16* x, const bf16* w, float eps, int64_t m, int64_t c,
-                            bf16* out, cudaStream_t stream) {
-  if (m <= 0 || c <= 0) return cudaSuccess;
-  if (m > INT32_MAX || splits < 1 || !ResidualRmsNormTakes(c, partials, x, w, out)) return cudaErrorInvalidValue;
-  ResidualRmsNormKernel<<<static_cast<unsigned>(m), VecNormThreads(c), 0, stream>>>(partials, splits, x, w, eps,
-                                                                                   static_cast<int>(c), out);
+cudaError_t ResidualNorm(const ResidualNormArgs& a, cudaStream_t stream) {
+  if (a.m <= 0 || a.c <= 0) return cudaSuccess;
+  if (a.m > INT32_MAX || a.splits < 1 || a.partials == nullptr || a.x == nullptr ||
+      (a.w != nullptr && a.out == nullptr) ||
+      !ResidualNormTakes(a.c, {a.partials, a.bias, a.x, a.w, a.b, a.out})) {
+    return cudaErrorInvalidValue;
+  }
+  const unsigned rows = static_cast<unsigned>(a.m);
+  if (a.b != nullptr) {
+    ResidualNormKernel<true><<<rows, VecNormThreads(a.c), 0, stream>>>(a);
+  } else {
+    ResidualNormKernel<false><<<rows, VecNormThreads(a.c), 0, stream>>>(a);
+  }
   return cudaGetLastError();
 }
 
