@@ -738,22 +738,31 @@ class CudaBackend final : public Backend {
   }
 
  private:
+  // RmsNormQkvRope's argument checks (x named `x_name`: the input, or the normalized input that
+  // QkvFromNormed projects), then the context's health.
+  absl::Status CheckQkvRope(absl::string_view op, absl::string_view x_name, const Tensor& x, const Tensor& norm_w,
+                            float eps, const Tensor& w, const Tensor& positions, int num_heads, int num_kv_heads,
+                            int head_dim, float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) {
+    BLURR_RETURN_IF_ERROR(CheckAct(op, x_name, x));
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "norm_w", norm_w));
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckQkvSplitTensors(op, positions, q, k, v));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormQkvRope(x, norm_w, eps, w, positions, num_heads, num_kv_heads,
+                                                         head_dim, max_wavelength, q, k, v));
+    BLURR_RETURN_IF_ERROR(CheckGridHeads(op, num_heads));
+    BLURR_RETURN_IF_ERROR(CheckIntDims(op, {x.dim(0), w.dim(0), x.dim(1)}));
+    return ctx_->Poisoned();
+  }
+
   // RmsNormQkvRope, whose split kernel after the projection carries `after_projection` (weights
   // the next ops read, L2Prefetch).
   absl::Status QkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& positions,
                        int num_heads, int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
                        const Tensor& k, const Tensor& v, const gpu::L2Prefetch& after_projection) {
     constexpr absl::string_view kOp = "RmsNormQkvRope";
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "norm_w", norm_w));
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
-    BLURR_RETURN_IF_ERROR(CheckQkvSplitTensors(kOp, positions, q, k, v));
-    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormQkvRope(x, norm_w, eps, w, positions, num_heads, num_kv_heads,
-                                                         head_dim, max_wavelength, q, k, v));
-    BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
+    BLURR_RETURN_IF_ERROR(CheckQkvRope(kOp, "x", x, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim,
+                                       max_wavelength, q, k, v));
     const int64_t t = x.dim(0), kdim = x.dim(1), width = w.dim(0);
-    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width, kdim}));
-    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
     // qkv [T, width] in scratch after the normalized x that RunGemm places at its start (so the
@@ -1304,15 +1313,9 @@ class CudaBackend final : public Backend {
                              float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v,
                              int splits = 0) {
     constexpr absl::string_view kOp = "DecoderLayer q|k|v";
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "h", normed));
-    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "w", w));
-    BLURR_RETURN_IF_ERROR(CheckQkvSplitTensors(kOp, positions, q, k, v));
-    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormQkvRope(normed, norm_w, eps, w, positions, num_heads, num_kv_heads,
-                                                         head_dim, max_wavelength, q, k, v));
-    BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
+    BLURR_RETURN_IF_ERROR(CheckQkvRope(kOp, "h", normed, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim,
+                                       max_wavelength, q, k, v));
     const int64_t t = normed.dim(0), kdim = normed.dim(1), width = w.dim(0);
-    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {t, width, kdim}));
-    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
     if (splits > 0 && act_ == DType::kBF16) {

@@ -145,6 +145,50 @@ __device__ __forceinline__ Bf16x8 Unpack(uint4 u) {
   return r;
 }
 
+// Eight bf16 values rounded from o, as one 16-byte word.
+__device__ __forceinline__ uint4 PackBf16x8(const float (&o)[kVec]) {
+  uint4 packed;
+  uint32_t* p = reinterpret_cast<uint32_t*>(&packed);
+#pragma unroll
+  for (int i = 0; i < kVec / 2; ++i) {
+    const __nv_bfloat162 pair = __floats2bfloat162_rn(o[2 * i], o[2 * i + 1]);
+    p[i] = *reinterpret_cast<const uint32_t*>(&pair);
+  }
+  return packed;
+}
+
+// The norm of a row of c columns whose thread owns the 8 values v (zeros where `in` is false):
+// LayerNorm (gain g, shift b) or Gemma's RMSNorm (gain 1 + g), statistics as block sums. Every
+// thread of the block calls it (the sums have barriers).
+template <bool kLayerNorm>
+__device__ __forceinline__ void VecRowNorm(const float (&v)[kVec], const Bf16x8& g, const Bf16x8& b, bool in, int c,
+                                           float eps, float* shared, float (&o)[kVec]) {
+  if constexpr (kLayerNorm) {
+    float sum = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) sum += v[i];
+    const float mean = BlockSum(sum, shared) / static_cast<float>(c);
+    float sum_sq = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) {
+      const float d = v[i] - mean;
+      sum_sq += in ? d * d : 0.0f;
+    }
+    sum_sq = BlockSum(sum_sq, shared);
+    const float inv_std = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) o[i] = (v[i] - mean) * inv_std * g.v[i] + b.v[i];
+  } else {
+    float sum_sq = 0.0f;
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) sum_sq += v[i] * v[i];
+    sum_sq = BlockSum(sum_sq, shared);
+    const float inv_rms = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) o[i] = v[i] * inv_rms * (1.0f + g.v[i]);
+  }
+}
+
 template <bool kLayerNorm>
 __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const bf16* __restrict__ b, float eps, int c,
                               bf16* out, const L2Prefetch prefetch) {
@@ -157,42 +201,11 @@ __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const b
   const uint4 xu = in ? *reinterpret_cast<const uint4*>(x + row * c + col) : zero;
   const uint4 wu = in ? __ldg(reinterpret_cast<const uint4*>(w + col)) : zero;
   const uint4 bu = kLayerNorm && in ? __ldg(reinterpret_cast<const uint4*>(b + col)) : zero;
-  const Bf16x8 v = Unpack(xu), g = Unpack(wu);
+  const Bf16x8 v = Unpack(xu);
   float o[kVec];
-  if constexpr (kLayerNorm) {
-    const Bf16x8 bb = Unpack(bu);
-    float sum = 0.0f;
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) sum += v.v[i];
-    const float mean = BlockSum(sum, shared) / static_cast<float>(c);
-    float sum_sq = 0.0f;
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) {
-      const float d = v.v[i] - mean;
-      sum_sq += in ? d * d : 0.0f;
-    }
-    sum_sq = BlockSum(sum_sq, shared);
-    const float inv_std = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) o[i] = (v.v[i] - mean) * inv_std * g.v[i] + bb.v[i];
-  } else {
-    float sum_sq = 0.0f;
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) sum_sq += v.v[i] * v.v[i];
-    sum_sq = BlockSum(sum_sq, shared);
-    const float inv_rms = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + eps);
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) o[i] = v.v[i] * inv_rms * (1.0f + g.v[i]);
-  }
+  VecRowNorm<kLayerNorm>(v.v, Unpack(wu), Unpack(bu), in, c, eps, shared, o);
   if (!in) return;
-  uint4 packed;
-  uint32_t* p = reinterpret_cast<uint32_t*>(&packed);
-#pragma unroll
-  for (int i = 0; i < kVec / 2; ++i) {
-    const __nv_bfloat162 pair = __floats2bfloat162_rn(o[2 * i], o[2 * i + 1]);
-    p[i] = *reinterpret_cast<const uint32_t*>(&pair);
-  }
-  *reinterpret_cast<uint4*>(out + row * c + col) = packed;
+  *reinterpret_cast<uint4*>(out + row * c + col) = PackBf16x8(o);
 }
 
 // The residual of a K-split projection, then the norm after it (ResidualNorm in kernels.h). Thread
@@ -238,55 +251,22 @@ __global__ void ResidualNormKernel(const ResidualNormArgs a) {
       for (int i = 0; i < kVec; ++i) acc[i] += bias.v[i];
     }
     const Bf16x8 v = Unpack(xu);
-    uint4 packed;
-    uint32_t* pk = reinterpret_cast<uint32_t*>(&packed);
 #pragma unroll
-    for (int i = 0; i < kVec / 2; ++i) {
-      const __nv_bfloat162 pair = __floats2bfloat162_rn(v.v[2 * i] + acc[2 * i], v.v[2 * i + 1] + acc[2 * i + 1]);
-      pk[i] = *reinterpret_cast<const uint32_t*>(&pair);
-      acc[2 * i] = __low2float(pair);  // the stored values, from here on
-      acc[2 * i + 1] = __high2float(pair);
-    }
+    for (int i = 0; i < kVec; ++i) acc[i] += v.v[i];
+    const uint4 packed = PackBf16x8(acc);
     *reinterpret_cast<uint4*>(a.x + row * c + col) = packed;
+    const Bf16x8 stored = Unpack(packed);  // the rounded values, from here on
+#pragma unroll
+    for (int i = 0; i < kVec; ++i) acc[i] = stored.v[i];
   }
   if (a.w == nullptr) return;  // uniform over the grid: no barrier is skipped by part of a block
   const uint4 zero = make_uint4(0, 0, 0, 0);
   const Bf16x8 g = Unpack(in ? __ldg(reinterpret_cast<const uint4*>(a.w + col)) : zero);
+  const Bf16x8 shift = Unpack(kLayerNorm && in ? __ldg(reinterpret_cast<const uint4*>(a.b + col)) : zero);
   float o[kVec];
-  if constexpr (kLayerNorm) {
-    const Bf16x8 shift = Unpack(in ? __ldg(reinterpret_cast<const uint4*>(a.b + col)) : zero);
-    float sum = 0.0f;
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) sum += acc[i];
-    const float mean = BlockSum(sum, shared) / static_cast<float>(c);
-    float sum_sq = 0.0f;
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) {
-      const float d = acc[i] - mean;
-      sum_sq += in ? d * d : 0.0f;
-    }
-    sum_sq = BlockSum(sum_sq, shared);
-    const float inv_std = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + a.eps);
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) o[i] = (acc[i] - mean) * inv_std * g.v[i] + shift.v[i];
-  } else {
-    float sum_sq = 0.0f;
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) sum_sq += acc[i] * acc[i];
-    sum_sq = BlockSum(sum_sq, shared);
-    const float inv_rms = 1.0f / sqrtf(sum_sq / static_cast<float>(c) + a.eps);
-#pragma unroll
-    for (int i = 0; i < kVec; ++i) o[i] = acc[i] * inv_rms * (1.0f + g.v[i]);
-  }
+  VecRowNorm<kLayerNorm>(acc, g, shift, in, c, a.eps, shared, o);
   if (!in) return;
-  uint4 packed;
-  uint32_t* pk = reinterpret_cast<uint32_t*>(&packed);
-#pragma unroll
-  for (int i = 0; i < kVec / 2; ++i) {
-    const __nv_bfloat162 pair = __floats2bfloat162_rn(o[2 * i], o[2 * i + 1]);
-    pk[i] = *reinterpret_cast<const uint32_t*>(&pair);
-  }
-  *reinterpret_cast<uint4*>(a.out + row * c + col) = packed;
+  *reinterpret_cast<uint4*>(a.out + row * c + col) = PackBf16x8(o);
 }
 
 // Does the vector kernel take bf16 rows of c columns at these pointers (16-byte aligned)?
