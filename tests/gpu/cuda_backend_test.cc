@@ -568,8 +568,9 @@ TEST_P(CudaOpTest, RmsNormGemmMatchesNormThenGemm) {
 // the shapes the Act gives it: SigLIP's o and fc2 with bias and LayerNorm (256 rows a camera), the
 // prefix's o and down at 304 rows, a 16-robot batch's expert o and down at 816 rows, and odd ones
 // (no norm, 7 and 65 rows). Each on a backend with the K-split off (BLURR_CUDA_SPLIT_RESIDUAL_NORM=0:
-// the composition) and at 1, 4 and 16 slices (16 runs fewer where the slices would not be multiples
-// of 128; bf16 only, f32 always composes). A graph replay equals the eager run bitwise; a bad
+// the composition) and at 1, 4 and 16 slices (fewer where the slices would not be multiples of 8
+// elements; the composition where the partials would pass 16 MiB, as 16 slices do at the larger
+// shapes; bf16 only, f32 always composes). A graph replay equals the eager run bitwise; a bad
 // argument is INVALID_ARGUMENT.
 TEST_P(CudaOpTest, GemmResidualNormMatchesGemmThenNorm) {
   struct Case {

@@ -65,6 +65,7 @@ constexpr size_t kInitialScratchBytes = size_t{32} << 20;  // covers pi0's naive
 constexpr size_t kScratchGranule = size_t{1} << 20;
 constexpr size_t kMaxSplitScratchBytes = size_t{256} << 20;  // the fused attention may grow scratch to this
 constexpr size_t kScratchAlign = 256;
+constexpr size_t kMaxResidualPartialBytes = size_t{16} << 20;  // GemmResidualNorm's K-split partials at most
 
 size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 
@@ -1220,13 +1221,20 @@ class CudaBackend final : public Backend {
                          op.h, split_residual_);
   }
 
-  // Backend::GemmResidualNorm: with BLURR_CUDA_SPLIT_RESIDUAL_NORM=S (bf16, where the kernel takes
-  // the row width and pointers) the K-split projection and one ResidualNorm (SplitResidual); else
-  // the default composition (Gemm accumulating into x, then the norm kernel).
+  // Backend::GemmResidualNorm: with BLURR_CUDA_SPLIT_RESIDUAL_NORM=S (bf16, at most kSplitKMaxM rows
+  // and 16 MiB of partials, where the kernel takes the row width and pointers) the K-split
+  // projection and one ResidualNorm (SplitResidual); else the default composition (Gemm
+  // accumulating into x, then the norm kernel).
   absl::Status GemmResidualNorm(const Tensor& in, const Tensor& w, const Tensor& bias, const Tensor& x,
                                 const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out) override {
     const int64_t width = x.rank() == 2 ? x.dim(1) : 0;
-    const bool split = split_residual_norm_ > 0 && act_ == DType::kBF16 && in.dtype() == act_ &&
+    const int64_t rows = x.rank() == 2 ? x.dim(0) : 0;
+    // Past ~1k rows cuBLASLt's own tiles fill the GPU, and the partials would outgrow L2 (a
+    // 16-robot prefix's down at S = 4: 160 MB written and read again).
+    const bool small = rows <= LtGemm::kSplitKMaxM &&
+                       static_cast<size_t>(rows * width) * sizeof(float) * static_cast<size_t>(split_residual_norm_) <=
+                           kMaxResidualPartialBytes;
+    const bool split = split_residual_norm_ > 0 && small && act_ == DType::kBF16 && in.dtype() == act_ &&
                        x.dtype() == act_ && x.rank() == 2 && (!bias.defined() || bias.dtype() == act_) &&
                        gpu::ResidualNormTakes(width, {x.raw(), RawOrNull(bias), RawOrNull(norm_w), RawOrNull(norm_b),
                                                       norm_w.defined() ? RawOrNull(out) : nullptr});
