@@ -1285,8 +1285,9 @@ class CudaBackend final : public Backend {
     int splits;
   };
   // y = x [M, K] · w [N, K]ᵀ as `splits` K-slices (fewer where K does not divide into slices of a
-  // multiple of 8 elements, 16 bytes: SigLIP's fc2, K = 4304, takes 2) into fp32 partials at the scratch's start: one strided-batched cuBLASLt
-  // matmul, or one slice through RunLibraryGemm (its fallback kernel) where cuBLASLt has none.
+  // multiple of 8 elements, 16 bytes: SigLIP's fc2, K = 4304, takes 2) into fp32 partials at the
+  // scratch's start: one strided-batched cuBLASLt matmul, or one slice through RunLibraryGemm (its
+  // fallback kernel) where cuBLASLt has none.
   absl::StatusOr<SplitPartials> KSplitGemm(absl::string_view op, const void* x, const void* w, int64_t m, int64_t n,
                                            int64_t k, int splits) {
     while (splits > 1 && (k % splits != 0 || (k / splits) % 8 != 0)) --splits;
