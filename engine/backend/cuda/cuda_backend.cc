@@ -1280,6 +1280,20 @@ class CudaBackend final : public Backend {
     return Launched(op, gpu::ResidualNorm(args, stream()));
   }
 
+  // The cuBLASLt problem y [M, N] (y_dtype) = x [M, K] · w [N, K]ᵀ with operands in act_.
+  LtGemmArgs LtArgs(int64_t m, int64_t n, int64_t k, const void* w, const void* x, void* y, DType y_dtype) const {
+    LtGemmArgs args;
+    args.m = m;
+    args.n = n;
+    args.k = k;
+    args.ab_type = LtType(act_);
+    args.cd_type = LtType(y_dtype);
+    args.w = w;
+    args.x = x;
+    args.y = y;
+    return args;
+  }
+
   struct SplitPartials {
     const float* partials;  // [splits, M, N] in scratch
     int splits;
@@ -1293,15 +1307,7 @@ class CudaBackend final : public Backend {
     while (splits > 1 && (k % splits != 0 || (k / splits) % 8 != 0)) --splits;
     const size_t part_bytes = static_cast<size_t>(m * n) * sizeof(float);
     BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, part_bytes * static_cast<size_t>(splits)));
-    LtGemmArgs args;
-    args.m = m;
-    args.n = n;
-    args.k = k;
-    args.ab_type = LtType(act_);
-    args.cd_type = CUDA_R_32F;
-    args.w = w;
-    args.x = x;
-    args.y = partials;
+    LtGemmArgs args = LtArgs(m, n, k, w, x, partials, DType::kF32);
     args.k_splits = splits;
     absl::StatusOr<LtGemm::Outcome> outcome = k > 0 ? lt_->Run(args, stream()) : LtGemm::Outcome::kUnsupported;
     BLURR_RETURN_IF_ERROR(outcome.status());
@@ -1379,15 +1385,7 @@ class CudaBackend final : public Backend {
                               int64_t n, int64_t k, GemmEpilogue epilogue, bool accumulate, void* y, DType y_dtype) {
     const gpu::Act act = ToAct(epilogue);
     if (k > 0) {
-      LtGemmArgs args;
-      args.m = m;
-      args.n = n;
-      args.k = k;
-      args.ab_type = LtType(act_);
-      args.cd_type = LtType(y_dtype);
-      args.w = w;
-      args.x = x_ab;
-      args.y = y;
+      LtGemmArgs args = LtArgs(m, n, k, w, x_ab, y, y_dtype);
       args.bias = bias_y;
       args.accumulate = accumulate;
       // cuBLASLt's fused GELU is used for bf16 only: f32 applies the exact tanhf kernel below, so
