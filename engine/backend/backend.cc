@@ -127,10 +127,8 @@ absl::Status Backend::DecoderLayer(const DecoderLayerOp& op) {
   BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
   BLURR_RETURN_IF_ERROR(RmsNormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate,
                                     op.act));
-  BLURR_RETURN_IF_ERROR(Gemm(op.act, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
   // h_ready is not used here (the first op normalizes x itself); next_attn_norm is honored.
-  if (!op.next_attn_norm.defined()) return absl::OkStatus();
-  return RmsNorm(op.x, op.next_attn_norm, op.eps, op.h);
+  return GemmResidualNorm(op.act, op.down_w, Tensor(), op.x, op.next_attn_norm, Tensor(), op.eps, op.h);
 }
 
 absl::Status Backend::CopyManyChecked(absl::Span<const CopyPair> copies) {

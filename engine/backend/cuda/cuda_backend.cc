@@ -1182,14 +1182,12 @@ class CudaBackend final : public Backend {
     const int64_t t = op.x.dim(0), width = op.x.dim(1);
     const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
     const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
-    if (split_qkv_ > 0 && act_ == DType::kBF16 && op.h.defined()) {
+    // The projection reads h when it holds the norm, or when the K-split q|k|v wants it there.
+    if (op.h_ready || (split_qkv_ > 0 && act_ == DType::kBF16 && op.h.defined())) {
       if (!op.h_ready) BLURR_RETURN_IF_ERROR(RmsNorm(op.x, op.attn_norm, op.eps, op.h));
       BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                           op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows,
                                           split_qkv_));
-    } else if (op.h_ready) {
-      BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
-                                          op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
     } else {
       BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                            op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
@@ -1206,9 +1204,7 @@ class CudaBackend final : public Backend {
       BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
       BLURR_RETURN_IF_ERROR(RmsNormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(),
                                         GemmEpilogue::kGeluTanhGate, op.act));
-      BLURR_RETURN_IF_ERROR(Gemm(op.act, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
-      if (!op.next_attn_norm.defined()) return absl::OkStatus();
-      return RmsNorm(op.x, op.next_attn_norm, op.eps, op.h);
+      return Backend::GemmResidualNorm(op.act, op.down_w, Tensor(), op.x, op.next_attn_norm, Tensor(), op.eps, op.h);
     }
     // The MLP's normalized input in op.q's storage, as a [T, W] tensor of its own.
     BLURR_ASSIGN_OR_RETURN(const Tensor mlp_in, Tensor::FromStorage(op.q.storage(), op.q.byte_offset(), act_,
@@ -1272,7 +1268,7 @@ class CudaBackend final : public Backend {
     args.bias = bias.defined() ? Ptr<bf16>(bias) : nullptr;
     args.x = MutPtr<bf16>(x);
     args.w = norm_w.defined() ? Ptr<bf16>(norm_w) : nullptr;
-    args.b = norm_w.defined() && norm_b.defined() ? Ptr<bf16>(norm_b) : nullptr;
+    args.b = norm_b.defined() ? Ptr<bf16>(norm_b) : nullptr;  // checked: only with norm_w
     args.eps = eps;
     args.m = m;
     args.c = n;
@@ -1326,7 +1322,7 @@ class CudaBackend final : public Backend {
   absl::Status QkvFromNormed(const Tensor& normed, const Tensor& norm_w, float eps, const Tensor& w,
                              const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                              float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v,
-                             int splits = 0) {
+                             int splits) {
     constexpr absl::string_view kOp = "DecoderLayer q|k|v";
     BLURR_RETURN_IF_ERROR(CheckQkvRope(kOp, "h", normed, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim,
                                        max_wavelength, q, k, v));
@@ -1375,9 +1371,7 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
     BLURR_RETURN_IF_ERROR(
         NormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, op.act, &mlp));
-    BLURR_RETURN_IF_ERROR(Gemm(op.act, op.down_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
-    if (!op.next_attn_norm.defined()) return absl::OkStatus();
-    return RmsNorm(op.x, op.next_attn_norm, op.eps, op.h);
+    return Backend::GemmResidualNorm(op.act, op.down_w, Tensor(), op.x, op.next_attn_norm, Tensor(), op.eps, op.h);
   }
 
   // cuBLASLt (or the fallback kernel) with an elementwise epilogue; x_ab in act_, bias in y's dtype.
