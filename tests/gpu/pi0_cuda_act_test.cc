@@ -11,10 +11,12 @@
 // default, the whole Act is checked through both.
 #include <cmath>
 #include <cstdio>
+#include <deque>
 #include <map>
 #include <memory>
 #include <string>
 #include <tuple>
+#include <utility>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -67,20 +69,18 @@ bool AttentionBatchOn(const Backend& backend) {
   return info.ok() && info->attention_batch;
 }
 
-int SplitResidual(const Backend& backend) {
+// A K-split count of a CUDA backend (a CudaBackendInfo field), -1 for any other backend.
+int Splits(const Backend& backend, int CudaBackendInfo::*field) {
   const auto info = GetCudaBackendInfo(backend);
-  return info.ok() ? info->split_residual : -1;
+  return info.ok() ? *info.*field : -1;
 }
 
-int SplitQkv(const Backend& backend) {
-  const auto info = GetCudaBackendInfo(backend);
-  return info.ok() ? info->split_qkv : -1;
-}
-
-int SplitResidualNorm(const Backend& backend) {
-  const auto info = GetCudaBackendInfo(backend);
-  return info.ok() ? info->split_residual_norm : -1;
-}
+// The K-split switches the alt backend flips (to 0 where the default splits, else to 4).
+constexpr std::pair<const char*, int CudaBackendInfo::*> kSplitSwitches[] = {
+    {"BLURR_CUDA_SPLIT_RESIDUAL", &CudaBackendInfo::split_residual},
+    {"BLURR_CUDA_SPLIT_QKV", &CudaBackendInfo::split_qkv},
+    {"BLURR_CUDA_SPLIT_RESIDUAL_NORM", &CudaBackendInfo::split_residual_norm},
+};
 
 bool ClusterCombineOn(const Backend& backend) {
   const auto info = GetCudaBackendInfo(backend);
@@ -112,9 +112,10 @@ Models* GetModels(const std::string& name) {
   {
     const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
     const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
-    const ScopedEnv other_split("BLURR_CUDA_SPLIT_RESIDUAL", SplitResidual(*m->cuda_bf16) > 0 ? "0" : "4");
-    const ScopedEnv other_qkv("BLURR_CUDA_SPLIT_QKV", SplitQkv(*m->cuda_bf16) > 0 ? "0" : "4");
-    const ScopedEnv other_norm("BLURR_CUDA_SPLIT_RESIDUAL_NORM", SplitResidualNorm(*m->cuda_bf16) > 0 ? "0" : "4");
+    std::deque<ScopedEnv> other_splits;
+    for (const auto& [variable, field] : kSplitSwitches) {
+      other_splits.emplace_back(variable, Splits(*m->cuda_bf16, field) > 0 ? "0" : "4");
+    }
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;
@@ -122,9 +123,9 @@ Models* GetModels(const std::string& name) {
   }
   EXPECT_NE(ClusterCombineOn(*m->cuda_bf16), ClusterCombineOn(*m->cuda_bf16_alt));
   EXPECT_NE(AttentionBatchOn(*m->cuda_bf16), AttentionBatchOn(*m->cuda_bf16_alt));
-  EXPECT_NE(SplitResidual(*m->cuda_bf16) > 0, SplitResidual(*m->cuda_bf16_alt) > 0);
-  EXPECT_NE(SplitQkv(*m->cuda_bf16) > 0, SplitQkv(*m->cuda_bf16_alt) > 0);
-  EXPECT_NE(SplitResidualNorm(*m->cuda_bf16) > 0, SplitResidualNorm(*m->cuda_bf16_alt) > 0);
+  for (const auto& [variable, field] : kSplitSwitches) {
+    EXPECT_NE(Splits(*m->cuda_bf16, field) > 0, Splits(*m->cuda_bf16_alt, field) > 0) << variable;
+  }
   for (auto [backend, model] : {std::pair{m->cpu.get(), &m->cpu_model}, std::pair{m->cuda_f32.get(), &m->f32_model},
                                 std::pair{m->cuda_bf16.get(), &m->bf16_model},
                                 std::pair{m->cuda_bf16_alt.get(), &m->bf16_alt_model}}) {
