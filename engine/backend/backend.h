@@ -15,7 +15,6 @@
 #include <chrono>
 #include <cstddef>
 #include <cstdint>
-#include <initializer_list>
 #include <memory>
 #include <string>
 
@@ -82,8 +81,6 @@ struct DecoderLayerOp {
   // Working buffers (a backend may use fewer): q, attn [T, NH·HD]; act [T, F]. Their contents
   // afterwards are unspecified.
   Tensor q, attn, act;
-  // Optional: the next layer's qkv_w, which a backend may start fetching early.
-  Tensor next_qkv_w;
   // Optional, the attention norm's output carried from one layer to the next, h [T, W]:
   // - with `next_attn_norm` [W] defined, the layer leaves RmsNorm(x after the layer, next_attn_norm,
   //   eps) in h (a backend that fuses the norm into the residual add saves a kernel per layer);
@@ -285,12 +282,6 @@ class Backend {
   // The default runs exactly those ops (RmsNormQkvRope, Attention, Gemm accumulate, RmsNormGemm
   // with kGeluTanhGate, Gemm accumulate); a backend may run the layer as one kernel instead.
   virtual absl::Status DecoderLayer(const DecoderLayerOp& op);
-
-  // A hint, no op: `weights` (device tensors) are read by ops after the next one, so a backend may
-  // start fetching them into a cache with the next op it runs (the CUDA backend, with
-  // BLURR_CUDA_L2_STREAM=1: its next norm, q|k|v split, gate or fused attention kernel asks L2 for
-  // them). A later hint replaces one not yet taken. No result changes; the default ignores it.
-  virtual void PrefetchHint(std::initializer_list<Tensor> weights) { (void)weights; }
 
  protected:
   // CopyMany past its overlap check; the default runs Copy on each pair in order.

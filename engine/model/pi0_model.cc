@@ -444,11 +444,6 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
     op.q = ar.q.Slice(call.q_row0, call.q_row0 + call.q_rows);
     op.attn = ar.attn.Slice(call.q_row0, call.q_row0 + call.q_rows);
     op.act = suffix->act;
-    if (layer + 1 < suffix->cfg->depth && layer + 1 < suffix->kv_only_from_layer) {
-      op.next_qkv_w = suffix->layers[layer + 1].qkv_w;
-    } else if (layer + 1 == suffix->cfg->depth && suffix->kv_only_from_layer > 0) {
-      op.next_qkv_w = suffix->layers[0].qkv_w;  // the next denoise step's first layer, if one follows
-    }
     // The next layer's attention norm fused into this one's last residual add (h carries it).
     op.h = suffix->h;
     op.h_ready = h_ready;
@@ -489,9 +484,6 @@ absl::Status Pi0Model::RunLayer(int layer, Segment* prefix, Segment* suffix, abs
     BLURR_ASSIGN_OR_RETURN(const Tensor qkv, Tensor::FromStorage(qkv_all.storage(), qkv_all.byte_offset(),
                                                                  qkv_all.dtype(), {seg->rows(), qkv_w.dim(0)}));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(seg->h, qkv_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv));
-    // The o projection's weights can stream in during the split and the attention (a hint; the
-    // MLP's are larger than any cache).
-    if (!kv_only) backend_->PrefetchHint({w.o_w});
     if (seg->batched()) {
       BLURR_RETURN_IF_ERROR(backend_->SplitQkvRopeScatter(qkv, seg->positions, heads, g.num_kv_heads, g.head_dim,
                                                           config_.rope_max_wavelength, q_out, ar.k_cache[layer],
@@ -606,9 +598,6 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
   for (size_t layer = 0; layer < w_.vision.size(); ++layer) {
     const VisionLayerWeights& l = w_.vision[layer];
     BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.qkv_w, l.qkv_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv));
-    // The split and the attention after it move few bytes: the layer's other weights can stream in
-    // meanwhile (a hint, Backend::PrefetchHint), and the next layer's q|k|v during the MLP.
-    backend_->PrefetchHint({l.o_w, l.fc1_w, l.fc2_w});
     BLURR_RETURN_IF_ERROR(
         backend_->SplitQkvRope(qkv, Tensor(), vc.num_heads, vc.num_heads, vc.head_dim(), 0.0f, q, k, v));
     // Each image attends only to its own tokens: one problem per image, several as one batch.
@@ -619,7 +608,6 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
     }
     BLURR_RETURN_IF_ERROR(backend_->AttentionBatch(images, vc.num_heads, vc.num_heads, vc.head_dim(), scale, impl));
     const bool last = layer + 1 == w_.vision.size();
-    if (!last) backend_->PrefetchHint({w_.vision[layer + 1].qkv_w});
     BLURR_RETURN_IF_ERROR(backend_->GemmResidualNorm(attn, l.o_w, l.o_b, x, l.ln2_w, l.ln2_b, eps, h));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.fc1_w, l.fc1_b, GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite, mlp));
     const Tensor& next_w = last ? w_.post_ln_w : w_.vision[layer + 1].ln1_w;

@@ -18,7 +18,6 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
-#include <functional>
 #include <memory>
 #include <string>
 #include <tuple>
@@ -1423,104 +1422,6 @@ TEST_P(CudaOpTest, GeluTanhGateAndActivations) {
           << EpilogueName(act) << (in_place ? " in place" : "");
     }
   }
-}
-
-// Backend::PrefetchHint changes no result: every op that carries one (RmsNorm, LayerNorm,
-// SplitQkvRope, GeluTanhGate, the fused attention with and without a combine kernel) gives bit
-// for bit what it gives without, with hints of several tensors, an odd byte count, an unaligned
-// view, an undefined tensor, a host tensor and one range too many among them; a hint not yet taken survives an op that
-// carries none (a Gemm) and is taken by the next carrier.
-TEST_P(CudaOpTest, PrefetchHintsLeaveEveryCarrierBitwise) {
-  const Tensor big = Dev({3, 1'000'003}, Rand(3'000'009));  // 6 MB in bf16, 12 MB in f32
-  const Tensor other = Dev({257, 1024}, Rand(257 * 1024));
-  const Tensor host = HostF32({4}, {1.0f, 2.0f, 3.0f, 4.0f});
-  const int64_t t = 51, w = 1024, f = 4096, nh = 8, hd = 256, tk = 355;
-  const Tensor x = Dev({t, w}, Rand(t * w));
-  const Tensor gain = Dev({w}, Rand(w, 0.2f));
-  const Tensor bias = Dev({w}, Rand(w, 0.2f));
-  // Three ranges fit a hint: big, the row view of other and gain; big's second row (2,000,006 bytes
-  // in: not 16-byte aligned), the undefined and the host tensor are left out, and bias, a fourth
-  // range, does not fit.
-  auto hint = [&]() {
-    cuda_->PrefetchHint({big, big.Slice(1, 2), other.Slice(1, 200), Tensor(), host, gain, bias});
-  };
-  const Tensor gate_up = Dev({t, 2 * f}, Rand(t * 2 * f));
-  const Tensor qkv = Dev({t, (nh + 2) * hd}, Rand(t * (nh + 2) * hd));
-  std::vector<int32_t> pos(t), kv_len(t);
-  for (int64_t i = 0; i < t; ++i) {
-    pos[i] = static_cast<int32_t>(304 + i);
-    kv_len[i] = static_cast<int32_t>(i == 0 ? 305 : tk);
-  }
-  const Tensor dev_pos = UploadRaw(*cuda_, DType::kI32, {t}, pos);
-  const Tensor q = Dev({t, nh * hd}, Rand(t * nh * hd));
-  const Tensor k = Dev({tk, hd}, Rand(tk * hd));
-  const Tensor v = Dev({tk, hd}, Rand(tk * hd));
-  const AttentionMask mask{UploadRaw(*cuda_, DType::kI32, {t}, kv_len), Tensor()};
-  const Tensor gemm_w = Dev({64, w}, Rand(64 * w, 0.05f));
-  const Tensor gemm_y = cuda_->Allocate(dt(), {t, 64}).value();
-
-  struct Carrier {
-    const char* name;
-    std::function<std::vector<float>()> run;
-  };
-  const std::vector<Carrier> carriers = {
-      {"RmsNorm",
-       [&] {
-         const Tensor out = cuda_->Allocate(dt(), {t, w}).value();
-         EXPECT_TRUE(cuda_->RmsNorm(x, gain, 1e-6f, out).ok());
-         return Download(*cuda_, out);
-       }},
-      {"LayerNorm",
-       [&] {
-         const Tensor out = cuda_->Allocate(dt(), {t, w}).value();
-         EXPECT_TRUE(cuda_->LayerNorm(x, gain, bias, 1e-6f, out).ok());
-         return Download(*cuda_, out);
-       }},
-      {"SplitQkvRope",
-       [&] {
-         const Tensor qo = cuda_->Allocate(dt(), {t, nh * hd}).value();
-         const Tensor ko = cuda_->Allocate(dt(), {t, hd}).value();
-         const Tensor vo = cuda_->Allocate(dt(), {t, hd}).value();
-         EXPECT_TRUE(cuda_->SplitQkvRope(qkv, dev_pos, nh, 1, hd, 10000.0f, qo, ko, vo).ok());
-         std::vector<float> r = Download(*cuda_, qo);
-         const std::vector<float> kr = Download(*cuda_, ko);
-         r.insert(r.end(), kr.begin(), kr.end());
-         return r;
-       }},
-      {"GeluTanhGate",
-       [&] {
-         const Tensor out = cuda_->Allocate(dt(), {t, f}).value();
-         EXPECT_TRUE(cuda_->GeluTanhGate(gate_up, out).ok());
-         return Download(*cuda_, out);
-       }},
-      {"Attention (split keys, combine kernel)",
-       [&] {
-         const Tensor out = cuda_->Allocate(dt(), {t, nh * hd}).value();
-         EXPECT_TRUE(cuda_->Attention(q, k, v, mask, nh, 1, hd, 0.0625f, AttentionImpl::kFused, out).ok());
-         return Download(*cuda_, out);
-       }},
-      {"Attention (one block row, no split)",
-       [&] {
-         const Tensor out = cuda_->Allocate(dt(), {1, nh * hd}).value();
-         const AttentionMask one{mask.kv_len.Slice(0, 1), Tensor()};
-         EXPECT_TRUE(cuda_->Attention(q.Slice(0, 1), k.Slice(0, 40), v.Slice(0, 40), one, nh, 1, hd, 0.0625f,
-                                      AttentionImpl::kFused, out)
-                         .ok());
-         return Download(*cuda_, out);
-       }},
-  };
-  for (const Carrier& c : carriers) {
-    const std::vector<float> plain = c.run();
-    hint();
-    const std::vector<float> hinted = c.run();
-    EXPECT_EQ(hinted, plain) << c.name;
-    hint();
-    ASSERT_TRUE(cuda_->Gemm(x, gemm_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kOverwrite, gemm_y).ok());
-    const std::vector<float> later = c.run();
-    EXPECT_EQ(later, plain) << c.name << " (the hint outlived a Gemm)";
-    EXPECT_EQ(gpu_test::CountNonFinite(plain), 0u) << c.name;
-  }
-  ASSERT_TRUE(cuda_->Synchronize().ok());
 }
 
 TEST_P(CudaOpTest, SoftmaxRowsIncludingMaskedOnes) {

@@ -4,10 +4,10 @@
 // small awkward ones (1 row, 64 rows, two or four heads, widths 256 and 512), through a RoPE table
 // and through positions, in bf16 and F32. The K/V cache rows past the prefix hold NaN until the
 // layer writes them, and padding keys (key_valid 0) hold NaN too: neither may leak. Also: the layer
-// is bitwise repeatable eagerly and in graph replays, the L2 weight streaming
-// (BLURR_CUDA_L2_STREAM) changes no bit, a bad cache range is INVALID_ARGUMENT, and the o and down
-// projections as K-slices reduced with the norm after them (BLURR_CUDA_SPLIT_RESIDUAL), with the
-// norm carried to the next layer (DecoderLayerOp::h), match the reference.
+// is bitwise repeatable eagerly and in graph replays, a bad cache range is INVALID_ARGUMENT, and
+// the o and down projections as K-slices reduced with the norm after them
+// (BLURR_CUDA_SPLIT_RESIDUAL), with the norm carried to the next layer (DecoderLayerOp::h), match
+// the reference.
 // (The opt-in fused decoder layer kernel that these tests also covered, decoder_layer.cu, measured
 // slower than the composition in every session and was removed in session 16.)
 //
@@ -142,7 +142,6 @@ LayerTensors MakeOp(Backend& b, DType dt, const LayerCase& c, const LayerInputs&
   op.q = b.Allocate(dt, {c.t, qw}).value();
   op.attn = b.Allocate(dt, {c.t, qw}).value();
   op.act = b.Allocate(dt, {c.t, c.f}).value();
-  op.next_qkv_w = op.qkv_w;  // a prefetch of weights already read: harmless, and exercised
   return lt;
 }
 
@@ -179,27 +178,6 @@ std::vector<LayerCase> Cases() {
 double MaxNonFiniteOrRel(const std::vector<float>& got, const std::vector<float>& want) {
   if (gpu_test::CountNonFinite(got) != 0) return std::numeric_limits<double>::infinity();
   return RelL2(got, want);
-}
-
-// The layer on a backend created now (with the environment's switches as they are), run eagerly
-// or recorded and replayed once; {} (and a test failure) where a step fails.
-LayerResult RunOnNewBackend(DType dt, const LayerCase& c, const LayerInputs& in, bool graph) {
-  auto cuda = CreateCudaBackend(0, dt);
-  EXPECT_TRUE(cuda.ok()) << cuda.status();
-  if (!cuda.ok()) return {};
-  LayerTensors lt = MakeOp(**cuda, dt, c, in, /*rope_table=*/true);
-  if (graph) {
-    EXPECT_TRUE((*cuda)->BeginCapture().ok());
-    EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok()) << c.name;
-    auto g = (*cuda)->EndCapture();
-    EXPECT_TRUE(g.ok()) << g.status();
-    if (!g.ok()) return {};
-    EXPECT_TRUE((*cuda)->Replay(**g).ok()) << c.name;
-  } else {
-    const absl::Status st = (*cuda)->DecoderLayer(lt.op);
-    EXPECT_TRUE(st.ok()) << c.name << ": " << st;
-  }
-  return Read(**cuda, lt.op, c.t);
 }
 
 class CudaDecoderLayerTest : public ::testing::Test {
@@ -282,38 +260,6 @@ TEST_F(CudaDecoderLayerTest, ABadCacheRangeIsInvalidArgument) {
   LayerTensors lt = MakeOp(**bf16, DType::kBF16, c, in, true);
   lt.op.cache_row0 = lt.op.key_rows;  // the rows would lie past the keys
   EXPECT_EQ((*bf16)->DecoderLayer(lt.op).code(), absl::StatusCode::kInvalidArgument);
-}
-
-// The composition (the default path) can ask L2 for each GEMM's weights a kernel or two ahead
-// (BLURR_CUDA_L2_STREAM=1): a hint carried by the split, attention, norm and gate kernels, so the
-// layer is bitwise the one without it, eagerly and in a graph replay, in bf16 and F32, at every
-// shape.
-TEST_F(CudaDecoderLayerTest, StreamingTheWeightsIntoL2KeepsTheCompositionBitwise) {
-  Rng rng(2026'12'19);
-  for (const DType dt : {DType::kBF16, DType::kF32}) {
-    for (const LayerCase& c : Cases()) {
-      const LayerInputs in = MakeInputs(c, rng);
-      // cuBLASLt's untimed first pick on both sides: two backends' timed picks may differ.
-      auto run = [&](const char* stream, bool graph, const char* plan = "1") -> LayerResult {
-        const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");
-        const ScopedEnv unsplit("BLURR_CUDA_SPLIT_RESIDUAL", "0");  // the streamed layer's plain twin
-        const ScopedEnv env("BLURR_CUDA_L2_STREAM", stream);
-        const ScopedEnv where("BLURR_CUDA_L2_STREAM_PLAN", plan);
-        return RunOnNewBackend(dt, c, in, graph);
-      };
-      const std::string what = absl::StrCat(c.name, " ", DTypeName(dt));
-      const LayerResult plain = run("0", false);
-      const LayerResult streamed = run("1", false);
-      const LayerResult replayed = run("1", true);
-      const LayerResult at_attention = run("1", false, "2");
-      EXPECT_EQ(streamed.x, plain.x) << what;
-      EXPECT_EQ(streamed.k_rows, plain.k_rows) << what;
-      EXPECT_EQ(streamed.v_rows, plain.v_rows) << what;
-      EXPECT_EQ(replayed.x, plain.x) << what << " (graph)";
-      EXPECT_EQ(at_attention.x, plain.x) << what << " (gate_up_w asked for by the attention)";
-      EXPECT_EQ(gpu_test::CountNonFinite(plain.x), 0) << what;
-    }
-  }
 }
 
 // BLURR_CUDA_SPLIT_RESIDUAL=S (bf16): o and down run as S K-slices into fp32 partials, each

@@ -238,45 +238,6 @@ TEST_P(Pi0CudaActTest, RepeatedActsAreIdentical) {
   }
 }
 
-// The L2 weight streaming (BLURR_CUDA_L2_STREAM=1, opt-in until measured: the expert's composed
-// layer, the vision tower's and the prefix's prefetch hints) only asks L2 for bytes early: the
-// chunk is bitwise the one without it, and the graph has the same kernels. Both backends take
-// cuBLASLt's untimed first pick (BLURR_CUDA_LT_AUTOTUNE=0): timed picks may differ between two
-// backends. The streamed layer is the plain composition's prefetching twin, so both run without the
-// K-split residual (BLURR_CUDA_SPLIT_RESIDUAL=0), which sums in another order.
-TEST_P(Pi0CudaActTest, L2StreamingLeavesTheChunkBitwise) {
-  const auto& [config_name, preset] = GetParam();
-  Models* m = GetModels(config_name);
-  ASSERT_NE(m, nullptr);
-  const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");
-  const ScopedEnv unsplit("BLURR_CUDA_SPLIT_RESIDUAL", "0");
-  std::unique_ptr<Backend> backends[2];
-  std::unique_ptr<Pi0Model> models[2];
-  for (int on = 0; on < 2; ++on) {
-    const ScopedEnv stream("BLURR_CUDA_L2_STREAM", on ? "1" : "0");
-    auto created = CreateCudaBackend(0, DType::kBF16);
-    ASSERT_TRUE(created.ok()) << created.status();
-    backends[on] = *std::move(created);
-    ASSERT_EQ(GetCudaBackendInfo(*backends[on])->l2_stream, on == 1);
-    auto model = Pi0Model::Create(m->config, m->weights, backends[on].get());
-    ASSERT_TRUE(model.ok()) << model.status();
-    models[on] = *std::move(model);
-  }
-  std::vector<int32_t> ids;
-  std::vector<uint8_t> mask;
-  RandomPrompt(m->config, 11, 17, ids, mask);
-  const testing_util::Observation obs = RandomObservation(m->config, 21);
-  InferenceOptions options = InferenceOptionsFromPreset(preset).value();
-  options.precision = Precision::kBf16;
-  int64_t kernels_streamed = 0, kernels_plain = 0;
-  const auto streamed = RunAct(*models[1], ids, mask, options, obs, &kernels_streamed);
-  const auto without = RunAct(*models[0], ids, mask, options, obs, &kernels_plain);
-  ASSERT_TRUE(streamed.ok()) << streamed.status();
-  ASSERT_TRUE(without.ok()) << without.status();
-  EXPECT_EQ(*streamed, *without);
-  EXPECT_EQ(kernels_streamed, kernels_plain);
-}
-
 // A batch of robots (different instructions and camera sets) in one ActBatch gives each robot the
 // chunk of its own Act: within the F32 tolerance of the CPU reference on CUDA F32, and within the
 // BF16 tolerance on BF16 (the stacked GEMMs may take other cuBLASLt algorithms than one robot's).

@@ -75,13 +75,8 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //   BLURR_CUDA_LT_AUTOTUNE   cuBLASLt plans time the heuristic's candidates (on)
 //   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
 //   BLURR_CUDA_LT_TUNE_WARM  the candidates are timed with their operands in L2, not after a flush
-//                            (off; for weights streamed into L2 ahead of their GEMM)
+//                            (off; for operands already in L2 when their GEMM runs)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
-//   BLURR_CUDA_L2_STREAM     the composed DecoderLayer asks L2 for each GEMM's weights one or two
-//                            kernels ahead, and PrefetchHint is honoured (off until measured; =1
-//                            turns it on)
-//   BLURR_CUDA_L2_STREAM_PLAN  1-2, where the composed layer asks for gate_up_w: 1 with o_w at the
-//                            q|k|v split, 2 at the attention's last kernel (StreamedDecoderLayer)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
 //                            cluster per row block, instead of global partials and a combine
@@ -392,7 +387,6 @@ class CudaBackend final : public Backend {
     info.attention_cluster_combine = attention_cluster_combine_;
     info.attention_batch = attention_batch_;
     info.attention_batch_launches = attention_batch_launches_;
-    info.l2_stream = l2_stream_;
     info.split_residual = split_residual_;
     info.split_qkv = split_qkv_;
     info.split_residual_norm = split_residual_norm_;
@@ -593,19 +587,6 @@ class CudaBackend final : public Backend {
 
   absl::Status RmsNormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
                            GemmEpilogue epilogue, const Tensor& y) override {
-    return NormGemm(x, norm_w, eps, w, bias, epilogue, y, nullptr);
-  }
-
- private:
-  // L2 prefetches that RunGemm's own kernels carry: the RmsNorm ahead of the library GEMM and the
-  // gate after it (the small-M kernel, which does both itself, carries both after its main loop).
-  struct GemmPrefetch {
-    gpu::L2Prefetch with_norm, with_gate;
-  };
-
-  // RmsNormGemm, whose norm and gate kernels carry `prefetch` when it is set.
-  absl::Status NormGemm(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& bias,
-                        GemmEpilogue epilogue, const Tensor& y, const GemmPrefetch* prefetch) {
     constexpr absl::string_view kOp = "RmsNormGemm";
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "norm_w", norm_w));
@@ -620,10 +601,9 @@ class CudaBackend final : public Backend {
     const GemmNorm norm{norm_w.raw(), eps};
     return RunGemm(kOp, x.raw(), x.dtype(), w.raw(), bias.defined() ? bias.raw() : nullptr,
                    bias.defined() ? bias.dtype() : y.dtype(), shape.m, shape.n, shape.k, epilogue,
-                   GemmOutput::kOverwrite, y.raw(), y.dtype(), &norm, prefetch);
+                   GemmOutput::kOverwrite, y.raw(), y.dtype(), &norm);
   }
 
- public:
   absl::Status RmsNorm(const Tensor& x, const Tensor& w, float eps, const Tensor& out) override {
     constexpr absl::string_view kOp = "RmsNorm";
     BLURR_RETURN_IF_ERROR(CheckAct(kOp, "x", x));
@@ -635,8 +615,7 @@ class CudaBackend final : public Backend {
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(kOp, gpu::RmsNorm<T>(Ptr<T>(x), Ptr<T>(w), eps, x.dim(0), x.dim(1), MutPtr<T>(out), stream(),
-                                           TakeHint()));
+      return Launched(kOp, gpu::RmsNorm<T>(Ptr<T>(x), Ptr<T>(w), eps, x.dim(0), x.dim(1), MutPtr<T>(out), stream()));
     });
   }
 
@@ -653,7 +632,7 @@ class CudaBackend final : public Backend {
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
       return Launched(kOp, gpu::LayerNorm<T>(Ptr<T>(x), Ptr<T>(w), Ptr<T>(b), eps, x.dim(0), x.dim(1),
-                                             MutPtr<T>(out), stream(), TakeHint()));
+                                             MutPtr<T>(out), stream()));
     });
   }
 
@@ -713,7 +692,7 @@ class CudaBackend final : public Backend {
       using T = decltype(tag);
       return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions),
                                                 qkv.dim(0), num_heads, num_kv_heads, head_dim, max_wavelength,
-                                                MutPtr<T>(q), MutPtr<T>(k), MutPtr<T>(v), stream(), TakeHint(),
+                                                MutPtr<T>(q), MutPtr<T>(k), MutPtr<T>(v), stream(),
                                                 kv_rows.defined() ? Ptr<int32_t>(kv_rows) : nullptr, k.dim(0)));
     });
   }
@@ -735,31 +714,6 @@ class CudaBackend final : public Backend {
   absl::Status RmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
                               const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                               float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
-    return QkvRope(x, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v, {});
-  }
-
- private:
-  // RmsNormQkvRope's argument checks (x named `x_name`: the input, or the normalized input that
-  // QkvFromNormed projects), then the context's health.
-  absl::Status CheckQkvRope(absl::string_view op, absl::string_view x_name, const Tensor& x, const Tensor& norm_w,
-                            float eps, const Tensor& w, const Tensor& positions, int num_heads, int num_kv_heads,
-                            int head_dim, float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) {
-    BLURR_RETURN_IF_ERROR(CheckAct(op, x_name, x));
-    BLURR_RETURN_IF_ERROR(CheckAct(op, "norm_w", norm_w));
-    BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
-    BLURR_RETURN_IF_ERROR(CheckQkvSplitTensors(op, positions, q, k, v));
-    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormQkvRope(x, norm_w, eps, w, positions, num_heads, num_kv_heads,
-                                                         head_dim, max_wavelength, q, k, v));
-    BLURR_RETURN_IF_ERROR(CheckGridHeads(op, num_heads));
-    BLURR_RETURN_IF_ERROR(CheckIntDims(op, {x.dim(0), w.dim(0), x.dim(1)}));
-    return ctx_->Poisoned();
-  }
-
-  // RmsNormQkvRope, whose split kernel after the projection carries `after_projection` (weights
-  // the next ops read, L2Prefetch).
-  absl::Status QkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w, const Tensor& positions,
-                       int num_heads, int num_kv_heads, int head_dim, float max_wavelength, const Tensor& q,
-                       const Tensor& k, const Tensor& v, const gpu::L2Prefetch& after_projection) {
     constexpr absl::string_view kOp = "RmsNormQkvRope";
     BLURR_RETURN_IF_ERROR(CheckQkvRope(kOp, "x", x, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim,
                                        max_wavelength, q, k, v));
@@ -780,23 +734,30 @@ class CudaBackend final : public Backend {
       using T = decltype(tag);
       return Launched(kOp, gpu::SplitQkvRope<T>(Ptr<T>(qkv), RopePositions(positions), RopeRotations(positions), t,
                                                 num_heads, num_kv_heads, head_dim, max_wavelength, MutPtr<T>(q),
-                                                MutPtr<T>(k), MutPtr<T>(v), stream(), after_projection));
+                                                MutPtr<T>(k), MutPtr<T>(v), stream()));
     });
   }
 
- public:
-  // Backend::PrefetchHint: the next RmsNorm, LayerNorm, SplitQkvRope, GeluTanhGate or fused
-  // Attention op's kernel asks L2 for the weights (BLURR_CUDA_L2_STREAM; the vision tower's layers
-  // give them).
-  void PrefetchHint(std::initializer_list<Tensor> weights) override {
-    hint_ = l2_stream_ ? L2Ranges(weights) : gpu::L2Prefetch{};
+ private:
+  // RmsNormQkvRope's argument checks (x named `x_name`: the input, or the normalized input that
+  // QkvFromNormed projects), then the context's health.
+  absl::Status CheckQkvRope(absl::string_view op, absl::string_view x_name, const Tensor& x, const Tensor& norm_w,
+                            float eps, const Tensor& w, const Tensor& positions, int num_heads, int num_kv_heads,
+                            int head_dim, float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) {
+    BLURR_RETURN_IF_ERROR(CheckAct(op, x_name, x));
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "norm_w", norm_w));
+    BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
+    BLURR_RETURN_IF_ERROR(CheckQkvSplitTensors(op, positions, q, k, v));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckRmsNormQkvRope(x, norm_w, eps, w, positions, num_heads, num_kv_heads,
+                                                         head_dim, max_wavelength, q, k, v));
+    BLURR_RETURN_IF_ERROR(CheckGridHeads(op, num_heads));
+    BLURR_RETURN_IF_ERROR(CheckIntDims(op, {x.dim(0), w.dim(0), x.dim(1)}));
+    return ctx_->Poisoned();
   }
 
-  // Backend::DecoderLayer's composition of ops (each validating its arguments), with the weights
-  // streamed into L2 ahead of their GEMMs with BLURR_CUDA_L2_STREAM=1.
-  absl::Status DecoderLayer(const DecoderLayerOp& op) override {
-    return l2_stream_ ? StreamedDecoderLayer(op) : ComposedDecoderLayer(op);
-  }
+ public:
+  // Backend::DecoderLayer's composition of ops (each validating its arguments).
+  absl::Status DecoderLayer(const DecoderLayerOp& op) override { return ComposedDecoderLayer(op); }
 
   absl::Status GeluTanhGate(const Tensor& gate_up, const Tensor& out) override {
     constexpr absl::string_view kOp = "GeluTanhGate";
@@ -808,7 +769,7 @@ class CudaBackend final : public Backend {
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(kOp, gpu::GeluTanhGate<T>(Ptr<T>(gate_up), m, f, MutPtr<T>(out), stream(), TakeHint()));
+      return Launched(kOp, gpu::GeluTanhGate<T>(Ptr<T>(gate_up), m, f, MutPtr<T>(out), stream()));
     });
   }
 
@@ -884,7 +845,6 @@ class CudaBackend final : public Backend {
       args.head_dim = head_dim;
       args.scale = scale;
       args.tensor_cores = tc_attention_;
-      if (impl == AttentionImpl::kFused) args.prefetch = TakeHint();
       switch (impl) {
         case AttentionImpl::kNaive: {
           float* scores = nullptr;
@@ -953,7 +913,6 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
-    const gpu::L2Prefetch prefetch = TakeHint();
     for (int i = 0; i < count; i += gpu::kMaxAttentionBatch) {
       const int n = std::min(gpu::kMaxAttentionBatch, count - i);
       const gpu::AttentionBatchPlan plan = gpu::PlanAttentionBatch(
@@ -961,8 +920,7 @@ class CudaBackend final : public Backend {
           attention_cluster_combine_);
       ++attention_batch_launches_;
       BLURR_RETURN_IF_ERROR(Launched(kOp, gpu::AttentionFusedBatch(batch.data() + i, n, num_heads, num_kv_heads,
-                                                                   head_dim, scale, plan,
-                                                                   i == 0 ? prefetch : gpu::L2Prefetch{}, stream())));
+                                                                   head_dim, scale, plan, stream())));
     }
     return absl::OkStatus();
   }
@@ -1099,8 +1057,7 @@ class CudaBackend final : public Backend {
   // opt-in weight-streaming GEMM`).
   absl::Status RunGemm(absl::string_view op, const void* x, DType x_dtype, const void* w, const void* bias,
                        DType bias_dtype, int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, GemmOutput output,
-                       void* y, DType y_dtype, const GemmNorm* norm = nullptr,
-                       const GemmPrefetch* prefetch = nullptr) {
+                       void* y, DType y_dtype, const GemmNorm* norm = nullptr) {
     if (m == 0 || n == 0) return absl::OkStatus();
     const bool accumulate = output == GemmOutput::kAccumulate;
     const bool gated = epilogue == GemmEpilogue::kGeluTanhGate;
@@ -1140,8 +1097,7 @@ class CudaBackend final : public Backend {
       BLURR_RETURN_IF_ERROR(WithElementType(act_, [&](auto tag) {
         using T = decltype(tag);
         return Launched(op, gpu::RmsNorm<T>(static_cast<const T*>(x_ab), static_cast<const T*>(norm->w), norm->eps, m,
-                                            k, static_cast<T*>(xn), stream(),
-                                            prefetch != nullptr ? prefetch->with_norm : gpu::L2Prefetch{}));
+                                            k, static_cast<T*>(xn), stream()));
       }));
       x_ab = xn;
     }
@@ -1150,26 +1106,8 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(RunLibraryGemm(op, x_ab, w, bias_y, m, n, k, GemmEpilogue::kNone, false, h, y_dtype));
     return WithElementType(y_dtype, [&](auto tag) {
       using T = decltype(tag);
-      return Launched(op, gpu::GeluTanhGate<T>(static_cast<const T*>(h), m, n / 2, static_cast<T*>(y), stream(),
-                                               prefetch != nullptr ? prefetch->with_gate : gpu::L2Prefetch{}));
+      return Launched(op, gpu::GeluTanhGate<T>(static_cast<const T*>(h), m, n / 2, static_cast<T*>(y), stream()));
     });
-  }
-
-  // The byte ranges of `weights` that are on this device (undefined tensors left out), as far as an
-  // L2Prefetch holds them.
-  gpu::L2Prefetch L2Ranges(std::initializer_list<Tensor> weights) const {
-    gpu::L2Prefetch p;
-    for (const Tensor& t : weights) {
-      if (t.defined() && t.device() == device_) p.Add(t.raw(), t.nbytes());
-    }
-    return p;
-  }
-
-  // The pending hint, which the launch that calls this carries; none is left pending.
-  gpu::L2Prefetch TakeHint() {
-    const gpu::L2Prefetch h = hint_;
-    hint_ = {};
-    return h;
   }
 
   // Backend::DecoderLayer's composition, which also takes op.h (h_ready: the q|k|v projection reads
@@ -1235,7 +1173,6 @@ class CudaBackend final : public Backend {
                        gpu::ResidualNormTakes(width, {x.raw(), RawOrNull(bias), RawOrNull(norm_w), RawOrNull(norm_b),
                                                       norm_w.defined() ? RawOrNull(out) : nullptr});
     if (!split) return Backend::GemmResidualNorm(in, w, bias, x, norm_w, norm_b, eps, out);
-    hint_ = {};  // a pending PrefetchHint is not left to a later op (the kernels here take none)
     return SplitResidual("GemmResidualNorm", in, w, bias, x, norm_w, norm_b, eps, out, split_residual_norm_);
   }
 
@@ -1342,36 +1279,6 @@ class CudaBackend final : public Backend {
                                   GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv.raw(), act_));
     if (scratch_->data() != base) return absl::InternalError("DecoderLayer: the scratch moved under the op");
     return LaunchSplit(kOp, qkv, positions, num_heads, num_kv_heads, head_dim, max_wavelength, q, k, v, Tensor());
-  }
-
-  // Backend::DecoderLayer's ops in its order, each GEMM's weights asked of L2 one or two kernels
-  // ahead (a layer-step of the expert streams ~33 MB of weights for 51 rows, and cuBLASLt's picks
-  // for such a GEMM reach 16-49% of HBM bandwidth fetching them on demand, ncu, session 7):
-  //   the q|k|v split (after its projection) asks for o_w and gate_up_w: the attention between
-  //     moves almost no bytes, so HBM is idle there (BLURR_CUDA_L2_STREAM_PLAN=2: the split asks
-  //     for o_w only and the attention's last kernel for gate_up_w, so the attention's own K/V
-  //     loads do not queue behind 16 MB of it);
-  //   the MLP's RmsNorm asks for down_w, fetched while gate_up reads its weights from L2;
-  //   the gate asks for the next layer's qkv_w (op.next_qkv_w), fetched while down runs.
-  // A prefetch is a hint: the results are bitwise those of the plain composition.
-  absl::Status StreamedDecoderLayer(const DecoderLayerOp& op) {
-    BLURR_RETURN_IF_ERROR(op_checks::CheckDecoderLayerRows(op));
-    const gpu::L2Prefetch after_qkv = L2Ranges({op.o_w, l2_stream_plan_ == 1 ? op.gate_up_w : Tensor()});
-    const GemmPrefetch mlp{L2Ranges({op.down_w}), L2Ranges({op.next_qkv_w})};
-    const int64_t t = op.x.dim(0);
-    BLURR_RETURN_IF_ERROR(QkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads, op.num_kv_heads,
-                                  op.head_dim, op.max_wavelength, op.q, op.k_cache.Slice(op.cache_row0, op.cache_row0 + t),
-                                  op.v_cache.Slice(op.cache_row0, op.cache_row0 + t), after_qkv));
-    if (l2_stream_plan_ == 2) PrefetchHint({op.gate_up_w});  // taken by the attention's last kernel
-    const absl::Status attention =
-        Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows), op.mask, op.num_heads,
-                  op.num_kv_heads, op.head_dim, op.scale, op.attention, op.attn);
-    hint_ = {};  // not left to a later op (the naive attention takes none)
-    BLURR_RETURN_IF_ERROR(attention);
-    BLURR_RETURN_IF_ERROR(Gemm(op.attn, op.o_w, Tensor(), GemmEpilogue::kNone, GemmOutput::kAccumulate, op.x));
-    BLURR_RETURN_IF_ERROR(
-        NormGemm(op.x, op.ffw_norm, op.eps, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, op.act, &mlp));
-    return Backend::GemmResidualNorm(op.act, op.down_w, Tensor(), op.x, op.next_attn_norm, Tensor(), op.eps, op.h);
   }
 
   // cuBLASLt (or the fallback kernel) with an elementwise epilogue; x_ab in act_, bias in y's dtype.
@@ -1574,12 +1481,9 @@ class CudaBackend final : public Backend {
   bool attention_batch_ = true;            // BLURR_CUDA_ATTN_BATCH: AttentionBatch as one launch
   int64_t attention_batch_launches_ = 0;
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
-  bool l2_stream_ = false;                 // BLURR_CUDA_L2_STREAM: the composed layer's weights into L2 early
   int split_residual_ = 4;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
   int split_qkv_ = 0;                      // BLURR_CUDA_SPLIT_QKV: K slices of the layer's q|k|v (0: off)
   int split_residual_norm_ = 0;            // BLURR_CUDA_SPLIT_RESIDUAL_NORM: GemmResidualNorm's K slices (0: off)
-  int l2_stream_plan_ = 1;                 // BLURR_CUDA_L2_STREAM_PLAN: where gate_up_w is asked for
-  gpu::L2Prefetch hint_;                   // PrefetchHint's, until a kernel that carries one takes it
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
 };
@@ -1625,9 +1529,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(backend->staging_->Init(),
                                                   absl::StrCat("CreateCudaBackend: ", name, ": pinned staging")));
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
-  // Opt-in until a GPU call measures it (session 10 landed it without one).
-  backend->l2_stream_ = EnvSwitch("BLURR_CUDA_L2_STREAM", /*default_on=*/false);
-  BLURR_ASSIGN_OR_RETURN(backend->l2_stream_plan_, EnvInt("BLURR_CUDA_L2_STREAM_PLAN", backend->l2_stream_plan_, 1, 2));
   BLURR_ASSIGN_OR_RETURN(backend->split_residual_,
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", backend->split_residual_, 0, 16));
   BLURR_ASSIGN_OR_RETURN(backend->split_qkv_, EnvInt("BLURR_CUDA_SPLIT_QKV", backend->split_qkv_, 0, 16));
@@ -1642,7 +1543,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                          EnvInt("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", backend->attention_min_tiles_, 1, 64));
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
   backend->lt_split_k_ = EnvSwitch("BLURR_CUDA_LT_SPLIT_K", /*default_on=*/true);
-  // Off until measured: the timed picks then suit weights already in L2 (BLURR_CUDA_L2_STREAM).
+  // Off: the timed picks then suit operands already in L2, and an Act's weights arrive cold.
   const bool lt_tune_warm = EnvSwitch("BLURR_CUDA_LT_TUNE_WARM", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes,
                                                       backend->lt_autotune_, backend->lt_split_k_, lt_tune_warm));

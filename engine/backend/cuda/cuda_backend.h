@@ -56,7 +56,6 @@ struct CudaBackendInfo {
   bool attention_cluster_combine = true;  // split-KV merged in a cluster (BLURR_CUDA_ATTN_CLUSTER_COMBINE)
   bool attention_batch = true;    // AttentionBatch runs as one tensor-core launch in bf16 (BLURR_CUDA_ATTN_BATCH)
   int64_t attention_batch_launches = 0;  // batches it ran so (graph replays not counted)
-  bool l2_stream = false;         // weights asked of L2 ahead of their GEMMs, PrefetchHint honoured (BLURR_CUDA_L2_STREAM=1)
   // K slices of the projections whose reduction is fused into the next kernel (0: off):
   int split_residual = 4;         // DecoderLayer's o / down, into ResidualNorm (BLURR_CUDA_SPLIT_RESIDUAL)
   int split_qkv = 0;              // DecoderLayer's q|k|v, into the split kernel (BLURR_CUDA_SPLIT_QKV)

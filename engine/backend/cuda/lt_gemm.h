@@ -82,7 +82,7 @@ class LtGemm {
   // `autotune`: time the heuristic's candidates per plan (above) instead of taking its first;
   // `split_k`: add the split-K variants to the timed candidates of plans of M <= kSplitKMaxM;
   // `tune_warm`: time them with the operands left in L2 from the previous run instead of after a
-  // flush (for weights that arrive in L2 ahead of their GEMM, BLURR_CUDA_L2_STREAM).
+  // flush (for operands already in L2 when their GEMM runs, BLURR_CUDA_LT_TUNE_WARM).
   static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes, bool autotune,
                                                         bool split_k = true, bool tune_warm = false);
   ~LtGemm();

@@ -40,8 +40,7 @@ size_t FlashSmemBytes(int head_dim) {
 // L2 round trip each: the pi0 suffix attention runs up to 12 splits).
 template <typename T>
 __global__ void FlashCombineKernel(const float* partial_o, const float* partial_ml, int splits, int num_heads,
-                                   int64_t tq, int head_dim, T* out, const L2Prefetch prefetch) {
-  IssueL2Prefetch(prefetch);
+                                   int64_t tq, int head_dim, T* out) {
   static_assert(kMaxSplits == 32, "one split per lane of warp 0");
   __shared__ float weight[kMaxSplits];
   __shared__ float inv_sum;
@@ -221,8 +220,7 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
       scratch + static_cast<size_t>(plan.num_splits) * args.num_heads * static_cast<size_t>(args.tq) * args.head_dim;
   const dim3 grid(static_cast<unsigned>(args.tq), static_cast<unsigned>(args.num_heads));
   FlashCombineKernel<T><<<grid, kCombineThreads, 0, stream>>>(partial_o, partial_ml, plan.num_splits,
-                                                               args.num_heads, args.tq, args.head_dim, args.out,
-                                                               args.prefetch);
+                                                               args.num_heads, args.tq, args.head_dim, args.out);
   return cudaGetLastError();
 }
 

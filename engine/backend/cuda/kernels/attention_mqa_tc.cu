@@ -33,7 +33,6 @@ cudaError_t BaseMqaParams(const AttentionArgs<bf16>& args, int rows_per_block, M
   p->group = group;
   p->scale = args.scale;
   p->num_splits = 1;
-  p->prefetch = args.prefetch;
   return cudaSuccess;
 }
 
@@ -158,7 +157,6 @@ __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant
   const int kv_head = blockIdx.y;
   MqaAccum<HD> acc;
   MqaBlockAccumulate<HD>(p, r0, kv_head, blockIdx.z, smem_raw, sh, threadIdx.x, MqaCtaSync{}, acc);
-  if (p.num_splits == 1 || p.cluster_combine) IssueL2Prefetch(p.prefetch);  // no combine kernel follows
   if (p.cluster_combine) {
     ClusterCombine<HD, MqaShape<HD>::kOStride>(p, acc.o, acc.m_run, acc.l_run, reinterpret_cast<float*>(smem_raw), r0,
                                                kv_head);
@@ -257,7 +255,6 @@ __global__ void __launch_bounds__(kThreads) MqaFlashBatchKernel(const __grid_con
   const int kv_head = blockIdx.y;
   MqaAccum<HD> acc;
   MqaBlockAccumulate<HD>(p, r0, kv_head, blockIdx.z, smem_raw, sh, threadIdx.x, MqaCtaSync{}, acc);
-  IssueL2Prefetch(p.prefetch);  // no combine kernel follows
   if (p.cluster_combine) {
     ClusterCombine<HD, MqaShape<HD>::kOStride>(p, acc.o, acc.m_run, acc.l_run, reinterpret_cast<float*>(smem_raw), r0,
                                                kv_head);
@@ -268,8 +265,7 @@ __global__ void __launch_bounds__(kThreads) MqaFlashBatchKernel(const __grid_con
 
 template <int HD>
 cudaError_t LaunchMqaBatch(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
-                           float scale, const AttentionBatchPlan& plan, const L2Prefetch& prefetch,
-                           cudaStream_t stream) {
+                           float scale, const AttentionBatchPlan& plan, cudaStream_t stream) {
   if (count < 1 || count > kMaxAttentionBatch || num_kv_heads < 1 || num_heads % num_kv_heads != 0 ||
       num_kv_heads > 65535 || plan.num_splits < 1 || plan.num_splits > kMaxClusterSplits || plan.tiles_per_split < 1) {
     return cudaErrorInvalidValue;
@@ -283,7 +279,6 @@ cudaError_t LaunchMqaBatch(const AttentionBatchProblem* problems, int count, int
   p.num_splits = plan.num_splits;
   p.tiles_per_split = plan.tiles_per_split;
   p.cluster_combine = plan.num_splits > 1 ? 1 : 0;
-  p.prefetch = prefetch;
   int64_t blocks = 0;
   for (int i = 0; i < count; ++i) {
     const AttentionBatchProblem& pr = problems[i];
@@ -363,14 +358,13 @@ bool AttentionBatchSupported(const AttentionBatchProblem* problems, int count, i
 }
 
 cudaError_t AttentionFusedBatch(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
-                                int head_dim, float scale, const AttentionBatchPlan& plan, const L2Prefetch& prefetch,
-                                cudaStream_t stream) {
+                                int head_dim, float scale, const AttentionBatchPlan& plan, cudaStream_t stream) {
   if (!AttentionBatchSupported(problems, count, num_heads, num_kv_heads, head_dim)) return cudaErrorInvalidValue;
   switch (head_dim) {
-    case 64: return LaunchMqaBatch<64>(problems, count, num_heads, num_kv_heads, scale, plan, prefetch, stream);
-    case 72: return LaunchMqaBatch<72>(problems, count, num_heads, num_kv_heads, scale, plan, prefetch, stream);
-    case 128: return LaunchMqaBatch<128>(problems, count, num_heads, num_kv_heads, scale, plan, prefetch, stream);
-    case 256: return LaunchMqaBatch<256>(problems, count, num_heads, num_kv_heads, scale, plan, prefetch, stream);
+    case 64: return LaunchMqaBatch<64>(problems, count, num_heads, num_kv_heads, scale, plan, stream);
+    case 72: return LaunchMqaBatch<72>(problems, count, num_heads, num_kv_heads, scale, plan, stream);
+    case 128: return LaunchMqaBatch<128>(problems, count, num_heads, num_kv_heads, scale, plan, stream);
+    case 256: return LaunchMqaBatch<256>(problems, count, num_heads, num_kv_heads, scale, plan, stream);
     default: return cudaErrorInvalidValue;
   }
 }

@@ -73,7 +73,6 @@ struct MqaParams {
   float* partial_o;   // split-KV partials in global scratch (num_splits > 1, no cluster combine)
   float* partial_ml;
   int cluster_combine;  // the num_splits blocks of a row block are one cluster and merge in DSMEM
-  L2Prefetch prefetch;  // AttentionArgs::prefetch, when no combine kernel follows
 };
 
 __device__ __forceinline__ void LdMatrixX4(uint32_t (&r)[4], const bf16* p) {

@@ -183,36 +183,6 @@ __device__ __forceinline__ uint4 LoadStreaming(const void* p) {
   return v;
 }
 
-constexpr size_t kL2PrefetchPiece = size_t{16} << 10;  // bytes per L2 prefetch request
-
-// One L2 prefetch request: L2 fetches [p, p + n) (p 16-byte aligned, n a multiple of 16, at most
-// kL2PrefetchPiece here). A hint that neither blocks nor faults; nothing below sm_90.
-__device__ __forceinline__ void PrefetchL2Bytes(const void* p, unsigned n) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
-  asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;" ::"l"(p), "r"(n) : "memory");
-#endif
-}
-
-// Issues the L2 prefetch `p` (kernels.h's L2Prefetch) from this thread's share: piece j of each
-// range goes to block j mod blocks, so the requests leave from every SM's copy engine instead of
-// queueing on a few. Every thread of the grid calls it once, before its own loads.
-__device__ __forceinline__ void IssueL2Prefetch(const L2Prefetch& p) {
-  if (p.count == 0) return;
-  constexpr size_t kPiece = kL2PrefetchPiece;
-  const size_t blocks = static_cast<size_t>(gridDim.x) * gridDim.y * gridDim.z;
-  const size_t block = blockIdx.x + size_t{gridDim.x} * (blockIdx.y + size_t{gridDim.y} * blockIdx.z);
-  const size_t thread = threadIdx.x + size_t{blockDim.x} * (threadIdx.y + size_t{blockDim.y} * threadIdx.z);
-  const size_t stride = blocks * blockDim.x * blockDim.y * blockDim.z;
-  for (int r = 0; r < L2Prefetch::kRanges && r < p.count; ++r) {
-    const size_t pieces = (p.bytes[r] + kPiece - 1) / kPiece;
-    for (size_t j = block + blocks * thread; j < pieces; j += stride) {
-      const size_t off = j * kPiece;
-      const unsigned n = static_cast<unsigned>(p.bytes[r] - off < kPiece ? p.bytes[r] - off : kPiece);
-      PrefetchL2Bytes(static_cast<const char*>(p.ptr[r]) + off, n);
-    }
-  }
-}
-
 // Grid for a grid-stride loop over n items (n > 0).
 inline unsigned GridFor(int64_t n, int threads) {
   constexpr int64_t kMaxBlocks = int64_t{1} << 16;

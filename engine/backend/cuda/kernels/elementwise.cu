@@ -34,8 +34,7 @@ __global__ void ActivationKernel(const T* x, int64_t n, Act act, T* out) {
 }
 
 template <typename T>
-__global__ void GeluTanhGateKernel(const T* gate_up, int64_t m, int64_t f, T* out, const L2Prefetch prefetch) {
-  IssueL2Prefetch(prefetch);
+__global__ void GeluTanhGateKernel(const T* gate_up, int64_t m, int64_t f, T* out) {
   const int64_t n = m * f;
   for (int64_t i = GlobalThread(); i < n; i += GridStride()) {
     const int64_t row = i / f;
@@ -50,8 +49,7 @@ __global__ void GeluTanhGateKernel(const T* gate_up, int64_t m, int64_t f, T* ou
 // [P, 2·16384] gate|up per layer moved as 2-byte scalars behind an int64 divide each). Needs
 // f % kVec == 0 and 16-byte aligned rows.
 template <typename T>
-__global__ void GeluTanhGateVecKernel(const T* gate_up, int64_t f, T* out, const L2Prefetch prefetch) {
-  IssueL2Prefetch(prefetch);
+__global__ void GeluTanhGateVecKernel(const T* gate_up, int64_t f, T* out) {
   constexpr int kVec = 16 / sizeof(T);
   const int64_t col = (static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x) * kVec;
   if (col >= f) return;
@@ -121,17 +119,16 @@ cudaError_t Activation(const T* x, int64_t n, Act act, T* out, cudaStream_t stre
 }
 
 template <typename T>
-cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream,
-                         const L2Prefetch& prefetch) {
+cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream) {
   if (m <= 0 || f <= 0) return cudaSuccess;
   constexpr int kVec = 16 / sizeof(T);
   const bool aligned = ((reinterpret_cast<uintptr_t>(gate_up) | reinterpret_cast<uintptr_t>(out)) & 15) == 0;
   if (aligned && f % kVec == 0 && m <= 65535) {
     const int64_t groups = f / kVec;
     const dim3 grid(static_cast<unsigned>((groups + kThreads - 1) / kThreads), static_cast<unsigned>(m));
-    GeluTanhGateVecKernel<<<grid, kThreads, 0, stream>>>(gate_up, f, out, prefetch);
+    GeluTanhGateVecKernel<<<grid, kThreads, 0, stream>>>(gate_up, f, out);
   } else {
-    GeluTanhGateKernel<<<GridFor(m * f, kThreads), kThreads, 0, stream>>>(gate_up, m, f, out, prefetch);
+    GeluTanhGateKernel<<<GridFor(m * f, kThreads), kThreads, 0, stream>>>(gate_up, m, f, out);
   }
   return cudaGetLastError();
 }
@@ -174,7 +171,7 @@ template cudaError_t Add<float>(const float*, const float*, int64_t, int64_t, bo
 template cudaError_t Add<bf16>(const bf16*, const bf16*, int64_t, int64_t, bool, bf16*, cudaStream_t);
 template cudaError_t Activation<float>(const float*, int64_t, Act, float*, cudaStream_t);
 template cudaError_t Activation<bf16>(const bf16*, int64_t, Act, bf16*, cudaStream_t);
-template cudaError_t GeluTanhGate<float>(const float*, int64_t, int64_t, float*, cudaStream_t, const L2Prefetch&);
-template cudaError_t GeluTanhGate<bf16>(const bf16*, int64_t, int64_t, bf16*, cudaStream_t, const L2Prefetch&);
+template cudaError_t GeluTanhGate<float>(const float*, int64_t, int64_t, float*, cudaStream_t);
+template cudaError_t GeluTanhGate<bf16>(const bf16*, int64_t, int64_t, bf16*, cudaStream_t);
 
 }  // namespace blurr::gpu

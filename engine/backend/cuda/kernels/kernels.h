@@ -31,27 +31,6 @@ enum class Act : uint8_t { kNone, kGeluTanh, kSilu };
 // Whether `p` may be read and written in 16-byte vectors.
 inline bool Aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
 
-// Byte ranges of device memory (weights a later kernel reads) that a kernel asks L2 to fetch as it
-// starts: cp.async.bulk.prefetch.L2 in 16 KB pieces spread over the grid's threads. A hint: it
-// neither blocks nor faults, changes no result, and HBM streams the bytes while this kernel and the
-// next ones run. Ranges start 16-byte aligned; a tail of under 16 bytes is not fetched. The launchers
-// that take one (RmsNorm, LayerNorm, SplitQkvRope, GeluTanhGate at their start; AttentionFused,
-// AttentionArgs::prefetch) default to none.
-struct L2Prefetch {
-  static constexpr int kRanges = 3;
-  const void* ptr[kRanges] = {};
-  size_t bytes[kRanges] = {};
-  int count = 0;
-  // Appends [p, p + n) when p is non-null, 16-byte aligned and n >= 16; else leaves it out.
-  void Add(const void* p, size_t n) {
-    if (count < kRanges && p != nullptr && Aligned16(p) && n >= 16) {
-      ptr[count] = p;
-      bytes[count] = n / 16 * 16;
-      ++count;
-    }
-  }
-};
-
 // ---- elementwise (elementwise.cu) -----------------------------------------------------------
 // out[i] = TOut(in[i]) for i < n (float <-> bf16, round to nearest even).
 template <typename TIn, typename TOut>
@@ -65,8 +44,7 @@ template <typename T>
 cudaError_t Activation(const T* x, int64_t n, Act act, T* out, cudaStream_t stream);
 // out [M, F] = gelu_tanh(gate_up[:, :F]) * gate_up[:, F:]  for gate_up [M, 2F].
 template <typename T>
-cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream,
-                         const L2Prefetch& prefetch = {});
+cudaError_t GeluTanhGate(const T* gate_up, int64_t m, int64_t f, T* out, cudaStream_t stream);
 // x[i] += dt * v[i] (no fused multiply-add, as the CPU reference).
 cudaError_t EulerUpdate(float* x, const float* v, int64_t n, float dt, cudaStream_t stream);
 // Up to kMaxCopyRegions device-to-device copies in one launch (an Act's per-episode caches: ~40
@@ -91,8 +69,7 @@ cudaError_t GemmFallback(const TAB* x, const TAB* w, const TY* bias, int64_t m, 
 // ---- norms (norm.cu) -------------------------------------------------------------------------
 // out [M, C] = x * rsqrt(mean(x^2) + eps) * (1 + w). out may alias x.
 template <typename T>
-cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream,
-                    const L2Prefetch& prefetch = {});
+cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream);
 // The residual add of a K-split projection and the norm after it, one block per row (bf16):
 // x [M, C] += partials[0] + ... + partials[splits - 1] + bias (fp32 partials [splits, M, C] summed
 // in split order, the bias [C] last when set, rounded to bf16 once, as a GEMM's beta = 1 epilogue
@@ -114,8 +91,7 @@ bool ResidualNormTakes(int64_t c, std::initializer_list<const void*> ptrs);
 cudaError_t ResidualNorm(const ResidualNormArgs& args, cudaStream_t stream);
 // out [M, C] = (x - mean) * rsqrt(var + eps) * w + b, two-pass variance. out may alias x.
 template <typename T>
-cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, int64_t c, T* out,
-                      cudaStream_t stream, const L2Prefetch& prefetch = {});
+cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream);
 
 // ---- RoPE (rope.cu) --------------------------------------------------------------------------
 // qkv [T, (NH + 2 NKV) HD] -> q [T, NH HD], k, v [T, NKV HD]; half-split RoPE on q and k at
@@ -126,7 +102,7 @@ cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, 
 template <typename T>
 cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* table, int64_t t, int num_heads,
                          int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream,
-                         const L2Prefetch& prefetch = {}, const int32_t* kv_rows = nullptr, int64_t kv_cap = 0);
+                         const int32_t* kv_rows = nullptr, int64_t kv_cap = 0);
 // SplitQkvRope of a K-split projection: qkv is the sum of partials (fp32 [splits, T, width], summed
 // in split order), rounded to T as a GEMM would store it, then split and rotated as above. The
 // block per (row, head) kernel always (the 16-byte copy units read T).
@@ -165,10 +141,6 @@ struct AttentionArgs {
   // AttentionFused may run the tensor-core MQA kernel (bf16, one KV head, head dim 128 / 256,
   // aligned operands); false keeps the SIMT kernel for every problem.
   bool tensor_cores = true;
-  // Weights for the ops after this one (L2Prefetch), issued by AttentionFused's last kernel: the
-  // combine kernel at its start, or the tensor-core kernel once its keys are consumed when it
-  // writes out itself (the SIMT kernel and the naive path ignore it).
-  L2Prefetch prefetch;
 };
 
 // Scratch the naive attention needs: the F32 scores [NH, Tq, Tk].
@@ -253,10 +225,9 @@ struct AttentionBatchPlan {
 AttentionBatchPlan PlanAttentionBatch(const AttentionBatchProblem* problems, int count, int num_heads,
                                       int num_kv_heads, int head_dim, int num_sms, int min_tiles_per_split,
                                       bool cluster_combine);
-// Runs the batch (AttentionBatchSupported must hold) with `plan`; `prefetch` as AttentionArgs'.
+// Runs the batch (AttentionBatchSupported must hold) with `plan`.
 cudaError_t AttentionFusedBatch(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
-                                int head_dim, float scale, const AttentionBatchPlan& plan, const L2Prefetch& prefetch,
-                                cudaStream_t stream);
+                                int head_dim, float scale, const AttentionBatchPlan& plan, cudaStream_t stream);
 
 // ---- images (image.cu) ------------------------------------------------------------------------
 // rgb u8 [h, w, 3] -> out [3, S, S]: bilinear (half-pixel centres, edge clamp) into the

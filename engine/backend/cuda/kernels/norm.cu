@@ -43,8 +43,7 @@ __device__ __forceinline__ void LoadRow(const T* row, int64_t c, float (&v)[kCac
 }
 
 template <typename T>
-__global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* out, const L2Prefetch prefetch) {
-  IssueL2Prefetch(prefetch);
+__global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* out) {
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const T* xr = x + row * c;
@@ -78,9 +77,7 @@ __global__ void RmsNormKernel(const T* x, const T* w, float eps, int64_t c, T* o
 }
 
 template <typename T>
-__global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, int64_t c, T* out,
-                                const L2Prefetch prefetch) {
-  IssueL2Prefetch(prefetch);
+__global__ void LayerNormKernel(const T* x, const T* w, const T* b, float eps, int64_t c, T* out) {
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const T* xr = x + row * c;
@@ -191,8 +188,7 @@ __device__ __forceinline__ void VecRowNorm(const float (&v)[kVec], const Bf16x8&
 
 template <bool kLayerNorm>
 __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const bf16* __restrict__ b, float eps, int c,
-                              bf16* out, const L2Prefetch prefetch) {
-  IssueL2Prefetch(prefetch);
+                              bf16* out) {
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const int col = threadIdx.x * kVec;
@@ -283,34 +279,33 @@ inline int VecNormThreads(int64_t c) { return static_cast<int>((c / kVec + 31) /
 }  // namespace
 
 template <typename T>
-cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream,
-                    const L2Prefetch& prefetch) {
+cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
   if constexpr (std::is_same_v<T, bf16>) {
     if (VecNormTakes(c, {x, w, out})) {
       NormVecKernel<false><<<static_cast<unsigned>(m), VecNormThreads(c), 0, stream>>>(x, w, nullptr, eps,
-                                                                                     static_cast<int>(c), out, prefetch);
+                                                                                     static_cast<int>(c), out);
       return cudaGetLastError();
     }
   }
-  RmsNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, eps, c, out, prefetch);
+  RmsNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, eps, c, out);
   return cudaGetLastError();
 }
 
 template <typename T>
 cudaError_t LayerNorm(const T* x, const T* w, const T* b, float eps, int64_t m, int64_t c, T* out,
-                      cudaStream_t stream, const L2Prefetch& prefetch) {
+                      cudaStream_t stream) {
   if (m <= 0 || c <= 0) return cudaSuccess;
   if (m > INT32_MAX) return cudaErrorInvalidValue;
   if constexpr (std::is_same_v<T, bf16>) {
     if (VecNormTakes(c, {x, w, b, out})) {
       NormVecKernel<true><<<static_cast<unsigned>(m), VecNormThreads(c), 0, stream>>>(x, w, b, eps,
-                                                                                    static_cast<int>(c), out, prefetch);
+                                                                                    static_cast<int>(c), out);
       return cudaGetLastError();
     }
   }
-  LayerNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, b, eps, c, out, prefetch);
+  LayerNormKernel<<<static_cast<unsigned>(m), RowThreads(c), 0, stream>>>(x, w, b, eps, c, out);
   return cudaGetLastError();
 }
 
@@ -332,13 +327,11 @@ cudaError_t ResidualNorm(const ResidualNormArgs& a, cudaStream_t stream) {
   return cudaGetLastError();
 }
 
-template cudaError_t RmsNorm<float>(const float*, const float*, float, int64_t, int64_t, float*, cudaStream_t,
-                                    const L2Prefetch&);
-template cudaError_t RmsNorm<bf16>(const bf16*, const bf16*, float, int64_t, int64_t, bf16*, cudaStream_t,
-                                   const L2Prefetch&);
+template cudaError_t RmsNorm<float>(const float*, const float*, float, int64_t, int64_t, float*, cudaStream_t);
+template cudaError_t RmsNorm<bf16>(const bf16*, const bf16*, float, int64_t, int64_t, bf16*, cudaStream_t);
 template cudaError_t LayerNorm<float>(const float*, const float*, const float*, float, int64_t, int64_t, float*,
-                                      cudaStream_t, const L2Prefetch&);
+                                      cudaStream_t);
 template cudaError_t LayerNorm<bf16>(const bf16*, const bf16*, const bf16*, float, int64_t, int64_t, bf16*,
-                                     cudaStream_t, const L2Prefetch&);
+                                     cudaStream_t);
 
 }  // namespace blurr::gpu

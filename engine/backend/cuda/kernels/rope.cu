@@ -67,9 +67,7 @@ template <typename T>
 __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __restrict__ positions,
                                    const double2* __restrict__ table, int num_heads, int num_kv_heads, int head_dim,
                                    double max_wavelength, T* __restrict__ q, T* __restrict__ k, T* __restrict__ v,
-                                   const L2Prefetch prefetch, const int32_t* __restrict__ kv_rows, int64_t kv_cap,
-                                   const QkvPartials parts) {
-  IssueL2Prefetch(prefetch);
+                                   const int32_t* __restrict__ kv_rows, int64_t kv_cap, const QkvPartials parts) {
   const int64_t r = blockIdx.x;
   const int h = static_cast<int>(blockIdx.y);
   // K and V of row r go to row kv_rows[r] (r without a map); a row outside the cache is dropped.
@@ -104,8 +102,7 @@ __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __r
 template <typename T>
 __global__ void SplitQkvCopyVecKernel(const T* __restrict__ qkv, int64_t t, int num_heads, int num_kv_heads,
                                       int head_dim, T* __restrict__ q, T* __restrict__ k, T* __restrict__ v,
-                                      const L2Prefetch prefetch, const int32_t* __restrict__ kv_rows, int64_t kv_cap) {
-  IssueL2Prefetch(prefetch);
+                                      const int32_t* __restrict__ kv_rows, int64_t kv_cap) {
   constexpr int kVec = 16 / sizeof(T);
   const int head_units = head_dim / kVec;
   const int64_t row_units = int64_t{num_heads + 2 * num_kv_heads} * head_units;
@@ -132,7 +129,7 @@ __global__ void SplitQkvCopyVecKernel(const T* __restrict__ qkv, int64_t t, int 
 template <typename T>
 cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* table, int64_t t, int num_heads,
                          int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream,
-                         const L2Prefetch& prefetch, const int32_t* kv_rows, int64_t kv_cap) {
+                         const int32_t* kv_rows, int64_t kv_cap) {
   if (t <= 0) return cudaSuccess;
   if (kv_rows == nullptr) kv_cap = t;
   const int heads = num_heads + 2 * num_kv_heads;
@@ -146,14 +143,14 @@ cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* 
     constexpr int kVecThreads = 128;
     const int64_t units = t * heads * (head_dim / kVec);
     SplitQkvCopyVecKernel<<<GridFor(units, kVecThreads), kVecThreads, 0, stream>>>(
-        qkv, t, num_heads, num_kv_heads, head_dim, q, k, v, prefetch, kv_rows, kv_cap);
+        qkv, t, num_heads, num_kv_heads, head_dim, q, k, v, kv_rows, kv_cap);
     return cudaGetLastError();
   }
   const int pairs = (positions != nullptr || table != nullptr) ? head_dim / 2 : head_dim;
   const int threads = pairs <= 32 ? 32 : (pairs <= 64 ? 64 : kThreads);
   SplitQkvRopeKernel<<<dim3(static_cast<unsigned>(t), static_cast<unsigned>(heads)), threads, 0, stream>>>(
-      qkv, positions, table, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v, prefetch,
-      kv_rows, kv_cap, QkvPartials{});
+      qkv, positions, table, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v, kv_rows,
+      kv_cap, QkvPartials{});
   return cudaGetLastError();
 }
 
@@ -169,7 +166,7 @@ cudaError_t SplitQkvRopeOfPartials(const float* partials, int splits, const int3
   const int threads = pairs <= 32 ? 32 : (pairs <= 64 ? 64 : kThreads);
   SplitQkvRopeKernel<T><<<dim3(static_cast<unsigned>(t), static_cast<unsigned>(heads)), threads, 0, stream>>>(
       nullptr, positions, table, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v,
-      L2Prefetch{}, nullptr, t, parts);
+      nullptr, t, parts);
   return cudaGetLastError();
 }
 
@@ -184,10 +181,9 @@ cudaError_t RopeTable(const int32_t* positions, int64_t t, int head_dim, float m
 }
 
 template cudaError_t SplitQkvRope<float>(const float*, const int32_t*, const double2*, int64_t, int, int, int, float,
-                                         float*, float*, float*, cudaStream_t, const L2Prefetch&, const int32_t*,
-                                         int64_t);
+                                         float*, float*, float*, cudaStream_t, const int32_t*, int64_t);
 template cudaError_t SplitQkvRope<bf16>(const bf16*, const int32_t*, const double2*, int64_t, int, int, int, float,
-                                        bf16*, bf16*, bf16*, cudaStream_t, const L2Prefetch&, const int32_t*, int64_t);
+                                        bf16*, bf16*, bf16*, cudaStream_t, const int32_t*, int64_t);
 template cudaError_t SplitQkvRopeOfPartials<bf16>(const float*, int, const int32_t*, const double2*, int64_t, int, int,
                                                   int, float, bf16*, bf16*, bf16*, cudaStream_t);
 
