@@ -41,6 +41,7 @@ size_t FlashSmemBytes(int head_dim) {
 template <typename T>
 __global__ void FlashCombineKernel(const float* partial_o, const float* partial_ml, int splits, int num_heads,
                                    int64_t tq, int head_dim, T* out) {
+  TriggerDependents();  // the o projection after it (SmallMGemm) may start its weight reads
   static_assert(kMaxSplits == 32, "one split per lane of warp 0");
   __shared__ float weight[kMaxSplits];
   __shared__ float inv_sum;

@@ -151,6 +151,7 @@ __device__ __forceinline__ void ClusterCombine(const MqaParams& p, const float (
 
 template <int HD>
 __global__ void __launch_bounds__(kThreads) MqaFlashKernel(const __grid_constant__ MqaParams p) {
+  TriggerDependents();  // the o projection after it (SmallMGemm) may start its weight reads
   extern __shared__ __align__(16) unsigned char smem_raw[];
   __shared__ MqaBlockShared sh;
   const int r0 = blockIdx.x * kRows;

@@ -157,6 +157,15 @@ __device__ __forceinline__ void Mma16816(float (&d)[4], const uint32_t (&a)[4], 
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
 }
 
+// Lets the kernel after this one (when it is a programmatic dependent launch: SmallMGemm) start
+// its blocks now, where room is free: they read only constants until their griddepcontrol.wait,
+// which still waits for this whole grid. A no-op when the next kernel is an ordinary launch.
+__device__ __forceinline__ void TriggerDependents() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile("griddepcontrol.launch_dependents;" ::: "memory");
+#endif
+}
+
 // Closes this thread's current group of cp.async copies (a group with no copies is legal: it keeps
 // the count of a pipeline uniform).
 __device__ __forceinline__ void CpAsyncCommit() { asm volatile("cp.async.commit_group;" ::: "memory"); }

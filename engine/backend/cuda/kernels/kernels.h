@@ -58,6 +58,36 @@ struct CopyRegion {
 constexpr int kMaxCopyRegions = 64;
 cudaError_t CopyRegions(const CopyRegion* regions, int count, cudaStream_t stream);
 
+// ---- few-row GEMM (gemm_smallm.cu) -----------------------------------------------------------
+// The action expert's projections at M <= kSmallMGemmMaxRows rows (bf16): y = x [M, K] . w [N, K]^T
+// with w constant while the kernel runs (model weights): the kernel reads its weight tile before the
+// kernel ahead of it has finished (a programmatic dependent launch) and x only after. Two forms:
+//   * partials (args.partials set): fp32 [splits, M, N], slice s the product over columns
+//     [s K/splits, (s+1) K/splits) of x and w, for a consumer that sums the slices in order
+//     (ResidualNorm, SplitQkvRopeOfPartials);
+//   * gated (args.out set, N = 2F, no slices): out [M, F] = gelu_tanh(g) * u of the bf16-rounded
+//     gate g = y[:, :F] and up u = y[:, F:], rounded to bf16, as GeluTanhGate over the stored y.
+// Takes (SmallMGemmTakes) N a multiple of 64, K/splits a multiple of 128 of at most
+// kSmallMGemmMaxSlice, and 16-byte aligned x, w and output (checked at launch). x is [M, K]
+// contiguous. InitSmallMGemm raises the kernels' shared-memory limit (once per device).
+inline constexpr int kSmallMGemmMaxRows = 64;
+inline constexpr int kSmallMGemmMaxSlice = 1024;
+struct SmallMGemmArgs {
+  const bf16* x = nullptr;
+  const bf16* w = nullptr;
+  int64_t m = 0, n = 0, k = 0;
+  int splits = 1;
+  float* partials = nullptr;  // the partials form
+  int64_t f = 0;              // the gated form: N / 2, and its output
+  bf16* out = nullptr;
+};
+bool SmallMGemmTakes(int64_t m, int64_t n, int64_t k, bool gated, int splits);
+// The K-slices for a device of `num_sms` multiprocessors (1 for the gated form); 0 when the kernel
+// does not take the shape.
+int PlanSmallMGemmSplits(int64_t m, int64_t n, int64_t k, bool gated, int num_sms);
+cudaError_t InitSmallMGemm();
+cudaError_t SmallMGemm(const SmallMGemmArgs& args, cudaStream_t stream);
+
 // ---- GEMM fallback (gemm_fallback.cu) ------------------------------------------------------
 // y [M, N] = act(x [M, K] . w [N, K]^T + bias), or y += x w^T + bias when accumulate (act kNone);
 // bias [N] may be null; K may be 0. A plain SIMT kernel for what cuBLASLt declines.

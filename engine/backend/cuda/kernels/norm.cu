@@ -211,6 +211,7 @@ __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const b
 // from the stored x (the same per-thread partial sums and tree).
 template <bool kLayerNorm>
 __global__ void ResidualNormKernel(const ResidualNormArgs a) {
+  TriggerDependents();  // the expert's next GEMM (SmallMGemm) may start its weight reads
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const int c = static_cast<int>(a.c);

@@ -1,0 +1,276 @@
+// The action expert's GEMMs at a few rows (M <= 64: the denoise's 51 suffix tokens of one robot)
+// as weight streams that start before the kernel ahead of them ends.
+//
+// Design. At M = 51 a projection is a read of its weights (2-17 MB) and almost no arithmetic, and
+// cuBLASLt's picks fetch the weights on demand at 10-35% of HBM bandwidth. Measured in session 16
+// (blurr-launch-bench's weight-stream rows): a kernel that only reads those sizes reaches ~3 TB/s
+// when it is a programmatic dependent whose reads overlap the kernel ahead. So here:
+//   * A block owns kTileN weight rows and one K-slice (grid y: the slices, whose fp32 partials a
+//     later kernel sums in slice order: ResidualNorm, SplitQkvRopeOfPartials). Its whole weight
+//     tile goes to shared memory by cp.async *before* griddepcontrol.wait: the weights are
+//     constants that no kernel writes, so they may be read while the kernel ahead still runs. The
+//     activations x (the kernel ahead's output) are read only after the wait, in kChunk-column
+//     chunks through a kStages-deep ring, the rows past M zero-filled without a read.
+//   * mma.sync m16n8k16 (bf16 in, fp32 accumulators), 8 warps as 4 (one m16 tile each) x 2 along N,
+//     each warp 4 n8 tiles. The fragments are plain 16-byte shared-memory reads: the dot product's
+//     k order within each 32-column step is permuted the same way for x and w (thread t's a0/a2 and
+//     b0/b1 take the 8 consecutive columns [8t, 8t + 8) over two k16 steps), which leaves the sum
+//     unchanged and needs no ldmatrix. Row strides of 64 mod 128 bytes keep the reads free of bank
+//     conflicts.
+//   * The gated form (Gemma's MLP, gate|up [2F, K]) gives a block 32 gate rows and the 32 up rows of
+//     the same columns: a thread holds gate and up of one output in its own accumulators and
+//     writes gelu_tanh(gate) * up directly, each rounded to bf16 first as a GEMM's output and
+//     GeluTanhGate would round them. No partials, no second kernel.
+//   * Launched as a programmatic dependent (cudaLaunchAttributeProgrammaticStreamSerialization);
+//     the kernels that run ahead of it on the expert's path trigger their dependents early
+//     (griddepcontrol.launch_dependents) so its blocks find room and start their weight reads.
+#include <algorithm>
+
+#include "engine/backend/cuda/kernels/common.cuh"
+
+namespace blurr::gpu {
+namespace {
+
+constexpr int kThreads = 256;  // 8 warps
+constexpr int kRows = 64;      // the M tile: 4 m16 tiles
+constexpr int kTileN = 64;     // weight rows per block
+constexpr int kChunk = 128;    // x columns per ring stage
+constexpr int kStages = 3;
+constexpr int kPad = 32;  // elements (64 bytes) after each shared row: strides of 64 mod 128 bytes
+constexpr int kXStride = kChunk + kPad;
+
+size_t SmemBytes(int64_t ks) {
+  return (static_cast<size_t>(kTileN) * static_cast<size_t>(ks + kPad) + size_t{kStages} * kRows * kXStride) *
+             sizeof(bf16) +
+         (1 + kStages) * sizeof(uint64_t);
+}
+
+__device__ __forceinline__ void WaitForKernelAhead() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile("griddepcontrol.wait;" ::: "memory");
+#endif
+}
+
+// The bulk-copy (TMA) engine's completion counters: an mbarrier of one arrival that also waits
+// for `bytes` of copies (expect_tx), copies that count down on it (complete_tx), and the wait for
+// a phase's parity.
+__device__ __forceinline__ void BarrierInit(uint64_t* bar) {
+  asm volatile("mbarrier.init.shared::cta.b64 [%0], 1;" ::"r"(SmemAddr(bar)) : "memory");
+}
+__device__ __forceinline__ void BarrierExpectBytes(uint64_t* bar, uint32_t bytes) {
+  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;" ::"r"(SmemAddr(bar)), "r"(bytes) : "memory");
+}
+__device__ __forceinline__ void BarrierWait(uint64_t* bar, uint32_t parity) {
+  uint32_t done = 0;
+  while (!done) {
+    asm volatile(
+        "{\n .reg .pred p;\n mbarrier.try_wait.parity.shared::cta.b64 p, [%1], %2;\n selp.u32 %0, 1, 0, p;\n}"
+        : "=r"(done)
+        : "r"(SmemAddr(bar)), "r"(parity)
+        : "memory");
+  }
+}
+// `bytes` (a multiple of 16, both addresses 16-byte aligned) global -> shared by the bulk-copy
+// engine, counted on `bar`.
+__device__ __forceinline__ void BulkCopy(void* dst, const void* src, uint32_t bytes, uint64_t* bar) {
+  asm volatile(
+      "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];" ::"r"(SmemAddr(dst)),
+      "l"(src), "r"(bytes), "r"(SmemAddr(bar))
+      : "memory");
+}
+// Orders this thread's earlier generic-proxy accesses to shared memory (and the barriers' init)
+// before the bulk copies it issues next.
+__device__ __forceinline__ void FenceAsyncProxy() { asm volatile("fence.proxy.async.shared::cta;" ::: "memory"); }
+
+__device__ __forceinline__ uint32_t PackBf16Pair(float lo, float hi) {
+  const __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);
+  return *reinterpret_cast<const uint32_t*>(&v);
+}
+
+__device__ __forceinline__ float RoundBf16(float v) { return __bfloat162float(__float2bfloat16_rn(v)); }
+
+template <bool kGated>
+__global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemmArgs a) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  const int ks = static_cast<int>(a.k / a.splits);
+  const int w_stride = ks + kPad;
+  bf16* w_s = reinterpret_cast<bf16*>(smem);
+  bf16* x_s = w_s + kTileN * w_stride;
+  uint64_t* bars = reinterpret_cast<uint64_t*>(x_s + kStages * kRows * kXStride);  // [0]: w; [1 + s]: stage s
+  const int tile = static_cast<int>(blockIdx.x);
+  const int split = static_cast<int>(blockIdx.y);
+  const int64_t k0 = static_cast<int64_t>(split) * ks;
+  const int m = static_cast<int>(a.m);
+  const int warp = static_cast<int>(threadIdx.x >> 5), lane = static_cast<int>(threadIdx.x & 31);
+
+  // The x rows past M are zeros in every stage (the copies never write them).
+  for (int i = threadIdx.x; i < kStages * (kRows - m) * (kChunk / 8); i += kThreads) {
+    const int per_stage = (kRows - m) * (kChunk / 8);
+    const int s = i / per_stage, r = m + (i % per_stage) / (kChunk / 8), p = i % (kChunk / 8);
+    *reinterpret_cast<uint4*>(x_s + (s * kRows + r) * kXStride + p * 8) = make_uint4(0, 0, 0, 0);
+  }
+  if (threadIdx.x == 0) {
+    for (int i = 0; i < 1 + kStages; ++i) BarrierInit(&bars[i]);
+    asm volatile("fence.mbarrier_init.release.cluster;" ::: "memory");  // the inits, to the copy engine
+    FenceAsyncProxy();
+  }
+  __syncthreads();
+
+  // The weight tile, before the wait: one bulk copy per row. Shared row r holds weight row
+  // (gated) r < 32: gate row 32 tile + r, else up row F + 32 tile + r - 32; (plain) 64 tile + r.
+  if (warp == 0) {
+    const uint32_t row_bytes = static_cast<uint32_t>(ks) * sizeof(bf16);
+    if (lane == 0) BarrierExpectBytes(&bars[0], row_bytes * kTileN);
+    __syncwarp();
+    for (int r = lane; r < kTileN; r += 32) {
+      int64_t row;
+      if constexpr (kGated) {
+        row = (r < kTileN / 2 ? 0 : a.f) + static_cast<int64_t>(tile) * (kTileN / 2) + (r % (kTileN / 2));
+      } else {
+        row = static_cast<int64_t>(tile) * kTileN + r;
+      }
+      BulkCopy(w_s + r * w_stride, a.w + row * a.k + k0, row_bytes, &bars[0]);
+    }
+  }
+  WaitForKernelAhead();
+  TriggerDependents();
+
+  const int chunks = ks / kChunk;
+  // Chunk c of x's slice into stage c % kStages (warp 0; every warp is done with that stage).
+  auto stage_x = [&](int c) {
+    if (warp != 0 || c >= chunks) return;
+    uint64_t* bar = &bars[1 + c % kStages];
+    constexpr uint32_t kRowBytes = kChunk * sizeof(bf16);
+    if (lane == 0) {
+      FenceAsyncProxy();
+      BarrierExpectBytes(bar, kRowBytes * static_cast<uint32_t>(m));
+    }
+    __syncwarp();
+    bf16* dst = x_s + (c % kStages) * kRows * kXStride;
+    for (int r = lane; r < m; r += 32) BulkCopy(dst + r * kXStride, a.x + r * a.k + k0 + c * kChunk, kRowBytes, bar);
+  };
+  stage_x(0);
+  stage_x(1);
+
+  const int wm = warp & 3, wn = warp >> 2;
+  const int g = lane >> 2, t = lane & 3;
+  float acc[4][4] = {};  // [j][fragment]: n8 tile wn + 2 j of the block's kTileN rows
+  BarrierWait(&bars[0], 0);
+  for (int c = 0; c < chunks; ++c) {
+    if (c > 0) {
+      __syncthreads();  // every warp is done with chunk c - 1's stage, which chunk c + 2 takes
+      stage_x(c + 2);
+    } else {
+      stage_x(2);
+    }
+    BarrierWait(&bars[1 + c % kStages], static_cast<uint32_t>(c / kStages) & 1u);
+    const bf16* xs = x_s + (c % kStages) * kRows * kXStride + (wm * 16 + g) * kXStride + t * 8;
+    const bf16* ws = w_s + g * w_stride + c * kChunk + t * 8;
+#pragma unroll
+    for (int kb = 0; kb < kChunk / 32; ++kb) {
+      const uint4 lo = *reinterpret_cast<const uint4*>(xs + kb * 32);
+      const uint4 hi = *reinterpret_cast<const uint4*>(xs + 8 * kXStride + kb * 32);
+      const uint32_t a0[4] = {lo.x, hi.x, lo.y, hi.y};
+      const uint32_t a1[4] = {lo.z, hi.z, lo.w, hi.w};
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const uint4 b = *reinterpret_cast<const uint4*>(ws + (wn + 2 * j) * 8 * w_stride + kb * 32);
+        Mma16816(acc[j], a0, b.x, b.y);
+        Mma16816(acc[j], a1, b.z, b.w);
+      }
+    }
+  }
+
+  const int row0 = wm * 16 + g, row1 = row0 + 8;
+  if constexpr (kGated) {
+    // n8 tiles 0-3 are gate rows, 4-7 the up rows of the same columns: j and j + 2 pair up.
+#pragma unroll
+    for (int j = 0; j < 2; ++j) {
+      const int64_t col = static_cast<int64_t>(tile) * (kTileN / 2) + (wn + 2 * j) * 8 + 2 * t;
+      const float* gate = acc[j];
+      const float* up = acc[j + 2];
+      if (row0 < m) {
+        *reinterpret_cast<uint32_t*>(a.out + row0 * a.f + col) =
+            PackBf16Pair(GeluTanh(RoundBf16(gate[0])) * RoundBf16(up[0]),
+                         GeluTanh(RoundBf16(gate[1])) * RoundBf16(up[1]));
+      }
+      if (row1 < m) {
+        *reinterpret_cast<uint32_t*>(a.out + row1 * a.f + col) =
+            PackBf16Pair(GeluTanh(RoundBf16(gate[2])) * RoundBf16(up[2]),
+                         GeluTanh(RoundBf16(gate[3])) * RoundBf16(up[3]));
+      }
+    }
+  } else {
+    float* out = a.partials + static_cast<int64_t>(split) * a.m * a.n;
+#pragma unroll
+    for (int j = 0; j < 4; ++j) {
+      const int64_t col = static_cast<int64_t>(tile) * kTileN + (wn + 2 * j) * 8 + 2 * t;
+      if (row0 < m) *reinterpret_cast<float2*>(out + row0 * a.n + col) = make_float2(acc[j][0], acc[j][1]);
+      if (row1 < m) *reinterpret_cast<float2*>(out + row1 * a.n + col) = make_float2(acc[j][2], acc[j][3]);
+    }
+  }
+}
+
+bool Aligned16All(std::initializer_list<const void*> ptrs) {
+  for (const void* p : ptrs) {
+    if (p == nullptr || !Aligned16(p)) return false;
+  }
+  return true;
+}
+
+}  // namespace
+
+bool SmallMGemmTakes(int64_t m, int64_t n, int64_t k, bool gated, int splits) {
+  if (m < 1 || m > kSmallMGemmMaxRows || n < 1 || k < 1 || splits < 1) return false;
+  if (gated ? (splits != 1 || n % kTileN != 0) : n % kTileN != 0) return false;
+  if (k % splits != 0) return false;
+  const int64_t ks = k / splits;
+  return ks % kChunk == 0 && ks <= kSmallMGemmMaxSlice && n / kTileN <= 65535 && splits <= 65535 &&
+         n * k <= (int64_t{1} << 31);
+}
+
+int PlanSmallMGemmSplits(int64_t m, int64_t n, int64_t k, bool gated, int num_sms) {
+  if (gated) return SmallMGemmTakes(m, n, k, true, 1) ? 1 : 0;
+  // The fewest K-slices whose blocks cover ~3/4 of the multiprocessors (more slices only add
+  // partial traffic), and at least enough that a slice fits in shared memory.
+  const int64_t tiles = n / kTileN;
+  int best = 0;
+  for (int splits = 1; splits <= 64; splits *= 2) {
+    if (!SmallMGemmTakes(m, n, k, false, splits)) continue;
+    best = splits;
+    if (tiles * splits * 4 >= static_cast<int64_t>(num_sms) * 3) break;
+  }
+  return best;
+}
+
+cudaError_t InitSmallMGemm() {
+  const int bytes = static_cast<int>(SmemBytes(kSmallMGemmMaxSlice));
+  if (const cudaError_t e =
+          cudaFuncSetAttribute(SmallMGemmKernel<false>, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes);
+      e != cudaSuccess) {
+    return e;
+  }
+  return cudaFuncSetAttribute(SmallMGemmKernel<true>, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes);
+}
+
+cudaError_t SmallMGemm(const SmallMGemmArgs& a, cudaStream_t stream) {
+  const bool gated = a.out != nullptr;
+  if (gated == (a.partials != nullptr) || !SmallMGemmTakes(a.m, a.n, a.k, gated, a.splits) ||
+      (gated && a.f * 2 != a.n) || !Aligned16All({a.x, a.w, gated ? static_cast<const void*>(a.out) : a.partials})) {
+    return cudaErrorInvalidValue;
+  }
+  cudaLaunchConfig_t config = {};
+  config.gridDim = dim3(static_cast<unsigned>(a.n / kTileN), static_cast<unsigned>(a.splits));
+  config.blockDim = dim3(kThreads);
+  config.dynamicSmemBytes = SmemBytes(a.k / a.splits);
+  config.stream = stream;
+  cudaLaunchAttribute attribute = {};
+  attribute.id = cudaLaunchAttributeProgrammaticStreamSerialization;
+  attribute.val.programmaticStreamSerializationAllowed = 1;
+  config.attrs = &attribute;
+  config.numAttrs = 1;
+  return gated ? cudaLaunchKernelEx(&config, SmallMGemmKernel<true>, a)
+               : cudaLaunchKernelEx(&config, SmallMGemmKernel<false>, a);
+}
+
+}  // namespace blurr::gpu
