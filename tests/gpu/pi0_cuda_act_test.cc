@@ -64,10 +64,18 @@ struct Models {
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
 
-bool AttentionBatchOn(const Backend& backend) {
+// An on/off switch of a CUDA backend (a CudaBackendInfo field); false for any other backend.
+bool On(const Backend& backend, bool CudaBackendInfo::*field) {
   const auto info = GetCudaBackendInfo(backend);
-  return info.ok() && info->attention_batch;
+  return info.ok() && *info.*field;
 }
+
+// The on/off switches the alt backend flips.
+constexpr std::pair<const char*, bool CudaBackendInfo::*> kOnOffSwitches[] = {
+    {"BLURR_CUDA_ATTN_CLUSTER_COMBINE", &CudaBackendInfo::attention_cluster_combine},
+    {"BLURR_CUDA_ATTN_BATCH", &CudaBackendInfo::attention_batch},
+    {"BLURR_CUDA_SMALLM_GEMM", &CudaBackendInfo::smallm_gemm},
+};
 
 // A K-split count of a CUDA backend (a CudaBackendInfo field), -1 for any other backend.
 int Splits(const Backend& backend, int CudaBackendInfo::*field) {
@@ -82,10 +90,7 @@ constexpr std::pair<const char*, int CudaBackendInfo::*> kSplitSwitches[] = {
     {"BLURR_CUDA_SPLIT_RESIDUAL_NORM", &CudaBackendInfo::split_residual_norm},
 };
 
-bool ClusterCombineOn(const Backend& backend) {
-  const auto info = GetCudaBackendInfo(backend);
-  return info.ok() && info->attention_cluster_combine;
-}
+bool ClusterCombineOn(const Backend& backend) { return On(backend, &CudaBackendInfo::attention_cluster_combine); }
 
 std::map<std::string, std::unique_ptr<Models>>& Cache() {
   static auto* cache = new std::map<std::string, std::unique_ptr<Models>>();
@@ -110,19 +115,21 @@ Models* GetModels(const std::string& name) {
   m->cuda_f32 = *std::move(f32);
   m->cuda_bf16 = *std::move(bf16);
   {
-    const ScopedEnv other_combine("BLURR_CUDA_ATTN_CLUSTER_COMBINE", ClusterCombineOn(*m->cuda_bf16) ? "0" : "1");
-    const ScopedEnv other_batch("BLURR_CUDA_ATTN_BATCH", AttentionBatchOn(*m->cuda_bf16) ? "0" : "1");
-    std::deque<ScopedEnv> other_splits;
+    std::deque<ScopedEnv> flipped;
+    for (const auto& [variable, field] : kOnOffSwitches) {
+      flipped.emplace_back(variable, On(*m->cuda_bf16, field) ? "0" : "1");
+    }
     for (const auto& [variable, field] : kSplitSwitches) {
-      other_splits.emplace_back(variable, Splits(*m->cuda_bf16, field) > 0 ? "0" : "4");
+      flipped.emplace_back(variable, Splits(*m->cuda_bf16, field) > 0 ? "0" : "4");
     }
     auto alt = CreateCudaBackend(0, DType::kBF16);
     EXPECT_TRUE(alt.ok()) << alt.status();
     if (!alt.ok()) return nullptr;
     m->cuda_bf16_alt = *std::move(alt);
   }
-  EXPECT_NE(ClusterCombineOn(*m->cuda_bf16), ClusterCombineOn(*m->cuda_bf16_alt));
-  EXPECT_NE(AttentionBatchOn(*m->cuda_bf16), AttentionBatchOn(*m->cuda_bf16_alt));
+  for (const auto& [variable, field] : kOnOffSwitches) {
+    EXPECT_NE(On(*m->cuda_bf16, field), On(*m->cuda_bf16_alt, field)) << variable;
+  }
   for (const auto& [variable, field] : kSplitSwitches) {
     EXPECT_NE(Splits(*m->cuda_bf16, field) > 0, Splits(*m->cuda_bf16_alt, field) > 0) << variable;
   }

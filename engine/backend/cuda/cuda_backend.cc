@@ -96,6 +96,11 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //   BLURR_CUDA_SPLIT_QKV     0-16: bf16 DecoderLayer with h runs its q|k|v projection as that many K
 //                            slices, summed by the q|k|v split kernel (0, off: with S = 4 on top of
 //                            the residual split, pi0 11.35 against 11.25 ms, blurr 4.37 against 4.46)
+//   BLURR_CUDA_SMALLM_GEMM   bf16 DecoderLayer of at most 64 rows (the expert's denoise) runs its four
+//                            projections on gpu::SmallMGemm (weights read before the kernel ahead
+//                            ends; q|k|v, o and down as its K-slices into the split kernel and
+//                            ResidualNorm, gate|up with the gate in its epilogue) where it takes the
+//                            shapes, with the residual split on (off until measured: session 20)
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
 bool EnvSwitch(const char* name, bool default_on) {
@@ -390,6 +395,7 @@ class CudaBackend final : public Backend {
     info.split_residual = split_residual_;
     info.split_qkv = split_qkv_;
     info.split_residual_norm = split_residual_norm_;
+    info.smallm_gemm = smallm_gemm_;
     return info;
   }
 
@@ -1115,17 +1121,23 @@ class CudaBackend final : public Backend {
   // fp32 partials, each reduced into the residual by one ResidualNorm that also writes the norm
   // after it: the MLP's into op.q's storage (free after the attention; NH·HD >= W), the next
   // layer's into op.h. Per layer-step that is cuBLASLt's split-K reduce and one RmsNorm fewer.
+  // With BLURR_CUDA_SMALLM_GEMM the projections it takes run on gpu::SmallMGemm (the layer's
+  // weights are constants, which that kernel reads before the kernel ahead ends): q|k|v (from h)
+  // and, on the split path, o and down as its K-slices, gate|up gated in its epilogue.
   absl::Status ComposedDecoderLayer(const DecoderLayerOp& op) {
     BLURR_RETURN_IF_ERROR(op_checks::CheckDecoderLayerRows(op));
     const int64_t t = op.x.dim(0), width = op.x.dim(1);
     const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
     const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
-    // The projection reads h when it holds the norm, or when the K-split q|k|v wants it there.
-    if (op.h_ready || (split_qkv_ > 0 && act_ == DType::kBF16 && op.h.defined())) {
+    // The projection reads h when it holds the norm, or when the K-split q|k|v or the few-row GEMM
+    // wants it there.
+    const bool qkv_small = op.h.defined() && op.qkv_w.rank() == 2 &&
+                           SmallMSplits(op.h.raw(), op.qkv_w.raw(), t, op.qkv_w.dim(0), width, false) > 0;
+    if (op.h_ready || ((split_qkv_ > 0 || qkv_small) && act_ == DType::kBF16 && op.h.defined())) {
       if (!op.h_ready) BLURR_RETURN_IF_ERROR(RmsNorm(op.x, op.attn_norm, op.eps, op.h));
       BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                           op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows,
-                                          split_qkv_));
+                                          split_qkv_, /*constant_w=*/true));
     } else {
       BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                            op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
@@ -1133,7 +1145,8 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows),
                                     op.mask, op.num_heads, op.num_kv_heads, op.head_dim, op.scale, op.attention,
                                     op.attn));
-    const bool split = split_residual_ > 0 && act_ == DType::kBF16 && op.q.numel() >= t * width &&
+    // The few-row GEMM's o and down are K-slices too: its switch takes this path at any S.
+    const bool split = (split_residual_ > 0 || smallm_gemm_) && act_ == DType::kBF16 && op.q.numel() >= t * width &&
                        op.o_w.rank() == 2 && op.o_w.dim(0) == width && op.down_w.rank() == 2 &&
                        op.down_w.dim(0) == width &&
                        gpu::ResidualNormTakes(width, {op.x.raw(), op.ffw_norm.raw(), op.q.raw()}) &&
@@ -1148,11 +1161,28 @@ class CudaBackend final : public Backend {
     BLURR_ASSIGN_OR_RETURN(const Tensor mlp_in, Tensor::FromStorage(op.q.storage(), op.q.byte_offset(), act_,
                                                                     {t, width}));
     BLURR_RETURN_IF_ERROR(SplitResidual("DecoderLayer o", op.attn, op.o_w, Tensor(), op.x, op.ffw_norm, Tensor(),
-                                        op.eps, mlp_in, split_residual_));
-    BLURR_RETURN_IF_ERROR(
-        Gemm(mlp_in, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, op.act));
+                                        op.eps, mlp_in, std::max(split_residual_, 1), /*constant_w=*/true));
+    const int64_t f = op.gate_up_w.rank() == 2 ? op.gate_up_w.dim(0) / 2 : 0;
+    if (op.act.rank() == 2 && op.act.dim(0) == t && op.act.dim(1) == f && gpu::Aligned16(op.act.raw()) &&
+        SmallMSplits(mlp_in.raw(), op.gate_up_w.raw(), t, 2 * f, width, true) == 1) {
+      constexpr absl::string_view kGateUp = "DecoderLayer gate|up";
+      BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+      ScopedDevice scoped(device_.index);
+      gpu::SmallMGemmArgs args;
+      args.x = Ptr<bf16>(mlp_in);
+      args.w = Ptr<bf16>(op.gate_up_w);
+      args.m = t;
+      args.n = 2 * f;
+      args.k = width;
+      args.f = f;
+      args.out = MutPtr<bf16>(op.act);
+      BLURR_RETURN_IF_ERROR(Launched(kGateUp, gpu::SmallMGemm(args, stream())));
+    } else {
+      BLURR_RETURN_IF_ERROR(
+          Gemm(mlp_in, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, op.act));
+    }
     return SplitResidual("DecoderLayer down", op.act, op.down_w, Tensor(), op.x, op.next_attn_norm, Tensor(), op.eps,
-                         op.h, split_residual_);
+                         op.h, std::max(split_residual_, 1), /*constant_w=*/true);
   }
 
   // Backend::GemmResidualNorm: with BLURR_CUDA_SPLIT_RESIDUAL_NORM=S (bf16, at most kSplitKMaxM rows
@@ -1182,7 +1212,7 @@ class CudaBackend final : public Backend {
   // LayerNorm(x, norm_w, norm_b, eps).
   absl::Status SplitResidual(absl::string_view op, const Tensor& in, const Tensor& w, const Tensor& bias,
                              const Tensor& x, const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out,
-                             int splits) {
+                             int splits, bool constant_w = false) {
     BLURR_RETURN_IF_ERROR(CheckAct(op, "in", in));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "x", x));
@@ -1198,7 +1228,7 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (m == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(op, in.raw(), w.raw(), m, n, k, splits));
+    BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(op, in.raw(), w.raw(), m, n, k, splits, constant_w));
     gpu::ResidualNormArgs args;
     args.partials = parts.partials;
     args.splits = parts.splits;
@@ -1227,6 +1257,13 @@ class CudaBackend final : public Backend {
     return args;
   }
 
+  // The K-slices gpu::SmallMGemm takes y = x [M, K] · w [N, K]ᵀ in (gated: N = 2F, gate|up, one), with
+  // the switch on, bf16 and 16-byte aligned operands; 0 where it does not take the problem.
+  int SmallMSplits(const void* x, const void* w, int64_t m, int64_t n, int64_t k, bool gated) const {
+    if (!smallm_gemm_ || act_ != DType::kBF16 || !gpu::Aligned16(x) || !gpu::Aligned16(w)) return 0;
+    return gpu::PlanSmallMGemmSplits(m, n, k, gated, num_sms_);
+  }
+
   struct SplitPartials {
     const float* partials;  // [splits, M, N] in scratch
     int splits;
@@ -1235,8 +1272,25 @@ class CudaBackend final : public Backend {
   // multiple of 8 elements, 16 bytes: SigLIP's fc2, K = 4304, takes 2) into fp32 partials at the
   // scratch's start: one strided-batched cuBLASLt matmul, or one slice through RunLibraryGemm (its
   // fallback kernel) where cuBLASLt has none.
+  //
+  // With `constant_w` (model weights: no kernel writes w while this runs) and the few-row GEMM on,
+  // the slices are gpu::SmallMGemm's where it takes the problem (its own slice count).
   absl::StatusOr<SplitPartials> KSplitGemm(absl::string_view op, const void* x, const void* w, int64_t m, int64_t n,
-                                           int64_t k, int splits) {
+                                           int64_t k, int splits, bool constant_w = false) {
+    if (const int small = constant_w ? SmallMSplits(x, w, m, n, k, false) : 0; small > 0) {
+      const size_t bytes = static_cast<size_t>(m * n) * sizeof(float) * static_cast<size_t>(small);
+      BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, bytes));
+      gpu::SmallMGemmArgs args;
+      args.x = static_cast<const bf16*>(x);
+      args.w = static_cast<const bf16*>(w);
+      args.m = m;
+      args.n = n;
+      args.k = k;
+      args.splits = small;
+      args.partials = static_cast<float*>(partials);
+      BLURR_RETURN_IF_ERROR(Launched(op, gpu::SmallMGemm(args, stream())));
+      return SplitPartials{static_cast<const float*>(partials), small};
+    }
     while (splits > 1 && (k % splits != 0 || (k / splits) % 8 != 0)) --splits;
     const size_t part_bytes = static_cast<size_t>(m * n) * sizeof(float);
     BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, part_bytes * static_cast<size_t>(splits)));
@@ -1259,15 +1313,17 @@ class CudaBackend final : public Backend {
   absl::Status QkvFromNormed(const Tensor& normed, const Tensor& norm_w, float eps, const Tensor& w,
                              const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                              float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v,
-                             int splits) {
+                             int splits, bool constant_w = false) {
     constexpr absl::string_view kOp = "DecoderLayer q|k|v";
     BLURR_RETURN_IF_ERROR(CheckQkvRope(kOp, "h", normed, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim,
                                        max_wavelength, q, k, v));
     const int64_t t = normed.dim(0), kdim = normed.dim(1), width = w.dim(0);
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    if (splits > 0 && act_ == DType::kBF16) {
-      BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(kOp, normed.raw(), w.raw(), t, width, kdim, splits));
+    const bool small = constant_w && SmallMSplits(normed.raw(), w.raw(), t, width, kdim, false) > 0;
+    if ((splits > 0 || small) && act_ == DType::kBF16) {
+      BLURR_ASSIGN_OR_RETURN(const SplitPartials parts,
+                             KSplitGemm(kOp, normed.raw(), w.raw(), t, width, kdim, splits, constant_w));
       return Launched(kOp, gpu::SplitQkvRopeOfPartials<bf16>(parts.partials, parts.splits, RopePositions(positions),
                                                              RopeRotations(positions), t, num_heads, num_kv_heads,
                                                              head_dim, max_wavelength, MutPtr<bf16>(q),
@@ -1484,6 +1540,7 @@ class CudaBackend final : public Backend {
   int split_residual_ = 4;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
   int split_qkv_ = 0;                      // BLURR_CUDA_SPLIT_QKV: K slices of the layer's q|k|v (0: off)
   int split_residual_norm_ = 0;            // BLURR_CUDA_SPLIT_RESIDUAL_NORM: GemmResidualNorm's K slices (0: off)
+  bool smallm_gemm_ = false;               // BLURR_CUDA_SMALLM_GEMM: DecoderLayer's projections on SmallMGemm
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
 };
@@ -1520,6 +1577,8 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(gpu::InitFusedAttention(),
                                                   absl::StrCat("CreateCudaBackend: ", name,
                                                                ": setting the fused attention's shared memory")));
+  BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(
+      gpu::InitSmallMGemm(), absl::StrCat("CreateCudaBackend: ", name, ": setting the few-row GEMM's shared memory")));
   std::unique_ptr<CudaBackend> backend(new CudaBackend(device_index, activation_dtype, name, prop.multiProcessorCount));
   BLURR_ASSIGN_OR_RETURN(backend->ctx_, DeviceContext::Create(device_index));
   BLURR_ASSIGN_OR_RETURN(backend->workspace_, AllocateDeviceStorage(backend->ctx_, kWorkspaceBytes, false, false));
@@ -1535,6 +1594,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   // Off until a GPU call measures it (session 19 landed it without one).
   BLURR_ASSIGN_OR_RETURN(backend->split_residual_norm_,
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL_NORM", backend->split_residual_norm_, 0, 16));
+  backend->smallm_gemm_ = EnvSwitch("BLURR_CUDA_SMALLM_GEMM", /*default_on=*/false);
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,

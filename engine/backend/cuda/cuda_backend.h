@@ -60,6 +60,7 @@ struct CudaBackendInfo {
   int split_residual = 4;         // DecoderLayer's o / down, into ResidualNorm (BLURR_CUDA_SPLIT_RESIDUAL)
   int split_qkv = 0;              // DecoderLayer's q|k|v, into the split kernel (BLURR_CUDA_SPLIT_QKV)
   int split_residual_norm = 0;    // GemmResidualNorm's, into ResidualNorm (BLURR_CUDA_SPLIT_RESIDUAL_NORM)
+  bool smallm_gemm = false;       // DecoderLayer's projections on the few-row GEMM (BLURR_CUDA_SMALLM_GEMM)
 };
 // INVALID_ARGUMENT when `backend` is not a CUDA backend.
 absl::StatusOr<CudaBackendInfo> GetCudaBackendInfo(const Backend& backend);
