@@ -101,6 +101,7 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            ends; q|k|v, o and down as its K-slices into the split kernel and
 //                            ResidualNorm, gate|up with the gate in its epilogue) where it takes the
 //                            shapes, with the residual split on (off until measured: session 20)
+//   BLURR_CUDA_SMALLM_PDL    those launches as programmatic dependents (on; off: ordinary launches)
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
 bool EnvSwitch(const char* name, bool default_on) {
@@ -1176,6 +1177,7 @@ class CudaBackend final : public Backend {
       args.k = width;
       args.f = f;
       args.out = MutPtr<bf16>(op.act);
+      args.dependent = smallm_dependent_;
       BLURR_RETURN_IF_ERROR(Launched(kGateUp, gpu::SmallMGemm(args, stream())));
     } else {
       BLURR_RETURN_IF_ERROR(
@@ -1288,6 +1290,7 @@ class CudaBackend final : public Backend {
       args.k = k;
       args.splits = small;
       args.partials = static_cast<float*>(partials);
+      args.dependent = smallm_dependent_;
       BLURR_RETURN_IF_ERROR(Launched(op, gpu::SmallMGemm(args, stream())));
       return SplitPartials{static_cast<const float*>(partials), small};
     }
@@ -1541,6 +1544,7 @@ class CudaBackend final : public Backend {
   int split_qkv_ = 0;                      // BLURR_CUDA_SPLIT_QKV: K slices of the layer's q|k|v (0: off)
   int split_residual_norm_ = 0;            // BLURR_CUDA_SPLIT_RESIDUAL_NORM: GemmResidualNorm's K slices (0: off)
   bool smallm_gemm_ = false;               // BLURR_CUDA_SMALLM_GEMM: DecoderLayer's projections on SmallMGemm
+  bool smallm_dependent_ = true;           // BLURR_CUDA_SMALLM_PDL: ... as programmatic dependent launches
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
 };
@@ -1595,6 +1599,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->split_residual_norm_,
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL_NORM", backend->split_residual_norm_, 0, 16));
   backend->smallm_gemm_ = EnvSwitch("BLURR_CUDA_SMALLM_GEMM", /*default_on=*/false);
+  backend->smallm_dependent_ = EnvSwitch("BLURR_CUDA_SMALLM_PDL", /*default_on=*/true);
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,

@@ -268,7 +268,7 @@ cudaError_t SmallMGemm(const SmallMGemmArgs& a, cudaStream_t stream) {
   attribute.id = cudaLaunchAttributeProgrammaticStreamSerialization;
   attribute.val.programmaticStreamSerializationAllowed = 1;
   config.attrs = &attribute;
-  config.numAttrs = 1;
+  config.numAttrs = a.dependent ? 1 : 0;
   return gated ? cudaLaunchKernelEx(&config, SmallMGemmKernel<true>, a)
                : cudaLaunchKernelEx(&config, SmallMGemmKernel<false>, a);
 }

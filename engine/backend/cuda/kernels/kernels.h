@@ -80,6 +80,7 @@ struct SmallMGemmArgs {
   float* partials = nullptr;  // the partials form
   int64_t f = 0;              // the gated form: N / 2, and its output
   bf16* out = nullptr;
+  bool dependent = true;      // a programmatic dependent launch (false: an ordinary one)
 };
 bool SmallMGemmTakes(int64_t m, int64_t n, int64_t k, bool gated, int splits);
 // The K-slices for a device of `num_sms` multiprocessors (1 for the gated form); 0 when the kernel
