@@ -10,7 +10,9 @@
 //     tile goes to shared memory by cp.async *before* griddepcontrol.wait: the weights are
 //     constants that no kernel writes, so they may be read while the kernel ahead still runs. The
 //     activations x (the kernel ahead's output) are read only after the wait, in kChunk-column
-//     chunks through a kStages-deep ring, the rows past M zero-filled without a read.
+//     chunks through a kStages-deep ring, the rows past M zero-filled without a read. Every copy
+//     is a 16-byte cp.async of every thread, all in flight together: one bulk copy (TMA) per row
+//     measured 2.3 us per 128-column chunk of x (ncu, session 20: the gated gate|up at 23 us).
 //   * mma.sync m16n8k16 (bf16 in, fp32 accumulators), 8 warps as 4 (one m16 tile each) x 2 along N,
 //     each warp 4 n8 tiles. The fragments are plain 16-byte shared-memory reads: the dot product's
 //     k order within each 32-column step is permuted the same way for x and w (thread t's a0/a2 and
@@ -35,14 +37,15 @@ constexpr int kThreads = 256;  // 8 warps
 constexpr int kRows = 64;      // the M tile: 4 m16 tiles
 constexpr int kTileN = 64;     // weight rows per block
 constexpr int kChunk = 128;    // x columns per ring stage
-constexpr int kStages = 3;
+constexpr int kStages = 4;
 constexpr int kPad = 32;  // elements (64 bytes) after each shared row: strides of 64 mod 128 bytes
 constexpr int kXStride = kChunk + kPad;
 
+// The weight tile and the ring, whose stages a slice of fewer chunks does not all use (two blocks of
+// a 256-column slice fit one multiprocessor).
 size_t SmemBytes(int64_t ks) {
-  return (static_cast<size_t>(kTileN) * static_cast<size_t>(ks + kPad) + size_t{kStages} * kRows * kXStride) *
-             sizeof(bf16) +
-         (1 + kStages) * sizeof(uint64_t);
+  const size_t stages = static_cast<size_t>(std::min<int64_t>(kStages, ks / kChunk));
+  return (static_cast<size_t>(kTileN) * static_cast<size_t>(ks + kPad) + stages * kRows * kXStride) * sizeof(bf16);
 }
 
 __device__ __forceinline__ void WaitForKernelAhead() {
@@ -50,37 +53,6 @@ __device__ __forceinline__ void WaitForKernelAhead() {
   asm volatile("griddepcontrol.wait;" ::: "memory");
 #endif
 }
-
-// The bulk-copy (TMA) engine's completion counters: an mbarrier of one arrival that also waits
-// for `bytes` of copies (expect_tx), copies that count down on it (complete_tx), and the wait for
-// a phase's parity.
-__device__ __forceinline__ void BarrierInit(uint64_t* bar) {
-  asm volatile("mbarrier.init.shared::cta.b64 [%0], 1;" ::"r"(SmemAddr(bar)) : "memory");
-}
-__device__ __forceinline__ void BarrierExpectBytes(uint64_t* bar, uint32_t bytes) {
-  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;" ::"r"(SmemAddr(bar)), "r"(bytes) : "memory");
-}
-__device__ __forceinline__ void BarrierWait(uint64_t* bar, uint32_t parity) {
-  uint32_t done = 0;
-  while (!done) {
-    asm volatile(
-        "{\n .reg .pred p;\n mbarrier.try_wait.parity.shared::cta.b64 p, [%1], %2;\n selp.u32 %0, 1, 0, p;\n}"
-        : "=r"(done)
-        : "r"(SmemAddr(bar)), "r"(parity)
-        : "memory");
-  }
-}
-// `bytes` (a multiple of 16, both addresses 16-byte aligned) global -> shared by the bulk-copy
-// engine, counted on `bar`.
-__device__ __forceinline__ void BulkCopy(void* dst, const void* src, uint32_t bytes, uint64_t* bar) {
-  asm volatile(
-      "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];" ::"r"(SmemAddr(dst)),
-      "l"(src), "r"(bytes), "r"(SmemAddr(bar))
-      : "memory");
-}
-// Orders this thread's earlier generic-proxy accesses to shared memory (and the barriers' init)
-// before the bulk copies it issues next.
-__device__ __forceinline__ void FenceAsyncProxy() { asm volatile("fence.proxy.async.shared::cta;" ::: "memory"); }
 
 __device__ __forceinline__ uint32_t PackBf16Pair(float lo, float hi) {
   const __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);
@@ -96,74 +68,57 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
   const int w_stride = ks + kPad;
   bf16* w_s = reinterpret_cast<bf16*>(smem);
   bf16* x_s = w_s + kTileN * w_stride;
-  uint64_t* bars = reinterpret_cast<uint64_t*>(x_s + kStages * kRows * kXStride);  // [0]: w; [1 + s]: stage s
   const int tile = static_cast<int>(blockIdx.x);
   const int split = static_cast<int>(blockIdx.y);
   const int64_t k0 = static_cast<int64_t>(split) * ks;
   const int m = static_cast<int>(a.m);
   const int warp = static_cast<int>(threadIdx.x >> 5), lane = static_cast<int>(threadIdx.x & 31);
 
-  // The x rows past M are zeros in every stage (the copies never write them).
-  for (int i = threadIdx.x; i < kStages * (kRows - m) * (kChunk / 8); i += kThreads) {
-    const int per_stage = (kRows - m) * (kChunk / 8);
-    const int s = i / per_stage, r = m + (i % per_stage) / (kChunk / 8), p = i % (kChunk / 8);
-    *reinterpret_cast<uint4*>(x_s + (s * kRows + r) * kXStride + p * 8) = make_uint4(0, 0, 0, 0);
-  }
-  if (threadIdx.x == 0) {
-    for (int i = 0; i < 1 + kStages; ++i) BarrierInit(&bars[i]);
-    asm volatile("fence.mbarrier_init.release.cluster;" ::: "memory");  // the inits, to the copy engine
-    FenceAsyncProxy();
-  }
-  __syncthreads();
-
-  // The weight tile, before the wait: one bulk copy per row. Shared row r holds weight row
-  // (gated) r < 32: gate row 32 tile + r, else up row F + 32 tile + r - 32; (plain) 64 tile + r.
-  if (warp == 0) {
-    const uint32_t row_bytes = static_cast<uint32_t>(ks) * sizeof(bf16);
-    if (lane == 0) BarrierExpectBytes(&bars[0], row_bytes * kTileN);
-    __syncwarp();
-    for (int r = lane; r < kTileN; r += 32) {
-      int64_t row;
-      if constexpr (kGated) {
-        row = (r < kTileN / 2 ? 0 : a.f) + static_cast<int64_t>(tile) * (kTileN / 2) + (r % (kTileN / 2));
-      } else {
-        row = static_cast<int64_t>(tile) * kTileN + r;
-      }
-      BulkCopy(w_s + r * w_stride, a.w + row * a.k + k0, row_bytes, &bars[0]);
+  // The weight tile, before the wait, as 16-byte copies of every thread (all in flight together).
+  // Shared row r holds weight row (gated) r < 32: gate row 32 tile + r, else up row F + 32 tile +
+  // r - 32; (plain) 64 tile + r.
+  const int pieces = ks / 8;
+  for (int i = threadIdx.x; i < kTileN * pieces; i += kThreads) {
+    const int r = i / pieces;
+    const int p = i - r * pieces;
+    int64_t row;
+    if constexpr (kGated) {
+      row = (r < kTileN / 2 ? 0 : a.f) + static_cast<int64_t>(tile) * (kTileN / 2) + (r % (kTileN / 2));
+    } else {
+      row = static_cast<int64_t>(tile) * kTileN + r;
     }
+    CpAsync16(w_s + r * w_stride + p * 8, a.w + row * a.k + k0 + p * 8, true);
   }
+  CpAsyncCommit();
   WaitForKernelAhead();
   TriggerDependents();
 
   const int chunks = ks / kChunk;
-  // Chunk c of x's slice into stage c % kStages (warp 0; every warp is done with that stage).
+  // Chunk c of x's slice into stage c % kStages (every warp is done with that stage), the rows past
+  // M as zeros without a read; one commit group per chunk, empty past the end.
   auto stage_x = [&](int c) {
-    if (warp != 0 || c >= chunks) return;
-    uint64_t* bar = &bars[1 + c % kStages];
-    constexpr uint32_t kRowBytes = kChunk * sizeof(bf16);
-    if (lane == 0) {
-      FenceAsyncProxy();
-      BarrierExpectBytes(bar, kRowBytes * static_cast<uint32_t>(m));
+    if (c < chunks) {
+      bf16* dst = x_s + (c % kStages) * kRows * kXStride;
+      constexpr int kPiecesPerRow = kChunk / 8;
+      for (int i = threadIdx.x; i < kRows * kPiecesPerRow; i += kThreads) {
+        const int r = i / kPiecesPerRow;
+        const int p = i % kPiecesPerRow;
+        const bool fill = r < m;
+        CpAsync16(dst + r * kXStride + p * 8, a.x + static_cast<int64_t>(fill ? r : 0) * a.k + k0 + c * kChunk + p * 8,
+                  fill);
+      }
     }
-    __syncwarp();
-    bf16* dst = x_s + (c % kStages) * kRows * kXStride;
-    for (int r = lane; r < m; r += 32) BulkCopy(dst + r * kXStride, a.x + r * a.k + k0 + c * kChunk, kRowBytes, bar);
+    CpAsyncCommit();
   };
-  stage_x(0);
-  stage_x(1);
+  for (int c = 0; c < kStages - 1; ++c) stage_x(c);
 
   const int wm = warp & 3, wn = warp >> 2;
   const int g = lane >> 2, t = lane & 3;
   float acc[4][4] = {};  // [j][fragment]: n8 tile wn + 2 j of the block's kTileN rows
-  BarrierWait(&bars[0], 0);
   for (int c = 0; c < chunks; ++c) {
-    if (c > 0) {
-      __syncthreads();  // every warp is done with chunk c - 1's stage, which chunk c + 2 takes
-      stage_x(c + 2);
-    } else {
-      stage_x(2);
-    }
-    BarrierWait(&bars[1 + c % kStages], static_cast<uint32_t>(c / kStages) & 1u);
+    CpAsyncWait<kStages - 2>();  // the weight tile and chunk c have landed (later chunks may not)
+    __syncthreads();             // ... for every thread; and every warp is done with chunk c - 1's stage
+    stage_x(c + kStages - 1);
     const bf16* xs = x_s + (c % kStages) * kRows * kXStride + (wm * 16 + g) * kXStride + t * 8;
     const bf16* ws = w_s + g * w_stride + c * kChunk + t * 8;
 #pragma unroll
