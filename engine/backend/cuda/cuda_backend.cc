@@ -102,6 +102,12 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            ResidualNorm, gate|up with the gate in its epilogue) where it takes the
 //                            shapes, with the residual split on (off until measured: session 20)
 //   BLURR_CUDA_SMALLM_PDL    those launches as programmatic dependents (on; off: ordinary launches)
+//   BLURR_CUDA_SMALLM_OPS    0-15, which projections take it: the sum of 1 q|k|v, 2 o, 4 gate|up,
+//                            8 down (default 15: all)
+// The DecoderLayer projections that may run on gpu::SmallMGemm (BLURR_CUDA_SMALLM_OPS's bits).
+constexpr int kSmallMQkv = 1, kSmallMO = 2, kSmallMGateUp = 4, kSmallMDown = 8;
+constexpr int kSmallMAll = kSmallMQkv | kSmallMO | kSmallMGateUp | kSmallMDown;
+
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
 bool EnvSwitch(const char* name, bool default_on) {
@@ -1133,12 +1139,12 @@ class CudaBackend final : public Backend {
     // The projection reads h when it holds the norm, or when the K-split q|k|v or the few-row GEMM
     // wants it there.
     const bool qkv_small = op.h.defined() && op.qkv_w.rank() == 2 &&
-                           SmallMSplits(op.h.raw(), op.qkv_w.raw(), t, op.qkv_w.dim(0), width, false) > 0;
+                           SmallMSplits(kSmallMQkv, op.h.raw(), op.qkv_w.raw(), t, op.qkv_w.dim(0), width) > 0;
     if (op.h_ready || ((split_qkv_ > 0 || qkv_small) && act_ == DType::kBF16 && op.h.defined())) {
       if (!op.h_ready) BLURR_RETURN_IF_ERROR(RmsNorm(op.x, op.attn_norm, op.eps, op.h));
       BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                           op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows,
-                                          split_qkv_, /*constant_w=*/true));
+                                          split_qkv_, kSmallMQkv));
     } else {
       BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                            op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
@@ -1162,10 +1168,10 @@ class CudaBackend final : public Backend {
     BLURR_ASSIGN_OR_RETURN(const Tensor mlp_in, Tensor::FromStorage(op.q.storage(), op.q.byte_offset(), act_,
                                                                     {t, width}));
     BLURR_RETURN_IF_ERROR(SplitResidual("DecoderLayer o", op.attn, op.o_w, Tensor(), op.x, op.ffw_norm, Tensor(),
-                                        op.eps, mlp_in, std::max(split_residual_, 1), /*constant_w=*/true));
+                                        op.eps, mlp_in, std::max(split_residual_, 1), kSmallMO));
     const int64_t f = op.gate_up_w.rank() == 2 ? op.gate_up_w.dim(0) / 2 : 0;
     if (op.act.rank() == 2 && op.act.dim(0) == t && op.act.dim(1) == f && gpu::Aligned16(op.act.raw()) &&
-        SmallMSplits(mlp_in.raw(), op.gate_up_w.raw(), t, 2 * f, width, true) == 1) {
+        SmallMSplits(kSmallMGateUp, mlp_in.raw(), op.gate_up_w.raw(), t, 2 * f, width) == 1) {
       constexpr absl::string_view kGateUp = "DecoderLayer gate|up";
       BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
       ScopedDevice scoped(device_.index);
@@ -1184,7 +1190,7 @@ class CudaBackend final : public Backend {
           Gemm(mlp_in, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, op.act));
     }
     return SplitResidual("DecoderLayer down", op.act, op.down_w, Tensor(), op.x, op.next_attn_norm, Tensor(), op.eps,
-                         op.h, std::max(split_residual_, 1), /*constant_w=*/true);
+                         op.h, std::max(split_residual_, 1), kSmallMDown);
   }
 
   // Backend::GemmResidualNorm: with BLURR_CUDA_SPLIT_RESIDUAL_NORM=S (bf16, at most kSplitKMaxM rows
@@ -1214,7 +1220,7 @@ class CudaBackend final : public Backend {
   // LayerNorm(x, norm_w, norm_b, eps).
   absl::Status SplitResidual(absl::string_view op, const Tensor& in, const Tensor& w, const Tensor& bias,
                              const Tensor& x, const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out,
-                             int splits, bool constant_w = false) {
+                             int splits, int smallm_op = 0) {
     BLURR_RETURN_IF_ERROR(CheckAct(op, "in", in));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "x", x));
@@ -1230,7 +1236,7 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (m == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(op, in.raw(), w.raw(), m, n, k, splits, constant_w));
+    BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(op, in.raw(), w.raw(), m, n, k, splits, smallm_op));
     gpu::ResidualNormArgs args;
     args.partials = parts.partials;
     args.splits = parts.splits;
@@ -1261,9 +1267,14 @@ class CudaBackend final : public Backend {
 
   // The K-slices gpu::SmallMGemm takes y = x [M, K] · w [N, K]ᵀ in (gated: N = 2F, gate|up, one), with
   // the switch on, bf16 and 16-byte aligned operands; 0 where it does not take the problem.
-  int SmallMSplits(const void* x, const void* w, int64_t m, int64_t n, int64_t k, bool gated) const {
-    if (!smallm_gemm_ || act_ != DType::kBF16 || !gpu::Aligned16(x) || !gpu::Aligned16(w)) return 0;
-    return gpu::PlanSmallMGemmSplits(m, n, k, gated, num_sms_);
+  // `op` is the projection's bit of BLURR_CUDA_SMALLM_OPS (kSmallMGateUp: the gated form); 0 says
+  // its w is not known to be constant, which the kernel needs.
+  int SmallMSplits(int op, const void* x, const void* w, int64_t m, int64_t n, int64_t k) const {
+    if (!smallm_gemm_ || (smallm_ops_ & op) == 0 || act_ != DType::kBF16 || !gpu::Aligned16(x) ||
+        !gpu::Aligned16(w)) {
+      return 0;
+    }
+    return gpu::PlanSmallMGemmSplits(m, n, k, op == kSmallMGateUp, num_sms_);
   }
 
   struct SplitPartials {
@@ -1275,11 +1286,12 @@ class CudaBackend final : public Backend {
   // scratch's start: one strided-batched cuBLASLt matmul, or one slice through RunLibraryGemm (its
   // fallback kernel) where cuBLASLt has none.
   //
-  // With `constant_w` (model weights: no kernel writes w while this runs) and the few-row GEMM on,
-  // the slices are gpu::SmallMGemm's where it takes the problem (its own slice count).
+  // With `smallm_op` (a DecoderLayer projection's bit: model weights, no kernel writes w while this
+  // runs) and the few-row GEMM on, the slices are gpu::SmallMGemm's where it takes the problem (its
+  // own slice count).
   absl::StatusOr<SplitPartials> KSplitGemm(absl::string_view op, const void* x, const void* w, int64_t m, int64_t n,
-                                           int64_t k, int splits, bool constant_w = false) {
-    if (const int small = constant_w ? SmallMSplits(x, w, m, n, k, false) : 0; small > 0) {
+                                           int64_t k, int splits, int smallm_op = 0) {
+    if (const int small = SmallMSplits(smallm_op, x, w, m, n, k); small > 0) {
       const size_t bytes = static_cast<size_t>(m * n) * sizeof(float) * static_cast<size_t>(small);
       BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, bytes));
       gpu::SmallMGemmArgs args;
@@ -1316,17 +1328,17 @@ class CudaBackend final : public Backend {
   absl::Status QkvFromNormed(const Tensor& normed, const Tensor& norm_w, float eps, const Tensor& w,
                              const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                              float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v,
-                             int splits, bool constant_w = false) {
+                             int splits, int smallm_op = 0) {
     constexpr absl::string_view kOp = "DecoderLayer q|k|v";
     BLURR_RETURN_IF_ERROR(CheckQkvRope(kOp, "h", normed, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim,
                                        max_wavelength, q, k, v));
     const int64_t t = normed.dim(0), kdim = normed.dim(1), width = w.dim(0);
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    const bool small = constant_w && SmallMSplits(normed.raw(), w.raw(), t, width, kdim, false) > 0;
+    const bool small = SmallMSplits(smallm_op, normed.raw(), w.raw(), t, width, kdim) > 0;
     if ((splits > 0 || small) && act_ == DType::kBF16) {
       BLURR_ASSIGN_OR_RETURN(const SplitPartials parts,
-                             KSplitGemm(kOp, normed.raw(), w.raw(), t, width, kdim, splits, constant_w));
+                             KSplitGemm(kOp, normed.raw(), w.raw(), t, width, kdim, splits, smallm_op));
       return Launched(kOp, gpu::SplitQkvRopeOfPartials<bf16>(parts.partials, parts.splits, RopePositions(positions),
                                                              RopeRotations(positions), t, num_heads, num_kv_heads,
                                                              head_dim, max_wavelength, MutPtr<bf16>(q),
@@ -1545,6 +1557,7 @@ class CudaBackend final : public Backend {
   int split_residual_norm_ = 0;            // BLURR_CUDA_SPLIT_RESIDUAL_NORM: GemmResidualNorm's K slices (0: off)
   bool smallm_gemm_ = false;               // BLURR_CUDA_SMALLM_GEMM: DecoderLayer's projections on SmallMGemm
   bool smallm_dependent_ = true;           // BLURR_CUDA_SMALLM_PDL: ... as programmatic dependent launches
+  int smallm_ops_ = kSmallMAll;            // BLURR_CUDA_SMALLM_OPS: which of them
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
 };
@@ -1600,6 +1613,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL_NORM", backend->split_residual_norm_, 0, 16));
   backend->smallm_gemm_ = EnvSwitch("BLURR_CUDA_SMALLM_GEMM", /*default_on=*/false);
   backend->smallm_dependent_ = EnvSwitch("BLURR_CUDA_SMALLM_PDL", /*default_on=*/true);
+  BLURR_ASSIGN_OR_RETURN(backend->smallm_ops_, EnvInt("BLURR_CUDA_SMALLM_OPS", backend->smallm_ops_, 0, kSmallMAll));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
