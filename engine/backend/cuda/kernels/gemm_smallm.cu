@@ -7,12 +7,17 @@
 // when it is a programmatic dependent whose reads overlap the kernel ahead. So here:
 //   * A block owns kTileN weight rows and one K-slice (grid y: the slices, whose fp32 partials a
 //     later kernel sums in slice order: ResidualNorm, SplitQkvRopeOfPartials). Its whole weight
-//     tile goes to shared memory by cp.async *before* griddepcontrol.wait: the weights are
-//     constants that no kernel writes, so they may be read while the kernel ahead still runs. The
-//     activations x (the kernel ahead's output) are read only after the wait, in kChunk-column
-//     chunks through a kStages-deep ring, the rows past M zero-filled without a read. Every copy
-//     is a 16-byte cp.async of every thread, all in flight together: one bulk copy (TMA) per row
-//     measured 2.3 us per 128-column chunk of x (ncu, session 20: the gated gate|up at 23 us).
+//     tile goes to shared memory *before* griddepcontrol.wait: the weights are constants that no
+//     kernel writes, so they may be read while the kernel ahead still runs. The activations x (the
+//     kernel ahead's output) are read only after the wait, in kChunk-column chunks through a
+//     ring of up to kStages stages, the rows past M zero-filled without a read.
+//   * Two loaders, each half of the block: the first half copies the weight tile chunk by chunk,
+//     the second x's chunks. Every copy is a 16-byte cp.async (one bulk copy (TMA) per row measured
+//     2.3 us per chunk of x: ncu, session 20), and each half counts its copies on mbarriers
+//     (cp.async.mbarrier.arrive: a thread's arrival lands when all its earlier copies have), one per
+//     weight chunk and one per ring stage. So chunk c computes as soon as its own weight columns and
+//     x have landed, while later weight chunks still stream; the x copies never wait behind the
+//     weights, as they would in one thread's cp.async groups.
 //   * mma.sync m16n8k16 (bf16 in, fp32 accumulators), 8 warps as 4 (one m16 tile each) x 2 along N,
 //     each warp 4 n8 tiles. The fragments are plain 16-byte shared-memory reads: the dot product's
 //     k order within each 32-column step is permuted the same way for x and w (thread t's a0/a2 and
@@ -41,11 +46,38 @@ constexpr int kStages = 4;
 constexpr int kPad = 32;  // elements (64 bytes) after each shared row: strides of 64 mod 128 bytes
 constexpr int kXStride = kChunk + kPad;
 
-// The weight tile and the ring, whose stages a slice of fewer chunks does not all use (two blocks of
-// a 256-column slice fit one multiprocessor).
+constexpr int kLoaderThreads = kThreads / 2;  // each loader: half the block
+
+__host__ __device__ constexpr int Stages(int chunks) { return chunks < kStages ? chunks : kStages; }
+
+// The weight tile, the ring (a slice of fewer chunks than kStages allocates only the stages it uses:
+// two blocks of a 256-column slice fit one multiprocessor), then the mbarriers: one per weight chunk,
+// one per stage.
 size_t SmemBytes(int64_t ks) {
-  const size_t stages = static_cast<size_t>(std::min<int64_t>(kStages, ks / kChunk));
-  return (static_cast<size_t>(kTileN) * static_cast<size_t>(ks + kPad) + stages * kRows * kXStride) * sizeof(bf16);
+  const int chunks = static_cast<int>(ks / kChunk);
+  const size_t stages = static_cast<size_t>(Stages(chunks));
+  return (static_cast<size_t>(kTileN) * static_cast<size_t>(ks + kPad) + stages * kRows * kXStride) * sizeof(bf16) +
+         (static_cast<size_t>(chunks) + stages) * sizeof(uint64_t);
+}
+
+__device__ __forceinline__ void BarrierInit(uint64_t* bar, int count) {
+  asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;" ::"r"(SmemAddr(bar)), "r"(count) : "memory");
+}
+// One arrival of this thread on `bar` once all its earlier cp.async copies have landed (the
+// barrier's count includes it: .noinc).
+__device__ __forceinline__ void ArriveWhenCopied(uint64_t* bar) {
+  asm volatile("cp.async.mbarrier.arrive.noinc.shared::cta.b64 [%0];" ::"r"(SmemAddr(bar)) : "memory");
+}
+// Waits for the completion of `bar`'s phase of this parity (0 for its first use).
+__device__ __forceinline__ void BarrierWait(uint64_t* bar, uint32_t parity) {
+  uint32_t done = 0;
+  while (!done) {
+    asm volatile(
+        "{\n .reg .pred p;\n mbarrier.try_wait.parity.shared::cta.b64 p, [%1], %2;\n selp.u32 %0, 1, 0, p;\n}"
+        : "=r"(done)
+        : "r"(SmemAddr(bar)), "r"(parity)
+        : "memory");
+  }
 }
 
 __device__ __forceinline__ void WaitForKernelAhead() {
@@ -66,60 +98,71 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
   extern __shared__ __align__(16) unsigned char smem[];
   const int ks = static_cast<int>(a.k / a.splits);
   const int w_stride = ks + kPad;
+  const int chunks = ks / kChunk;
+  const int stages = Stages(chunks);
   bf16* w_s = reinterpret_cast<bf16*>(smem);
   bf16* x_s = w_s + kTileN * w_stride;
+  uint64_t* w_bars = reinterpret_cast<uint64_t*>(x_s + stages * kRows * kXStride);  // [chunks]
+  uint64_t* x_bars = w_bars + chunks;                                               // [stages]
   const int tile = static_cast<int>(blockIdx.x);
   const int split = static_cast<int>(blockIdx.y);
   const int64_t k0 = static_cast<int64_t>(split) * ks;
   const int m = static_cast<int>(a.m);
   const int warp = static_cast<int>(threadIdx.x >> 5), lane = static_cast<int>(threadIdx.x & 31);
+  const bool w_loader = threadIdx.x < kLoaderThreads;
+  const int lt = static_cast<int>(threadIdx.x) % kLoaderThreads;  // the thread within its loader
+  constexpr int kPiecesPerRow = kChunk / 8;                      // 16-byte pieces per chunk row
 
-  // The weight tile, before the wait, as 16-byte copies of every thread (all in flight together).
-  // Shared row r holds weight row (gated) r < 32: gate row 32 tile + r, else up row F + 32 tile +
-  // r - 32; (plain) 64 tile + r.
-  const int pieces = ks / 8;
-  for (int i = threadIdx.x; i < kTileN * pieces; i += kThreads) {
-    const int r = i / pieces;
-    const int p = i - r * pieces;
-    int64_t row;
-    if constexpr (kGated) {
-      row = (r < kTileN / 2 ? 0 : a.f) + static_cast<int64_t>(tile) * (kTileN / 2) + (r % (kTileN / 2));
-    } else {
-      row = static_cast<int64_t>(tile) * kTileN + r;
-    }
-    CpAsync16(w_s + r * w_stride + p * 8, a.w + row * a.k + k0 + p * 8, true);
+  if (threadIdx.x == 0) {
+    for (int i = 0; i < chunks + stages; ++i) BarrierInit(&w_bars[i], kLoaderThreads);
+    asm volatile("fence.mbarrier_init.release.cluster;" ::: "memory");
   }
-  CpAsyncCommit();
+  __syncthreads();
+
+  // The weight tile, before the wait, chunk by chunk. Shared row r holds weight row (gated) r < 32:
+  // gate row 32 tile + r, else up row F + 32 tile + r - 32; (plain) 64 tile + r.
+  if (w_loader) {
+    for (int c = 0; c < chunks; ++c) {
+      for (int i = lt; i < kTileN * kPiecesPerRow; i += kLoaderThreads) {
+        const int r = i / kPiecesPerRow;
+        const int col = c * kChunk + (i % kPiecesPerRow) * 8;
+        int64_t row;
+        if constexpr (kGated) {
+          row = (r < kTileN / 2 ? 0 : a.f) + static_cast<int64_t>(tile) * (kTileN / 2) + (r % (kTileN / 2));
+        } else {
+          row = static_cast<int64_t>(tile) * kTileN + r;
+        }
+        CpAsync16(w_s + r * w_stride + col, a.w + row * a.k + k0 + col, true);
+      }
+      ArriveWhenCopied(&w_bars[c]);
+    }
+  }
   WaitForKernelAhead();
   TriggerDependents();
 
-  const int chunks = ks / kChunk;
-  // Chunk c of x's slice into stage c % kStages (every warp is done with that stage), the rows past
-  // M as zeros without a read; one commit group per chunk, empty past the end.
+  // Chunk c of x's slice into stage c % stages (every warp is done with that stage), by the second
+  // loader; the rows past M as zeros without a read.
   auto stage_x = [&](int c) {
-    if (c < chunks) {
-      bf16* dst = x_s + (c % kStages) * kRows * kXStride;
-      constexpr int kPiecesPerRow = kChunk / 8;
-      for (int i = threadIdx.x; i < kRows * kPiecesPerRow; i += kThreads) {
-        const int r = i / kPiecesPerRow;
-        const int p = i % kPiecesPerRow;
-        const bool fill = r < m;
-        CpAsync16(dst + r * kXStride + p * 8, a.x + static_cast<int64_t>(fill ? r : 0) * a.k + k0 + c * kChunk + p * 8,
-                  fill);
-      }
+    if (w_loader || c >= chunks) return;
+    bf16* dst = x_s + (c % stages) * kRows * kXStride;
+    for (int i = lt; i < kRows * kPiecesPerRow; i += kLoaderThreads) {
+      const int r = i / kPiecesPerRow;
+      const int p = i % kPiecesPerRow;
+      const bool fill = r < m;
+      CpAsync16(dst + r * kXStride + p * 8, a.x + static_cast<int64_t>(fill ? r : 0) * a.k + k0 + c * kChunk + p * 8,
+                fill);
     }
-    CpAsyncCommit();
+    ArriveWhenCopied(&x_bars[c % stages]);
   };
-  for (int c = 0; c < kStages - 1; ++c) stage_x(c);
+  for (int c = 0; c < stages; ++c) stage_x(c);
 
   const int wm = warp & 3, wn = warp >> 2;
   const int g = lane >> 2, t = lane & 3;
   float acc[4][4] = {};  // [j][fragment]: n8 tile wn + 2 j of the block's kTileN rows
   for (int c = 0; c < chunks; ++c) {
-    CpAsyncWait<kStages - 2>();  // the weight tile and chunk c have landed (later chunks may not)
-    __syncthreads();             // ... for every thread; and every warp is done with chunk c - 1's stage
-    stage_x(c + kStages - 1);
-    const bf16* xs = x_s + (c % kStages) * kRows * kXStride + (wm * 16 + g) * kXStride + t * 8;
+    BarrierWait(&w_bars[c], 0);
+    BarrierWait(&x_bars[c % stages], static_cast<uint32_t>(c / stages) & 1u);
+    const bf16* xs = x_s + (c % stages) * kRows * kXStride + (wm * 16 + g) * kXStride + t * 8;
     const bf16* ws = w_s + g * w_stride + c * kChunk + t * 8;
 #pragma unroll
     for (int kb = 0; kb < kChunk / 32; ++kb) {
@@ -133,6 +176,10 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
         Mma16816(acc[j], a0, b.x, b.y);
         Mma16816(acc[j], a1, b.z, b.w);
       }
+    }
+    if (c + stages < chunks) {
+      __syncthreads();  // every warp is done with stage c % stages, which chunk c + stages takes
+      stage_x(c + stages);
     }
   }
 
