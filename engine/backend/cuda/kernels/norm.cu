@@ -205,8 +205,8 @@ __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const b
 }
 
 // The residual of a K-split projection, then the norm after it (ResidualNorm in kernels.h). Thread
-// t owns columns [8t, 8t + 8): two float4 loads per split (up to four splits' loads in flight
-// together), the bf16 x load, the sum in split order plus the bias, x stored rounded, and
+// t owns columns [8t, 8t + 8): two float4 loads per split (up to eight splits' loads in flight
+// together, with the norm's gain and shift), the bf16 x load, the sum in split order plus the bias, x stored rounded, and
 // NormVecKernel's formulas over the rounded values, so out is what RmsNorm / LayerNorm computes
 // from the stored x (the same per-thread partial sums and tree).
 template <bool kLayerNorm>
@@ -218,12 +218,17 @@ __global__ void ResidualNormKernel(const ResidualNormArgs a) {
   const int col = threadIdx.x * kVec;
   const bool in = col < c;
   float acc[kVec] = {};
+  // The norm's gain and shift load with the row's values, not after the residual (one L2 round
+  // trip fewer).
+  const uint4 zero = make_uint4(0, 0, 0, 0);
+  const uint4 gu = a.w != nullptr && in ? __ldg(reinterpret_cast<const uint4*>(a.w + col)) : zero;
+  const uint4 su = kLayerNorm && a.w != nullptr && in ? __ldg(reinterpret_cast<const uint4*>(a.b + col)) : zero;
   if (in) {
     const uint4 xu = *reinterpret_cast<const uint4*>(a.x + row * c + col);
-    const uint4 bu = a.bias != nullptr ? __ldg(reinterpret_cast<const uint4*>(a.bias + col)) : make_uint4(0, 0, 0, 0);
+    const uint4 bu = a.bias != nullptr ? __ldg(reinterpret_cast<const uint4*>(a.bias + col)) : zero;
     const size_t split_stride = static_cast<size_t>(a.m) * static_cast<size_t>(c);
     const float* p = a.partials + row * c + col;
-    constexpr int kBatch = 4;
+    constexpr int kBatch = 8;  // the few-row GEMM's 8 slices in one round trip
     for (int s0 = 0; s0 < a.splits; s0 += kBatch) {
       float4 lo[kBatch], hi[kBatch];
 #pragma unroll
@@ -257,11 +262,8 @@ __global__ void ResidualNormKernel(const ResidualNormArgs a) {
     for (int i = 0; i < kVec; ++i) acc[i] = stored.v[i];
   }
   if (a.w == nullptr) return;  // uniform over the grid: no barrier is skipped by part of a block
-  const uint4 zero = make_uint4(0, 0, 0, 0);
-  const Bf16x8 g = Unpack(in ? __ldg(reinterpret_cast<const uint4*>(a.w + col)) : zero);
-  const Bf16x8 shift = Unpack(kLayerNorm && in ? __ldg(reinterpret_cast<const uint4*>(a.b + col)) : zero);
   float o[kVec];
-  VecRowNorm<kLayerNorm>(acc, g, shift, in, c, a.eps, shared, o);
+  VecRowNorm<kLayerNorm>(acc, Unpack(gu), Unpack(su), in, c, a.eps, shared, o);
   if (!in) return;
   *reinterpret_cast<uint4*>(a.out + row * c + col) = PackBf16x8(o);
 }

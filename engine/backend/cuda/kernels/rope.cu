@@ -55,11 +55,24 @@ struct QkvPartials {
   int64_t stride = 0;  // T * width
 };
 
+// The partials' loads go out kBatch at a time before any is added (a loop that adds each load
+// as it comes waits one L2 round trip per slice); the sum stays in slice order.
 template <typename T>
 __device__ __forceinline__ T QkvElement(const T* src, const float* psrc, const QkvPartials& parts, int j) {
   if (psrc == nullptr) return src[j];
+  constexpr int kBatch = 8;
   float sum = 0.0f;
-  for (int s = 0; s < parts.splits; ++s) sum += __ldg(psrc + s * parts.stride + j);
+  for (int s0 = 0; s0 < parts.splits; s0 += kBatch) {
+    float part[kBatch];
+#pragma unroll
+    for (int u = 0; u < kBatch; ++u) {
+      part[u] = s0 + u < parts.splits ? __ldg(psrc + (s0 + u) * parts.stride + j) : 0.0f;
+    }
+#pragma unroll
+    for (int u = 0; u < kBatch; ++u) {
+      if (s0 + u < parts.splits) sum += part[u];
+    }
+  }
   return FromFloat<T>(sum);
 }
 
