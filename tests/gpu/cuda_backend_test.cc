@@ -566,11 +566,9 @@ TEST_P(CudaOpTest, RmsNormGemmMatchesNormThenGemm) {
 // GemmResidualNorm against the reference (Gemm accumulating into x, then RmsNorm or LayerNorm) at
 // the shapes the Act gives it: SigLIP's o and fc2 with bias and LayerNorm (256 rows a camera), the
 // prefix's o and down at 304 rows, a 16-robot batch's expert o and down at 816 rows, and odd ones
-// (no norm, 7 and 65 rows). Each on a backend with the K-split off (BLURR_CUDA_SPLIT_RESIDUAL_NORM=0:
-// the composition) and at 1, 4 and 16 slices (fewer where the slices would not be multiples of 8
-// elements; the composition where the partials would pass 16 MiB, as 16 slices do at the larger
-// shapes; bf16 only, f32 always composes). A graph replay equals the eager run bitwise; a bad
-// argument is INVALID_ARGUMENT.
+// (no norm, 7 and 65 rows). The CUDA backend runs the base composition (its K-split form,
+// BLURR_CUDA_SPLIT_RESIDUAL_NORM, was removed in session 20: it did not pay). A graph replay equals
+// the eager run bitwise; a bad argument is INVALID_ARGUMENT.
 TEST_P(CudaOpTest, GemmResidualNormMatchesGemmThenNorm) {
   struct Case {
     int64_t m, n, k;
@@ -580,74 +578,67 @@ TEST_P(CudaOpTest, GemmResidualNormMatchesGemmThenNorm) {
   const Case cases[] = {{256, 1152, 1152, true, 2}, {512, 1152, 4304, true, 2}, {304, 2048, 2048, false, 1},
                         {304, 2048, 16384, false, 1}, {816, 1024, 2048, false, 1}, {816, 1024, 4096, false, 1},
                         {65, 256, 384, true, 0},     {7, 64, 96, false, 1}};
-  for (const char* splits : {"0", "1", "4", "16"}) {
-    const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");
-    const ScopedEnv env("BLURR_CUDA_SPLIT_RESIDUAL_NORM", splits);
-    auto made = CreateCudaBackend(0, dt());
-    ASSERT_TRUE(made.ok()) << made.status();
-    Backend& b = **made;
-    EXPECT_EQ(GetCudaBackendInfo(b)->split_residual_norm, std::atoi(splits));
-    for (const Case& c : cases) {
-      const std::string what = absl::StrCat("S=", splits, " M=", c.m, " N=", c.n, " K=", c.k, c.bias ? " bias" : "",
-                                            c.norm == 0 ? " no norm" : c.norm == 1 ? " rms" : " layer");
-      const std::vector<float> in = Rand(c.m * c.k), x0 = Rand(c.m * c.n, 1.0f, 0.05f);
-      const std::vector<float> w = Rand(c.n * c.k, 1.0f / std::sqrt(static_cast<float>(c.k)));
-      const std::vector<float> bias = Rand(c.n, 0.1f), nw = Rand(c.n, 0.2f, c.norm == 2 ? 1.0f : 0.0f);
-      const std::vector<float> nb = Rand(c.n, 0.1f);
-      auto norm_of = [&](Backend& on, DType t) {
-        return std::pair{c.norm > 0 ? Upload(on, t, {c.n}, nw) : Tensor(),
-                         c.norm == 2 ? Upload(on, t, {c.n}, nb) : Tensor()};
-      };
-      // The reference, f32 on the CPU.
-      Tensor x_ref = HostF32({c.m, c.n}, x0), out_ref = HostF32({c.m, c.n}, std::vector<float>(c.m * c.n, 0.0f));
-      const auto [cw, cb] = norm_of(*cpu_, DType::kF32);
-      ASSERT_TRUE(cpu_->GemmResidualNorm(HostF32({c.m, c.k}, in), HostF32({c.n, c.k}, w),
-                                         c.bias ? HostF32({c.n}, bias) : Tensor(), x_ref, cw, cb, 1e-6f, out_ref)
-                      .ok())
-          << what;
-      const Tensor din = Upload(b, dt(), {c.m, c.k}, in), dw = Upload(b, dt(), {c.n, c.k}, w);
-      const Tensor dbias = c.bias ? Upload(b, dt(), {c.n}, bias) : Tensor();
-      const auto [gw, gb] = norm_of(b, dt());
-      Tensor x = Upload(b, dt(), {c.m, c.n}, x0);
-      Tensor out = b.Allocate(dt(), {c.m, c.n}).value();
-      const absl::Status st = b.GemmResidualNorm(din, dw, dbias, x, gw, gb, 1e-6f, c.norm > 0 ? out : Tensor());
-      ASSERT_TRUE(st.ok()) << what << ": " << st;
-      const std::vector<float> got_x = Download(b, x);
-      EXPECT_EQ(gpu_test::CountNonFinite(got_x), 0u) << what;
-      EXPECT_LE(RelL2(got_x, HostValues(x_ref)), Tol()) << what << " x";
-      const std::vector<float> got_out = c.norm > 0 ? Download(b, out) : std::vector<float>();
-      if (c.norm > 0) {
-        EXPECT_LE(RelL2(got_out, HostValues(out_ref)), Tol()) << what << " out";
-      }
-      // The same op recorded and replayed from the same x gives the same bits.
-      Tensor x2 = Upload(b, dt(), {c.m, c.n}, x0);
-      Tensor out2 = b.Allocate(dt(), {c.m, c.n}).value();
-      ASSERT_TRUE(b.BeginCapture().ok());
-      ASSERT_TRUE(b.GemmResidualNorm(din, dw, dbias, x2, gw, gb, 1e-6f, c.norm > 0 ? out2 : Tensor()).ok()) << what;
-      auto graph = b.EndCapture();
-      ASSERT_TRUE(graph.ok()) << what << ": " << graph.status();
-      ASSERT_TRUE(b.Replay(**graph).ok()) << what;
-      EXPECT_EQ(Download(b, x2), got_x) << what << " (graph)";
-      if (c.norm > 0) {
-        EXPECT_EQ(Download(b, out2), got_out) << what << " (graph)";
-      }
+  Backend& b = *cuda_;
+  for (const Case& c : cases) {
+    const std::string what = absl::StrCat("M=", c.m, " N=", c.n, " K=", c.k, c.bias ? " bias" : "",
+                                          c.norm == 0 ? " no norm" : c.norm == 1 ? " rms" : " layer");
+    const std::vector<float> in = Rand(c.m * c.k), x0 = Rand(c.m * c.n, 1.0f, 0.05f);
+    const std::vector<float> w = Rand(c.n * c.k, 1.0f / std::sqrt(static_cast<float>(c.k)));
+    const std::vector<float> bias = Rand(c.n, 0.1f), nw = Rand(c.n, 0.2f, c.norm == 2 ? 1.0f : 0.0f);
+    const std::vector<float> nb = Rand(c.n, 0.1f);
+    auto norm_of = [&](Backend& on, DType t) {
+      return std::pair{c.norm > 0 ? Upload(on, t, {c.n}, nw) : Tensor(),
+                       c.norm == 2 ? Upload(on, t, {c.n}, nb) : Tensor()};
+    };
+    // The reference, f32 on the CPU.
+    Tensor x_ref = HostF32({c.m, c.n}, x0), out_ref = HostF32({c.m, c.n}, std::vector<float>(c.m * c.n, 0.0f));
+    const auto [cw, cb] = norm_of(*cpu_, DType::kF32);
+    ASSERT_TRUE(cpu_->GemmResidualNorm(HostF32({c.m, c.k}, in), HostF32({c.n, c.k}, w),
+                                       c.bias ? HostF32({c.n}, bias) : Tensor(), x_ref, cw, cb, 1e-6f, out_ref)
+                    .ok())
+        << what;
+    const Tensor din = Upload(b, dt(), {c.m, c.k}, in), dw = Upload(b, dt(), {c.n, c.k}, w);
+    const Tensor dbias = c.bias ? Upload(b, dt(), {c.n}, bias) : Tensor();
+    const auto [gw, gb] = norm_of(b, dt());
+    Tensor x = Upload(b, dt(), {c.m, c.n}, x0);
+    Tensor out = b.Allocate(dt(), {c.m, c.n}).value();
+    const absl::Status st = b.GemmResidualNorm(din, dw, dbias, x, gw, gb, 1e-6f, c.norm > 0 ? out : Tensor());
+    ASSERT_TRUE(st.ok()) << what << ": " << st;
+    const std::vector<float> got_x = Download(b, x);
+    EXPECT_EQ(gpu_test::CountNonFinite(got_x), 0u) << what;
+    EXPECT_LE(RelL2(got_x, HostValues(x_ref)), Tol()) << what << " x";
+    const std::vector<float> got_out = c.norm > 0 ? Download(b, out) : std::vector<float>();
+    if (c.norm > 0) {
+      EXPECT_LE(RelL2(got_out, HostValues(out_ref)), Tol()) << what << " out";
     }
-    const Tensor x = Upload(b, dt(), {3, 64}, Rand(3 * 64));
-    const Tensor in = Upload(b, dt(), {3, 32}, Rand(3 * 32)), w = Upload(b, dt(), {64, 32}, Rand(64 * 32));
-    const Tensor nw = Upload(b, dt(), {64}, Rand(64)), out = b.Allocate(dt(), {3, 64}).value();
-    EXPECT_EQ(b.GemmResidualNorm(in, w, Tensor(), x, Tensor(), nw, 1e-6f, out).code(),
-              absl::StatusCode::kInvalidArgument)
-        << "norm_b without norm_w";
-    EXPECT_EQ(b.GemmResidualNorm(in, w, Tensor(), x, nw, Tensor(), 1e-6f, x).code(),
-              absl::StatusCode::kInvalidArgument)
-        << "out aliasing x";
-    EXPECT_EQ(b.GemmResidualNorm(in, w, Tensor(), x, Upload(b, dt(), {63}, Rand(63)), Tensor(), 1e-6f, out).code(),
-              absl::StatusCode::kInvalidArgument)
-        << "a norm of the wrong width";
-    EXPECT_EQ(b.GemmResidualNorm(x, w, Tensor(), x, nw, Tensor(), 1e-6f, out).code(),
-              absl::StatusCode::kInvalidArgument)
-        << "in of the wrong width";
+    // The same op recorded and replayed from the same x gives the same bits.
+    Tensor x2 = Upload(b, dt(), {c.m, c.n}, x0);
+    Tensor out2 = b.Allocate(dt(), {c.m, c.n}).value();
+    ASSERT_TRUE(b.BeginCapture().ok());
+    ASSERT_TRUE(b.GemmResidualNorm(din, dw, dbias, x2, gw, gb, 1e-6f, c.norm > 0 ? out2 : Tensor()).ok()) << what;
+    auto graph = b.EndCapture();
+    ASSERT_TRUE(graph.ok()) << what << ": " << graph.status();
+    ASSERT_TRUE(b.Replay(**graph).ok()) << what;
+    EXPECT_EQ(Download(b, x2), got_x) << what << " (graph)";
+    if (c.norm > 0) {
+      EXPECT_EQ(Download(b, out2), got_out) << what << " (graph)";
+    }
   }
+  const Tensor x = Upload(b, dt(), {3, 64}, Rand(3 * 64));
+  const Tensor in = Upload(b, dt(), {3, 32}, Rand(3 * 32)), w = Upload(b, dt(), {64, 32}, Rand(64 * 32));
+  const Tensor nw = Upload(b, dt(), {64}, Rand(64)), out = b.Allocate(dt(), {3, 64}).value();
+  EXPECT_EQ(b.GemmResidualNorm(in, w, Tensor(), x, Tensor(), nw, 1e-6f, out).code(),
+            absl::StatusCode::kInvalidArgument)
+      << "norm_b without norm_w";
+  EXPECT_EQ(b.GemmResidualNorm(in, w, Tensor(), x, nw, Tensor(), 1e-6f, x).code(),
+            absl::StatusCode::kInvalidArgument)
+      << "out aliasing x";
+  EXPECT_EQ(b.GemmResidualNorm(in, w, Tensor(), x, Upload(b, dt(), {63}, Rand(63)), Tensor(), 1e-6f, out).code(),
+            absl::StatusCode::kInvalidArgument)
+      << "a norm of the wrong width";
+  EXPECT_EQ(b.GemmResidualNorm(x, w, Tensor(), x, nw, Tensor(), 1e-6f, out).code(),
+            absl::StatusCode::kInvalidArgument)
+      << "in of the wrong width";
 }
 
 // RmsNormQkvRope against the reference RmsNorm → Gemm → SplitQkvRope (with and without query heads),

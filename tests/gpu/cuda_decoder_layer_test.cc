@@ -264,12 +264,12 @@ TEST_F(CudaDecoderLayerTest, ABadCacheRangeIsInvalidArgument) {
 
 // BLURR_CUDA_SPLIT_RESIDUAL=S (bf16): o and down run as S K-slices into fp32 partials, each
 // reduced into the residual by ResidualNorm together with the norm after it (the MLP's; the next
-// layer's into h); BLURR_CUDA_SPLIT_QKV=S: q|k|v as K-slices that the split kernel sums. At every
-// shape and slice count (fewer run where the slices would not be multiples of 8 elements), with h
-// on entry (h_ready) and without, the layer matches the CPU reference's x and h, and its graph
-// replay is bitwise its eager run. S = 0 is the plain composition with the carried norm.
-// BLURR_CUDA_SMALLM_GEMM=1: the four projections on gpu::SmallMGemm (every case's shapes), its
-// slices reduced the same way, at any S; with BLURR_CUDA_SMALLM_OPS some of them only.
+// layer's into h). At every shape and slice count (fewer run where the slices would not be
+// multiples of 8 elements), with h on entry (h_ready) and without, the layer matches the CPU
+// reference's x and h, and its graph replay is bitwise its eager run. S = 0 is the plain
+// composition with the carried norm. BLURR_CUDA_SMALLM_GEMM=1: the four projections on
+// gpu::SmallMGemm (every case's shapes), its slices reduced the same way (q|k|v's by the split
+// kernel), at any S; with BLURR_CUDA_SMALLM_OPS some of them only.
 TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheReference) {
   Rng rng(2026'12'23);
   for (const LayerCase& c : Cases()) {
@@ -286,19 +286,18 @@ TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheRefer
     ASSERT_TRUE(cpu->DecoderLayer(ref_lt.op).ok());
     const LayerResult ref = Read(*cpu, ref_lt.op, c.t);
     const std::vector<float> ref_h = Download(*cpu, ref_lt.op.h);
-    for (const auto& [splits, qkv_splits, smallm, smallm_ops] :
-         {std::tuple{"0", "0", "0", "15"}, std::tuple{"1", "1", "0", "15"}, std::tuple{"4", "0", "0", "15"},
-          std::tuple{"4", "4", "0", "15"}, std::tuple{"16", "16", "0", "15"}, std::tuple{"4", "0", "1", "15"},
-          std::tuple{"0", "0", "1", "15"}, std::tuple{"4", "0", "1", "5"}, std::tuple{"4", "4", "1", "10"}}) {
+    for (const auto& [splits, smallm, smallm_ops] :
+         {std::tuple{"0", "0", "15"}, std::tuple{"1", "0", "15"}, std::tuple{"4", "0", "15"},
+          std::tuple{"16", "0", "15"}, std::tuple{"4", "1", "15"}, std::tuple{"0", "1", "15"},
+          std::tuple{"4", "1", "5"}, std::tuple{"4", "1", "10"}}) {
       LayerResult eager_ready;
       std::vector<float> eager_ready_h;
       for (const auto& [ready, graph] : {std::pair{false, false}, std::pair{true, false}, std::pair{true, true}}) {
         const std::string what =
-            absl::StrCat(c.name, " S=", splits, " q|k|v S=", qkv_splits, " few-row GEMM ", smallm, " ops ", smallm_ops,
-                         ready ? " h_ready" : "", graph ? " (graph)" : "");
+            absl::StrCat(c.name, " S=", splits, " few-row GEMM ", smallm, " ops ", smallm_ops, ready ? " h_ready" : "",
+                         graph ? " (graph)" : "");
         const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");  // the same cuBLASLt picks in every backend
         const ScopedEnv env("BLURR_CUDA_SPLIT_RESIDUAL", splits);
-        const ScopedEnv qkv_env("BLURR_CUDA_SPLIT_QKV", qkv_splits);
         const ScopedEnv smallm_env("BLURR_CUDA_SMALLM_GEMM", smallm);
         const ScopedEnv smallm_ops_env("BLURR_CUDA_SMALLM_OPS", smallm_ops);
         auto cuda = CreateCudaBackend(0, DType::kBF16);

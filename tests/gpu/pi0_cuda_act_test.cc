@@ -83,11 +83,10 @@ int Splits(const Backend& backend, int CudaBackendInfo::*field) {
   return info.ok() ? *info.*field : -1;
 }
 
-// The K-split switches the alt backend flips (to 0 where the default splits, else to 4).
+// The K-split switches the alt backend flips (to 0 where the default splits, else to 4); the
+// q|k|v and GemmResidualNorm ones were removed in session 20.
 constexpr std::pair<const char*, int CudaBackendInfo::*> kSplitSwitches[] = {
     {"BLURR_CUDA_SPLIT_RESIDUAL", &CudaBackendInfo::split_residual},
-    {"BLURR_CUDA_SPLIT_QKV", &CudaBackendInfo::split_qkv},
-    {"BLURR_CUDA_SPLIT_RESIDUAL_NORM", &CudaBackendInfo::split_residual_norm},
 };
 
 bool ClusterCombineOn(const Backend& backend) { return On(backend, &CudaBackendInfo::attention_cluster_combine); }

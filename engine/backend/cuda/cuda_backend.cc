@@ -65,7 +65,6 @@ constexpr size_t kInitialScratchBytes = size_t{32} << 20;  // covers pi0's naive
 constexpr size_t kScratchGranule = size_t{1} << 20;
 constexpr size_t kMaxSplitScratchBytes = size_t{256} << 20;  // the fused attention may grow scratch to this
 constexpr size_t kScratchAlign = 256;
-constexpr size_t kMaxResidualPartialBytes = size_t{16} << 20;  // GemmResidualNorm's K-split partials at most
 
 size_t AlignUp(size_t n, size_t a) { return (n + a - 1) / a * a; }
 
@@ -89,13 +88,6 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            through DecoderLayerOp::h): no cuBLASLt split-K reduce, no separate
 //                            RmsNorm (default 4; 0 turns it off. H200, session 19: pi0 11.25-11.34
 //                            ms against 11.93 off; S = 2, 8, 16: 11.58, 11.42, 11.63)
-//   BLURR_CUDA_SPLIT_RESIDUAL_NORM  0-16: bf16 GemmResidualNorm (the vision tower's o and fc2 with
-//                            the LayerNorm after them, the prefix's and a batch's o and down with
-//                            the RMSNorm after them) as that many K slices into one ResidualNorm
-//                            (0, off, until measured)
-//   BLURR_CUDA_SPLIT_QKV     0-16: bf16 DecoderLayer with h runs its q|k|v projection as that many K
-//                            slices, summed by the q|k|v split kernel (0, off: with S = 4 on top of
-//                            the residual split, pi0 11.35 against 11.25 ms, blurr 4.37 against 4.46)
 //   BLURR_CUDA_SMALLM_GEMM   bf16 DecoderLayer of at most 64 rows (the expert's denoise) runs its four
 //                            projections on gpu::SmallMGemm (weights read before the kernel ahead
 //                            ends; q|k|v, o and down as its K-slices into the split kernel and
@@ -400,8 +392,6 @@ class CudaBackend final : public Backend {
     info.attention_batch = attention_batch_;
     info.attention_batch_launches = attention_batch_launches_;
     info.split_residual = split_residual_;
-    info.split_qkv = split_qkv_;
-    info.split_residual_norm = split_residual_norm_;
     info.smallm_gemm = smallm_gemm_;
     return info;
   }
@@ -1136,15 +1126,14 @@ class CudaBackend final : public Backend {
     const int64_t t = op.x.dim(0), width = op.x.dim(1);
     const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
     const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
-    // The projection reads h when it holds the norm, or when the K-split q|k|v or the few-row GEMM
-    // wants it there.
+    // The projection reads h when it holds the norm, or when the few-row GEMM wants it there.
     const bool qkv_small = op.h.defined() && op.qkv_w.rank() == 2 &&
                            SmallMSplits(kSmallMQkv, op.h.raw(), op.qkv_w.raw(), t, op.qkv_w.dim(0), width) > 0;
-    if (op.h_ready || ((split_qkv_ > 0 || qkv_small) && act_ == DType::kBF16 && op.h.defined())) {
+    if (op.h_ready || (qkv_small && act_ == DType::kBF16 && op.h.defined())) {
       if (!op.h_ready) BLURR_RETURN_IF_ERROR(RmsNorm(op.x, op.attn_norm, op.eps, op.h));
       BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                           op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows,
-                                          split_qkv_, kSmallMQkv));
+                                          kSmallMQkv));
     } else {
       BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                            op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
@@ -1191,27 +1180,6 @@ class CudaBackend final : public Backend {
     }
     return SplitResidual("DecoderLayer down", op.act, op.down_w, Tensor(), op.x, op.next_attn_norm, Tensor(), op.eps,
                          op.h, std::max(split_residual_, 1), kSmallMDown);
-  }
-
-  // Backend::GemmResidualNorm: with BLURR_CUDA_SPLIT_RESIDUAL_NORM=S (bf16, at most kSplitKMaxM rows
-  // and 16 MiB of partials, where the kernel takes the row width and pointers) the K-split
-  // projection and one ResidualNorm (SplitResidual); else the default composition (Gemm
-  // accumulating into x, then the norm kernel).
-  absl::Status GemmResidualNorm(const Tensor& in, const Tensor& w, const Tensor& bias, const Tensor& x,
-                                const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out) override {
-    const int64_t width = x.rank() == 2 ? x.dim(1) : 0;
-    const int64_t rows = x.rank() == 2 ? x.dim(0) : 0;
-    // Past ~1k rows cuBLASLt's own tiles fill the GPU, and the partials would outgrow L2 (a
-    // 16-robot prefix's down at S = 4: 160 MB written and read again).
-    const bool small = rows <= LtGemm::kSplitKMaxM &&
-                       static_cast<size_t>(rows * width) * sizeof(float) * static_cast<size_t>(split_residual_norm_) <=
-                           kMaxResidualPartialBytes;
-    const bool split = split_residual_norm_ > 0 && small && act_ == DType::kBF16 && in.dtype() == act_ &&
-                       x.dtype() == act_ && x.rank() == 2 && (!bias.defined() || bias.dtype() == act_) &&
-                       gpu::ResidualNormTakes(width, {x.raw(), RawOrNull(bias), RawOrNull(norm_w), RawOrNull(norm_b),
-                                                      norm_w.defined() ? RawOrNull(out) : nullptr});
-    if (!split) return Backend::GemmResidualNorm(in, w, bias, x, norm_w, norm_b, eps, out);
-    return SplitResidual("GemmResidualNorm", in, w, bias, x, norm_w, norm_b, eps, out, split_residual_norm_);
   }
 
   // x [T, W] += in [T, K] · wᵀ (+ bias) as `splits` K slices (KSplitGemm) into fp32 partials in
@@ -1323,22 +1291,22 @@ class CudaBackend final : public Backend {
 
   // RmsNormQkvRope's outputs from `normed` = RmsNorm(x, norm_w, eps) computed before: the
   // projection into scratch, then the split.
-  // With `splits` > 0 (bf16) the projection runs as K-slices into fp32 partials (KSplitGemm), which
-  // the split kernel sums (SplitQkvRopeOfPartials): cuBLASLt's split-K reduce kernel is not needed.
+  // Where the few-row GEMM takes the projection (`smallm_op`'s bit) it runs as that kernel's K-slices
+  // into fp32 partials (KSplitGemm), which the split kernel sums (SplitQkvRopeOfPartials).
   absl::Status QkvFromNormed(const Tensor& normed, const Tensor& norm_w, float eps, const Tensor& w,
                              const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                              float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v,
-                             int splits, int smallm_op = 0) {
+                             int smallm_op = 0) {
     constexpr absl::string_view kOp = "DecoderLayer q|k|v";
     BLURR_RETURN_IF_ERROR(CheckQkvRope(kOp, "h", normed, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim,
                                        max_wavelength, q, k, v));
     const int64_t t = normed.dim(0), kdim = normed.dim(1), width = w.dim(0);
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    const bool small = SmallMSplits(smallm_op, normed.raw(), w.raw(), t, width, kdim) > 0;
-    if ((splits > 0 || small) && act_ == DType::kBF16) {
+    if (SmallMSplits(smallm_op, normed.raw(), w.raw(), t, width, kdim) > 0) {  // bf16 only
+      // The few-row GEMM picks its own slice count: KSplitGemm's `splits` is for cuBLASLt's slices.
       BLURR_ASSIGN_OR_RETURN(const SplitPartials parts,
-                             KSplitGemm(kOp, normed.raw(), w.raw(), t, width, kdim, splits, smallm_op));
+                             KSplitGemm(kOp, normed.raw(), w.raw(), t, width, kdim, /*splits=*/1, smallm_op));
       return Launched(kOp, gpu::SplitQkvRopeOfPartials<bf16>(parts.partials, parts.splits, RopePositions(positions),
                                                              RopeRotations(positions), t, num_heads, num_kv_heads,
                                                              head_dim, max_wavelength, MutPtr<bf16>(q),
@@ -1553,8 +1521,6 @@ class CudaBackend final : public Backend {
   int64_t attention_batch_launches_ = 0;
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int split_residual_ = 4;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
-  int split_qkv_ = 0;                      // BLURR_CUDA_SPLIT_QKV: K slices of the layer's q|k|v (0: off)
-  int split_residual_norm_ = 0;            // BLURR_CUDA_SPLIT_RESIDUAL_NORM: GemmResidualNorm's K slices (0: off)
   bool smallm_gemm_ = false;               // BLURR_CUDA_SMALLM_GEMM: DecoderLayer's projections on SmallMGemm
   bool smallm_dependent_ = true;           // BLURR_CUDA_SMALLM_PDL: ... as programmatic dependent launches
   int smallm_ops_ = kSmallMAll;            // BLURR_CUDA_SMALLM_OPS: which of them
@@ -1607,10 +1573,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->split_residual_,
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", backend->split_residual_, 0, 16));
-  BLURR_ASSIGN_OR_RETURN(backend->split_qkv_, EnvInt("BLURR_CUDA_SPLIT_QKV", backend->split_qkv_, 0, 16));
-  // Off until a GPU call measures it (session 19 landed it without one).
-  BLURR_ASSIGN_OR_RETURN(backend->split_residual_norm_,
-                         EnvInt("BLURR_CUDA_SPLIT_RESIDUAL_NORM", backend->split_residual_norm_, 0, 16));
   backend->smallm_gemm_ = EnvSwitch("BLURR_CUDA_SMALLM_GEMM", /*default_on=*/false);
   backend->smallm_dependent_ = EnvSwitch("BLURR_CUDA_SMALLM_PDL", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->smallm_ops_, EnvInt("BLURR_CUDA_SMALLM_OPS", backend->smallm_ops_, 0, kSmallMAll));

@@ -56,10 +56,7 @@ struct CudaBackendInfo {
   bool attention_cluster_combine = true;  // split-KV merged in a cluster (BLURR_CUDA_ATTN_CLUSTER_COMBINE)
   bool attention_batch = true;    // AttentionBatch runs as one tensor-core launch in bf16 (BLURR_CUDA_ATTN_BATCH)
   int64_t attention_batch_launches = 0;  // batches it ran so (graph replays not counted)
-  // K slices of the projections whose reduction is fused into the next kernel (0: off):
-  int split_residual = 4;         // DecoderLayer's o / down, into ResidualNorm (BLURR_CUDA_SPLIT_RESIDUAL)
-  int split_qkv = 0;              // DecoderLayer's q|k|v, into the split kernel (BLURR_CUDA_SPLIT_QKV)
-  int split_residual_norm = 0;    // GemmResidualNorm's, into ResidualNorm (BLURR_CUDA_SPLIT_RESIDUAL_NORM)
+  int split_residual = 4;         // K slices of DecoderLayer's o / down, into ResidualNorm (BLURR_CUDA_SPLIT_RESIDUAL)
   bool smallm_gemm = false;       // DecoderLayer's projections on the few-row GEMM (BLURR_CUDA_SMALLM_GEMM)
 };
 // INVALID_ARGUMENT when `backend` is not a CUDA backend.
