@@ -712,8 +712,7 @@ class CudaBackend final : public Backend {
                                         static_cast<double2*>(table.raw()), stream()));
   }
 
-  // Fused in the small-M kernel's RoPE mode when it takes the problem; otherwise RmsNormGemm into
-  // scratch, then SplitQkvRope.
+  // RmsNormGemm into scratch, then SplitQkvRope.
   absl::Status RmsNormQkvRope(const Tensor& x, const Tensor& norm_w, float eps, const Tensor& w,
                               const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                               float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) override {
@@ -1129,7 +1128,7 @@ class CudaBackend final : public Backend {
     // The projection reads h when it holds the norm, or when the few-row GEMM wants it there.
     const bool qkv_small = op.h.defined() && op.qkv_w.rank() == 2 &&
                            SmallMSplits(kSmallMQkv, op.h.raw(), op.qkv_w.raw(), t, op.qkv_w.dim(0), width) > 0;
-    if (op.h_ready || (qkv_small && act_ == DType::kBF16 && op.h.defined())) {
+    if (op.h_ready || qkv_small) {  // qkv_small: bf16 and h defined
       if (!op.h_ready) BLURR_RETURN_IF_ERROR(RmsNorm(op.x, op.attn_norm, op.eps, op.h));
       BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                           op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows,
@@ -1164,15 +1163,9 @@ class CudaBackend final : public Backend {
       constexpr absl::string_view kGateUp = "DecoderLayer gate|up";
       BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
       ScopedDevice scoped(device_.index);
-      gpu::SmallMGemmArgs args;
-      args.x = Ptr<bf16>(mlp_in);
-      args.w = Ptr<bf16>(op.gate_up_w);
-      args.m = t;
-      args.n = 2 * f;
-      args.k = width;
+      gpu::SmallMGemmArgs args = SmallMArgs(mlp_in.raw(), op.gate_up_w.raw(), t, 2 * f, width);
       args.f = f;
       args.out = MutPtr<bf16>(op.act);
-      args.dependent = smallm_dependent_;
       BLURR_RETURN_IF_ERROR(Launched(kGateUp, gpu::SmallMGemm(args, stream())));
     } else {
       BLURR_RETURN_IF_ERROR(
@@ -1245,6 +1238,19 @@ class CudaBackend final : public Backend {
     return gpu::PlanSmallMGemmSplits(m, n, k, op == kSmallMGateUp, num_sms_);
   }
 
+  // gpu::SmallMGemm's problem y = x [M, K] · w [N, K]ᵀ (bf16) with the launch switch; the caller
+  // sets the output form.
+  gpu::SmallMGemmArgs SmallMArgs(const void* x, const void* w, int64_t m, int64_t n, int64_t k) const {
+    gpu::SmallMGemmArgs args;
+    args.x = static_cast<const bf16*>(x);
+    args.w = static_cast<const bf16*>(w);
+    args.m = m;
+    args.n = n;
+    args.k = k;
+    args.dependent = smallm_dependent_;
+    return args;
+  }
+
   struct SplitPartials {
     const float* partials;  // [splits, M, N] in scratch
     int splits;
@@ -1262,15 +1268,9 @@ class CudaBackend final : public Backend {
     if (const int small = SmallMSplits(smallm_op, x, w, m, n, k); small > 0) {
       const size_t bytes = static_cast<size_t>(m * n) * sizeof(float) * static_cast<size_t>(small);
       BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, bytes));
-      gpu::SmallMGemmArgs args;
-      args.x = static_cast<const bf16*>(x);
-      args.w = static_cast<const bf16*>(w);
-      args.m = m;
-      args.n = n;
-      args.k = k;
+      gpu::SmallMGemmArgs args = SmallMArgs(x, w, m, n, k);
       args.splits = small;
       args.partials = static_cast<float*>(partials);
-      args.dependent = smallm_dependent_;
       BLURR_RETURN_IF_ERROR(Launched(op, gpu::SmallMGemm(args, stream())));
       return SplitPartials{static_cast<const float*>(partials), small};
     }

@@ -31,7 +31,7 @@
 //   * Launched as a programmatic dependent (cudaLaunchAttributeProgrammaticStreamSerialization);
 //     the kernels that run ahead of it on the expert's path trigger their dependents early
 //     (griddepcontrol.launch_dependents) so its blocks find room and start their weight reads.
-#include <algorithm>
+#include <initializer_list>
 
 #include "engine/backend/cuda/kernels/common.cuh"
 
@@ -91,7 +91,8 @@ __device__ __forceinline__ uint32_t PackBf16Pair(float lo, float hi) {
   return *reinterpret_cast<const uint32_t*>(&v);
 }
 
-__device__ __forceinline__ float RoundBf16(float v) { return __bfloat162float(__float2bfloat16_rn(v)); }
+// v rounded to bf16 as a GEMM would store it, back in float.
+__device__ __forceinline__ float RoundBf16(float v) { return ToFloat(FromFloat<bf16>(v)); }
 
 template <bool kGated>
 __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemmArgs a) {
