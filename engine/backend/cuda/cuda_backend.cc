@@ -1155,8 +1155,8 @@ class CudaBackend final : public Backend {
     // The MLP's normalized input in op.q's storage, as a [T, W] tensor of its own.
     BLURR_ASSIGN_OR_RETURN(const Tensor mlp_in, Tensor::FromStorage(op.q.storage(), op.q.byte_offset(), act_,
                                                                     {t, width}));
-    BLURR_RETURN_IF_ERROR(SplitResidual("DecoderLayer o", op.attn, op.o_w, Tensor(), op.x, op.ffw_norm, Tensor(),
-                                        op.eps, mlp_in, std::max(split_residual_, 1), kSmallMO));
+    BLURR_RETURN_IF_ERROR(SplitResidual("DecoderLayer o", op.attn, op.o_w, op.x, op.ffw_norm, op.eps, mlp_in,
+                                        std::max(split_residual_, 1), kSmallMO));
     const int64_t f = op.gate_up_w.rank() == 2 ? op.gate_up_w.dim(0) / 2 : 0;
     if (op.act.rank() == 2 && op.act.dim(0) == t && op.act.dim(1) == f && gpu::Aligned16(op.act.raw()) &&
         SmallMSplits(kSmallMGateUp, mlp_in.raw(), op.gate_up_w.raw(), t, 2 * f, width) == 1) {
@@ -1171,27 +1171,22 @@ class CudaBackend final : public Backend {
       BLURR_RETURN_IF_ERROR(
           Gemm(mlp_in, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, op.act));
     }
-    return SplitResidual("DecoderLayer down", op.act, op.down_w, Tensor(), op.x, op.next_attn_norm, Tensor(), op.eps,
-                         op.h, std::max(split_residual_, 1), kSmallMDown);
+    return SplitResidual("DecoderLayer down", op.act, op.down_w, op.x, op.next_attn_norm, op.eps, op.h,
+                         std::max(split_residual_, 1), kSmallMDown);
   }
 
-  // x [T, W] += in [T, K] · wᵀ (+ bias) as `splits` K slices (KSplitGemm) into fp32 partials in
-  // scratch, then ResidualNorm: x rounded once,
-  // and, when norm_w is defined, out = RmsNorm(x, norm_w, eps) or, with norm_b,
-  // LayerNorm(x, norm_w, norm_b, eps).
-  absl::Status SplitResidual(absl::string_view op, const Tensor& in, const Tensor& w, const Tensor& bias,
-                             const Tensor& x, const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out,
-                             int splits, int smallm_op = 0) {
+  // x [T, W] += in [T, K] · wᵀ as `splits` K slices (KSplitGemm) into fp32 partials in scratch,
+  // then ResidualNorm: x rounded once and, when norm_w is defined, out = RmsNorm(x, norm_w, eps).
+  absl::Status SplitResidual(absl::string_view op, const Tensor& in, const Tensor& w, const Tensor& x,
+                             const Tensor& norm_w, float eps, const Tensor& out, int splits, int smallm_op = 0) {
     BLURR_RETURN_IF_ERROR(CheckAct(op, "in", in));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "x", x));
-    if (bias.defined()) BLURR_RETURN_IF_ERROR(CheckAct(op, "bias", bias));
     if (norm_w.defined()) {
       BLURR_RETURN_IF_ERROR(CheckAct(op, "norm_w", norm_w));
       BLURR_RETURN_IF_ERROR(CheckAct(op, "out", out));
     }
-    if (norm_b.defined()) BLURR_RETURN_IF_ERROR(CheckAct(op, "norm_b", norm_b));
-    BLURR_RETURN_IF_ERROR(op_checks::CheckGemmResidualNorm(in, w, bias, x, norm_w, norm_b, eps, out));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckGemmResidualNorm(in, w, Tensor(), x, norm_w, Tensor(), eps, out));
     const int64_t m = x.dim(0), n = x.dim(1), k = in.dim(1);
     BLURR_RETURN_IF_ERROR(CheckIntDims(op, {m, n, k}));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
@@ -1201,10 +1196,8 @@ class CudaBackend final : public Backend {
     gpu::ResidualNormArgs args;
     args.partials = parts.partials;
     args.splits = parts.splits;
-    args.bias = bias.defined() ? Ptr<bf16>(bias) : nullptr;
     args.x = MutPtr<bf16>(x);
     args.w = norm_w.defined() ? Ptr<bf16>(norm_w) : nullptr;
-    args.b = norm_b.defined() ? Ptr<bf16>(norm_b) : nullptr;  // checked: only with norm_w
     args.eps = eps;
     args.m = m;
     args.c = n;

@@ -102,18 +102,15 @@ cudaError_t GemmFallback(const TAB* x, const TAB* w, const TY* bias, int64_t m, 
 template <typename T>
 cudaError_t RmsNorm(const T* x, const T* w, float eps, int64_t m, int64_t c, T* out, cudaStream_t stream);
 // The residual add of a K-split projection and the norm after it, one block per row (bf16):
-// x [M, C] += partials[0] + ... + partials[splits - 1] + bias (fp32 partials [splits, M, C] summed
-// in split order, the bias [C] last when set, rounded to bf16 once, as a GEMM's beta = 1 epilogue
-// rounds); then, when w is set, out [M, C] = the norm of the new x as RmsNorm (b null: gain 1 + w)
-// or LayerNorm (b set: gain w, shift b) below compute it from the stored bf16 x. Takes C % 8 == 0,
-// C <= 8192 and 16-byte aligned pointers (ResidualNormTakes); out may not alias x.
+// x [M, C] += partials[0] + ... + partials[splits - 1] (fp32 partials [splits, M, C] summed in
+// split order, rounded to bf16 once, as a GEMM's beta = 1 epilogue rounds); then, when w is set,
+// out [M, C] = RmsNorm(new x, w) as RmsNorm below computes it from the stored bf16 x. Takes
+// C % 8 == 0, C <= 8192 and 16-byte aligned pointers (ResidualNormTakes); out may not alias x.
 struct ResidualNormArgs {
   const float* partials = nullptr;
   int splits = 1;
-  const bf16* bias = nullptr;
   bf16* x = nullptr;
   const bf16* w = nullptr;
-  const bf16* b = nullptr;
   float eps = 0.0f;
   int64_t m = 0, c = 0;
   bf16* out = nullptr;

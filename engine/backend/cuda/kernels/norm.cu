@@ -206,10 +206,9 @@ __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const b
 
 // The residual of a K-split projection, then the norm after it (ResidualNorm in kernels.h). Thread
 // t owns columns [8t, 8t + 8): two float4 loads per split (up to eight splits' loads in flight
-// together, with the norm's gain and shift), the bf16 x load, the sum in split order plus the bias, x stored rounded, and
-// NormVecKernel's formulas over the rounded values, so out is what RmsNorm / LayerNorm computes
-// from the stored x (the same per-thread partial sums and tree).
-template <bool kLayerNorm>
+// together, with the norm's gain), the bf16 x load, the sum in split order, x stored rounded, and
+// NormVecKernel's RMSNorm over the rounded values, so out is what RmsNorm computes from the stored
+// x (the same per-thread partial sums and tree).
 __global__ void ResidualNormKernel(const ResidualNormArgs a) {
   TriggerDependents();  // the expert's next GEMM (SmallMGemm) may start its weight reads
   __shared__ float shared[33];
@@ -218,14 +217,11 @@ __global__ void ResidualNormKernel(const ResidualNormArgs a) {
   const int col = threadIdx.x * kVec;
   const bool in = col < c;
   float acc[kVec] = {};
-  // The norm's gain and shift load with the row's values, not after the residual (one L2 round
-  // trip fewer).
+  // The norm's gain loads with the row's values, not after the residual (one L2 round trip fewer).
   const uint4 zero = make_uint4(0, 0, 0, 0);
   const uint4 gu = a.w != nullptr && in ? __ldg(reinterpret_cast<const uint4*>(a.w + col)) : zero;
-  const uint4 su = kLayerNorm && a.w != nullptr && in ? __ldg(reinterpret_cast<const uint4*>(a.b + col)) : zero;
   if (in) {
     const uint4 xu = *reinterpret_cast<const uint4*>(a.x + row * c + col);
-    const uint4 bu = a.bias != nullptr ? __ldg(reinterpret_cast<const uint4*>(a.bias + col)) : zero;
     const size_t split_stride = static_cast<size_t>(a.m) * static_cast<size_t>(c);
     const float* p = a.partials + row * c + col;
     constexpr int kBatch = 8;  // the few-row GEMM's 8 slices in one round trip
@@ -247,11 +243,6 @@ __global__ void ResidualNormKernel(const ResidualNormArgs a) {
         }
       }
     }
-    if (a.bias != nullptr) {
-      const Bf16x8 bias = Unpack(bu);
-#pragma unroll
-      for (int i = 0; i < kVec; ++i) acc[i] += bias.v[i];
-    }
     const Bf16x8 v = Unpack(xu);
 #pragma unroll
     for (int i = 0; i < kVec; ++i) acc[i] += v.v[i];
@@ -263,7 +254,7 @@ __global__ void ResidualNormKernel(const ResidualNormArgs a) {
   }
   if (a.w == nullptr) return;  // uniform over the grid: no barrier is skipped by part of a block
   float o[kVec];
-  VecRowNorm<kLayerNorm>(acc, Unpack(gu), Unpack(su), in, c, a.eps, shared, o);
+  VecRowNorm<false>(acc, Unpack(gu), Unpack(zero), in, c, a.eps, shared, o);
   if (!in) return;
   *reinterpret_cast<uint4*>(a.out + row * c + col) = PackBf16x8(o);
 }
@@ -317,16 +308,10 @@ bool ResidualNormTakes(int64_t c, std::initializer_list<const void*> ptrs) { ret
 cudaError_t ResidualNorm(const ResidualNormArgs& a, cudaStream_t stream) {
   if (a.m <= 0 || a.c <= 0) return cudaSuccess;
   if (a.m > INT32_MAX || a.splits < 1 || a.partials == nullptr || a.x == nullptr ||
-      (a.w != nullptr && a.out == nullptr) ||
-      !ResidualNormTakes(a.c, {a.partials, a.bias, a.x, a.w, a.b, a.out})) {
+      (a.w != nullptr && a.out == nullptr) || !ResidualNormTakes(a.c, {a.partials, a.x, a.w, a.out})) {
     return cudaErrorInvalidValue;
   }
-  const unsigned rows = static_cast<unsigned>(a.m);
-  if (a.b != nullptr) {
-    ResidualNormKernel<true><<<rows, VecNormThreads(a.c), 0, stream>>>(a);
-  } else {
-    ResidualNormKernel<false><<<rows, VecNormThreads(a.c), 0, stream>>>(a);
-  }
+  ResidualNormKernel<<<static_cast<unsigned>(a.m), VecNormThreads(a.c), 0, stream>>>(a);
   return cudaGetLastError();
 }
 
