@@ -5,7 +5,9 @@
 // kernel reads its activations only after the kernel ahead has finished (griddepcontrol.wait):
 // every case produces x with a kernel (Convert f32 -> bf16) right before it, on the same stream,
 // eagerly and in a CUDA graph, over an x that held NaN before. Nothing outside the output is
-// written. Which shapes the kernel takes and how many K-slices the planner gives the expert's.
+// written. The rotated form (q|k|v split and rotated in the epilogue) is bitwise the one-slice
+// partials form followed by SplitQkvRopeOfPartials, from a RoPE table and from positions. Which
+// shapes the kernel takes and how many K-slices the planner gives the expert's.
 //
 // Every test skips when no CUDA device is present.
 #include <cuda_bf16.h>
@@ -240,6 +242,113 @@ TEST_F(CudaSmallMGemmTest, MatchesTheReferenceEagerlyAndInAGraph) {
   CUDA_OK(cudaStreamDestroy(stream));
 }
 
+struct RotatedCase {
+  int64_t m, k;
+  int nh, nkv, hd;
+  bool table;
+  std::string Name() const {
+    return absl::StrCat("rotated ", m, "x", k, " heads ", nh, "/", nkv, " of ", hd, table ? " (table)" : " (positions)");
+  }
+};
+
+// The rotated form against the composition it replaces, on the same x and w: the one-slice
+// partials (the same accumulation in the same order), then the split kernel over them.
+TEST_F(CudaSmallMGemmTest, TheRotatedFormIsTheGemmThenTheSplit) {
+  Rng rng(2026'12'25);
+  cudaStream_t stream;
+  CUDA_OK(cudaStreamCreateWithFlags(&stream, cudaStreamNonBlocking));
+  constexpr float kMaxWavelength = 10000.0f;
+  for (const RotatedCase& rc : {RotatedCase{51, 1024, 8, 1, 256, true}, RotatedCase{51, 1024, 8, 1, 256, false},
+                                RotatedCase{17, 256, 2, 1, 128, true}, RotatedCase{64, 512, 4, 2, 64, false},
+                                RotatedCase{1, 128, 0, 1, 64, true}}) {
+    const int64_t qw = int64_t{rc.nh} * rc.hd, kvw = int64_t{rc.nkv} * rc.hd, n = qw + 2 * kvw;
+    const Case c{rc.m, n, rc.k, 1, false};
+    ASSERT_TRUE(gpu::SmallMGemmRotatedTakes(rc.m, rc.k, rc.nh, rc.nkv, rc.hd)) << rc.Name();
+    const Problem p(c, rng);  // its output: the one-slice partials of the composition
+    std::vector<int32_t> positions(static_cast<size_t>(rc.m));
+    for (int64_t r = 0; r < rc.m; ++r) positions[static_cast<size_t>(r)] = static_cast<int32_t>(300 + 7 * r);
+    DeviceBuffer pos(positions.size() * sizeof(int32_t), 0);
+    DeviceBuffer table(static_cast<size_t>(rc.m * rc.hd / 2) * sizeof(double2), 0);
+    CUDA_OK(cudaMemcpy(pos.p, positions.data(), pos.bytes, cudaMemcpyHostToDevice));
+    CUDA_OK(gpu::RopeTable(pos.as<const int32_t>(), rc.m, rc.hd, kMaxWavelength, table.as<double2>(), stream));
+    const int32_t* pos_arg = rc.table ? nullptr : pos.as<const int32_t>();
+    const double2* table_arg = rc.table ? table.as<const double2>() : nullptr;
+    // q | k | v of each path, each with a guard.
+    const size_t qb = static_cast<size_t>(rc.m * qw) * 2, kvb = static_cast<size_t>(rc.m * kvw) * 2;
+    DeviceBuffer want_q(qb + kGuard, kPoison), want_k(kvb + kGuard, kPoison), want_v(kvb + kGuard, kPoison);
+    DeviceBuffer got_q(qb + kGuard, kPoison), got_k(kvb + kGuard, kPoison), got_v(kvb + kGuard, kPoison);
+    CUDA_OK(Enqueue(c, p, stream));
+    CUDA_OK(gpu::SplitQkvRopeOfPartials<__nv_bfloat16>(
+        p.out.as<const float>(), 1, pos_arg, table_arg, rc.m, rc.nh, rc.nkv, rc.hd, kMaxWavelength,
+        rc.nh > 0 ? want_q.as<__nv_bfloat16>() : nullptr, want_k.as<__nv_bfloat16>(), want_v.as<__nv_bfloat16>(),
+        stream));
+    gpu::SmallMGemmArgs a = p.Args(c);
+    a.partials = nullptr;
+    a.q = rc.nh > 0 ? got_q.as<__nv_bfloat16>() : nullptr;
+    a.k_out = got_k.as<__nv_bfloat16>();
+    a.v_out = got_v.as<__nv_bfloat16>();
+    a.positions = pos_arg;
+    a.rope_table = table_arg;
+    a.num_heads = rc.nh;
+    a.num_kv_heads = rc.nkv;
+    a.head_dim = rc.hd;
+    a.max_wavelength = kMaxWavelength;
+    auto enqueue_rotated = [&]() {
+      if (const cudaError_t e =
+              gpu::Convert(p.x_f32.as<const float>(), c.m * c.k, p.x_bf16.as<__nv_bfloat16>(), stream);
+          e != cudaSuccess) {
+        return e;
+      }
+      return gpu::SmallMGemm(a, stream);
+    };
+    auto read = [](const DeviceBuffer& b) {
+      std::vector<uint8_t> bytes(b.bytes);
+      EXPECT_EQ(cudaMemcpy(bytes.data(), b.p, b.bytes, cudaMemcpyDeviceToHost), cudaSuccess);
+      return bytes;
+    };
+    CUDA_OK(enqueue_rotated());
+    CUDA_OK(cudaStreamSynchronize(stream));
+    const std::vector<uint8_t> got[3] = {read(got_q), read(got_k), read(got_v)};
+    const std::vector<uint8_t> want[3] = {read(want_q), read(want_k), read(want_v)};
+    const char* names[3] = {"q", "k", "v"};
+    for (int i = 0; i < 3; ++i) {
+      EXPECT_EQ(got[i], want[i]) << rc.Name() << ": " << names[i] << " (guard included)";
+    }
+    // Sanity against the double reference: k row 0's first pair, rotated from bf16-rounded sums.
+    {
+      double x1, x2, scale;
+      p.Dot(c, 0, qw, 0, &x1, &scale);
+      p.Dot(c, 0, qw + rc.hd / 2, 0, &x2, &scale);
+      const double angle = positions[0];  // pair 0: timescale 1
+      const double want0 = RoundBf16(static_cast<float>(x1)) * std::cos(angle) -
+                           RoundBf16(static_cast<float>(x2)) * std::sin(angle);
+      __nv_bfloat16 v;
+      std::memcpy(&v, got[1].data(), sizeof(v));
+      EXPECT_NEAR(__bfloat162float(v), want0, 2e-2 * (std::fabs(x1) + std::fabs(x2)) + 1e-6) << rc.Name();
+    }
+    if (HasFatalFailure()) break;
+
+    // In a graph, over poisoned x and outputs: the same bytes.
+    const DeviceBuffer* const poisoned[] = {&p.x_bf16, &got_q, &got_k, &got_v};
+    for (const DeviceBuffer* b : poisoned) CUDA_OK(cudaMemset(b->p, kPoison, b->bytes));
+    cudaGraph_t graph;
+    CUDA_OK(cudaStreamBeginCapture(stream, cudaStreamCaptureModeThreadLocal));
+    const cudaError_t enq = enqueue_rotated();
+    CUDA_OK(cudaStreamEndCapture(stream, &graph));
+    CUDA_OK(enq);
+    cudaGraphExec_t exec;
+    CUDA_OK(cudaGraphInstantiate(&exec, graph, 0));
+    CUDA_OK(cudaGraphLaunch(exec, stream));
+    CUDA_OK(cudaStreamSynchronize(stream));
+    EXPECT_EQ(read(got_q), got[0]) << rc.Name() << " (graph)";
+    EXPECT_EQ(read(got_k), got[1]) << rc.Name() << " (graph)";
+    EXPECT_EQ(read(got_v), got[2]) << rc.Name() << " (graph)";
+    CUDA_OK(cudaGraphExecDestroy(exec));
+    CUDA_OK(cudaGraphDestroy(graph));
+  }
+  CUDA_OK(cudaStreamDestroy(stream));
+}
+
 // Host-side: no device needed.
 TEST(CudaSmallMGemmPlanTest, TakesOnlyItsShapes) {
   EXPECT_TRUE(gpu::SmallMGemmTakes(51, 1024, 2048, false, 8));
@@ -252,6 +361,12 @@ TEST(CudaSmallMGemmPlanTest, TakesOnlyItsShapes) {
   EXPECT_FALSE(gpu::SmallMGemmTakes(51, 1024, 1000, false, 1)) << "K not a multiple of 128";
   EXPECT_FALSE(gpu::SmallMGemmTakes(51, 8192, 1024, true, 2)) << "the gated form takes no K-slices";
   EXPECT_FALSE(gpu::SmallMGemmTakes(51, 96, 1024, true, 1)) << "gate|up of 48 columns";
+
+  EXPECT_TRUE(gpu::SmallMGemmRotatedTakes(51, 1024, 8, 1, 256));
+  EXPECT_TRUE(gpu::SmallMGemmRotatedTakes(1, 128, 0, 1, 64)) << "k and v only";
+  EXPECT_FALSE(gpu::SmallMGemmRotatedTakes(51, 1024, 8, 1, 72)) << "a head of 72";
+  EXPECT_FALSE(gpu::SmallMGemmRotatedTakes(51, 2048, 8, 1, 256)) << "past one slice of 1024";
+  EXPECT_FALSE(gpu::SmallMGemmRotatedTakes(51, 1024, 8, 0, 256)) << "no k / v head";
 
   gpu::SmallMGemmArgs none;  // no output at all
   none.m = 51, none.n = 1024, none.k = 2048, none.splits = 8;

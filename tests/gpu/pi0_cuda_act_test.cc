@@ -75,6 +75,7 @@ constexpr std::pair<const char*, bool CudaBackendInfo::*> kOnOffSwitches[] = {
     {"BLURR_CUDA_ATTN_CLUSTER_COMBINE", &CudaBackendInfo::attention_cluster_combine},
     {"BLURR_CUDA_ATTN_BATCH", &CudaBackendInfo::attention_batch},
     {"BLURR_CUDA_SMALLM_GEMM", &CudaBackendInfo::smallm_gemm},
+    {"BLURR_CUDA_SMALLM_ROTATE", &CudaBackendInfo::smallm_rotate},
 };
 
 // A K-split count of a CUDA backend (a CudaBackendInfo field), -1 for any other backend.

@@ -96,6 +96,8 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //   BLURR_CUDA_SMALLM_PDL    those launches as programmatic dependents (on; off: ordinary launches)
 //   BLURR_CUDA_SMALLM_OPS    0-15, which projections take it: the sum of 1 q|k|v, 2 o, 4 gate|up,
 //                            8 down (default 15: all)
+//   BLURR_CUDA_SMALLM_ROTATE with the few-row GEMM's q|k|v: one slice, split and rotated in its
+//                            epilogue (no split kernel; off until measured: session 21)
 // The DecoderLayer projections that may run on gpu::SmallMGemm (BLURR_CUDA_SMALLM_OPS's bits).
 constexpr int kSmallMQkv = 1, kSmallMO = 2, kSmallMGateUp = 4, kSmallMDown = 8;
 constexpr int kSmallMAll = kSmallMQkv | kSmallMO | kSmallMGateUp | kSmallMDown;
@@ -393,6 +395,7 @@ class CudaBackend final : public Backend {
     info.attention_batch_launches = attention_batch_launches_;
     info.split_residual = split_residual_;
     info.smallm_gemm = smallm_gemm_;
+    info.smallm_rotate = smallm_rotate_;
     return info;
   }
 
@@ -1297,6 +1300,22 @@ class CudaBackend final : public Backend {
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
     if (SmallMSplits(smallm_op, normed.raw(), w.raw(), t, width, kdim) > 0) {  // bf16 only
+      if (smallm_rotate_ && gpu::SmallMGemmRotatedTakes(t, kdim, num_heads, num_kv_heads, head_dim) &&
+          (RopePositions(positions) != nullptr || RopeRotations(positions) != nullptr)) {
+        // One kernel: the projection, split and rotated in its epilogue.
+        BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+        gpu::SmallMGemmArgs args = SmallMArgs(normed.raw(), w.raw(), t, width, kdim);
+        args.q = num_heads > 0 ? MutPtr<bf16>(q) : nullptr;
+        args.k_out = MutPtr<bf16>(k);
+        args.v_out = MutPtr<bf16>(v);
+        args.positions = RopePositions(positions);
+        args.rope_table = RopeRotations(positions);
+        args.num_heads = num_heads;
+        args.num_kv_heads = num_kv_heads;
+        args.head_dim = head_dim;
+        args.max_wavelength = max_wavelength;
+        return Launched(kOp, gpu::SmallMGemm(args, stream()));
+      }
       // The few-row GEMM picks its own slice count: KSplitGemm's `splits` is for cuBLASLt's slices.
       BLURR_ASSIGN_OR_RETURN(const SplitPartials parts,
                              KSplitGemm(kOp, normed.raw(), w.raw(), t, width, kdim, /*splits=*/1, smallm_op));
@@ -1516,6 +1535,7 @@ class CudaBackend final : public Backend {
   int split_residual_ = 4;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
   bool smallm_gemm_ = false;               // BLURR_CUDA_SMALLM_GEMM: DecoderLayer's projections on SmallMGemm
   bool smallm_dependent_ = true;           // BLURR_CUDA_SMALLM_PDL: ... as programmatic dependent launches
+  bool smallm_rotate_ = false;             // BLURR_CUDA_SMALLM_ROTATE: q|k|v split and rotated in its epilogue
   int smallm_ops_ = kSmallMAll;            // BLURR_CUDA_SMALLM_OPS: which of them
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
@@ -1568,6 +1588,7 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", backend->split_residual_, 0, 16));
   backend->smallm_gemm_ = EnvSwitch("BLURR_CUDA_SMALLM_GEMM", /*default_on=*/false);
   backend->smallm_dependent_ = EnvSwitch("BLURR_CUDA_SMALLM_PDL", /*default_on=*/true);
+  backend->smallm_rotate_ = EnvSwitch("BLURR_CUDA_SMALLM_ROTATE", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->smallm_ops_, EnvInt("BLURR_CUDA_SMALLM_OPS", backend->smallm_ops_, 0, kSmallMAll));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);

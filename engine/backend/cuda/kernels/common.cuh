@@ -207,4 +207,22 @@ __device__ __forceinline__ int64_t GlobalThread() {
 }
 __device__ __forceinline__ int64_t GridStride() { return static_cast<int64_t>(gridDim.x) * blockDim.x; }
 
+// RoPE's (cos, sin) of pair i (i < head_dim / 2) at `pos`, as the CPU reference computes them: in
+// double, the products and quotients by the _rn intrinsics so that nvcc contracts nothing into an
+// FMA the reference does not do (SplitQkvRope, RopeTable and the few-row GEMM's rotated form).
+__device__ __forceinline__ double2 RopeAngle(double pos, int i, int head_dim, double max_wavelength) {
+  const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(i)), static_cast<double>(head_dim));
+  const double timescale = pow(max_wavelength, exponent);
+  const double angle = __ddiv_rn(pos, timescale);
+  return make_double2(cos(angle), sin(angle));
+}
+
+// The half-split rotation of the pair (x1, x2) by cs = (cos, sin), in double, each half rounded
+// through float to T as SplitQkvRope stores it.
+template <typename T>
+__device__ __forceinline__ void RotatePair(double x1, double x2, double2 cs, T* out1, T* out2) {
+  *out1 = FromFloat<T>(static_cast<float>(__dsub_rn(__dmul_rn(x1, cs.x), __dmul_rn(x2, cs.y))));
+  *out2 = FromFloat<T>(static_cast<float>(__dadd_rn(__dmul_rn(x2, cs.x), __dmul_rn(x1, cs.y))));
+}
+
 }  // namespace blurr::gpu

@@ -28,6 +28,11 @@
 //     the same columns: a thread holds gate and up of one output in its own accumulators and
 //     writes gelu_tanh(gate) * up directly, each rounded to bf16 first as a GEMM's output and
 //     GeluTanhGate would round them. No partials, no second kernel.
+//   * The rotated form (a q|k|v projection with its split and RoPE in the epilogue) pairs rows the
+//     same way: a block of a q or k head takes 32 rows of the head's first half and their 32 RoPE
+//     partners HD/2 further on, so that a thread holds both halves of a pair; v heads take plain
+//     tiles. Each sum is rounded to bf16 (the stored projection), then rotated in double and
+//     stored as SplitQkvRope would: one kernel instead of a GEMM and a split.
 //   * Launched as a programmatic dependent (cudaLaunchAttributeProgrammaticStreamSerialization);
 //     the kernels that run ahead of it on the expert's path trigger their dependents early
 //     (griddepcontrol.launch_dependents) so its blocks find room and start their weight reads.
@@ -47,6 +52,9 @@ constexpr int kPad = 32;  // elements (64 bytes) after each shared row: strides 
 constexpr int kXStride = kChunk + kPad;
 
 constexpr int kLoaderThreads = kThreads / 2;  // each loader: half the block
+
+// The epilogues: fp32 K-slice partials, gelu_tanh(gate) * up, or q|k|v split and rotated.
+enum Form : int { kPartials = 0, kGated = 1, kRotated = 2 };
 
 __host__ __device__ constexpr int Stages(int chunks) { return chunks < kStages ? chunks : kStages; }
 
@@ -94,7 +102,33 @@ __device__ __forceinline__ uint32_t PackBf16Pair(float lo, float hi) {
 // v rounded to bf16 as a GEMM would store it, back in float.
 __device__ __forceinline__ float RoundBf16(float v) { return ToFloat(FromFloat<bf16>(v)); }
 
-template <bool kGated>
+// The rotated form's tiles of a q or k head (32 pairs each): (NH + NKV) · HD / 64 of them come first,
+// then the v heads' plain tiles.
+__host__ __device__ inline int RotatedTiles(const SmallMGemmArgs& a) {
+  return (a.num_heads + a.num_kv_heads) * (a.head_dim / kTileN);
+}
+
+// The weight row of shared row r (r < kTileN) of block `tile`.
+template <int kForm>
+__device__ __forceinline__ int64_t WeightRow(const SmallMGemmArgs& a, int tile, int r) {
+  constexpr int kHalfTile = kTileN / 2;
+  if constexpr (kForm == kGated) {  // gate row 32 tile + r, else up row F + 32 tile + r - 32
+    return (r < kHalfTile ? 0 : a.f) + static_cast<int64_t>(tile) * kHalfTile + (r % kHalfTile);
+  } else if constexpr (kForm == kRotated) {
+    const int rotated = RotatedTiles(a);
+    if (tile < rotated) {  // head `tile / per_head`, pairs [32 sub, 32 sub + 32) and their partners
+      const int per_head = a.head_dim / kTileN;
+      const int head = tile / per_head, sub = tile % per_head;
+      return static_cast<int64_t>(head) * a.head_dim + (r < kHalfTile ? 0 : a.head_dim / 2) + sub * kHalfTile +
+             (r % kHalfTile);
+    }
+    return static_cast<int64_t>(rotated) * kTileN + static_cast<int64_t>(tile - rotated) * kTileN + r;
+  } else {
+    return static_cast<int64_t>(tile) * kTileN + r;
+  }
+}
+
+template <int kForm>
 __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemmArgs a) {
   extern __shared__ __align__(16) unsigned char smem[];
   const int ks = static_cast<int>(a.k / a.splits);
@@ -120,19 +154,13 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
   }
   __syncthreads();
 
-  // The weight tile, before the wait, chunk by chunk. Shared row r holds weight row (gated) r < 32:
-  // gate row 32 tile + r, else up row F + 32 tile + r - 32; (plain) 64 tile + r.
+  // The weight tile, before the wait, chunk by chunk (shared row r: WeightRow).
   if (w_loader) {
     for (int c = 0; c < chunks; ++c) {
       for (int i = lt; i < kTileN * kPiecesPerRow; i += kLoaderThreads) {
         const int r = i / kPiecesPerRow;
         const int col = c * kChunk + (i % kPiecesPerRow) * 8;
-        int64_t row;
-        if constexpr (kGated) {
-          row = (r < kTileN / 2 ? 0 : a.f) + static_cast<int64_t>(tile) * (kTileN / 2) + (r % (kTileN / 2));
-        } else {
-          row = static_cast<int64_t>(tile) * kTileN + r;
-        }
+        const int64_t row = WeightRow<kForm>(a, tile, r);
         CpAsync16(w_s + r * w_stride + col, a.w + row * a.k + k0 + col, true);
       }
       ArriveWhenCopied(&w_bars[c]);
@@ -185,7 +213,55 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
   }
 
   const int row0 = wm * 16 + g, row1 = row0 + 8;
-  if constexpr (kGated) {
+  if constexpr (kForm == kRotated) {
+    const int rotated = RotatedTiles(a);
+    const int64_t q_width = static_cast<int64_t>(a.num_heads) * a.head_dim;
+    const int64_t kv_width = static_cast<int64_t>(a.num_kv_heads) * a.head_dim;
+    if (tile >= rotated) {  // a v head: the bf16 projection as it is
+      const int64_t v0 = static_cast<int64_t>(tile - rotated) * kTileN;
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const int64_t col = v0 + (wn + 2 * j) * 8 + 2 * t;
+        if (row0 < m) {
+          *reinterpret_cast<uint32_t*>(a.v_out + row0 * kv_width + col) = PackBf16Pair(acc[j][0], acc[j][1]);
+        }
+        if (row1 < m) {
+          *reinterpret_cast<uint32_t*>(a.v_out + row1 * kv_width + col) = PackBf16Pair(acc[j][2], acc[j][3]);
+        }
+      }
+      return;
+    }
+    // n8 tiles 0-3 are the pairs' first halves, 4-7 their partners: j and j + 2 pair up.
+    const int per_head = a.head_dim / kTileN;
+    const int head = tile / per_head;
+    const int half = a.head_dim / 2;
+    bf16* base = head < a.num_heads ? a.q + static_cast<int64_t>(head) * a.head_dim
+                                    : a.k_out + static_cast<int64_t>(head - a.num_heads) * a.head_dim;
+    const int64_t stride = head < a.num_heads ? q_width : kv_width;
+#pragma unroll
+    for (int j = 0; j < 2; ++j) {
+      const int pair0 = (tile % per_head) * (kTileN / 2) + (wn + 2 * j) * 8 + 2 * t;
+#pragma unroll
+      for (int h = 0; h < 2; ++h) {
+        const int row = h == 0 ? row0 : row1;
+        if (row >= m) continue;
+        bf16 out1[2], out2[2];
+#pragma unroll
+        for (int e = 0; e < 2; ++e) {
+          const int i = pair0 + e;
+          const double2 cs =
+              a.rope_table != nullptr
+                  ? a.rope_table[static_cast<int64_t>(row) * half + i]
+                  : RopeAngle(static_cast<double>(a.positions[row]), i, a.head_dim, static_cast<double>(a.max_wavelength));
+          RotatePair(static_cast<double>(RoundBf16(acc[j][2 * h + e])),
+                     static_cast<double>(RoundBf16(acc[j + 2][2 * h + e])), cs, &out1[e], &out2[e]);
+        }
+        bf16* dst = base + row * stride + pair0;
+        *reinterpret_cast<__nv_bfloat162*>(dst) = __halves2bfloat162(out1[0], out1[1]);
+        *reinterpret_cast<__nv_bfloat162*>(dst + half) = __halves2bfloat162(out2[0], out2[1]);
+      }
+    }
+  } else if constexpr (kForm == kGated) {
     // n8 tiles 0-3 are gate rows, 4-7 the up rows of the same columns: j and j + 2 pair up.
 #pragma unroll
     for (int j = 0; j < 2; ++j) {
@@ -246,20 +322,39 @@ int PlanSmallMGemmSplits(int64_t m, int64_t n, int64_t k, bool gated, int num_sm
   return best;
 }
 
+bool SmallMGemmRotatedTakes(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim) {
+  if (num_heads < 0 || num_kv_heads < 1 || head_dim < kTileN || head_dim % kTileN != 0) return false;
+  const int64_t n = static_cast<int64_t>(num_heads + 2 * num_kv_heads) * head_dim;
+  return SmallMGemmTakes(m, n, k, false, 1);
+}
+
 cudaError_t InitSmallMGemm() {
   const int bytes = static_cast<int>(SmemBytes(kSmallMGemmMaxSlice));
-  if (const cudaError_t e =
-          cudaFuncSetAttribute(SmallMGemmKernel<false>, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes);
-      e != cudaSuccess) {
-    return e;
+  for (const auto kernel : {SmallMGemmKernel<kPartials>, SmallMGemmKernel<kGated>, SmallMGemmKernel<kRotated>}) {
+    if (const cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes);
+        e != cudaSuccess) {
+      return e;
+    }
   }
-  return cudaFuncSetAttribute(SmallMGemmKernel<true>, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes);
+  return cudaSuccess;
 }
 
 cudaError_t SmallMGemm(const SmallMGemmArgs& a, cudaStream_t stream) {
   const bool gated = a.out != nullptr;
-  if (gated == (a.partials != nullptr) || !SmallMGemmTakes(a.m, a.n, a.k, gated, a.splits) ||
-      (gated && a.f * 2 != a.n) || !Aligned16All({a.x, a.w, gated ? static_cast<const void*>(a.out) : a.partials})) {
+  const bool rotated = a.k_out != nullptr;
+  if (static_cast<int>(gated) + static_cast<int>(rotated) + static_cast<int>(a.partials != nullptr) != 1 ||
+      !Aligned16All({a.x, a.w})) {
+    return cudaErrorInvalidValue;
+  }
+  if (rotated) {
+    if (!SmallMGemmRotatedTakes(a.m, a.k, a.num_heads, a.num_kv_heads, a.head_dim) || a.splits != 1 ||
+        a.n != static_cast<int64_t>(a.num_heads + 2 * a.num_kv_heads) * a.head_dim ||
+        (a.rope_table == nullptr && a.positions == nullptr) || !Aligned16All({a.k_out, a.v_out}) ||
+        (a.num_heads > 0 && !Aligned16All({a.q}))) {
+      return cudaErrorInvalidValue;
+    }
+  } else if (!SmallMGemmTakes(a.m, a.n, a.k, gated, a.splits) || (gated && a.f * 2 != a.n) ||
+             !Aligned16All({gated ? static_cast<const void*>(a.out) : a.partials})) {
     return cudaErrorInvalidValue;
   }
   cudaLaunchConfig_t config = {};
@@ -272,8 +367,9 @@ cudaError_t SmallMGemm(const SmallMGemmArgs& a, cudaStream_t stream) {
   attribute.val.programmaticStreamSerializationAllowed = 1;
   config.attrs = &attribute;
   config.numAttrs = a.dependent ? 1 : 0;
-  return gated ? cudaLaunchKernelEx(&config, SmallMGemmKernel<true>, a)
-               : cudaLaunchKernelEx(&config, SmallMGemmKernel<false>, a);
+  if (rotated) return cudaLaunchKernelEx(&config, SmallMGemmKernel<kRotated>, a);
+  return gated ? cudaLaunchKernelEx(&config, SmallMGemmKernel<kGated>, a)
+               : cudaLaunchKernelEx(&config, SmallMGemmKernel<kPartials>, a);
 }
 
 }  // namespace blurr::gpu

@@ -67,6 +67,11 @@ cudaError_t CopyRegions(const CopyRegion* regions, int count, cudaStream_t strea
 //     (ResidualNorm, SplitQkvRopeOfPartials);
 //   * gated (args.out set, N = 2F, no slices): out [M, F] = gelu_tanh(g) * u of the bf16-rounded
 //     gate g = y[:, :F] and up u = y[:, F:], rounded to bf16, as GeluTanhGate over the stored y.
+//   * rotated (args.q set: a q|k|v projection, N = (NH + 2 NKV) HD, no slices): y rounded to bf16
+//     as a GEMM stores it, then split and rotated exactly as SplitQkvRope does over the stored y
+//     (half-split RoPE of the q and k heads from args.rope_table's (cos, sin) per row and pair, else
+//     from args.positions): q [M, NH HD], k and v [M, NKV HD] (rows of a KV cache). Needs HD a
+//     multiple of 64.
 // Takes (SmallMGemmTakes) N a multiple of 64, K/splits a multiple of 128 of at most
 // kSmallMGemmMaxSlice, and 16-byte aligned x, w and output (checked at launch). x is [M, K]
 // contiguous. InitSmallMGemm raises the kernels' shared-memory limit (once per device).
@@ -80,9 +85,18 @@ struct SmallMGemmArgs {
   float* partials = nullptr;  // the partials form
   int64_t f = 0;              // the gated form: N / 2, and its output
   bf16* out = nullptr;
+  bf16* q = nullptr;  // the rotated form: its outputs and its heads
+  bf16* k_out = nullptr;
+  bf16* v_out = nullptr;
+  const int32_t* positions = nullptr;     // [M], or
+  const double2* rope_table = nullptr;    // [M, HD / 2] (RopeTable)
+  int num_heads = 0, num_kv_heads = 0, head_dim = 0;
+  float max_wavelength = 0.0f;
   bool dependent = true;      // a programmatic dependent launch (false: an ordinary one)
 };
 bool SmallMGemmTakes(int64_t m, int64_t n, int64_t k, bool gated, int splits);
+// Whether the rotated form takes a q|k|v projection of these heads (K = k, one slice).
+bool SmallMGemmRotatedTakes(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim);
 // The K-slices for a device of `num_sms` multiprocessors (1 for the gated form); 0 when the kernel
 // does not take the shape.
 int PlanSmallMGemmSplits(int64_t m, int64_t n, int64_t k, bool gated, int num_sms);

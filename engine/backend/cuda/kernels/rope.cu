@@ -26,14 +26,6 @@ namespace {
 
 constexpr int kThreads = 128;
 
-// The (cos, sin) of pair i at `pos`, as the CPU reference computes them.
-__device__ __forceinline__ double2 RopeAngle(double pos, int i, int head_dim, double max_wavelength) {
-  const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(i)), static_cast<double>(head_dim));
-  const double timescale = pow(max_wavelength, exponent);
-  const double angle = __ddiv_rn(pos, timescale);
-  return make_double2(cos(angle), sin(angle));
-}
-
 __global__ void RopeTableKernel(const int32_t* positions, int64_t pairs, int half, int head_dim, double max_wavelength,
                                 double2* table) {
   for (int64_t e = GlobalThread(); e < pairs; e += GridStride()) {
@@ -105,8 +97,7 @@ __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __r
     const double x2 = ToFloat(QkvElement(src, psrc, parts, i + half));
     const double2 cs = table != nullptr ? table[r * half + i]
                                         : RopeAngle(static_cast<double>(positions[r]), i, head_dim, max_wavelength);
-    dst[i] = FromFloat<T>(static_cast<float>(__dsub_rn(__dmul_rn(x1, cs.x), __dmul_rn(x2, cs.y))));
-    dst[i + half] = FromFloat<T>(static_cast<float>(__dadd_rn(__dmul_rn(x2, cs.x), __dmul_rn(x1, cs.y))));
+    RotatePair(x1, x2, cs, &dst[i], &dst[i + half]);
   }
 }
 
