@@ -65,8 +65,9 @@ struct Case {
   int64_t m, n, k;
   int splits;
   bool gated;
+  int tile_n = 64;
   std::string Name() const {
-    return absl::StrCat(gated ? "gated " : "", m, "x", n, "x", k, " S=", splits);
+    return absl::StrCat(gated ? "gated " : "", m, "x", n, "x", k, " S=", splits, " tile ", tile_n);
   }
 };
 
@@ -103,6 +104,7 @@ struct Problem {
     a.n = c.n;
     a.k = c.k;
     a.splits = c.splits;
+    a.tile_n = c.tile_n;
     if (c.gated) {
       a.f = c.n / 2;
       a.out = out.as<__nv_bfloat16>();
@@ -211,8 +213,13 @@ TEST_F(CudaSmallMGemmTest, MatchesTheReferenceEagerlyAndInAGraph) {
   Rng rng(2026'12'24);
   cudaStream_t stream;
   CUDA_OK(cudaStreamCreateWithFlags(&stream, cudaStreamNonBlocking));
-  for (const Case& c : Cases()) {
-    ASSERT_TRUE(gpu::SmallMGemmTakes(c.m, c.n, c.k, c.gated, c.splits)) << c.Name();
+  std::vector<Case> cases = Cases();
+  for (const Case& c : Cases()) {  // each again in blocks of 32 weight rows
+    cases.push_back(c);
+    cases.back().tile_n = 32;
+  }
+  for (const Case& c : cases) {
+    ASSERT_TRUE(gpu::SmallMGemmTakes(c.m, c.n, c.k, c.gated, c.splits, c.tile_n)) << c.Name();
     const Problem p(c, rng);
     CUDA_OK(Enqueue(c, p, stream));
     CUDA_OK(cudaStreamSynchronize(stream));
@@ -246,8 +253,10 @@ struct RotatedCase {
   int64_t m, k;
   int nh, nkv, hd;
   bool table;
+  int tile_n = 64;
   std::string Name() const {
-    return absl::StrCat("rotated ", m, "x", k, " heads ", nh, "/", nkv, " of ", hd, table ? " (table)" : " (positions)");
+    return absl::StrCat("rotated ", m, "x", k, " heads ", nh, "/", nkv, " of ", hd, table ? " (table)" : " (positions)",
+                        " tile ", tile_n);
   }
 };
 
@@ -258,12 +267,14 @@ TEST_F(CudaSmallMGemmTest, TheRotatedFormIsTheGemmThenTheSplit) {
   cudaStream_t stream;
   CUDA_OK(cudaStreamCreateWithFlags(&stream, cudaStreamNonBlocking));
   constexpr float kMaxWavelength = 10000.0f;
-  for (const RotatedCase& rc : {RotatedCase{51, 1024, 8, 1, 256, true}, RotatedCase{51, 1024, 8, 1, 256, false},
-                                RotatedCase{17, 256, 2, 1, 128, true}, RotatedCase{64, 512, 4, 2, 64, false},
-                                RotatedCase{1, 128, 0, 1, 64, true}}) {
+  for (const RotatedCase& rc :
+       {RotatedCase{51, 1024, 8, 1, 256, true}, RotatedCase{51, 1024, 8, 1, 256, false},
+        RotatedCase{17, 256, 2, 1, 128, true}, RotatedCase{64, 512, 4, 2, 64, false},
+        RotatedCase{1, 128, 0, 1, 64, true}, RotatedCase{51, 1024, 8, 1, 256, true, 32},
+        RotatedCase{33, 256, 2, 2, 64, false, 32}}) {
     const int64_t qw = int64_t{rc.nh} * rc.hd, kvw = int64_t{rc.nkv} * rc.hd, n = qw + 2 * kvw;
-    const Case c{rc.m, n, rc.k, 1, false};
-    ASSERT_TRUE(gpu::SmallMGemmRotatedTakes(rc.m, rc.k, rc.nh, rc.nkv, rc.hd)) << rc.Name();
+    const Case c{rc.m, n, rc.k, 1, false, rc.tile_n};
+    ASSERT_TRUE(gpu::SmallMGemmRotatedTakes(rc.m, rc.k, rc.nh, rc.nkv, rc.hd, rc.tile_n)) << rc.Name();
     const Problem p(c, rng);  // its output: the one-slice partials of the composition
     std::vector<int32_t> positions(static_cast<size_t>(rc.m));
     for (int64_t r = 0; r < rc.m; ++r) positions[static_cast<size_t>(r)] = static_cast<int32_t>(300 + 7 * r);
@@ -361,6 +372,9 @@ TEST(CudaSmallMGemmPlanTest, TakesOnlyItsShapes) {
   EXPECT_FALSE(gpu::SmallMGemmTakes(51, 1024, 1000, false, 1)) << "K not a multiple of 128";
   EXPECT_FALSE(gpu::SmallMGemmTakes(51, 8192, 1024, true, 2)) << "the gated form takes no K-slices";
   EXPECT_FALSE(gpu::SmallMGemmTakes(51, 96, 1024, true, 1)) << "gate|up of 48 columns";
+  EXPECT_TRUE(gpu::SmallMGemmTakes(51, 96, 1024, true, 1, 32)) << "... in blocks of 32 rows";
+  EXPECT_FALSE(gpu::SmallMGemmTakes(51, 1024, 2048, false, 8, 48)) << "a tile of 48 rows";
+  EXPECT_FALSE(gpu::SmallMGemmTakes(51, 1008, 2048, false, 8, 32)) << "N not a multiple of 32";
 
   EXPECT_TRUE(gpu::SmallMGemmRotatedTakes(51, 1024, 8, 1, 256));
   EXPECT_TRUE(gpu::SmallMGemmRotatedTakes(1, 128, 0, 1, 64)) << "k and v only";
@@ -383,6 +397,10 @@ TEST(CudaSmallMGemmPlanTest, PlansTheExpertsSlices) {
   EXPECT_EQ(gpu::PlanSmallMGemmSplits(51, 64, 4096, false, 1), 4) << "slices of at most 1024 columns";
   EXPECT_EQ(gpu::PlanSmallMGemmSplits(51, 1000, 2048, false, 132), 0) << "a shape it does not take";
   EXPECT_EQ(gpu::PlanSmallMGemmSplits(200, 1024, 2048, false, 132), 0);
+  // Blocks of 32 rows: twice the tiles, so half the slices for the same cover.
+  EXPECT_EQ(gpu::PlanSmallMGemmSplits(51, 2560, 1024, false, 132, 32), 2);  // 80 tiles -> 160 blocks
+  EXPECT_EQ(gpu::PlanSmallMGemmSplits(51, 1024, 2048, false, 132, 32), 4);  // 32 tiles -> 128 blocks
+  EXPECT_EQ(gpu::PlanSmallMGemmSplits(51, 1024, 4096, false, 132, 32), 4);
 }
 
 }  // namespace

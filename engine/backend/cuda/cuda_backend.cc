@@ -98,6 +98,8 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            8 down (default 15: all)
 //   BLURR_CUDA_SMALLM_ROTATE with the few-row GEMM's q|k|v: one slice, split and rotated in its
 //                            epilogue (no split kernel; off until measured: session 21)
+//   BLURR_CUDA_SMALLM_TILE   32 or 64: its weight rows per block (default 64; 32 gives twice the
+//                            blocks, each half the work, and the planner fewer K-slices)
 // The DecoderLayer projections that may run on gpu::SmallMGemm (BLURR_CUDA_SMALLM_OPS's bits).
 constexpr int kSmallMQkv = 1, kSmallMO = 2, kSmallMGateUp = 4, kSmallMDown = 8;
 constexpr int kSmallMAll = kSmallMQkv | kSmallMO | kSmallMGateUp | kSmallMDown;
@@ -1231,7 +1233,7 @@ class CudaBackend final : public Backend {
         !gpu::Aligned16(w)) {
       return 0;
     }
-    return gpu::PlanSmallMGemmSplits(m, n, k, op == kSmallMGateUp, num_sms_);
+    return gpu::PlanSmallMGemmSplits(m, n, k, op == kSmallMGateUp, num_sms_, smallm_tile_);
   }
 
   // gpu::SmallMGemm's problem y = x [M, K] · w [N, K]ᵀ (bf16) with the launch switch; the caller
@@ -1244,6 +1246,7 @@ class CudaBackend final : public Backend {
     args.n = n;
     args.k = k;
     args.dependent = smallm_dependent_;
+    args.tile_n = smallm_tile_;
     return args;
   }
 
@@ -1300,7 +1303,7 @@ class CudaBackend final : public Backend {
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
     if (SmallMSplits(smallm_op, normed.raw(), w.raw(), t, width, kdim) > 0) {  // bf16 only
-      if (smallm_rotate_ && gpu::SmallMGemmRotatedTakes(t, kdim, num_heads, num_kv_heads, head_dim) &&
+      if (smallm_rotate_ && gpu::SmallMGemmRotatedTakes(t, kdim, num_heads, num_kv_heads, head_dim, smallm_tile_) &&
           (RopePositions(positions) != nullptr || RopeRotations(positions) != nullptr)) {
         // One kernel: the projection, split and rotated in its epilogue.
         BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
@@ -1536,6 +1539,7 @@ class CudaBackend final : public Backend {
   bool smallm_gemm_ = false;               // BLURR_CUDA_SMALLM_GEMM: DecoderLayer's projections on SmallMGemm
   bool smallm_dependent_ = true;           // BLURR_CUDA_SMALLM_PDL: ... as programmatic dependent launches
   bool smallm_rotate_ = false;             // BLURR_CUDA_SMALLM_ROTATE: q|k|v split and rotated in its epilogue
+  int smallm_tile_ = 64;                   // BLURR_CUDA_SMALLM_TILE: its weight rows per block (64 or 32)
   int smallm_ops_ = kSmallMAll;            // BLURR_CUDA_SMALLM_OPS: which of them
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
@@ -1590,6 +1594,12 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->smallm_dependent_ = EnvSwitch("BLURR_CUDA_SMALLM_PDL", /*default_on=*/true);
   backend->smallm_rotate_ = EnvSwitch("BLURR_CUDA_SMALLM_ROTATE", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->smallm_ops_, EnvInt("BLURR_CUDA_SMALLM_OPS", backend->smallm_ops_, 0, kSmallMAll));
+  BLURR_ASSIGN_OR_RETURN(backend->smallm_tile_, EnvInt("BLURR_CUDA_SMALLM_TILE", backend->smallm_tile_, 32, 64));
+  if (backend->smallm_tile_ != 32 && backend->smallm_tile_ != 64) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("CreateCudaBackend: BLURR_CUDA_SMALLM_TILE must be 32 or 64 (weight rows per block), got ",
+                     backend->smallm_tile_));
+  }
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,

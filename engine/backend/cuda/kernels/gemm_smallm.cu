@@ -5,8 +5,9 @@
 // cuBLASLt's picks fetch the weights on demand at 10-35% of HBM bandwidth. Measured in session 16
 // (blurr-launch-bench's weight-stream rows): a kernel that only reads those sizes reaches ~3 TB/s
 // when it is a programmatic dependent whose reads overlap the kernel ahead. So here:
-//   * A block owns kTileN weight rows and one K-slice (grid y: the slices, whose fp32 partials a
-//     later kernel sums in slice order: ResidualNorm, SplitQkvRopeOfPartials). Its whole weight
+//   * A block owns TN weight rows (64, or 32 for twice the blocks) and one K-slice (grid y: the
+//     slices, whose fp32 partials a later kernel sums in slice order: ResidualNorm,
+//     SplitQkvRopeOfPartials). Its whole weight
 //     tile goes to shared memory *before* griddepcontrol.wait: the weights are constants that no
 //     kernel writes, so they may be read while the kernel ahead still runs. The activations x (the
 //     kernel ahead's output) are read only after the wait, in kChunk-column chunks through a
@@ -45,7 +46,7 @@ namespace {
 
 constexpr int kThreads = 256;  // 8 warps
 constexpr int kRows = 64;      // the M tile: 4 m16 tiles
-constexpr int kTileN = 64;     // weight rows per block
+constexpr int kMaxTileN = 64;  // weight rows per block: TN of 64 or 32
 constexpr int kChunk = 128;    // x columns per ring stage
 constexpr int kStages = 4;
 constexpr int kPad = 32;  // elements (64 bytes) after each shared row: strides of 64 mod 128 bytes
@@ -61,10 +62,10 @@ __host__ __device__ constexpr int Stages(int chunks) { return chunks < kStages ?
 // The weight tile, the ring (a slice of fewer chunks than kStages allocates only the stages it uses:
 // two blocks of a 256-column slice fit one multiprocessor), then the mbarriers: one per weight chunk,
 // one per stage.
-size_t SmemBytes(int64_t ks) {
+size_t SmemBytes(int64_t ks, int tile_n) {
   const int chunks = static_cast<int>(ks / kChunk);
   const size_t stages = static_cast<size_t>(Stages(chunks));
-  return (static_cast<size_t>(kTileN) * static_cast<size_t>(ks + kPad) + stages * kRows * kXStride) * sizeof(bf16) +
+  return (static_cast<size_t>(tile_n) * static_cast<size_t>(ks + kPad) + stages * kRows * kXStride) * sizeof(bf16) +
          (static_cast<size_t>(chunks) + stages) * sizeof(uint64_t);
 }
 
@@ -102,41 +103,47 @@ __device__ __forceinline__ uint32_t PackBf16Pair(float lo, float hi) {
 // v rounded to bf16 as a GEMM would store it, back in float.
 __device__ __forceinline__ float RoundBf16(float v) { return ToFloat(FromFloat<bf16>(v)); }
 
-// The rotated form's tiles of a q or k head (32 pairs each): (NH + NKV) · HD / 64 of them come first,
-// then the v heads' plain tiles.
-__host__ __device__ inline int RotatedTiles(const SmallMGemmArgs& a) {
-  return (a.num_heads + a.num_kv_heads) * (a.head_dim / kTileN);
+// The rotated form's tiles of a q or k head (TN / 2 pairs each): (NH + NKV) · HD / TN of them come
+// first, then the v heads' plain tiles.
+template <int TN>
+__device__ __forceinline__ int RotatedTiles(const SmallMGemmArgs& a) {
+  return (a.num_heads + a.num_kv_heads) * (a.head_dim / TN);
 }
 
-// The weight row of shared row r (r < kTileN) of block `tile`.
-template <int kForm>
+// The weight row of shared row r (r < TN) of block `tile`.
+template <int kForm, int TN>
 __device__ __forceinline__ int64_t WeightRow(const SmallMGemmArgs& a, int tile, int r) {
-  constexpr int kHalfTile = kTileN / 2;
+  constexpr int kHalfTile = TN / 2;
   if constexpr (kForm == kGated) {  // gate row 32 tile + r, else up row F + 32 tile + r - 32
     return (r < kHalfTile ? 0 : a.f) + static_cast<int64_t>(tile) * kHalfTile + (r % kHalfTile);
   } else if constexpr (kForm == kRotated) {
-    const int rotated = RotatedTiles(a);
-    if (tile < rotated) {  // head `tile / per_head`, pairs [32 sub, 32 sub + 32) and their partners
-      const int per_head = a.head_dim / kTileN;
+    const int rotated = RotatedTiles<TN>(a);
+    if (tile < rotated) {  // head `tile / per_head`, pairs [TN/2 sub, TN/2 (sub + 1)) and their partners
+      const int per_head = a.head_dim / TN;
       const int head = tile / per_head, sub = tile % per_head;
       return static_cast<int64_t>(head) * a.head_dim + (r < kHalfTile ? 0 : a.head_dim / 2) + sub * kHalfTile +
              (r % kHalfTile);
     }
-    return static_cast<int64_t>(rotated) * kTileN + static_cast<int64_t>(tile - rotated) * kTileN + r;
+    return static_cast<int64_t>(tile) * TN + r;  // a v head's rows, past the rotated ones
   } else {
-    return static_cast<int64_t>(tile) * kTileN + r;
+    return static_cast<int64_t>(tile) * TN + r;
   }
 }
 
-template <int kForm>
+// kNT n8 tiles per warp: 8 warps as 4 along M (one m16 tile each) x 2 along N, warp wn taking the
+// block's n8 tiles wn + 2 j. In the paired forms the first kNT / 2 of them are first halves (gate,
+// a RoPE pair's x1) and j + kNT / 2 their partners.
+template <int kForm, int TN>
 __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemmArgs a) {
+  static_assert(TN == 32 || TN == 64, "tiles of 32 or 64 weight rows");
+  constexpr int kNT = TN / 16;
   extern __shared__ __align__(16) unsigned char smem[];
   const int ks = static_cast<int>(a.k / a.splits);
   const int w_stride = ks + kPad;
   const int chunks = ks / kChunk;
   const int stages = Stages(chunks);
   bf16* w_s = reinterpret_cast<bf16*>(smem);
-  bf16* x_s = w_s + kTileN * w_stride;
+  bf16* x_s = w_s + TN * w_stride;
   uint64_t* w_bars = reinterpret_cast<uint64_t*>(x_s + stages * kRows * kXStride);  // [chunks]
   uint64_t* x_bars = w_bars + chunks;                                               // [stages]
   const int tile = static_cast<int>(blockIdx.x);
@@ -157,10 +164,10 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
   // The weight tile, before the wait, chunk by chunk (shared row r: WeightRow).
   if (w_loader) {
     for (int c = 0; c < chunks; ++c) {
-      for (int i = lt; i < kTileN * kPiecesPerRow; i += kLoaderThreads) {
+      for (int i = lt; i < TN * kPiecesPerRow; i += kLoaderThreads) {
         const int r = i / kPiecesPerRow;
         const int col = c * kChunk + (i % kPiecesPerRow) * 8;
-        const int64_t row = WeightRow<kForm>(a, tile, r);
+        const int64_t row = WeightRow<kForm, TN>(a, tile, r);
         CpAsync16(w_s + r * w_stride + col, a.w + row * a.k + k0 + col, true);
       }
       ArriveWhenCopied(&w_bars[c]);
@@ -187,7 +194,7 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
 
   const int wm = warp & 3, wn = warp >> 2;
   const int g = lane >> 2, t = lane & 3;
-  float acc[4][4] = {};  // [j][fragment]: n8 tile wn + 2 j of the block's kTileN rows
+  float acc[kNT][4] = {};  // [j][fragment]: n8 tile wn + 2 j of the block's TN rows
   for (int c = 0; c < chunks; ++c) {
     BarrierWait(&w_bars[c], 0);
     BarrierWait(&x_bars[c % stages], static_cast<uint32_t>(c / stages) & 1u);
@@ -200,7 +207,7 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
       const uint32_t a0[4] = {lo.x, hi.x, lo.y, hi.y};
       const uint32_t a1[4] = {lo.z, hi.z, lo.w, hi.w};
 #pragma unroll
-      for (int j = 0; j < 4; ++j) {
+      for (int j = 0; j < kNT; ++j) {
         const uint4 b = *reinterpret_cast<const uint4*>(ws + (wn + 2 * j) * 8 * w_stride + kb * 32);
         Mma16816(acc[j], a0, b.x, b.y);
         Mma16816(acc[j], a1, b.z, b.w);
@@ -214,13 +221,13 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
 
   const int row0 = wm * 16 + g, row1 = row0 + 8;
   if constexpr (kForm == kRotated) {
-    const int rotated = RotatedTiles(a);
+    const int rotated = RotatedTiles<TN>(a);
     const int64_t q_width = static_cast<int64_t>(a.num_heads) * a.head_dim;
     const int64_t kv_width = static_cast<int64_t>(a.num_kv_heads) * a.head_dim;
     if (tile >= rotated) {  // a v head: the bf16 projection as it is
-      const int64_t v0 = static_cast<int64_t>(tile - rotated) * kTileN;
+      const int64_t v0 = static_cast<int64_t>(tile - rotated) * TN;
 #pragma unroll
-      for (int j = 0; j < 4; ++j) {
+      for (int j = 0; j < kNT; ++j) {
         const int64_t col = v0 + (wn + 2 * j) * 8 + 2 * t;
         if (row0 < m) {
           *reinterpret_cast<uint32_t*>(a.v_out + row0 * kv_width + col) = PackBf16Pair(acc[j][0], acc[j][1]);
@@ -231,16 +238,16 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
       }
       return;
     }
-    // n8 tiles 0-3 are the pairs' first halves, 4-7 their partners: j and j + 2 pair up.
-    const int per_head = a.head_dim / kTileN;
+    // The pairs' first halves in acc[j], their partners in acc[j + kNT / 2].
+    const int per_head = a.head_dim / TN;
     const int head = tile / per_head;
     const int half = a.head_dim / 2;
     bf16* base = head < a.num_heads ? a.q + static_cast<int64_t>(head) * a.head_dim
                                     : a.k_out + static_cast<int64_t>(head - a.num_heads) * a.head_dim;
     const int64_t stride = head < a.num_heads ? q_width : kv_width;
 #pragma unroll
-    for (int j = 0; j < 2; ++j) {
-      const int pair0 = (tile % per_head) * (kTileN / 2) + (wn + 2 * j) * 8 + 2 * t;
+    for (int j = 0; j < kNT / 2; ++j) {
+      const int pair0 = (tile % per_head) * (TN / 2) + (wn + 2 * j) * 8 + 2 * t;
 #pragma unroll
       for (int h = 0; h < 2; ++h) {
         const int row = h == 0 ? row0 : row1;
@@ -249,12 +256,11 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
 #pragma unroll
         for (int e = 0; e < 2; ++e) {
           const int i = pair0 + e;
-          const double2 cs =
-              a.rope_table != nullptr
-                  ? a.rope_table[static_cast<int64_t>(row) * half + i]
-                  : RopeAngle(static_cast<double>(a.positions[row]), i, a.head_dim, static_cast<double>(a.max_wavelength));
+          const double2 cs = a.rope_table != nullptr ? a.rope_table[static_cast<int64_t>(row) * half + i]
+                                                     : RopeAngle(static_cast<double>(a.positions[row]), i, a.head_dim,
+                                                                 static_cast<double>(a.max_wavelength));
           RotatePair(static_cast<double>(RoundBf16(acc[j][2 * h + e])),
-                     static_cast<double>(RoundBf16(acc[j + 2][2 * h + e])), cs, &out1[e], &out2[e]);
+                     static_cast<double>(RoundBf16(acc[j + kNT / 2][2 * h + e])), cs, &out1[e], &out2[e]);
         }
         bf16* dst = base + row * stride + pair0;
         *reinterpret_cast<__nv_bfloat162*>(dst) = __halves2bfloat162(out1[0], out1[1]);
@@ -262,12 +268,12 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
       }
     }
   } else if constexpr (kForm == kGated) {
-    // n8 tiles 0-3 are gate rows, 4-7 the up rows of the same columns: j and j + 2 pair up.
+    // Gate rows in acc[j], the up rows of the same columns in acc[j + kNT / 2].
 #pragma unroll
-    for (int j = 0; j < 2; ++j) {
-      const int64_t col = static_cast<int64_t>(tile) * (kTileN / 2) + (wn + 2 * j) * 8 + 2 * t;
+    for (int j = 0; j < kNT / 2; ++j) {
+      const int64_t col = static_cast<int64_t>(tile) * (TN / 2) + (wn + 2 * j) * 8 + 2 * t;
       const float* gate = acc[j];
-      const float* up = acc[j + 2];
+      const float* up = acc[j + kNT / 2];
       if (row0 < m) {
         *reinterpret_cast<uint32_t*>(a.out + row0 * a.f + col) =
             PackBf16Pair(GeluTanh(RoundBf16(gate[0])) * RoundBf16(up[0]),
@@ -282,8 +288,8 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
   } else {
     float* out = a.partials + static_cast<int64_t>(split) * a.m * a.n;
 #pragma unroll
-    for (int j = 0; j < 4; ++j) {
-      const int64_t col = static_cast<int64_t>(tile) * kTileN + (wn + 2 * j) * 8 + 2 * t;
+    for (int j = 0; j < kNT; ++j) {
+      const int64_t col = static_cast<int64_t>(tile) * TN + (wn + 2 * j) * 8 + 2 * t;
       if (row0 < m) *reinterpret_cast<float2*>(out + row0 * a.n + col) = make_float2(acc[j][0], acc[j][1]);
       if (row1 < m) *reinterpret_cast<float2*>(out + row1 * a.n + col) = make_float2(acc[j][2], acc[j][3]);
     }
@@ -299,38 +305,41 @@ bool Aligned16All(std::initializer_list<const void*> ptrs) {
 
 }  // namespace
 
-bool SmallMGemmTakes(int64_t m, int64_t n, int64_t k, bool gated, int splits) {
+bool SmallMGemmTakes(int64_t m, int64_t n, int64_t k, bool gated, int splits, int tile_n) {
   if (m < 1 || m > kSmallMGemmMaxRows || n < 1 || k < 1 || splits < 1) return false;
-  if (gated ? (splits != 1 || n % kTileN != 0) : n % kTileN != 0) return false;
+  if ((tile_n != 32 && tile_n != kMaxTileN) || n % tile_n != 0 || (gated && splits != 1)) return false;
   if (k % splits != 0) return false;
   const int64_t ks = k / splits;
-  return ks % kChunk == 0 && ks <= kSmallMGemmMaxSlice && n / kTileN <= 65535 && splits <= 65535 &&
+  return ks % kChunk == 0 && ks <= kSmallMGemmMaxSlice && n / tile_n <= 65535 && splits <= 65535 &&
          n * k <= (int64_t{1} << 31);
 }
 
-int PlanSmallMGemmSplits(int64_t m, int64_t n, int64_t k, bool gated, int num_sms) {
-  if (gated) return SmallMGemmTakes(m, n, k, true, 1) ? 1 : 0;
+int PlanSmallMGemmSplits(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, int tile_n) {
+  if (gated) return SmallMGemmTakes(m, n, k, true, 1, tile_n) ? 1 : 0;
   // The fewest K-slices whose blocks cover ~3/4 of the multiprocessors (more slices only add
   // partial traffic), and at least enough that a slice fits in shared memory.
-  const int64_t tiles = n / kTileN;
+  if (tile_n < 1) return 0;
+  const int64_t tiles = n / tile_n;
   int best = 0;
   for (int splits = 1; splits <= 64; splits *= 2) {
-    if (!SmallMGemmTakes(m, n, k, false, splits)) continue;
+    if (!SmallMGemmTakes(m, n, k, false, splits, tile_n)) continue;
     best = splits;
     if (tiles * splits * 4 >= static_cast<int64_t>(num_sms) * 3) break;
   }
   return best;
 }
 
-bool SmallMGemmRotatedTakes(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim) {
-  if (num_heads < 0 || num_kv_heads < 1 || head_dim < kTileN || head_dim % kTileN != 0) return false;
+bool SmallMGemmRotatedTakes(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim, int tile_n) {
+  if (num_heads < 0 || num_kv_heads < 1 || head_dim < kMaxTileN || head_dim % kMaxTileN != 0) return false;
   const int64_t n = static_cast<int64_t>(num_heads + 2 * num_kv_heads) * head_dim;
-  return SmallMGemmTakes(m, n, k, false, 1);
+  return SmallMGemmTakes(m, n, k, false, 1, tile_n);
 }
 
 cudaError_t InitSmallMGemm() {
-  const int bytes = static_cast<int>(SmemBytes(kSmallMGemmMaxSlice));
-  for (const auto kernel : {SmallMGemmKernel<kPartials>, SmallMGemmKernel<kGated>, SmallMGemmKernel<kRotated>}) {
+  const int bytes = static_cast<int>(SmemBytes(kSmallMGemmMaxSlice, kMaxTileN));
+  for (const auto kernel : {SmallMGemmKernel<kPartials, 64>, SmallMGemmKernel<kGated, 64>,
+                            SmallMGemmKernel<kRotated, 64>, SmallMGemmKernel<kPartials, 32>,
+                            SmallMGemmKernel<kGated, 32>, SmallMGemmKernel<kRotated, 32>}) {
     if (const cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes);
         e != cudaSuccess) {
       return e;
@@ -347,29 +356,37 @@ cudaError_t SmallMGemm(const SmallMGemmArgs& a, cudaStream_t stream) {
     return cudaErrorInvalidValue;
   }
   if (rotated) {
-    if (!SmallMGemmRotatedTakes(a.m, a.k, a.num_heads, a.num_kv_heads, a.head_dim) || a.splits != 1 ||
+    if (!SmallMGemmRotatedTakes(a.m, a.k, a.num_heads, a.num_kv_heads, a.head_dim, a.tile_n) || a.splits != 1 ||
         a.n != static_cast<int64_t>(a.num_heads + 2 * a.num_kv_heads) * a.head_dim ||
         (a.rope_table == nullptr && a.positions == nullptr) || !Aligned16All({a.k_out, a.v_out}) ||
         (a.num_heads > 0 && !Aligned16All({a.q}))) {
       return cudaErrorInvalidValue;
     }
-  } else if (!SmallMGemmTakes(a.m, a.n, a.k, gated, a.splits) || (gated && a.f * 2 != a.n) ||
+  } else if (!SmallMGemmTakes(a.m, a.n, a.k, gated, a.splits, a.tile_n) || (gated && a.f * 2 != a.n) ||
              !Aligned16All({gated ? static_cast<const void*>(a.out) : a.partials})) {
     return cudaErrorInvalidValue;
   }
   cudaLaunchConfig_t config = {};
-  config.gridDim = dim3(static_cast<unsigned>(a.n / kTileN), static_cast<unsigned>(a.splits));
+  config.gridDim = dim3(static_cast<unsigned>(a.n / a.tile_n), static_cast<unsigned>(a.splits));
   config.blockDim = dim3(kThreads);
-  config.dynamicSmemBytes = SmemBytes(a.k / a.splits);
+  config.dynamicSmemBytes = SmemBytes(a.k / a.splits, a.tile_n);
   config.stream = stream;
   cudaLaunchAttribute attribute = {};
   attribute.id = cudaLaunchAttributeProgrammaticStreamSerialization;
   attribute.val.programmaticStreamSerializationAllowed = 1;
   config.attrs = &attribute;
   config.numAttrs = a.dependent ? 1 : 0;
-  if (rotated) return cudaLaunchKernelEx(&config, SmallMGemmKernel<kRotated>, a);
-  return gated ? cudaLaunchKernelEx(&config, SmallMGemmKernel<kGated>, a)
-               : cudaLaunchKernelEx(&config, SmallMGemmKernel<kPartials>, a);
+  const bool wide = a.tile_n == kMaxTileN;
+  if (rotated) {
+    return wide ? cudaLaunchKernelEx(&config, SmallMGemmKernel<kRotated, 64>, a)
+                : cudaLaunchKernelEx(&config, SmallMGemmKernel<kRotated, 32>, a);
+  }
+  if (gated) {
+    return wide ? cudaLaunchKernelEx(&config, SmallMGemmKernel<kGated, 64>, a)
+                : cudaLaunchKernelEx(&config, SmallMGemmKernel<kGated, 32>, a);
+  }
+  return wide ? cudaLaunchKernelEx(&config, SmallMGemmKernel<kPartials, 64>, a)
+              : cudaLaunchKernelEx(&config, SmallMGemmKernel<kPartials, 32>, a);
 }
 
 }  // namespace blurr::gpu

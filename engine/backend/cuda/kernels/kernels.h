@@ -72,9 +72,9 @@ cudaError_t CopyRegions(const CopyRegion* regions, int count, cudaStream_t strea
 //     (half-split RoPE of the q and k heads from args.rope_table's (cos, sin) per row and pair, else
 //     from args.positions): q [M, NH HD], k and v [M, NKV HD] (rows of a KV cache). Needs HD a
 //     multiple of 64.
-// Takes (SmallMGemmTakes) N a multiple of 64, K/splits a multiple of 128 of at most
-// kSmallMGemmMaxSlice, and 16-byte aligned x, w and output (checked at launch). x is [M, K]
-// contiguous. InitSmallMGemm raises the kernels' shared-memory limit (once per device).
+// Takes (SmallMGemmTakes) N a multiple of the tile (args.tile_n: 64 or 32), K/splits a multiple of
+// 128 of at most kSmallMGemmMaxSlice, and 16-byte aligned x, w and output (checked at launch). x is
+// [M, K] contiguous. InitSmallMGemm raises the kernels' shared-memory limit (once per device).
 inline constexpr int kSmallMGemmMaxRows = 64;
 inline constexpr int kSmallMGemmMaxSlice = 1024;
 struct SmallMGemmArgs {
@@ -92,14 +92,15 @@ struct SmallMGemmArgs {
   const double2* rope_table = nullptr;    // [M, HD / 2] (RopeTable)
   int num_heads = 0, num_kv_heads = 0, head_dim = 0;
   float max_wavelength = 0.0f;
+  int tile_n = 64;            // weight rows per block: 64, or 32 (twice the blocks, each half the work)
   bool dependent = true;      // a programmatic dependent launch (false: an ordinary one)
 };
-bool SmallMGemmTakes(int64_t m, int64_t n, int64_t k, bool gated, int splits);
+bool SmallMGemmTakes(int64_t m, int64_t n, int64_t k, bool gated, int splits, int tile_n = 64);
 // Whether the rotated form takes a q|k|v projection of these heads (K = k, one slice).
-bool SmallMGemmRotatedTakes(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim);
+bool SmallMGemmRotatedTakes(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim, int tile_n = 64);
 // The K-slices for a device of `num_sms` multiprocessors (1 for the gated form); 0 when the kernel
 // does not take the shape.
-int PlanSmallMGemmSplits(int64_t m, int64_t n, int64_t k, bool gated, int num_sms);
+int PlanSmallMGemmSplits(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, int tile_n = 64);
 cudaError_t InitSmallMGemm();
 cudaError_t SmallMGemm(const SmallMGemmArgs& args, cudaStream_t stream);
 
