@@ -270,8 +270,8 @@ TEST_F(CudaDecoderLayerTest, ABadCacheRangeIsInvalidArgument) {
 // composition with the carried norm. BLURR_CUDA_SMALLM_GEMM=1: the four projections on
 // gpu::SmallMGemm (every case's shapes), its slices reduced the same way (q|k|v's by the split
 // kernel), at any S; with BLURR_CUDA_SMALLM_OPS some of them only; with BLURR_CUDA_SMALLM_ROTATE=1
-// its q|k|v in one slice, split and rotated in its epilogue; BLURR_CUDA_SMALLM_TILE=32: in blocks
-// of 32 weight rows.
+// its q|k|v in one slice, split and rotated in its epilogue; BLURR_CUDA_SMALLM_NARROW: those
+// projections in blocks of 32 weight rows.
 TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheReference) {
   Rng rng(2026'12'23);
   for (const LayerCase& c : Cases()) {
@@ -288,25 +288,26 @@ TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheRefer
     ASSERT_TRUE(cpu->DecoderLayer(ref_lt.op).ok());
     const LayerResult ref = Read(*cpu, ref_lt.op, c.t);
     const std::vector<float> ref_h = Download(*cpu, ref_lt.op.h);
-    for (const auto& [splits, smallm, smallm_ops, rotate, tile] :
-         {std::tuple{"0", "0", "15", "0", "64"}, std::tuple{"1", "0", "15", "0", "64"},
-          std::tuple{"4", "0", "15", "0", "64"}, std::tuple{"16", "0", "15", "0", "64"},
-          std::tuple{"4", "1", "15", "0", "64"}, std::tuple{"0", "1", "15", "0", "64"},
-          std::tuple{"4", "1", "5", "0", "64"}, std::tuple{"4", "1", "10", "0", "64"},
-          std::tuple{"4", "1", "15", "1", "64"}, std::tuple{"0", "1", "1", "1", "64"},
-          std::tuple{"4", "1", "15", "1", "32"}, std::tuple{"4", "1", "15", "0", "32"}}) {
+    for (const auto& [splits, smallm, smallm_ops, rotate, narrow] :
+         {std::tuple{"0", "0", "15", "0", "0"}, std::tuple{"1", "0", "15", "0", "0"},
+          std::tuple{"4", "0", "15", "0", "0"}, std::tuple{"16", "0", "15", "0", "0"},
+          std::tuple{"4", "1", "15", "0", "0"}, std::tuple{"0", "1", "15", "0", "0"},
+          std::tuple{"4", "1", "5", "0", "0"}, std::tuple{"4", "1", "10", "0", "0"},
+          std::tuple{"4", "1", "15", "1", "0"}, std::tuple{"0", "1", "1", "1", "0"},
+          std::tuple{"4", "1", "15", "1", "15"}, std::tuple{"4", "1", "15", "0", "15"},
+          std::tuple{"4", "1", "15", "1", "1"}}) {
       LayerResult eager_ready;
       std::vector<float> eager_ready_h;
       for (const auto& [ready, graph] : {std::pair{false, false}, std::pair{true, false}, std::pair{true, true}}) {
         const std::string what =
             absl::StrCat(c.name, " S=", splits, " few-row GEMM ", smallm, " ops ", smallm_ops, " rotate ", rotate,
-                         " tile ", tile, ready ? " h_ready" : "", graph ? " (graph)" : "");
+                         " narrow ", narrow, ready ? " h_ready" : "", graph ? " (graph)" : "");
         const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");  // the same cuBLASLt picks in every backend
         const ScopedEnv env("BLURR_CUDA_SPLIT_RESIDUAL", splits);
         const ScopedEnv smallm_env("BLURR_CUDA_SMALLM_GEMM", smallm);
         const ScopedEnv smallm_ops_env("BLURR_CUDA_SMALLM_OPS", smallm_ops);
         const ScopedEnv rotate_env("BLURR_CUDA_SMALLM_ROTATE", rotate);
-        const ScopedEnv tile_env("BLURR_CUDA_SMALLM_TILE", tile);
+        const ScopedEnv narrow_env("BLURR_CUDA_SMALLM_NARROW", narrow);
         auto cuda = CreateCudaBackend(0, DType::kBF16);
         ASSERT_TRUE(cuda.ok()) << cuda.status();
         LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);

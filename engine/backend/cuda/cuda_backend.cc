@@ -98,8 +98,9 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            8 down (default 15: all)
 //   BLURR_CUDA_SMALLM_ROTATE with the few-row GEMM's q|k|v: one slice, split and rotated in its
 //                            epilogue (no split kernel; off until measured: session 21)
-//   BLURR_CUDA_SMALLM_TILE   32 or 64: its weight rows per block (default 64; 32 gives twice the
-//                            blocks, each half the work, and the planner fewer K-slices)
+//   BLURR_CUDA_SMALLM_NARROW 0-15, the projections (BLURR_CUDA_SMALLM_OPS's bits) it runs in blocks of
+//                            32 weight rows instead of 64: twice the blocks, each half the work, and
+//                            for the K-sliced ones half the slices (default 0)
 // The DecoderLayer projections that may run on gpu::SmallMGemm (BLURR_CUDA_SMALLM_OPS's bits).
 constexpr int kSmallMQkv = 1, kSmallMO = 2, kSmallMGateUp = 4, kSmallMDown = 8;
 constexpr int kSmallMAll = kSmallMQkv | kSmallMO | kSmallMGateUp | kSmallMDown;
@@ -1168,7 +1169,7 @@ class CudaBackend final : public Backend {
       constexpr absl::string_view kGateUp = "DecoderLayer gate|up";
       BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
       ScopedDevice scoped(device_.index);
-      gpu::SmallMGemmArgs args = SmallMArgs(mlp_in.raw(), op.gate_up_w.raw(), t, 2 * f, width);
+      gpu::SmallMGemmArgs args = SmallMArgs(kSmallMGateUp, mlp_in.raw(), op.gate_up_w.raw(), t, 2 * f, width);
       args.f = f;
       args.out = MutPtr<bf16>(op.act);
       BLURR_RETURN_IF_ERROR(Launched(kGateUp, gpu::SmallMGemm(args, stream())));
@@ -1233,12 +1234,15 @@ class CudaBackend final : public Backend {
         !gpu::Aligned16(w)) {
       return 0;
     }
-    return gpu::PlanSmallMGemmSplits(m, n, k, op == kSmallMGateUp, num_sms_, smallm_tile_);
+    return gpu::PlanSmallMGemmSplits(m, n, k, op == kSmallMGateUp, num_sms_, SmallMTile(op));
   }
 
-  // gpu::SmallMGemm's problem y = x [M, K] · w [N, K]ᵀ (bf16) with the launch switch; the caller
-  // sets the output form.
-  gpu::SmallMGemmArgs SmallMArgs(const void* x, const void* w, int64_t m, int64_t n, int64_t k) const {
+  // The weight rows per block of projection `op` (BLURR_CUDA_SMALLM_NARROW).
+  int SmallMTile(int op) const { return (smallm_narrow_ & op) != 0 ? 32 : 64; }
+
+  // gpu::SmallMGemm's problem y = x [M, K] · w [N, K]ᵀ (bf16) of projection `op` with the launch
+  // switch and its tile; the caller sets the output form.
+  gpu::SmallMGemmArgs SmallMArgs(int op, const void* x, const void* w, int64_t m, int64_t n, int64_t k) const {
     gpu::SmallMGemmArgs args;
     args.x = static_cast<const bf16*>(x);
     args.w = static_cast<const bf16*>(w);
@@ -1246,7 +1250,7 @@ class CudaBackend final : public Backend {
     args.n = n;
     args.k = k;
     args.dependent = smallm_dependent_;
-    args.tile_n = smallm_tile_;
+    args.tile_n = SmallMTile(op);
     return args;
   }
 
@@ -1267,7 +1271,7 @@ class CudaBackend final : public Backend {
     if (const int small = SmallMSplits(smallm_op, x, w, m, n, k); small > 0) {
       const size_t bytes = static_cast<size_t>(m * n) * sizeof(float) * static_cast<size_t>(small);
       BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, bytes));
-      gpu::SmallMGemmArgs args = SmallMArgs(x, w, m, n, k);
+      gpu::SmallMGemmArgs args = SmallMArgs(smallm_op, x, w, m, n, k);
       args.splits = small;
       args.partials = static_cast<float*>(partials);
       BLURR_RETURN_IF_ERROR(Launched(op, gpu::SmallMGemm(args, stream())));
@@ -1303,11 +1307,12 @@ class CudaBackend final : public Backend {
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
     if (SmallMSplits(smallm_op, normed.raw(), w.raw(), t, width, kdim) > 0) {  // bf16 only
-      if (smallm_rotate_ && gpu::SmallMGemmRotatedTakes(t, kdim, num_heads, num_kv_heads, head_dim, smallm_tile_) &&
+      if (smallm_rotate_ &&
+          gpu::SmallMGemmRotatedTakes(t, kdim, num_heads, num_kv_heads, head_dim, SmallMTile(smallm_op)) &&
           (RopePositions(positions) != nullptr || RopeRotations(positions) != nullptr)) {
         // One kernel: the projection, split and rotated in its epilogue.
         BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
-        gpu::SmallMGemmArgs args = SmallMArgs(normed.raw(), w.raw(), t, width, kdim);
+        gpu::SmallMGemmArgs args = SmallMArgs(smallm_op, normed.raw(), w.raw(), t, width, kdim);
         args.q = num_heads > 0 ? MutPtr<bf16>(q) : nullptr;
         args.k_out = MutPtr<bf16>(k);
         args.v_out = MutPtr<bf16>(v);
@@ -1539,7 +1544,7 @@ class CudaBackend final : public Backend {
   bool smallm_gemm_ = false;               // BLURR_CUDA_SMALLM_GEMM: DecoderLayer's projections on SmallMGemm
   bool smallm_dependent_ = true;           // BLURR_CUDA_SMALLM_PDL: ... as programmatic dependent launches
   bool smallm_rotate_ = false;             // BLURR_CUDA_SMALLM_ROTATE: q|k|v split and rotated in its epilogue
-  int smallm_tile_ = 64;                   // BLURR_CUDA_SMALLM_TILE: its weight rows per block (64 or 32)
+  int smallm_narrow_ = 0;                  // BLURR_CUDA_SMALLM_NARROW: which of them in 32-row blocks
   int smallm_ops_ = kSmallMAll;            // BLURR_CUDA_SMALLM_OPS: which of them
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
@@ -1594,12 +1599,8 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->smallm_dependent_ = EnvSwitch("BLURR_CUDA_SMALLM_PDL", /*default_on=*/true);
   backend->smallm_rotate_ = EnvSwitch("BLURR_CUDA_SMALLM_ROTATE", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->smallm_ops_, EnvInt("BLURR_CUDA_SMALLM_OPS", backend->smallm_ops_, 0, kSmallMAll));
-  BLURR_ASSIGN_OR_RETURN(backend->smallm_tile_, EnvInt("BLURR_CUDA_SMALLM_TILE", backend->smallm_tile_, 32, 64));
-  if (backend->smallm_tile_ != 32 && backend->smallm_tile_ != 64) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("CreateCudaBackend: BLURR_CUDA_SMALLM_TILE must be 32 or 64 (weight rows per block), got ",
-                     backend->smallm_tile_));
-  }
+  BLURR_ASSIGN_OR_RETURN(backend->smallm_narrow_,
+                         EnvInt("BLURR_CUDA_SMALLM_NARROW", backend->smallm_narrow_, 0, kSmallMAll));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
