@@ -936,20 +936,13 @@ SwitchPair OffAndDefault(const char* name) {
 }
 
 // cuBLASLt autotuning (on unless BLURR_CUDA_LT_AUTOTUNE=0): a plan made during a capture takes the
-// heuristic's first algorithm and is timed at its first use outside one; tuned or not (and timed
-// with warm caches, BLURR_CUDA_LT_TUNE_WARM=1), every result matches the reference, and the graph
-// recorded before the timing still replays.
+// heuristic's first algorithm and is timed at its first use outside one; tuned or not, every result
+// matches the reference, and the graph recorded before the timing still replays.
 TEST(CudaLtAutotuneTest, PlansAreTimedOutsideCapturesAndResultsMatch) {
   BLURR_SKIP_WITHOUT_CUDA();
   SwitchPair backends = OffAndDefault("BLURR_CUDA_LT_AUTOTUNE");
   ASSERT_TRUE(backends.off.ok()) << backends.off.status();
   ASSERT_TRUE(backends.on.ok()) << backends.on.status();
-  absl::StatusOr<std::unique_ptr<Backend>> warm;
-  {
-    const ScopedEnv warm_tuning("BLURR_CUDA_LT_TUNE_WARM", "1");
-    warm = CreateCudaBackend(0, DType::kBF16);
-  }
-  ASSERT_TRUE(warm.ok()) << warm.status();
   auto& off = backends.off;
   auto& on = backends.on;
   EXPECT_FALSE(GetCudaBackendInfo(**off)->gemm_autotune);
@@ -964,10 +957,8 @@ TEST(CudaLtAutotuneTest, PlansAreTimedOutsideCapturesAndResultsMatch) {
   ASSERT_TRUE(cpu->Gemm(HostF32({m, k}, x), HostF32({n, k}, w), HostF32({n}, bias), GemmEpilogue::kNone,
                         GemmOutput::kOverwrite, ref)
                   .ok());
-  for (Backend* b : {off->get(), on->get(), warm->get()}) {
-    SCOPED_TRACE(!GetCudaBackendInfo(*b)->gemm_autotune ? "autotune off"
-                 : b == warm->get()                     ? "autotune on, warm caches"
-                                                        : "autotune on");
+  for (Backend* b : {off->get(), on->get()}) {
+    SCOPED_TRACE(!GetCudaBackendInfo(*b)->gemm_autotune ? "autotune off" : "autotune on");
     Tensor xd = Upload(*b, DType::kBF16, {m, k}, x);
     Tensor wd = Upload(*b, DType::kBF16, {n, k}, w);
     Tensor bd = Upload(*b, DType::kBF16, {n}, bias);

@@ -73,8 +73,6 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 // Switches read once at backend creation:
 //   BLURR_CUDA_LT_AUTOTUNE   cuBLASLt plans time the heuristic's candidates (on)
 //   BLURR_CUDA_LT_SPLIT_K    plans of M <= 1024 also time split-K variants of them (on; needs autotuning)
-//   BLURR_CUDA_LT_TUNE_WARM  the candidates are timed with their operands in L2, not after a flush
-//                            (off; for operands already in L2 when their GEMM runs)
 //   BLURR_CUDA_TC_ATTENTION  the tensor-core kernel of the fused attention (on; off: the SIMT kernel)
 //   BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT  1-64, the split-KV depth floor (default 2, measured)
 //   BLURR_CUDA_ATTN_CLUSTER_COMBINE  the tensor-core attention's splits merge inside the kernel, a
@@ -1609,10 +1607,8 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
                          EnvInt("BLURR_CUDA_ATTN_MIN_TILES_PER_SPLIT", backend->attention_min_tiles_, 1, 64));
   backend->lt_autotune_ = EnvSwitch("BLURR_CUDA_LT_AUTOTUNE", /*default_on=*/true);
   backend->lt_split_k_ = EnvSwitch("BLURR_CUDA_LT_SPLIT_K", /*default_on=*/true);
-  // Off: the timed picks then suit operands already in L2, and an Act's weights arrive cold.
-  const bool lt_tune_warm = EnvSwitch("BLURR_CUDA_LT_TUNE_WARM", /*default_on=*/false);
   BLURR_ASSIGN_OR_RETURN(backend->lt_, LtGemm::Create(backend->workspace_->data(), kWorkspaceBytes,
-                                                      backend->lt_autotune_, backend->lt_split_k_, lt_tune_warm));
+                                                      backend->lt_autotune_, backend->lt_split_k_));
   for (cudaEvent_t& event : backend->time_marks_) {
     BLURR_RETURN_IF_ERROR(backend->ctx_->Check(cudaEventCreate(&event), "CreateCudaBackend: cudaEventCreate"));
   }

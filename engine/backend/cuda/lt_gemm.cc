@@ -45,10 +45,10 @@ LtGemm::Plan::~Plan() {
 }
 
 absl::StatusOr<std::unique_ptr<LtGemm>> LtGemm::Create(void* workspace, size_t workspace_bytes, bool autotune,
-                                                       bool split_k, bool tune_warm) {
+                                                       bool split_k) {
   cublasLtHandle_t handle = nullptr;
   BLURR_RETURN_IF_ERROR(LtStatus(cublasLtCreate(&handle), "cublasLtCreate"));
-  return std::unique_ptr<LtGemm>(new LtGemm(handle, workspace, workspace_bytes, autotune, split_k, tune_warm));
+  return std::unique_ptr<LtGemm>(new LtGemm(handle, workspace, workspace_bytes, autotune, split_k));
 }
 
 LtGemm::~LtGemm() {
@@ -224,13 +224,13 @@ absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t strea
       static_cast<size_t>(args.m) * static_cast<size_t>(args.n) * static_cast<size_t>(args.k_splits) * element;
   const size_t flush_bytes = std::max<size_t>(size_t{2} * static_cast<size_t>(l2_bytes), size_t{8} << 20);
 
-  // Temporary device memory (uncounted, freed before returning; no flush buffer when timing warm).
+  // Temporary device memory (uncounted, freed before returning).
   // Without room for it the plan keeps the heuristic's first choice: timing is an optimization,
   // never a failure.
   void* out = nullptr;
   void* flush = nullptr;
   if (cudaMalloc(&out, out_bytes) != cudaSuccess ||
-      (!tune_warm_ && cudaMalloc(&flush, flush_bytes) != cudaSuccess)) {
+      cudaMalloc(&flush, flush_bytes) != cudaSuccess) {
     (void)cudaGetLastError();
     if (out != nullptr) (void)cudaFree(out);
     return absl::OkStatus();
@@ -264,7 +264,7 @@ absl::Status LtGemm::Tune(Plan& plan, const LtGemmArgs& args, cudaStream_t strea
     if (matmul(algo) != CUBLAS_STATUS_SUCCESS) continue;  // warm-up; a candidate that cannot run is skipped
     bool ran = true;
     for (int r = 0; r < kReps && ran; ++r) {
-      if (!tune_warm_) BLURR_RETURN_IF_ERROR(cuda(cudaMemsetAsync(flush, r, flush_bytes, tune_stream_), "L2 flush"));
+      BLURR_RETURN_IF_ERROR(cuda(cudaMemsetAsync(flush, r, flush_bytes, tune_stream_), "L2 flush"));
       BLURR_RETURN_IF_ERROR(cuda(cudaEventRecord(events[2 * r], tune_stream_), "cudaEventRecord"));
       ran = matmul(algo) == CUBLAS_STATUS_SUCCESS;
       BLURR_RETURN_IF_ERROR(cuda(cudaEventRecord(events[2 * r + 1], tune_stream_), "cudaEventRecord"));

@@ -80,11 +80,10 @@ class LtGemm {
   // The workspace (device memory of `workspace_bytes`) stays owned by the caller and must outlive
   // this object and every graph that captured a Run().
   // `autotune`: time the heuristic's candidates per plan (above) instead of taking its first;
-  // `split_k`: add the split-K variants to the timed candidates of plans of M <= kSplitKMaxM;
-  // `tune_warm`: time them with the operands left in L2 from the previous run instead of after a
-  // flush (for operands already in L2 when their GEMM runs, BLURR_CUDA_LT_TUNE_WARM).
+  // `split_k`: add the split-K variants to the timed candidates of plans of M <= kSplitKMaxM.
+  // The candidates are timed after an L2 flush (the weights are cold in an Act).
   static absl::StatusOr<std::unique_ptr<LtGemm>> Create(void* workspace, size_t workspace_bytes, bool autotune,
-                                                        bool split_k = true, bool tune_warm = false);
+                                                        bool split_k = true);
   ~LtGemm();
   LtGemm(const LtGemm&) = delete;
   LtGemm& operator=(const LtGemm&) = delete;
@@ -151,14 +150,12 @@ class LtGemm {
     ~Plan();
   };
 
-  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes, bool autotune, bool split_k,
-         bool tune_warm)
+  LtGemm(cublasLtHandle_t handle, void* workspace, size_t workspace_bytes, bool autotune, bool split_k)
       : handle_(handle),
         workspace_(workspace),
         workspace_bytes_(workspace_bytes),
         autotune_(autotune),
-        split_k_(split_k),
-        tune_warm_(tune_warm) {}
+        split_k_(split_k) {}
   // Builds a plan; NOT_FOUND when the heuristic offers no algorithm.
   absl::StatusOr<std::unique_ptr<Plan>> MakePlan(const Key& key, const void* bias, bool gelu);
   // Appends the split-K variants of plan's first candidates that cuBLASLt accepts for `k`.
@@ -174,7 +171,6 @@ class LtGemm {
   size_t workspace_bytes_;
   bool autotune_;
   bool split_k_;
-  bool tune_warm_;
   cudaStream_t tune_stream_ = nullptr;  // created at the first Tune
   size_t tuned_plans_ = 0;
   size_t retuned_plans_ = 0;
