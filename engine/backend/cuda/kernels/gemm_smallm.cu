@@ -7,9 +7,9 @@
 // when it is a programmatic dependent whose reads overlap the kernel ahead. So here:
 //   * A block owns TN weight rows (64, or 32 for twice the blocks) and one K-slice (grid y: the
 //     slices, whose fp32 partials a later kernel sums in slice order: ResidualNorm,
-//     SplitQkvRopeOfPartials). Its whole weight
-//     tile goes to shared memory *before* griddepcontrol.wait: the weights are constants that no
-//     kernel writes, so they may be read while the kernel ahead still runs. The activations x (the
+//     SplitQkvRopeOfPartials). Its whole weight tile goes to shared memory *before*
+//     griddepcontrol.wait: the weights are constants that no kernel writes, so they may be read
+//     while the kernel ahead still runs. The activations x (the
 //     kernel ahead's output) are read only after the wait, in kChunk-column chunks through a
 //     ring of up to kStages stages, the rows past M zero-filled without a read.
 //   * Two loaders, each half of the block: the first half copies the weight tile chunk by chunk,
@@ -30,8 +30,8 @@
 //     writes gelu_tanh(gate) * up directly, each rounded to bf16 first as a GEMM's output and
 //     GeluTanhGate would round them. No partials, no second kernel.
 //   * The rotated form (a q|k|v projection with its split and RoPE in the epilogue) pairs rows the
-//     same way: a block of a q or k head takes 32 rows of the head's first half and their 32 RoPE
-//     partners HD/2 further on, so that a thread holds both halves of a pair; v heads take plain
+//     same way: a block of a q or k head takes TN/2 rows of the head's first half and their TN/2
+//     RoPE partners HD/2 further on, so that a thread holds both halves of a pair; v heads take plain
 //     tiles. Each sum is rounded to bf16 (the stored projection), then rotated in double and
 //     stored as SplitQkvRope would: one kernel instead of a GEMM and a split.
 //   * Launched as a programmatic dependent (cudaLaunchAttributeProgrammaticStreamSerialization);
@@ -114,7 +114,7 @@ __device__ __forceinline__ int RotatedTiles(const SmallMGemmArgs& a) {
 template <int kForm, int TN>
 __device__ __forceinline__ int64_t WeightRow(const SmallMGemmArgs& a, int tile, int r) {
   constexpr int kHalfTile = TN / 2;
-  if constexpr (kForm == kGated) {  // gate row 32 tile + r, else up row F + 32 tile + r - 32
+  if constexpr (kForm == kGated) {  // gate row TN/2 tile + r, else up row F + TN/2 tile + r - TN/2
     return (r < kHalfTile ? 0 : a.f) + static_cast<int64_t>(tile) * kHalfTile + (r % kHalfTile);
   } else if constexpr (kForm == kRotated) {
     const int rotated = RotatedTiles<TN>(a);
