@@ -9,9 +9,9 @@
 //     slices, whose fp32 partials a later kernel sums in slice order: ResidualNorm,
 //     SplitQkvRopeOfPartials). Its whole weight tile goes to shared memory *before*
 //     griddepcontrol.wait: the weights are constants that no kernel writes, so they may be read
-//     while the kernel ahead still runs. The activations x (the
-//     kernel ahead's output) are read only after the wait, in kChunk-column chunks through a
-//     ring of up to kStages stages, the rows past M zero-filled without a read.
+//     while the kernel ahead still runs. The activations x (the kernel ahead's output) are read
+//     only after the wait, in kChunk-column chunks through a ring of up to kStages stages, the
+//     rows past M zero-filled without a read.
 //   * Two loaders, each half of the block: the first half copies the weight tile chunk by chunk,
 //     the second x's chunks. Every copy is a 16-byte cp.async (one bulk copy (TMA) per row measured
 //     2.3 us per chunk of x: ncu, session 20), and each half counts its copies on mbarriers
