@@ -95,11 +95,6 @@ __device__ __forceinline__ uint32_t LoadByte(const uint8_t* p) {
   return v;
 }
 
-__device__ __forceinline__ uint32_t PackBf16(float lo, float hi) {
-  const __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);  // .x = lo (low half)
-  return *reinterpret_cast<const uint32_t*>(&v);
-}
-
 // Folded row r of KV head `kv_head` is query r / G, head kv_head·G + r % G: its row of q and out
 // (both [Tq, NH·HD]).
 __device__ __forceinline__ int64_t FoldedQueryRow(const MqaParams& p, int kv_head, int r) {

@@ -157,6 +157,13 @@ __device__ __forceinline__ void Mma16816(float (&d)[4], const uint32_t (&a)[4], 
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
 }
 
+// (lo, hi) rounded to bf16 in one 32-bit word, lo in the low half (the first of two consecutive
+// elements in memory, the low half of an mma fragment register).
+__device__ __forceinline__ uint32_t PackBf16(float lo, float hi) {
+  const __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);
+  return *reinterpret_cast<const uint32_t*>(&v);
+}
+
 // Lets the kernel after this one (when it is a programmatic dependent launch: SmallMGemm) start
 // its blocks now, where room is free: they read only constants until their griddepcontrol.wait,
 // which still waits for this whole grid. A no-op when the next kernel is an ordinary launch.
@@ -215,6 +222,14 @@ __device__ __forceinline__ double2 RopeAngle(double pos, int i, int head_dim, do
   const double timescale = pow(max_wavelength, exponent);
   const double angle = __ddiv_rn(pos, timescale);
   return make_double2(cos(angle), sin(angle));
+}
+
+// RoPE's (cos, sin) of pair i of row r: from a RopeTable ([rows][head_dim / 2]) when there is one,
+// else computed from the row's position.
+__device__ __forceinline__ double2 RopeCosSin(const double2* table, const int32_t* positions, int64_t r, int i,
+                                              int head_dim, double max_wavelength) {
+  return table != nullptr ? table[r * (head_dim / 2) + i]
+                          : RopeAngle(static_cast<double>(positions[r]), i, head_dim, max_wavelength);
 }
 
 // The half-split rotation of the pair (x1, x2) by cs = (cos, sin), in double, each half rounded

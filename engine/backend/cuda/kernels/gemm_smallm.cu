@@ -95,11 +95,6 @@ __device__ __forceinline__ void WaitForKernelAhead() {
 #endif
 }
 
-__device__ __forceinline__ uint32_t PackBf16Pair(float lo, float hi) {
-  const __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);
-  return *reinterpret_cast<const uint32_t*>(&v);
-}
-
 // v rounded to bf16 as a GEMM would store it, back in float.
 __device__ __forceinline__ float RoundBf16(float v) { return ToFloat(FromFloat<bf16>(v)); }
 
@@ -230,10 +225,10 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
       for (int j = 0; j < kNT; ++j) {
         const int64_t col = v0 + (wn + 2 * j) * 8 + 2 * t;
         if (row0 < m) {
-          *reinterpret_cast<uint32_t*>(a.v_out + row0 * kv_width + col) = PackBf16Pair(acc[j][0], acc[j][1]);
+          *reinterpret_cast<uint32_t*>(a.v_out + row0 * kv_width + col) = PackBf16(acc[j][0], acc[j][1]);
         }
         if (row1 < m) {
-          *reinterpret_cast<uint32_t*>(a.v_out + row1 * kv_width + col) = PackBf16Pair(acc[j][2], acc[j][3]);
+          *reinterpret_cast<uint32_t*>(a.v_out + row1 * kv_width + col) = PackBf16(acc[j][2], acc[j][3]);
         }
       }
       return;
@@ -256,9 +251,8 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
 #pragma unroll
         for (int e = 0; e < 2; ++e) {
           const int i = pair0 + e;
-          const double2 cs = a.rope_table != nullptr ? a.rope_table[static_cast<int64_t>(row) * half + i]
-                                                     : RopeAngle(static_cast<double>(a.positions[row]), i, a.head_dim,
-                                                                 static_cast<double>(a.max_wavelength));
+          const double2 cs =
+              RopeCosSin(a.rope_table, a.positions, row, i, a.head_dim, static_cast<double>(a.max_wavelength));
           RotatePair(static_cast<double>(RoundBf16(acc[j][2 * h + e])),
                      static_cast<double>(RoundBf16(acc[j + kNT / 2][2 * h + e])), cs, &out1[e], &out2[e]);
         }
@@ -276,12 +270,12 @@ __global__ void __launch_bounds__(kThreads, 1) SmallMGemmKernel(const SmallMGemm
       const float* up = acc[j + kNT / 2];
       if (row0 < m) {
         *reinterpret_cast<uint32_t*>(a.out + row0 * a.f + col) =
-            PackBf16Pair(GeluTanh(RoundBf16(gate[0])) * RoundBf16(up[0]),
+            PackBf16(GeluTanh(RoundBf16(gate[0])) * RoundBf16(up[0]),
                          GeluTanh(RoundBf16(gate[1])) * RoundBf16(up[1]));
       }
       if (row1 < m) {
         *reinterpret_cast<uint32_t*>(a.out + row1 * a.f + col) =
-            PackBf16Pair(GeluTanh(RoundBf16(gate[2])) * RoundBf16(up[2]),
+            PackBf16(GeluTanh(RoundBf16(gate[2])) * RoundBf16(up[2]),
                          GeluTanh(RoundBf16(gate[3])) * RoundBf16(up[3]));
       }
     }

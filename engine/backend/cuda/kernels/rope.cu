@@ -95,9 +95,7 @@ __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __r
   for (int i = threadIdx.x; i < half; i += blockDim.x) {
     const double x1 = ToFloat(QkvElement(src, psrc, parts, i));
     const double x2 = ToFloat(QkvElement(src, psrc, parts, i + half));
-    const double2 cs = table != nullptr ? table[r * half + i]
-                                        : RopeAngle(static_cast<double>(positions[r]), i, head_dim, max_wavelength);
-    RotatePair(x1, x2, cs, &dst[i], &dst[i + half]);
+    RotatePair(x1, x2, RopeCosSin(table, positions, r, i, head_dim, max_wavelength), &dst[i], &dst[i + half]);
   }
 }
 
