@@ -127,20 +127,23 @@ struct Problem {
   }
 };
 
-// Enqueues Convert (the kernel ahead, writing x) and the GEMM on `stream`.
-cudaError_t Enqueue(const Case& c, const Problem& p, cudaStream_t stream) {
+// Enqueues Convert (the kernel ahead, writing x) and the GEMM of `a` (p.Args(c) by default) on
+// `stream`.
+cudaError_t Enqueue(const Case& c, const Problem& p, cudaStream_t stream, const gpu::SmallMGemmArgs* a = nullptr) {
   if (const cudaError_t e = gpu::Convert(p.x_f32.as<const float>(), c.m * c.k, p.x_bf16.as<__nv_bfloat16>(), stream);
       e != cudaSuccess) {
     return e;
   }
-  return gpu::SmallMGemm(p.Args(c), stream);
+  return gpu::SmallMGemm(a != nullptr ? *a : p.Args(c), stream);
 }
 
-std::vector<uint8_t> ReadOut(const Problem& p) {
-  std::vector<uint8_t> bytes(p.out.bytes);
-  EXPECT_EQ(cudaMemcpy(bytes.data(), p.out.p, bytes.size(), cudaMemcpyDeviceToHost), cudaSuccess);
+// A device buffer's bytes (p.out's with the guard, for a Problem).
+std::vector<uint8_t> ReadOut(const DeviceBuffer& b) {
+  std::vector<uint8_t> bytes(b.bytes);
+  EXPECT_EQ(cudaMemcpy(bytes.data(), b.p, bytes.size(), cudaMemcpyDeviceToHost), cudaSuccess);
   return bytes;
 }
+std::vector<uint8_t> ReadOut(const Problem& p) { return ReadOut(p.out); }
 
 // Checks the output bytes against the reference; the guard after it must still be poison.
 void CheckOut(const Case& c, const Problem& p, const std::vector<uint8_t>& bytes, const std::string& what) {
@@ -304,23 +307,10 @@ TEST_F(CudaSmallMGemmTest, TheRotatedFormIsTheGemmThenTheSplit) {
     a.num_kv_heads = rc.nkv;
     a.head_dim = rc.hd;
     a.max_wavelength = kMaxWavelength;
-    auto enqueue_rotated = [&]() {
-      if (const cudaError_t e =
-              gpu::Convert(p.x_f32.as<const float>(), c.m * c.k, p.x_bf16.as<__nv_bfloat16>(), stream);
-          e != cudaSuccess) {
-        return e;
-      }
-      return gpu::SmallMGemm(a, stream);
-    };
-    auto read = [](const DeviceBuffer& b) {
-      std::vector<uint8_t> bytes(b.bytes);
-      EXPECT_EQ(cudaMemcpy(bytes.data(), b.p, b.bytes, cudaMemcpyDeviceToHost), cudaSuccess);
-      return bytes;
-    };
-    CUDA_OK(enqueue_rotated());
+    CUDA_OK(Enqueue(c, p, stream, &a));
     CUDA_OK(cudaStreamSynchronize(stream));
-    const std::vector<uint8_t> got[3] = {read(got_q), read(got_k), read(got_v)};
-    const std::vector<uint8_t> want[3] = {read(want_q), read(want_k), read(want_v)};
+    const std::vector<uint8_t> got[3] = {ReadOut(got_q), ReadOut(got_k), ReadOut(got_v)};
+    const std::vector<uint8_t> want[3] = {ReadOut(want_q), ReadOut(want_k), ReadOut(want_v)};
     const char* names[3] = {"q", "k", "v"};
     for (int i = 0; i < 3; ++i) {
       EXPECT_EQ(got[i], want[i]) << rc.Name() << ": " << names[i] << " (guard included)";
@@ -344,16 +334,16 @@ TEST_F(CudaSmallMGemmTest, TheRotatedFormIsTheGemmThenTheSplit) {
     for (const DeviceBuffer* b : poisoned) CUDA_OK(cudaMemset(b->p, kPoison, b->bytes));
     cudaGraph_t graph;
     CUDA_OK(cudaStreamBeginCapture(stream, cudaStreamCaptureModeThreadLocal));
-    const cudaError_t enq = enqueue_rotated();
+    const cudaError_t enq = Enqueue(c, p, stream, &a);
     CUDA_OK(cudaStreamEndCapture(stream, &graph));
     CUDA_OK(enq);
     cudaGraphExec_t exec;
     CUDA_OK(cudaGraphInstantiate(&exec, graph, 0));
     CUDA_OK(cudaGraphLaunch(exec, stream));
     CUDA_OK(cudaStreamSynchronize(stream));
-    EXPECT_EQ(read(got_q), got[0]) << rc.Name() << " (graph)";
-    EXPECT_EQ(read(got_k), got[1]) << rc.Name() << " (graph)";
-    EXPECT_EQ(read(got_v), got[2]) << rc.Name() << " (graph)";
+    EXPECT_EQ(ReadOut(got_q), got[0]) << rc.Name() << " (graph)";
+    EXPECT_EQ(ReadOut(got_k), got[1]) << rc.Name() << " (graph)";
+    EXPECT_EQ(ReadOut(got_v), got[2]) << rc.Name() << " (graph)";
     CUDA_OK(cudaGraphExecDestroy(exec));
     CUDA_OK(cudaGraphDestroy(graph));
   }
