@@ -106,6 +106,22 @@ absl::Status Backend::AttentionBatch(absl::Span<const AttentionProblem> problems
   return absl::OkStatus();
 }
 
+absl::Status Backend::AttentionOfQkv(const Tensor& qkv, int64_t problems, const AttentionMask& mask, int num_heads,
+                                     int num_kv_heads, int head_dim, float scale, AttentionImpl impl, const Tensor& q,
+                                     const Tensor& k, const Tensor& v, const Tensor& out) {
+  BLURR_RETURN_IF_ERROR(op_checks::CheckAttentionOfQkv(qkv, problems, mask, num_heads, num_kv_heads, head_dim, scale,
+                                                       impl, q, k, v, out));
+  BLURR_RETURN_IF_ERROR(SplitQkvRope(qkv, Tensor(), num_heads, num_kv_heads, head_dim, 0.0f, q, k, v));
+  const int64_t t = qkv.dim(0) / problems;
+  std::vector<AttentionProblem> list;
+  list.reserve(static_cast<size_t>(problems));
+  for (int64_t i = 0; i < problems; ++i) {
+    list.push_back({q.Slice(i * t, (i + 1) * t), k.Slice(i * t, (i + 1) * t), v.Slice(i * t, (i + 1) * t), mask,
+                    out.Slice(i * t, (i + 1) * t)});
+  }
+  return AttentionBatch(list, num_heads, num_kv_heads, head_dim, scale, impl);
+}
+
 absl::Status Backend::GemmResidualNorm(const Tensor& in, const Tensor& w, const Tensor& bias, const Tensor& x,
                                        const Tensor& norm_w, const Tensor& norm_b, float eps, const Tensor& out) {
   // Every argument is checked before x changes.

@@ -257,6 +257,18 @@ class Backend {
   virtual absl::Status AttentionBatch(absl::Span<const AttentionProblem> problems, int num_heads, int num_kv_heads,
                                       int head_dim, float scale, AttentionImpl impl);
 
+  // Attention straight from a fused projection without RoPE (SigLIP's layers): qkv
+  // [n·T, (NH + 2·NKV)·HD] (columns q | k | v, as the q|k|v Gemm leaves them) holds `problems` = n
+  // independent problems of T rows each; problem i attends its rows' q to its rows' k and v with
+  // `mask` (kv_len [T], key_valid [T] or undefined, the same for all) into rows [i·T, (i+1)·T) of
+  // out [n·T, NH·HD]. Exactly SplitQkvRope(qkv, no positions) into the workspace q [n·T, NH·HD],
+  // k, v [n·T, NKV·HD], then AttentionBatch of the n problems over those rows: what the default
+  // runs. A backend that reads qkv in place (the CUDA backend) need not write q, k and v, so their
+  // contents afterwards are unspecified.
+  virtual absl::Status AttentionOfQkv(const Tensor& qkv, int64_t problems, const AttentionMask& mask, int num_heads,
+                                      int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
+                                      const Tensor& q, const Tensor& k, const Tensor& v, const Tensor& out);
+
   // Patch embedding of images [N, 3, S, S] (F32, values in [−1, 1]) with conv weight w [D, 3, p, p],
   // bias b [D], stride p, then + pos [T, D] with T = (S/p)²: out [N·T, D], patches row-major.
   virtual absl::Status PatchEmbed(const Tensor& images, const Tensor& w, const Tensor& b, const Tensor& pos,

@@ -374,6 +374,34 @@ absl::Status CheckAttention(const Tensor& q, const Tensor& k, const Tensor& v, c
   return absl::OkStatus();
 }
 
+absl::Status CheckAttentionOfQkv(const Tensor& qkv, int64_t problems, const AttentionMask& mask, int num_heads,
+                                 int num_kv_heads, int head_dim, float scale, AttentionImpl impl, const Tensor& q,
+                                 const Tensor& k, const Tensor& v, const Tensor& out) {
+  constexpr absl::string_view kOp = "AttentionOfQkv";
+  BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 1, num_kv_heads, head_dim));
+  const int64_t width = QkvWidth(num_heads, num_kv_heads, head_dim);
+  if (!HasShape(qkv, {kAnyDim, width})) {
+    return ShapeError(kOp, "qkv", absl::StrCat("[R, (NH + 2·NKV)·HD=", width, "]"), qkv);
+  }
+  const int64_t rows = qkv.dim(0);
+  if (problems < 1 || rows % problems != 0) {
+    return absl::InvalidArgumentError(absl::StrCat(kOp, ": qkv's ", rows, " rows must split into `problems` (",
+                                                   problems, ", at least 1) problems of equal rows"));
+  }
+  BLURR_RETURN_IF_ERROR(CheckQkvOutputs(kOp, rows, num_heads, num_kv_heads, head_dim, q, k, v));
+  const int64_t q_width = int64_t{num_heads} * head_dim;
+  if (!HasShape(out, {rows, q_width})) {
+    return ShapeError(kOp, "out", absl::StrCat("[R=", rows, ", NH·HD=", q_width, "]"), out);
+  }
+  const int64_t t = rows / problems;
+  if (absl::Status s = CheckAttention(q.Slice(0, t), k.Slice(0, t), v.Slice(0, t), mask, num_heads, num_kv_heads,
+                                      head_dim, scale, impl, out.Slice(0, t));
+      !s.ok()) {
+    return absl::Status(s.code(), absl::StrCat(kOp, " (each problem of ", t, " rows): ", s.message()));
+  }
+  return absl::OkStatus();
+}
+
 absl::Status CheckPatchEmbed(const Tensor& images, const Tensor& w, const Tensor& b, const Tensor& pos,
                              const Tensor& out, PatchEmbedShape* shape) {
   constexpr absl::string_view kOp = "PatchEmbed";

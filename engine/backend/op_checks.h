@@ -102,6 +102,13 @@ absl::Status CheckAttention(const Tensor& q, const Tensor& k, const Tensor& v, c
                             int num_heads, int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
                             const Tensor& out);
 
+// AttentionOfQkv: qkv [R, (NH + 2·NKV)·HD] of `problems` >= 1 problems of T = R / problems rows
+// each (R a multiple), the workspace q [R, NH·HD], k, v [R, NKV·HD], out [R, NH·HD], and each
+// problem's operands as CheckAttention checks them (mask.kv_len [T], mask.key_valid [T]).
+absl::Status CheckAttentionOfQkv(const Tensor& qkv, int64_t problems, const AttentionMask& mask, int num_heads,
+                                 int num_kv_heads, int head_dim, float scale, AttentionImpl impl, const Tensor& q,
+                                 const Tensor& k, const Tensor& v, const Tensor& out);
+
 // DecoderLayer's row layout: x [T, W], k_cache and v_cache [Tk, ·] of equal rank 2, and the rows
 // [cache_row0, cache_row0 + T) inside the key rows [0, key_rows) of the cache (the ops it is made
 // of check the rest).

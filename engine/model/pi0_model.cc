@@ -598,15 +598,10 @@ absl::Status Pi0Model::RunVision(int64_t n, AttentionImpl impl, const Tensor& ou
   for (size_t layer = 0; layer < w_.vision.size(); ++layer) {
     const VisionLayerWeights& l = w_.vision[layer];
     BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.qkv_w, l.qkv_b, GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv));
-    BLURR_RETURN_IF_ERROR(
-        backend_->SplitQkvRope(qkv, Tensor(), vc.num_heads, vc.num_heads, vc.head_dim(), 0.0f, q, k, v));
-    // Each image attends only to its own tokens: one problem per image, several as one batch.
-    std::vector<Backend::AttentionProblem> images;
-    for (int64_t i = 0; i < n; ++i) {
-      images.push_back({q.Slice(i * t, (i + 1) * t), k.Slice(i * t, (i + 1) * t), v.Slice(i * t, (i + 1) * t),
-                        AttentionMask{ar.vision_kv_len, Tensor()}, attn.Slice(i * t, (i + 1) * t)});
-    }
-    BLURR_RETURN_IF_ERROR(backend_->AttentionBatch(images, vc.num_heads, vc.num_heads, vc.head_dim(), scale, impl));
+    // Each image attends only to its own tokens: one problem per image, read from the projection
+    // in place where the backend can (q, k, v are the split's workspace where it cannot).
+    BLURR_RETURN_IF_ERROR(backend_->AttentionOfQkv(qkv, n, AttentionMask{ar.vision_kv_len, Tensor()}, vc.num_heads,
+                                                   vc.num_heads, vc.head_dim(), scale, impl, q, k, v, attn));
     const bool last = layer + 1 == w_.vision.size();
     BLURR_RETURN_IF_ERROR(backend_->GemmResidualNorm(attn, l.o_w, l.o_b, x, l.ln2_w, l.ln2_b, eps, h));
     BLURR_RETURN_IF_ERROR(backend_->Gemm(h, l.fc1_w, l.fc1_b, GemmEpilogue::kGeluTanh, GemmOutput::kOverwrite, mlp));

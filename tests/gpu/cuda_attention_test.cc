@@ -406,6 +406,93 @@ TEST_P(CudaAttentionTest, MaskArgumentsAreChecked) {
             absl::StatusCode::kInvalidArgument);
 }
 
+// AttentionOfQkv reads q, k and v in place as column views of the fused projection: each problem
+// equals SplitQkvRope then AttentionBatch on this backend bit for bit, and the CPU reference's
+// AttentionOfQkv within the tolerance, and the workspace q, k, v is never written (no split ran).
+// SigLIP's layer (1 and 3 images of 16 heads of 72; tensor cores in bf16, the batch kernel for
+// several), grouped- and multi-query layouts with ragged masks, and head dim 16 (the SIMT kernel).
+TEST_P(CudaAttentionTest, AttentionOfQkvIsTheSplitThenTheAttention) {
+  struct QkvCase {
+    std::string name;
+    int64_t problems = 1, t = 1;
+    int nh = 1, nkv = 1, hd = 16;
+    bool ragged = false;
+  };
+  for (const QkvCase& c : {QkvCase{"siglip_1_image", 1, 256, 16, 16, 72, false},
+                           QkvCase{"siglip_3_images", 3, 256, 16, 16, 72, false},
+                           QkvCase{"gqa_2x70_hd64", 2, 70, 4, 2, 64, true},
+                           QkvCase{"mqa_3x33_hd128", 3, 33, 2, 1, 128, true},
+                           QkvCase{"mha_1x40_hd72", 1, 40, 3, 3, 72, true},
+                           QkvCase{"mha_2x21_hd16", 2, 21, 2, 2, 16, true}}) {
+    SCOPED_TRACE(c.name);
+    const int64_t rows = c.problems * c.t;
+    const int64_t qw = int64_t{c.nh} * c.hd, kvw = int64_t{c.nkv} * c.hd, width = qw + 2 * kvw;
+    const std::vector<float> qkv = AsStored(RandomValues(*rng_, rows * width), dt());
+    std::vector<int32_t> kv_len(static_cast<size_t>(c.t), static_cast<int32_t>(c.t));
+    std::vector<uint8_t> key_valid;
+    if (c.ragged) {
+      for (int32_t& l : kv_len) l = static_cast<int32_t>(rng_->NextU64() % static_cast<uint64_t>(c.t + 1));
+      key_valid.resize(static_cast<size_t>(c.t));
+      for (uint8_t& v : key_valid) v = rng_->Uniform() < 0.7f ? 1 : 0;
+    }
+    const float scale = 1.0f / std::sqrt(static_cast<float>(c.hd));
+    AttentionMask host_mask;
+    host_mask.kv_len = Tensor::Host(DType::kI32, {c.t}).value();
+    std::memcpy(host_mask.kv_len.raw(), kv_len.data(), kv_len.size() * 4);
+    AttentionMask mask;
+    mask.kv_len = UploadRaw(*cuda_, DType::kI32, {c.t}, kv_len);
+    if (c.ragged) {
+      host_mask.key_valid = Tensor::Host(DType::kU8, {c.t}).value();
+      std::memcpy(host_mask.key_valid.raw(), key_valid.data(), key_valid.size());
+      mask.key_valid = UploadRaw(*cuda_, DType::kU8, {c.t}, key_valid);
+    }
+    Tensor ref = HostF32({rows, qw}, std::vector<float>(rows * qw));
+    const absl::Status cpu_status = cpu_->AttentionOfQkv(
+        HostF32({rows, width}, qkv), c.problems, host_mask, c.nh, c.nkv, c.hd, scale, AttentionImpl::kNaive,
+        HostF32({rows, qw}, std::vector<float>(rows * qw)), HostF32({rows, kvw}, std::vector<float>(rows * kvw)),
+        HostF32({rows, kvw}, std::vector<float>(rows * kvw)), ref);
+    ASSERT_TRUE(cpu_status.ok()) << cpu_status;
+
+    const Tensor d_qkv = Upload(*cuda_, dt(), {rows, width}, qkv);
+    const Guarded wq = MakeGuarded(*cuda_, dt(), {rows, qw});
+    const Guarded wk = MakeGuarded(*cuda_, dt(), {rows, kvw});
+    const Guarded wv = MakeGuarded(*cuda_, dt(), {rows, kvw});
+    const Guarded out = MakeGuarded(*cuda_, dt(), {rows, qw});
+    const absl::Status st = cuda_->AttentionOfQkv(d_qkv, c.problems, mask, c.nh, c.nkv, c.hd, scale, impl(), wq.view,
+                                                  wk.view, wv.view, out.view);
+    ASSERT_TRUE(st.ok()) << st;
+    const std::vector<float> got = ReadChecked(*cuda_, out, c.name);
+    EXPECT_LE(RelL2(got, HostValues(ref)), Tol());
+    for (const Guarded* w : {&wq, &wk, &wv}) {
+      EXPECT_EQ(gpu_test::DamagedGuardBytes(*cuda_, *w), 0u);
+      EXPECT_EQ(gpu_test::CountNonFinite(Download(*cuda_, w->view)), static_cast<size_t>(w->view.numel()))
+          << "the workspace must still hold its poison: the projection is read in place";
+    }
+
+    const Tensor q = cuda_->Allocate(dt(), {rows, qw}).value();
+    const Tensor k = cuda_->Allocate(dt(), {rows, kvw}).value();
+    const Tensor v = cuda_->Allocate(dt(), {rows, kvw}).value();
+    const Tensor split_out = cuda_->Allocate(dt(), {rows, qw}).value();
+    ASSERT_TRUE(cuda_->SplitQkvRope(d_qkv, Tensor(), c.nh, c.nkv, c.hd, 0.0f, q, k, v).ok());
+    std::vector<Backend::AttentionProblem> problems;
+    for (int64_t i = 0; i < c.problems; ++i) {
+      problems.push_back({q.Slice(i * c.t, (i + 1) * c.t), k.Slice(i * c.t, (i + 1) * c.t),
+                          v.Slice(i * c.t, (i + 1) * c.t), mask, split_out.Slice(i * c.t, (i + 1) * c.t)});
+    }
+    ASSERT_TRUE(cuda_->AttentionBatch(problems, c.nh, c.nkv, c.hd, scale, impl()).ok());
+    EXPECT_EQ(Download(*cuda_, split_out), got) << "in place and split differ";
+  }
+  // The shared checks, with the op's name.
+  const Tensor qkv = cuda_->Allocate(dt(), {10, 64}).value();
+  const Tensor q = cuda_->Allocate(dt(), {10, 32}).value(), k = cuda_->Allocate(dt(), {10, 16}).value();
+  Tensor out = cuda_->Allocate(dt(), {10, 32}).value();
+  const AttentionMask mask{UploadRaw(*cuda_, DType::kI32, {5}, std::vector<int32_t>(5, 5)), Tensor()};
+  EXPECT_TRUE(cuda_->AttentionOfQkv(qkv, 2, mask, 2, 1, 16, 0.25f, impl(), q, k, k, out).ok());
+  const absl::Status bad = cuda_->AttentionOfQkv(qkv, 3, mask, 2, 1, 16, 0.25f, impl(), q, k, k, out);
+  EXPECT_EQ(bad.code(), absl::StatusCode::kInvalidArgument) << bad;
+  EXPECT_THAT(std::string(bad.message()), ::testing::HasSubstr("AttentionOfQkv"));
+}
+
 // A captured attention replays to the same bits as the direct call (the fused split-KV partials
 // and the naive scores live in the backend's scratch, which the graph keeps).
 TEST_P(CudaAttentionTest, GraphReplayIsBitwiseTheDirectCall) {

@@ -831,54 +831,18 @@ class CudaBackend final : public Backend {
                          const Tensor& out) override {
     constexpr absl::string_view kOp = "Attention";
     BLURR_RETURN_IF_ERROR(CheckAttentionCall(kOp, q, k, v, mask, num_heads, num_kv_heads, head_dim, scale, impl, out));
-    const int64_t tq = q.dim(0), tk = k.dim(0);
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
-    if (tq == 0) return absl::OkStatus();
+    if (q.dim(0) == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) -> absl::Status {
       using T = decltype(tag);
-      gpu::AttentionArgs<T> args;
+      gpu::AttentionArgs<T> args = AttentionArgsOf<T>(mask, q.dim(0), k.dim(0), num_heads, num_kv_heads, head_dim,
+                                                      scale);
       args.q = Ptr<T>(q);
       args.k = Ptr<T>(k);
       args.v = Ptr<T>(v);
       args.out = MutPtr<T>(out);
-      args.kv_len = Ptr<int32_t>(mask.kv_len);
-      args.key_valid = mask.key_valid.defined() ? Ptr<uint8_t>(mask.key_valid) : nullptr;
-      args.tq = tq;
-      args.tk = tk;
-      args.num_heads = num_heads;
-      args.num_kv_heads = num_kv_heads;
-      args.head_dim = head_dim;
-      args.scale = scale;
-      args.tensor_cores = tc_attention_;
-      switch (impl) {
-        case AttentionImpl::kNaive: {
-          float* scores = nullptr;
-          if (tk > 0) {
-            BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, gpu::AttentionNaiveScratchBytes(tq, tk, num_heads)));
-            scores = static_cast<float*>(s);
-          }
-          return Launched(kOp, gpu::AttentionNaive<T>(args, scores, stream()));
-        }
-        case AttentionImpl::kFused: {
-          const size_t limit = ctx_->capturing() ? scratch_bytes_ : std::max(scratch_bytes_, kMaxSplitScratchBytes);
-          gpu::FusedAttentionPlanOptions options;
-          options.min_tiles_per_split = attention_min_tiles_;
-          options.cluster_combine = attention_cluster_combine_;
-          options.cluster_min_blocks = attention_cluster_min_blocks_;
-          const gpu::FusedAttentionPlan plan = gpu::PlanFusedAttention(
-              tq, tk, num_heads, num_kv_heads, head_dim,
-              tc_attention_ && act_ == DType::kBF16 && gpu::MqaOperandsAligned(q.raw(), k.raw(), v.raw(), out.raw()),
-              num_sms_, limit, options);
-          float* partials = nullptr;
-          if (plan.scratch_bytes > 0) {
-            BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, plan.scratch_bytes));
-            partials = static_cast<float*>(s);
-          }
-          return Launched(kOp, gpu::AttentionFused<T>(args, plan, partials, stream()));
-        }
-      }
-      return absl::InvalidArgumentError("Attention: unknown AttentionImpl");
+      return LaunchAttention(kOp, args, impl);
     });
   }
 
@@ -888,8 +852,7 @@ class CudaBackend final : public Backend {
   absl::Status AttentionBatch(absl::Span<const AttentionProblem> problems, int num_heads, int num_kv_heads,
                               int head_dim, float scale, AttentionImpl impl) override {
     constexpr absl::string_view kOp = "AttentionBatch";
-    if (!attention_batch_ || impl != AttentionImpl::kFused || act_ != DType::kBF16 || !tc_attention_ ||
-        problems.size() < 2) {
+    if (!BatchesAttention(impl) || problems.size() < 2) {
       return Backend::AttentionBatch(problems, num_heads, num_kv_heads, head_dim, scale, impl);  // each checks itself
     }
     std::vector<gpu::AttentionBatchProblem> batch;
@@ -909,16 +872,147 @@ class CudaBackend final : public Backend {
       b.tk = p.k.dim(0);
       batch.push_back(b);
     }
+    if (!BatchSupported(batch, num_heads, num_kv_heads, head_dim)) {
+      return Backend::AttentionBatch(problems, num_heads, num_kv_heads, head_dim, scale, impl);
+    }
+    return LaunchAttentionBatch(kOp, batch, num_heads, num_kv_heads, head_dim, scale);
+  }
+
+  // q, k and v read in place as column views of qkv (row stride (NH + 2·NKV)·HD): no split kernel
+  // and nothing written to the workspace q, k, v. Several problems run as AttentionBatch runs them
+  // (one launch of the tensor-core kernel where it applies), otherwise one launch each.
+  absl::Status AttentionOfQkv(const Tensor& qkv, int64_t problems, const AttentionMask& mask, int num_heads,
+                              int num_kv_heads, int head_dim, float scale, AttentionImpl impl, const Tensor& q,
+                              const Tensor& k, const Tensor& v, const Tensor& out) override {
+    constexpr absl::string_view kOp = "AttentionOfQkv";
+    BLURR_RETURN_IF_ERROR(CheckAct(kOp, "qkv", qkv));
+    BLURR_RETURN_IF_ERROR(op_checks::CheckAttentionOfQkv(qkv, problems, mask, num_heads, num_kv_heads, head_dim, scale,
+                                                         impl, q, k, v, out));
+    const int64_t rows = qkv.dim(0);
+    const int64_t t = rows / problems;
+    BLURR_RETURN_IF_ERROR(CheckAttentionCall(kOp, q.Slice(0, t), k.Slice(0, t), v.Slice(0, t), mask, num_heads,
+                                             num_kv_heads, head_dim, scale, impl, out.Slice(0, t)));
+    BLURR_RETURN_IF_ERROR(CheckIntDims(kOp, {rows, qkv.dim(1)}));
+    BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
+    if (t == 0) return absl::OkStatus();
+    ScopedDevice scoped(device_.index);
+    const int64_t width = qkv.dim(1);
+    const int64_t q_width = int64_t{num_heads} * head_dim;
+    const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
+    if (BatchesAttention(impl) && problems >= 2) {
+      std::vector<gpu::AttentionBatchProblem> batch(static_cast<size_t>(problems));
+      const bf16* base = Ptr<bf16>(qkv);
+      for (int64_t i = 0; i < problems; ++i) {
+        gpu::AttentionBatchProblem& b = batch[static_cast<size_t>(i)];
+        b.q = base + i * t * width;
+        b.k = b.q + q_width;
+        b.v = b.k + kv_width;
+        b.out = MutPtr<bf16>(out) + i * t * q_width;
+        b.kv_len = Ptr<int32_t>(mask.kv_len);
+        b.key_valid = mask.key_valid.defined() ? Ptr<uint8_t>(mask.key_valid) : nullptr;
+        b.tq = t;
+        b.tk = t;
+        b.q_row_stride = width;
+        b.kv_row_stride = width;
+      }
+      if (BatchSupported(batch, num_heads, num_kv_heads, head_dim)) {
+        return LaunchAttentionBatch(kOp, batch, num_heads, num_kv_heads, head_dim, scale);
+      }
+    }
+    return WithElementType(act_, [&](auto tag) -> absl::Status {
+      using T = decltype(tag);
+      gpu::AttentionArgs<T> args = AttentionArgsOf<T>(mask, t, t, num_heads, num_kv_heads, head_dim, scale);
+      args.q_row_stride = width;
+      args.kv_row_stride = width;
+      for (int64_t i = 0; i < problems; ++i) {
+        args.q = Ptr<T>(qkv) + i * t * width;
+        args.k = args.q + q_width;
+        args.v = args.k + kv_width;
+        args.out = MutPtr<T>(out) + i * t * q_width;
+        BLURR_RETURN_IF_ERROR(LaunchAttention(kOp, args, impl));
+      }
+      return absl::OkStatus();
+    });
+  }
+
+  // Attention's arguments but the operands (q, k, v, out), from a checked call.
+  template <typename T>
+  gpu::AttentionArgs<T> AttentionArgsOf(const AttentionMask& mask, int64_t tq, int64_t tk, int num_heads,
+                                        int num_kv_heads, int head_dim, float scale) const {
+    gpu::AttentionArgs<T> args;
+    args.kv_len = Ptr<int32_t>(mask.kv_len);
+    args.key_valid = mask.key_valid.defined() ? Ptr<uint8_t>(mask.key_valid) : nullptr;
+    args.tq = tq;
+    args.tk = tk;
+    args.num_heads = num_heads;
+    args.num_kv_heads = num_kv_heads;
+    args.head_dim = head_dim;
+    args.scale = scale;
+    args.tensor_cores = tc_attention_;
+    return args;
+  }
+
+  // One checked problem of at least one query (args complete, row strides included) with `impl`,
+  // on the current device.
+  template <typename T>
+  absl::Status LaunchAttention(absl::string_view kOp, const gpu::AttentionArgs<T>& args, AttentionImpl impl) {
+    switch (impl) {
+      case AttentionImpl::kNaive: {
+        float* scores = nullptr;
+        if (args.tk > 0) {
+          BLURR_ASSIGN_OR_RETURN(void* s,
+                                 Scratch(kOp, gpu::AttentionNaiveScratchBytes(args.tq, args.tk, args.num_heads)));
+          scores = static_cast<float*>(s);
+        }
+        return Launched(kOp, gpu::AttentionNaive<T>(args, scores, stream()));
+      }
+      case AttentionImpl::kFused: {
+        const size_t limit = ctx_->capturing() ? scratch_bytes_ : std::max(scratch_bytes_, kMaxSplitScratchBytes);
+        gpu::FusedAttentionPlanOptions options;
+        options.min_tiles_per_split = attention_min_tiles_;
+        options.cluster_combine = attention_cluster_combine_;
+        options.cluster_min_blocks = attention_cluster_min_blocks_;
+        const bool bf16_operands = tc_attention_ && act_ == DType::kBF16 &&
+                                   gpu::MqaOperandsAligned(args.q, args.k, args.v, args.out) &&
+                                   gpu::MqaRowStridesAligned(args.q_row_stride, args.kv_row_stride);
+        const gpu::FusedAttentionPlan plan =
+            gpu::PlanFusedAttention(args.tq, args.tk, args.num_heads, args.num_kv_heads, args.head_dim,
+                                    bf16_operands, num_sms_, limit, options);
+        float* partials = nullptr;
+        if (plan.scratch_bytes > 0) {
+          BLURR_ASSIGN_OR_RETURN(void* s, Scratch(kOp, plan.scratch_bytes));
+          partials = static_cast<float*>(s);
+        }
+        return Launched(kOp, gpu::AttentionFused<T>(args, plan, partials, stream()));
+      }
+    }
+    return absl::InvalidArgumentError(absl::StrCat(kOp, ": unknown AttentionImpl"));
+  }
+
+  // Whether problems of `impl` may run as one launch of the batched tensor-core kernel.
+  bool BatchesAttention(AttentionImpl impl) const {
+    return attention_batch_ && impl == AttentionImpl::kFused && act_ == DType::kBF16 && tc_attention_;
+  }
+
+  // Whether the batch kernel takes `batch` (at least two problems) in chunks of gpu::kMaxAttentionBatch.
+  static bool BatchSupported(const std::vector<gpu::AttentionBatchProblem>& batch, int num_heads, int num_kv_heads,
+                             int head_dim) {
     const int count = static_cast<int>(batch.size());
     bool launches = count >= 2;
     for (int i = 0; launches && i < count; i += gpu::kMaxAttentionBatch) {
       launches = gpu::AttentionBatchSupported(batch.data() + i, std::min(gpu::kMaxAttentionBatch, count - i),
                                               num_heads, num_kv_heads, head_dim);
     }
-    if (!launches) return Backend::AttentionBatch(problems, num_heads, num_kv_heads, head_dim, scale, impl);
+    return launches;
+  }
+
+  // The checked, supported batch as launches of gpu::kMaxAttentionBatch problems.
+  absl::Status LaunchAttentionBatch(absl::string_view kOp, const std::vector<gpu::AttentionBatchProblem>& batch,
+                                    int num_heads, int num_kv_heads, int head_dim, float scale) {
     BLURR_RETURN_IF_ERROR(CheckGridHeads(kOp, num_heads));
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     ScopedDevice scoped(device_.index);
+    const int count = static_cast<int>(batch.size());
     for (int i = 0; i < count; i += gpu::kMaxAttentionBatch) {
       const int n = std::min(gpu::kMaxAttentionBatch, count - i);
       const gpu::AttentionBatchPlan plan = gpu::PlanAttentionBatch(

@@ -203,7 +203,8 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
   cudaError_t launched = cudaSuccess;
   bool tensor_cores = false;
   if constexpr (std::is_same_v<T, bf16>) {
-    tensor_cores = MqaTensorCoreAttention(args.tensor_cores && MqaOperandsAligned(args.q, args.k, args.v, args.out),
+    tensor_cores = MqaTensorCoreAttention(args.tensor_cores && MqaOperandsAligned(args.q, args.k, args.v, args.out) &&
+                                              MqaRowStridesAligned(args.q_row_stride, args.kv_row_stride),
                                           args.num_heads, args.num_kv_heads, args.head_dim);
   }
   // Only the tensor-core kernel merges its splits in a cluster (the plan was made for it).

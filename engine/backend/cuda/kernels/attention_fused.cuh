@@ -91,8 +91,9 @@ __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constan
   const int tid = threadIdx.x;
   const int h = blockIdx.y;
   const int g = h / (a.num_heads / a.num_kv_heads);
-  const int64_t q_stride = int64_t{a.num_heads} * HD;
-  const int64_t kv_stride = int64_t{a.num_kv_heads} * HD;
+  const int64_t q_stride = a.q_row_stride;
+  const int64_t kv_stride = a.kv_row_stride;
+  const int64_t out_stride = int64_t{a.num_heads} * HD;
   const int64_t i0 = static_cast<int64_t>(blockIdx.x) * kBM;
 
   if (tid < kBM) {
@@ -232,7 +233,7 @@ __global__ void __launch_bounds__(256) FlashAttentionKernel(const __grid_constan
     if (p.num_splits == 1) {
       const float l = row_l[row];
       const float inv = l > 0.0f ? 1.0f / l : 0.0f;
-      T* out = a.out + i * q_stride + int64_t{h} * HD;
+      T* out = a.out + i * out_stride + int64_t{h} * HD;
 #pragma unroll
       for (int c = 0; c < kCols; ++c) {
         const int col = o_col + 16 * c;
@@ -264,7 +265,7 @@ cudaError_t LaunchFlash(const AttentionArgs<T>& args, const FusedAttentionPlan& 
     return cudaErrorInvalidValue;
   }
   FlashParams<T> p;
-  p.a = args;
+  p.a = WithRowStrides(args);
   p.num_splits = plan.num_splits;
   p.tiles_per_split = plan.num_splits > 1 ? plan.tiles_per_split : static_cast<int>(k_tiles);
   p.partial_o = nullptr;

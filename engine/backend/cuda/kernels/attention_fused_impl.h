@@ -51,6 +51,10 @@ inline bool MqaOperandsAligned(const void* q, const void* k, const void* v, cons
            reinterpret_cast<uintptr_t>(out)) %
           16) == 0;
 }
+// ... and row strides (AttentionArgs', 0 for dense) of whole 16-byte units.
+inline bool MqaRowStridesAligned(int64_t q_row_stride, int64_t kv_row_stride) {
+  return q_row_stride % 8 == 0 && kv_row_stride % 8 == 0;
+}
 int64_t MqaAttentionBlocks(int64_t tq, int num_heads, int num_kv_heads);
 size_t MqaAttentionSmemBytes(int head_dim);
 cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,

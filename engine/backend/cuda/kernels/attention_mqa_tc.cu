@@ -31,6 +31,9 @@ cudaError_t BaseMqaParams(const AttentionArgs<bf16>& args, int rows_per_block, M
   p->num_heads = args.num_heads;
   p->num_kv_heads = args.num_kv_heads;
   p->group = group;
+  const AttentionArgs<bf16> strided = WithRowStrides(args);
+  p->q_row = strided.q_row_stride;
+  p->kv_row = strided.kv_row_stride;
   p->scale = args.scale;
   p->num_splits = 1;
   return cudaSuccess;
@@ -223,6 +226,7 @@ struct MqaBatchEntry {
   bf16* out;
   const int32_t* kv_len;
   const uint8_t* key_valid;
+  int64_t q_row, kv_row;
   int tq, tk;
   int block0;
 };
@@ -250,6 +254,8 @@ __global__ void __launch_bounds__(kThreads) MqaFlashBatchKernel(const __grid_con
   p.out = e.out;
   p.kv_len = e.kv_len;
   p.key_valid = e.key_valid;
+  p.q_row = e.q_row;
+  p.kv_row = e.kv_row;
   p.tq = e.tq;
   p.tk = e.tk;
   const int r0 = (x - e.block0) * kRows;
@@ -287,8 +293,17 @@ cudaError_t LaunchMqaBatch(const AttentionBatchProblem* problems, int count, int
     if (pr.tq < 1 || rows > INT32_MAX || pr.tk < 0 || pr.tk > INT32_MAX) return cudaErrorInvalidValue;
     // With one split it must reach every key of every problem.
     if (plan.num_splits == 1 && int64_t{plan.tiles_per_split} * kKeys < pr.tk) return cudaErrorInvalidValue;
-    bp.entry[i] = MqaBatchEntry{pr.q, pr.k, pr.v, pr.out, pr.kv_len, pr.key_valid, static_cast<int>(pr.tq),
-                                static_cast<int>(pr.tk), static_cast<int>(blocks)};
+    bp.entry[i] = MqaBatchEntry{pr.q,
+                                pr.k,
+                                pr.v,
+                                pr.out,
+                                pr.kv_len,
+                                pr.key_valid,
+                                pr.q_row_stride != 0 ? pr.q_row_stride : int64_t{num_heads} * HD,
+                                pr.kv_row_stride != 0 ? pr.kv_row_stride : int64_t{num_kv_heads} * HD,
+                                static_cast<int>(pr.tq),
+                                static_cast<int>(pr.tk),
+                                static_cast<int>(blocks)};
     blocks += (rows + kRows - 1) / kRows;
     if (blocks > INT32_MAX) return cudaErrorInvalidValue;
   }
@@ -352,7 +367,9 @@ bool AttentionBatchSupported(const AttentionBatchProblem* problems, int count, i
   for (int i = 0; i < count; ++i) {
     const AttentionBatchProblem& p = problems[i];
     if (p.tq < 1 || p.tk < 0 || p.tq * group > INT32_MAX || p.tk > INT32_MAX) return false;
-    if (!MqaOperandsAligned(p.q, p.k, p.v, p.out)) return false;
+    if (!MqaOperandsAligned(p.q, p.k, p.v, p.out) || !MqaRowStridesAligned(p.q_row_stride, p.kv_row_stride)) {
+      return false;
+    }
     blocks += (p.tq * group + kRows - 1) / kRows;
   }
   return blocks <= INT32_MAX;

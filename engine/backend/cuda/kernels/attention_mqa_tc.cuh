@@ -68,6 +68,7 @@ struct MqaParams {
   const uint8_t* key_valid;
   int tq, tk, num_heads, num_kv_heads;
   int group;  // query heads per KV head (G)
+  int64_t q_row, kv_row;  // elements from one row of q (of k and v) to the next
   float scale;
   int num_splits, tiles_per_split;
   float* partial_o;   // split-KV partials in global scratch (num_splits > 1, no cluster combine)
@@ -95,10 +96,16 @@ __device__ __forceinline__ uint32_t LoadByte(const uint8_t* p) {
   return v;
 }
 
-// Folded row r of KV head `kv_head` is query r / G, head kv_head·G + r % G: its row of q and out
-// (both [Tq, NH·HD]).
+// Folded row r of KV head `kv_head` is query r / G, head kv_head·G + r % G: its row of out
+// ([Tq, NH·HD], in units of HD elements).
 __device__ __forceinline__ int64_t FoldedQueryRow(const MqaParams& p, int kv_head, int r) {
   return static_cast<int64_t>(r / p.group) * p.num_heads + kv_head * p.group + r % p.group;
+}
+
+// ... and the element offset of its head in q (rows p.q_row apart).
+template <int HD>
+__device__ __forceinline__ int64_t FoldedQueryOffset(const MqaParams& p, int kv_head, int r) {
+  return static_cast<int64_t>(r / p.group) * p.q_row + static_cast<int64_t>(kv_head * p.group + r % p.group) * HD;
 }
 
 // The prologue for a block of R folded rows from r0 run by kBlockThreads threads (`tid` this
@@ -135,7 +142,7 @@ __device__ __forceinline__ void MqaPrologue(const MqaParams& p, int r0, int kv_h
 #pragma unroll
     for (int r = r_first; r < R; r += kRowStep) {
       const bool in = r0 + r < rows_total;
-      const bf16* src = in ? p.q + (static_cast<int64_t>(i) * p.num_heads + head0 + u) * HD + c : p.q;
+      const bf16* src = in ? p.q + static_cast<int64_t>(i) * p.q_row + static_cast<int64_t>(head0 + u) * HD + c : p.q;
       CpAsync16(qs + r * kStride + c, src, in);
       i += step_i;
       u += step_u;
@@ -150,7 +157,7 @@ __device__ __forceinline__ void MqaPrologue(const MqaParams& p, int r0, int kv_h
       const int r = e / kChunks;
       const int c = (e % kChunks) * 8;
       const bool in = r0 + r < rows_total;
-      CpAsync16(qs + r * kStride + c, p.q + FoldedQueryRow(p, kv_head, in ? r0 + r : rows_total - 1) * HD + c, in);
+      CpAsync16(qs + r * kStride + c, p.q + FoldedQueryOffset<HD>(p, kv_head, in ? r0 + r : rows_total - 1) + c, in);
     }
   }
   CpAsyncCommit();
@@ -161,8 +168,8 @@ __device__ __forceinline__ void MqaPrologue(const MqaParams& p, int r0, int kv_h
   sync.Sync();
 }
 
-// Keys j0 .. j0 + kTileKeys - 1 of KV head `kv_head` (key j is row j·NKV + kv_head of k and v,
-// [Tk, NKV·HD]) into kd / vd (row stride kStride) by cp.async, the copies spread over kCopiers
+// Keys j0 .. j0 + kTileKeys - 1 of KV head `kv_head` (key j: columns kv_head·HD.. of row j of k
+// and v, rows p.kv_row apart) into kd / vd (row stride kStride) by cp.async, the copies spread over kCopiers
 // threads (`copier` is this thread's index among them); keys at or past `limit` are zero-filled
 // without a read. Closes the group.
 template <int HD, int kStride, int kTileKeys, int kCopiers>
@@ -173,9 +180,10 @@ __device__ __forceinline__ void StageKvTile(const MqaParams& p, int kv_head, int
     const int r = e / (HD / 8);
     const int c = (e % (HD / 8)) * 8;
     const bool in = j0 + r < limit;
-    const int64_t j = static_cast<int64_t>(min(j0 + r, p.tk - 1)) * p.num_kv_heads + kv_head;  // read only if in
-    CpAsync16(kd + r * kStride + c, p.k + j * HD + c, in);
-    CpAsync16(vd + r * kStride + c, p.v + j * HD + c, in);
+    // Read only if in.
+    const int64_t j = static_cast<int64_t>(min(j0 + r, p.tk - 1)) * p.kv_row + static_cast<int64_t>(kv_head) * HD;
+    CpAsync16(kd + r * kStride + c, p.k + j + c, in);
+    CpAsync16(vd + r * kStride + c, p.v + j + c, in);
   }
   CpAsyncCommit();
 }

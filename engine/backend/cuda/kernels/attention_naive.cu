@@ -30,8 +30,8 @@ __global__ void __launch_bounds__(kThreads) NaiveScoresKernel(AttentionArgs<T> a
   const int h = blockIdx.z;
   const int g = h / (a.num_heads / a.num_kv_heads);
   const int hd = a.head_dim;
-  const int64_t q_stride = int64_t{a.num_heads} * hd;
-  const int64_t kv_stride = int64_t{a.num_kv_heads} * hd;
+  const int64_t q_stride = a.q_row_stride;
+  const int64_t kv_stride = a.kv_row_stride;
   const int64_t i0 = static_cast<int64_t>(blockIdx.y) * kTile;
   const int64_t j0 = static_cast<int64_t>(blockIdx.x) * kTile;
   const int tx = threadIdx.x % kTile;  // key within the tile
@@ -81,8 +81,8 @@ __global__ void __launch_bounds__(kThreads) NaivePvKernel(AttentionArgs<T> a, co
   const int h = blockIdx.z;
   const int g = h / (a.num_heads / a.num_kv_heads);
   const int hd = a.head_dim;
-  const int64_t q_stride = int64_t{a.num_heads} * hd;
-  const int64_t kv_stride = int64_t{a.num_kv_heads} * hd;
+  const int64_t out_stride = int64_t{a.num_heads} * hd;
+  const int64_t kv_stride = a.kv_row_stride;
   const int64_t i0 = static_cast<int64_t>(blockIdx.y) * kTile;
   const int d0 = blockIdx.x * kTile;
   const int tx = threadIdx.x % kTile;  // head-dim column within the tile
@@ -123,7 +123,7 @@ __global__ void __launch_bounds__(kThreads) NaivePvKernel(AttentionArgs<T> a, co
 #pragma unroll
   for (int r = 0; r < kRowsPerThread; ++r) {
     const int64_t i = i0 + ty + 8 * r;
-    if (i < a.tq) a.out[i * q_stride + int64_t{h} * hd + d] = FromFloat<T>(acc[r]);
+    if (i < a.tq) a.out[i * out_stride + int64_t{h} * hd + d] = FromFloat<T>(acc[r]);
   }
 }
 
@@ -134,7 +134,8 @@ size_t AttentionNaiveScratchBytes(int64_t tq, int64_t tk, int num_heads) {
 }
 
 template <typename T>
-cudaError_t AttentionNaive(const AttentionArgs<T>& args, float* scores, cudaStream_t stream) {
+cudaError_t AttentionNaive(const AttentionArgs<T>& dense_or_strided, float* scores, cudaStream_t stream) {
+  const AttentionArgs<T> args = WithRowStrides(dense_or_strided);
   if (args.tq <= 0 || args.num_heads <= 0 || args.head_dim <= 0) return cudaSuccess;
   if (args.num_kv_heads <= 0 || args.num_heads % args.num_kv_heads != 0) return cudaErrorInvalidValue;
   const int64_t q_tiles = (args.tq + kTile - 1) / kTile;

@@ -181,10 +181,23 @@ struct AttentionArgs {
   int num_kv_heads = 0;
   int head_dim = 0;
   float scale = 1.0f;
+  // Elements from one row of q to the next, and of k and v (one stride for both); 0 means dense
+  // (NH·HD, NKV·HD). Larger strides read q, k and v as column views of a fused q|k|v projection
+  // [T, (NH + 2·NKV)·HD] without splitting it. out is always dense [Tq, NH·HD].
+  int64_t q_row_stride = 0;
+  int64_t kv_row_stride = 0;
   // AttentionFused may run the tensor-core MQA kernel (bf16, one KV head, head dim 128 / 256,
   // aligned operands); false keeps the SIMT kernel for every problem.
   bool tensor_cores = true;
 };
+
+// args with its zero row strides replaced by the dense ones (what the kernels read).
+template <typename T>
+AttentionArgs<T> WithRowStrides(AttentionArgs<T> args) {
+  if (args.q_row_stride == 0) args.q_row_stride = int64_t{args.num_heads} * args.head_dim;
+  if (args.kv_row_stride == 0) args.kv_row_stride = int64_t{args.num_kv_heads} * args.head_dim;
+  return args;
+}
 
 // Scratch the naive attention needs: the F32 scores [NH, Tq, Tk].
 size_t AttentionNaiveScratchBytes(int64_t tq, int64_t tk, int num_heads);
@@ -252,6 +265,8 @@ struct AttentionBatchProblem {
   const uint8_t* key_valid = nullptr;  // [tk] or null
   int64_t tq = 0;
   int64_t tk = 0;
+  int64_t q_row_stride = 0;  // as AttentionArgs': 0 means dense
+  int64_t kv_row_stride = 0;
 };
 // Whether the batch kernel takes these problems: a head layout and head dim of the tensor-core
 // kernel, 1..kMaxAttentionBatch problems each of at least one query, operands 16-byte aligned,

@@ -1363,6 +1363,68 @@ TEST_F(CpuBackendTest, AttentionRejectsBadArguments) {
       {"Attention", "q", "bf16"});
 }
 
+// AttentionOfQkv is SplitQkvRope without positions, then each problem's Attention over its own rows
+// (SigLIP's images of one layer): the same bits, and each problem sees only its own keys.
+TEST_F(CpuBackendTest, AttentionOfQkvIsTheSplitThenEachProblemsAttention) {
+  for (HeadShape hs : {HeadShape{2, 2, 72}, HeadShape{4, 2, 16}, HeadShape{3, 1, 20}}) {
+    for (int64_t problems : {1, 3}) {
+      SCOPED_TRACE(absl::StrCat("NH=", hs.nh, " NKV=", hs.nkv, " HD=", hs.hd, " problems=", problems));
+      const int64_t t = 13, rows = problems * t;
+      const int64_t qw = int64_t{hs.nh} * hs.hd, kvw = int64_t{hs.nkv} * hs.hd;
+      const Tensor qkv = Random({rows, qw + 2 * kvw});
+      std::vector<int32_t> kv_len(static_cast<size_t>(t));
+      for (int32_t& l : kv_len) l = static_cast<int32_t>(rng_.NextU64() % (t + 1));
+      std::vector<uint8_t> key_valid(static_cast<size_t>(t));
+      for (uint8_t& v : key_valid) v = static_cast<uint8_t>(rng_.NextU64() % 4 != 0);
+      const AttentionMask mask{I32(kv_len), U8(key_valid)};
+      const float scale = 1.0f / std::sqrt(static_cast<float>(hs.hd));
+      Guarded out = Output({rows, qw});
+      const Tensor q = Alloc(DType::kF32, {rows, qw}), k = Alloc(DType::kF32, {rows, kvw}),
+                   v = Alloc(DType::kF32, {rows, kvw});
+      ASSERT_TRUE(backend_->AttentionOfQkv(qkv, problems, mask, hs.nh, hs.nkv, hs.hd, scale, AttentionImpl::kFused, q,
+                                           k, v, out.out)
+                      .ok());
+      ExpectGuardsIntact(out);
+      const Tensor q2 = Alloc(DType::kF32, {rows, qw}), k2 = Alloc(DType::kF32, {rows, kvw}),
+                   v2 = Alloc(DType::kF32, {rows, kvw});
+      ASSERT_TRUE(backend_->SplitQkvRope(qkv, Tensor(), hs.nh, hs.nkv, hs.hd, 0.0f, q2, k2, v2).ok());
+      for (int64_t i = 0; i < problems; ++i) {
+        const Tensor qi = q2.Slice(i * t, (i + 1) * t), ki = k2.Slice(i * t, (i + 1) * t),
+                     vi = v2.Slice(i * t, (i + 1) * t);
+        const Tensor alone = Alloc(DType::kF32, {t, qw});
+        ASSERT_TRUE(
+            backend_->Attention(qi, ki, vi, mask, hs.nh, hs.nkv, hs.hd, scale, AttentionImpl::kFused, alone).ok());
+        EXPECT_EQ(std::memcmp(alone.raw(), out.out.Slice(i * t, (i + 1) * t).raw(), alone.nbytes()), 0)
+            << "problem " << i;
+        ExpectClose(alone, RefAttention(qi, ki, vi, kv_len, &key_valid, hs.nh, hs.nkv, hs.hd, scale));
+      }
+    }
+  }
+}
+
+TEST_F(CpuBackendTest, AttentionOfQkvRejectsBadArguments) {
+  const int64_t t = 5, qw = 32, kvw = 16;  // NH 2, NKV 1, HD 16
+  const Tensor qkv = Random({2 * t, qw + 2 * kvw});
+  const Tensor q = Alloc(DType::kF32, {2 * t, qw}), k = Alloc(DType::kF32, {2 * t, kvw}),
+               v = Alloc(DType::kF32, {2 * t, kvw});
+  Tensor out = Alloc(DType::kF32, {2 * t, qw});
+  const AttentionMask mask{I32(std::vector<int32_t>(t, t)), {}};
+  const auto run = [&](const Tensor& x, int64_t problems, const AttentionMask& m, int nkv, const Tensor& o) {
+    return backend_->AttentionOfQkv(x, problems, m, 2, nkv, 16, 0.25f, AttentionImpl::kNaive, q, k, v, o);
+  };
+  EXPECT_TRUE(run(qkv, 2, mask, 1, out).ok());
+  ExpectInvalid(run(qkv, 0, mask, 1, out), {"AttentionOfQkv", "problems"});
+  ExpectInvalid(run(qkv, 3, mask, 1, out), {"AttentionOfQkv", "10 rows", "problems"});
+  ExpectInvalid(run(Random({2 * t, qw + kvw}), 2, mask, 1, out), {"AttentionOfQkv", "qkv"});
+  ExpectInvalid(run(qkv, 2, mask, 1, Alloc(DType::kF32, {2 * t, qw + 1})), {"AttentionOfQkv", "out"});
+  ExpectInvalid(run(qkv, 2, AttentionMask{I32(std::vector<int32_t>(2 * t, t)), {}}, 1, out),
+                {"AttentionOfQkv", "each problem of 5 rows", "kv_len"});
+  ExpectInvalid(run(qkv, 1, mask, 1, out), {"AttentionOfQkv", "each problem of 10 rows", "kv_len"});
+  ExpectInvalid(backend_->AttentionOfQkv(qkv, 2, mask, 2, 1, 16, 0.25f, AttentionImpl::kNaive,
+                                         Alloc(DType::kF32, {t, qw}), k, v, out),
+                {"AttentionOfQkv", "q"});
+}
+
 // ---- vision: patch embedding and image preprocessing -------------------------------------------
 
 TEST_F(CpuBackendTest, PatchEmbedMatchesDirectConvolution) {
