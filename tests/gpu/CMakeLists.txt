@@ -10,9 +10,6 @@ if(TARGET blurr_backend_cuda)
   blurr_add_test(cuda_decoder_layer_test
     SOURCES cuda_decoder_layer_test.cc
     LIBS blurr_backend_cuda blurr_backend_cpu CUDA::cudart absl::strings)
-  blurr_add_test(cuda_gemm_smallm_test
-    SOURCES cuda_gemm_smallm_test.cc
-    LIBS blurr_backend_cuda CUDA::cudart absl::strings)
   blurr_add_test(pi0_cuda_act_test
     SOURCES pi0_cuda_act_test.cc
     LIBS blurr_backend_cuda blurr_backend_cpu blurr_model blurr_loader CUDA::cudart absl::strings)

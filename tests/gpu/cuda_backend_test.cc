@@ -462,7 +462,7 @@ TEST_P(CudaOpTest, GemmOnUnalignedRowViews) {
 
 // GEMMs of at most 64 rows (the action expert's M = 51 and the time MLP's) at awkward tilings, for
 // each epilogue and output mode.
-TEST_P(CudaOpTest, GemmAtSmallMShapes) {
+TEST_P(CudaOpTest, GemmOfAtMost64RowsAtAwkwardTilings) {
   const GemmShape shapes[] = {{1, 32, 32},      {7, 96, 64},      {8, 160, 1024},  {9, 2560, 1024},
                               {51, 1024, 4096}, {51, 8192, 1024}, {64, 224, 2048}, {33, 32, 4096},
                               {51, 48, 8192},   {3, 16, 96}};
@@ -1045,7 +1045,7 @@ TEST(CudaLtAutotuneTest, EachMBucketIsTimedOnceAndItsChoiceServesItsOtherMs) {
 // cuBLASLt accepts split-K variants of its heuristic's picks, the timing may choose one, and every
 // result matches the reference: the o and down projections accumulating into the residual, the
 // gate/up projection with a bias.
-TEST(CudaLtSplitKTest, SmallMPlansTimeSplitKVariantsAndResultsMatch) {
+TEST(CudaLtSplitKTest, ExpertShapePlansTimeSplitKVariantsAndResultsMatch) {
   BLURR_SKIP_WITHOUT_CUDA();
   SwitchPair backends = OffAndDefault("BLURR_CUDA_LT_SPLIT_K");
   ASSERT_TRUE(backends.off.ok()) << backends.off.status();
@@ -1136,7 +1136,7 @@ TEST(CudaTcAttentionSwitchTest, EnvironmentSelectsTheKernelAndBothMatch) {
   }
 }
 
-// cuBLASLt plans (M = 65: above the small-M kernel's reach, so bf16 takes cuBLASLt too).
+// cuBLASLt plans (M = 65) are made once per problem and then reused.
 TEST_P(CudaOpTest, GemmPlansAreCachedNotRecreated) {
   const Tensor x = Dev({65, 64}, Rand(65 * 64)), w = Dev({48, 64}, Rand(48 * 64, 0.1f)), b = Dev({48}, Rand(48));
   Tensor y = cuda_->Allocate(dt(), {65, 48}).value();

@@ -267,11 +267,7 @@ TEST_F(CudaDecoderLayerTest, ABadCacheRangeIsInvalidArgument) {
 // layer's into h). At every shape and slice count (fewer run where the slices would not be
 // multiples of 8 elements), with h on entry (h_ready) and without, the layer matches the CPU
 // reference's x and h, and its graph replay is bitwise its eager run. S = 0 is the plain
-// composition with the carried norm. BLURR_CUDA_SMALLM_GEMM=1: the four projections on
-// gpu::SmallMGemm (every case's shapes), its slices reduced the same way (q|k|v's by the split
-// kernel), at any S; with BLURR_CUDA_SMALLM_OPS some of them only; with BLURR_CUDA_SMALLM_ROTATE=1
-// its q|k|v in one slice, split and rotated in its epilogue; BLURR_CUDA_SMALLM_NARROW: those
-// projections in blocks of 32 weight rows.
+// composition with the carried norm.
 TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheReference) {
   Rng rng(2026'12'23);
   for (const LayerCase& c : Cases()) {
@@ -288,26 +284,14 @@ TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheRefer
     ASSERT_TRUE(cpu->DecoderLayer(ref_lt.op).ok());
     const LayerResult ref = Read(*cpu, ref_lt.op, c.t);
     const std::vector<float> ref_h = Download(*cpu, ref_lt.op.h);
-    for (const auto& [splits, smallm, smallm_ops, rotate, narrow] :
-         {std::tuple{"0", "0", "15", "0", "0"}, std::tuple{"1", "0", "15", "0", "0"},
-          std::tuple{"4", "0", "15", "0", "0"}, std::tuple{"16", "0", "15", "0", "0"},
-          std::tuple{"4", "1", "15", "0", "0"}, std::tuple{"0", "1", "15", "0", "0"},
-          std::tuple{"4", "1", "5", "0", "0"}, std::tuple{"4", "1", "10", "0", "0"},
-          std::tuple{"4", "1", "15", "1", "0"}, std::tuple{"0", "1", "1", "1", "0"},
-          std::tuple{"4", "1", "15", "1", "15"}, std::tuple{"4", "1", "15", "0", "15"},
-          std::tuple{"4", "1", "15", "1", "1"}}) {
+    for (const char* splits : {"0", "1", "4", "16"}) {
       LayerResult eager_ready;
       std::vector<float> eager_ready_h;
       for (const auto& [ready, graph] : {std::pair{false, false}, std::pair{true, false}, std::pair{true, true}}) {
         const std::string what =
-            absl::StrCat(c.name, " S=", splits, " few-row GEMM ", smallm, " ops ", smallm_ops, " rotate ", rotate,
-                         " narrow ", narrow, ready ? " h_ready" : "", graph ? " (graph)" : "");
+            absl::StrCat(c.name, " S=", splits, ready ? " h_ready" : "", graph ? " (graph)" : "");
         const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");  // the same cuBLASLt picks in every backend
         const ScopedEnv env("BLURR_CUDA_SPLIT_RESIDUAL", splits);
-        const ScopedEnv smallm_env("BLURR_CUDA_SMALLM_GEMM", smallm);
-        const ScopedEnv smallm_ops_env("BLURR_CUDA_SMALLM_OPS", smallm_ops);
-        const ScopedEnv rotate_env("BLURR_CUDA_SMALLM_ROTATE", rotate);
-        const ScopedEnv narrow_env("BLURR_CUDA_SMALLM_NARROW", narrow);
         auto cuda = CreateCudaBackend(0, DType::kBF16);
         ASSERT_TRUE(cuda.ok()) << cuda.status();
         LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, /*rope_table=*/true);

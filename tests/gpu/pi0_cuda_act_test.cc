@@ -5,9 +5,9 @@
 // stack and a 1024-token vocabulary to keep the CPU side affordable), with 1, 2 and 3 cameras
 // (the others absent) and each preset's options (baseline, pi0, blurr). The CPU runs the same
 // options in fp32 with graphs off. BF16 runs on two backends: the default one and one with the
-// other setting of the attention's switches (the cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE,
-// and the batch attention kernel,
-// BLURR_CUDA_ATTN_BATCH, which serves several cameras and batches of robots), so whichever is the
+// other setting of each switch (the attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE;
+// the batch attention kernel, BLURR_CUDA_ATTN_BATCH, which serves several cameras and batches of
+// robots; the decoder layer's K-split o and down, BLURR_CUDA_SPLIT_RESIDUAL), so whichever is the
 // default, the whole Act is checked through both.
 #include <cmath>
 #include <cstdio>
@@ -74,8 +74,6 @@ bool On(const Backend& backend, bool CudaBackendInfo::*field) {
 constexpr std::pair<const char*, bool CudaBackendInfo::*> kOnOffSwitches[] = {
     {"BLURR_CUDA_ATTN_CLUSTER_COMBINE", &CudaBackendInfo::attention_cluster_combine},
     {"BLURR_CUDA_ATTN_BATCH", &CudaBackendInfo::attention_batch},
-    {"BLURR_CUDA_SMALLM_GEMM", &CudaBackendInfo::smallm_gemm},
-    {"BLURR_CUDA_SMALLM_ROTATE", &CudaBackendInfo::smallm_rotate},
 };
 
 // A K-split count of a CUDA backend (a CudaBackendInfo field), -1 for any other backend.

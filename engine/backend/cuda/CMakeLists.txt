@@ -16,7 +16,6 @@ add_library(blurr_backend_cuda
   kernels/attention_naive.cu
   kernels/elementwise.cu
   kernels/gemm_fallback.cu
-  kernels/gemm_smallm.cu
   kernels/image.cu
   kernels/norm.cu
   kernels/rope.cu

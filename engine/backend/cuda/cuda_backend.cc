@@ -86,22 +86,6 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            through DecoderLayerOp::h): no cuBLASLt split-K reduce, no separate
 //                            RmsNorm (default 4; 0 turns it off. H200, session 19: pi0 11.25-11.34
 //                            ms against 11.93 off; S = 2, 8, 16: 11.58, 11.42, 11.63)
-//   BLURR_CUDA_SMALLM_GEMM   bf16 DecoderLayer of at most 64 rows (the expert's denoise) runs its four
-//                            projections on gpu::SmallMGemm (weights read before the kernel ahead
-//                            ends; q|k|v, o and down as its K-slices into the split kernel and
-//                            ResidualNorm, gate|up with the gate in its epilogue) where it takes the
-//                            shapes, with the residual split on (off until measured: session 20)
-//   BLURR_CUDA_SMALLM_PDL    those launches as programmatic dependents (on; off: ordinary launches)
-//   BLURR_CUDA_SMALLM_OPS    0-15, which projections take it: the sum of 1 q|k|v, 2 o, 4 gate|up,
-//                            8 down (default 15: all)
-//   BLURR_CUDA_SMALLM_ROTATE with the few-row GEMM's q|k|v: one slice, split and rotated in its
-//                            epilogue (no split kernel; off until measured: session 21)
-//   BLURR_CUDA_SMALLM_NARROW 0-15, the projections (BLURR_CUDA_SMALLM_OPS's bits) it runs in blocks of
-//                            32 weight rows instead of 64: twice the blocks, each half the work, and
-//                            for the K-sliced ones half the slices (default 0)
-// The DecoderLayer projections that may run on gpu::SmallMGemm (BLURR_CUDA_SMALLM_OPS's bits).
-constexpr int kSmallMQkv = 1, kSmallMO = 2, kSmallMGateUp = 4, kSmallMDown = 8;
-constexpr int kSmallMAll = kSmallMQkv | kSmallMO | kSmallMGateUp | kSmallMDown;
 
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
@@ -395,8 +379,6 @@ class CudaBackend final : public Backend {
     info.attention_batch = attention_batch_;
     info.attention_batch_launches = attention_batch_launches_;
     info.split_residual = split_residual_;
-    info.smallm_gemm = smallm_gemm_;
-    info.smallm_rotate = smallm_rotate_;
     return info;
   }
 
@@ -1150,11 +1132,11 @@ class CudaBackend final : public Backend {
   // y in act_ or F32. The device is current. Takes scratch to convert an F32 x (to act_) or a bias
   // of another dtype than y, for the normalized x and for the gated epilogue's [M, N] product.
   //
-  // Which GEMM runs: cuBLASLt, else the fallback kernel for what cuBLASLt declines. Two kernels of
-  // our own for the action expert's small-M GEMMs lost to cuBLASLt in the Act and were removed: a
-  // small-M kernel (gemm_small_m.cu, sessions 7-16; in git history before `Remove the opt-in
-  // small-M GEMM`) and a weight-streaming one (gemm_stream.cu, sessions 17-18; before `Remove the
-  // opt-in weight-streaming GEMM`).
+  // Which GEMM runs: cuBLASLt, else the fallback kernel for what cuBLASLt declines. Three kernels
+  // of our own for the action expert's small-M GEMMs lost to cuBLASLt in the Act and were removed:
+  // a cluster split-K one (sessions 7-16; in git history before `Remove the opt-in small-M GEMM`),
+  // a weight-streaming one (gemm_stream.cu, sessions 17-18; before `Remove the opt-in
+  // weight-streaming GEMM`) and a weight-prefetching one (sessions 20-22, removed in session 22).
   absl::Status RunGemm(absl::string_view op, const void* x, DType x_dtype, const void* w, const void* bias,
                        DType bias_dtype, int64_t m, int64_t n, int64_t k, GemmEpilogue epilogue, GemmOutput output,
                        void* y, DType y_dtype, const GemmNorm* norm = nullptr) {
@@ -1215,22 +1197,14 @@ class CudaBackend final : public Backend {
   // fp32 partials, each reduced into the residual by one ResidualNorm that also writes the norm
   // after it: the MLP's into op.q's storage (free after the attention; NH·HD >= W), the next
   // layer's into op.h. Per layer-step that is cuBLASLt's split-K reduce and one RmsNorm fewer.
-  // With BLURR_CUDA_SMALLM_GEMM the projections it takes run on gpu::SmallMGemm (the layer's
-  // weights are constants, which that kernel reads before the kernel ahead ends): q|k|v (from h)
-  // and, on the split path, o and down as its K-slices, gate|up gated in its epilogue.
   absl::Status ComposedDecoderLayer(const DecoderLayerOp& op) {
     BLURR_RETURN_IF_ERROR(op_checks::CheckDecoderLayerRows(op));
     const int64_t t = op.x.dim(0), width = op.x.dim(1);
     const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
     const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
-    // The projection reads h when it holds the norm, or when the few-row GEMM wants it there.
-    const bool qkv_small = op.h.defined() && op.qkv_w.rank() == 2 &&
-                           SmallMSplits(kSmallMQkv, op.h.raw(), op.qkv_w.raw(), t, op.qkv_w.dim(0), width) > 0;
-    if (op.h_ready || qkv_small) {  // qkv_small: bf16 and h defined
-      if (!op.h_ready) BLURR_RETURN_IF_ERROR(RmsNorm(op.x, op.attn_norm, op.eps, op.h));
+    if (op.h_ready) {  // the projection reads h, which holds the norm
       BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
-                                          op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows,
-                                          kSmallMQkv));
+                                          op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
     } else {
       BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
                                            op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
@@ -1238,8 +1212,7 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows),
                                     op.mask, op.num_heads, op.num_kv_heads, op.head_dim, op.scale, op.attention,
                                     op.attn));
-    // The few-row GEMM's o and down are K-slices too: its switch takes this path at any S.
-    const bool split = (split_residual_ > 0 || smallm_gemm_) && act_ == DType::kBF16 && op.q.numel() >= t * width &&
+    const bool split = split_residual_ > 0 && act_ == DType::kBF16 && op.q.numel() >= t * width &&
                        op.o_w.rank() == 2 && op.o_w.dim(0) == width && op.down_w.rank() == 2 &&
                        op.down_w.dim(0) == width &&
                        gpu::ResidualNormTakes(width, {op.x.raw(), op.ffw_norm.raw(), op.q.raw()}) &&
@@ -1254,29 +1227,17 @@ class CudaBackend final : public Backend {
     BLURR_ASSIGN_OR_RETURN(const Tensor mlp_in, Tensor::FromStorage(op.q.storage(), op.q.byte_offset(), act_,
                                                                     {t, width}));
     BLURR_RETURN_IF_ERROR(SplitResidual("DecoderLayer o", op.attn, op.o_w, op.x, op.ffw_norm, op.eps, mlp_in,
-                                        std::max(split_residual_, 1), kSmallMO));
-    const int64_t f = op.gate_up_w.rank() == 2 ? op.gate_up_w.dim(0) / 2 : 0;
-    if (op.act.rank() == 2 && op.act.dim(0) == t && op.act.dim(1) == f && gpu::Aligned16(op.act.raw()) &&
-        SmallMSplits(kSmallMGateUp, mlp_in.raw(), op.gate_up_w.raw(), t, 2 * f, width) == 1) {
-      constexpr absl::string_view kGateUp = "DecoderLayer gate|up";
-      BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
-      ScopedDevice scoped(device_.index);
-      gpu::SmallMGemmArgs args = SmallMArgs(kSmallMGateUp, mlp_in.raw(), op.gate_up_w.raw(), t, 2 * f, width);
-      args.f = f;
-      args.out = MutPtr<bf16>(op.act);
-      BLURR_RETURN_IF_ERROR(Launched(kGateUp, gpu::SmallMGemm(args, stream())));
-    } else {
-      BLURR_RETURN_IF_ERROR(
-          Gemm(mlp_in, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, op.act));
-    }
+                                        split_residual_));
+    BLURR_RETURN_IF_ERROR(
+        Gemm(mlp_in, op.gate_up_w, Tensor(), GemmEpilogue::kGeluTanhGate, GemmOutput::kOverwrite, op.act));
     return SplitResidual("DecoderLayer down", op.act, op.down_w, op.x, op.next_attn_norm, op.eps, op.h,
-                         std::max(split_residual_, 1), kSmallMDown);
+                         split_residual_);
   }
 
   // x [T, W] += in [T, K] · wᵀ as `splits` K slices (KSplitGemm) into fp32 partials in scratch,
   // then ResidualNorm: x rounded once and, when norm_w is defined, out = RmsNorm(x, norm_w, eps).
   absl::Status SplitResidual(absl::string_view op, const Tensor& in, const Tensor& w, const Tensor& x,
-                             const Tensor& norm_w, float eps, const Tensor& out, int splits, int smallm_op = 0) {
+                             const Tensor& norm_w, float eps, const Tensor& out, int splits) {
     BLURR_RETURN_IF_ERROR(CheckAct(op, "in", in));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "w", w));
     BLURR_RETURN_IF_ERROR(CheckAct(op, "x", x));
@@ -1290,7 +1251,7 @@ class CudaBackend final : public Backend {
     BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
     if (m == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(op, in.raw(), w.raw(), m, n, k, splits, smallm_op));
+    BLURR_ASSIGN_OR_RETURN(const SplitPartials parts, KSplitGemm(op, in.raw(), w.raw(), m, n, k, splits));
     gpu::ResidualNormArgs args;
     args.partials = parts.partials;
     args.splits = parts.splits;
@@ -1317,35 +1278,6 @@ class CudaBackend final : public Backend {
     return args;
   }
 
-  // The K-slices gpu::SmallMGemm takes y = x [M, K] · w [N, K]ᵀ in (gated: N = 2F, gate|up, one), with
-  // the switch on, bf16 and 16-byte aligned operands; 0 where it does not take the problem.
-  // `op` is the projection's bit of BLURR_CUDA_SMALLM_OPS (kSmallMGateUp: the gated form); 0 says
-  // its w is not known to be constant, which the kernel needs.
-  int SmallMSplits(int op, const void* x, const void* w, int64_t m, int64_t n, int64_t k) const {
-    if (!smallm_gemm_ || (smallm_ops_ & op) == 0 || act_ != DType::kBF16 || !gpu::Aligned16(x) ||
-        !gpu::Aligned16(w)) {
-      return 0;
-    }
-    return gpu::PlanSmallMGemmSplits(m, n, k, op == kSmallMGateUp, num_sms_, SmallMTile(op));
-  }
-
-  // The weight rows per block of projection `op` (BLURR_CUDA_SMALLM_NARROW).
-  int SmallMTile(int op) const { return (smallm_narrow_ & op) != 0 ? 32 : 64; }
-
-  // gpu::SmallMGemm's problem y = x [M, K] · w [N, K]ᵀ (bf16) of projection `op` with the launch
-  // switch and its tile; the caller sets the output form.
-  gpu::SmallMGemmArgs SmallMArgs(int op, const void* x, const void* w, int64_t m, int64_t n, int64_t k) const {
-    gpu::SmallMGemmArgs args;
-    args.x = static_cast<const bf16*>(x);
-    args.w = static_cast<const bf16*>(w);
-    args.m = m;
-    args.n = n;
-    args.k = k;
-    args.dependent = smallm_dependent_;
-    args.tile_n = SmallMTile(op);
-    return args;
-  }
-
   struct SplitPartials {
     const float* partials;  // [splits, M, N] in scratch
     int splits;
@@ -1354,21 +1286,8 @@ class CudaBackend final : public Backend {
   // multiple of 8 elements, 16 bytes: SigLIP's fc2, K = 4304, takes 2) into fp32 partials at the
   // scratch's start: one strided-batched cuBLASLt matmul, or one slice through RunLibraryGemm (its
   // fallback kernel) where cuBLASLt has none.
-  //
-  // With `smallm_op` (a DecoderLayer projection's bit: model weights, no kernel writes w while this
-  // runs) and the few-row GEMM on, the slices are gpu::SmallMGemm's where it takes the problem (its
-  // own slice count).
   absl::StatusOr<SplitPartials> KSplitGemm(absl::string_view op, const void* x, const void* w, int64_t m, int64_t n,
-                                           int64_t k, int splits, int smallm_op = 0) {
-    if (const int small = SmallMSplits(smallm_op, x, w, m, n, k); small > 0) {
-      const size_t bytes = static_cast<size_t>(m * n) * sizeof(float) * static_cast<size_t>(small);
-      BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, bytes));
-      gpu::SmallMGemmArgs args = SmallMArgs(smallm_op, x, w, m, n, k);
-      args.splits = small;
-      args.partials = static_cast<float*>(partials);
-      BLURR_RETURN_IF_ERROR(Launched(op, gpu::SmallMGemm(args, stream())));
-      return SplitPartials{static_cast<const float*>(partials), small};
-    }
+                                           int64_t k, int splits) {
     while (splits > 1 && (k % splits != 0 || (k / splits) % 8 != 0)) --splits;
     const size_t part_bytes = static_cast<size_t>(m * n) * sizeof(float);
     BLURR_ASSIGN_OR_RETURN(void* partials, Scratch(op, part_bytes * static_cast<size_t>(splits)));
@@ -1386,44 +1305,15 @@ class CudaBackend final : public Backend {
 
   // RmsNormQkvRope's outputs from `normed` = RmsNorm(x, norm_w, eps) computed before: the
   // projection into scratch, then the split.
-  // Where the few-row GEMM takes the projection (`smallm_op`'s bit) it runs as that kernel's K-slices
-  // into fp32 partials (KSplitGemm), which the split kernel sums (SplitQkvRopeOfPartials).
   absl::Status QkvFromNormed(const Tensor& normed, const Tensor& norm_w, float eps, const Tensor& w,
                              const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
-                             float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v,
-                             int smallm_op = 0) {
+                             float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) {
     constexpr absl::string_view kOp = "DecoderLayer q|k|v";
     BLURR_RETURN_IF_ERROR(CheckQkvRope(kOp, "h", normed, norm_w, eps, w, positions, num_heads, num_kv_heads, head_dim,
                                        max_wavelength, q, k, v));
     const int64_t t = normed.dim(0), kdim = normed.dim(1), width = w.dim(0);
     if (t == 0) return absl::OkStatus();
     ScopedDevice scoped(device_.index);
-    if (SmallMSplits(smallm_op, normed.raw(), w.raw(), t, width, kdim) > 0) {  // bf16 only
-      if (smallm_rotate_ &&
-          gpu::SmallMGemmRotatedTakes(t, kdim, num_heads, num_kv_heads, head_dim, SmallMTile(smallm_op)) &&
-          (RopePositions(positions) != nullptr || RopeRotations(positions) != nullptr)) {
-        // One kernel: the projection, split and rotated in its epilogue.
-        BLURR_RETURN_IF_ERROR(ctx_->Poisoned());
-        gpu::SmallMGemmArgs args = SmallMArgs(smallm_op, normed.raw(), w.raw(), t, width, kdim);
-        args.q = num_heads > 0 ? MutPtr<bf16>(q) : nullptr;
-        args.k_out = MutPtr<bf16>(k);
-        args.v_out = MutPtr<bf16>(v);
-        args.positions = RopePositions(positions);
-        args.rope_table = RopeRotations(positions);
-        args.num_heads = num_heads;
-        args.num_kv_heads = num_kv_heads;
-        args.head_dim = head_dim;
-        args.max_wavelength = max_wavelength;
-        return Launched(kOp, gpu::SmallMGemm(args, stream()));
-      }
-      // The few-row GEMM picks its own slice count: KSplitGemm's `splits` is for cuBLASLt's slices.
-      BLURR_ASSIGN_OR_RETURN(const SplitPartials parts,
-                             KSplitGemm(kOp, normed.raw(), w.raw(), t, width, kdim, /*splits=*/1, smallm_op));
-      return Launched(kOp, gpu::SplitQkvRopeOfPartials<bf16>(parts.partials, parts.splits, RopePositions(positions),
-                                                             RopeRotations(positions), t, num_heads, num_kv_heads,
-                                                             head_dim, max_wavelength, MutPtr<bf16>(q),
-                                                             MutPtr<bf16>(k), MutPtr<bf16>(v), stream()));
-    }
     BLURR_ASSIGN_OR_RETURN(void* base, Scratch(kOp, static_cast<size_t>(t * width) * DTypeSize(act_)));
     BLURR_ASSIGN_OR_RETURN(Tensor qkv, Tensor::FromStorage(scratch_, 0, act_, {t, width}));
     BLURR_RETURN_IF_ERROR(RunGemm(kOp, normed.raw(), act_, w.raw(), nullptr, act_, t, width, kdim,
@@ -1633,11 +1523,6 @@ class CudaBackend final : public Backend {
   int64_t attention_batch_launches_ = 0;
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int split_residual_ = 4;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
-  bool smallm_gemm_ = false;               // BLURR_CUDA_SMALLM_GEMM: DecoderLayer's projections on SmallMGemm
-  bool smallm_dependent_ = true;           // BLURR_CUDA_SMALLM_PDL: ... as programmatic dependent launches
-  bool smallm_rotate_ = false;             // BLURR_CUDA_SMALLM_ROTATE: q|k|v split and rotated in its epilogue
-  int smallm_narrow_ = 0;                  // BLURR_CUDA_SMALLM_NARROW: which of them in 32-row blocks
-  int smallm_ops_ = kSmallMAll;            // BLURR_CUDA_SMALLM_OPS: which of them
   bool warned_gemm_fallback_ = false;
   std::array<cudaEvent_t, kTimeSlots> time_marks_{};  // MarkTime's events (timing enabled)
 };
@@ -1674,8 +1559,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(gpu::InitFusedAttention(),
                                                   absl::StrCat("CreateCudaBackend: ", name,
                                                                ": setting the fused attention's shared memory")));
-  BLURR_RETURN_IF_ERROR(cuda_internal::CudaStatus(
-      gpu::InitSmallMGemm(), absl::StrCat("CreateCudaBackend: ", name, ": setting the few-row GEMM's shared memory")));
   std::unique_ptr<CudaBackend> backend(new CudaBackend(device_index, activation_dtype, name, prop.multiProcessorCount));
   BLURR_ASSIGN_OR_RETURN(backend->ctx_, DeviceContext::Create(device_index));
   BLURR_ASSIGN_OR_RETURN(backend->workspace_, AllocateDeviceStorage(backend->ctx_, kWorkspaceBytes, false, false));
@@ -1687,12 +1570,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   backend->tc_attention_ = EnvSwitch("BLURR_CUDA_TC_ATTENTION", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->split_residual_,
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", backend->split_residual_, 0, 16));
-  backend->smallm_gemm_ = EnvSwitch("BLURR_CUDA_SMALLM_GEMM", /*default_on=*/false);
-  backend->smallm_dependent_ = EnvSwitch("BLURR_CUDA_SMALLM_PDL", /*default_on=*/true);
-  backend->smallm_rotate_ = EnvSwitch("BLURR_CUDA_SMALLM_ROTATE", /*default_on=*/false);
-  BLURR_ASSIGN_OR_RETURN(backend->smallm_ops_, EnvInt("BLURR_CUDA_SMALLM_OPS", backend->smallm_ops_, 0, kSmallMAll));
-  BLURR_ASSIGN_OR_RETURN(backend->smallm_narrow_,
-                         EnvInt("BLURR_CUDA_SMALLM_NARROW", backend->smallm_narrow_, 0, kSmallMAll));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,

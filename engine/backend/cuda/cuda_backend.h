@@ -57,8 +57,6 @@ struct CudaBackendInfo {
   bool attention_batch = true;    // AttentionBatch runs as one tensor-core launch in bf16 (BLURR_CUDA_ATTN_BATCH)
   int64_t attention_batch_launches = 0;  // batches it ran so (graph replays not counted)
   int split_residual = 4;         // K slices of DecoderLayer's o / down, into ResidualNorm (BLURR_CUDA_SPLIT_RESIDUAL)
-  bool smallm_gemm = false;       // DecoderLayer's projections on the few-row GEMM (BLURR_CUDA_SMALLM_GEMM)
-  bool smallm_rotate = false;     // ... its q|k|v split and rotated in its epilogue (BLURR_CUDA_SMALLM_ROTATE)
 };
 // INVALID_ARGUMENT when `backend` is not a CUDA backend.
 absl::StatusOr<CudaBackendInfo> GetCudaBackendInfo(const Backend& backend);

@@ -164,9 +164,9 @@ __device__ __forceinline__ uint32_t PackBf16(float lo, float hi) {
   return *reinterpret_cast<const uint32_t*>(&v);
 }
 
-// Lets the kernel after this one (when it is a programmatic dependent launch: SmallMGemm) start
-// its blocks now, where room is free: they read only constants until their griddepcontrol.wait,
-// which still waits for this whole grid. A no-op when the next kernel is an ordinary launch.
+// Lets the kernel after this one (when it is a programmatic dependent launch) start its blocks
+// now, where room is free: they read only constants until their griddepcontrol.wait, which still
+// waits for this whole grid. A no-op when the next kernel is an ordinary launch.
 __device__ __forceinline__ void TriggerDependents() {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
   asm volatile("griddepcontrol.launch_dependents;" ::: "memory");
@@ -216,7 +216,7 @@ __device__ __forceinline__ int64_t GridStride() { return static_cast<int64_t>(gr
 
 // RoPE's (cos, sin) of pair i (i < head_dim / 2) at `pos`, as the CPU reference computes them: in
 // double, the products and quotients by the _rn intrinsics so that nvcc contracts nothing into an
-// FMA the reference does not do (SplitQkvRope, RopeTable and the few-row GEMM's rotated form).
+// FMA the reference does not do (SplitQkvRope and RopeTable).
 __device__ __forceinline__ double2 RopeAngle(double pos, int i, int head_dim, double max_wavelength) {
   const double exponent = __ddiv_rn(__dmul_rn(2.0, static_cast<double>(i)), static_cast<double>(head_dim));
   const double timescale = pow(max_wavelength, exponent);

@@ -58,52 +58,6 @@ struct CopyRegion {
 constexpr int kMaxCopyRegions = 64;
 cudaError_t CopyRegions(const CopyRegion* regions, int count, cudaStream_t stream);
 
-// ---- few-row GEMM (gemm_smallm.cu) -----------------------------------------------------------
-// The action expert's projections at M <= kSmallMGemmMaxRows rows (bf16): y = x [M, K] . w [N, K]^T
-// with w constant while the kernel runs (model weights): the kernel reads its weight tile before the
-// kernel ahead of it has finished (a programmatic dependent launch) and x only after. Two forms:
-//   * partials (args.partials set): fp32 [splits, M, N], slice s the product over columns
-//     [s K/splits, (s+1) K/splits) of x and w, for a consumer that sums the slices in order
-//     (ResidualNorm, SplitQkvRopeOfPartials);
-//   * gated (args.out set, N = 2F, no slices): out [M, F] = gelu_tanh(g) * u of the bf16-rounded
-//     gate g = y[:, :F] and up u = y[:, F:], rounded to bf16, as GeluTanhGate over the stored y.
-//   * rotated (args.q set: a q|k|v projection, N = (NH + 2 NKV) HD, no slices): y rounded to bf16
-//     as a GEMM stores it, then split and rotated exactly as SplitQkvRope does over the stored y
-//     (half-split RoPE of the q and k heads from args.rope_table's (cos, sin) per row and pair, else
-//     from args.positions): q [M, NH HD], k and v [M, NKV HD] (rows of a KV cache). Needs HD a
-//     multiple of 64.
-// Takes (SmallMGemmTakes) N a multiple of the tile (args.tile_n: 64 or 32), K/splits a multiple of
-// 128 of at most kSmallMGemmMaxSlice, and 16-byte aligned x, w and output (checked at launch). x is
-// [M, K] contiguous. InitSmallMGemm raises the kernels' shared-memory limit (once per device).
-inline constexpr int kSmallMGemmMaxRows = 64;
-inline constexpr int kSmallMGemmMaxSlice = 1024;
-struct SmallMGemmArgs {
-  const bf16* x = nullptr;
-  const bf16* w = nullptr;
-  int64_t m = 0, n = 0, k = 0;
-  int splits = 1;
-  float* partials = nullptr;  // the partials form
-  int64_t f = 0;              // the gated form: N / 2, and its output
-  bf16* out = nullptr;
-  bf16* q = nullptr;  // the rotated form: its outputs and its heads
-  bf16* k_out = nullptr;
-  bf16* v_out = nullptr;
-  const int32_t* positions = nullptr;     // [M], or
-  const double2* rope_table = nullptr;    // [M, HD / 2] (RopeTable)
-  int num_heads = 0, num_kv_heads = 0, head_dim = 0;
-  float max_wavelength = 0.0f;
-  int tile_n = 64;            // weight rows per block: 64, or 32 (twice the blocks, each half the work)
-  bool dependent = true;      // a programmatic dependent launch (false: an ordinary one)
-};
-bool SmallMGemmTakes(int64_t m, int64_t n, int64_t k, bool gated, int splits, int tile_n = 64);
-// Whether the rotated form takes a q|k|v projection of these heads (K = k, one slice).
-bool SmallMGemmRotatedTakes(int64_t m, int64_t k, int num_heads, int num_kv_heads, int head_dim, int tile_n = 64);
-// The K-slices for a device of `num_sms` multiprocessors (1 for the gated form); 0 when the kernel
-// does not take the shape.
-int PlanSmallMGemmSplits(int64_t m, int64_t n, int64_t k, bool gated, int num_sms, int tile_n = 64);
-cudaError_t InitSmallMGemm();
-cudaError_t SmallMGemm(const SmallMGemmArgs& args, cudaStream_t stream);
-
 // ---- GEMM fallback (gemm_fallback.cu) ------------------------------------------------------
 // y [M, N] = act(x [M, K] . w [N, K]^T + bias), or y += x w^T + bias when accumulate (act kNone);
 // bias [N] may be null; K may be 0. A plain SIMT kernel for what cuBLASLt declines.
@@ -146,13 +100,6 @@ template <typename T>
 cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* table, int64_t t, int num_heads,
                          int num_kv_heads, int head_dim, float max_wavelength, T* q, T* k, T* v, cudaStream_t stream,
                          const int32_t* kv_rows = nullptr, int64_t kv_cap = 0);
-// SplitQkvRope of a K-split projection: qkv is the sum of partials (fp32 [splits, T, width], summed
-// in split order), rounded to T as a GEMM would store it, then split and rotated as above. The
-// block per (row, head) kernel always (the 16-byte copy units read T).
-template <typename T>
-cudaError_t SplitQkvRopeOfPartials(const float* partials, int splits, const int32_t* positions, const double2* table,
-                                   int64_t t, int num_heads, int num_kv_heads, int head_dim, float max_wavelength, T* q,
-                                   T* k, T* v, cudaStream_t stream);
 // table [T][HD/2] = (cos, sin) of positions[r] / max_wavelength^(2i/HD), computed as SplitQkvRope
 // computes them (one thread per pair).
 cudaError_t RopeTable(const int32_t* positions, int64_t t, int head_dim, float max_wavelength, double2* table,

@@ -210,7 +210,6 @@ __global__ void NormVecKernel(const bf16* x, const bf16* __restrict__ w, const b
 // NormVecKernel's RMSNorm over the rounded values, so out is what RmsNorm computes from the stored
 // x (the same per-thread partial sums and tree).
 __global__ void ResidualNormKernel(const ResidualNormArgs a) {
-  TriggerDependents();  // the expert's next GEMM (SmallMGemm) may start its weight reads
   __shared__ float shared[33];
   const int64_t row = blockIdx.x;
   const int c = static_cast<int>(a.c);
@@ -224,7 +223,9 @@ __global__ void ResidualNormKernel(const ResidualNormArgs a) {
     const uint4 xu = *reinterpret_cast<const uint4*>(a.x + row * c + col);
     const size_t split_stride = static_cast<size_t>(a.m) * static_cast<size_t>(c);
     const float* p = a.partials + row * c + col;
-    constexpr int kBatch = 8;  // the few-row GEMM's 8 slices in one round trip
+    // The loads of up to 8 slices go out before any is added (adding each as it lands would wait one
+    // L2 round trip per slice): up to 8 slices, the default 4 included, take one round trip.
+    constexpr int kBatch = 8;
     for (int s0 = 0; s0 < a.splits; s0 += kBatch) {
       float4 lo[kBatch], hi[kBatch];
 #pragma unroll

@@ -39,40 +39,11 @@ __global__ void RopeTableKernel(const int32_t* positions, int64_t pairs, int hal
 // each half: a single round trip); v heads and unrotated splits copy. (The block per row with every
 // head in turn measured 6.1 us for the expert's 51 rows on an H100, session 8: its later heads'
 // loads waited behind the earlier heads' stores, which the compiler could not move past them.)
-// Where a split's q|k|v values come from: a stored projection (partials null), or the sum of a
-// K-split projection's fp32 partials rounded to T.
-struct QkvPartials {
-  const float* partials = nullptr;  // [splits, T, width]
-  int splits = 0;
-  int64_t stride = 0;  // T * width
-};
-
-// The partials' loads go out kBatch at a time before any is added (a loop that adds each load
-// as it comes waits one L2 round trip per slice); the sum stays in slice order.
-template <typename T>
-__device__ __forceinline__ T QkvElement(const T* src, const float* psrc, const QkvPartials& parts, int j) {
-  if (psrc == nullptr) return src[j];
-  constexpr int kBatch = 8;
-  float sum = 0.0f;
-  for (int s0 = 0; s0 < parts.splits; s0 += kBatch) {
-    float part[kBatch];
-#pragma unroll
-    for (int u = 0; u < kBatch; ++u) {
-      part[u] = s0 + u < parts.splits ? __ldg(psrc + (s0 + u) * parts.stride + j) : 0.0f;
-    }
-#pragma unroll
-    for (int u = 0; u < kBatch; ++u) {
-      if (s0 + u < parts.splits) sum += part[u];
-    }
-  }
-  return FromFloat<T>(sum);
-}
-
 template <typename T>
 __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __restrict__ positions,
                                    const double2* __restrict__ table, int num_heads, int num_kv_heads, int head_dim,
                                    double max_wavelength, T* __restrict__ q, T* __restrict__ k, T* __restrict__ v,
-                                   const int32_t* __restrict__ kv_rows, int64_t kv_cap, const QkvPartials parts) {
+                                   const int32_t* __restrict__ kv_rows, int64_t kv_cap) {
   const int64_t r = blockIdx.x;
   const int h = static_cast<int>(blockIdx.y);
   // K and V of row r go to row kv_rows[r] (r without a map); a row outside the cache is dropped.
@@ -80,21 +51,19 @@ __global__ void SplitQkvRopeKernel(const T* __restrict__ qkv, const int32_t* __r
   if (h >= num_heads && (kr < 0 || kr >= kv_cap)) return;
   const int64_t q_width = int64_t{num_heads} * head_dim;
   const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
-  const int64_t head0 = r * (q_width + 2 * kv_width) + int64_t{h} * head_dim;  // q | k | v heads in order
-  const T* src = parts.partials == nullptr ? qkv + head0 : nullptr;
-  const float* psrc = parts.partials == nullptr ? nullptr : parts.partials + head0;
+  const T* src = qkv + r * (q_width + 2 * kv_width) + int64_t{h} * head_dim;  // q | k | v heads in order
   T* dst = h < num_heads ? q + r * q_width + int64_t{h} * head_dim
            : h < num_heads + num_kv_heads ? k + kr * kv_width + int64_t{h - num_heads} * head_dim
                                           : v + kr * kv_width + int64_t{h - num_heads - num_kv_heads} * head_dim;
   const bool rotate = h < num_heads + num_kv_heads && (positions != nullptr || table != nullptr);
   if (!rotate) {
-    for (int j = threadIdx.x; j < head_dim; j += blockDim.x) dst[j] = QkvElement(src, psrc, parts, j);
+    for (int j = threadIdx.x; j < head_dim; j += blockDim.x) dst[j] = src[j];
     return;
   }
   const int half = head_dim / 2;
   for (int i = threadIdx.x; i < half; i += blockDim.x) {
-    const double x1 = ToFloat(QkvElement(src, psrc, parts, i));
-    const double x2 = ToFloat(QkvElement(src, psrc, parts, i + half));
+    const double x1 = ToFloat(src[i]);
+    const double x2 = ToFloat(src[i + half]);
     RotatePair(x1, x2, RopeCosSin(table, positions, r, i, head_dim, max_wavelength), &dst[i], &dst[i + half]);
   }
 }
@@ -152,23 +121,7 @@ cudaError_t SplitQkvRope(const T* qkv, const int32_t* positions, const double2* 
   const int threads = pairs <= 32 ? 32 : (pairs <= 64 ? 64 : kThreads);
   SplitQkvRopeKernel<<<dim3(static_cast<unsigned>(t), static_cast<unsigned>(heads)), threads, 0, stream>>>(
       qkv, positions, table, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v, kv_rows,
-      kv_cap, QkvPartials{});
-  return cudaGetLastError();
-}
-
-template <typename T>
-cudaError_t SplitQkvRopeOfPartials(const float* partials, int splits, const int32_t* positions, const double2* table,
-                                   int64_t t, int num_heads, int num_kv_heads, int head_dim, float max_wavelength, T* q,
-                                   T* k, T* v, cudaStream_t stream) {
-  if (t <= 0) return cudaSuccess;
-  const int heads = num_heads + 2 * num_kv_heads;
-  if (t > INT32_MAX || heads > 65535 || splits < 1 || partials == nullptr) return cudaErrorInvalidValue;
-  const QkvPartials parts{partials, splits, t * heads * head_dim};
-  const int pairs = (positions != nullptr || table != nullptr) ? head_dim / 2 : head_dim;
-  const int threads = pairs <= 32 ? 32 : (pairs <= 64 ? 64 : kThreads);
-  SplitQkvRopeKernel<T><<<dim3(static_cast<unsigned>(t), static_cast<unsigned>(heads)), threads, 0, stream>>>(
-      nullptr, positions, table, num_heads, num_kv_heads, head_dim, static_cast<double>(max_wavelength), q, k, v,
-      nullptr, t, parts);
+      kv_cap);
   return cudaGetLastError();
 }
 
@@ -186,7 +139,5 @@ template cudaError_t SplitQkvRope<float>(const float*, const int32_t*, const dou
                                          float*, float*, float*, cudaStream_t, const int32_t*, int64_t);
 template cudaError_t SplitQkvRope<bf16>(const bf16*, const int32_t*, const double2*, int64_t, int, int, int, float,
                                         bf16*, bf16*, bf16*, cudaStream_t, const int32_t*, int64_t);
-template cudaError_t SplitQkvRopeOfPartials<bf16>(const float*, int, const int32_t*, const double2*, int64_t, int, int,
-                                                  int, float, bf16*, bf16*, bf16*, cudaStream_t);
 
 }  // namespace blurr::gpu
