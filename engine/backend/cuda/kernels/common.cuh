@@ -139,7 +139,7 @@ __device__ __forceinline__ uint32_t SmemAddr(const void* p) {
 }
 
 // 16 bytes global -> shared without registers (cp.async, L2 only); `fill` false writes 16 zero
-// bytes instead (src-size 0: nothing is read). Loads stay in flight together until CpAsyncWaitAll:
+// bytes instead (src-size 0: nothing is read). Loads stay in flight together until CpAsyncWait:
 // a staging loop of plain loads waits one round trip per iteration (measured 2026-12-13: the
 // MQA attention at 2-3% of its floor).
 __device__ __forceinline__ void CpAsync16(void* smem, const void* gmem, bool fill) {
@@ -164,15 +164,6 @@ __device__ __forceinline__ uint32_t PackBf16(float lo, float hi) {
   return *reinterpret_cast<const uint32_t*>(&v);
 }
 
-// Lets the kernel after this one (when it is a programmatic dependent launch) start its blocks
-// now, where room is free: they read only constants until their griddepcontrol.wait, which still
-// waits for this whole grid. A no-op when the next kernel is an ordinary launch.
-__device__ __forceinline__ void TriggerDependents() {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
-  asm volatile("griddepcontrol.launch_dependents;" ::: "memory");
-#endif
-}
-
 // Closes this thread's current group of cp.async copies (a group with no copies is legal: it keeps
 // the count of a pipeline uniform).
 __device__ __forceinline__ void CpAsyncCommit() { asm volatile("cp.async.commit_group;" ::: "memory"); }
@@ -181,22 +172,6 @@ __device__ __forceinline__ void CpAsyncCommit() { asm volatile("cp.async.commit_
 template <int kPending>
 __device__ __forceinline__ void CpAsyncWait() {
   asm volatile("cp.async.wait_group %0;" ::"n"(kPending) : "memory");
-}
-
-// Closes the current group and waits for every copy this thread issued.
-__device__ __forceinline__ void CpAsyncWaitAll() {
-  CpAsyncCommit();
-  CpAsyncWait<0>();
-}
-
-// 16 bytes of data no kernel writes while this one runs (weights), through the non-coherent path
-// and past L1 (L1::no_allocate: streamed once, it would only evict what is reused).
-__device__ __forceinline__ uint4 LoadStreaming(const void* p) {
-  uint4 v;
-  asm volatile("ld.global.nc.L1::no_allocate.v4.u32 {%0, %1, %2, %3}, [%4];"
-               : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
-               : "l"(p));
-  return v;
 }
 
 // Grid for a grid-stride loop over n items (n > 0).
