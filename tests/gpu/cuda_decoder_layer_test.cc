@@ -7,8 +7,7 @@
 // is bitwise repeatable eagerly and in graph replays, a bad cache range is INVALID_ARGUMENT, and
 // the o and down projections as K-slices reduced with the norm after them
 // (BLURR_CUDA_SPLIT_RESIDUAL), with the norm carried to the next layer (DecoderLayerOp::h), match
-// the reference; and RoPE inside the attention kernel (BLURR_CUDA_ATTN_ROPE) matches both the
-// reference and the composition.
+// the reference.
 // (The opt-in fused decoder layer kernel that these tests also covered, decoder_layer.cu, measured
 // slower than the composition in every session and was removed in session 16.)
 //
@@ -321,102 +320,6 @@ TEST_F(CudaDecoderLayerTest, TheSplitResidualLayerAndItsCarriedNormMatchTheRefer
           EXPECT_EQ(got.x, eager_ready.x) << what;
           EXPECT_EQ(got_h, eager_ready_h) << what;
         }
-      }
-    }
-  }
-}
-
-// BLURR_CUDA_ATTN_ROPE=1 (bf16, positions as a RopeTable): the q|k|v projection feeds the attention
-// kernel, which rotates q and the layer's keys itself and writes the cache rows (no split kernel;
-// CudaBackendInfo::rope_attention_layers counts the layers that ran so). At every shape, with h on
-// entry and without, eagerly and in a graph replay: x, h and the cache rows match the CPU
-// reference; against the composition (the switch off) the k rows agree within the bf16 rounding of
-// the float rotation, the v rows bitwise, and the prefix rows stay untouched; the replay is
-// bitwise the eager run. With positions instead of a table the layer is the composition, bit for
-// bit.
-TEST_F(CudaDecoderLayerTest, TheRopeInTheAttentionLayerMatchesTheReferenceAndTheComposition) {
-  Rng rng(2026'12'24);
-  for (const LayerCase& c : Cases()) {
-    const LayerInputs in = MakeInputs(c, rng);
-    const std::vector<float> next_norm = AsStored(RandomValues(rng, static_cast<size_t>(c.w), 0.2f), DType::kBF16);
-    auto cpu = CreateCpuBackend().value();
-    LayerTensors ref_lt = MakeOp(*cpu, DType::kF32, c, in, /*rope_table=*/false);
-    const Tensor h_cpu = cpu->Allocate(DType::kF32, {c.t, c.w}).value();
-    ASSERT_TRUE(cpu->RmsNorm(ref_lt.op.x, ref_lt.op.attn_norm, ref_lt.op.eps, h_cpu).ok());
-    const std::vector<float> h_entry = AsStored(Download(*cpu, h_cpu), DType::kBF16);
-    ref_lt.op.h = cpu->Allocate(DType::kF32, {c.t, c.w}).value();
-    ref_lt.op.next_attn_norm = Upload(*cpu, DType::kF32, {c.w}, next_norm);
-    ASSERT_TRUE(cpu->DecoderLayer(ref_lt.op).ok());
-    const LayerResult ref = Read(*cpu, ref_lt.op, c.t);
-    const std::vector<float> ref_h = Download(*cpu, ref_lt.op.h);
-    for (const bool ready : {false, true}) {
-      // One layer run: the switch, a table or positions, eager or replayed; x, h and the whole cache.
-      struct Run {
-        LayerResult r;
-        std::vector<float> h, k_all;
-        int64_t rope_layers = 0;
-      };
-      auto run = [&](const char* rope, bool table, bool graph) -> Run {
-        const std::string what = absl::StrCat(c.name, " ROPE=", rope, table ? "" : " (positions)",
-                                              ready ? " h_ready" : "", graph ? " (graph)" : "");
-        SCOPED_TRACE(what);
-        const ScopedEnv untimed("BLURR_CUDA_LT_AUTOTUNE", "0");  // the same cuBLASLt picks in every backend
-        const ScopedEnv env("BLURR_CUDA_ATTN_ROPE", rope);
-        auto cuda = CreateCudaBackend(0, DType::kBF16);
-        EXPECT_TRUE(cuda.ok()) << cuda.status();
-        if (!cuda.ok()) return {};
-        LayerTensors lt = MakeOp(**cuda, DType::kBF16, c, in, table);
-        lt.op.h = Upload(**cuda, DType::kBF16, {c.t, c.w}, h_entry);
-        lt.op.h_ready = ready;
-        lt.op.next_attn_norm = Upload(**cuda, DType::kBF16, {c.w}, next_norm);
-        if (graph) {
-          // An eager run first (plans, scratch), then x and h back as they were, then the replay.
-          const Tensor x0 = Upload(**cuda, DType::kBF16, {c.t, c.w}, in.x);
-          const Tensor h0 = Upload(**cuda, DType::kBF16, {c.t, c.w}, h_entry);
-          EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok());
-          EXPECT_TRUE((*cuda)->BeginCapture().ok());
-          EXPECT_TRUE((*cuda)->DecoderLayer(lt.op).ok());
-          auto g = (*cuda)->EndCapture();
-          EXPECT_TRUE(g.ok()) << g.status();
-          if (!g.ok()) return {};
-          EXPECT_TRUE((*cuda)->Copy(x0, lt.op.x).ok());
-          EXPECT_TRUE((*cuda)->Copy(h0, lt.op.h).ok());
-          EXPECT_TRUE((*cuda)->Replay(**g).ok());
-        } else {
-          const absl::Status st = (*cuda)->DecoderLayer(lt.op);
-          EXPECT_TRUE(st.ok()) << st;
-        }
-        Run out;
-        out.r = Read(**cuda, lt.op, c.t);
-        out.h = Download(**cuda, lt.op.h);
-        out.k_all = Download(**cuda, lt.op.k_cache);
-        out.rope_layers = GetCudaBackendInfo(**cuda)->rope_attention_layers;
-        return out;
-      };
-      const std::string what = absl::StrCat(c.name, ready ? " h_ready" : "");
-      const Run composed = run("0", true, false);
-      const Run fused = run("1", true, false);
-      const Run replayed = run("1", true, true);
-      const Run positions = run("1", false, false);
-      EXPECT_EQ(composed.rope_layers, 0) << what;
-      EXPECT_EQ(fused.rope_layers, 1) << what;
-      EXPECT_EQ(positions.rope_layers, 0) << what << ": positions keep the composition";
-      EXPECT_LE(MaxNonFiniteOrRel(fused.r.x, ref.x), 2e-2) << what << " x";
-      EXPECT_LE(MaxNonFiniteOrRel(fused.h, ref_h), 2e-2) << what << " h";
-      EXPECT_LE(MaxNonFiniteOrRel(fused.r.k_rows, ref.k_rows), 1e-2) << what << " k";
-      EXPECT_LE(MaxNonFiniteOrRel(fused.r.v_rows, ref.v_rows), 1e-2) << what << " v";
-      EXPECT_LE(MaxNonFiniteOrRel(fused.r.k_rows, composed.r.k_rows), 5e-3) << what << " k against the composition";
-      EXPECT_EQ(fused.r.v_rows, composed.r.v_rows) << what << " v against the composition";
-      EXPECT_LE(MaxNonFiniteOrRel(fused.r.x, composed.r.x), 1e-2) << what << " x against the composition";
-      EXPECT_EQ(replayed.r.x, fused.r.x) << what << " replay";
-      EXPECT_EQ(replayed.h, fused.h) << what << " replay";
-      EXPECT_EQ(replayed.r.k_rows, fused.r.k_rows) << what << " replay";
-      EXPECT_EQ(positions.r.x, composed.r.x) << what << " positions";
-      EXPECT_EQ(positions.r.k_rows, composed.r.k_rows) << what << " positions";
-      for (int64_t i = 0; i < c.prefix * c.hd; ++i) {  // the prefix rows of the cache are untouched
-        const float want = in.k_cache[static_cast<size_t>(i)];
-        const float got = fused.k_all[static_cast<size_t>(i)];
-        ASSERT_TRUE(std::isnan(want) ? std::isnan(got) : got == want) << what << " prefix element " << i;
       }
     }
   }

@@ -7,8 +7,7 @@
 // options in fp32 with graphs off. BF16 runs on two backends: the default one and one with the
 // other setting of each switch (the attention's cluster combine, BLURR_CUDA_ATTN_CLUSTER_COMBINE;
 // the batch attention kernel, BLURR_CUDA_ATTN_BATCH, which serves several cameras and batches of
-// robots; RoPE inside the expert's attention kernel, BLURR_CUDA_ATTN_ROPE; the decoder layer's K-split
-// o and down, BLURR_CUDA_SPLIT_RESIDUAL), so whichever is the
+// robots; the decoder layer's K-split o and down, BLURR_CUDA_SPLIT_RESIDUAL), so whichever is the
 // default, the whole Act is checked through both.
 #include <cmath>
 #include <cstdio>
@@ -61,7 +60,7 @@ struct Models {
   Pi0Config config;
   HostWeights weights;
   std::unique_ptr<Backend> cpu, cuda_f32, cuda_bf16;
-  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16, the other cluster-combine, batch, RoPE, K-split settings
+  std::unique_ptr<Backend> cuda_bf16_alt;  // bf16, the other cluster-combine, batch, K-split settings
   std::unique_ptr<Pi0Model> cpu_model, f32_model, bf16_model, bf16_alt_model;
 };
 
@@ -75,7 +74,6 @@ bool On(const Backend& backend, bool CudaBackendInfo::*field) {
 constexpr std::pair<const char*, bool CudaBackendInfo::*> kOnOffSwitches[] = {
     {"BLURR_CUDA_ATTN_CLUSTER_COMBINE", &CudaBackendInfo::attention_cluster_combine},
     {"BLURR_CUDA_ATTN_BATCH", &CudaBackendInfo::attention_batch},
-    {"BLURR_CUDA_ATTN_ROPE", &CudaBackendInfo::attention_rope},
 };
 
 // A K-split count of a CUDA backend (a CudaBackendInfo field), -1 for any other backend.

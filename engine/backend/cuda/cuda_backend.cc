@@ -86,10 +86,6 @@ const void* RawOrNull(const Tensor& t) { return t.defined() ? t.raw() : nullptr;
 //                            through DecoderLayerOp::h): no cuBLASLt split-K reduce, no separate
 //                            RmsNorm (default 4; 0 turns it off. H200, session 19: pi0 11.25-11.34
 //                            ms against 11.93 off; S = 2, 8, 16: 11.58, 11.42, 11.63)
-//   BLURR_CUDA_ATTN_ROPE     bf16 DecoderLayer with a RopeTable feeds its q|k|v projection straight
-//                            to the tensor-core attention, which applies RoPE itself and writes the
-//                            layer's K/V cache rows (no split kernel; gpu::AttentionFusedRope). Off
-//                            until measured
 
 // An on/off switch from the environment: unset means `default_on`; 0/off/false turn it off and
 // 1/on/true turn it on (anything else counts as on).
@@ -382,8 +378,6 @@ class CudaBackend final : public Backend {
     info.attention_cluster_combine = attention_cluster_combine_;
     info.attention_batch = attention_batch_;
     info.attention_batch_launches = attention_batch_launches_;
-    info.attention_rope = attention_rope_;
-    info.rope_attention_layers = rope_attention_layers_;
     info.split_residual = split_residual_;
     return info;
   }
@@ -1208,19 +1202,16 @@ class CudaBackend final : public Backend {
     const int64_t t = op.x.dim(0), width = op.x.dim(1);
     const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
     const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
-    BLURR_ASSIGN_OR_RETURN(const bool rope_attention, RopeAttentionLayer(op));
-    if (!rope_attention) {
-      if (op.h_ready) {  // the projection reads h, which holds the norm
-        BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
-                                            op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
-      } else {
-        BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
-                                             op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
-      }
-      BLURR_RETURN_IF_ERROR(Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows),
-                                      op.mask, op.num_heads, op.num_kv_heads, op.head_dim, op.scale, op.attention,
-                                      op.attn));
+    if (op.h_ready) {  // the projection reads h, which holds the norm
+      BLURR_RETURN_IF_ERROR(QkvFromNormed(op.h, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
+                                          op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
+    } else {
+      BLURR_RETURN_IF_ERROR(RmsNormQkvRope(op.x, op.attn_norm, op.eps, op.qkv_w, op.positions, op.num_heads,
+                                           op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows, v_rows));
     }
+    BLURR_RETURN_IF_ERROR(Attention(op.q, op.k_cache.Slice(0, op.key_rows), op.v_cache.Slice(0, op.key_rows),
+                                    op.mask, op.num_heads, op.num_kv_heads, op.head_dim, op.scale, op.attention,
+                                    op.attn));
     const bool split = split_residual_ > 0 && act_ == DType::kBF16 && op.q.numel() >= t * width &&
                        op.o_w.rank() == 2 && op.o_w.dim(0) == width && op.down_w.rank() == 2 &&
                        op.down_w.dim(0) == width &&
@@ -1314,74 +1305,6 @@ class CudaBackend final : public Backend {
 
   // RmsNormQkvRope's outputs from `normed` = RmsNorm(x, norm_w, eps) computed before: the
   // projection into scratch, then the split.
-  // The layer's q|k|v projection and attention with RoPE inside the attention kernel
-  // (BLURR_CUDA_ATTN_ROPE): the projection [T, (NH + 2·NKV)·HD] stays in scratch and
-  // gpu::AttentionFusedRope reads q and the layer's own keys from it, rotating them as they are
-  // staged, and writes the rotated k and the v into the cache rows; no split kernel, op.q unused.
-  // Returns false (nothing run) where that path does not apply: bf16 fused tensor-core attention,
-  // positions as a RopeTable, and the layer's rows the last of the keys it reads.
-  absl::StatusOr<bool> RopeAttentionLayer(const DecoderLayerOp& op) {
-    constexpr absl::string_view kOp = "DecoderLayer q|k|v + attention (RoPE in the kernel)";
-    const int64_t t = op.x.dim(0);
-    if (!attention_rope_ || act_ != DType::kBF16 || !tc_attention_ || op.attention != AttentionImpl::kFused ||
-        op.positions.dtype() != DType::kU8 || t < 1 || op.key_rows != op.cache_row0 + t) {
-      return false;
-    }
-    const Tensor k_rows = op.k_cache.Slice(op.cache_row0, op.cache_row0 + t);
-    const Tensor v_rows = op.v_cache.Slice(op.cache_row0, op.cache_row0 + t);
-    const Tensor& in = op.h_ready ? op.h : op.x;
-    BLURR_RETURN_IF_ERROR(CheckQkvRope(kOp, op.h_ready ? "h" : "x", in, op.attn_norm, op.eps, op.qkv_w, op.positions,
-                                       op.num_heads, op.num_kv_heads, op.head_dim, op.max_wavelength, op.q, k_rows,
-                                       v_rows));
-    const Tensor k_keys = op.k_cache.Slice(0, op.key_rows), v_keys = op.v_cache.Slice(0, op.key_rows);
-    BLURR_RETURN_IF_ERROR(CheckAttentionCall(kOp, op.q, k_keys, v_keys, op.mask, op.num_heads, op.num_kv_heads,
-                                             op.head_dim, op.scale, op.attention, op.attn));
-    const int64_t kdim = in.dim(1), width = op.qkv_w.dim(0);
-    const int64_t q_width = int64_t{op.num_heads} * op.head_dim;
-    const int64_t kv_width = int64_t{op.num_kv_heads} * op.head_dim;
-    // Scratch: [the normalized x RunGemm places first (without h_ready) | qkv | split-KV partials].
-    const size_t es = DTypeSize(act_);
-    const size_t qkv_offset = op.h_ready ? 0 : AlignUp(static_cast<size_t>(t * kdim) * es, kScratchAlign);
-    const size_t partial_offset = qkv_offset + AlignUp(static_cast<size_t>(t * width) * es, kScratchAlign);
-    const size_t limit = ctx_->capturing() ? scratch_bytes_ : std::max(scratch_bytes_, kMaxSplitScratchBytes);
-    gpu::FusedAttentionPlanOptions options;
-    options.min_tiles_per_split = attention_min_tiles_;
-    options.cluster_combine = attention_cluster_combine_;
-    options.cluster_min_blocks = attention_cluster_min_blocks_;
-    const gpu::FusedAttentionPlan plan =
-        gpu::PlanFusedAttention(t, op.key_rows, op.num_heads, op.num_kv_heads, op.head_dim, /*bf16_operands=*/true,
-                                num_sms_, limit > partial_offset ? limit - partial_offset : 0, options);
-    ScopedDevice scoped(device_.index);
-    BLURR_ASSIGN_OR_RETURN(void* base, Scratch(kOp, partial_offset + plan.scratch_bytes));
-    bf16* qkv = reinterpret_cast<bf16*>(static_cast<unsigned char*>(base) + qkv_offset);
-    gpu::AttentionArgs<bf16> args = AttentionArgsOf<bf16>(op.mask, t, op.key_rows, op.num_heads, op.num_kv_heads,
-                                                          op.head_dim, op.scale);
-    args.q = qkv;
-    args.q_row_stride = width;
-    args.k = Ptr<bf16>(k_keys);
-    args.v = Ptr<bf16>(v_keys);
-    args.out = MutPtr<bf16>(op.attn);
-    gpu::AttentionRope rope;
-    rope.table = reinterpret_cast<const double2*>(op.positions.raw());
-    rope.suffix_key0 = op.cache_row0;
-    rope.k = qkv + q_width;
-    rope.v = qkv + q_width + kv_width;
-    rope.k_out = MutPtr<bf16>(op.k_cache);
-    rope.v_out = MutPtr<bf16>(op.v_cache);
-    if (!gpu::AttentionRopeSupported(args, rope)) return false;
-    const GemmNorm norm{op.attn_norm.raw(), op.eps};
-    BLURR_RETURN_IF_ERROR(RunGemm(kOp, in.raw(), act_, op.qkv_w.raw(), nullptr, act_, t, width, kdim,
-                                  GemmEpilogue::kNone, GemmOutput::kOverwrite, qkv, act_,
-                                  op.h_ready ? nullptr : &norm));
-    if (scratch_->data() != base) return absl::InternalError(absl::StrCat(kOp, ": the scratch moved under the op"));
-    float* partials = plan.scratch_bytes > 0
-                          ? reinterpret_cast<float*>(static_cast<unsigned char*>(base) + partial_offset)
-                          : nullptr;
-    ++rope_attention_layers_;
-    BLURR_RETURN_IF_ERROR(Launched(kOp, gpu::AttentionFusedRope(args, rope, plan, partials, stream())));
-    return true;
-  }
-
   absl::Status QkvFromNormed(const Tensor& normed, const Tensor& norm_w, float eps, const Tensor& w,
                              const Tensor& positions, int num_heads, int num_kv_heads, int head_dim,
                              float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) {
@@ -1598,8 +1521,6 @@ class CudaBackend final : public Backend {
   bool attention_cluster_combine_ = true;  // BLURR_CUDA_ATTN_CLUSTER_COMBINE
   bool attention_batch_ = true;            // BLURR_CUDA_ATTN_BATCH: AttentionBatch as one launch
   int64_t attention_batch_launches_ = 0;
-  bool attention_rope_ = false;            // BLURR_CUDA_ATTN_ROPE: DecoderLayer's RoPE in the attention kernel
-  int64_t rope_attention_layers_ = 0;
   int attention_cluster_min_blocks_ = gpu::kClusterCombineMinBlocks;  // BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS
   int split_residual_ = 4;                 // BLURR_CUDA_SPLIT_RESIDUAL: K slices of o / down (0: off)
   bool warned_gemm_fallback_ = false;
@@ -1650,7 +1571,6 @@ absl::StatusOr<std::unique_ptr<CudaBackend>> CudaBackend::Create(int device_inde
   BLURR_ASSIGN_OR_RETURN(backend->split_residual_,
                          EnvInt("BLURR_CUDA_SPLIT_RESIDUAL", backend->split_residual_, 0, 16));
   backend->attention_cluster_combine_ = EnvSwitch("BLURR_CUDA_ATTN_CLUSTER_COMBINE", /*default_on=*/true);
-  backend->attention_rope_ = EnvSwitch("BLURR_CUDA_ATTN_ROPE", /*default_on=*/false);
   backend->attention_batch_ = EnvSwitch("BLURR_CUDA_ATTN_BATCH", /*default_on=*/true);
   BLURR_ASSIGN_OR_RETURN(backend->attention_cluster_min_blocks_,
                          EnvInt("BLURR_CUDA_ATTN_CLUSTER_MIN_BLOCKS", backend->attention_cluster_min_blocks_, 1, 65535));

@@ -193,22 +193,6 @@ AttentionBatchPlan PlanAttentionBatch(const AttentionBatchProblem* problems, int
   return plan;
 }
 
-// The combine kernel after a launch of `plan` that left split-KV partials in scratch (none for one
-// split or a cluster combine).
-template <typename T>
-cudaError_t CombineSplits(const AttentionArgs<T>& args, const FusedAttentionPlan& plan, const float* scratch,
-                          cudaStream_t stream) {
-  if (plan.num_splits == 1 || plan.cluster_combine) return cudaSuccess;
-  if (args.tq > INT32_MAX) return cudaErrorInvalidValue;
-  const float* partial_o = scratch;
-  const float* partial_ml =
-      scratch + static_cast<size_t>(plan.num_splits) * args.num_heads * static_cast<size_t>(args.tq) * args.head_dim;
-  const dim3 grid(static_cast<unsigned>(args.tq), static_cast<unsigned>(args.num_heads));
-  FlashCombineKernel<T><<<grid, kCombineThreads, 0, stream>>>(partial_o, partial_ml, plan.num_splits,
-                                                               args.num_heads, args.tq, args.head_dim, args.out);
-  return cudaGetLastError();
-}
-
 template <typename T>
 cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPlan& plan, float* scratch,
                            cudaStream_t stream) {
@@ -225,23 +209,20 @@ cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPla
   // Only the tensor-core kernel merges its splits in a cluster (the plan was made for it).
   if (plan.cluster_combine && !tensor_cores) return cudaErrorInvalidValue;
   if constexpr (std::is_same_v<T, bf16>) {
-    launched = tensor_cores ? LaunchMqaAttention(args, plan, scratch, nullptr, stream)
-                            : Dispatch(args, plan, scratch, stream);
+    launched = tensor_cores ? LaunchMqaAttention(args, plan, scratch, stream) : Dispatch(args, plan, scratch, stream);
   } else {
     launched = Dispatch(args, plan, scratch, stream);
   }
   if (launched != cudaSuccess) return launched;
-  return CombineSplits(args, plan, scratch, stream);
-}
-
-cudaError_t AttentionFusedRope(const AttentionArgs<bf16>& args, const AttentionRope& rope,
-                               const FusedAttentionPlan& plan, float* scratch, cudaStream_t stream) {
-  if (plan.num_splits < 1 || plan.num_splits > kMaxSplits || !AttentionRopeSupported(args, rope)) {
-    return cudaErrorInvalidValue;
-  }
-  if (plan.num_splits > 1 && !plan.cluster_combine && scratch == nullptr) return cudaErrorInvalidValue;
-  if (const cudaError_t e = LaunchMqaAttention(args, plan, scratch, &rope, stream); e != cudaSuccess) return e;
-  return CombineSplits(args, plan, scratch, stream);
+  if (plan.num_splits == 1 || plan.cluster_combine) return cudaSuccess;
+  if (args.tq > INT32_MAX) return cudaErrorInvalidValue;
+  const float* partial_o = scratch;
+  const float* partial_ml =
+      scratch + static_cast<size_t>(plan.num_splits) * args.num_heads * static_cast<size_t>(args.tq) * args.head_dim;
+  const dim3 grid(static_cast<unsigned>(args.tq), static_cast<unsigned>(args.num_heads));
+  FlashCombineKernel<T><<<grid, kCombineThreads, 0, stream>>>(partial_o, partial_ml, plan.num_splits,
+                                                               args.num_heads, args.tq, args.head_dim, args.out);
+  return cudaGetLastError();
 }
 
 cudaError_t InitFusedAttention() {

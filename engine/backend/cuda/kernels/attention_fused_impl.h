@@ -57,9 +57,8 @@ inline bool MqaRowStridesAligned(int64_t q_row_stride, int64_t kv_row_stride) {
 }
 int64_t MqaAttentionBlocks(int64_t tq, int num_heads, int num_kv_heads);
 size_t MqaAttentionSmemBytes(int head_dim);
-// `rope` (or null): AttentionRope's in-kernel RoPE (AttentionRopeSupported must hold).
 cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
-                               const AttentionRope* rope, cudaStream_t stream);
+                               cudaStream_t stream);
 cudaError_t InitMqaAttention();
 
 // Defined in attention_fused.cuh, instantiated in attention_fused_hd<HD>.cu.

@@ -34,7 +34,6 @@ cudaError_t BaseMqaParams(const AttentionArgs<bf16>& args, int rows_per_block, M
   const AttentionArgs<bf16> strided = WithRowStrides(args);
   p->q_row = strided.q_row_stride;
   p->kv_row = strided.kv_row_stride;
-  p->suffix_key0 = INT32_MAX;  // every key from k and v
   p->scale = args.scale;
   p->num_splits = 1;
   return cudaSuccess;
@@ -195,19 +194,10 @@ cudaError_t LaunchMqaGrid(void (*kernel)(Params), const dim3& grid, bool cluster
 
 template <int HD>
 cudaError_t LaunchMqa(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
-                      const AttentionRope* rope, cudaStream_t stream) {
+                      cudaStream_t stream) {
   MqaParams p;
   int64_t blocks = 0;
   if (const cudaError_t e = BaseMqaParams(args, kRows, &p, &blocks); e != cudaSuccess) return e;
-  if (rope != nullptr) {
-    if (!AttentionRopeSupported(args, *rope)) return cudaErrorInvalidValue;
-    p.rope = rope->table;
-    p.suffix_key0 = static_cast<int>(rope->suffix_key0);
-    p.suffix_k = rope->k;
-    p.suffix_v = rope->v;
-    p.k_out = rope->k_out;
-    p.v_out = rope->v_out;
-  }
   if (plan.num_splits > 65535) return cudaErrorInvalidValue;
   const int64_t k_tiles = (args.tk + kKeys - 1) / kKeys;
   p.num_splits = plan.num_splits;
@@ -295,7 +285,6 @@ cudaError_t LaunchMqaBatch(const AttentionBatchProblem* problems, int count, int
   p.num_splits = plan.num_splits;
   p.tiles_per_split = plan.tiles_per_split;
   p.cluster_combine = plan.num_splits > 1 ? 1 : 0;
-  p.suffix_key0 = INT32_MAX;  // every key from the problem's k and v
   int64_t blocks = 0;
   for (int i = 0; i < count; ++i) {
     const AttentionBatchProblem& pr = problems[i];
@@ -356,26 +345,14 @@ size_t MqaAttentionSmemBytes(int head_dim) {
 }
 
 cudaError_t LaunchMqaAttention(const AttentionArgs<bf16>& args, const FusedAttentionPlan& plan, float* scratch,
-                               const AttentionRope* rope, cudaStream_t stream) {
+                               cudaStream_t stream) {
   switch (args.head_dim) {
-    case 64: return LaunchMqa<64>(args, plan, scratch, rope, stream);
-    case 72: return LaunchMqa<72>(args, plan, scratch, rope, stream);
-    case 128: return LaunchMqa<128>(args, plan, scratch, rope, stream);
-    case 256: return LaunchMqa<256>(args, plan, scratch, rope, stream);
+    case 64: return LaunchMqa<64>(args, plan, scratch, stream);
+    case 72: return LaunchMqa<72>(args, plan, scratch, stream);
+    case 128: return LaunchMqa<128>(args, plan, scratch, stream);
+    case 256: return LaunchMqa<256>(args, plan, scratch, stream);
     default: return cudaErrorInvalidValue;
   }
-}
-
-bool AttentionRopeSupported(const AttentionArgs<bf16>& args, const AttentionRope& rope) {
-  const AttentionArgs<bf16> a = WithRowStrides(args);
-  const int64_t kv_width = int64_t{a.num_kv_heads} * a.head_dim;
-  return rope.table != nullptr && rope.k != nullptr && rope.v != nullptr && rope.k_out != nullptr &&
-         rope.v_out != nullptr && a.head_dim % 16 == 0 && MqaAttentionSmemBytes(a.head_dim) != 0 &&
-         a.num_kv_heads >= 1 && a.num_heads % a.num_kv_heads == 0 && a.tq >= 1 && rope.suffix_key0 >= 0 &&
-         rope.suffix_key0 + a.tq == a.tk && a.tk <= INT32_MAX && a.kv_row_stride == kv_width &&
-         MqaOperandsAligned(a.q, rope.k, rope.v, a.out) && MqaOperandsAligned(a.k, a.v, rope.k_out, rope.v_out) &&
-         MqaRowStridesAligned(a.q_row_stride, a.kv_row_stride) &&
-         (reinterpret_cast<uintptr_t>(rope.table) % 16) == 0;
 }
 
 bool AttentionBatchSupported(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,

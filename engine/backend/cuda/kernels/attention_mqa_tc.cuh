@@ -69,17 +69,6 @@ struct MqaParams {
   int tq, tk, num_heads, num_kv_heads;
   int group;  // query heads per KV head (G)
   int64_t q_row, kv_row;  // elements from one row of q (of k and v) to the next
-  // RoPE in the kernel (AttentionRope; rope null otherwise): q (the q columns of a fused
-  // projection) rotated by rope (a RopeTable [tq][HD / 2]) once staged; keys j >= suffix_key0
-  // (INT32_MAX without) are the projection's k and v columns of row j − suffix_key0 (rows q_row
-  // apart), k rotated alike; and those rows' rotated k and v written to rows suffix_key0.. of k_out
-  // and v_out (dense rows of NKV·HD).
-  const double2* rope;
-  int suffix_key0;
-  const bf16* suffix_k;
-  const bf16* suffix_v;
-  bf16* k_out;
-  bf16* v_out;
   float scale;
   int num_splits, tiles_per_split;
   float* partial_o;   // split-KV partials in global scratch (num_splits > 1, no cluster combine)
@@ -191,55 +180,12 @@ __device__ __forceinline__ void StageKvTile(const MqaParams& p, int kv_head, int
     const int r = e / (HD / 8);
     const int c = (e % (HD / 8)) * 8;
     const bool in = j0 + r < limit;
-    const int key = min(j0 + r, p.tk - 1);  // read only if in
-    const bool suffix = key >= p.suffix_key0;
-    const int64_t j = suffix ? static_cast<int64_t>(key - p.suffix_key0) * p.q_row + static_cast<int64_t>(kv_head) * HD
-                             : static_cast<int64_t>(key) * p.kv_row + static_cast<int64_t>(kv_head) * HD;
-    CpAsync16(kd + r * kStride + c, (suffix ? p.suffix_k : p.k) + j + c, in);
-    CpAsync16(vd + r * kStride + c, (suffix ? p.suffix_v : p.v) + j + c, in);
+    // Read only if in.
+    const int64_t j = static_cast<int64_t>(min(j0 + r, p.tk - 1)) * p.kv_row + static_cast<int64_t>(kv_head) * HD;
+    CpAsync16(kd + r * kStride + c, p.k + j + c, in);
+    CpAsync16(vd + r * kStride + c, p.v + j + c, in);
   }
   CpAsyncCommit();
-}
-
-// RoPE's half-split rotation of the bf16 pair (*a, *b) by (cos, sin) = cs, in float (AttentionRope:
-// within the bf16 rounding of SplitQkvRope's rotation in double), each half rounded once.
-__device__ __forceinline__ void RotateBf16Pair(bf16* a, bf16* b, double2 cs) {
-  const float c = static_cast<float>(cs.x), s = static_cast<float>(cs.y);
-  const float x1 = __bfloat162float(*a), x2 = __bfloat162float(*b);
-  *a = __float2bfloat16_rn(__fsub_rn(__fmul_rn(x1, c), __fmul_rn(x2, s)));
-  *b = __float2bfloat16_rn(__fadd_rn(__fmul_rn(x2, c), __fmul_rn(x1, s)));
-}
-
-// AttentionRope's K/V write: the p.tq projection rows' k, rotated, and v into rows suffix_key0.. of
-// p.k_out and p.v_out, spread over every thread of the grid (its blocks read only cache rows below
-// suffix_key0, so nothing reads what this writes).
-template <int HD>
-__device__ __forceinline__ void WriteSuffixKv(const MqaParams& p, int tid, int threads) {
-  constexpr int kHalf = HD / 2;
-  const int64_t kv_width = int64_t{p.num_kv_heads} * HD;
-  const int64_t pairs = int64_t{p.tq} * p.num_kv_heads * kHalf;
-  const int64_t chunks = int64_t{p.tq} * p.num_kv_heads * (HD / 8);
-  const int64_t block = (static_cast<int64_t>(blockIdx.z) * gridDim.y + blockIdx.y) * gridDim.x + blockIdx.x;
-  const int64_t stride = static_cast<int64_t>(gridDim.x) * gridDim.y * gridDim.z * threads;
-  for (int64_t e = block * threads + tid; e < pairs + chunks; e += stride) {
-    if (e < pairs) {
-      const int64_t r = e / (int64_t{p.num_kv_heads} * kHalf);
-      const int rem = static_cast<int>(e - r * p.num_kv_heads * kHalf);
-      const int c = rem / kHalf, d = rem % kHalf;
-      const bf16* src = p.suffix_k + r * p.q_row + int64_t{c} * HD;
-      bf16 x1 = src[d], x2 = src[d + kHalf];
-      RotateBf16Pair(&x1, &x2, p.rope[r * kHalf + d]);
-      bf16* dst = p.k_out + (p.suffix_key0 + r) * kv_width + int64_t{c} * HD;
-      dst[d] = x1;
-      dst[d + kHalf] = x2;
-    } else {
-      const int64_t u = e - pairs;
-      const int64_t r = u / (int64_t{p.num_kv_heads} * (HD / 8));
-      const int64_t off = (u - r * p.num_kv_heads * (HD / 8)) * 8;  // element offset in the row's NKV·HD
-      *reinterpret_cast<uint4*>(p.v_out + (p.suffix_key0 + r) * kv_width + off) =
-          *reinterpret_cast<const uint4*>(p.suffix_v + r * p.q_row + off);
-    }
-  }
 }
 
 // Step 1 of a tile for one warp: S [16 × 8·NT] = Q·Kᵀ over kSteps k16 steps, the warp's 16 Q rows
@@ -404,8 +350,6 @@ __device__ __forceinline__ void MqaBlockAccumulate(const MqaParams& p, int r0, i
 
   // Q staged (qs, ks, vs are contiguous) while the row lengths and the block's longest are read.
   MqaPrologue<HD, S::kPadded, kS, S::kStagedRows, kRows, kThreads>(p, r0, kv_head, qs, sh.row_len, tid, sync);
-  // AttentionRope's cache rows, while the first tile and Q are in flight.
-  if (p.k_out != nullptr) WriteSuffixKv<HD>(p, tid, kThreads);
   if (tid < 32) {
     const int len = WarpMax64(sh.row_len);
     if (tid == 0) sh.kv_max = len;
@@ -454,32 +398,6 @@ __device__ __forceinline__ void MqaBlockAccumulate(const MqaParams& p, int r0, i
       for (int e = tid; e < kKeys * (HD / 8); e += kThreads) {
         const int r = e / (HD / 8);
         if (sh.key_ok[b][r] == 0) *reinterpret_cast<uint4*>(vd + r * kS + (e % (HD / 8)) * 8) = make_uint4(0, 0, 0, 0);
-      }
-      sync.Sync();
-    }
-    // AttentionRope: the block's Q once it has landed (each warp its own rows: only it reads them)
-    // and the projection's keys of this tile, then a barrier before anything reads them.
-    if (p.rope != nullptr && (tile == tile_begin || j0 + kKeys > p.suffix_key0)) {
-      constexpr int kHalf = HD / 2;
-      if (tile == tile_begin) {
-        const int rows_total = p.tq * p.group;
-        for (int e = lane; e < 16 * kHalf; e += 32) {
-          const int lr = warp * 16 + e / kHalf, d = e % kHalf;
-          if (r0 + lr >= rows_total) break;  // e / kHalf only grows
-          bf16* row = qs + lr * kS;
-          RotateBf16Pair(row + d, row + d + kHalf, p.rope[static_cast<int64_t>((r0 + lr) / p.group) * kHalf + d]);
-        }
-      }
-      if (j0 + kKeys > p.suffix_key0) {
-        bf16* kd = ks_buf + b * kKeys * kS;
-        for (int e = tid; e < kKeys * kHalf; e += kThreads) {
-          const int r = e / kHalf, d = e % kHalf;
-          const int j = j0 + r;
-          if (j >= p.suffix_key0 && j < p.tk) {
-            RotateBf16Pair(kd + r * kS + d, kd + r * kS + d + kHalf,
-                           p.rope[static_cast<int64_t>(j - p.suffix_key0) * kHalf + d]);
-          }
-        }
       }
       sync.Sync();
     }

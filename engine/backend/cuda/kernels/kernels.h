@@ -191,30 +191,6 @@ FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int
 template <typename T>
 cudaError_t AttentionFused(const AttentionArgs<T>& args, const FusedAttentionPlan& plan, float* scratch,
                            cudaStream_t stream);
-// RoPE inside the bf16 tensor-core attention, for a layer whose fused q|k|v projection feeds it
-// directly (the action expert's: no split kernel). args.q is the projection's q columns (row stride
-// args.q_row_stride), args.k / args.v the KV cache (dense rows), args.tk = suffix_key0 + args.tq:
-// query i and key suffix_key0 + i are projection row i. The kernel rotates q and those keys' k by
-// `table` (RopeTable rows [tq][HD / 2], half-split pairs, in float) as they are staged, reads keys
-// below suffix_key0 from the cache and the rest from the projection (k, v: its k and v columns, the
-// same row stride), and writes the rotated k and the v of the projection's rows to rows
-// suffix_key0.. of k_out and v_out (the cache). Within bf16 rounding of SplitQkvRope then
-// AttentionFused (which rotate in double).
-struct AttentionRope {
-  const double2* table = nullptr;
-  int64_t suffix_key0 = 0;
-  const bf16* k = nullptr;
-  const bf16* v = nullptr;
-  bf16* k_out = nullptr;
-  bf16* v_out = nullptr;
-};
-// Whether AttentionFusedRope takes these arguments (head dims 64, 72, 128, 256 of whole 16-byte
-// units, the layout above, every operand 16-byte aligned).
-bool AttentionRopeSupported(const AttentionArgs<bf16>& args, const AttentionRope& rope);
-// The tensor-core kernel with `rope`, then the combine kernel when `plan` (made for the tensor-core
-// kernel) leaves split-KV partials in scratch.
-cudaError_t AttentionFusedRope(const AttentionArgs<bf16>& args, const AttentionRope& rope,
-                               const FusedAttentionPlan& plan, float* scratch, cudaStream_t stream);
 // Raises the dynamic shared-memory limit of every fused-kernel instantiation on the current
 // device; fails (cudaErrorInvalidValue) when the device cannot give one of them enough.
 cudaError_t InitFusedAttention();
