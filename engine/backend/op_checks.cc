@@ -84,6 +84,18 @@ int64_t QkvWidth(int num_heads, int num_kv_heads, int head_dim) {
   return (int64_t{num_heads} + 2 * int64_t{num_kv_heads}) * head_dim;
 }
 
+// The heads (num_heads >= min_heads) and a fused projection qkv [rows, (NH + 2·NKV)·HD] (`rows`
+// names its row count in the message).
+absl::Status CheckQkvProjection(absl::string_view op, const Tensor& qkv, absl::string_view rows, int num_heads,
+                                int min_heads, int num_kv_heads, int head_dim) {
+  BLURR_RETURN_IF_ERROR(CheckHeads(op, num_heads, min_heads, num_kv_heads, head_dim));
+  const int64_t width = QkvWidth(num_heads, num_kv_heads, head_dim);
+  if (!HasShape(qkv, {kAnyDim, width})) {
+    return ShapeError(op, "qkv", absl::StrCat("[", rows, ", (NH + 2·NKV)·HD=", width, "]"), qkv);
+  }
+  return absl::OkStatus();
+}
+
 // The outputs of a q | k | v split for T rows: q [T, NH·HD], k, v [T, NKV·HD].
 absl::Status CheckQkvOutputs(absl::string_view op, int64_t t, int num_heads, int num_kv_heads, int head_dim,
                              const Tensor& q, const Tensor& k, const Tensor& v) {
@@ -227,11 +239,7 @@ absl::Status CheckAdd(const Tensor& a, const Tensor& b, const Tensor& out, AddSh
 absl::Status CheckSplitQkvRope(const Tensor& qkv, const Tensor& positions, int num_heads, int num_kv_heads,
                                int head_dim, float max_wavelength, const Tensor& q, const Tensor& k, const Tensor& v) {
   constexpr absl::string_view kOp = "SplitQkvRope";
-  BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 0, num_kv_heads, head_dim));
-  const int64_t width = QkvWidth(num_heads, num_kv_heads, head_dim);
-  if (!HasShape(qkv, {kAnyDim, width})) {
-    return ShapeError(kOp, "qkv", absl::StrCat("[T, (NH + 2·NKV)·HD=", width, "]"), qkv);
-  }
+  BLURR_RETURN_IF_ERROR(CheckQkvProjection(kOp, qkv, "T", num_heads, 0, num_kv_heads, head_dim));
   const int64_t t = qkv.dim(0);
   BLURR_RETURN_IF_ERROR(CheckQkvOutputs(kOp, t, num_heads, num_kv_heads, head_dim, q, k, v));
   if (!positions.defined()) return absl::OkStatus();
@@ -378,11 +386,7 @@ absl::Status CheckAttentionOfQkv(const Tensor& qkv, int64_t problems, const Atte
                                  int num_kv_heads, int head_dim, float scale, AttentionImpl impl, const Tensor& q,
                                  const Tensor& k, const Tensor& v, const Tensor& out) {
   constexpr absl::string_view kOp = "AttentionOfQkv";
-  BLURR_RETURN_IF_ERROR(CheckHeads(kOp, num_heads, 1, num_kv_heads, head_dim));
-  const int64_t width = QkvWidth(num_heads, num_kv_heads, head_dim);
-  if (!HasShape(qkv, {kAnyDim, width})) {
-    return ShapeError(kOp, "qkv", absl::StrCat("[R, (NH + 2·NKV)·HD=", width, "]"), qkv);
-  }
+  BLURR_RETURN_IF_ERROR(CheckQkvProjection(kOp, qkv, "R", num_heads, 1, num_kv_heads, head_dim));
   const int64_t rows = qkv.dim(0);
   if (problems < 1 || rows % problems != 0) {
     return absl::InvalidArgumentError(absl::StrCat(kOp, ": qkv's ", rows, " rows must split into `problems` (",
