@@ -269,9 +269,11 @@ absl::Status Run() {
     return absl::OkStatus();
   };
   // Attention of tq queries over tk keys (every key valid, kv_len = tk: the cost of a full row).
-  // from_qkv: q, k and v read from one fused projection [T, (NH + 2·NKV)·HD] (AttentionOfQkv, Tq = Tk).
+  // kFromQkv: q, k and v read from one fused projection [T, (NH + 2·NKV)·HD] (AttentionOfQkv, Tq = Tk).
+  enum class AttentionInput { kSplit, kFromQkv };
   auto add_attention = [&](const std::string& stage, const std::string& name, int64_t tq, int64_t tk, int nh,
-                           int nkv, int hd, AttentionImpl impl, double per_act, bool from_qkv) -> absl::Status {
+                           int nkv, int hd, AttentionImpl impl, double per_act,
+                           AttentionInput input) -> absl::Status {
     if (!wanted(stage, name)) return absl::OkStatus();
     BLURR_ASSIGN_OR_RETURN(Tensor q, act({tq, int64_t{nh} * hd}));
     BLURR_ASSIGN_OR_RETURN(Tensor k, act({tk, int64_t{nkv} * hd}));
@@ -285,7 +287,7 @@ absl::Status Run() {
     const float scale = 1.0f / std::sqrt(static_cast<float>(hd));
     const double flops = 4.0 * tq * tk * nh * hd;
     const double bytes = es * (2.0 * tq * nh * hd + 2.0 * tk * nkv * hd);
-    if (from_qkv) {
+    if (input == AttentionInput::kFromQkv) {
       BLURR_ASSIGN_OR_RETURN(Tensor qkv, act({tq, int64_t{nh + 2 * nkv} * hd}));
       cases.push_back({stage, name, flops, bytes, per_act,
                        [=](int) { return b->AttentionOfQkv(qkv, 1, mask, nh, nkv, hd, scale, impl, q, k, v, out); },
@@ -312,7 +314,8 @@ absl::Status Run() {
     }
     BLURR_RETURN_IF_ERROR(add_gemm("vision", "qkv", tv, 3 * d, d, true, GemmEpilogue::kNone, GemmOutput::kOverwrite, L));
     BLURR_RETURN_IF_ERROR(add_attention("vision", "attention of q|k|v (fused, per image)", t_img, t_img,
-                                        vc.num_heads, vc.num_heads, vc.head_dim(), fused, L * cams, true));
+                                        vc.num_heads, vc.num_heads, vc.head_dim(), fused, L * cams,
+                                        AttentionInput::kFromQkv));
     BLURR_RETURN_IF_ERROR(add_gemm("vision", "o (+residual)", tv, d, d, true, GemmEpilogue::kNone,
                                    GemmOutput::kAccumulate, L));
     BLURR_RETURN_IF_ERROR(add_gemm("vision", "fc1 (gelu)", tv, vc.mlp_dim, d, true, GemmEpilogue::kGeluTanh,
@@ -325,7 +328,7 @@ absl::Status Run() {
     const double L = g.depth;
     BLURR_RETURN_IF_ERROR(add_qkv("prefix", g, p, L));
     BLURR_RETURN_IF_ERROR(add_attention("prefix", "attention (fused)", p, p, g.num_heads, g.num_kv_heads, g.head_dim,
-                                        fused, L - 1, false));
+                                        fused, L - 1, AttentionInput::kSplit));
     BLURR_RETURN_IF_ERROR(add_gemm("prefix", "o (+residual)", p, g.width, g.q_dim(), false, GemmEpilogue::kNone,
                                    GemmOutput::kAccumulate, L - 1));
     BLURR_RETURN_IF_ERROR(add_norm_gemm("prefix", "gate_up", p, 2 * g.mlp_dim, g.width, GemmEpilogue::kGeluTanhGate,
@@ -338,7 +341,7 @@ absl::Status Run() {
     const double L = static_cast<double>(ge.depth) * steps;
     BLURR_RETURN_IF_ERROR(add_qkv("expert", ge, h, L));
     BLURR_RETURN_IF_ERROR(add_attention("expert", "attention (fused)", h, p + s, g.num_heads, g.num_kv_heads,
-                                        g.head_dim, fused, L, false));
+                                        g.head_dim, fused, L, AttentionInput::kSplit));
     BLURR_RETURN_IF_ERROR(add_gemm("expert", "o (+residual)", h, ge.width, ge.q_dim(), false, GemmEpilogue::kNone,
                                    GemmOutput::kAccumulate, L));
     BLURR_RETURN_IF_ERROR(add_norm_gemm("expert", "gate_up", h, 2 * ge.mlp_dim, ge.width, GemmEpilogue::kGeluTanhGate, L));

@@ -264,7 +264,7 @@ class Backend {
   // out [n·T, NH·HD]. Exactly SplitQkvRope(qkv, no positions) into the workspace q [n·T, NH·HD],
   // k, v [n·T, NKV·HD], then AttentionBatch of the n problems over those rows: what the default
   // runs. A backend that reads qkv in place (the CUDA backend) need not write q, k and v, so their
-  // contents afterwards are unspecified.
+  // contents afterwards are unspecified. out may not overlap qkv, q, k or v.
   virtual absl::Status AttentionOfQkv(const Tensor& qkv, int64_t problems, const AttentionMask& mask, int num_heads,
                                       int num_kv_heads, int head_dim, float scale, AttentionImpl impl,
                                       const Tensor& q, const Tensor& k, const Tensor& v, const Tensor& out);

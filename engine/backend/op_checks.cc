@@ -1,5 +1,6 @@
 #include "engine/backend/op_checks.h"
 
+#include <algorithm>
 #include <cmath>
 
 #include "absl/strings/str_cat.h"
@@ -388,7 +389,7 @@ absl::Status CheckAttentionOfQkv(const Tensor& qkv, int64_t problems, const Atte
   constexpr absl::string_view kOp = "AttentionOfQkv";
   BLURR_RETURN_IF_ERROR(CheckQkvProjection(kOp, qkv, "R", num_heads, 1, num_kv_heads, head_dim));
   const int64_t rows = qkv.dim(0);
-  if (problems < 1 || rows % problems != 0) {
+  if (problems < 1 || rows % problems != 0 || problems > std::max<int64_t>(rows, 1)) {
     return absl::InvalidArgumentError(absl::StrCat(kOp, ": qkv's ", rows, " rows must split into `problems` (",
                                                    problems, ", at least 1) problems of equal rows"));
   }

@@ -103,7 +103,7 @@ absl::Status CheckAttention(const Tensor& q, const Tensor& k, const Tensor& v, c
                             const Tensor& out);
 
 // AttentionOfQkv: qkv [R, (NH + 2·NKV)·HD] of `problems` >= 1 problems of T = R / problems rows
-// each (R a multiple), the workspace q [R, NH·HD], k, v [R, NKV·HD], out [R, NH·HD], and each
+// each (R a multiple; at most one problem when R is 0), the workspace q [R, NH·HD], k, v [R, NKV·HD], out [R, NH·HD], and each
 // problem's operands as CheckAttention checks them (mask.kv_len [T], mask.key_valid [T]).
 absl::Status CheckAttentionOfQkv(const Tensor& qkv, int64_t problems, const AttentionMask& mask, int num_heads,
                                  int num_kv_heads, int head_dim, float scale, AttentionImpl impl, const Tensor& q,

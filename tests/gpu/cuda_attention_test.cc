@@ -409,21 +409,26 @@ TEST_P(CudaAttentionTest, MaskArgumentsAreChecked) {
 // AttentionOfQkv reads q, k and v in place as column views of the fused projection: each problem
 // equals SplitQkvRope then AttentionBatch on this backend bit for bit, and the CPU reference's
 // AttentionOfQkv within the tolerance, and the workspace q, k, v is never written (no split ran).
-// SigLIP's layer (1 and 3 images of 16 heads of 72; tensor cores in bf16, the batch kernel for
-// several), grouped- and multi-query layouts with ragged masks, and head dim 16 (the SIMT kernel).
+// SigLIP's layer (1 and 3 images of 16 heads of 72; tensor cores in bf16, one launch of the batch
+// kernel for several), grouped- and multi-query layouts with ragged masks, head dim 16 (the SIMT
+// kernel), and a projection one element off 16-byte alignment (the SIMT kernel with strides: against
+// the reference only, since the split's aligned outputs take the tensor cores). Then the checks: a
+// problem count that does not divide the rows, a projection of another dtype, a mask on the host.
 TEST_P(CudaAttentionTest, AttentionOfQkvIsTheSplitThenTheAttention) {
   struct QkvCase {
     std::string name;
     int64_t problems = 1, t = 1;
     int nh = 1, nkv = 1, hd = 16;
     bool ragged = false;
+    bool misaligned = false;  // qkv starts one element past a 16-byte boundary
   };
   for (const QkvCase& c : {QkvCase{"siglip_1_image", 1, 256, 16, 16, 72, false},
                            QkvCase{"siglip_3_images", 3, 256, 16, 16, 72, false},
                            QkvCase{"gqa_2x70_hd64", 2, 70, 4, 2, 64, true},
                            QkvCase{"mqa_3x33_hd128", 3, 33, 2, 1, 128, true},
                            QkvCase{"mha_1x40_hd72", 1, 40, 3, 3, 72, true},
-                           QkvCase{"mha_2x21_hd16", 2, 21, 2, 2, 16, true}}) {
+                           QkvCase{"mha_2x21_hd16", 2, 21, 2, 2, 16, true},
+                           QkvCase{"siglip_2_images_misaligned", 2, 256, 16, 16, 72, false, true}}) {
     SCOPED_TRACE(c.name);
     const int64_t rows = c.problems * c.t;
     const int64_t qw = int64_t{c.nh} * c.hd, kvw = int64_t{c.nkv} * c.hd, width = qw + 2 * kvw;
@@ -453,7 +458,17 @@ TEST_P(CudaAttentionTest, AttentionOfQkvIsTheSplitThenTheAttention) {
         HostF32({rows, kvw}, std::vector<float>(rows * kvw)), ref);
     ASSERT_TRUE(cpu_status.ok()) << cpu_status;
 
-    const Tensor d_qkv = Upload(*cuda_, dt(), {rows, width}, qkv);
+    Tensor d_qkv;
+    if (c.misaligned) {
+      const size_t es = DTypeSize(dt());
+      auto storage = cuda_->AllocateStorage(static_cast<size_t>(rows * width + 8) * es);
+      ASSERT_TRUE(storage.ok()) << storage.status();
+      d_qkv = Tensor::FromStorage(*storage, es, dt(), {rows, width}).value();
+      ASSERT_TRUE(cuda_->CopyFromHost(HostF32({rows, width}, qkv), d_qkv).ok());
+    } else {
+      d_qkv = Upload(*cuda_, dt(), {rows, width}, qkv);
+    }
+    const int64_t launches0 = GetCudaBackendInfo(*cuda_)->attention_batch_launches;
     const Guarded wq = MakeGuarded(*cuda_, dt(), {rows, qw});
     const Guarded wk = MakeGuarded(*cuda_, dt(), {rows, kvw});
     const Guarded wv = MakeGuarded(*cuda_, dt(), {rows, kvw});
@@ -461,6 +476,10 @@ TEST_P(CudaAttentionTest, AttentionOfQkvIsTheSplitThenTheAttention) {
     const absl::Status st = cuda_->AttentionOfQkv(d_qkv, c.problems, mask, c.nh, c.nkv, c.hd, scale, impl(), wq.view,
                                                   wk.view, wv.view, out.view);
     ASSERT_TRUE(st.ok()) << st;
+    const bool batch_kernel = dt() == DType::kBF16 && impl() == AttentionImpl::kFused && c.problems >= 2 &&
+                              c.hd != 16 && !c.misaligned;
+    EXPECT_EQ(GetCudaBackendInfo(*cuda_)->attention_batch_launches - launches0, batch_kernel ? 1 : 0)
+        << "the batch kernel runs several problems of the tensor-core layouts in one launch";
     const std::vector<float> got = ReadChecked(*cuda_, out, c.name);
     EXPECT_LE(RelL2(got, HostValues(ref)), Tol());
     for (const Guarded* w : {&wq, &wk, &wv}) {
@@ -480,10 +499,12 @@ TEST_P(CudaAttentionTest, AttentionOfQkvIsTheSplitThenTheAttention) {
                           v.Slice(i * c.t, (i + 1) * c.t), mask, split_out.Slice(i * c.t, (i + 1) * c.t)});
     }
     ASSERT_TRUE(cuda_->AttentionBatch(problems, c.nh, c.nkv, c.hd, scale, impl()).ok());
-    EXPECT_EQ(Download(*cuda_, split_out), got) << "in place and split differ";
+    if (!c.misaligned) {
+      EXPECT_EQ(Download(*cuda_, split_out), got) << "in place and split differ";
+    }
   }
   // The shared checks, with the op's name.
-  const Tensor qkv = cuda_->Allocate(dt(), {10, 64}).value();
+  const Tensor qkv = Upload(*cuda_, dt(), {10, 64}, AsStored(RandomValues(*rng_, 640), dt()));
   const Tensor q = cuda_->Allocate(dt(), {10, 32}).value(), k = cuda_->Allocate(dt(), {10, 16}).value();
   Tensor out = cuda_->Allocate(dt(), {10, 32}).value();
   const AttentionMask mask{UploadRaw(*cuda_, DType::kI32, {5}, std::vector<int32_t>(5, 5)), Tensor()};
@@ -491,6 +512,17 @@ TEST_P(CudaAttentionTest, AttentionOfQkvIsTheSplitThenTheAttention) {
   const absl::Status bad = cuda_->AttentionOfQkv(qkv, 3, mask, 2, 1, 16, 0.25f, impl(), q, k, k, out);
   EXPECT_EQ(bad.code(), absl::StatusCode::kInvalidArgument) << bad;
   EXPECT_THAT(std::string(bad.message()), ::testing::HasSubstr("AttentionOfQkv"));
+  // The backend's own: a projection not in the activation dtype, a kv_len on the host.
+  const Tensor other = cuda_->Allocate(dt() == DType::kF32 ? DType::kBF16 : DType::kF32, {10, 64}).value();
+  const absl::Status wrong_dtype = cuda_->AttentionOfQkv(other, 2, mask, 2, 1, 16, 0.25f, impl(), q, k, k, out);
+  EXPECT_EQ(wrong_dtype.code(), absl::StatusCode::kInvalidArgument) << wrong_dtype;
+  EXPECT_THAT(std::string(wrong_dtype.message()), ::testing::HasSubstr("qkv"));
+  Tensor host_len = Tensor::Host(DType::kI32, {5}).value();
+  for (int i = 0; i < 5; ++i) host_len.data<int32_t>()[i] = 5;
+  const absl::Status host_mask =
+      cuda_->AttentionOfQkv(qkv, 2, AttentionMask{host_len, Tensor()}, 2, 1, 16, 0.25f, impl(), q, k, k, out);
+  EXPECT_EQ(host_mask.code(), absl::StatusCode::kInvalidArgument) << host_mask;
+  EXPECT_THAT(std::string(host_mask.message()), ::testing::HasSubstr("kv_len"));
 }
 
 // A captured attention replays to the same bits as the direct call (the fused split-KV partials

@@ -6,8 +6,9 @@
 // Design. The G = NH / NKV query heads that share a KV head read the same K and V, so they are
 // folded into the rows: for KV head c, the query rows (i, h = c·G + u), u < G, form the matrix
 // Q_c [Tq·G, HD] (row r = i·G + u), and the problem is single-head attention of R = Tq·G rows per
-// KV head (grid.y), row r seeing the keys of query r / G. With one KV head the rows are simply
-// q [Tq, NH·HD] read as [Tq·NH, HD]. A block of 4 warps owns 64 rows (16 per warp) and walks
+// KV head (grid.y), row r seeing the keys of query r / G. With one KV head and dense q the rows
+// are simply q [Tq, NH·HD] read as [Tq·NH, HD] (q's and k/v's rows may also be further apart:
+// MqaParams::q_row, kv_row, column views of a fused projection). A block of 4 warps owns 64 rows (16 per warp) and walks
 // 32-key tiles of its split, K and V staged in shared memory as bf16 (row stride HDP + 8, HDP the
 // head dim rounded up to 16 with zero columns: the 16-byte rows of an ldmatrix land on distinct
 // banks). Per tile and warp:

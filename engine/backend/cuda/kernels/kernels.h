@@ -133,8 +133,9 @@ struct AttentionArgs {
   // [T, (NH + 2·NKV)·HD] without splitting it. out is always dense [Tq, NH·HD].
   int64_t q_row_stride = 0;
   int64_t kv_row_stride = 0;
-  // AttentionFused may run the tensor-core MQA kernel (bf16, one KV head, head dim 128 / 256,
-  // aligned operands); false keeps the SIMT kernel for every problem.
+  // AttentionFused may run the tensor-core kernel (bf16, any grouping of heads, head dim 64, 72,
+  // 128 or 256, 16-byte aligned operands and row strides); false keeps the SIMT kernel for every
+  // problem.
   bool tensor_cores = true;
 };
 
@@ -181,9 +182,10 @@ struct FusedAttentionPlanOptions {
 };
 // Chooses the split for a device of `num_sms` multiprocessors, never needing more scratch than
 // `max_scratch_bytes` (falls back to fewer splits, down to 1 which needs none). bf16 problems of
-// head dim 64, 72, 128 or 256 with q/k/v/out 16-byte aligned (`bf16_operands` says bf16 and
-// aligned) run the tensor-core kernel, whose blocks are 64 of the Tq·G folded rows of one KV
-// head: the plan counts those.
+// head dim 64, 72, 128 or 256 with q/k/v/out 16-byte aligned and row strides of whole 16-byte
+// units (`bf16_operands` says bf16 and both alignments: MqaOperandsAligned, MqaRowStridesAligned)
+// run the tensor-core kernel, whose blocks are 64 of the Tq·G folded rows of one KV head: the plan
+// counts those.
 FusedAttentionPlan PlanFusedAttention(int64_t tq, int64_t tk, int num_heads, int num_kv_heads, int head_dim,
                                       bool bf16_operands, int num_sms, size_t max_scratch_bytes,
                                       const FusedAttentionPlanOptions& options = {});
@@ -216,8 +218,8 @@ struct AttentionBatchProblem {
   int64_t kv_row_stride = 0;
 };
 // Whether the batch kernel takes these problems: a head layout and head dim of the tensor-core
-// kernel, 1..kMaxAttentionBatch problems each of at least one query, operands 16-byte aligned,
-// counts within the kernels' int arithmetic and the grid.
+// kernel, 1..kMaxAttentionBatch problems each of at least one query, operands 16-byte aligned and
+// row strides whole 16-byte units, counts within the kernels' int arithmetic and the grid.
 bool AttentionBatchSupported(const AttentionBatchProblem* problems, int count, int num_heads, int num_kv_heads,
                              int head_dim);
 struct AttentionBatchPlan {

@@ -10,8 +10,9 @@
 // the split then reads them, for bit-identical results. k and v may be row views of a KV cache
 // (contiguous rows of NKV*HD), q may be empty (NH = 0).
 //
-// A split that rotates nothing (SigLIP's) where every row and head starts on 16 bytes runs as a
-// grid-stride loop over 16-byte units instead. The block per (row, head) moved 2-byte elements
+// A split that rotates nothing where every row and head starts on 16 bytes runs as a grid-stride
+// loop over 16-byte units instead (SigLIP's layers split this way until session 22; on CUDA they
+// now read the projection in place, AttentionOfQkv, and the path serves other callers). The block per (row, head) moved 2-byte elements
 // with one thread each and a block of 128 threads per 72-element SigLIP head: ncu (H100, one whole
 // Act, session 16) put it at 10.7 us per layer for one camera and 122 us for a 16-robot pass (28 MB
 // at ~230 GB/s, 3.3 ms of the pass); in 16-byte units, 4.8 and 22 us. The same units for the

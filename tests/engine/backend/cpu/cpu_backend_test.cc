@@ -1415,6 +1415,15 @@ TEST_F(CpuBackendTest, AttentionOfQkvRejectsBadArguments) {
   EXPECT_TRUE(run(qkv, 2, mask, 1, out).ok());
   ExpectInvalid(run(qkv, 0, mask, 1, out), {"AttentionOfQkv", "problems"});
   ExpectInvalid(run(qkv, 3, mask, 1, out), {"AttentionOfQkv", "10 rows", "problems"});
+  // No rows: at most one problem (a count that large would only size empty work).
+  const Tensor none = Alloc(DType::kF32, {0, qw + 2 * kvw});
+  const AttentionMask empty{Alloc(DType::kI32, {0}), {}};
+  EXPECT_TRUE(backend_->AttentionOfQkv(none, 1, empty, 2, 1, 16, 0.25f, AttentionImpl::kNaive, q.Slice(0, 0),
+                                       k.Slice(0, 0), v.Slice(0, 0), out.Slice(0, 0))
+                  .ok());
+  ExpectInvalid(backend_->AttentionOfQkv(none, int64_t{1} << 40, empty, 2, 1, 16, 0.25f, AttentionImpl::kNaive,
+                                         q.Slice(0, 0), k.Slice(0, 0), v.Slice(0, 0), out.Slice(0, 0)),
+                {"AttentionOfQkv", "0 rows", "problems"});
   ExpectInvalid(run(Random({2 * t, qw + kvw}), 2, mask, 1, out), {"AttentionOfQkv", "qkv"});
   ExpectInvalid(run(qkv, 2, mask, 1, Alloc(DType::kF32, {2 * t, qw + 1})), {"AttentionOfQkv", "out"});
   ExpectInvalid(run(qkv, 2, AttentionMask{I32(std::vector<int32_t>(2 * t, t)), {}}, 1, out),
