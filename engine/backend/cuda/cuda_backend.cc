@@ -818,13 +818,8 @@ class CudaBackend final : public Backend {
     ScopedDevice scoped(device_.index);
     return WithElementType(act_, [&](auto tag) -> absl::Status {
       using T = decltype(tag);
-      gpu::AttentionArgs<T> args = AttentionArgsOf<T>(mask, q.dim(0), k.dim(0), num_heads, num_kv_heads, head_dim,
-                                                      scale);
-      args.q = Ptr<T>(q);
-      args.k = Ptr<T>(k);
-      args.v = Ptr<T>(v);
-      args.out = MutPtr<T>(out);
-      return LaunchAttention(kOp, args, impl);
+      return LaunchAttention(kOp, AttentionArgsOf<T>(q, k, v, mask, out, num_heads, num_kv_heads, head_dim, scale),
+                             impl);
     });
   }
 
@@ -843,16 +838,8 @@ class CudaBackend final : public Backend {
       BLURR_RETURN_IF_ERROR(
           CheckAttentionCall(kOp, p.q, p.k, p.v, p.mask, num_heads, num_kv_heads, head_dim, scale, impl, p.out));
       if (p.q.dim(0) == 0) continue;
-      gpu::AttentionBatchProblem b;
-      b.q = Ptr<bf16>(p.q);
-      b.k = Ptr<bf16>(p.k);
-      b.v = Ptr<bf16>(p.v);
-      b.out = MutPtr<bf16>(p.out);
-      b.kv_len = Ptr<int32_t>(p.mask.kv_len);
-      b.key_valid = p.mask.key_valid.defined() ? Ptr<uint8_t>(p.mask.key_valid) : nullptr;
-      b.tq = p.q.dim(0);
-      b.tk = p.k.dim(0);
-      batch.push_back(b);
+      batch.push_back(BatchProblemOf(
+          AttentionArgsOf<bf16>(p.q, p.k, p.v, p.mask, p.out, num_heads, num_kv_heads, head_dim, scale)));
     }
     if (!BatchSupported(batch, num_heads, num_kv_heads, head_dim)) {
       return Backend::AttentionBatch(problems, num_heads, num_kv_heads, head_dim, scale, impl);
@@ -881,38 +868,31 @@ class CudaBackend final : public Backend {
     const int64_t width = qkv.dim(1);
     const int64_t q_width = int64_t{num_heads} * head_dim;
     const int64_t kv_width = int64_t{num_kv_heads} * head_dim;
-    if (BatchesAttention(impl) && problems >= 2) {
-      std::vector<gpu::AttentionBatchProblem> batch(static_cast<size_t>(problems));
-      const bf16* base = Ptr<bf16>(qkv);
-      for (int64_t i = 0; i < problems; ++i) {
-        gpu::AttentionBatchProblem& b = batch[static_cast<size_t>(i)];
-        b.q = base + i * t * width;
-        b.k = b.q + q_width;
-        b.v = b.k + kv_width;
-        b.out = MutPtr<bf16>(out) + i * t * q_width;
-        b.kv_len = Ptr<int32_t>(mask.kv_len);
-        b.key_valid = mask.key_valid.defined() ? Ptr<uint8_t>(mask.key_valid) : nullptr;
-        b.tq = t;
-        b.tk = t;
-        b.q_row_stride = width;
-        b.kv_row_stride = width;
-      }
-      if (BatchSupported(batch, num_heads, num_kv_heads, head_dim)) {
-        return LaunchAttentionBatch(kOp, batch, num_heads, num_kv_heads, head_dim, scale);
-      }
-    }
     return WithElementType(act_, [&](auto tag) -> absl::Status {
       using T = decltype(tag);
-      gpu::AttentionArgs<T> args = AttentionArgsOf<T>(mask, t, t, num_heads, num_kv_heads, head_dim, scale);
-      args.q_row_stride = width;
-      args.kv_row_stride = width;
+      // Problem i: rows [i·T, (i+1)·T) of qkv's q, k and v columns, and of out.
+      std::vector<gpu::AttentionArgs<T>> each(static_cast<size_t>(problems),
+                                              AttentionArgsOf<T>(mask, t, t, num_heads, num_kv_heads, head_dim, scale));
       for (int64_t i = 0; i < problems; ++i) {
+        gpu::AttentionArgs<T>& args = each[static_cast<size_t>(i)];
         args.q = Ptr<T>(qkv) + i * t * width;
         args.k = args.q + q_width;
         args.v = args.k + kv_width;
         args.out = MutPtr<T>(out) + i * t * q_width;
-        BLURR_RETURN_IF_ERROR(LaunchAttention(kOp, args, impl));
+        args.q_row_stride = width;
+        args.kv_row_stride = width;
       }
+      if constexpr (std::is_same_v<T, bf16>) {
+        if (BatchesAttention(impl) && problems >= 2) {
+          std::vector<gpu::AttentionBatchProblem> batch;
+          batch.reserve(each.size());
+          for (const gpu::AttentionArgs<bf16>& args : each) batch.push_back(BatchProblemOf(args));
+          if (BatchSupported(batch, num_heads, num_kv_heads, head_dim)) {
+            return LaunchAttentionBatch(kOp, batch, num_heads, num_kv_heads, head_dim, scale);
+          }
+        }
+      }
+      for (const gpu::AttentionArgs<T>& args : each) BLURR_RETURN_IF_ERROR(LaunchAttention(kOp, args, impl));
       return absl::OkStatus();
     });
   }
@@ -932,6 +912,35 @@ class CudaBackend final : public Backend {
     args.scale = scale;
     args.tensor_cores = tc_attention_;
     return args;
+  }
+
+  // ... and with the operands of an Attention call.
+  template <typename T>
+  gpu::AttentionArgs<T> AttentionArgsOf(const Tensor& q, const Tensor& k, const Tensor& v, const AttentionMask& mask,
+                                        const Tensor& out, int num_heads, int num_kv_heads, int head_dim,
+                                        float scale) const {
+    gpu::AttentionArgs<T> args = AttentionArgsOf<T>(mask, q.dim(0), k.dim(0), num_heads, num_kv_heads, head_dim, scale);
+    args.q = Ptr<T>(q);
+    args.k = Ptr<T>(k);
+    args.v = Ptr<T>(v);
+    args.out = MutPtr<T>(out);
+    return args;
+  }
+
+  // One problem of the batch kernel: the operands, mask, lengths and row strides of `args`.
+  static gpu::AttentionBatchProblem BatchProblemOf(const gpu::AttentionArgs<bf16>& args) {
+    gpu::AttentionBatchProblem b;
+    b.q = args.q;
+    b.k = args.k;
+    b.v = args.v;
+    b.out = args.out;
+    b.kv_len = args.kv_len;
+    b.key_valid = args.key_valid;
+    b.tq = args.tq;
+    b.tk = args.tk;
+    b.q_row_stride = args.q_row_stride;
+    b.kv_row_stride = args.kv_row_stride;
+    return b;
   }
 
   // One checked problem of at least one query (args complete, row strides included) with `impl`,
